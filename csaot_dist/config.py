@@ -32,7 +32,11 @@ class RewardConfig(_Section):
     diff: float = Field(1.0, description="λ_diff: penalty on change of acceleration command between steps.")
     move_penalty: float = Field(3.0, description="R_move magnitude: braking while standing still.")
     steer_penalty: float = Field(3.0, description="R_steer magnitude: steering while standing still.")
-    collision: float = Field(-50.0, description="Reward of a colliding step (the episode then ends).")
+    collision: float = Field(
+        -50.0,
+        description="Reward of a colliding step (the episode then ends), lowered where needed so that the CR "
+        "ends at the map's min_cumulative_reward: a crash is never cheaper than losing the target.",
+    )
     detect: float = Field(1.0, description="λ_detect: IoU of the predicted and true bbox.")
     obstacle: float = Field(1.0, description="λ_obstacle: |predicted − true| nearest-obstacle distance, per metre.")
     movement: float = Field(1.0, description="λ_movement: Manhattan distance of predicted and true centre.")

@@ -74,7 +74,7 @@ def test_target_straight_ahead_gives_a_centred_box_of_the_right_size():
     env.close()
 
 
-def test_crash_into_an_obstacle_ends_with_minus_50():
+def test_crash_into_an_obstacle_ends_at_the_minimum_cr():
     spec = MapSpec(
         name="Wall", max_episode_length=20, min_cumulative_reward=-150,
         target={"path": [[0, 30], [40, 30]], "speed": 2.0},
@@ -88,7 +88,9 @@ def test_crash_into_an_obstacle_ends_with_minus_50():
         if terminated:
             break
     assert terminated and not truncated
-    assert info["collision"] and reward == -50.0 and info["reward_terms"] == {"collision": -50.0}
+    # The crash costs whatever takes the CR to the map's minimum (-150), at least the -50 penalty.
+    assert info["collision"] and reward <= -50.0 and info["reward_terms"] == {"collision": reward}
+    assert info["cumulative_reward"] == pytest.approx(-150.0)
     assert info["obstacle_distance"] < 1.5
     env.close()
 

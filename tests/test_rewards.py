@@ -77,3 +77,13 @@ def test_global_terms_sum_and_not_visible():
     lost = R.global_terms(None, speed=0.0, accel=0.0, prev_accel=0.0, steer=0.1, cfg=cfg)
     assert lost == {"track": 0.0, "nav": -cfg.nav, "move": -3.0, "steer": -3.0, "diff": 0.0, "lost": cfg.lost}
     assert all(isinstance(v, float) for v in terms.values())
+
+
+@pytest.mark.parametrize(
+    ("before", "expected"),
+    [(0.0, -150.0), (-3.5, -146.5), (-120.0, -50.0), (-100.0, -50.0), (-99.0, -51.0), (10.0, -160.0)],
+)
+def test_collision_reward_ends_the_episode_at_the_minimum_cr(before, expected):
+    # min(-50, -150 - before): the CR after a crash is -150 or lower, never above.
+    assert R.collision_reward(before, -150.0, -50.0) == pytest.approx(expected)
+    assert before + R.collision_reward(before, -150.0, -50.0) <= -150.0

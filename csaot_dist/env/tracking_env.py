@@ -54,8 +54,9 @@ class TrackingEnv(gym.Env):
     Observation: ``spaces.observation_space(frame_size, max_speed)``: the camera frame, the speed,
     and the acceleration and steering commands in force (zeros after reset).
 
-    Reward: the paper's global reward, see ``rewards.global_terms``; ``RewardConfig.collision``
-    (−50) on a colliding step.
+    Reward: the paper's global reward, see ``rewards.global_terms``; on a colliding step
+    ``rewards.collision_reward``: ``RewardConfig.collision`` (−50), or less so that the episode's CR
+    ends at the map's ``min_cumulative_reward`` (a crash is never cheaper than losing the target).
 
     Episode end: a collision, or the cumulative reward <= the map's ``min_cumulative_reward``
     (terminated); ``max_episode_length`` steps (truncated).
@@ -127,7 +128,8 @@ class TrackingEnv(gym.Env):
         self._sensed = sensed = self.world.step(accel, -steer)  # world steering is + = left
         rcfg = self.config.reward
         if sensed.collision:
-            terms = {"collision": rcfg.collision}
+            terms = {"collision": rewards.collision_reward(self._return, self.map_spec.min_cumulative_reward,
+                                                           rcfg.collision)}
         else:
             terms = rewards.global_terms(sensed.bbox, speed_before, accel, prev_accel, steer, rcfg)
         reward = float(sum(terms.values()))
