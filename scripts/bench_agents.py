@@ -3,9 +3,11 @@
 Times ``Policy.act`` (everything a worker pays per env step: the four agents' forward passes,
 sampling, log-probs) for three policy heads: MoP with the sparse path (only the K chosen experts
 run; the default at batch size 1), MoP forced onto the dense path (all n experts), and a plain MLP
-head (``use_mop=False``). Also reports the frame encoders' share. Prints a Markdown table.
+head (``use_mop=False``). Also reports the frame encoders' share, and ``Policy.act_batch`` per env
+step for a worker with B envs (``runtime.envs_per_worker``: one forward pass for all of them).
+Prints Markdown tables.
 
-    python scripts/bench_agents.py [--steps 300] [--repeats 5] [--frame 84 84]
+    python scripts/bench_agents.py [--steps 300] [--repeats 5] [--frame 84 84] [--batches 1 2 4 8]
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--frame", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4, 8], help="envs per worker to time")
     args = ap.parse_args()
     torch.set_num_threads(1)
     frame = tuple(args.frame)
@@ -75,6 +78,17 @@ def main() -> None:
     with torch.inference_mode():
         med, best = time_per_call(lambda: [a.encoder(frames) for a in policy.agents.values()], args.steps, args.repeats)
     print(f"| of which the four CNN encoders | {med:.2f} | {best:.2f} |")
+
+    print("\n| envs per worker (one act_batch per step) | ms per call, median | ms per env step | speed-up per env step |")
+    print("|---|---|---|---|")
+    base = None
+    for b in args.batches:
+        many = [space.sample() for _ in range(b)]
+        states = [o.state for o in policy.act_batch(many, [None] * b, [True] * b, rng=rng)]
+        med, _ = time_per_call(lambda: policy.act_batch(many, states, [False] * b, epsilon={"navigation": 0.5},
+                                                         rng=rng), max(args.steps // b, 20), args.repeats)
+        base = base or med
+        print(f"| {b} | {med:.2f} | {med / b:.2f} | {base / (med / b):.1f} x |")
 
 
 if __name__ == "__main__":

@@ -58,7 +58,6 @@ class Policy(nn.Module):
     def initial_state(self) -> State:
         return {r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()}
 
-    @torch.inference_mode()
     def act(self, obs: dict[str, np.ndarray], state: State | None, start: bool, deterministic: bool = False,
             epsilon: dict[str, float] | None = None, rng: np.random.Generator | None = None) -> ActOutput:
         """Act on one env observation. ``start``: first step of an episode (the LSTM state is reset).
@@ -66,45 +65,66 @@ class Policy(nn.Module):
         ``deterministic`` returns each Beta's mean and ignores ε (its log-prob is then log π).
         ``epsilon`` maps role -> ε of that role's learner (missing roles: 0).
         """
-        if state is None and not start:
-            raise ValueError("act needs the previous state unless start=True")
+        return self.act_batch([obs], [state], [start], deterministic, epsilon, rng)[0]
+
+    @torch.inference_mode()
+    def act_batch(self, obs: list[dict[str, np.ndarray]], states: list[State | None], starts: list[bool],
+                  deterministic: bool = False, epsilon: dict[str, float] | None = None,
+                  rng: np.random.Generator | None = None) -> list[ActOutput]:
+        """``act`` for several envs in one forward pass per agent (one row per env, in order).
+
+        Per-call overhead, not FLOPs, dominates inference at these sizes, so a worker with several
+        envs steps them together. Row i's result equals ``act(obs[i], states[i], starts[i])`` up to
+        float rounding; actions are sampled row by row from ``rng``, so with one env the draws match.
+        """
+        if not (len(obs) == len(states) == len(starts)) or not obs:
+            raise ValueError(f"act_batch needs equally many observations, states and starts (>= 1), got "
+                             f"{len(obs)}, {len(states)}, {len(starts)}")
+        for i, (st, s0) in enumerate(zip(states, starts, strict=True)):
+            if st is None and not s0:
+                raise ValueError(f"act needs the previous state unless start=True (row {i})")
         rng = self._rng if rng is None else rng
+        B = len(obs)
         device = next(self.parameters()).device
-        frame = torch.from_numpy(np.ascontiguousarray(obs["frame"], dtype=np.uint8)).unsqueeze(0).to(device)
-        vec = torch.from_numpy(obs_vector(obs)).unsqueeze(0).to(device)
+        frame = torch.from_numpy(np.stack([np.asarray(o["frame"], dtype=np.uint8) for o in obs])).to(device)
+        vec = torch.from_numpy(np.stack([obs_vector(o) for o in obs])).to(device)
         zeros = self.initial_state()
-        out = ActOutput()
+        outs = [ActOutput() for _ in range(B)]
         shared: dict[int, torch.Tensor] = {}  # a frozen backbone shared by agents runs once per step
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
-            extra = navigation_extra(out.actions, self.lidar_range) if agent.extra_dim else np.zeros(0, np.float32)
-            h, c = zeros[role] if start else state[role]  # type: ignore[index]
+            extra = np.stack([navigation_extra(o.actions, self.lidar_range) if agent.extra_dim
+                              else np.zeros(0, np.float32) for o in outs])
+            hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
+            h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
+            c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)
             features = None
             if agent.encoder.shared_backbone:
                 key = id(agent.encoder.backbone)
                 if key not in shared:
                     shared[key] = agent.encoder.backbone_features(frame)
                 features = shared[key]
-            step = agent.step(frame, vec, torch.from_numpy(extra).unsqueeze(0).to(device),
-                              (torch.from_numpy(h).view(1, -1).to(device), torch.from_numpy(c).view(1, -1).to(device)),
-                              start, features)
-            alpha, beta = step.alpha[0].cpu().numpy(), step.beta[0].cpu().numpy()
+            step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features)
+            alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
+            value = step.value.cpu().numpy()
+            h_out, c_out = step.state[0].cpu().numpy(), step.state[1].cpu().numpy()
+            experts = None if step.experts is None else step.experts.cpu().numpy().astype(np.int64)
             low, high = agent.action_low, agent.action_high
             eps = 0.0 if deterministic else float((epsilon or {}).get(role, 0.0))
-            if deterministic:
-                action = np.clip((low + (high - low) * alpha / (alpha + beta)).astype(np.float32), low, high)
-            else:
-                action = sample_behaviour(alpha, beta, low, high, eps, rng)
-            log_pi = log_prob_np(alpha, beta, low, high, action)
-            out.actions[role] = action
-            out.logprob[role] = behaviour_log_prob(log_pi, eps, low, high)
-            out.value[role] = float(step.value[0])
-            out.extra[role] = extra
-            out.state_in[role] = (h.copy(), c.copy())
-            out.state[role] = (step.state[0][0].cpu().numpy().copy(), step.state[1][0].cpu().numpy().copy())
-            out.expert_indices[role] = (np.zeros(0, np.int64) if step.experts is None
-                                        else step.experts[0].cpu().numpy().astype(np.int64))
-        return out
+            for i, out in enumerate(outs):
+                if deterministic:
+                    action = np.clip((low + (high - low) * alpha[i] / (alpha[i] + beta[i])).astype(np.float32), low, high)
+                else:
+                    action = sample_behaviour(alpha[i], beta[i], low, high, eps, rng)
+                log_pi = log_prob_np(alpha[i], beta[i], low, high, action)
+                out.actions[role] = action
+                out.logprob[role] = behaviour_log_prob(log_pi, eps, low, high)
+                out.value[role] = float(value[i])
+                out.extra[role] = extra[i]
+                out.state_in[role] = (hc[i][0].copy(), hc[i][1].copy())
+                out.state[role] = (h_out[i].copy(), c_out[i].copy())
+                out.expert_indices[role] = np.zeros(0, np.int64) if experts is None else experts[i]
+        return outs
 
     def role_weights(self, role: str) -> dict[str, torch.Tensor]:
         return self._agent(role).role_weights()

@@ -8,7 +8,7 @@ Ablations: ``use_lstm=False`` replaces the LSTM with identity (the state stays z
 ``use_mop=False`` — and always the SingleAgent baseline — uses one plain MLP head, built exactly
 like a single expert.
 
-Two entry points share every layer: ``step`` (one observation, batch size 1, the worker) and
+Two entry points share every layer: ``step`` (one observation per env, the worker) and
 ``evaluate`` (whole fragments as sequences, the learner), which reset the LSTM state where
 ``start`` is set and otherwise carry it, so ``evaluate`` reproduces the rollout's log-probs.
 """
@@ -69,11 +69,11 @@ def _linear(i: int, o: int, gain: float) -> nn.Linear:
 
 @dataclass
 class StepOutput:
-    alpha: torch.Tensor  # [1, A]
-    beta: torch.Tensor  # [1, A]
-    value: torch.Tensor  # [1]
+    alpha: torch.Tensor  # [B, A]
+    beta: torch.Tensor  # [B, A]
+    value: torch.Tensor  # [B]
     state: LSTMState  # state after this step
-    experts: torch.Tensor | None  # [1, K] chosen experts (None without MoP)
+    experts: torch.Tensor | None  # [B, K] chosen experts (None without MoP)
 
 
 @dataclass
@@ -167,11 +167,15 @@ class RoleAgent(nn.Module):
         return alpha, beta, self.value_head(z).squeeze(-1), experts, lb
 
     # ------------------------------------------------------------------------------- entry points
-    def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState, start: bool,
-             backbone_features: torch.Tensor | None = None) -> StepOutput:
-        """One observation (batch size 1): frame [1, H, W, 3] uint8, vec [1, 3], extra [1, E]."""
+    def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState,
+             start: bool | torch.Tensor, backbone_features: torch.Tensor | None = None) -> StepOutput:
+        """One observation per env: frame [B, H, W, 3] uint8, vec [B, 3], extra [B, E], state [B, L] each;
+        ``start`` a bool for the whole batch or a [B] bool tensor (the state is zeroed where set)."""
         x = self._embed(frame, vec, extra, backbone_features)
-        z, state = self._recur(x, self.initial_state() if start else state, None)
+        if isinstance(start, bool):
+            z, state = self._recur(x, self.initial_state(x.shape[0]) if start else state, None)
+        else:
+            z, state = self._recur(x, state, start)
         alpha, beta, value, experts, _ = self._heads(z)
         return StepOutput(alpha, beta, value, state, experts)
 

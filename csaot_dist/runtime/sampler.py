@@ -5,6 +5,10 @@ No transport and no Ray here; the rollout worker actor and the serial runner bot
 forward pass. Each env slot keeps its own LSTM state and per-role fragment buffers; a fragment is
 emitted when it holds ``fragment_length`` steps, with the value of the next observation as its
 bootstrap (computed by the same forward pass that chooses the next action).
+
+The slots step in lockstep: one batched forward pass (``Policy.act_batch``) chooses the actions of
+every slot that needs one, then each env steps. At these model sizes a forward pass costs about the
+same for 1 row as for 8, so ``runtime.envs_per_worker`` envs share one pass per step.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ class _Slot:
         self.h0: dict[str, np.ndarray] = {}
         self.c0: dict[str, np.ndarray] = {}
         self.pending_out = None  # the act() output for self.obs, computed before the step
+        self.n = 0  # steps in the fragment being filled
 
 
 class Sampler:
@@ -124,13 +129,15 @@ class Sampler:
         return True
 
     # ------------------------------------------------------------------------------ sampling
-    def _act(self, slot: _Slot):
+    def _act(self, slots: list[_Slot]) -> None:
+        """One batched forward pass: sets ``pending_out`` of each slot in ``slots``."""
         t = time.perf_counter()
         with torch.no_grad():
-            out = self.policy.act(slot.obs, slot.state, start=slot.start, deterministic=False,
-                                  epsilon=self.epsilon, rng=self.rng)
+            outs = self.policy.act_batch([s.obs for s in slots], [s.state for s in slots], [s.start for s in slots],
+                                         deterministic=False, epsilon=self.epsilon, rng=self.rng)
+        for slot, out in zip(slots, outs, strict=True):
+            slot.pending_out = out
         self.timings["inference_s"] += time.perf_counter() - t
-        return out
 
     def _reset_slot(self, slot: _Slot) -> None:
         # A distinct, reproducible seed per episode of this slot.
@@ -193,61 +200,72 @@ class Sampler:
             if slot.obs is None:
                 self._reset_slot(slot)
             self._new_buffers(slot)
-            n = 0
-            while True:
-                if self._apply_weights():
-                    slot.pending_out = None  # chosen by the old weights; choose again with the new ones
-                out = slot.pending_out or self._act(slot)
-                slot.pending_out = None
-                if n == T:
+            slot.n = 0
+        active = list(self.slots)
+        while active:
+            if self._apply_weights():
+                for slot in self.slots:  # chosen by the old weights; choose again with the new ones
+                    slot.pending_out = None
+            need = [slot for slot in active if slot.pending_out is None]
+            if need:
+                self._act(need)
+            for slot in list(active):
+                out = slot.pending_out
+                if slot.n == T:
+                    # This forward pass also chooses the next fragment's first action: keep it pending.
                     fragments.extend(self._emit(slot, {r: float(out.value[r]) for r in self.roles}))
-                    slot.pending_out = out  # this forward pass also chooses the next fragment's first action
                     steps += T
-                    break
-                t = time.perf_counter()
-                try:
-                    next_obs, rewards, term, trunc, info = slot.adapter.step(out.actions)
-                except Exception:  # a broken env costs its partial fragment, never the worker
-                    self.env_errors += 1
-                    log.exception("env step failed on map %s (error %d); resetting it and dropping the partial "
-                                  "fragment", slot.adapter.map_name, self.env_errors)
-                    self.timings["env_s"] += time.perf_counter() - t
-                    self._reset_slot(slot)
-                    self._new_buffers(slot)
-                    n = 0
+                    active.remove(slot)
                     continue
-                self.timings["env_s"] += time.perf_counter() - t
-                done = term or trunc
-                vec = np.concatenate([slot.obs["speed"], slot.obs["acceleration"], slot.obs["steering"]]).astype(np.float32)
-                for r in self.roles:
-                    b = slot.buf[r]
-                    b["frame"].append(slot.obs["frame"])
-                    b["vec"].append(vec)
-                    b["extra"].append(out.extra[r])
-                    b["action"].append(out.actions[r])
-                    b["logprob"].append(out.logprob[r])
-                    b["value"].append(out.value[r])
-                    b["reward"].append(rewards[r])
-                    b["done"].append(done)
-                    b["terminated"].append(term)
-                    b["start"].append(slot.start)
-                    b["policy_version"].append(self.versions[r])
-                    b["episode_id"].append(slot.episode_id)
-                    slot.role_returns[r] += rewards[r]
-                slot.ep_len += 1
-                slot.ep_return += rewards["navigation"]
-                n += 1
-                if done:
-                    episodes.append(EpisodeStat(
-                        map=slot.adapter.map_name, length=slot.ep_len, cumulative_reward=slot.ep_return,
-                        terminated=term, collision=bool(info.get("collision", False)), worker_id=self.worker_id,
-                        role_returns=dict(slot.role_returns)))
-                    slot.episode_id += 1
-                    self._reset_slot(slot)
-                else:
-                    slot.obs, slot.state, slot.start = next_obs, out.state, False
+                slot.pending_out = None
+                self._step_slot(slot, out, episodes)
         self.steps_done += steps
         return SampleBatch(fragments, episodes, steps)
+
+    def _step_slot(self, slot: _Slot, out, episodes: list[EpisodeStat]) -> None:
+        """Step one env with the chosen actions and append the step to the slot's buffers."""
+        t = time.perf_counter()
+        try:
+            next_obs, rewards, term, trunc, info = slot.adapter.step(out.actions)
+        except Exception:  # a broken env costs its partial fragment, never the worker
+            self.env_errors += 1
+            log.exception("env step failed on map %s (error %d); resetting it and dropping the partial "
+                          "fragment", slot.adapter.map_name, self.env_errors)
+            self.timings["env_s"] += time.perf_counter() - t
+            self._reset_slot(slot)
+            self._new_buffers(slot)
+            slot.n = 0
+            return
+        self.timings["env_s"] += time.perf_counter() - t
+        done = term or trunc
+        vec = np.concatenate([slot.obs["speed"], slot.obs["acceleration"], slot.obs["steering"]]).astype(np.float32)
+        for r in self.roles:
+            b = slot.buf[r]
+            b["frame"].append(slot.obs["frame"])
+            b["vec"].append(vec)
+            b["extra"].append(out.extra[r])
+            b["action"].append(out.actions[r])
+            b["logprob"].append(out.logprob[r])
+            b["value"].append(out.value[r])
+            b["reward"].append(rewards[r])
+            b["done"].append(done)
+            b["terminated"].append(term)
+            b["start"].append(slot.start)
+            b["policy_version"].append(self.versions[r])
+            b["episode_id"].append(slot.episode_id)
+            slot.role_returns[r] += rewards[r]
+        slot.ep_len += 1
+        slot.ep_return += rewards["navigation"]
+        slot.n += 1
+        if done:
+            episodes.append(EpisodeStat(
+                map=slot.adapter.map_name, length=slot.ep_len, cumulative_reward=slot.ep_return,
+                terminated=term, collision=bool(info.get("collision", False)), worker_id=self.worker_id,
+                role_returns=dict(slot.role_returns)))
+            slot.episode_id += 1
+            self._reset_slot(slot)
+        else:
+            slot.obs, slot.state, slot.start = next_obs, out.state, False
 
     def close(self) -> None:
         for slot in self.slots:
