@@ -32,21 +32,29 @@ class RewardConfig(_Section):
     diff: float = Field(1.0, description="λ_diff: penalty on change of acceleration command between steps.")
     move_penalty: float = Field(3.0, description="R_move magnitude: braking while standing still.")
     steer_penalty: float = Field(3.0, description="R_steer magnitude: steering while standing still.")
-    collision: float = Field(
-        -50.0,
-        description="Reward of a colliding step (the episode then ends), lowered where needed so that the CR "
-        "ends at the map's min_cumulative_reward: a crash is never cheaper than losing the target.",
-    )
+    collision: float = Field(-50.0, description="Reward of a colliding step (the episode then ends).")
     detect: float = Field(1.0, description="λ_detect: IoU of the predicted and true bbox.")
     obstacle: float = Field(1.0, description="λ_obstacle: |predicted − true| nearest-obstacle distance, per metre.")
     movement: float = Field(1.0, description="λ_movement: Manhattan distance of predicted and true centre.")
     speed_epsilon: float = Field(0.05, ge=0, description="|speed| (m/s) below which the tracker counts as standing still.")
-    lost: float = Field(
-        -20.0,
-        le=0,
-        description="R_lost: added on a step where the target is not in the frame (the paper's episodes that lose "
-        "the target end at the minimum CR; this makes them reach it within a few steps).",
+    lost: float = Field(-1.0, le=0, description="R_lost: added on a step where the target is not in the frame.")
+    lost_patience: int = Field(
+        3, ge=0, description="Steps in a row without the target in frame that end the episode (0: never)."
     )
+    lost_end: float = Field(-40.0, le=0, description="Reward of the step on which lost_patience runs out.")
+
+    @model_validator(mode="after")
+    def _crash_never_cheaper_than_losing(self) -> "RewardConfig":
+        # A crash that costs less than losing the target teaches the tracker to crash once it is lost
+        # (the first 40k-step run did exactly that, docs/results.md).
+        if self.lost_patience:
+            worst_lost = self.lost_end + self.lost_patience * (self.lost - self.nav)
+            if self.collision > worst_lost:
+                raise ValueError(
+                    f"collision ({self.collision}) must not cost less than losing the target "
+                    f"(lost_end + lost_patience * (lost - nav) = {worst_lost}); lower env.reward.collision "
+                    "or raise env.reward.lost_end")
+        return self
 
 
 class EnvConfig(_Section):

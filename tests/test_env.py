@@ -74,7 +74,7 @@ def test_target_straight_ahead_gives_a_centred_box_of_the_right_size():
     env.close()
 
 
-def test_crash_into_an_obstacle_ends_at_the_minimum_cr():
+def test_crash_into_an_obstacle_ends_with_minus_50():
     spec = MapSpec(
         name="Wall", max_episode_length=20, min_cumulative_reward=-150,
         target={"path": [[0, 30], [40, 30]], "speed": 2.0},
@@ -88,25 +88,40 @@ def test_crash_into_an_obstacle_ends_at_the_minimum_cr():
         if terminated:
             break
     assert terminated and not truncated
-    # The crash costs whatever takes the CR to the map's minimum (-150), at least the -50 penalty.
-    assert info["collision"] and reward <= -50.0 and info["reward_terms"] == {"collision": reward}
-    assert info["cumulative_reward"] == pytest.approx(-150.0)
+    assert info["collision"] and reward == -50.0 and info["reward_terms"] == {"collision": -50.0}
     assert info["obstacle_distance"] < 1.5
     env.close()
 
 
-def test_standing_still_loses_the_target_and_ends_by_the_cr_threshold():
+def test_standing_still_loses_the_target_and_the_patience_ends_the_episode():
     env = TrackingEnv(with_tracker(load_map("SingleTurn"), speed=0.0))
     _, info = env.reset(seed=0)
-    rewards = []
+    seen_lost = []
     while True:
         _, reward, terminated, truncated, info = env.step([0.0, 0.0])
-        rewards.append(reward)
+        seen_lost.append(info["lost_steps"])
         if terminated or truncated:
             break
     assert terminated and not truncated and not info["collision"]
-    assert info["cumulative_reward"] <= -150 and info["episode_length"] < 15
-    assert not info["target_visible"] and info["reward_terms"]["move"] == -3.0
+    # The counter climbs 1, 2, 3 once the target has left the frame, and the third lost step ends it.
+    assert seen_lost[-3:] == [1, 2, 3] and all(n == 0 for n in seen_lost[:-3])
+    assert info["reward_terms"]["lost_end"] == -40.0 and info["reward_terms"]["lost"] == -1.0
+    assert info["reward_terms"]["move"] == -3.0 and not info["target_visible"]
+    assert reward == pytest.approx(sum(info["reward_terms"].values()))
+    env.close()
+
+
+def test_the_cr_threshold_still_ends_an_episode():
+    # Without a lost patience, a stand-still tracker pays -3 (R_move) - 1 (R_nav) - 20 (R_lost) a step.
+    env = TrackingEnv(with_tracker(load_map("SingleTurn"), speed=0.0),
+                      reward={"lost": -20.0, "lost_patience": 0})
+    env.reset(seed=0)
+    while True:
+        _, _, terminated, truncated, info = env.step([0.0, 0.0])
+        if terminated or truncated:
+            break
+    assert terminated and info["cumulative_reward"] <= -150 and info["episode_length"] < 15
+    assert "lost_end" not in info["reward_terms"]
     env.close()
 
 

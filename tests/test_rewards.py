@@ -80,10 +80,18 @@ def test_global_terms_sum_and_not_visible():
 
 
 @pytest.mark.parametrize(
-    ("before", "expected"),
-    [(0.0, -150.0), (-3.5, -146.5), (-120.0, -50.0), (-100.0, -50.0), (-99.0, -51.0), (10.0, -160.0)],
+    ("lost_steps", "patience", "expected"),
+    [(0, 3, None), (2, 3, None), (3, 3, -40.0), (5, 3, -40.0), (1, 1, -40.0), (100, 0, None)],
 )
-def test_collision_reward_ends_the_episode_at_the_minimum_cr(before, expected):
-    # min(-50, -150 - before): the CR after a crash is -150 or lower, never above.
-    assert R.collision_reward(before, -150.0, -50.0) == pytest.approx(expected)
-    assert before + R.collision_reward(before, -150.0, -50.0) <= -150.0
+def test_lost_end_reward_after_patience_runs_out(lost_steps, patience, expected):
+    assert R.lost_end_reward(lost_steps, patience, -40.0) == expected
+
+
+def test_a_crash_may_not_be_cheaper_than_losing_the_target():
+    from csaot_dist.config import ConfigError, config_from_dict
+
+    # Defaults: losing costs at most -40 + 3 * (-1 - 1) = -46, a crash -50.
+    RewardConfig()
+    with pytest.raises(ConfigError, match="collision .* must not cost less than losing the target"):
+        config_from_dict({"env": {"reward": {"collision": -45.0}}})
+    config_from_dict({"env": {"reward": {"collision": -45.0, "lost_patience": 0}}})  # no lost end: no bound

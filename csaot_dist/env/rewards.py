@@ -7,13 +7,13 @@ penalty is returned negative and every reward is *added*:
 
     global = R_track + R_nav + R_move + R_steer + R_diff + R_lost      (or ``collision`` on a crash)
 
-On a crash the step's reward is ``collision_reward``: the collision penalty, or more if that is what
-it takes to bring the episode's CR down to the map's minimum, so that a crash is never a cheaper way
-out than a lost target (see :func:`collision_reward`).
-
-``R_lost`` is this project's one addition (``RewardConfig.lost``): the paper reports that an episode
-that does not track for the whole maximum EL ends at the minimum CR, which needs a loss of the
-target to cost far more than the per-step terms below (at most 4 per step) can; see :func:`lost_reward`.
+How an episode fails is this project's addition (docs/results.md tells why): a crash costs
+``RewardConfig.collision`` (−50) and ends it; a target out of frame costs ``R_lost``
+(``RewardConfig.lost``, −1) per step, and ``lost_patience`` such steps in a row end the episode with
+``lost_end`` (−40, :func:`lost_end_reward`). Both failures cost a fixed, bounded amount, and a crash
+never less than losing the target (``RewardConfig`` refuses scales where it would), so the dense
+per-step terms decide which states are better. The paper's CR threshold (the map's
+``min_cumulative_reward``) still ends an episode too.
 The scales λ come from ``RewardConfig``.
 """
 
@@ -95,17 +95,10 @@ def lost_reward(visible: bool, penalty: float) -> float:
     return 0.0 if visible else penalty
 
 
-def collision_reward(cumulative_before: float, min_cumulative_reward: float, penalty: float) -> float:
-    """Reward of a colliding step: ``penalty`` (negative), or lower so that the episode's CR ends at
-    ``min_cumulative_reward`` at most.
-
-    The paper's CR of a failed episode is the minimum ("unless the tracker can track the target for the
-    span of the maximum EL, the CR is always the minimum value"). With a flat −50, crashing once the
-    target was lost was the cheapest exit (a 40k-step run learned exactly that, docs/results.md): the
-    lost-target stream costs ~−20 per step until CR −150. Ending a crash at the minimum CR makes every
-    failure cost the same total, so the only ways to do better are to fail later (γ < 1) or not at all.
-    """
-    return float(min(penalty, min_cumulative_reward - cumulative_before))
+def lost_end_reward(lost_steps: int, patience: int, penalty: float) -> float | None:
+    """The terminal reward once the target has been out of frame ``patience`` steps in a row, else None
+    (the episode goes on). ``patience`` 0 never ends an episode this way."""
+    return float(penalty) if patience > 0 and lost_steps >= patience else None
 
 
 def global_terms(

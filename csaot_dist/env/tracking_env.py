@@ -54,12 +54,13 @@ class TrackingEnv(gym.Env):
     Observation: ``spaces.observation_space(frame_size, max_speed)``: the camera frame, the speed,
     and the acceleration and steering commands in force (zeros after reset).
 
-    Reward: the paper's global reward, see ``rewards.global_terms``; on a colliding step
-    ``rewards.collision_reward``: ``RewardConfig.collision`` (−50), or less so that the episode's CR
-    ends at the map's ``min_cumulative_reward`` (a crash is never cheaper than losing the target).
+    Reward: the paper's global reward, see ``rewards.global_terms``; ``RewardConfig.collision``
+    (−50) on a colliding step; ``RewardConfig.lost_end`` (−40) added on the step that ends the episode
+    for a lost target.
 
-    Episode end: a collision, or the cumulative reward <= the map's ``min_cumulative_reward``
-    (terminated); ``max_episode_length`` steps (truncated).
+    Episode end (terminated): a collision; the target out of frame ``RewardConfig.lost_patience`` (3)
+    steps in a row; or the cumulative reward <= the map's ``min_cumulative_reward``. Truncated:
+    ``max_episode_length`` steps.
 
     ``info`` (from reset and every step; fresh objects each call):
         ``target_bbox`` np.float32[4] normalised (x_l, y_l, x_r, y_r), zeros when not visible;
@@ -68,7 +69,8 @@ class TrackingEnv(gym.Env):
         centre to centre (m); ``tracker_pose``, ``target_pose`` np.float32[3] (x, y, yaw),
         privileged, for scripted controllers; ``episode_length`` int; ``cumulative_reward`` float;
         ``reward_terms`` dict of the global reward's components (``track nav move steer diff lost``,
-        plus ``collision`` on a crash, which replaces the sum); ``map`` str.
+        plus ``lost_end`` on the step a lost target ends the episode, and ``collision`` on a crash,
+        which replaces the sum); ``map`` str.
 
     ``timings``: cumulative wall seconds in physics, rendering and LIDAR and the step count since
     construction (an attribute, so that ``info`` stays deterministic).
@@ -96,7 +98,7 @@ class TrackingEnv(gym.Env):
         self.renderer = self.world.renderer  # the one in use: "tiny" or "egl"
         self._sensed: Sensed | None = None
         self._accel = self._steer = 0.0
-        self._length, self._return = 0, 0.0
+        self._length, self._return, self._lost_steps = 0, 0.0, 0
 
     @property
     def timings(self) -> dict[str, float]:
@@ -116,7 +118,7 @@ class TrackingEnv(gym.Env):
         """Start an episode; ``seed`` seeds the tracker's start jitter. ``options`` is unused."""
         super().reset(seed=seed)
         self._accel = self._steer = 0.0
-        self._length, self._return = 0, 0.0
+        self._length, self._return, self._lost_steps = 0, 0.0, 0
         self._sensed = self.world.reset(self.np_random)
         return self._observation(), self._info({})
 
@@ -127,15 +129,20 @@ class TrackingEnv(gym.Env):
         self._accel, self._steer = accel, steer
         self._sensed = sensed = self.world.step(accel, -steer)  # world steering is + = left
         rcfg = self.config.reward
+        self._lost_steps = 0 if sensed.bbox is not None else self._lost_steps + 1
+        lost_end = None
         if sensed.collision:
-            terms = {"collision": rewards.collision_reward(self._return, self.map_spec.min_cumulative_reward,
-                                                           rcfg.collision)}
+            terms = {"collision": rcfg.collision}
         else:
             terms = rewards.global_terms(sensed.bbox, speed_before, accel, prev_accel, steer, rcfg)
+            lost_end = rewards.lost_end_reward(self._lost_steps, rcfg.lost_patience, rcfg.lost_end)
+            if lost_end is not None:
+                terms["lost_end"] = lost_end
         reward = float(sum(terms.values()))
         self._length += 1
         self._return += reward
-        terminated = sensed.collision or self._return <= self.map_spec.min_cumulative_reward
+        terminated = (sensed.collision or lost_end is not None
+                      or self._return <= self.map_spec.min_cumulative_reward)
         truncated = not terminated and self._length >= self.map_spec.max_episode_length
         return self._observation(), reward, terminated, truncated, self._info(terms)
 
@@ -177,6 +184,7 @@ class TrackingEnv(gym.Env):
             "obstacle_distance": s.obstacle_distance,
             "collision": s.collision,
             "target_distance": s.target_distance,
+            "lost_steps": self._lost_steps,
             "tracker_pose": np.array([s.tracker.x, s.tracker.y, s.tracker.yaw], dtype=np.float32),
             "target_pose": np.array([s.target.x, s.target.y, s.target.yaw], dtype=np.float32),
             "episode_length": self._length,
