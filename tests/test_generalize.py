@@ -78,3 +78,24 @@ def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp
     cells = list(csv.DictReader(io.StringIO(
         Path(client.download_artifacts(result.run_id, "tables/cells.csv", str(tmp_path))).read_text())))
     assert len(cells) == 4 * len(test_maps)
+    # The paper-format table: one row per (train = test map) × method, with the paper's numbers beside.
+    paper = Path(client.download_artifacts(result.run_id, "tables/paper_format.md", str(tmp_path))).read_text()
+    rows = [line for line in paper.splitlines() if line.startswith("| SingleTurn")]
+    assert len(rows) == 2 and "15 ± 0" in rows[0] and "-25.46 ± 3.04" in rows[0]
+    curves = list(csv.DictReader(io.StringIO(
+        Path(client.download_artifacts(result.run_id, "tables/learning_curves.csv", str(tmp_path))).read_text())))
+    assert {(r["method"], r["train_map"]) for r in curves} >= {("CSAOT", "SingleTurn"), ("SingleAgent", "SimpleLoop")}
+    assert Path(client.download_artifacts(result.run_id, "figures/learning_curves.png", str(tmp_path))).stat().st_size > 0
+
+
+def test_binned_mean_and_seed_curves():
+    from csaot_dist.evaluate.plots import binned_mean, seed_curves
+
+    edges = np.array([0.0, 10.0, 20.0, 30.0])
+    got = binned_mean([(0, 1.0), (5, 3.0), (10, 5.0), (30, 7.0), (31, 100.0)], edges)
+    np.testing.assert_allclose(got, [2.0, 5.0, 7.0])  # 31 is outside; 30 falls in the closed last bin
+    assert np.isnan(binned_mean([(1, 1.0)], edges)[1])
+    fig = seed_curves({("CSAOT", "SingleTurn"): [[(0, 5.0), (100, 9.0)], [(0, 7.0), (100, 11.0)]]},
+                      {"SingleTurn": 15}, bins=2)
+    line = fig.axes[0].lines[0]
+    np.testing.assert_allclose(line.get_ydata(), [6.0, 10.0])  # mean over the two seeds per bin

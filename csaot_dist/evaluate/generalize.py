@@ -6,8 +6,9 @@ then evaluates the cell's final checkpoints on the test maps plus seeded procedu
 unseen maps. MLflow layout: one parent run (``csaot.kind=generalize``) → a child training run per
 cell (tag ``mlflow.parentRunId``) → that run's nested eval run. The parent holds the train-map ×
 test-map tables of EL and CR per method (mean ± std over seeds and episodes, pooled) as CSV and
-Markdown, a heat map of each, the CSAOT − SingleAgent difference tables, the per-cell CSV and the
-generated map specs.
+Markdown, a heat map of each, the CSAOT − SingleAgent difference tables, the per-cell CSV, the
+generated map specs, the paper-format table (each map trained and tested on itself, beside the
+paper's Tables 2–3) and the learning curves (training EL against env steps, mean ± std over seeds).
 """
 
 from __future__ import annotations
@@ -38,6 +39,16 @@ METHOD_LABEL = {"csaot": "CSAOT", "single": "SingleAgent"}
 METHOD_PRESET: dict[str, dict[str, Any]] = {
     "csaot": {"agents": {"method": "csaot"}},
     "single": {"agents": {"method": "single", "use_mop": False, "task_rewards": False}},
+}
+
+
+# The paper's Table 3 (its Table 2 repeats the CSAOT rows): (EL mean, std), (CR mean, std), train = test
+# map. The paper's header swaps the AR and EL labels; the values are EL (≤ max EL) and CR (≥ −150).
+PAPER_RESULTS: dict[tuple[str, str], tuple[tuple[float, float], tuple[float, float]]] = {
+    ("csaot", "Complex"): ((25, 4), (-150, 0)), ("single", "Complex"): ((18, 5), (-150, 0)),
+    ("csaot", "SharpLoop"): ((30, 3), (-150, 0)), ("single", "SharpLoop"): ((26, 2), (-150, 0)),
+    ("csaot", "SimpleLoop"): ((23, 1), (-150, 0)), ("single", "SimpleLoop"): ((21, 2), (-150, 0)),
+    ("csaot", "SingleTurn"): ((15, 0), (-25.46, 3.04)), ("single", "SingleTurn"): ((15, 0), (-31.37, 2.78)),
 }
 
 
@@ -198,6 +209,50 @@ def build_tables(cells: Sequence[Cell], methods: Sequence[str], train_maps: Sequ
     return tables
 
 
+def paper_table(cells: Sequence[Cell], methods: Sequence[str], train_maps: Sequence[str]) -> str:
+    """The paper's format: per map and method, EL and CR (mean ± std over seeds and episodes) of the
+    cells trained AND tested on that map, beside the paper's numbers and the share of full-length
+    episodes."""
+    from csaot_dist.evaluate.tables import markdown_table, pm
+
+    rows = []
+    for name in train_maps:
+        for m in methods:
+            eps = [e for c in cells if c.method == m and c.train_map == name for e in c.episodes if e.map == name]
+            if not eps:
+                continue
+            el = np.array([e.length for e in eps], float)
+            cr = np.array([e.cumulative_reward for e in eps], float)
+            paper = PAPER_RESULTS.get((m, name))
+            seeds = len({c.seed for c in cells if c.method == m and c.train_map == name})
+            rows.append([name, METHOD_LABEL[m], f"{pm(el.mean(), el.std(), 1)} / {eps[0].max_length}",
+                         pm(cr.mean(), cr.std()), f"{np.mean([e.success for e in eps]):.0%}",
+                         f"{np.mean([e.collision for e in eps]):.0%}", str(seeds),
+                         "–" if paper is None else pm(*paper[0], 0), "–" if paper is None else pm(*paper[1])])
+    return markdown_table(["Map", "Method", "EL (ours)", "CR (ours)", "full-length", "collision", "seeds",
+                           "EL (paper)", "CR (paper)"], rows,
+                          "Trained and tested on the same map (the paper's Tables 2–3 format)")
+
+
+def training_curves(cells: Sequence[Cell], uri: str) -> dict[tuple[str, str], list[list[tuple[float, float]]]]:
+    """Each cell's training EL history on its map: {(method label, map): [per seed [(env_steps, EL)]]}."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(uri)
+    curves: dict[tuple[str, str], list[list[tuple[float, float]]]] = {}
+    for c in cells:
+        hist = client.get_metric_history(c.train_run_id, f"train/{c.train_map}/episode_length")
+        curves.setdefault((METHOD_LABEL[c.method], c.train_map), []).append(
+            sorted((float(h.step), float(h.value)) for h in hist))
+    return curves
+
+
+def _curves_csv(curves: dict[tuple[str, str], list[list[tuple[float, float]]]]) -> str:
+    rows = [(m, name, k, int(step), f"{el:.4f}") for (m, name), per_seed in curves.items()
+            for k, seed in enumerate(per_seed) for step, el in seed]
+    return csv_text(("method", "train_map", "seed_index", "env_steps", "episode_length"), rows)
+
+
 def _cells_csv(cells: Sequence[Cell]) -> str:
     rows = []
     for c in cells:
@@ -216,7 +271,7 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
                uri: str | None = None, show_progress: bool = True) -> GeneralizeResult:
     import ray
 
-    from csaot_dist.evaluate.plots import heatmap
+    from csaot_dist.evaluate.plots import heatmap, seed_curves
     from csaot_dist.runtime.driver import train
     from csaot_dist.tracking.figures import plt
 
@@ -264,6 +319,16 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
             plt.close(fig)
             result.artifacts += [f"tables/{key}.csv", f"tables/{key}.md", f"figures/{key}.png"]
             summary.append(table.to_markdown())
+        paper = paper_table(result.cells, g.methods, train_names)
+        parent.log_text(paper, "tables/paper_format.md")
+        summary.insert(2, paper)
+        curves = training_curves(result.cells, uri)
+        parent.log_text(_curves_csv(curves), "tables/learning_curves.csv")
+        max_el = {s.name: s.max_episode_length for s in test_specs}
+        fig = seed_curves(curves, max_el)
+        parent.log_figure(fig, "figures/learning_curves.png")
+        plt.close(fig)
+        result.artifacts += ["tables/paper_format.md", "tables/learning_curves.csv", "figures/learning_curves.png"]
         parent.log_text("\n".join(summary), "summary.md")
         result.artifacts.append("summary.md")
         status = "FINISHED"
