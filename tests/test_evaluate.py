@@ -110,3 +110,11 @@ def test_cli_eval_fails_with_exit_code_and_message(trained):
     out = CliRunner().invoke(app, ["eval", "--run", "no-such-run", "--uri", uri, "--no-progress"])
     assert out.exit_code == 2
     assert "unknown run id 'no-such-run'" in out.output
+
+
+def test_episodes_csv_round_trip():
+    from csaot_dist.evaluate.tables import EpisodeResult, episodes_csv, episodes_from_csv
+
+    eps = [EpisodeResult("SingleTurn", 3, 15, -12.5, 15, False, 0.4375),
+           EpisodeResult("Complex", 4, 7, -48.25, 80, True, None)]
+    assert episodes_from_csv(episodes_csv(eps)) == eps

@@ -129,6 +129,17 @@ def episodes_csv(episodes: Sequence[EpisodeResult]) -> str:
                   int(e.success), "" if e.iou is None else f"{e.iou:.4f}") for e in episodes])
 
 
+def episodes_from_csv(text: str) -> list[EpisodeResult]:
+    """The inverse of ``episodes_csv`` (e.g. an eval run's ``eval/episodes.csv`` artifact)."""
+    out = []
+    for r in csv.DictReader(io.StringIO(text)):
+        out.append(EpisodeResult(map=r["map"], seed=int(r["seed"]), length=int(r["episode_length"]),
+                                 cumulative_reward=float(r["cumulative_reward"]), max_length=int(r["max_el"]),
+                                 collision=bool(int(r["collision"])),
+                                 iou=None if r["detection_iou"] == "" else float(r["detection_iou"])))
+    return out
+
+
 @dataclass
 class Table:
     """A rows × columns grid of mean ± std (e.g. train map × test map). Missing cells are NaN."""

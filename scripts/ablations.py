@@ -1,0 +1,141 @@
+"""Ablations the paper's discussion asks for: CSAOT with one part removed or swapped, same budget.
+
+    python scripts/ablations.py --map SingleTurn --seeds 0 1 2 --env-steps 15000      (or: csaot bench ablations)
+
+Variants (each a set of ``--set`` overrides on top of ``--base``):
+  full        CSAOT as shipped: MoP heads (softmax gate), LSTM, task rewards
+  no-mop      a plain MLP policy head per agent (``agents.use_mop=false``)
+  noisy-gate  the MoP's noisy top-K gate with its load-balancing loss (``agents.mop.gate=noisy``)
+  no-task     the first layer learns from the global reward (``agents.task_rewards=false``)
+  no-lstm     no memory (``agents.use_lstm=false``)
+Each variant runs through ``csaot generalize``'s machinery (train on the map, test on it
+deterministically), so every cell is an ordinary MLflow training run with a nested eval run.
+``--reuse VARIANT=PARENT_RUN_ID`` takes a variant's cells from an earlier generalization run (e.g.
+the protocol's CSAOT cells for ``full``) instead of training them again.
+
+Prints a Markdown table (EL, CR, full-length and collision rates, mean ± std over seeds and
+episodes) and writes the learning curves of every variant to ``--figure``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+VARIANTS: dict[str, list[str]] = {
+    "full": [],
+    "no-mop": ["agents.use_mop=false"],
+    "noisy-gate": ["agents.mop.gate=noisy"],
+    "no-task": ["agents.task_rewards=false"],
+    "no-lstm": ["agents.use_lstm=false"],
+}
+
+
+def generalization_config(variant: str, map_name: str, seeds: list[int], env_steps: int, episodes: int,
+                          base: str, extra: list[str]):
+    """The one-map, CSAOT-only generalization job that trains and tests ``variant``."""
+    from csaot_dist.evaluate import load_generalization_config
+
+    if variant not in VARIANTS:
+        raise SystemExit(f"unknown variant {variant!r}; variants are {', '.join(VARIANTS)}")
+    overrides = [*extra, *VARIANTS[variant]]
+    return load_generalization_config(REPO / "configs" / "generalization.yaml", [
+        f"experiment=ablations-{map_name}", f"run_name={variant}", f"base_config={base}", "methods=[csaot]",
+        f"train_maps=[{map_name}]", f"test_maps=[{map_name}]", f"seeds=[{', '.join(map(str, seeds))}]",
+        f"budget={{env_steps: {env_steps}}}", f"eval={{episodes: {episodes}, seed: 0}}", "procedural.count=0",
+        f"overrides=[{', '.join(repr(o) for o in overrides)}]"])
+
+
+def cells_from_run(uri: str, parent_run_id: str, map_name: str):
+    """The (train run, eval episodes) of every CSAOT cell of an earlier generalization run on ``map_name``."""
+    from mlflow import MlflowClient
+
+    import tempfile
+
+    from csaot_dist.evaluate.generalize import Cell
+    from csaot_dist.evaluate.tables import episodes_from_csv
+
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_run(parent_run_id).info.experiment_id],
+                              f"tags.mlflow.parentRunId = '{parent_run_id}'")
+    cells = []
+    for r in runs:
+        if r.data.params.get("agents.method") != "csaot" or r.data.params.get("env.map") != map_name:
+            continue
+        evals = client.search_runs([r.info.experiment_id], f"tags.mlflow.parentRunId = '{r.info.run_id}'")
+        if not evals:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            text = Path(client.download_artifacts(evals[0].info.run_id, "eval/episodes.csv", tmp)).read_text()
+        episodes = [e for e in episodes_from_csv(text) if e.map == map_name]
+        cells.append(Cell("csaot", map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id,
+                          episodes))
+    if not cells:
+        raise SystemExit(f"no CSAOT cells on {map_name} with an eval run under generalization run {parent_run_id}")
+    return cells
+
+
+def row(variant: str, cells) -> list[str]:
+    from csaot_dist.evaluate.tables import pm
+
+    eps = [e for c in cells for e in c.episodes]
+    el = np.array([e.length for e in eps], float)
+    cr = np.array([e.cumulative_reward for e in eps], float)
+    return [variant, str(len(cells)), f"{pm(el.mean(), el.std(), 1)} / {eps[0].max_length}", pm(cr.mean(), cr.std()),
+            f"{np.mean([e.success for e in eps]):.0%}", f"{np.mean([e.collision for e in eps]):.0%}"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--map", default="SingleTurn")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--env-steps", type=int, default=15000, help="training budget per cell")
+    ap.add_argument("--episodes", type=int, default=5, help="deterministic test episodes per cell")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--base", default="smoke.yaml", help="experiment YAML in configs/ every cell starts from")
+    ap.add_argument("--set", dest="extra", action="append", default=[], help="override for every cell")
+    ap.add_argument("--reuse", action="append", default=[], metavar="VARIANT=PARENT_RUN_ID")
+    ap.add_argument("--uri", default=None, help="tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    ap.add_argument("--figure", type=Path, default=REPO / "docs" / "figures" / "ablations.png")
+    args = ap.parse_args()
+
+    from csaot_dist.evaluate import generalize
+    from csaot_dist.evaluate.generalize import training_curves
+    from csaot_dist.evaluate.plots import seed_curves
+    from csaot_dist.env.maps import load_map
+    from csaot_dist.evaluate.tables import markdown_table
+    from csaot_dist.tracking import resolve_uri
+    from csaot_dist.tracking.figures import plt
+
+    uri = resolve_uri(args.uri)
+    reuse = dict(r.split("=", 1) for r in args.reuse)
+    results, curves = {}, {}
+    for variant in args.variants:
+        if variant in reuse:
+            cells = cells_from_run(uri, reuse[variant], args.map)
+        else:
+            g = generalization_config(variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra)
+            cells = generalize(g, uri=uri, show_progress=False).cells
+        results[variant] = cells
+        for (_, name), per_seed in training_curves(cells, uri).items():
+            curves[(variant, name)] = per_seed
+        print(f"{variant}: {row(variant, cells)}", file=sys.stderr, flush=True)
+
+    print(markdown_table(["variant", "seeds", "EL", "CR", "full-length", "collision"],
+                         [row(v, c) for v, c in results.items()],
+                         f"Ablations on {args.map}, {args.env_steps} env steps per seed"))
+    args.figure.parent.mkdir(parents=True, exist_ok=True)
+    fig = seed_curves(curves, {args.map: load_map(args.map).max_episode_length},
+                      title=f"Ablations on {args.map}: training EL (mean ± std over seeds)")
+    fig.savefig(args.figure, dpi=120)
+    plt.close(fig)
+    print(f"learning curves: {args.figure}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""scripts/ablations.py: every variant is a valid one-map CSAOT job that changes exactly its part."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from csaot_dist.evaluate.generalize import cell_config
+
+SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "ablations.py"
+
+
+@pytest.fixture(scope="module")
+def ablations():
+    spec = importlib.util.spec_from_file_location("ablations", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_each_variant_changes_only_its_part(ablations):
+    expected = {"full": {}, "no-mop": {"use_mop": False}, "noisy-gate": {"gate": "noisy"},
+                "no-task": {"task_rewards": False}, "no-lstm": {"use_lstm": False}}
+    assert set(ablations.VARIANTS) == set(expected)
+    for variant, changes in expected.items():
+        g = ablations.generalization_config(variant, "SimpleLoop", [0, 4], 1234, 3, "smoke.yaml",
+                                            ["runtime.envs_per_worker=2"])
+        assert g.methods == ["csaot"] and g.train_maps == g.test_maps == ["SimpleLoop"] and g.seeds == [0, 4]
+        assert g.procedural.count == 0 and g.eval.episodes == 3
+        cfg = cell_config(g, "csaot", "SimpleLoop", 4, 1.0, None)
+        a = cfg.agents
+        got = {"use_mop": a.use_mop, "gate": a.mop.gate, "task_rewards": a.task_rewards, "use_lstm": a.use_lstm}
+        assert got == {"use_mop": True, "gate": "softmax", "task_rewards": True, "use_lstm": True, **changes}, variant
+        assert cfg.runtime.budget.env_steps == 1234 and cfg.runtime.envs_per_worker == 2 and cfg.runtime.seed == 4
+        assert cfg.env.frame_size == (64, 64)  # from the smoke base config
+    with pytest.raises(SystemExit, match="unknown variant"):
+        ablations.generalization_config("no-brain", "SimpleLoop", [0], 10, 1, "smoke.yaml", [])
