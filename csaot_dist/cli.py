@@ -163,6 +163,9 @@ _BENCHES = {
     "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
     "train": ("bench_train.py", "Training throughput of the full system against the raw env."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
+    "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
+    "profile": ("profile_system.py", "cProfile of a rollout worker and a learner, time by bucket."),
+    "ablations": ("ablations.py", "CSAOT with MoP, gate, task rewards or LSTM changed: train and test, 3 seeds."),
 }
 
 

@@ -1,13 +1,21 @@
-"""Training throughput of the full system against the raw env, measured side by side in one run.
+"""Training throughput of the full system against the raw env and two reference trainers, side by side.
 
     python scripts/bench_train.py --workers 2 --seconds 60        (or: csaot bench train ...)
 
 1. raw env: N processes stepping TrackingEnv with random actions (the ceiling);
-2. CSAOT: the full system (N Ray rollout workers, four PPO learners, zenoh, MLflow);
-3. SingleAgent: the same runtime with one learner.
-Throughput of 2 and 3 is the slope of env steps over the steady part of the run (the first
+2. references (``--references``, default both; ``--references none`` or nothing skips them):
+   ``rllib``: Ray RLlib PPO on the new API stack, N env runners (scripts/ref_rllib.py; needs the
+   ``bench`` extra, skipped with a message when RLlib is not importable);
+   ``cleanrl``: CleanRL-style PPO, N env processes and one learner process (scripts/ref_cleanrl.py).
+   Both train on the frame only, without LSTM or MoP; their module docstrings say what else differs;
+3. CSAOT: the full system (N Ray rollout workers, four PPO learners, zenoh, MLflow), once per
+   ``--envs-per-worker`` value (default 1 and 4: each worker steps that many envs with one batched
+   forward pass per step);
+4. SingleAgent: the same runtime with one learner, likewise.
+Throughput of 2 to 4 is the slope of env steps over the steady part of the run (the first
 ``--warmup`` seconds of sampling are left out, so Ray start-up and the first weights do not count).
-Prints a Markdown table with the ratios, and where the workers' time went.
+Prints a Markdown table with the ratios to the raw env (and to RLlib, when its row is there), and
+where our workers' time went.
 """
 
 from __future__ import annotations
@@ -15,11 +23,18 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
+SCRIPTS = Path(__file__).resolve().parent
+REPO = SCRIPTS.parent
+# scripts/ is no package; `csaot bench train` runs this file through runpy, so put its folder on the path.
+sys.path.insert(0, str(SCRIPTS))
+
+REFERENCES = {"rllib": "RLlib PPO (new API stack)", "cleanrl": "CleanRL-style PPO (1 process)"}
 
 
 def _raw_env_worker(args: tuple[str, tuple[int, int], float, int, "mp.Queue"]) -> None:
@@ -57,14 +72,15 @@ def raw_env(n: int, map_name: str, frame: tuple[int, int], seconds: float) -> fl
 
 
 def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-           store: str, ckpt: str) -> dict[str, float]:
+           store: str, ckpt: str, envs_per_worker: int = 1) -> dict[str, float]:
     from mlflow import MlflowClient
 
     from csaot_dist.config import load_config
     from csaot_dist.runtime.driver import train
 
     overrides = [f"agents.method={method}", f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
-                 f"runtime.num_workers={n}", "runtime.budget.env_steps=100000000",
+                 f"runtime.num_workers={n}", f"runtime.envs_per_worker={envs_per_worker}",
+                 "runtime.budget.env_steps=100000000",
                  f"runtime.budget.wall_time_s={seconds + warmup}", f"tracking.uri={store}",
                  f"tracking.experiment=bench-{method}", f"runtime.checkpoint_dir={ckpt}", "tracking.log_checkpoints=false"]
     if method == "single":
@@ -95,6 +111,30 @@ def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: 
     return out
 
 
+def reference(name: str, n: int, map_name: str, frame: tuple[int, int], seconds: float,
+              warmup: float) -> dict[str, float] | None:
+    """One reference row, or None (with a printed reason) when it cannot run here."""
+    if name == "rllib":
+        import ref_rllib
+
+        why = ref_rllib.available()
+        if why:
+            print(f"skipping the RLlib reference: RLlib is not importable ({why}); "
+                  'install it with pip install -e ".[bench]"', flush=True)
+            return None
+        run = ref_rllib.rllib_ppo
+    else:
+        import ref_cleanrl
+
+        run = ref_cleanrl.cleanrl_ppo
+    try:
+        return run(n, map_name, frame, seconds, warmup)
+    except Exception:  # noqa: BLE001 -- one failed reference must not lose the other rows
+        traceback.print_exc()
+        print(f"the {REFERENCES[name]} reference failed (traceback above); its row is left out", flush=True)
+        return None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
@@ -103,27 +143,43 @@ def main() -> None:
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
     ap.add_argument("--methods", nargs="+", default=["csaot", "single"])
+    ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1, 4],
+                    help="runtime.envs_per_worker values to run each method with (one row each)")
+    ap.add_argument("--references", nargs="*", default=list(REFERENCES), choices=[*REFERENCES, "none"],
+                    help="reference trainers to run after the raw env (none, or nothing: skip them)")
     args = ap.parse_args()
+    refs = [r for r in args.references if r != "none"]
     frame = tuple(args.frame)
     tmp = tempfile.mkdtemp(prefix="csaot-bench-")
     store = f"sqlite:///{tmp}/mlflow.db"
     raw = raw_env(args.workers, args.map, frame, args.seconds)
     rows = [("raw env, random actions", raw, {})]
+    rllib = None
+    for name in refs:
+        res = reference(name, args.workers, args.map, frame, args.seconds, args.warmup)
+        if res is not None:
+            rows.append((REFERENCES[name], res["steps_per_s"], res))
+            if name == "rllib" and res["steps_per_s"] > 0:
+                rllib = res["steps_per_s"]
     for method in args.methods:
-        res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt")
-        rows.append((f"{'CSAOT (4 learners)' if method == 'csaot' else 'SingleAgent (1 learner)'}", res["steps_per_s"], res))
+        for e in args.envs_per_worker:
+            res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e)
+            label = "CSAOT (4 learners)" if method == "csaot" else "SingleAgent (1 learner)"
+            rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     print(f"\n{args.workers} workers/processes, map {args.map}, frame {frame[0]}x{frame[1]}, "
           f"{args.seconds:.0f} s measured after {args.warmup:.0f} s warm-up, {os.cpu_count()} cores\n")
-    print("| system | env steps/s | ratio to raw env | worker time: inference | env | transport | "
+    vs_rllib = " ratio to RLlib |" if rllib is not None else ""
+    print(f"| system | env steps/s | ratio to raw env |{vs_rllib} worker time: inference | env | transport | "
           "learner CPU (cores busy) | policy lag (median) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- " * (8 + (rllib is not None)) + "|")
     for name, rate, res in rows:
         def pct(k: str, res: dict = res) -> str:
             return f"{res[k] * 100:.0f} %" if k in res else "-"
 
         lag = f"{res['policy_lag_median']:.1f}" if "policy_lag_median" in res else "-"
         busy = f"{res['learner_busy']:.2f}" if "learner_busy" in res else "-"
-        print(f"| {name} | {rate:.1f} | {rate / raw:.2f} | {pct('inference_frac')} | {pct('env_frac')} | "
+        ratio_rllib = f" {rate / rllib:.2f} |" if rllib is not None else ""
+        print(f"| {name} | {rate:.1f} | {rate / raw:.2f} |{ratio_rllib} {pct('inference_frac')} | {pct('env_frac')} | "
               f"{pct('transport_frac')} | {busy} | {lag} |")
 
 

@@ -1,0 +1,42 @@
+"""What the reference trainers (ref_rllib.py, ref_cleanrl.py) share: the frame-only env they train on.
+
+``FrameOnly`` wraps ``TrackingEnv`` so that its observation is the camera frame alone, as a float32
+``Box(0, 1, (H, W, 3))`` (the uint8 frame / 255). The Dict's speed, acceleration and steering entries
+are dropped: RLlib's default catalog builds an encoder for a single Box only (a CNN for a 3-D one),
+and both references should see the same input. Our own agents see all four entries.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+
+class FrameOnly(gym.ObservationWrapper):
+    """TrackingEnv's ``obs["frame"]`` (uint8 H×W×3) as float32 in [0, 1]; the action space is unchanged."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        h, w, c = env.observation_space["frame"].shape
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(h, w, c), dtype=np.float32)
+
+    def observation(self, observation: dict) -> np.ndarray:
+        return np.asarray(observation["frame"], dtype=np.float32) * np.float32(1.0 / 255.0)
+
+
+def make_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) -> gym.Env:
+    """TrackingEnv on ``map_name`` with ``frame`` = (H, W) camera frames, built exactly as the bench's
+    raw-env row builds it, wrapped in ``FrameOnly``."""
+    import torch
+
+    torch.set_num_threads(1)  # one env per process on a shared machine: no OpenMP spinning
+    from csaot_dist.config import EnvConfig
+    from csaot_dist.env import TrackingEnv
+
+    env = TrackingEnv(map=map_name, config=EnvConfig(map=map_name, frame_size=tuple(frame)))
+    return FrameOnly(env)
+
+
+def rllib_env_creator(env_config: dict) -> gym.Env:
+    """RLlib's env creator: ``env_config`` = {"map": ..., "frame": [H, W]}."""
+    return make_env(env_config["map"], tuple(env_config["frame"]))

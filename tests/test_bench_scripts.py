@@ -1,0 +1,182 @@
+"""scripts/profile_system.py and scripts/bench_scaling.py: the bucketing of profiles, a short real
+worker and learner profile, and the scaling script's arithmetic, CSV, figure and rate measurement."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "scripts"))
+
+import bench_scaling as bs  # noqa: E402
+import profile_system as ps  # noqa: E402
+
+SITE = "/venv/lib/python3.11/site-packages"
+CSAOT = "/repo/csaot_dist"
+
+
+@pytest.mark.parametrize("func, bucket", [
+    (("~", 0, "<built-in method pybullet.stepSimulation>"), ps.PHYSICS),
+    (("~", 0, "<built-in method pybullet.resetBaseVelocity>"), ps.PHYSICS),
+    (("~", 0, "<built-in method pybullet.getCameraImage>"), ps.RENDERING),
+    (("~", 0, "<built-in method pybullet.computeViewMatrix>"), ps.RENDERING),
+    (("~", 0, "<built-in method pybullet.rayTestBatch>"), ps.LIDAR),
+    ((f"{CSAOT}/env/camera.py", 40, "capture"), ps.RENDERING),
+    ((f"{CSAOT}/env/lidar.py", 20, "scan"), ps.LIDAR),
+    ((f"{CSAOT}/env/vehicles.py", 103, "drive"), ps.PHYSICS),
+    ((f"{CSAOT}/runtime/method_env.py", 37, "step"), ps.PHYSICS),
+    ((f"{CSAOT}/agents/policy.py", 61, "act"), ps.POLICY),
+    ((f"{CSAOT}/agents/role_agent.py", 214, "load_role_weights"), ps.ENCODING),
+    ((f"{CSAOT}/runtime/sampler.py", 150, "_emit"), ps.ENCODING),
+    ((f"{CSAOT}/runtime/sampler.py", 132, "_act"), ps.POLICY),
+    ((f"{CSAOT}/runtime/sampler.py", 193, "sample"), ps.OTHER),
+    ((f"{CSAOT}/transport/codec.py", 68, "encode"), ps.ENCODING),
+    ((f"{CSAOT}/fragment.py", 54, "to_arrays"), ps.ENCODING),
+    ((f"{SITE}/safetensors/numpy.py", 10, "save"), ps.ENCODING),
+    ((f"{CSAOT}/ppo/learner.py", 85, "update"), ps.PPO),
+    ((f"{CSAOT}/ppo/gae.py", 5, "gae"), ps.PPO),
+    ((f"{SITE}/torch/optim/adam.py", 347, "_single_tensor_adam"), ps.PPO),
+    ((f"{SITE}/torch/autograd/__init__.py", 255, "backward"), ps.PPO),
+    (("~", 0, "<method 'run_backward' of 'torch._C._EngineBase' objects>"), ps.PPO),
+    ((f"{SITE}/torch/nn/utils/clip_grad.py", 30, "clip_grad_norm_"), ps.PPO),
+    # No bucket of their own: they inherit from their callers.
+    (("~", 0, "<built-in method torch.conv2d>"), None),
+    (("~", 0, "<built-in method numpy.frombuffer>"), None),
+    ((f"{SITE}/torch/nn/modules/module.py", 1782, "_call_impl"), None),
+    ((f"{SITE}/torch/autograd/grad_mode.py", 80, "__enter__"), None),
+])
+def test_classify_known_functions(func, bucket):
+    assert ps.classify(func) == bucket
+
+
+def _entry(tt, ct, callers):
+    return (1, 1, tt, ct, callers)
+
+
+def test_unbucketed_time_is_split_over_callers_and_shares_sum_to_100():
+    root = ("harness.py", 1, "main")
+    camera = (f"{CSAOT}/env/camera.py", 1, "capture")
+    act = (f"{CSAOT}/agents/policy.py", 1, "act")
+    learn = (f"{CSAOT}/ppo/learner.py", 1, "update")
+    frombuffer = ("~", 0, "<built-in method numpy.frombuffer>")
+    call = (f"{SITE}/torch/nn/modules/module.py", 1, "_call_impl")
+    fwd = (f"{SITE}/torch/nn/modules/linear.py", 1, "forward")
+    stats = {
+        root: _entry(0.5, 10.0, {}),
+        camera: _entry(1.0, 4.0, {root: (1, 1, 1.0, 4.0)}),
+        act: _entry(1.0, 3.0, {root: (1, 1, 1.0, 3.0)}),
+        learn: _entry(0.5, 2.5, {root: (1, 1, 0.5, 2.5)}),
+        # 3 s own time, 2 s of it under camera.py, 1 s under the agents: 2 s rendering, 1 s policy.
+        frombuffer: _entry(3.0, 3.0, {camera: (1, 1, 2.0, 2.0), act: (1, 1, 1.0, 1.0)}),
+        # A call cycle (module -> forward -> module), entered from the agents and from PPO alike.
+        call: _entry(2.0, 2.0, {act: (1, 1, 0.5, 1.0), learn: (1, 1, 0.5, 1.0), fwd: (1, 1, 1.0, 1.0)}),
+        fwd: _entry(1.0, 2.0, {call: (1, 1, 1.0, 2.0)}),
+    }
+    times = ps.bucket_times(stats)
+    assert set(times) == set(ps.BUCKETS)
+    total_own = sum(v[2] for v in stats.values())
+    assert sum(times.values()) == pytest.approx(total_own)
+    assert times[ps.RENDERING] == pytest.approx(1.0 + 2.0)
+    assert times[ps.OTHER] == pytest.approx(0.5)  # the unbucketed root
+    # The cycle's 3 s split half-half between the agents and PPO; the policy also has its own 1 s + 1 s.
+    assert times[ps.POLICY] == pytest.approx(1.0 + 1.0 + 1.5)
+    assert times[ps.PPO] == pytest.approx(0.5 + 1.5)
+    pct = ps.shares(times)
+    assert sum(pct.values()) == pytest.approx(100.0)
+    assert ps.shares({b: 0.0 for b in ps.BUCKETS})[ps.OTHER] == 0.0
+
+
+def test_real_worker_and_learner_profiles_have_their_own_buckets(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = ps.load_cfg(REPO / "configs" / "smoke.yaml", "csaot", ["runtime.fragment_length=8", "ppo.batch_fragments=2"])
+    wst, winfo = ps.profile_worker(cfg, 3.0)
+    assert winfo["steps"] > 0 and winfo["fragments"] > 0
+    assert set(winfo["payloads"]) == {"detection", "movement", "obstacle", "navigation"}
+    w = ps.shares(ps.bucket_times(wst.stats))
+    assert sum(w.values()) == pytest.approx(100.0)
+    for bucket in (ps.PHYSICS, ps.RENDERING, ps.POLICY, ps.ENCODING):
+        assert w[bucket] > 0, (bucket, w)
+    assert w[ps.PHYSICS] + w[ps.RENDERING] + w[ps.POLICY] > 60, w  # env + inference are the worker's job
+    assert w[ps.PPO] < 1, w  # no learning in a worker
+    assert "pybullet" in ps.top_table(wst, "tottime", 15)
+
+    lst, linfo = ps.profile_learner(cfg, winfo["payloads"], 2.0)
+    assert linfo["updates"] >= 1
+    lrn = ps.shares(ps.bucket_times(lst.stats))
+    assert lrn[ps.PPO] > 20 and lrn[ps.POLICY] > 0 and lrn[ps.ENCODING] > 0, lrn
+    assert lrn[ps.PHYSICS] == lrn[ps.RENDERING] == lrn[ps.LIDAR] == 0.0
+
+
+def test_scaling_resource_requests_fit_every_node():
+    assert bs.resource_requests(1, 4, 2.0) == (0.5, bs.LEARNER_CPUS)
+    for workers, learners, cpus, nodes in [(4, 4, 2.0, 1), (8, 4, 2.0, 1), (2, 4, 1.0, 2), (4, 4, 1.0, 2), (3, 1, 1.0, 2)]:
+        w, lc = bs.resource_requests(workers, learners, cpus, nodes)
+        per_node = -(-workers // nodes)
+        assert 0 < w <= 0.5 and per_node * w + learners * lc <= cpus + 1e-9
+    with pytest.raises(ValueError):
+        bs.resource_requests(100, 4, 1.0, 1)
+
+
+def test_scaling_efficiency_and_bend():
+    eff = bs.efficiencies({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
+    assert eff == pytest.approx({1: 1.0, 2: 1.0, 3: 0.7, 4: 0.5})
+    at, gains = bs.bend({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
+    assert at == 2
+    assert [(a, b) for a, b, _ in gains] == [(1, 2), (2, 3), (3, 4)]
+    assert gains[0][2] == pytest.approx(1.0) and gains[1][2] == pytest.approx(0.1)
+    assert bs.bend({1: 100.0, 2: 190.0, 4: 370.0})[0] is None  # linear enough: no bend
+
+
+def test_scaling_table_csv_and_figure(tmp_path):
+    raw = {1: 400.0, 2: 800.0}
+    local = {"csaot": {1: {"system_steps_per_s": 100.0, "window_s": 20.0, "nodes_used": 1, "inference_frac": 0.5,
+                           "env_frac": 0.4, "transport_frac": 0.01, "learner_busy": 0.9},
+                       2: {"system_steps_per_s": 150.0, "window_s": 20.0, "nodes_used": 1}}}
+    cluster = {"csaot": {2: {"system_steps_per_s": 140.0, "window_s": 20.0, "nodes_used": 2}}}
+    rows = bs.make_rows(raw, local, cluster, nodes=2)
+    by = {(r["setup"], r["workers"]): r for r in rows}
+    assert by[("local Ray", 2)]["ratio"] == pytest.approx(150 / 800)
+    assert by[("local Ray", 2)]["efficiency"] == pytest.approx(0.75)
+    assert by[("2-node cluster", 2)]["efficiency"] == pytest.approx(0.70)  # against the local 1-worker point
+    table = bs.markdown(rows)
+    assert "| 2-node cluster | csaot | 2 | 800.0 | 140.0 | 0.17 | 0.70 |" in table
+    assert table.splitlines()[-1].endswith("| 2 | 20 |")  # nodes used, measuring window
+    assert "50 % / 40 % / 1 %" in table
+    out = tmp_path / "fig" / "scaling.png"
+    bs.write_csv(rows, out.with_suffix(".csv"))
+    got = list(csv.DictReader(out.with_suffix(".csv").open()))
+    assert len(got) == 5 and got[0].keys() == set(bs.CSV_FIELDS)
+    assert float(got[-1]["system_steps_per_s"]) == 140.0 and got[-1]["nodes_used"] == "2"
+    bs.plot(raw, local, cluster, 2, out, "test")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_steady_rate_is_the_slope_after_the_warmup(tmp_path):
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric
+
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(store)
+    run = client.create_run(client.create_experiment("t"))
+    t0 = 1_700_000_000_000
+    # Start-up (zeros), a slow first 10 s (warm-up), then 50 steps/s for 20 s.
+    samples = [(t0, 0), (t0 + 1000, 0), (t0 + 2000, 10)] + [(t0 + 2000 + 1000 * k, 10 + 5 * k) for k in range(1, 11)]
+    samples += [(t0 + 12000 + 1000 * k, 60 + 50 * k) for k in range(1, 21)]
+    client.log_batch(run.info.run_id, metrics=[Metric("perf/env_steps", v, ts, i) for i, (ts, v) in enumerate(samples)])
+    rate, window = bs.steady_rate(store, run.info.run_id, warmup=10)
+    assert rate == pytest.approx(50.0) and window == pytest.approx(20.0)
+    with pytest.raises(RuntimeError, match="too few samples"):
+        bs.steady_rate(store, run.info.run_id, warmup=100)
+
+
+def test_cli_lists_the_new_benchmarks():
+    from typer.testing import CliRunner
+
+    from csaot_dist.cli import app
+
+    out = CliRunner().invoke(app, ["bench", "--help"]).output
+    assert "scaling" in out and "profile" in out
