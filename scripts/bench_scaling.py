@@ -100,7 +100,7 @@ def steady_rate(store: str, run_id: str, warmup: float) -> tuple[float, float]:
 
 def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
                startup: float, store: str, ckpt: str, *, address: str | None = None, node_cpus: float | None = None,
-               nodes: int = 1, config: str | None = None) -> dict[str, Any]:
+               nodes: int = 1, config: str | None = None, extra: list[str] | None = None) -> dict[str, Any]:
     """One training run of the full system with ``n`` workers; its steady steps/s and where the time went."""
     from mlflow import MlflowClient
 
@@ -116,7 +116,7 @@ def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], secon
                  "tracking.log_checkpoints=false"]
     if method == "single":
         overrides += ["agents.use_mop=false", "agents.task_rewards=false"]
-    cfg = load_config(config or REPO / "configs" / "smoke.yaml", overrides)
+    cfg = load_config(config or REPO / "configs" / "smoke.yaml", [*overrides, *(extra or [])])
     result = train(cfg, address=address, show_progress=False)
     rate, window = steady_rate(store, result.run_id, warmup)
     metrics = MlflowClient(store).get_run(result.run_id).data.metrics
@@ -149,7 +149,7 @@ def cluster_child(spec: dict[str, Any]) -> dict[str, Any]:
         cluster.wait_for_nodes()
         out = run_system(spec["method"], int(spec["workers"]), spec["map"], tuple(spec["frame"]), spec["seconds"],
                          spec["warmup"], spec["startup"], spec["store"], spec["ckpt"], address=cluster.address,
-                         node_cpus=cpus, nodes=nodes, config=spec.get("config"))
+                         node_cpus=cpus, nodes=nodes, config=spec.get("config"), extra=spec.get("extra"))
         return out
     finally:
         if ray.is_initialized():
@@ -300,6 +300,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
     ap.add_argument("--methods", nargs="+", default=["csaot"], choices=["csaot", "single"])
     ap.add_argument("--config", default=None, help="base experiment YAML (default configs/smoke.yaml)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="config override for every system run, e.g. --set runtime.envs_per_worker=4")
     ap.add_argument("--nodes", type=int, default=2, help="simulated Ray nodes for the cluster points (< 2: none)")
     ap.add_argument("--node-cpus", type=float, default=1.0, help="logical CPUs per simulated node")
     ap.add_argument("--cluster-workers", type=int, nargs="+", default=None,
@@ -334,7 +336,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{method}, {n} worker(s), local Ray ...", flush=True)
             try:
                 res = run_system(method, n, args.map, frame, args.seconds, args.warmup, args.startup, store,
-                                 f"{tmp}/ckpt", config=args.config)
+                                 f"{tmp}/ckpt", config=args.config, extra=args.overrides)
             except Exception as e:  # one failed point must not lose the others
                 failures.append(f"{method}, {n} workers, local: {type(e).__name__}: {e}")
                 print(f"  failed: {e}", flush=True)
@@ -348,7 +350,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{method}, {n} worker(s), {args.nodes}-node cluster ({args.node_cpus:g} CPUs each) ...", flush=True)
             spec = {"method": method, "workers": n, "map": args.map, "frame": list(frame), "seconds": args.seconds,
                     "warmup": args.warmup, "startup": args.startup, "store": store, "ckpt": f"{tmp}/ckpt",
-                    "nodes": args.nodes, "node_cpus": args.node_cpus, "config": args.config}
+                    "nodes": args.nodes, "node_cpus": args.node_cpus, "config": args.config,
+                    "extra": args.overrides}
             try:
                 res = run_cluster(spec, timeout=args.startup + args.warmup + args.seconds + 300)
             except Exception as e:
