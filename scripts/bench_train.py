@@ -72,43 +72,13 @@ def raw_env(n: int, map_name: str, frame: tuple[int, int], seconds: float) -> fl
 
 
 def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-           store: str, ckpt: str, envs_per_worker: int = 1) -> dict[str, float]:
-    from mlflow import MlflowClient
+           store: str, ckpt: str, envs_per_worker: int = 1, startup: float = 30.0) -> dict[str, float]:
+    """One training run of our system; measured as every system point of bench_scaling.py is."""
+    from bench_scaling import run_system
 
-    from csaot_dist.config import load_config
-    from csaot_dist.runtime.driver import train
-
-    overrides = [f"agents.method={method}", f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
-                 f"runtime.num_workers={n}", f"runtime.envs_per_worker={envs_per_worker}",
-                 "runtime.budget.env_steps=100000000",
-                 f"runtime.budget.wall_time_s={seconds + warmup}", f"tracking.uri={store}",
-                 f"tracking.experiment=bench-{method}", f"runtime.checkpoint_dir={ckpt}", "tracking.log_checkpoints=false"]
-    if method == "single":
-        overrides += ["agents.use_mop=false", "agents.task_rewards=false"]
-    cfg = load_config(REPO / "configs" / "smoke.yaml", overrides)
-    result = train(cfg, show_progress=False)
-    client = MlflowClient(store)
-    hist = sorted(client.get_metric_history(result.run_id, "perf/env_steps"), key=lambda m: m.timestamp)
-    hist = [m for m in hist if m.value > 0]
-    t_first = hist[0].timestamp
-    steady = [m for m in hist if m.timestamp - t_first >= warmup * 1000]
-    if len(steady) < 2:
-        raise RuntimeError(f"{method}: too few samples for a steady rate; raise --seconds")
-    rate = (steady[-1].value - steady[0].value) / ((steady[-1].timestamp - steady[0].timestamp) / 1000)
-    metrics = client.get_run(result.run_id).data.metrics
-    out = {"steps_per_s": rate}
-    for k in ("inference_frac", "env_frac", "transport_frac"):
-        if f"perf/worker_{k}" in metrics:
-            out[k] = metrics[f"perf/worker_{k}"]
-    # Learner CPU share: seconds spent in updates per second of wall time, summed over learners.
-    upd = [v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/update_s")]
-    ups = [v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/updates_per_s")]
-    if upd and ups:
-        out["learner_busy"] = sum(u * r for u, r in zip(upd, ups, strict=True))
-    lags = [v for k, v in metrics.items() if k.endswith("/policy_lag_median")]
-    if lags:
-        out["policy_lag_median"] = max(lags)
-    return out
+    res = run_system(method, n, map_name, frame, seconds, warmup, startup, store, ckpt,
+                     extra=[f"runtime.envs_per_worker={envs_per_worker}"])
+    return {"steps_per_s": res["system_steps_per_s"], **res}
 
 
 def reference(name: str, n: int, map_name: str, frame: tuple[int, int], seconds: float,
