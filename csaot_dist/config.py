@@ -152,7 +152,11 @@ class BudgetConfig(_Section):
 class RuntimeConfig(_Section):
     mode: Literal["ray", "serial"] = Field("ray", description="ray: distributed; serial: one process, for debugging.")
     num_workers: int | None = Field(None, ge=1, description="Rollout workers; default fills the machine's cores.")
-    envs_per_worker: int = Field(1, ge=1)
+    envs_per_worker: int = Field(
+        4, ge=1, le=64,
+        description="Envs each rollout worker steps in lockstep with one batched forward pass per step "
+        "(CSAOT: 1.6x the env steps/s of 1 on 2 cores, docs/benchmarks.md).",
+    )
     train_maps: list[str] | None = Field(None, description="Maps the workers cycle through; default [env.map].")
     fragment_length: int = Field(32, ge=2, le=4096, description="Steps per trajectory fragment.")
     max_policy_lag: int = Field(4, ge=0, description="Fragments more versions behind than this are dropped (counted).")
