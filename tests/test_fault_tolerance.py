@@ -53,7 +53,8 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     ray = ray_session
     from csaot_dist.runtime.driver import train
 
-    cfg = load_config(SMOKE, ["runtime.budget.env_steps=1600", "runtime.checkpoint_every=2",
+    # One env per worker: the kills are timed against a budget sampled at that pace.
+    cfg = load_config(SMOKE, ["runtime.envs_per_worker=1", "runtime.budget.env_steps=1600", "runtime.checkpoint_every=2",
                               "tracking.experiment=faults", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"])
     out: dict = {}
     t = threading.Thread(target=lambda: out.setdefault("result", train(cfg, show_progress=False)), daemon=True)
@@ -87,7 +88,8 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
         assert versions == sorted(versions), f"{role} versions went backwards: {versions}"
         assert run.data.metrics[f"learner/{role}/dropped_duplicate"] == 0
     assert result.learner_versions["navigation"] > v_before
-    # Each role's learner saw at most one fragment per delivered fragment-length of steps (+ in flight).
+    # Each role's learner saw at most one fragment per delivered fragment-length of steps, plus those
+    # in flight (per worker, one per env) when a worker died.
     frag_len = cfg.runtime.fragment_length
     for s in result.learner_summaries:
         received = s["accepted"] + sum(s["dropped"].values())
@@ -135,7 +137,7 @@ def test_env_that_throws_is_reset_and_counted(tmp_path):
     """An env step that raises costs the partial fragment, never the worker."""
     from csaot_dist.runtime.sampler import Sampler
 
-    cfg = load_config(SMOKE, ["runtime.fragment_length=8"])
+    cfg = load_config(SMOKE, ["runtime.fragment_length=8", "runtime.envs_per_worker=1"])
     sampler = Sampler(cfg, "w0-test", seed=3)
     slot = sampler.slots[0]
     real_step = slot.adapter.step
