@@ -75,7 +75,7 @@ def seed_curves(curves: dict[tuple[str, str], list[list[tuple[float, float]]]], 
     """One panel per training map: each method's EL against env steps, binned per seed, then the mean
     and std over seeds; ``curves[(method, map)]`` = one [(env_steps, EL), ...] list per seed."""
     maps = list(dict.fromkeys(m for _, m in curves))
-    fig, axes = plt.subplots(1, len(maps), figsize=(4 * len(maps), 3.4), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(maps), figsize=(max(6.5, 4 * len(maps)), 3.6), constrained_layout=True, squeeze=False)
     for ax, name in zip(axes[0], maps, strict=True):
         for (method, m), per_seed in curves.items():
             if m != name or not any(per_seed):
