@@ -161,7 +161,7 @@ _BENCHES = {
     "env": ("bench_env.py", "Env steps/s split into physics, rendering and LIDAR."),
     "agents": ("bench_agents.py", "Per-step inference time of the role agents."),
     "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
-    "train": ("bench_train.py", "Training throughput of the full system against the raw env."),
+    "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
     "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
     "profile": ("profile_system.py", "cProfile of a rollout worker and a learner, time by bucket."),
