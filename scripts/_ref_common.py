@@ -8,6 +8,8 @@ and both references should see the same input. Our own agents see all four entri
 
 from __future__ import annotations
 
+import argparse
+
 import gymnasium as gym
 import numpy as np
 
@@ -40,3 +42,14 @@ def make_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) ->
 def rllib_env_creator(env_config: dict) -> gym.Env:
     """RLlib's env creator: ``env_config`` = {"map": ..., "frame": [H, W]}."""
     return make_env(env_config["map"], tuple(env_config["frame"]))
+
+
+def standalone_args(doc: str, count_help: str) -> argparse.Namespace:
+    """The standalone command line both references take: ``--n`` processes, seconds, warm-up, map, frame."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", "--envs", "--workers", dest="n", type=int, default=1, help=count_help)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--warmup", type=float, default=5.0)
+    ap.add_argument("--map", default="SingleTurn")
+    ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
+    return ap.parse_args()

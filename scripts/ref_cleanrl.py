@@ -25,7 +25,6 @@ the first env step, so process start-up does not count), as in bench_train.py.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 import sys
@@ -257,15 +256,11 @@ def cleanrl_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, w
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--envs", type=int, default=1, help="env processes")
-    ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--warmup", type=float, default=5.0)
-    ap.add_argument("--map", default="SingleTurn")
-    ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
-    a = ap.parse_args()
-    res = cleanrl_ppo(a.envs, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
-    print(f"\nCleanRL-style PPO, {a.envs} env process(es): {res['steps_per_s']:.1f} env steps/s "
+    from _ref_common import standalone_args
+
+    a = standalone_args(__doc__, "env processes")
+    res = cleanrl_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
+    print(f"\nCleanRL-style PPO, {a.n} env process(es): {res['steps_per_s']:.1f} env steps/s "
           f"over {a.seconds:.0f} s after {a.warmup:.0f} s warm-up; {int(res['episodes'])} episodes, "
           f"mean return of the last 20: {res.get('episode_return_mean', float('nan')):.2f}")
 

@@ -30,7 +30,6 @@ actor creation and the first iteration do not count).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -142,18 +141,14 @@ def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, war
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workers", type=int, default=1, help="env runners (one env each)")
-    ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--warmup", type=float, default=5.0)
-    ap.add_argument("--map", default="SingleTurn")
-    ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
-    a = ap.parse_args()
+    from _ref_common import standalone_args
+
+    a = standalone_args(__doc__, "env runners (one env each)")
     why = available()
     if why:
         sys.exit(f"RLlib is not importable ({why}); pip install -e \".[bench]\"")
-    res = rllib_ppo(a.workers, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
-    print(f"\nRLlib PPO, {a.workers} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
+    res = rllib_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
+    print(f"\nRLlib PPO, {a.n} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
           f"after {a.warmup:.0f} s warm-up; episode return mean {res.get('episode_return_mean', float('nan')):.2f}")
 
 
