@@ -26,17 +26,21 @@ class FrameOnly(gym.ObservationWrapper):
         return np.asarray(observation["frame"], dtype=np.float32) * np.float32(1.0 / 255.0)
 
 
-def make_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) -> gym.Env:
-    """TrackingEnv on ``map_name`` with ``frame`` = (H, W) camera frames, built exactly as the bench's
-    raw-env row builds it, wrapped in ``FrameOnly``."""
+def make_tracking_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) -> gym.Env:
+    """TrackingEnv on ``map_name`` with ``frame`` = (H, W) camera frames: the env of the bench's raw-env
+    row and, wrapped, of both references."""
     import torch
 
     torch.set_num_threads(1)  # one env per process on a shared machine: no OpenMP spinning
     from csaot_dist.config import EnvConfig
     from csaot_dist.env import TrackingEnv
 
-    env = TrackingEnv(map=map_name, config=EnvConfig(map=map_name, frame_size=tuple(frame)))
-    return FrameOnly(env)
+    return TrackingEnv(map=map_name, config=EnvConfig(map=map_name, frame_size=tuple(frame)))
+
+
+def make_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) -> gym.Env:
+    """``make_tracking_env`` wrapped in ``FrameOnly``: what the references train on."""
+    return FrameOnly(make_tracking_env(map_name, frame))
 
 
 def rllib_env_creator(env_config: dict) -> gym.Env:

@@ -23,8 +23,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 
 VARIANTS: dict[str, list[str]] = {
@@ -81,13 +79,11 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str):
 
 
 def row(variant: str, cells) -> list[str]:
-    from csaot_dist.evaluate.tables import pm
+    from csaot_dist.evaluate.tables import pm, summarize
 
-    eps = [e for c in cells for e in c.episodes]
-    el = np.array([e.length for e in eps], float)
-    cr = np.array([e.cumulative_reward for e in eps], float)
-    return [variant, str(len(cells)), f"{pm(el.mean(), el.std(), 1)} / {eps[0].max_length}", pm(cr.mean(), cr.std()),
-            f"{np.mean([e.success for e in eps]):.0%}", f"{np.mean([e.collision for e in eps]):.0%}"]
+    s = summarize(cells[0].train_map, [e for c in cells for e in c.episodes])
+    return [variant, str(len(cells)), f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}", pm(s.cr_mean, s.cr_std),
+            f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}"]
 
 
 def main() -> None:

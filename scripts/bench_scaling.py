@@ -15,8 +15,8 @@ For each worker count N in ``--workers`` (default 1 .. 2 x cores):
     ``--node-cpus`` logical CPUs each, in a child process), with the cluster's address passed to
     ``csaot_dist.runtime.driver.train(cfg, address=...)``, for each N in ``--cluster-workers``
     (default: the largest N). The simulated nodes run on this machine, so the driver's zenoh hub on
-    127.0.0.1 reaches every member; the point shows that the cluster path (SPREAD placement over
-    nodes, members connecting to the hub) costs nothing over one node, not that more cores help.
+    127.0.0.1 reaches every member; the point shows what the cluster path (SPREAD placement over
+    nodes, members connecting to the hub) costs over one node, not that more cores help.
 
 Output: a Markdown table (workers, raw steps/s, system steps/s, ratio system/raw, per-worker
 efficiency), the CSV and a figure (steps/s vs workers: raw and system curves, the cluster points,
@@ -30,14 +30,14 @@ free core for it; the curve bends at the first N where the marginal gain (printe
 well below one worker's rate, and that N is the number of cores the workers actually get.
 - The raw curve bends at the machine's core count (one env per core, nothing shared).
 - The system curve bends earlier when learners share the cores: on the 2-core development VM, CSAOT's
-  four learners keep ~1.2 cores busy (docs/benchmarks.md), so the system bends at 2 workers, and past
-  it extra workers only time-slice the same two cores with the learners (steps/s flat or falling,
+  four learners keep ~1.3 cores busy already with one worker (docs/benchmarks.md), so the system
+  bends at 1 worker, and past it extra workers only time-slice the same two cores with the learners (steps/s flat or falling,
   efficiency ~ 1/N) while the raw curve stays flat at ~2 cores' worth. The gap between the curves at
   N = 1 is the per-step cost of inference and transport; the gap growing with N is the learners' share
   of the cores. On a machine with more cores than workers + learners the system curve follows the raw
   one up to the core count, at the N = 1 ratio.
-- The cluster point sitting on the local curve at the same N means the multi-node path adds no cost;
-  on real nodes each node's cores add to the curve, which then bends at the cluster's core count.
+- The cluster point's distance below the local curve at the same N is what the multi-node path costs
+  (~10 % on the 2-core VM); on real nodes each node's cores add to the curve, which then bends at the cluster's core count.
 
 Resource requests: Ray only schedules by them, it does not cap CPU use. To place N workers on a
 machine with fewer cores (the point of the curve past the bend), the system runs ask for 0.05 CPU per
@@ -108,14 +108,14 @@ def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], secon
     from csaot_dist.runtime.driver import train
 
     worker_cpus, learner_cpus = resource_requests(n, n_learners(method), node_cpus or float(os.cpu_count() or 1), nodes)
-    overrides = [f"agents.method={method}", f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
+    from csaot_dist.evaluate.generalize import method_overrides
+
+    overrides = [*method_overrides(method), f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
                  f"runtime.num_workers={n}", "runtime.budget.env_steps=100000000",
                  f"runtime.budget.wall_time_s={startup + warmup + seconds}", f"runtime.worker_cpus={worker_cpus}",
                  f"runtime.learner_cpus={learner_cpus}", f"tracking.uri={store}",
                  f"tracking.experiment=bench-scaling-{method}", f"runtime.checkpoint_dir={ckpt}",
                  "tracking.log_checkpoints=false"]
-    if method == "single":
-        overrides += ["agents.use_mop=false", "agents.task_rewards=false"]
     cfg = load_config(config or REPO / "configs" / "smoke.yaml", [*overrides, *(extra or [])])
     result = train(cfg, address=address, show_progress=False)
     rate, window = steady_rate(store, result.run_id, warmup)
@@ -251,10 +251,7 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 
 def plot(raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict[str, dict[int, dict]], nodes: int,
          path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from csaot_dist.tracking.figures import plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ns = sorted(raw)

@@ -40,13 +40,9 @@ REFERENCES = {"rllib": "RLlib PPO (new API stack)", "cleanrl": "CleanRL-style PP
 def _raw_env_worker(args: tuple[str, tuple[int, int], float, int, "mp.Queue"]) -> None:
     map_name, frame, seconds, seed, out = args
     import numpy as np
-    import torch
+    from _ref_common import make_tracking_env
 
-    torch.set_num_threads(1)
-    from csaot_dist.config import EnvConfig
-    from csaot_dist.env import TrackingEnv
-
-    env = TrackingEnv(map=map_name, config=EnvConfig(map=map_name, frame_size=frame))
+    env = make_tracking_env(map_name, frame)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     steps, t0 = 0, time.perf_counter()

@@ -189,11 +189,9 @@ def shares(times: dict[str, float]) -> dict[str, float]:
 # ------------------------------------------------------------------------------------- profiling
 def load_cfg(config: str | Path | None, method: str, overrides: Iterable[str] = ()) -> Any:
     from csaot_dist.config import load_config
+    from csaot_dist.evaluate.generalize import method_overrides
 
-    extra = [f"agents.method={method}"]
-    if method == "single":
-        extra += ["agents.use_mop=false", "agents.task_rewards=false"]
-    return load_config(config, [*extra, *overrides])
+    return load_config(config, [*method_overrides(method), *overrides])
 
 
 def profile_worker(cfg: Any, seconds: float) -> tuple[pstats.Stats, dict[str, Any]]:
@@ -325,11 +323,11 @@ def run_py_spy(config: str, method: str, overrides: list[str], seconds: float, o
     if not Path(exe).is_file():
         return "py-spy: not installed (pip install py-spy, or pip install -e .[bench]); no flame graph"
     tmp = tempfile.mkdtemp(prefix="csaot-pyspy-")
-    sets = [f"agents.method={method}", "runtime.budget.env_steps=100000000", f"runtime.budget.wall_time_s={seconds}",
+    from csaot_dist.evaluate.generalize import method_overrides
+
+    sets = [*method_overrides(method), "runtime.budget.env_steps=100000000", f"runtime.budget.wall_time_s={seconds}",
             f"tracking.uri=sqlite:///{tmp}/mlflow.db", "tracking.experiment=profile", f"runtime.checkpoint_dir={tmp}/ckpt",
             "tracking.log_checkpoints=false", *overrides]
-    if method == "single":
-        sets += ["agents.use_mop=false", "agents.task_rewards=false"]
     train = [sys.executable, "-m", "csaot_dist.cli", "train", "--config", config, "--no-progress"]
     for s in sets:
         train += ["--set", s]

@@ -99,3 +99,16 @@ def test_binned_mean_and_seed_curves():
                       {"SingleTurn": 15}, bins=2)
     line = fig.axes[0].lines[0]
     np.testing.assert_allclose(line.get_ydata(), [6.0, 10.0])  # mean over the two seeds per bin
+
+
+def test_method_overrides_mean_what_the_cells_mean():
+    from csaot_dist.config import load_config
+    from csaot_dist.evaluate.generalize import method_overrides
+
+    g = load_generalization_config(SHIPPED)
+    for method in ("csaot", "single"):
+        cell = cell_config(g, method, "SingleTurn", 0, 1.0, None).agents
+        scripted = load_config(REPO / "configs" / "smoke.yaml", method_overrides(method)).agents
+        assert (scripted.method, scripted.use_mop, scripted.task_rewards) == (cell.method, cell.use_mop, cell.task_rewards)
+    with pytest.raises(ConfigError, match="unknown method 'pilot'"):
+        method_overrides("pilot")

@@ -82,11 +82,11 @@ def test_cleanrl_ppo_short_run_measures_a_rate():
 
 @pytest.mark.slow
 def test_rllib_ppo_smoke(ray_session):
-    pytest.importorskip("ray.rllib")
     import ref_rllib
 
-    if ref_rllib.available():
-        pytest.skip(ref_rllib.available())
+    why = ref_rllib.available()  # RLlib is the optional `bench` extra
+    if why:
+        pytest.skip(why)
     res = ref_rllib.rllib_ppo(1, "SingleTurn", (64, 64), seconds=3.0, warmup=1.0, init_ray=False)
     assert math.isfinite(res["steps_per_s"]) and res["steps_per_s"] > 0
     assert res["iterations"] >= 3

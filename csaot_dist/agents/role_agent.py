@@ -167,15 +167,12 @@ class RoleAgent(nn.Module):
         return alpha, beta, self.value_head(z).squeeze(-1), experts, lb
 
     # ------------------------------------------------------------------------------- entry points
-    def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState,
-             start: bool | torch.Tensor, backbone_features: torch.Tensor | None = None) -> StepOutput:
+    def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState, start: bool,
+             backbone_features: torch.Tensor | None = None) -> StepOutput:
         """One observation per env: frame [B, H, W, 3] uint8, vec [B, 3], extra [B, E], state [B, L] each;
-        ``start`` a bool for the whole batch or a [B] bool tensor (the state is zeroed where set)."""
+        ``start`` zeroes the state of the whole batch (``Policy.act_batch`` zeroes rows itself)."""
         x = self._embed(frame, vec, extra, backbone_features)
-        if isinstance(start, bool):
-            z, state = self._recur(x, self.initial_state(x.shape[0]) if start else state, None)
-        else:
-            z, state = self._recur(x, state, start)
+        z, state = self._recur(x, self.initial_state(x.shape[0]) if start else state, None)
         alpha, beta, value, experts, _ = self._heads(z)
         return StepOutput(alpha, beta, value, state, experts)
 

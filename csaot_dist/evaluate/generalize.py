@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 from csaot_dist.config import Config, ConfigError, apply_overrides, config_from_dict, flatten, load_config
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
-from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text
+from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
 from csaot_dist.tracking import Tracker
 
 log = logging.getLogger(__name__)
@@ -40,6 +40,14 @@ METHOD_PRESET: dict[str, dict[str, Any]] = {
     "csaot": {"agents": {"method": "csaot"}},
     "single": {"agents": {"method": "single", "use_mop": False, "task_rewards": False}},
 }
+
+
+def method_overrides(method: str) -> list[str]:
+    """``METHOD_PRESET[method]`` as ``--set`` overrides (for scripts that build configs from a YAML)."""
+    if method not in METHOD_PRESET:
+        raise ConfigError(f"unknown method {method!r}; methods are {', '.join(METHOD_PRESET)}")
+    return [f"{section}.{key}={str(v).lower() if isinstance(v, bool) else v}"
+            for section, values in METHOD_PRESET[method].items() for key, v in values.items()]
 
 
 # The paper's Table 3 (its Table 2 repeats the CSAOT rows): (EL mean, std), (CR mean, std), train = test
@@ -213,21 +221,17 @@ def paper_table(cells: Sequence[Cell], methods: Sequence[str], train_maps: Seque
     """The paper's format: per map and method, EL and CR (mean ± std over seeds and episodes) of the
     cells trained AND tested on that map, beside the paper's numbers and the share of full-length
     episodes."""
-    from csaot_dist.evaluate.tables import markdown_table, pm
-
     rows = []
     for name in train_maps:
         for m in methods:
             eps = [e for c in cells if c.method == m and c.train_map == name for e in c.episodes if e.map == name]
             if not eps:
                 continue
-            el = np.array([e.length for e in eps], float)
-            cr = np.array([e.cumulative_reward for e in eps], float)
+            s = summarize(name, eps)
             paper = PAPER_RESULTS.get((m, name))
             seeds = len({c.seed for c in cells if c.method == m and c.train_map == name})
-            rows.append([name, METHOD_LABEL[m], f"{pm(el.mean(), el.std(), 1)} / {eps[0].max_length}",
-                         pm(cr.mean(), cr.std()), f"{np.mean([e.success for e in eps]):.0%}",
-                         f"{np.mean([e.collision for e in eps]):.0%}", str(seeds),
+            rows.append([name, METHOD_LABEL[m], f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
+                         pm(s.cr_mean, s.cr_std), f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}", str(seeds),
                          "–" if paper is None else pm(*paper[0], 0), "–" if paper is None else pm(*paper[1])])
     return markdown_table(["Map", "Method", "EL (ours)", "CR (ours)", "full-length", "collision", "seeds",
                            "EL (paper)", "CR (paper)"], rows,

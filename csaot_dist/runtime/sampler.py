@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from csaot_dist.agents import build_policy
+from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
 from csaot_dist.fragment import Fragment
 from csaot_dist.runtime.method_env import MethodEnv
@@ -239,7 +239,7 @@ class Sampler:
             return
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
-        vec = np.concatenate([slot.obs["speed"], slot.obs["acceleration"], slot.obs["steering"]]).astype(np.float32)
+        vec = obs_vector(slot.obs)
         for r in self.roles:
             b = slot.buf[r]
             b["frame"].append(slot.obs["frame"])
