@@ -15,5 +15,7 @@ test_maps: [SingleTurn, SimpleLoop, SharpLoop, Complex]
 seeds: [0, 1, 2]
 budget: {env_steps: 50000}       # per cell; --budget multiplies it. The paper trained 50 episodes per map
                                  # ({episodes: 50} reproduces that literally)
-eval: {episodes: 10, seed: 0}    # deterministic episodes per cell and test map
+eval: {episodes: 10, seed: 0}    # deterministic episodes per cell and test map, randomised by default
+                                 # (eval.randomize; {target_speed: 0, start_along: 0, start_across: 0,
+                                 # obstacle_phase: false} tests on the maps as written)
 procedural: {count: 4, difficulty: 0.5, seed: 1000}   # unseen test maps Procedural0..3

@@ -74,13 +74,53 @@ def train(
     )
 
 
+@app.command()
+def pretrain(
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Pretrain YAML, e.g. configs/pretrain.yaml "
+                                          "(default: built-in defaults)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a key: --set frames=8000 (repeatable)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Weights file to write (overrides the config's out)."),
+    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
+) -> None:
+    """Pre-train the frame encoder on simulator ground truth (agents.encoder.kind: pretrained); logged to MLflow."""
+    from csaot_dist.pretrain import load_pretrain_config
+
+    with _user_errors():
+        cfg = load_pretrain_config(config, set_)
+        if out is not None:
+            cfg.out = str(out)
+        if uri is not None:
+            cfg.uri = uri
+        from csaot_dist.pretrain.train import pretrain as run_pretrain
+
+        result = run_pretrain(cfg, show_progress=progress)
+    m = result.metrics
+    Console().print(
+        f"[bold green]done[/] wrote [cyan]{result.path}[/] ({result.path.stat().st_size / 1e6:.2f} MB) from "
+        f"{result.data_size} frames of {result.episodes} episodes in {sum(result.seconds.values()):.0f} s; held out: "
+        f"box IoU {m.get('iou', float('nan')):.3f}, visibility accuracy {m['visible_accuracy']:.3f}, centre L1 "
+        f"{m.get('centre_l1', float('nan')):.3f}, distance MAE {m['distance_mae_m']:.2f} m; MLflow run "
+        f"[cyan]{result.run_id}[/] (experiment '{cfg.experiment}')\n"
+        f"use it with: --set agents.method=csaot-gt --set agents.encoder.kind=pretrained "
+        f"--set agents.encoder.weights_path={result.path} --set env.frame_size=[{cfg.frame_size[0]},{cfg.frame_size[1]}]",
+        highlight=False,
+    )
+
+
 @app.command("eval")
 def eval_(
     run: str = typer.Option(..., "--run", help="MLflow run id of a training run."),
     maps: list[str] = typer.Option([], "--maps", help="Maps to test on: names or map YAML paths, repeatable or "
                                    "comma-separated (default: the four paper maps)."),
-    episodes: int = typer.Option(10, "--episodes", "-n", help="Deterministic episodes per map."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the episodes' env resets (same seed, same numbers)."),
+    episodes: int = typer.Option(20, "--episodes", "-n", help="Deterministic episodes per map."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the episodes' env resets (same seed, same numbers; an "
+                             "evaluation seed space no training reset uses)."),
+    randomize: bool = typer.Option(True, "--randomize/--no-randomize", help="Randomised test episodes (target "
+                                   "speed ±20 %, start ±2 m along / ±0.5 m across, obstacle phases); "
+                                   "--no-randomize: the maps exactly as written."),
+    blind: bool = typer.Option(False, "--blind", help="Also run the blind control (all-zero frames) as a second "
+                               "nested eval run tagged blind=true."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Directory with {role}.pt checkpoints "
                                               "(default: the run's checkpoints/ artifacts)."),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write one episode (first map) as .gif or .mp4."),
@@ -95,11 +135,53 @@ def eval_(
     names = [m.strip() for item in maps for m in item.split(",") if m.strip()] or None
     with _user_errors():
         result = evaluate_run(run, maps=names, episodes=episodes, seed=seed, checkpoint=checkpoint, uri=uri,
-                              record=record, address=address, show_progress=progress)
+                              record=record, address=address, show_progress=progress, randomize=randomize)
+        blind_result = None
+        if blind:
+            blind_result = evaluate_run(run, maps=names, episodes=episodes, seed=seed, checkpoint=checkpoint, uri=uri,
+                                        address=address, show_progress=progress, randomize=randomize, blind=True)
     out = Console()
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)
     out.print(f"[bold green]done[/] eval run [cyan]{result.run_id}[/] (nested under {run})"
               + (f"; recording {result.recording}" if result.recording else ""), highlight=False)
+    if blind_result is not None:
+        out.print(summary_markdown(list(blind_result.summaries.values()), "blind control (all-zero frames)"),
+                  highlight=False, markup=False)
+        out.print(f"[bold green]done[/] blind eval run [cyan]{blind_result.run_id}[/] (nested under {run})",
+                  highlight=False)
+
+
+@app.command()
+def baselines(
+    maps: list[str] = typer.Option([], "--maps", help="Maps: names or map YAML paths, repeatable or comma-separated "
+                                   "(default: the four paper maps)."),
+    episodes: int = typer.Option(20, "--episodes", "-n", help="Episodes per map and baseline."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the episodes (the same seeds `csaot eval --seed` uses)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Experiment YAML whose env section to use "
+                                          "(default: built-in defaults)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config key: --set env.frame_size=[64,64]."),
+    only: list[str] = typer.Option([], "--only", help="Some baselines: zero-action, random, follow-target."),
+    randomize: bool = typer.Option(True, "--randomize/--no-randomize", help="Randomised test episodes (as csaot eval)."),
+    experiment: str = typer.Option("baselines", "--experiment", help="MLflow experiment."),
+    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+) -> None:
+    """Zero-action, random and follow-target (privileged scripted driver) on the eval episodes; one MLflow
+    run per baseline (tag method, paper_faithful=n/a) under a parent run with the results table."""
+    from csaot_dist.evaluate.evaluate import evaluate_baselines
+    from csaot_dist.evaluate.tables import results_table
+
+    names = [m.strip() for item in maps for m in item.split(",") if m.strip()] or None
+    which = [b.strip() for item in only for b in item.split(",") if b.strip()] or None
+    with _user_errors():
+        cfg = load_config(config, set_)
+        results = evaluate_baselines(maps=names, episodes=episodes, seed=seed, config=cfg, randomize=randomize,
+                                     baselines=which, uri=uri, experiment=experiment, show_progress=progress)
+    table = results_table({b: r.episodes for b, r in results.items()})
+    out = Console()
+    out.print(table.to_markdown(), highlight=False, markup=False, soft_wrap=True)  # unwrapped: a valid table
+    parent = next(iter(results.values())).parent_run_id
+    out.print(f"[bold green]done[/] baselines run [cyan]{parent}[/] (experiment '{experiment}')", highlight=False)
 
 
 @app.command()

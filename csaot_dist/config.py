@@ -57,6 +57,33 @@ class RewardConfig(_Section):
         return self
 
 
+class EpisodeRandomization(_Section):
+    """Per-episode variation of a map, drawn from the env's seeded ``np_random`` at reset (the same reset
+    seed gives the same episode). All off by default: training and the paper's setting use the map as
+    written. Evaluation turns it on (``evaluation()``), so a test episode is not one memorised trajectory."""
+
+    target_speed: float = Field(
+        0.0, ge=0, lt=1, description="The target's cruise speed times U(1 - x, 1 + x) per episode (0: the map's speed)."
+    )
+    start_along: float = Field(
+        0.0, ge=0, description="The tracker's start moves U(-x, x) metres along its start heading (+ = towards the "
+        "target), never closer than env.world.MIN_START_GAP (4 m centre to centre) behind the target's start."
+    )
+    start_across: float = Field(0.0, ge=0, description="The tracker's start moves U(-x, x) metres sideways (+ = left).")
+    obstacle_phase: bool = Field(
+        False, description="Each dynamic obstacle starts at a uniformly random point of its path (False: its first waypoint)."
+    )
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.target_speed or self.start_along or self.start_across or self.obstacle_phase)
+
+    @classmethod
+    def evaluation(cls) -> "EpisodeRandomization":
+        """The test setting of ``csaot eval`` and the generalization job."""
+        return cls(target_speed=0.2, start_along=2.0, start_across=0.5, obstacle_phase=True)
+
+
 class EnvConfig(_Section):
     map: str = Field("SingleTurn", description="A shipped map name or a path to a map-spec YAML.")
     frame_size: tuple[int, int] = Field((84, 84), description="Camera frame (height, width) in pixels.")
@@ -74,18 +101,30 @@ class EnvConfig(_Section):
     )
     render_size: tuple[int, int] = Field((240, 320), description="(height, width) of render()'s chase view.")
     reward: RewardConfig = Field(default_factory=RewardConfig)
+    randomize: EpisodeRandomization = Field(
+        default_factory=EpisodeRandomization, description="Per-episode variation of the map (all off by default)."
+    )
 
 
 # ------------------------------------------------------------------------------------------ agents
 class EncoderConfig(_Section):
-    kind: Literal["cnn", "resnet50"] = Field("cnn", description="cnn: compact CNN trained end to end; resnet50: frozen, local weights.")
-    weights_path: str | None = Field(None, description="Local ResNet50 state_dict file (required for kind=resnet50).")
+    kind: Literal["cnn", "resnet50", "pretrained"] = Field(
+        "cnn", description="cnn: compact CNN trained end to end; resnet50: frozen, local weights; pretrained: the CNN "
+        "pre-trained on simulator ground truth by `csaot pretrain` (a csaot-gt/single-gt variant).")
+    weights_path: str | None = Field(
+        None, description="Local weights file: a ResNet50 state_dict (kind=resnet50) or a `csaot pretrain` safetensors "
+        "file (kind=pretrained). Relative paths in a YAML file are relative to that file's folder.")
     feature_dim: int = Field(256, ge=8, description="Size of the encoded frame vector.")
+    freeze: bool = Field(
+        True, description="kind=pretrained: frozen features (computed once per frame for all roles) or fine-tuned "
+        "(every role its own copy).")
 
     @model_validator(mode="after")
     def _resnet_needs_weights(self) -> "EncoderConfig":
-        if self.kind == "resnet50" and not self.weights_path:
-            raise ValueError("encoder.kind=resnet50 needs encoder.weights_path (a local file; nothing is downloaded)")
+        if self.kind in ("resnet50", "pretrained") and not self.weights_path:
+            raise ValueError(f"encoder.kind={self.kind} needs encoder.weights_path (a local file; nothing is downloaded)")
+        if self.kind == "resnet50" and not self.freeze:
+            raise ValueError("encoder.freeze=false is for kind=pretrained; the resnet50 backbone is always frozen")
         return self
 
 
@@ -105,33 +144,96 @@ class MoPConfig(_Section):
         return self
 
 
+class CriticConfig(_Section):
+    """The value function. ``separate``: its own MLP on the actor's features with the gradient stopped,
+    so value regression no longer trains the actor's encoder and trunk (at initialisation the value
+    loss's gradient was ~40 against the policy loss's 0.05, and the CNN learned almost only from it)."""
+
+    separate: bool = Field(True, description="A value network beside the actor's trunk (False: one shared trunk, the paper's).")
+    privileged: bool = Field(
+        False, description="Asymmetric actor-critic: the critic also reads the simulator's state (relative pose and "
+        "speed of the target, true box, episode progress). Not paper-faithful: only in *-gt methods.")
+    hidden: int = Field(128, ge=1, description="Width of the separate critic's MLP.")
+
+
+PAPER_METHODS = ("csaot", "single")
+GT_METHODS = ("csaot-gt", "single-gt")
+
+
 class AgentsConfig(_Section):
-    method: Literal["csaot", "single"] = Field("csaot", description="csaot: four role agents; single: SingleAgent baseline.")
+    method: Literal["csaot", "single", "csaot-gt", "single-gt"] = Field(
+        "csaot", description="csaot: the paper's four role agents; single: its SingleAgent baseline; csaot-gt / "
+        "single-gt: the same with ground-truth training signals (supervised first layer, pre-trained encoder, "
+        "privileged critic), which are refused in the paper-faithful methods.")
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
     mlp_hidden: int = Field(128, ge=1, description="Width of each agent's input MLP.")
     lstm_hidden: int = Field(128, ge=1, description="LSTM state size.")
     use_lstm: bool = Field(True, description="Ablation switch: False replaces the LSTM with identity.")
     use_mop: bool = Field(True, description="Ablation switch: False uses a plain MLP policy head.")
     task_rewards: bool = Field(True, description="Ablation switch: False trains first-layer agents on the global reward.")
+    first_layer: Literal["ppo", "supervised"] = Field(
+        "ppo", description="How detection, movement and obstacle learn: ppo on their task rewards (the paper), or "
+        "supervised regression on the ground truth of the frame they see (csaot-gt only).")
+    critic: CriticConfig = Field(default_factory=CriticConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
+
+    @property
+    def base_method(self) -> str:
+        """``csaot`` or ``single``: the role layout, whatever the training signals."""
+        return self.method.removesuffix("-gt")
+
+    @property
+    def paper_faithful(self) -> bool:
+        return self.method in PAPER_METHODS
+
+    @model_validator(mode="after")
+    def _privileged_only_in_gt(self) -> "AgentsConfig":
+        if self.paper_faithful:
+            used = [name for name, on in (("agents.first_layer=supervised", self.first_layer == "supervised"),
+                                          ("agents.critic.privileged=true", self.critic.privileged),
+                                          ("agents.encoder.kind=pretrained", self.encoder.kind == "pretrained"))
+                    if on]
+            if used:
+                raise ValueError(f"method {self.method!r} is the paper-faithful method and uses no ground truth; "
+                                 f"{', '.join(used)} need method {self.method}-gt")
+        if self.base_method == "single" and self.first_layer == "supervised":
+            raise ValueError("agents.first_layer=supervised needs a first layer: method csaot-gt, not "
+                             f"{self.method}")
+        if self.critic.privileged and not self.critic.separate:
+            raise ValueError("agents.critic.privileged needs agents.critic.separate=true (the actor must not read it)")
+        return self
 
 
 # --------------------------------------------------------------------------------------------- ppo
 class PPOConfig(_Section):
     learning_rate: float = Field(3e-4, gt=0, description="Adam learning rate (paper preset: 0.003).")
-    epochs: int = Field(2, ge=1, description="Passes over each batch (paper: 2 epochs per sample).")
+    epochs: int = Field(4, ge=1, description="Passes over each batch (paper: 2 epochs per sample).")
     minibatches: int = Field(4, ge=1, description="Minibatches per epoch; each holds whole fragments (sequences).")
     batch_fragments: int = Field(8, ge=1, description="Fragments gathered before one update.")
-    gamma: float = Field(0.99, ge=0, le=1, description="Discount (paper: 1.0).")
+    gamma: float = Field(0.99, ge=0, le=1, description="Discount of the navigation (global) reward (paper: 1.0).")
+    first_layer_gamma: float = Field(
+        0.0, ge=0, le=1,
+        description="Discount of the first layer's task rewards. Their reward scores this step's prediction alone "
+        "(a bandit: a box predicted now changes no later reward), so 0 is exact and any larger value only adds "
+        "variance; the paper uses one gamma for all.")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE λ.")
     clip: float = Field(0.2, gt=0, description="PPO ratio clip ε.")
+    target_kl: float | None = Field(
+        0.05, gt=0, description="Stop an update's epochs once the approx-KL of a minibatch exceeds this (None: never).")
     value_coef: float = Field(0.5, ge=0)
     entropy_coef: float = Field(0.01, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     normalize_advantages: bool = True
+    normalize_returns: bool = Field(
+        True, description="The critic regresses returns scaled by their running mean and std (returns reach −50; "
+        "unscaled, the value loss swamps the policy loss).")
     clip_value: bool = Field(False, description="Clip the value update like the policy ratio.")
+    supervised_coef: float = Field(1.0, gt=0, description="Weight of the supervised loss (agents.first_layer=supervised).")
     epsilon_greedy: float = Field(0.0, ge=0, le=1, description="Initial ε of ε-greedy exploration (paper: 0.99).")
-    epsilon_decay: float = Field(0.9, gt=0, le=1, description="ε multiplied by this after every update (paper: 0.9).")
+    epsilon_decay: float = Field(0.9, gt=0, le=1, description="ε multiplied by this once per decay interval (paper: 0.9).")
+    epsilon_decay_steps: int | None = Field(
+        None, ge=1, description="Env steps of learner data per ε decay (None: once per update, which with the "
+        "paper's 0.9 leaves ε ~ 0 after ~44 updates).")
     epsilon_min: float = Field(0.0, ge=0, le=1)
     device: str = Field("cpu", description="Torch device of the learner: cpu, cuda, or auto.")
 
@@ -287,7 +389,19 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             raise ConfigError(f"config file {p} is not valid YAML: {e}") from e
         if loaded is not None and not isinstance(loaded, dict):
             raise ConfigError(f"config file {p} must hold a mapping at the top level")
-        data = loaded or {}
+        data = _paths_relative_to(loaded or {}, p.parent)
     if overrides:
         data = apply_overrides(data, overrides)
     return config_from_dict(data, source)
+
+
+def _paths_relative_to(data: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """A relative ``agents.encoder.weights_path`` of a YAML file, made absolute from the file's folder
+    (so a shipped config works from any working directory; ``--set`` paths stay relative to the cwd)."""
+    agents = data.get("agents")
+    encoder = agents.get("encoder") if isinstance(agents, dict) else None
+    wp = encoder.get("weights_path") if isinstance(encoder, dict) else None
+    if isinstance(wp, str) and wp and not Path(wp).expanduser().is_absolute():
+        data = copy.deepcopy(data)
+        data["agents"]["encoder"]["weights_path"] = str((folder / wp).resolve())
+    return data

@@ -17,7 +17,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-SCHEMA_VERSION = "1"
+from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
+
+SCHEMA_VERSION = "2"  # 2: logprob_pi, truth and privileged added (issue 11)
 
 
 class FragmentError(ValueError):
@@ -33,7 +35,8 @@ class Fragment:
     vec: np.ndarray  # [T, 3] float32: speed, acceleration, steering
     extra: np.ndarray  # [T, E] float32 (E = 0 except navigation: first-layer actions)
     action: np.ndarray  # [T, A] float32
-    logprob: np.ndarray  # [T] float32, behaviour policy log-density of ``action``
+    logprob: np.ndarray  # [T] float32, behaviour policy log-density of ``action`` (log μ, ε-greedy included)
+    logprob_pi: np.ndarray  # [T] float32, log π_old(action) of the acting weights without ε (PPO's clip centre)
     value: np.ndarray  # [T] float32
     reward: np.ndarray  # [T] float32, this role's reward
     done: np.ndarray  # [T] bool: the episode ended after this step (terminated or truncated)
@@ -44,6 +47,8 @@ class Fragment:
     bootstrap_value: np.ndarray  # [1] float32: value of the observation after the last step
     policy_version: np.ndarray  # [T] int64: learner version that produced each step's action
     episode_id: np.ndarray  # [T] int64: worker-local episode counter (stats, de-duplication)
+    truth: np.ndarray  # [T, 6] float32: ground truth of each step's frame (``env.truth.truth_vector``)
+    privileged: np.ndarray  # [T, P] float32: simulator state for a privileged critic (``env.truth.privileged_vector``)
 
     @property
     def length(self) -> int:
@@ -89,9 +94,10 @@ class Fragment:
             raise FragmentError(f"action must be [T, A] with T >= 1, got shape {self.action.shape}")
         expect = {
             "frame": (np.uint8, 4), "vec": (np.float32, 2), "extra": (np.float32, 2), "action": (np.float32, 2),
-            "logprob": (np.float32, 1), "value": (np.float32, 1), "reward": (np.float32, 1), "done": (np.bool_, 1),
+            "logprob": (np.float32, 1), "logprob_pi": (np.float32, 1), "value": (np.float32, 1), "reward": (np.float32, 1), "done": (np.bool_, 1),
             "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
             "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
+            "truth": (np.float32, 2), "privileged": (np.float32, 2),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)
@@ -102,6 +108,10 @@ class Fragment:
                 raise FragmentError(f"{name}: length {a.shape[0]} != fragment length {T}")
             if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
                 raise FragmentError(f"{name}: contains NaN or inf")
+        if self.truth.shape[1] != TRUTH_DIM:
+            raise FragmentError(f"truth: expected [T, {TRUTH_DIM}], got {self.truth.shape}")
+        if self.privileged.shape[1] != PRIVILEGED_DIM:
+            raise FragmentError(f"privileged: expected [T, {PRIVILEGED_DIM}], got {self.privileged.shape}")
         if self.vec.shape[1] != 3:
             raise FragmentError(f"vec: expected [T, 3], got {self.vec.shape}")
         if self.frame.shape[3] != 3:

@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 from csaot_dist.config import TransportConfig
+from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import Fragment
 from csaot_dist.transport import Bus, Message, encode, fragment_message, parse_fragment, stats_message
 
@@ -36,9 +37,10 @@ def fragment(seq: int) -> Fragment:
     f32 = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
     return Fragment(
         role="navigation", worker_id="bench", seq=seq, frame=rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
-        vec=f32(T, 3), extra=f32(T, 6), action=f32(T, 2), logprob=f32(T), value=f32(T), reward=f32(T),
+        vec=f32(T, 3), extra=f32(T, 8), action=f32(T, 2), logprob=f32(T), logprob_pi=f32(T), value=f32(T), reward=f32(T),
         done=np.zeros(T, bool), terminated=np.zeros(T, bool), start=np.zeros(T, bool), h0=f32(128), c0=f32(128),
         bootstrap_value=f32(1), policy_version=np.zeros(T, np.int64), episode_id=np.zeros(T, np.int64),
+        truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM),
     )
 
 

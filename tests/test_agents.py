@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from csaot_dist.agents import Policy, build_policy, extra_dim, navigation_extra, obs_vector
+from csaot_dist.agents.role_agent import box_visible
 from csaot_dist.agents.distributions import BoxBeta, behaviour_log_prob, sample_behaviour
 from csaot_dist.agents.resnet import ResNet50
 from csaot_dist.config import AgentsConfig, EnvConfig, config_from_dict
@@ -39,6 +40,7 @@ def test_act_shapes_and_bounds_on_default_sized_observations(method: str) -> Non
     assert policy.roles == (ROLES if method == "csaot" else ("navigation",))
     state = policy.initial_state()
     for i, obs in enumerate(observations(cfg.env, 3)):
+        prev_state = state
         out = policy.act(obs, state, start=i == 0, epsilon={r: 0.5 for r in policy.roles})
         for role in policy.roles:
             space = action_space(role, cfg.env.lidar_range)
@@ -51,12 +53,20 @@ def test_act_shapes_and_bounds_on_default_sized_observations(method: str) -> Non
             k = cfg.agents.mop.k if method == "csaot" else 0
             assert out.expert_indices[role].shape == (k,)
         state = out.state
-    if method == "csaot":  # navigation saw this step's first-layer actions
-        np.testing.assert_array_equal(out.extra["navigation"], navigation_extra(out.actions, cfg.env.lidar_range))
+    if method == "csaot":
+        # Navigation reads this step's first-layer ESTIMATES (their means), not their sampled
+        # actions: those carry the first layer's exploration noise.
+        det = policy.act(obs, prev_state, start=False, deterministic=True)
+        means = {r: det.actions[r] for r in ("detection", "movement", "obstacle")}
+        expected = navigation_extra(means, box_visible(means["detection"]), cfg.env.lidar_range)
+        np.testing.assert_allclose(out.extra["navigation"], expected, atol=1e-6)
+        sampled = navigation_extra({r: out.actions[r] for r in means}, 1.0, cfg.env.lidar_range)
+        assert np.abs(sampled[:7] - expected[:7]).max() > 1e-3
 
 
 def test_extra_dim() -> None:
-    assert [extra_dim(r, "csaot") for r in ROLES] == [0, 0, 0, 7]
+    assert [extra_dim(r, "csaot") for r in ROLES] == [0, 0, 0, 8]
+    assert [extra_dim(r, "csaot-gt") for r in ROLES] == [0, 0, 0, 8]
     assert extra_dim("navigation", "single") == 0
     with pytest.raises(KeyError, match="not part of method"):
         extra_dim("detection", "single")

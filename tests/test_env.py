@@ -10,12 +10,12 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import csaot_dist  # noqa: F401  (registers csaot/Tracking-v0)
-from csaot_dist.config import ConfigError, EnvConfig
+from csaot_dist.config import ConfigError, EnvConfig, EpisodeRandomization
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.env.procedural import generate_map
 from csaot_dist.env.scripted import FollowTarget
 from csaot_dist.env.tracking_env import TrackingEnv
-from csaot_dist.env.world import World
+from csaot_dist.env.world import MIN_START_GAP, World
 
 REPO_MAPS = Path(__file__).resolve().parents[1] / "configs" / "maps"
 
@@ -234,3 +234,95 @@ def test_scripted_target_drives_a_hard_procedural_route():
         assert route.min_distance(sensed.target.x, sensed.target.y) < 1.5  # stays on its road
     assert world.driver.progress > route.length - 1.0  # and gets to the end
     world.close()
+
+
+# ------------------------------------------------------------------------------ randomised episodes
+EVAL_RANDOM = EpisodeRandomization.evaluation()
+
+
+def test_randomize_off_is_todays_reset_exactly():
+    """Randomisation off draws nothing beyond the start jitter: the start is the map's plus the jitter of
+    a generator seeded like the env's, the target cruises at the map's speed, obstacles start at their
+    first waypoint, and the env's generator is left where three draws leave it."""
+    from gymnasium.utils import seeding
+
+    assert not EnvConfig().randomize.enabled
+    env = TrackingEnv("Complex", frame_size=(16, 16))
+    _, info = env.reset(seed=11)
+    rng, _ = seeding.np_random(11)
+    j = env.config.start_jitter
+    dx, dy, dyaw = rng.uniform(-j, j), rng.uniform(-j, j), rng.uniform(-j, j) * 0.1
+    assert env.np_random.bit_generator.state == rng.bit_generator.state
+    x, y, yaw = env.map_spec.tracker.start
+    np.testing.assert_allclose(info["tracker_pose"], [x + dx, y + dy, yaw + dyaw], atol=1e-5)
+    assert info["episode_params"] == {"start_jitter": [dx, dy, dyaw], "target_speed_scale": 1.0,
+                                      "target_speed": env.map_spec.target.speed, "start_along": 0.0,
+                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3}
+    assert env.world.driver.cruise == env.map_spec.target.speed
+    for o, spec in zip(env.world.dynamic, env.map_spec.dynamic_obstacles, strict=True):
+        pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)
+        np.testing.assert_allclose(pos[:2], spec.path[0], atol=1e-6)
+    env.close()
+
+
+def test_randomize_draws_are_seeded_bounded_and_applied():
+    env = TrackingEnv("Complex", frame_size=(16, 16), randomize=EVAL_RANDOM)
+    spec, lengths = env.map_spec, [o.route.length for o in env.world.dynamic]
+    seen = []
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        ep = info["episode_params"]
+        assert 0.8 <= ep["target_speed_scale"] <= 1.2
+        assert ep["target_speed"] == pytest.approx(spec.target.speed * ep["target_speed_scale"])
+        assert env.world.driver.cruise == pytest.approx(ep["target_speed"])
+        assert abs(ep["start_along"]) <= 2.0 and abs(ep["start_across"]) <= 0.5
+        assert all(0.0 <= d < n for d, n in zip(ep["obstacle_phase"], lengths, strict=True))
+        # The tracker stands where the draws put it, still behind the target (no overlap at reset).
+        x, y, yaw = spec.tracker.start
+        dx, dy, _ = ep["start_jitter"]
+        c, s = np.cos(yaw), np.sin(yaw)
+        want = (x + dx + ep["start_along"] * c - ep["start_across"] * s,
+                y + dy + ep["start_along"] * s + ep["start_across"] * c)
+        np.testing.assert_allclose(info["tracker_pose"][:2], want, atol=1e-4)
+        assert info["target_distance"] >= MIN_START_GAP - 1e-6 and not info["collision"]
+        for o, d in zip(env.world.dynamic, ep["obstacle_phase"], strict=True):
+            pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)
+            np.testing.assert_allclose(pos[:2], o.route.point_at(d), atol=1e-6)
+        seen.append((ep, obs["frame"].copy()))
+        # The same seed gives the same episode: the same draws and the same first frame.
+        obs2, info2 = env.reset(seed=seed)
+        assert info2["episode_params"] == ep and np.array_equal(obs2["frame"], obs["frame"])
+    draws = {(e["target_speed_scale"], e["start_along"], e["start_across"], *e["obstacle_phase"]) for e, _ in seen}
+    assert len(draws) == len(seen)  # every seed its own episode
+    scales = [e["target_speed_scale"] for e, _ in seen]
+    assert min(scales) < 0.95 and max(scales) > 1.05  # the whole range is used, not a sliver of it
+    env.close()
+
+
+def test_randomize_options_are_independent_and_the_start_gap_is_clamped():
+    # Turning obstacle phases on leaves the other draws as they were.
+    a = TrackingEnv("Complex", frame_size=(8, 8), randomize=EVAL_RANDOM)
+    b = TrackingEnv("Complex", frame_size=(8, 8), randomize=EVAL_RANDOM.model_copy(update={"obstacle_phase": False}))
+    pa, pb = a.reset(seed=3)[1]["episode_params"], b.reset(seed=3)[1]["episode_params"]
+    assert pb["obstacle_phase"] == [0.0] * 3 and min(pa["obstacle_phase"]) > 0
+    assert {k: pa[k] for k in pa if k != "obstacle_phase"} == {k: pb[k] for k in pb if k != "obstacle_phase"}
+    a.close()
+    b.close()
+    # A shift along the heading that would put the tracker on the target stops MIN_START_GAP behind it.
+    env = TrackingEnv("SingleTurn", frame_size=(8, 8), start_jitter=0.0,
+                      randomize=EpisodeRandomization(start_along=5.0))
+    alongs = []
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        alongs.append(info["episode_params"]["start_along"])
+        assert info["target_distance"] >= MIN_START_GAP - 1e-6 and not info["collision"]
+    assert max(alongs) == pytest.approx(6.0 - MIN_START_GAP) and min(alongs) < -1.0
+    env.close()
+
+
+def test_follower_tracks_single_turn_under_eval_randomization():
+    env = TrackingEnv("SingleTurn", frame_size=(32, 32), randomize=EVAL_RANDOM)
+    for seed in range(5):
+        info, lost, terminated, truncated = run_follower(env, seed)
+        assert truncated and not terminated and info["episode_length"] == 15, seed
+    env.close()

@@ -118,3 +118,42 @@ def test_episodes_csv_round_trip():
     eps = [EpisodeResult("SingleTurn", 3, 15, -12.5, 15, False, 0.4375),
            EpisodeResult("Complex", 4, 7, -48.25, 80, True, None)]
     assert episodes_from_csv(episodes_csv(eps)) == eps
+
+
+# ---------------------------------------------------------------------- randomised test episodes
+def test_eval_seeds_never_collide_with_training_reset_seeds():
+    """Training resets (runtime/sampler.py: slot seed + 7919 * resets, and + 1 after an env rebuild;
+    slot seeds runtime.seed + 1000 * (worker + 1) + 104729 * slot, actors.py / driver.py) against the
+    evaluation seed space: the first 10k resets of seeds 0..9 (8 workers × 4 envs each) never meet the
+    first 1000 evaluation seeds of eval seeds 0..9."""
+    import numpy as np
+
+    from csaot_dist.evaluate.evaluate import EVAL_SEED_BASE
+
+    resets = 7919 * np.arange(10_000, dtype=np.int64)
+    train = np.concatenate([seed + 1000 * (w + 1) + 104729 * slot + resets + rebuild
+                            for seed in range(10) for w in range(8) for slot in range(4) for rebuild in (0, 1)])
+    evals = np.array([episode_seed(s, i) for s in range(10) for i in range(1000)], dtype=np.uint64)
+    assert len(set(evals.tolist())) == evals.size  # distinct per (seed, index)
+    assert evals.min() >= EVAL_SEED_BASE > train.max()  # disjoint by construction ...
+    assert not np.isin(train.astype(np.uint64), evals).any()  # ... and in fact
+    assert episode_seed(0, 0) == episode_seed(0, 0) != episode_seed(1, 0)
+
+
+def test_eval_randomizes_by_default_and_blind_is_its_own_tagged_run(trained, ray_session):
+    uri, result = trained
+    client = MlflowClient(uri)
+    ev = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False)
+    run = client.get_run(ev.run_id)
+    assert run.data.tags["blind"] == "false" and run.data.tags["eval.randomized"] == "true"
+    assert run.data.params["eval.randomize.target_speed"] == "0.2"
+    assert run.data.params["eval.randomize.obstacle_phase"] == "True"
+    plain = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False,
+                         randomize=False)
+    assert client.get_run(plain.run_id).data.params["eval.randomize.start_along"] == "0.0"
+    blind = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False,
+                         blind=True)
+    b = client.get_run(blind.run_id)
+    assert b.data.tags["blind"] == "true" and b.data.tags["mlflow.parentRunId"] == result.run_id
+    assert b.data.params["eval.blind"] == "True" and b.info.run_name.startswith("eval-blind-")
+    assert blind.episodes[0].seed == ev.episodes[0].seed  # the same episode, seen blind

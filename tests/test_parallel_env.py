@@ -23,28 +23,40 @@ def test_role_spaces_match_the_contract():
     env.close()
 
 
-def test_task_rewards_actions_in_infos_and_shared_observation():
+def test_task_rewards_score_the_frame_the_prediction_was_made_from():
+    """A perfect prediction of the frame the first layer saw earns the full task reward, although
+    the target has moved by the time the env has stepped (the reward must not score the next frame)."""
     env = parallel_env(map="SingleTurn", start_jitter=0.0)
     obs, infos = env.reset(seed=0)
-    true_box = infos["navigation"]["target_bbox"]
+    seen = infos["navigation"]
+    seen_box, seen_dist = seen["target_bbox"].copy(), seen["obstacle_distance"]
+    cx, cy = (seen_box[0] + seen_box[2]) / 2, (seen_box[1] + seen_box[3]) / 2
     actions = {
-        "detection": true_box,  # the box before the step
-        "movement": np.array([0.5, 0.5], dtype=np.float32),
-        "obstacle": np.array([25.0], dtype=np.float32),  # clipped to the LIDAR range
-        "navigation": np.array([0.0, 0.0], dtype=np.float32),
+        "detection": seen_box,
+        "movement": np.array([cx, cy], dtype=np.float32),
+        "obstacle": np.array([seen_dist], dtype=np.float32),
+        "navigation": np.array([0.3, 0.2], dtype=np.float32),
     }
     obs, rewards, terms, truncs, infos = env.step(actions)
     info = infos["detection"]
     assert all(infos[r] is info for r in ROLES) and all(obs[r] is obs["navigation"] for r in ROLES)
-    new_box = info["target_bbox"]
-    cx, cy = (new_box[0] + new_box[2]) / 2, (new_box[1] + new_box[3]) / 2
     lam = env.env.config.reward
-    assert rewards["movement"] == pytest.approx(-(abs(0.5 - cx) + abs(0.5 - cy)) * lam.movement, abs=1e-6)
-    assert rewards["obstacle"] == pytest.approx(-abs(20.0 - info["obstacle_distance"]) * lam.obstacle)
-    assert 0.0 < rewards["detection"] <= lam.detect  # the target moved a little; the old box still overlaps
+    assert not np.allclose(info["target_bbox"], seen_box)  # the next frame differs ...
+    assert rewards["detection"] == pytest.approx(lam.detect)  # ... but the seen one is what is scored
+    assert rewards["movement"] == pytest.approx(0.0, abs=1e-6)
+    assert rewards["obstacle"] == pytest.approx(0.0, abs=1e-5)
+    assert np.array_equal(info["scored_truth"]["target_bbox"], seen_box)
+    # Second step: scored against the frame the first step returned, with hand-computed values.
+    prev = info
+    pb = prev["target_bbox"]
+    pcx, pcy = (pb[0] + pb[2]) / 2, (pb[1] + pb[3]) / 2
+    actions2 = {**actions, "movement": np.array([0.5, 0.5], np.float32), "obstacle": np.array([25.0], np.float32)}
+    _, rewards2, *_ , infos2 = env.step(actions2)
+    assert rewards2["movement"] == pytest.approx(-(abs(0.5 - pcx) + abs(0.5 - pcy)) * lam.movement, abs=1e-6)
+    assert rewards2["obstacle"] == pytest.approx(-abs(20.0 - prev["obstacle_distance"]) * lam.obstacle, abs=1e-5)
+    assert infos2["navigation"]["actions"]["obstacle"][0] == 20.0  # clipped to the LIDAR range
     assert rewards["navigation"] == pytest.approx(sum(info["reward_terms"].values()))
-    assert info["actions"]["obstacle"][0] == 20.0
-    assert np.array_equal(info["actions"]["detection"], true_box)
+    assert np.array_equal(info["actions"]["detection"], seen_box)
     assert info["task_rewards"] == {r: rewards[r] for r in ("detection", "movement", "obstacle")}
     assert not any(terms.values()) and not any(truncs.values())
     env.close()

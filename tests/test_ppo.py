@@ -11,6 +11,7 @@ import torch
 
 from csaot_dist.agents import Policy, build_role_agent, obs_vector
 from csaot_dist.config import Config, config_from_dict
+from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner, gae
 
@@ -92,8 +93,8 @@ class Collector:
         self.obs, self.state, self.start, self.episode, self.seq = self.task.reset(), None, True, 0, 0
 
     def fragment(self, version: int) -> Fragment:
-        cols: dict[str, list] = {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "value", "reward",
-                                                 "done", "start", "episode_id")}
+        cols: dict[str, list] = {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
+                                                 "reward", "done", "start", "episode_id")}
         h0 = c0 = None
         for _ in range(self.T):
             out = self.policy.act(self.obs, self.state, self.start, rng=self.rng)
@@ -102,7 +103,8 @@ class Collector:
             action = out.actions[self.role]
             next_obs, reward, done = self.task.step(action)
             for k, v in (("frame", self.obs["frame"]), ("vec", obs_vector(self.obs)), ("extra", out.extra[self.role]),
-                         ("action", action), ("logprob", out.logprob[self.role]), ("value", out.value[self.role]),
+                         ("action", action), ("logprob", out.logprob[self.role]), ("logprob_pi", out.logprob_pi[self.role]),
+                         ("value", out.value[self.role]),
                          ("reward", reward), ("done", done), ("start", self.start), ("episode_id", self.episode)):
                 cols[k].append(v)
             self.state, self.start = out.state, done
@@ -116,9 +118,11 @@ class Collector:
         return Fragment(
             role=self.role, worker_id="test", seq=self.seq, frame=np.stack(cols["frame"]), vec=np.stack(cols["vec"]),
             extra=np.stack(cols["extra"]).astype(np.float32), action=np.stack(cols["action"]), logprob=f32("logprob"),
+            logprob_pi=f32("logprob_pi"),
             value=f32("value"), reward=f32("reward"), done=np.array(cols["done"]), terminated=np.zeros(self.T, bool),
             start=np.array(cols["start"]), h0=h0, c0=c0, bootstrap_value=np.array([boot], np.float32),
             policy_version=np.full(self.T, version, np.int64), episode_id=np.asarray(cols["episode_id"], np.int64),
+            truth=np.zeros((self.T, TRUTH_DIM), np.float32), privileged=np.zeros((self.T, PRIVILEGED_DIM), np.float32),
         )
 
 

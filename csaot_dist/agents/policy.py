@@ -1,8 +1,11 @@
 """The worker-side policy: every role agent of a method, acting together on one observation.
 
 CSAOT is a two-layer hierarchy: detection, movement and obstacle act on the observation; navigation
-then acts on the observation plus those three actions of the SAME step (``navigation_extra``), and
-its action drives the vehicle. SingleAgent has the navigation agent alone (no extra input).
+then acts on the observation plus those three agents' estimates of the SAME step (their mean
+actions and a visible estimate, ``navigation_extra``), and its action drives the vehicle.
+SingleAgent has the navigation agent alone (no extra input). A supervised first-layer agent
+(``agents.first_layer=supervised``) acts with its estimate itself (no exploration: it does not learn
+from its actions' rewards).
 
 Sampling uses a numpy ``Generator`` (the worker's, or the policy's own seeded one), so a rollout is
 reproducible from its seed. ε-greedy exploration and its exact behaviour log-probs are defined in
@@ -20,7 +23,7 @@ from torch import nn
 from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_np, sample_behaviour
 from csaot_dist.agents.encoders import load_backbone
 from csaot_dist.agents.resnet import ResNet50
-from csaot_dist.agents.role_agent import RoleAgent, navigation_extra, obs_vector, roles_for
+from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import ROLES
 
@@ -31,6 +34,7 @@ State = dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (h, c), float32 [lst
 class ActOutput:
     actions: dict[str, np.ndarray] = field(default_factory=dict)  # float32, in the role's action Box
     logprob: dict[str, float] = field(default_factory=dict)  # log μ(action): the behaviour policy
+    logprob_pi: dict[str, float] = field(default_factory=dict)  # log π(action) of the acting weights, no ε
     value: dict[str, float] = field(default_factory=dict)
     extra: dict[str, np.ndarray] = field(default_factory=dict)  # float32 [extra_dim(role)]
     state: State = field(default_factory=dict)  # after this step
@@ -59,18 +63,22 @@ class Policy(nn.Module):
         return {r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()}
 
     def act(self, obs: dict[str, np.ndarray], state: State | None, start: bool, deterministic: bool = False,
-            epsilon: dict[str, float] | None = None, rng: np.random.Generator | None = None) -> ActOutput:
+            epsilon: dict[str, float] | None = None, rng: np.random.Generator | None = None,
+            privileged: np.ndarray | None = None) -> ActOutput:
         """Act on one env observation. ``start``: first step of an episode (the LSTM state is reset).
 
         ``deterministic`` returns each Beta's mean and ignores ε (its log-prob is then log π).
-        ``epsilon`` maps role -> ε of that role's learner (missing roles: 0).
+        ``epsilon`` maps role -> ε of that role's learner (missing roles: 0). ``privileged`` (float32
+        [PRIVILEGED_DIM]) reaches a privileged critic only, never an actor.
         """
-        return self.act_batch([obs], [state], [start], deterministic, epsilon, rng)[0]
+        return self.act_batch([obs], [state], [start], deterministic, epsilon, rng,
+                              None if privileged is None else [privileged])[0]
 
     @torch.inference_mode()
     def act_batch(self, obs: list[dict[str, np.ndarray]], states: list[State | None], starts: list[bool],
                   deterministic: bool = False, epsilon: dict[str, float] | None = None,
-                  rng: np.random.Generator | None = None) -> list[ActOutput]:
+                  rng: np.random.Generator | None = None,
+                  privileged: list[np.ndarray] | None = None) -> list[ActOutput]:
         """``act`` for several envs in one forward pass per agent (one row per env, in order).
 
         Per-call overhead, not FLOPs, dominates inference at these sizes, so a worker with several
@@ -91,10 +99,13 @@ class Policy(nn.Module):
         zeros = self.initial_state()
         outs = [ActOutput() for _ in range(B)]
         shared: dict[int, torch.Tensor] = {}  # a frozen backbone shared by agents runs once per step
+        priv = None if privileged is None else torch.from_numpy(np.stack(privileged).astype(np.float32)).to(device)
+        estimates: list[dict[str, np.ndarray]] = [{} for _ in range(B)]
+        visible = [1.0] * B
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
-            extra = np.stack([navigation_extra(o.actions, self.lidar_range) if agent.extra_dim
-                              else np.zeros(0, np.float32) for o in outs])
+            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.extra_dim
+                              else np.zeros(0, np.float32) for i in range(B)])
             hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
             h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
             c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)
@@ -104,26 +115,33 @@ class Policy(nn.Module):
                 if key not in shared:
                     shared[key] = agent.encoder.backbone_features(frame)
                 features = shared[key]
-            step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features)
+            step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features,
+                              priv if agent.privileged_dim else None)
             alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
             value = step.value.cpu().numpy()
             h_out, c_out = step.state[0].cpu().numpy(), step.state[1].cpu().numpy()
             experts = None if step.experts is None else step.experts.cpu().numpy().astype(np.int64)
+            vis = None if step.visibility is None else torch.sigmoid(step.visibility).cpu().numpy()
             low, high = agent.action_low, agent.action_high
-            eps = 0.0 if deterministic else float((epsilon or {}).get(role, 0.0))
+            eps = 0.0 if (deterministic or agent.supervised) else float((epsilon or {}).get(role, 0.0))
             for i, out in enumerate(outs):
-                if deterministic:
-                    action = np.clip((low + (high - low) * alpha[i] / (alpha[i] + beta[i])).astype(np.float32), low, high)
+                mean = np.clip((low + (high - low) * alpha[i] / (alpha[i] + beta[i])).astype(np.float32), low, high)
+                if deterministic or agent.supervised:
+                    action = mean
                 else:
                     action = sample_behaviour(alpha[i], beta[i], low, high, eps, rng)
                 log_pi = log_prob_np(alpha[i], beta[i], low, high, action)
                 out.actions[role] = action
                 out.logprob[role] = behaviour_log_prob(log_pi, eps, low, high)
+                out.logprob_pi[role] = float(log_pi)
                 out.value[role] = float(value[i])
                 out.extra[role] = extra[i]
                 out.state_in[role] = (hc[i][0].copy(), hc[i][1].copy())
                 out.state[role] = (h_out[i].copy(), c_out[i].copy())
                 out.expert_indices[role] = np.zeros(0, np.int64) if experts is None else experts[i]
+                estimates[i][role] = mean
+                if role == "detection":
+                    visible[i] = float(vis[i]) if vis is not None else box_visible(mean)
         return outs
 
     def role_weights(self, role: str) -> dict[str, torch.Tensor]:

@@ -2,7 +2,16 @@
 
 ``e_o = MLP(encoded frame, speed, acceleration, steering[, extra])``, ``h_i, e_i = LSTM(h_{i−1}, e_o)``,
 ``a_i ~ Beta-on-Box(MoP(e_i))``, ``V(e_i)`` linear. The navigation agent of CSAOT also sees the
-first layer's actions of the same step (``extra``, 7 numbers, see ``navigation_extra``).
+first layer's ESTIMATES of the same step (``extra``, 8 numbers, see ``navigation_extra``): each
+first-layer agent's mean action (its exploration is for its own learning, not noise for navigation
+to decode) and a target-visible estimate.
+
+Critic (``agents.critic``): ``separate`` (default) is an MLP of its own on the actor's features and
+memory with the gradient stopped, so value regression does not train the actor's trunk; with
+``privileged`` it also reads the simulator's state (``csaot_dist.env.truth.privileged_vector``,
+asymmetric actor-critic, ``*-gt`` methods only). Otherwise the paper's shared trunk with a linear
+value head. A first-layer agent with ``agents.first_layer=supervised`` has no critic; detection then
+also has a visibility head (a logit, trained on the frame's true visibility).
 
 Ablations: ``use_lstm=False`` replaces the LSTM with identity (the state stays zeros);
 ``use_mop=False`` — and always the SingleAgent baseline — uses one plain MLP head, built exactly
@@ -24,23 +33,29 @@ from torch import nn
 from csaot_dist.agents.distributions import BoxBeta, concentration
 from csaot_dist.agents.encoders import build_encoder
 from csaot_dist.agents.mop import MixtureOfPolicies
-from csaot_dist.agents.resnet import ResNet50
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
 
-NAVIGATION_EXTRA_DIM = 7  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1
+from csaot_dist.env.truth import PRIVILEGED_DIM
+
+NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
 
 
+def base_method(method: str) -> str:
+    """``csaot`` or ``single``: the role layout of a method (``csaot-gt`` has CSAOT's roles)."""
+    return method.removesuffix("-gt")
+
+
 def roles_for(method: str) -> tuple[str, ...]:
-    return ROLES if method == "csaot" else ("navigation",)
+    return ROLES if base_method(method) == "csaot" else ("navigation",)
 
 
 def extra_dim(role: str, method: str) -> int:
-    """Size of a role's extra input: the first layer's actions for CSAOT navigation, else 0."""
+    """Size of a role's extra input: the first layer's estimates for CSAOT navigation, else 0."""
     if role not in roles_for(method):
         raise KeyError(f"role {role!r} is not part of method {method!r}; its roles are {roles_for(method)}")
-    return NAVIGATION_EXTRA_DIM if (method == "csaot" and role == "navigation") else 0
+    return NAVIGATION_EXTRA_DIM if (base_method(method) == "csaot" and role == "navigation") else 0
 
 
 def obs_vector(obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -48,16 +63,23 @@ def obs_vector(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(1) for k in ("speed", "acceleration", "steering")])
 
 
-def navigation_extra(actions: dict[str, np.ndarray], lidar_range: float) -> np.ndarray:
-    """The navigation agent's view of the first layer: bbox, centre (already in [0, 1]), distance / range."""
-    missing = [r for r in FIRST_LAYER if r not in actions]
+def navigation_extra(estimates: dict[str, np.ndarray], visible: float, lidar_range: float) -> np.ndarray:
+    """The navigation agent's view of the first layer: the estimated bbox and centre (in [0, 1]), the
+    estimated distance / range, and the target-visible estimate in [0, 1]."""
+    missing = [r for r in FIRST_LAYER if r not in estimates]
     if missing:
-        raise KeyError(f"navigation needs the first-layer actions of this step; missing {missing}")
+        raise KeyError(f"navigation needs the first-layer estimates of this step; missing {missing}")
     return np.concatenate([
-        np.asarray(actions["detection"], np.float32).reshape(4),
-        np.asarray(actions["movement"], np.float32).reshape(2),
-        np.asarray(actions["obstacle"], np.float32).reshape(1) / np.float32(lidar_range),
+        np.asarray(estimates["detection"], np.float32).reshape(4),
+        np.asarray(estimates["movement"], np.float32).reshape(2),
+        np.asarray(estimates["obstacle"], np.float32).reshape(1) / np.float32(lidar_range),
+        np.asarray([visible], np.float32),
     ]).astype(np.float32)
+
+
+def box_visible(box: np.ndarray) -> float:
+    """The paper-faithful visible estimate from a predicted box alone: 1 if it has positive area."""
+    return float(box[2] > box[0] and box[3] > box[1])
 
 
 def _linear(i: int, o: int, gain: float) -> nn.Linear:
@@ -74,6 +96,10 @@ class StepOutput:
     value: torch.Tensor  # [B]
     state: LSTMState  # state after this step
     experts: torch.Tensor | None  # [B, K] chosen experts (None without MoP)
+    visibility: torch.Tensor | None = None  # [B] logit of "target visible" (supervised detection only)
+
+    def mean(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+        return low + (high - low) * self.alpha / (self.alpha + self.beta)
 
 
 @dataclass
@@ -83,10 +109,12 @@ class EvalOutput:
     value: torch.Tensor  # [B, T]
     load_balance_loss: torch.Tensor  # scalar (0 unless noisy gate in training mode)
     experts: torch.Tensor | None  # [B, T, K] chosen experts (None without MoP)
+    mean: torch.Tensor  # [B, T, A] the Beta means in env units (the supervised estimate)
+    visibility: torch.Tensor | None  # [B, T] visibility logit (supervised detection only)
 
 
 class RoleAgent(nn.Module):
-    def __init__(self, role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, backbone: ResNet50 | None = None):
+    def __init__(self, role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, backbone: nn.Module | None = None):
         super().__init__()
         self.role, self.method = role, agents_cfg.method
         self.extra_dim = extra_dim(role, self.method)
@@ -100,6 +128,8 @@ class RoleAgent(nn.Module):
         # Speed, acceleration and steering scaled to about [-1, 1].
         scale = np.array([1.0 / env_cfg.max_speed, 1.0 / NAV_BOUND, 1.0 / NAV_BOUND], np.float32)
         self.register_buffer("vec_scale", torch.from_numpy(scale), persistent=False)
+        #: trained by regression on the frame's ground truth instead of PPO (agents.first_layer=supervised)
+        self.supervised = agents_cfg.first_layer == "supervised" and role in FIRST_LAYER
 
         self.encoder = build_encoder(agents_cfg.encoder, tuple(env_cfg.frame_size), backbone)
         h = agents_cfg.mlp_hidden
@@ -118,7 +148,7 @@ class RoleAgent(nn.Module):
                     nn.init.zeros_(p)
         core = agents_cfg.lstm_hidden if agents_cfg.use_lstm else h
 
-        self.use_mop = agents_cfg.use_mop and self.method == "csaot"
+        self.use_mop = agents_cfg.use_mop and base_method(self.method) == "csaot"
         out = 2 * self.action_dim  # α and β per action dimension
         if self.use_mop:
             self.mop: MixtureOfPolicies | None = MixtureOfPolicies(core, out, agents_cfg.mop, activation=concentration)
@@ -127,7 +157,22 @@ class RoleAgent(nn.Module):
             self.mop = None
             self.head = nn.Sequential(_linear(core, agents_cfg.mop.hidden, 2**0.5), nn.Tanh(),
                                       _linear(agents_cfg.mop.hidden, out, 0.01))
-        self.value_head = _linear(core, 1, 1.0)
+        self.visibility_head = _linear(core, 1, 0.01) if (self.supervised and role == "detection") else None
+        # The critic: none for a supervised agent, a separate MLP (gradient stopped at its inputs), or
+        # the paper's linear head on the shared trunk.
+        crit = agents_cfg.critic
+        self.privileged_dim = PRIVILEGED_DIM if crit.privileged else 0
+        self.separate_critic = crit.separate and not self.supervised
+        self.value_head: nn.Module | None
+        if self.supervised:
+            self.value_head = None
+        elif self.separate_critic:
+            width = agents_cfg.encoder.feature_dim + 3 + self.extra_dim + core + self.privileged_dim
+            self.value_head = nn.Sequential(_linear(width, crit.hidden, 2**0.5), nn.Tanh(),
+                                            _linear(crit.hidden, crit.hidden, 2**0.5), nn.Tanh(),
+                                            _linear(crit.hidden, 1, 1.0))
+        else:
+            self.value_head = _linear(core, 1, 1.0)
 
     # ------------------------------------------------------------------------------------ pieces
     def initial_state(self, batch: int = 1) -> LSTMState:
@@ -137,12 +182,17 @@ class RoleAgent(nn.Module):
     def distribution(self, alpha: torch.Tensor, beta: torch.Tensor) -> BoxBeta:
         return BoxBeta(alpha, beta, self.low, self.high, self.log_scale)
 
+    def features(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 frames [N, H, W, 3] -> the encoder's backbone features (computed once per frame and
+        reused for every role and epoch when the backbone is shared and frozen)."""
+        return self.encoder.backbone_features(frames)
+
     def _embed(self, frames: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor,
-               backbone_features: torch.Tensor | None = None) -> torch.Tensor:
-        """[N, H, W, 3] uint8, [N, 3], [N, E] -> [N, mlp_hidden]."""
+               backbone_features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """[N, H, W, 3] uint8, [N, 3], [N, E] -> (MLP output [N, mlp_hidden], its input [N, D])."""
         feats = self.encoder.backbone_features(frames) if backbone_features is None else backbone_features
         x = torch.cat([self.encoder.project(feats), vec * self.vec_scale, extra], dim=-1)
-        return self.mlp(x)
+        return self.mlp(x), x
 
     def _recur(self, x: torch.Tensor, state: LSTMState, start: torch.Tensor | None) -> tuple[torch.Tensor, LSTMState]:
         """One memory step for a batch: [B, h]; the state is zeroed where ``start`` [B] (bool) is set."""
@@ -154,9 +204,22 @@ class RoleAgent(nn.Module):
         h, c = self.lstm(x, state)
         return h, (h, c)
 
+    def _value(self, z: torch.Tensor, inputs: torch.Tensor, privileged: torch.Tensor | None) -> torch.Tensor:
+        """[N, core], [N, D], [N, P] | None -> [N] (zeros for a supervised agent, which has no critic)."""
+        if self.value_head is None:
+            return z.new_zeros(z.shape[0])
+        if not self.separate_critic:
+            return self.value_head(z).squeeze(-1)
+        parts = [inputs.detach(), z.detach()]
+        if self.privileged_dim:
+            if privileged is None:  # acting without the simulator's state (evaluation): values unused
+                privileged = z.new_zeros(z.shape[0], self.privileged_dim)
+            parts.append(privileged)
+        return self.value_head(torch.cat(parts, dim=-1)).squeeze(-1)
+
     def _heads(self, z: torch.Tensor, generator: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
-        """[N, core] -> α [N, A], β [N, A], value [N], experts [N, K] | None, load-balancing loss."""
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+        """[N, core] -> α [N, A], β [N, A], experts [N, K] | None, load-balancing loss, visibility [N] | None."""
         if self.mop is not None:
             mix = self.mop(z, generator=generator)
             params, experts, lb = mix.params, mix.experts, mix.load_balance_loss
@@ -164,32 +227,39 @@ class RoleAgent(nn.Module):
             assert self.head is not None
             params, experts, lb = concentration(self.head(z)), None, z.new_zeros(())
         alpha, beta = params.chunk(2, dim=-1)
-        return alpha, beta, self.value_head(z).squeeze(-1), experts, lb
+        vis = None if self.visibility_head is None else self.visibility_head(z).squeeze(-1)
+        return alpha, beta, experts, lb, vis
 
     # ------------------------------------------------------------------------------- entry points
     def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState, start: bool,
-             backbone_features: torch.Tensor | None = None) -> StepOutput:
+             backbone_features: torch.Tensor | None = None, privileged: torch.Tensor | None = None) -> StepOutput:
         """One observation per env: frame [B, H, W, 3] uint8, vec [B, 3], extra [B, E], state [B, L] each;
-        ``start`` zeroes the state of the whole batch (``Policy.act_batch`` zeroes rows itself)."""
-        x = self._embed(frame, vec, extra, backbone_features)
+        ``start`` zeroes the state of the whole batch (``Policy.act_batch`` zeroes rows itself);
+        ``privileged`` [B, P] feeds a privileged critic only."""
+        x, inputs = self._embed(frame, vec, extra, backbone_features)
         z, state = self._recur(x, self.initial_state(x.shape[0]) if start else state, None)
-        alpha, beta, value, experts, _ = self._heads(z)
-        return StepOutput(alpha, beta, value, state, experts)
+        alpha, beta, experts, _, vis = self._heads(z)
+        return StepOutput(alpha, beta, self._value(z, inputs, privileged), state, experts, vis)
 
     def evaluate(self, frames: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, actions: torch.Tensor,
                  start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
-                 generator: torch.Generator | None = None) -> EvalOutput:
+                 generator: torch.Generator | None = None, privileged: torch.Tensor | None = None,
+                 backbone_features: torch.Tensor | None = None) -> EvalOutput:
         """Whole sequences: frames [B, T, H, W, 3], vec [B, T, 3], extra [B, T, E], actions [B, T, A],
-        start [B, T] bool, h0/c0 [B, L] (the state before step 0, as the rollout stored it)."""
+        start [B, T] bool, h0/c0 [B, L] (the state before step 0, as the rollout stored it),
+        privileged [B, T, P] (privileged critic), backbone_features [B, T, F] (precomputed, frozen)."""
         B, T = actions.shape[:2]
-        x = self._embed(frames.flatten(0, 1), vec.flatten(0, 1), extra.flatten(0, 1)).view(B, T, -1)
+        feats = None if backbone_features is None else backbone_features.flatten(0, 1)
+        x, inputs = self._embed(frames.flatten(0, 1), vec.flatten(0, 1), extra.flatten(0, 1), feats)
+        x = x.view(B, T, -1)
         state = (h0, c0)
         zs = []
         for t in range(T):
             z, state = self._recur(x[:, t], state, start[:, t])
             zs.append(z)
         z = torch.stack(zs, dim=1).flatten(0, 1)
-        alpha, beta, value, experts, lb = self._heads(z, generator)
+        alpha, beta, experts, lb, vis = self._heads(z, generator)
+        value = self._value(z, inputs, None if privileged is None else privileged.flatten(0, 1))
         dist = self.distribution(alpha, beta)
         return EvalOutput(
             logprob=dist.log_prob(actions.flatten(0, 1)).view(B, T),
@@ -197,6 +267,8 @@ class RoleAgent(nn.Module):
             value=value.view(B, T),
             load_balance_loss=lb,
             experts=None if experts is None else experts.view(B, T, -1),
+            mean=(self.low + (self.high - self.low) * alpha / (alpha + beta)).view(B, T, -1),
+            visibility=None if vis is None else vis.view(B, T),
         )
 
     # ------------------------------------------------------------------------------------ weights

@@ -46,8 +46,9 @@ class DynamicObstacle:
         self.body = p.createMultiBody(0.0, col, vis, [0, 0, self.z], physicsClientId=client)
         self.distance = 0.0
 
-    def reset(self) -> None:
-        self.distance = 0.0
+    def reset(self, distance: float = 0.0) -> None:
+        """Place the obstacle ``distance`` metres along its path (its phase)."""
+        self.distance = distance
         self.move(0.0)
 
     def move(self, dt: float) -> None:

@@ -5,9 +5,14 @@ four agents of a step, not copied, so treat it as read-only. Only the navigation
 tracker. Rewards: detection ``IoU·λ_detect``, movement ``−Manhattan·λ_movement``, obstacle
 ``−|a − d|·λ_obstacle`` (see ``rewards``), navigation the global reward. All agents end together.
 
-``infos[agent]`` is one dict shared by the four agents: the ``TrackingEnv`` info keys plus
-``actions`` (each role's action as taken, float32 arrays, for logging) and ``task_rewards`` (the
-first-layer rewards).
+The first layer's task rewards score each prediction against the ground truth of the frame it was
+made from (the observation handed out by the previous ``reset``/``step``), not the frame after the
+step: the box in the next frame also depends on navigation's action, and under a random policy two
+consecutive true boxes overlap with an IoU of only ~0.3, which would cap what detection can earn.
+
+``infos[agent]`` is one dict shared by the four agents: the ``TrackingEnv`` info keys (of the new
+frame) plus ``actions`` (each role's action as taken, float32 arrays, for logging), ``task_rewards``
+(the first-layer rewards) and ``scored_truth`` (the ground truth they were scored against).
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ from csaot_dist.env.tracking_env import TrackingEnv
 
 
 class TrackingParallelEnv(ParallelEnv):
-    metadata = {"name": "csaot_tracking_v0", "render_modes": ["rgb_array"], "render_fps": 1}
+    # v1: the first layer's task rewards score the frame the prediction was made from (v0: the next frame).
+    # The Gymnasium face (csaot/Tracking-v0) is unchanged: same observations, actions, global reward.
+    metadata = {"name": "csaot_tracking_v1", "render_modes": ["rgb_array"], "render_fps": 1}
 
     def __init__(
         self,
@@ -54,8 +61,9 @@ class TrackingParallelEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         """Start an episode (``seed`` as ``TrackingEnv.reset``; ``options`` is unused)."""
-        obs, info = self.env.reset(seed=seed)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.agents = list(ROLES)
+        self._truth = self._truth_of(info)
         return dict.fromkeys(ROLES, obs), dict.fromkeys(ROLES, info)
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -69,14 +77,17 @@ class TrackingParallelEnv(ParallelEnv):
         taken["navigation"] = np.array(self.env.check_action(actions["navigation"]), dtype=np.float32)
 
         lam = self.env.config.reward
-        true_box = info["target_bbox"] if info["target_visible"] else None
+        seen = self._truth  # the ground truth of the frame the first layer predicted from
+        true_box = seen["target_bbox"] if seen["target_visible"] else None
         task = {
             "detection": rewards.detection_reward(taken["detection"].tolist(), true_box, lam.detect),
             "movement": rewards.movement_reward(taken["movement"].tolist(), true_box, lam.movement),
-            "obstacle": rewards.obstacle_reward(float(taken["obstacle"][0]), info["obstacle_distance"], lam.obstacle),
+            "obstacle": rewards.obstacle_reward(float(taken["obstacle"][0]), seen["obstacle_distance"], lam.obstacle),
         }
         info["actions"] = taken
         info["task_rewards"] = dict(task)
+        info["scored_truth"] = seen
+        self._truth = self._truth_of(info)
         agents = self.agents
         if terminated or truncated:
             self.agents = []
@@ -87,6 +98,12 @@ class TrackingParallelEnv(ParallelEnv):
             dict.fromkeys(agents, truncated),
             dict.fromkeys(agents, info),
         )
+
+    @staticmethod
+    def _truth_of(info: dict[str, Any]) -> dict[str, Any]:
+        return {"target_bbox": np.array(info["target_bbox"], np.float32, copy=True),
+                "target_visible": bool(info["target_visible"]),
+                "obstacle_distance": float(info["obstacle_distance"])}
 
     def _check(self, role: str, action: Any) -> np.ndarray:
         """A first-layer action as float32 of its space's shape, finite, clipped to the bounds."""

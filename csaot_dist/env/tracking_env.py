@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,9 @@ class TrackingEnv(gym.Env):
         privileged, for scripted controllers; ``episode_length`` int; ``cumulative_reward`` float;
         ``reward_terms`` dict of the global reward's components (``track nav move steer diff lost``,
         plus ``lost_end`` on the step a lost target ends the episode, and ``collision`` on a crash,
-        which replaces the sum); ``map`` str.
+        which replaces the sum); ``map`` str. From reset only: ``episode_params``, what the reset drew
+        (``start_jitter`` [dx, dy, dyaw], ``target_speed_scale``, ``target_speed`` m/s, ``start_along``,
+        ``start_across`` m, ``obstacle_phase`` m per dynamic obstacle; see ``EnvConfig.randomize``).
 
     ``timings``: cumulative wall seconds in physics, rendering and LIDAR and the step count since
     construction (an attribute, so that ``info`` stays deterministic).
@@ -115,12 +118,15 @@ class TrackingEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start an episode; ``seed`` seeds the tracker's start jitter. ``options`` is unused."""
+        """Start an episode; ``seed`` seeds the tracker's start jitter and ``config.randomize``'s draws.
+        ``options`` is unused."""
         super().reset(seed=seed)
         self._accel = self._steer = 0.0
         self._length, self._return, self._lost_steps = 0, 0.0, 0
         self._sensed = self.world.reset(self.np_random)
-        return self._observation(), self._info({})
+        info = self._info({})
+        info["episode_params"] = copy.deepcopy(self.world.episode_params)
+        return self._observation(), info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         sensed = self.sensed

@@ -95,7 +95,10 @@ class PathDriver:
         self.car, self.route, self.cruise = car, route, speed
         self.segment, self.progress = 0, 0.0
 
-    def reset(self) -> None:
+    def reset(self, speed: float | None = None) -> None:
+        """Back to the route's start, cruising at ``speed`` m/s from now on (None: the speed it has)."""
+        if speed is not None:
+            self.cruise = speed
         self.segment, self.progress = 0, 0.0
         x, y = self.route.point_at(0.0)
         self.car.reset(x, y, self.route.heading_at(0.0), self.cruise)

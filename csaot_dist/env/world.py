@@ -6,6 +6,12 @@ substeps. Each substep the tracker's speed integrates the acceleration command, 
 velocities (see ``vehicles``), dynamic obstacles move, the engine steps, and a contact of the
 tracker with any body ends the step early (the episode ends on a collision anyway). Then the
 camera renders once and the LIDAR scans once.
+
+``reset`` draws the episode's variation from the env's seeded generator: the tracker's start jitter
+(``EnvConfig.start_jitter``) and, when ``EnvConfig.randomize`` is on, the target's speed scale, the
+tracker's start shift along and across its heading, and each dynamic obstacle's starting point on
+its path (``episode_params`` records what was drawn). With randomisation off nothing beyond the
+jitter is drawn, so an episode is exactly what it was before randomisation existed.
 """
 
 from __future__ import annotations
@@ -28,6 +34,10 @@ TRACKER_RGBA = (0.15, 0.35, 0.85, 1.0)
 TARGET_RGBA = (0.85, 0.12, 0.1, 1.0)
 CAMERA_HEIGHT = 0.8  # the height of the cars' centres, so a target straight ahead is centred vertically
 GROUND_MARGIN = 60.0  # metres of ground beyond the map's extent, so the camera sees ground, not sky, below the horizon
+# Closest start (centre to centre, along the tracker's start heading) that ``randomize.start_along`` may
+# move the tracker to behind the target's start: one car length plus 0.4 m, so the 3.6 m bodies never
+# overlap at reset even with the start jitter's sideways part taken away (a 3 m centre gap would).
+MIN_START_GAP = LENGTH + 0.4
 
 
 @dataclass
@@ -57,6 +67,7 @@ class World:
             p.disconnect(self.client)
             raise
         self.timings = {"physics_s": 0.0, "render_s": 0.0, "lidar_s": 0.0, "steps": 0}
+        self.episode_params: dict[str, object] = {}  # what the last reset drew (see ``reset``)
 
     def _build(self) -> None:
         c, cfg, spec = self.client, self.cfg, self.spec
@@ -91,10 +102,31 @@ class World:
         j = self.cfg.start_jitter
         dx, dy, dyaw = rng.uniform(-j, j), rng.uniform(-j, j), rng.uniform(-j, j) * 0.1
         x, y, yaw = self.spec.tracker.start
-        self.tracker.reset(x + dx, y + dy, yaw + dyaw, min(self.spec.tracker.speed, self.cfg.max_speed))
-        self.driver.reset()
-        for o in self.dynamic:
-            o.reset()
+        x, y = x + dx, y + dy
+        r = self.cfg.randomize
+        scale, along, across, phases = 1.0, 0.0, 0.0, [0.0] * len(self.dynamic)
+        if r.enabled:
+            # Always the same draws in the same order, so turning one option on leaves the others' values.
+            u = rng.uniform(-1.0, 1.0, size=3)
+            f = rng.uniform(0.0, 1.0, size=len(self.dynamic))
+            scale = 1.0 + r.target_speed * float(u[0])
+            along, across = r.start_along * float(u[1]), r.start_across * float(u[2])
+            c, s = math.cos(yaw), math.sin(yaw)
+            tx, ty = self.driver.route.point_at(0.0)
+            gap = (tx - x) * c + (ty - y) * s  # to the target's start, along the start heading
+            along = min(along, max(gap - MIN_START_GAP, 0.0))  # stay behind the target
+            x, y = x + along * c - across * s, y + along * s + across * c
+            if r.obstacle_phase:
+                phases = [float(fi) * o.route.length for fi, o in zip(f, self.dynamic, strict=True)]
+        self.tracker.reset(x, y, yaw + dyaw, min(self.spec.tracker.speed, self.cfg.max_speed))
+        self.driver.reset(self.spec.target.speed * scale)
+        for o, phase in zip(self.dynamic, phases, strict=True):
+            o.reset(phase)
+        self.episode_params = {
+            "start_jitter": [float(dx), float(dy), float(dyaw)], "target_speed_scale": scale,
+            "target_speed": self.driver.cruise, "start_along": along, "start_across": across,
+            "obstacle_phase": phases,
+        }
         # One zero-length collision pass so that contacts reflect the new poses.
         p.performCollisionDetection(physicsClientId=self.client)
         return self._sense(collision=bool(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client)))

@@ -6,8 +6,17 @@ itself — never a local path — so they run on any node of a cluster. Results 
 run under the training run (tag ``mlflow.parentRunId``): ``eval/{map}/...`` metrics, the summary
 table (CSV + Markdown), the per-episode CSV and a figure; the driver process is the only writer.
 
-Reproducible: episode ``i`` of every map resets its env with a seed derived from (seed, i), and the
-policy acts deterministically (each Beta's mean, no ε), so the same seed gives the same numbers.
+Reproducible: episode ``i`` of every map resets its env with a seed derived from (seed, i) in the
+evaluation seed space (``episode_seed``: never a training seed), and the policy acts
+deterministically (each Beta's mean, no ε), so the same seed gives the same numbers.
+
+Test episodes vary: by default the env runs with ``EpisodeRandomization.evaluation()`` (target speed
+±20 %, tracker start ±2 m along and ±0.5 m across its heading, dynamic obstacles at random phases),
+drawn from each episode's seed, so a policy cannot pass by replaying one memorised trajectory;
+``randomize=False`` (``--no-randomize``) evaluates the maps exactly as written. ``blind=True`` is the
+blind control (``baselines.BlindPolicy``: all-zero frames), a separate nested run tagged
+``blind=true``. ``evaluate_baselines`` logs the zero-action, random and follow-target rows
+(``baselines.py``) on the same maps and seeds.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ import numpy as np
 import torch
 
 from csaot_dist.agents.role_agent import roles_for
-from csaot_dist.config import Config, ConfigError, config_from_dict
+from csaot_dist.config import Config, ConfigError, EpisodeRandomization, config_from_dict
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.env.rewards import iou
 from csaot_dist.evaluate.tables import EpisodeResult, MapSummary, episodes_csv, summarize, summary_csv, summary_markdown
@@ -39,9 +48,20 @@ class EvalError(RuntimeError):
     """An evaluation that cannot run: unknown run, missing checkpoint, unknown map."""
 
 
+# Evaluation episodes draw their reset seeds from their own space, disjoint from training's: training
+# resets use small integers (runtime/sampler.py: slot seed + 7919 * resets, slot seeds runtime.seed +
+# 1000 * (worker + 1) + 104729 * slot, all far below 2**40), evaluation seeds are 62 bits of
+# SeedSequence([EVAL_SALT, seed, index]) with bit 62 set, so every one is >= 2**62 and none can be a
+# training seed (tests/test_evaluate.py checks the first 10k training resets of seeds 0..9).
+EVAL_SALT = 0x65E7A1  # "eval"; fixed: changing it changes every evaluation's episodes
+EVAL_SEED_BASE = 1 << 62
+
+
 def episode_seed(seed: int, index: int) -> int:
-    """Env reset seed of episode ``index``: distinct for every (seed, index), the same on every map."""
-    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+    """Env reset seed of evaluation episode ``index``: distinct for every (seed, index), the same on
+    every map, and never a training reset seed (see ``EVAL_SALT``)."""
+    low = int(np.random.SeedSequence([EVAL_SALT, seed, index]).generate_state(1, np.uint64)[0])
+    return EVAL_SEED_BASE | (low & (EVAL_SEED_BASE - 1))
 
 
 # ------------------------------------------------------------------------------------ one episode
@@ -60,12 +80,18 @@ def run_episode(policy: Any, env: MethodEnv, seed: int,
                 observer: Callable[[StepView], None] | None = None) -> EpisodeResult:
     """One deterministic episode; ``observer`` sees each step after the agents chose and before the env
     steps, so ``env.render()`` inside it shows the same moment as the camera frame."""
+    from csaot_dist.evaluate.baselines import accepts_info
+
     obs, info = env.reset(seed)
     state, start = None, True
     length, cr, collision = 0, 0.0, False
     ious: list[float] = []
+    with_info = accepts_info(policy)  # baselines read the ground truth; a trained Policy never does
     while True:
-        out = policy.act(obs, state, start=start, deterministic=True)
+        if with_info:
+            out = policy.act(obs, state, start=start, deterministic=True, info=info)
+        else:
+            out = policy.act(obs, state, start=start, deterministic=True)
         # The detection action is a box for THIS frame, so it is scored against this frame's truth,
         # with the IoU of the detection reward (an inverted box scores 0).
         if "detection" in out.actions and bool(info["target_visible"]):
@@ -100,12 +126,16 @@ def build_eval_policy(cfg: Config, weights: Weights) -> Any:
 
 
 def map_episodes(cfg_data: dict[str, Any], weights: dict[str, dict[str, np.ndarray]], spec_data: dict[str, Any],
-                 seeds: Sequence[int]) -> Iterator[EpisodeResult]:
-    """The body of one map's Ray task: yields one ``EpisodeResult`` per seed."""
+                 seeds: Sequence[int], blind: bool = False) -> Iterator[EpisodeResult]:
+    """The body of one map's Ray task: yields one ``EpisodeResult`` per seed (``blind``: all-zero frames)."""
+    from csaot_dist.evaluate.baselines import BlindPolicy
+
     cfg = config_from_dict(cfg_data, "eval task")
     torch.set_num_threads(cfg.runtime.torch_threads)
     # Arrays from the object store are read-only; the policy gets its own copies.
     policy = build_eval_policy(cfg, {r: {k: torch.from_numpy(v.copy()) for k, v in t.items()} for r, t in weights.items()})
+    if blind:
+        policy = BlindPolicy(policy)
     env = MethodEnv(cfg, MapSpec.model_validate(spec_data))
     try:
         for s in seeds:
@@ -205,7 +235,8 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
 
 
 def run_map_tasks(cfg: Config, weights: Weights, specs: Sequence[MapSpec], episodes: int, seed: int, *,
-                  show_progress: bool = True, task_cpus: float = TASK_CPUS) -> dict[str, list[EpisodeResult]]:
+                  show_progress: bool = True, task_cpus: float = TASK_CPUS,
+                  blind: bool = False) -> dict[str, list[EpisodeResult]]:
     """Episodes of every map, one Ray task per map (Ray must be initialised)."""
     import ray
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -214,9 +245,10 @@ def run_map_tasks(cfg: Config, weights: Weights, specs: Sequence[MapSpec], episo
     cfg_ref = ray.put(cfg.model_dump(mode="json"))
     weights_ref = ray.put({r: {k: v.detach().cpu().numpy() for k, v in t.items()} for r, t in weights.items()})
     seeds = [episode_seed(seed, i) for i in range(episodes)]
-    gens = {task.remote(cfg_ref, weights_ref, s.model_dump(mode="json"), seeds): s.name for s in specs}
+    gens = {task.remote(cfg_ref, weights_ref, s.model_dump(mode="json"), seeds, blind): s.name for s in specs}
     results: dict[str, list[EpisodeResult]] = {s.name: [] for s in specs}
-    with Progress(TextColumn("eval {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+    label = "eval blind" if blind else "eval"
+    with Progress(TextColumn(label + " {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   disable=not show_progress) as bar:
         bars = {name: bar.add_task(name, total=episodes) for name in results}
         pending = list(gens)
@@ -245,16 +277,56 @@ class EvalResult:
     artifacts: list[str] = field(default_factory=list)
 
 
-def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, episodes: int = 10, seed: int = 0,
+def eval_randomization(randomize: bool | EpisodeRandomization) -> EpisodeRandomization:
+    """True: the test setting (``EpisodeRandomization.evaluation()``); False: the maps as written."""
+    if isinstance(randomize, EpisodeRandomization):
+        return randomize
+    return EpisodeRandomization.evaluation() if randomize else EpisodeRandomization()
+
+
+def with_randomization(cfg: Config, randomize: bool | EpisodeRandomization) -> Config:
+    data = cfg.model_dump(mode="json")
+    data["env"]["randomize"] = eval_randomization(randomize).model_dump(mode="json")
+    return config_from_dict(data, "eval config")
+
+
+def _eval_params(episodes: int, seed: int, randomize: EpisodeRandomization, blind: bool) -> dict[str, Any]:
+    return {"eval.episodes": episodes, "eval.seed": seed, "eval.seed_space": f"episode_seed salt {EVAL_SALT:#x}",
+            "eval.blind": blind, **{f"eval.randomize.{k}": v for k, v in randomize.model_dump().items()}}
+
+
+def log_eval_artifacts(tracker: Tracker, summaries: dict[str, MapSummary], episodes: list[EpisodeResult],
+                       title: str, step: int, result: EvalResult) -> None:
+    """Metrics ``eval/{map}/...``, the summary table (CSV + Markdown), per-episode CSV and the figure."""
+    from csaot_dist.evaluate.plots import eval_bars
+    from csaot_dist.tracking.figures import plt
+
+    for s in summaries.values():
+        tracker.log_metrics(s.metrics("eval"), step=step)
+    tracker.flush()
+    for text, name in ((summary_csv(list(summaries.values())), "eval/summary.csv"),
+                       (summary_markdown(list(summaries.values()), title), "eval/summary.md"),
+                       (episodes_csv(episodes), "eval/episodes.csv")):
+        tracker.log_text(text, name)
+        result.artifacts.append(name)
+    fig = eval_bars(list(summaries.values()), title)
+    tracker.log_figure(fig, "figures/eval.png")
+    plt.close(fig)
+    result.artifacts.append("figures/eval.png")
+
+
+def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, episodes: int = 20, seed: int = 0,
                  checkpoint: str | Path | dict[str, str] | None = None, uri: str | None = None,
                  record: str | Path | None = None, address: str | None = None, show_progress: bool = True,
-                 tags: dict[str, str] | None = None) -> EvalResult:
-    """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc)."""
+                 tags: dict[str, str] | None = None, randomize: bool | EpisodeRandomization = True,
+                 blind: bool = False) -> EvalResult:
+    """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
+
+    ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
+    ``blind``: the blind control (all-zero frames), tagged ``blind=true``."""
     import ray
 
-    from csaot_dist.evaluate.plots import eval_bars
     from csaot_dist.runtime.driver import load_run_config
-    from csaot_dist.tracking.figures import plt
 
     if episodes < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")
@@ -263,6 +335,8 @@ def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, ep
         cfg = load_run_config(uri, run_id)
     except ConfigError as e:
         raise EvalError(f"run {run_id}: {e}") from None
+    rand = eval_randomization(randomize)
+    cfg = with_randomization(cfg, rand)
     specs = resolve_maps(maps)
     if record is not None:
         from csaot_dist.evaluate.record import check_writer
@@ -272,7 +346,7 @@ def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, ep
 
     started_ray = init_ray(address, num_cpus=min(os.cpu_count() or 1, len(specs)))
     try:
-        per_map = run_map_tasks(cfg, weights, specs, episodes, seed, show_progress=show_progress)
+        per_map = run_map_tasks(cfg, weights, specs, episodes, seed, show_progress=show_progress, blind=blind)
     finally:
         if started_ray:
             ray.shutdown()
@@ -282,34 +356,29 @@ def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, ep
     client = _client(uri)
     experiment = client.get_experiment(parent.info.experiment_id).name
     method = parent.data.tags.get("method", cfg.agents.method)
-    tracker = Tracker(uri, experiment, run_name=f"eval-{parent.info.run_name or run_id[:8]}", parent_run_id=run_id,
+    name = f"eval-{'blind-' if blind else ''}{parent.info.run_name or run_id[:8]}"
+    tracker = Tracker(uri, experiment, run_name=name, parent_run_id=run_id,
                       tags={"csaot.kind": "eval", "method": method, "train_map": parent.data.tags.get("train_map", ""),
-                            "eval.maps": ",".join(summaries), **(tags or {})})
+                            "paper_faithful": parent.data.tags.get("paper_faithful", ""),
+                            "eval.maps": ",".join(summaries), "blind": str(blind).lower(),
+                            "eval.randomized": str(rand.enabled).lower(), **(tags or {})})
     result = EvalResult(tracker.run_id, run_id, summaries, all_eps)
     status = "FAILED"
     try:
-        tracker.log_params({"eval.maps": ",".join(summaries), "eval.episodes": episodes, "eval.seed": seed,
+        tracker.log_params({"eval.maps": ",".join(summaries), **_eval_params(episodes, seed, rand, blind),
                             "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
                             "eval.training_run": run_id})
         step = int(parent.data.metrics.get("perf/env_steps", 0))
-        for s in summaries.values():
-            tracker.log_metrics(s.metrics("eval"), step=step)
-        tracker.flush()
-        title = f"{method} ({parent.data.tags.get('train_map', '?')}) evaluated, {episodes} episodes per map"
-        for text, name in ((summary_csv(list(summaries.values())), "eval/summary.csv"),
-                           (summary_markdown(list(summaries.values()), title), "eval/summary.md"),
-                           (episodes_csv(all_eps), "eval/episodes.csv")):
-            tracker.log_text(text, name)
-            result.artifacts.append(name)
-        fig = eval_bars(list(summaries.values()), title)
-        tracker.log_figure(fig, "figures/eval.png")
-        plt.close(fig)
-        result.artifacts.append("figures/eval.png")
+        title = (f"{method}{' (blind)' if blind else ''} ({parent.data.tags.get('train_map', '?')}) evaluated, "
+                 f"{episodes} {'randomised ' if rand.enabled else ''}episodes per map")
+        log_eval_artifacts(tracker, summaries, all_eps, title, step, result)
         if record is not None:
+            from csaot_dist.evaluate.baselines import BlindPolicy
             from csaot_dist.evaluate.record import record_episode
 
             policy = build_eval_policy(cfg, weights)
-            info = record_episode(policy, cfg, specs[0], episode_seed(seed, 0), record)
+            info = record_episode(BlindPolicy(policy) if blind else policy, cfg, specs[0], episode_seed(seed, 0),
+                                  record)
             tracker.log_artifact(info.path, "recordings")
             result.recording = info.path
             result.artifacts.append(f"recordings/{info.path.name}")
@@ -317,3 +386,98 @@ def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, ep
     finally:
         tracker.finish(status)
     return result
+
+
+# ------------------------------------------------------------------------------------- baselines
+def baseline_config(base: Config | None = None) -> Config:
+    """The config the baselines run on: ``base``'s env, the navigation-only (SingleAgent) env face."""
+    data = (base or Config()).model_dump(mode="json")
+    data["agents"] = {"method": "single", "use_mop": False, "task_rewards": False}
+    return config_from_dict(data, "baseline config")
+
+
+def baseline_episodes(name: str, cfg: Config, spec: MapSpec, seeds: Sequence[int], seed: int
+                      ) -> Iterator[EpisodeResult]:
+    """Episodes of baseline ``name`` on one map, one per reset seed (a fresh policy per map)."""
+    from csaot_dist.evaluate.baselines import make_baseline
+
+    policy = make_baseline(name, spec, cfg.env.control_period, seed)
+    env = MethodEnv(cfg, spec)
+    try:
+        for s in seeds:
+            yield run_episode(policy, env, s)
+    finally:
+        env.close()
+
+
+def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes: int = 20, seed: int = 0,
+                       config: Config | None = None, randomize: bool | EpisodeRandomization = True,
+                       baselines: Sequence[str] | None = None, uri: str | None = None, experiment: str = "baselines",
+                       show_progress: bool = True) -> dict[str, EvalResult]:
+    """Zero-action, random and follow-target (``baselines.BASELINES``) on ``maps``, the same episodes
+    (seeds, randomisation) ``evaluate_run`` uses. MLflow: a parent run (``csaot.kind=baselines``) with
+    the results table (``tables/results.md|csv``), and a nested eval run per baseline (tags ``method`` =
+    the baseline's name, ``paper_faithful=n/a``) with what an eval run logs. Serial in this process:
+    no network runs, an episode is a few hundred milliseconds."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from csaot_dist.evaluate.baselines import BASELINES
+    from csaot_dist.evaluate.tables import results_table
+
+    if episodes < 1:
+        raise EvalError(f"--episodes must be >= 1, got {episodes}")
+    names = list(baselines or BASELINES)
+    unknown = [b for b in names if b not in BASELINES]
+    if unknown:
+        raise EvalError(f"unknown baseline(s) {', '.join(unknown)}; baselines are {', '.join(BASELINES)}")
+    rand = eval_randomization(randomize)
+    cfg = with_randomization(baseline_config(config), rand)
+    specs = resolve_maps(maps)
+    seeds = [episode_seed(seed, i) for i in range(episodes)]
+    uri = uri if uri is not None else cfg.tracking.uri
+
+    per_method: dict[str, dict[str, list[EpisodeResult]]] = {}
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  disable=not show_progress) as bar:
+        for b in names:
+            task = bar.add_task(b, total=episodes * len(specs))
+            per_method[b] = {}
+            for spec in specs:
+                per_method[b][spec.name] = []
+                for ep in baseline_episodes(b, cfg, spec, seeds, seed):
+                    per_method[b][spec.name].append(ep)
+                    bar.advance(task)
+
+    parent = Tracker(uri, experiment, run_name="baselines",
+                     tags={"csaot.kind": "baselines", "paper_faithful": "n/a", "eval.maps": ",".join(s.name for s in specs),
+                           "eval.randomized": str(rand.enabled).lower()})
+    results: dict[str, EvalResult] = {}
+    status = "FAILED"
+    try:
+        params = {"eval.maps": ",".join(s.name for s in specs), **_eval_params(episodes, seed, rand, False),
+                  **{k: v for k, v in cfg.flat().items() if k.startswith("env.")}}
+        parent.log_params(params)
+        for b in names:
+            eps = per_method[b]
+            summaries = {name: summarize(name, e) for name, e in eps.items()}
+            all_eps = [e for name in eps for e in eps[name]]
+            child = Tracker(uri, experiment, run_name=f"eval-{b}", parent_run_id=parent.run_id,
+                            tags={"csaot.kind": "eval", "method": b, "paper_faithful": "n/a", "blind": "false",
+                                  "eval.maps": ",".join(summaries), "eval.randomized": str(rand.enabled).lower()})
+            result = EvalResult(child.run_id, parent.run_id, summaries, all_eps)
+            child_status = "FAILED"
+            try:
+                child.log_params({**params, "eval.baseline": b})
+                title = f"{b} baseline, {episodes} {'randomised ' if rand.enabled else ''}episodes per map"
+                log_eval_artifacts(child, summaries, all_eps, title, 0, result)
+                child_status = "FINISHED"
+            finally:
+                child.finish(child_status)
+            results[b] = result
+        table = results_table({b: results[b].episodes for b in names}, [s.name for s in specs])
+        parent.log_text(table.to_markdown(), "tables/results.md")
+        parent.log_text(table.to_csv(), "tables/results.csv")
+        status = "FINISHED"
+    finally:
+        parent.finish(status)
+    return results

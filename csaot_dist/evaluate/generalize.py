@@ -25,7 +25,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
-from csaot_dist.config import Config, ConfigError, apply_overrides, config_from_dict, flatten, load_config
+from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, apply_overrides, config_from_dict, flatten,
+                               load_config)
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
@@ -80,7 +81,11 @@ class ProceduralMaps(_Section):
 
 class EvalSettings(_Section):
     episodes: int = Field(10, ge=1, description="Deterministic episodes per cell and test map.")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, description="Seed of the test episodes (evaluate.episode_seed: never a training seed).")
+    randomize: EpisodeRandomization = Field(
+        default_factory=EpisodeRandomization.evaluation,
+        description="Test-episode variation (default: the test setting of csaot eval; all fields 0/false: the maps as written).",
+    )
 
 
 class GeneralizationConfig(_Section):
@@ -305,6 +310,7 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
             trained = train(cfg, show_progress=show_progress, parent_run_id=parent.run_id)
             ev = evaluate_run(trained.run_id, maps=test_specs, episodes=g.eval.episodes, seed=g.eval.seed,
                               checkpoint=trained.checkpoints, uri=uri, show_progress=show_progress,
+                              randomize=g.eval.randomize,
                               tags={"generalize.parent": parent.run_id})
             result.cells.append(Cell(method, train_names[g.train_maps.index(train_map)], seed, trained.run_id,
                                      ev.run_id, ev.episodes))

@@ -2,6 +2,12 @@
 
 A ``Table`` is a plain grid of numbers (rows × columns, mean and std per cell) so every artifact —
 CSV for scripts, Markdown for people, heat map for the UI — comes from the same values.
+
+Intervals: ``bootstrap_ci`` is a seeded percentile bootstrap of the mean (95 % by default: the 2.5th
+and 97.5th percentiles of the means of ``n_boot`` resamples with replacement); ``seed_means_ci`` the
+same over per-seed means (the unit of replication when several training seeds exist). A
+``ResultsTable`` has one row per method label (``csaot``, ``single-gt``, ``zero-action``,
+``csaot (blind)``, ...) and per map the EL mean with its 95 % CI, the full-length rate and the CR.
 """
 
 from __future__ import annotations
@@ -9,7 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,6 +52,7 @@ class MapSummary:
     success_rate: float
     collision_rate: float
     iou_mean: float | None  # None: the method has no detection agent
+    el_ci: tuple[float, float] = (math.nan, math.nan)  # 95 % bootstrap CI of el_mean (bootstrap_ci)
 
     def metrics(self, prefix: str) -> dict[str, float]:
         """MLflow metrics under ``{prefix}/{map}/...`` (DESIGN.md names for EL and CR)."""
@@ -54,6 +61,7 @@ class MapSummary:
             f"{p}/episode_length_mean": self.el_mean, f"{p}/episode_length_std": self.el_std,
             f"{p}/cumulative_reward_mean": self.cr_mean, f"{p}/cumulative_reward_std": self.cr_std,
             f"{p}/success_rate": self.success_rate, f"{p}/collision_rate": self.collision_rate,
+            f"{p}/episode_length_ci_low": self.el_ci[0], f"{p}/episode_length_ci_high": self.el_ci[1],
         }
         if self.iou_mean is not None:
             out[f"{p}/detection_iou_mean"] = self.iou_mean
@@ -75,7 +83,123 @@ def summarize(map_name: str, episodes: Sequence[EpisodeResult]) -> MapSummary:
         el_mean=float(el.mean()), el_std=float(el.std()), cr_mean=float(cr.mean()), cr_std=float(cr.std()),
         success_rate=float(np.mean([e.success for e in episodes])),
         collision_rate=float(np.mean([e.collision for e in episodes])), iou_mean=iou_mean,
+        el_ci=bootstrap_ci(el),
     )
+
+
+# ------------------------------------------------------------------------------------- intervals
+def bootstrap_ci(values: Sequence[float] | np.ndarray, confidence: float = 0.95, n_boot: int = 10_000,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean of ``values``: resample ``len(values)`` values with
+    replacement ``n_boot`` times (a generator seeded with ``seed``, so the interval is reproducible),
+    and return the (1 − confidence)/2 and (1 + confidence)/2 quantiles of the resamples' means.
+    All-equal data (one value included) gives the zero-width interval (mean, mean)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    if x.size == 0:
+        raise ValueError("bootstrap_ci needs at least one value")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if np.all(x == x[0]):
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    means = np.empty(n_boot)
+    chunk = max(1, 2_000_000 // x.size)  # bounded memory for long lists
+    for i in range(0, n_boot, chunk):
+        k = min(chunk, n_boot - i)
+        means[i:i + k] = x[rng.integers(0, x.size, size=(k, x.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return float(lo), float(hi)
+
+
+def seed_means_ci(per_seed: Mapping[object, Sequence[float]] | Sequence[Sequence[float]], confidence: float = 0.95,
+                  n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi) over per-seed means: each seed's values are averaged first, then the seeds'
+    means are bootstrapped (the CI says how much another set of training seeds could move the mean)."""
+    groups = list(per_seed.values()) if isinstance(per_seed, Mapping) else list(per_seed)
+    if not groups or any(len(g) == 0 for g in groups):
+        raise ValueError("seed_means_ci needs at least one seed, each with at least one value")
+    means = np.array([np.mean(g) for g in groups], dtype=np.float64)
+    lo, hi = bootstrap_ci(means, confidence, n_boot, seed)
+    return float(means.mean()), lo, hi
+
+
+def full_length_rate(episodes: Sequence[EpisodeResult]) -> float:
+    """The share of episodes that reached their map's max EL (the paper's "tracked")."""
+    if not episodes:
+        raise ValueError("no episodes")
+    return float(np.mean([e.success for e in episodes]))
+
+
+def method_label(method: str, blind: bool = False) -> str:
+    """A results-table row label: the method name (an MLflow ``method`` tag), `` (blind)`` for the blind control."""
+    return f"{method} (blind)" if blind else method
+
+
+@dataclass(frozen=True)
+class ResultCell:
+    episodes: int
+    max_length: int
+    el_mean: float
+    el_lo: float
+    el_hi: float
+    full_length: float
+    cr_mean: float
+    cr_std: float
+
+
+@dataclass
+class ResultsTable:
+    """Rows: method labels; per map: EL mean [95 % CI], full-length %, CR mean ± std."""
+
+    maps: list[str]
+    rows: dict[str, dict[str, ResultCell]]  # label -> map -> cell (maps a row has no episodes on are absent)
+    title: str = "Results (EL mean [95 % bootstrap CI], full-length %, CR mean ± std)"
+
+    def to_markdown(self) -> str:
+        header = ["Method"] + [f"{m} {k}" for m in self.maps for k in ("EL [95 % CI]", "full-length", "CR")]
+        out = []
+        for label, cells in self.rows.items():
+            row = [label]
+            for m in self.maps:
+                c = cells.get(m)
+                if c is None:
+                    row += ["–", "–", "–"]
+                else:
+                    row += [f"{c.el_mean:.1f} [{c.el_lo:.1f}, {c.el_hi:.1f}] / {c.max_length}",
+                            f"{c.full_length:.0%}", pm(c.cr_mean, c.cr_std, 1)]
+            out.append(row)
+        return markdown_table(header, out, self.title)
+
+    def to_csv(self) -> str:
+        rows = [(label, m, c.episodes, c.max_length, f"{c.el_mean:.4f}", f"{c.el_lo:.4f}", f"{c.el_hi:.4f}",
+                 f"{c.full_length:.4f}", f"{c.cr_mean:.4f}", f"{c.cr_std:.4f}")
+                for label, cells in self.rows.items() for m in self.maps if (c := cells.get(m)) is not None]
+        return csv_text(("method", "map", "episodes", "max_el", "el_mean", "el_ci_low", "el_ci_high",
+                         "full_length_rate", "cr_mean", "cr_std"), rows)
+
+
+def results_table(rows: Mapping[str, Sequence[EpisodeResult]], maps: Sequence[str] | None = None,
+                  seed: int = 0, title: str | None = None) -> ResultsTable:
+    """The results table of ``rows`` (label -> its evaluation episodes, any maps; pooled per map).
+    ``maps``: the columns, in order (default: every map in the episodes, first seen first)."""
+    if maps is None:
+        maps = list(dict.fromkeys(e.map for eps in rows.values() for e in eps))
+    table: dict[str, dict[str, ResultCell]] = {}
+    for label, eps in rows.items():
+        table[label] = {}
+        for m in maps:
+            here = [e for e in eps if e.map == m]
+            if not here:
+                continue
+            el = np.array([e.length for e in here], float)
+            cr = np.array([e.cumulative_reward for e in here], float)
+            lo, hi = bootstrap_ci(el, seed=seed)
+            table[label][m] = ResultCell(len(here), max(e.max_length for e in here), float(el.mean()), lo, hi,
+                                         full_length_rate(here), float(cr.mean()), float(cr.std()))
+    out = ResultsTable(list(maps), table)
+    if title is not None:
+        out.title = title
+    return out
 
 
 def pm(mean: float, std: float, digits: int = 2) -> str:
@@ -99,22 +223,25 @@ def csv_text(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
 
 
 _SUMMARY_COLS = ("map", "episodes", "max_el", "el_mean", "el_std", "cr_mean", "cr_std", "success_rate",
-                 "collision_rate", "detection_iou_mean")
+                 "collision_rate", "detection_iou_mean", "el_ci_low", "el_ci_high")
 
 
 def summary_csv(summaries: Sequence[MapSummary]) -> str:
     return csv_text(_SUMMARY_COLS, [
         (s.map, s.episodes, s.max_length, f"{s.el_mean:.4f}", f"{s.el_std:.4f}", f"{s.cr_mean:.4f}",
          f"{s.cr_std:.4f}", f"{s.success_rate:.4f}", f"{s.collision_rate:.4f}",
-         "" if s.iou_mean is None else f"{s.iou_mean:.4f}") for s in summaries])
+         "" if s.iou_mean is None else f"{s.iou_mean:.4f}", f"{s.el_ci[0]:.4f}", f"{s.el_ci[1]:.4f}")
+        for s in summaries])
 
 
 def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
     with_iou = any(s.iou_mean is not None for s in summaries)
-    header = ["Map", "Episodes", "EL", "CR", "Success", "Collision"] + (["Detection IoU"] if with_iou else [])
+    header = ["Map", "Episodes", "EL", "EL 95 % CI", "CR", "Full-length", "Collision"] + (
+        ["Detection IoU"] if with_iou else [])
     rows = []
     for s in summaries:
-        row = [s.map, str(s.episodes), f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}", pm(s.cr_mean, s.cr_std),
+        row = [s.map, str(s.episodes), f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
+               f"[{s.el_ci[0]:.1f}, {s.el_ci[1]:.1f}]", pm(s.cr_mean, s.cr_std),
                f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}"]
         if with_iou:
             row.append("–" if s.iou_mean is None else f"{s.iou_mean:.3f}")

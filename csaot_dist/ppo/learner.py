@@ -5,11 +5,23 @@ epoch shuffles them and splits them into minibatches of WHOLE fragments, each re
 sequence from the LSTM state the worker stored before its first step (``h0``, ``c0``), with the
 state reset wherever ``start`` marks an episode's first step.
 
-The ratio is ``π_θ(a) / μ(a)`` with ``μ`` the behaviour policy whose log-density the worker stored
-in ``fragment.logprob``: the weights the worker had (possibly a few versions old) mixed with
-ε-greedy uniform exploration (see ``csaot_dist.agents.distributions``). That is the correct
-importance weight for stale and ε-greedy data alike; PPO clips it as usual. The stored values
-(from the worker's critic) are the GAE baseline and the reference of the optional value clip.
+The ratio is ``π_θ(a) / π_old(a)``, ``π_old`` the acting weights' own policy (``fragment.logprob_pi``),
+so the clip is centred where the parameters were; the ε-greedy behaviour ``μ = (1 − ε)π_old + ε·U``
+(``fragment.logprob``) is corrected by a truncated importance weight ``ρ = min(1, π_old/μ)`` on the
+advantage (as V-trace truncates). Clipping ``π_θ/μ`` instead, as before, centred the trust region
+away from the old parameters whenever ε > 0. The stored values (from the worker's critic) are the
+GAE baseline and the reference of the optional value clip.
+
+Returns are normalised (``ppo.normalize_returns``): the critic predicts ``(G − m) / s`` with running
+mean ``m`` and std ``s`` of the returns; the stored values are mapped back to return units before
+GAE. The first layer's task rewards are per step (a bandit), so its GAE uses
+``ppo.first_layer_gamma`` (0 by default). An update stops its epochs early once a minibatch's
+approx-KL passes ``ppo.target_kl``.
+
+A supervised first-layer agent (``agents.first_layer=supervised``, ``csaot-gt``) is not trained by
+PPO: its Beta mean regresses the ground truth of the frame it saw (``fragment.truth``): detection an
+L1 box loss on visible frames plus a visibility BCE, movement the L1 (Manhattan) distance of its
+centre, obstacle the L1 distance / range — the objectives of their task rewards, by gradient.
 
 Defaults versus the paper preset (``configs/paper/*.yaml``): the defaults use lr 3e-4 (the usual Adam
 rate for PPO with a CNN + LSTM; 3e-3 often destabilises such models), ε = 0 (with ε = 0.99 almost every
@@ -33,10 +45,15 @@ from torch import nn
 
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.config import Config
+from csaot_dist.env.spaces import FIRST_LAYER
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo.gae import gae
 
-CHECKPOINT_SCHEMA = 1
+CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics (issue 11)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint this version cannot load (another schema, another role)."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -53,18 +70,58 @@ class Batch:
     vec: torch.Tensor
     extra: torch.Tensor
     action: torch.Tensor
-    logprob: torch.Tensor
-    value: torch.Tensor
+    logprob: torch.Tensor  # log μ (behaviour, ε included)
+    logprob_pi: torch.Tensor  # log π_old (acting weights)
+    value: torch.Tensor  # in return units
     advantage: torch.Tensor
     ret: torch.Tensor
     start: torch.Tensor
     mask: torch.Tensor  # True on real steps, False on padding
     h0: torch.Tensor  # [B, L]
     c0: torch.Tensor
+    truth: torch.Tensor  # [B, T, 6]
+    privileged: torch.Tensor  # [B, T, P]
+    features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
+
+
+class RunningMoments:
+    """Running mean and variance of a scalar stream (Chan et al.'s parallel update)."""
+
+    def __init__(self) -> None:
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        if x.size == 0:
+            return
+        bm, bv, bc = float(x.mean()), float(x.var()), x.size
+        delta, total = bm - self.mean, self.count + bc
+        self.mean += delta * bc / total
+        self.var = (self.var * self.count + bv * bc + delta**2 * self.count * bc / total) / total
+        self.count = total
+
+    @property
+    def std(self) -> float:
+        return max(float(np.sqrt(self.var)), 1e-3)
+
+    def state(self) -> list[float]:
+        return [self.mean, self.var, self.count]
+
+    def load(self, v: list[float]) -> None:
+        self.mean, self.var, self.count = (float(x) for x in v)
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1)
+
+
+def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of boxes [..., 4] (x_l, y_l, x_r, y_r); 0 for an empty union (as ``rewards.iou``)."""
+    w = (torch.minimum(a[..., 2], b[..., 2]) - torch.maximum(a[..., 0], b[..., 0])).clamp(min=0)
+    h = (torch.minimum(a[..., 3], b[..., 3]) - torch.maximum(a[..., 1], b[..., 1])).clamp(min=0)
+    inter = w * h
+    area = lambda x: (x[..., 2] - x[..., 0]).clamp(min=0) * (x[..., 3] - x[..., 1]).clamp(min=0)  # noqa: E731
+    union = area(a) + area(b) - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(union))
 
 
 class PPOLearner:
@@ -78,12 +135,15 @@ class PPOLearner:
         self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5)
         self.version = 0
         self.epsilon = float(cfg.ppo.epsilon_greedy)
+        self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
+        self.returns = RunningMoments()
+        self.steps_seen = 0  # env steps of data consumed (ε decay interval)
         self._rng = np.random.default_rng(seed)  # minibatch shuffling
         self._gen = torch.Generator(device=self.device).manual_seed(seed)  # noisy-gate noise
 
     # ------------------------------------------------------------------------------------ update
     def update(self, fragments: list[Fragment]) -> dict[str, float]:
-        """One PPO update (epochs × minibatches of whole fragments); returns its metrics."""
+        """One update (epochs × minibatches of whole fragments); returns its metrics."""
         if not fragments:
             raise ValueError("update needs at least one fragment")
         agent, ppo = self.agent, self.cfg.ppo
@@ -97,61 +157,128 @@ class PPOLearner:
         sums: dict[str, list[float]] = defaultdict(list)
         routed = torch.zeros(agent.mop.n_experts if agent.mop is not None else 0, device=self.device)
         n_mb = min(ppo.minibatches, len(fragments))
+        stopped_early = 0.0
         for _ in range(ppo.epochs):
             for mb in np.array_split(self._rng.permutation(len(fragments)), n_mb):
                 idx = torch.as_tensor(mb, device=self.device)
                 mask = batch.mask[idx].float()
                 out = agent.evaluate(batch.frame[idx], batch.vec[idx], batch.extra[idx], batch.action[idx],
-                                     batch.start[idx], batch.h0[idx], batch.c0[idx], generator=self._gen)
-                adv = batch.advantage[idx]
-                if ppo.normalize_advantages:
-                    mean = _masked_mean(adv, mask)
-                    std = _masked_mean((adv - mean) ** 2, mask).sqrt()
-                    adv = (adv - mean) / (std + 1e-8)
-
-                logratio = out.logprob - batch.logprob[idx]
-                ratio = logratio.exp()
-                policy_loss = _masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
-                ret, old_value = batch.ret[idx], batch.value[idx]
-                value_err = (out.value - ret) ** 2
-                if ppo.clip_value:
-                    clipped = old_value + (out.value - old_value).clamp(-ppo.clip, ppo.clip)
-                    value_err = torch.max(value_err, (clipped - ret) ** 2)
-                value_loss = 0.5 * _masked_mean(value_err, mask)
-                entropy = _masked_mean(out.entropy, mask)
-                loss = policy_loss + ppo.value_coef * value_loss - ppo.entropy_coef * entropy + out.load_balance_loss
-
+                                     batch.start[idx], batch.h0[idx], batch.c0[idx], generator=self._gen,
+                                     privileged=batch.privileged[idx] if agent.privileged_dim else None,
+                                     backbone_features=None if batch.features is None else batch.features[idx])
+                if agent.supervised:
+                    loss, parts = self._supervised_loss(out, batch.truth[idx], mask)
+                    loss = ppo.supervised_coef * loss + out.load_balance_loss
+                    kl = 0.0
+                else:
+                    loss, parts = self._ppo_loss(out, batch, idx, mask)
+                    kl = parts["approx_kl"]
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm)
                 self.optimizer.step()
 
                 with torch.no_grad():
-                    sums["policy_loss"].append(policy_loss.item())
-                    sums["value_loss"].append(value_loss.item())
-                    sums["entropy"].append(entropy.item())
-                    sums["approx_kl"].append(_masked_mean((ratio - 1) - logratio, mask).item())  # CleanRL's k3 estimator
-                    sums["clip_fraction"].append(_masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item())
+                    for k, v in parts.items():
+                        sums[k].append(v)
                     sums["grad_norm"].append(grad_norm.item())
                     if agent.mop is not None:
                         if agent.mop.noisy:
                             sums["load_balance_loss"].append(out.load_balance_loss.item())
                         chosen = out.experts[batch.mask[idx]]  # type: ignore[index]
                         routed += torch.bincount(chosen.flatten(), minlength=routed.numel()).float()
+                if ppo.target_kl is not None and kl > ppo.target_kl:
+                    stopped_early = 1.0
+                    break
+            if stopped_early:
+                break
         agent.eval()
 
         metrics = {k: float(np.mean(v)) for k, v in sums.items()}
         for i, share in enumerate((routed / routed.sum().clamp(min=1)).tolist()):
             metrics[f"expert_utilisation/{i}"] = share
-        valid = batch.mask
-        returns, values = batch.ret[valid], batch.value[valid]
-        var = returns.var(unbiased=False).item() if returns.numel() > 1 else 0.0
-        metrics["explained_variance"] = float("nan") if var == 0 else 1.0 - (returns - values).var(unbiased=False).item() / var
+        if not agent.supervised:
+            valid = batch.mask
+            returns, values = batch.ret[valid], batch.value[valid]
+            var = returns.var(unbiased=False).item() if returns.numel() > 1 else 0.0
+            metrics["explained_variance"] = (float("nan") if var == 0
+                                             else 1.0 - (returns - values).var(unbiased=False).item() / var)
+            metrics["return_mean"], metrics["return_std"] = self.returns.mean, self.returns.std
+            metrics["kl_early_stop"] = stopped_early
         metrics["mean_policy_lag"] = lag
         self.version += 1
-        self.epsilon = max(ppo.epsilon_min, self.epsilon * ppo.epsilon_decay)
+        steps = int(batch.mask.sum().item())
+        self._decay_epsilon(steps)
         metrics["epsilon"] = self.epsilon
         return metrics
+
+    def _decay_epsilon(self, steps: int) -> None:
+        ppo = self.cfg.ppo
+        before = self.steps_seen // ppo.epsilon_decay_steps if ppo.epsilon_decay_steps else 0
+        self.steps_seen += steps
+        n = (self.steps_seen // ppo.epsilon_decay_steps - before) if ppo.epsilon_decay_steps else 1
+        self.epsilon = max(ppo.epsilon_min, self.epsilon * ppo.epsilon_decay**n)
+
+    def _ppo_loss(self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        ppo = self.cfg.ppo
+        adv = batch.advantage[idx]
+        if ppo.normalize_advantages:
+            mean = _masked_mean(adv, mask)
+            std = _masked_mean((adv - mean) ** 2, mask).sqrt()
+            adv = (adv - mean) / (std + 1e-8)
+        old_pi, mu = batch.logprob_pi[idx], batch.logprob[idx]
+        rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
+        logratio = out.logprob - old_pi
+        ratio = logratio.exp()
+        adv = adv * rho
+        policy_loss = _masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
+        # The critic regresses normalised returns; values are compared in those units.
+        m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
+        ret, old_value = (batch.ret[idx] - m) / sd, (batch.value[idx] - m) / sd
+        value_err = (out.value - ret) ** 2
+        if ppo.clip_value:
+            clipped = old_value + (out.value - old_value).clamp(-ppo.clip, ppo.clip)
+            value_err = torch.max(value_err, (clipped - ret) ** 2)
+        value_loss = 0.5 * _masked_mean(value_err, mask)
+        entropy = _masked_mean(out.entropy, mask)
+        loss = policy_loss + ppo.value_coef * value_loss - ppo.entropy_coef * entropy + out.load_balance_loss
+        with torch.no_grad():
+            parts = {
+                "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
+                "approx_kl": _masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
+                "clip_fraction": _masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
+                "is_weight": _masked_mean(rho, mask).item(),
+            }
+        return loss, parts
+
+    def _supervised_loss(self, out, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """Regression of the Beta mean on the true labels of each step's frame (see the module doc)."""
+        role, lidar_range = self.role, self.cfg.env.lidar_range
+        visible = truth[..., 4]
+        seen = mask * visible
+        parts: dict[str, float] = {}
+        if role == "detection":
+            box_err = (out.mean - truth[..., :4]).abs().sum(-1)
+            loss = _masked_mean(box_err, seen)
+            assert out.visibility is not None
+            bce = nn.functional.binary_cross_entropy_with_logits(out.visibility, visible, reduction="none")
+            loss = loss + _masked_mean(bce, mask)
+            with torch.no_grad():
+                parts["box_l1"] = _masked_mean(box_err, seen).item()
+                parts["visibility_bce"] = _masked_mean(bce, mask).item()
+                parts["visibility_accuracy"] = _masked_mean(((out.visibility > 0).float() == visible).float(), mask).item()
+                parts["iou"] = _masked_mean(_box_iou(out.mean, truth[..., :4]), seen).item()
+        elif role == "movement":
+            centre = (truth[..., :2] + truth[..., 2:4]) / 2
+            err = (out.mean - centre).abs().sum(-1)
+            loss = _masked_mean(err, seen)
+            parts["centre_manhattan"] = loss.item()
+        else:
+            err = (out.mean[..., 0] - truth[..., 5]).abs() / lidar_range
+            loss = _masked_mean(err, mask)
+            parts["distance_mae_m"] = loss.item() * lidar_range
+        parts["supervised_loss"] = loss.item()
+        return loss, parts
 
     def _batch(self, fragments: list[Fragment]) -> Batch:
         ppo, T = self.cfg.ppo, max(f.length for f in fragments)
@@ -160,25 +287,39 @@ class PPOLearner:
             widths = [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1)
             return np.pad(a, widths, constant_values=fill)
 
-        adv, ret = zip(*(gae(f.reward, f.value, f.done, float(f.bootstrap_value[0]), ppo.gamma, ppo.gae_lambda)
-                         for f in fragments))
+        # Stored values are normalised by the statistics of their time; map them back to return units.
+        m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
+        values = [f.value * np.float32(sd) + np.float32(m) for f in fragments]
+        adv, ret = zip(*(gae(f.reward, v, f.done, float(f.bootstrap_value[0]) * sd + m, self.gamma, ppo.gae_lambda)
+                         for f, v in zip(fragments, values, strict=True)))
+        if ppo.normalize_returns and not self.agent.supervised:
+            self.returns.update(np.concatenate(ret))
 
         def stack(arrays: list[np.ndarray], fill: Any = 0) -> torch.Tensor:
             return torch.from_numpy(np.stack([pad(a, fill) for a in arrays])).to(self.device)
 
+        frame = stack([f.frame for f in fragments])
+        features = None
+        if self.agent.encoder.shared_backbone:  # frozen: once per frame, not once per epoch
+            with torch.no_grad():
+                features = self.agent.features(frame.flatten(0, 1)).view(*frame.shape[:2], -1)
         return Batch(
-            frame=stack([f.frame for f in fragments]),
+            frame=frame,
             vec=stack([f.vec for f in fragments]),
             extra=stack([f.extra for f in fragments]),
             action=stack([f.action for f in fragments]),
             logprob=stack([f.logprob for f in fragments]),
-            value=stack([f.value for f in fragments]),
+            logprob_pi=stack([f.logprob_pi for f in fragments]),
+            value=stack(values),
             advantage=stack(list(adv)),
             ret=stack(list(ret)),
             start=stack([f.start for f in fragments], fill=True),
             mask=stack([np.ones(f.length, bool) for f in fragments], fill=False),
             h0=torch.from_numpy(np.stack([f.h0 for f in fragments])).to(self.device),
             c0=torch.from_numpy(np.stack([f.c0 for f in fragments])).to(self.device),
+            truth=stack([f.truth for f in fragments]),
+            privileged=stack([f.privileged for f in fragments]),
+            features=features,
         )
 
     # ----------------------------------------------------------------------------- weights, state
@@ -190,8 +331,11 @@ class PPOLearner:
         return {
             "schema": CHECKPOINT_SCHEMA,
             "role": self.role,
+            "method": self.cfg.agents.method,
             "version": self.version,
             "epsilon": self.epsilon,
+            "steps_seen": self.steps_seen,
+            "returns": self.returns.state(),
             "model": self.agent.role_weights(),
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": self._rng.bit_generator.state,
@@ -199,14 +343,26 @@ class PPOLearner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("schema") != CHECKPOINT_SCHEMA:
-            raise ValueError(f"learner checkpoint schema {state.get('schema')!r}, expected {CHECKPOINT_SCHEMA}")
+        schema = state.get("schema")
+        if schema != CHECKPOINT_SCHEMA:
+            hint = (" (schema 1 is from before issue 11: its networks have no separate critic and read the first "
+                    "layer's sampled actions, so it cannot be migrated; train a new run)") if schema == 1 else ""
+            raise CheckpointError(f"learner checkpoint schema {schema!r}, this version reads schema "
+                                  f"{CHECKPOINT_SCHEMA}{hint}")
         if state["role"] != self.role:
-            raise ValueError(f"checkpoint is for role {state['role']!r}, this learner is {self.role!r}")
-        self.agent.load_role_weights(state["model"])
+            raise CheckpointError(f"checkpoint is for role {state['role']!r}, this learner is {self.role!r}")
+        if state.get("method", self.cfg.agents.method) != self.cfg.agents.method:
+            raise CheckpointError(f"checkpoint is of method {state['method']!r}, the config's is "
+                                  f"{self.cfg.agents.method!r}")
+        try:
+            self.agent.load_role_weights(state["model"])
+        except ValueError as e:
+            raise CheckpointError(f"checkpoint does not fit the config's {self.role} agent: {e}") from None
         self.optimizer.load_state_dict(state["optimizer"])
         self.version = int(state["version"])
         self.epsilon = float(state["epsilon"])
+        self.steps_seen = int(state["steps_seen"])
+        self.returns.load(state["returns"])
         self._rng.bit_generator.state = state["numpy_rng"]
         self._gen.set_state(state["torch_rng"])
 

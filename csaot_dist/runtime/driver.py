@@ -81,6 +81,13 @@ def preflight(cfg: Config) -> list[str]:
             names.append(load_map(m).name)
         except (FileNotFoundError, ValueError) as e:
             raise ConfigError(f"runtime.train_maps / env.map: {e}") from None
+    if cfg.agents.encoder.kind == "pretrained":  # the weights file exists and fits env.frame_size
+        from csaot_dist.agents.encoders import load_pretrained_encoder
+
+        try:
+            load_pretrained_encoder(cfg.agents.encoder.weights_path or "", tuple(cfg.env.frame_size))
+        except (FileNotFoundError, ValueError) as e:
+            raise ConfigError(str(e)) from None
     if cfg.runtime.mode == "ray":
         for ep in cfg.transport.listen:
             if _endpoint_in_use(ep):
@@ -99,7 +106,7 @@ def _budget_done(cfg: Config, mon: Monitor, t0: float) -> bool:
 
 
 def _open_tracker(cfg: Config, resume: str | None, maps: list[str], parent_run_id: str | None) -> Tracker:
-    tags = {"method": "CSAOT" if cfg.agents.method == "csaot" else "SingleAgent",
+    tags = {"method": cfg.agents.method, "paper_faithful": str(cfg.agents.paper_faithful).lower(),
             "train_map": ",".join(maps), "git_commit": git_commit() or "unknown", "csaot.kind": "train"}
     tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment, run_id=resume, run_name=cfg.tracking.run_name,
                       tags=tags, parent_run_id=parent_run_id)

@@ -20,7 +20,7 @@ class MethodEnv:
     def __init__(self, cfg: Config, map: str | Path | MapSpec, render_mode: str | None = None) -> None:
         from csaot_dist.env import TrackingEnv, parallel_env
 
-        self.csaot = cfg.agents.method == "csaot"
+        self.csaot = cfg.agents.base_method == "csaot"
         self.task_rewards = cfg.agents.task_rewards
         if self.csaot:
             self.env = parallel_env(map=map, config=cfg.env, render_mode=render_mode)

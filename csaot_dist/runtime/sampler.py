@@ -25,6 +25,7 @@ import torch
 
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
+from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.fragment import Fragment
 from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.runtime.stats import EpisodeStat
@@ -49,6 +50,7 @@ class _Slot:
         self.resets = 0
         self.roles = roles
         self.obs: dict[str, Any] | None = None
+        self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
         self.episode_id = 0
@@ -135,24 +137,28 @@ class Sampler:
         t = time.perf_counter()
         with torch.no_grad():
             outs = self.policy.act_batch([s.obs for s in slots], [s.state for s in slots], [s.start for s in slots],
-                                         deterministic=False, epsilon=self.epsilon, rng=self.rng)
+                                         deterministic=False, epsilon=self.epsilon, rng=self.rng,
+                                         privileged=[self._privileged(s) for s in slots])
         for slot, out in zip(slots, outs, strict=True):
             slot.pending_out = out
         self.timings["inference_s"] += time.perf_counter() - t
+
+    def _privileged(self, slot: _Slot) -> np.ndarray:
+        return privileged_vector(slot.info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
 
     def _reset_slot(self, slot: _Slot) -> None:
         # A distinct, reproducible seed per episode of this slot.
         seed = slot.seed + 7919 * slot.resets
         slot.resets += 1
         try:
-            slot.obs, _ = slot.adapter.reset(seed)
+            slot.obs, slot.info = slot.adapter.reset(seed)
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
             self.env_errors += 1
             log.exception("env reset failed on map %s (error %d); rebuilding the env", slot.adapter.map_name,
                           self.env_errors)
             slot.adapter.close()
             slot.adapter = MethodEnv(self.cfg, slot.map_source)
-            slot.obs, _ = slot.adapter.reset(seed + 1)
+            slot.obs, slot.info = slot.adapter.reset(seed + 1)
         slot.state = self.policy.initial_state()
         slot.start = True
         slot.ep_len, slot.ep_return = 0, 0.0
@@ -161,8 +167,9 @@ class Sampler:
 
     def _new_buffers(self, slot: _Slot) -> None:
         zero = self.policy.initial_state()
-        slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "value", "reward", "done",
-                                          "terminated", "start", "policy_version", "episode_id")} for r in self.roles}
+        slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
+                                          "reward", "done", "terminated", "start", "policy_version", "episode_id",
+                                          "truth", "privileged")} for r in self.roles}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
             slot.h0[r], slot.c0[r] = np.asarray(h, np.float32).copy(), np.asarray(c, np.float32).copy()
@@ -178,6 +185,7 @@ class Sampler:
                 extra=np.asarray(b["extra"], np.float32).reshape(len(b["extra"]), -1),
                 action=np.asarray(b["action"], np.float32),
                 logprob=np.asarray(b["logprob"], np.float32),
+                logprob_pi=np.asarray(b["logprob_pi"], np.float32),
                 value=np.asarray(b["value"], np.float32),
                 reward=np.asarray(b["reward"], np.float32),
                 done=np.asarray(b["done"], np.bool_),
@@ -187,6 +195,8 @@ class Sampler:
                 bootstrap_value=np.asarray([bootstrap[r]], np.float32),
                 policy_version=np.asarray(b["policy_version"], np.int64),
                 episode_id=np.asarray(b["episode_id"], np.int64),
+                truth=np.asarray(b["truth"], np.float32).reshape(-1, TRUTH_DIM),
+                privileged=np.asarray(b["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
             ))
             self.seq[r] += 1
         return frags
@@ -240,6 +250,7 @@ class Sampler:
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
         vec = obs_vector(slot.obs)
+        truth, priv = truth_vector(slot.info), self._privileged(slot)
         for r in self.roles:
             b = slot.buf[r]
             b["frame"].append(slot.obs["frame"])
@@ -247,6 +258,9 @@ class Sampler:
             b["extra"].append(out.extra[r])
             b["action"].append(out.actions[r])
             b["logprob"].append(out.logprob[r])
+            b["logprob_pi"].append(out.logprob_pi[r])
+            b["truth"].append(truth)
+            b["privileged"].append(priv)
             b["value"].append(out.value[r])
             b["reward"].append(rewards[r])
             b["done"].append(done)
@@ -266,7 +280,7 @@ class Sampler:
             slot.episode_id += 1
             self._reset_slot(slot)
         else:
-            slot.obs, slot.state, slot.start = next_obs, out.state, False
+            slot.obs, slot.info, slot.state, slot.start = next_obs, info, out.state, False
 
     def close(self) -> None:
         for slot in self.slots:

@@ -1,0 +1,28 @@
+# Recommended for SingleTurn: csaot-gt (CSAOT with ground-truth training signals; NOT the paper's method).
+# The first layer (detection, movement, obstacle) learns by supervised regression on the simulator's
+# ground truth of the frame it sees; navigation learns by PPO from the frame and the first layer's
+# estimates, with a privileged critic (the critic reads the target's true relative pose; the actor
+# never does). Training episodes are randomised like the test episodes (other seeds).
+# Figures and the command that produced them: docs/results.md ("Trackers that track").
+env:
+  map: SingleTurn
+  frame_size: [64, 64]
+  randomize: {target_speed: 0.2, start_along: 2.0, start_across: 0.5, obstacle_phase: true}
+agents:
+  method: csaot-gt
+  first_layer: supervised
+  critic: {separate: true, privileged: true}
+  encoder: {kind: cnn, feature_dim: 128}
+  mlp_hidden: 64
+  lstm_hidden: 64
+ppo:
+  learning_rate: 0.0003
+  epochs: 4
+  minibatches: 4
+  batch_fragments: 8
+runtime:
+  envs_per_worker: 4
+  fragment_length: 32
+  budget: {env_steps: 50000, wall_time_s: 1200}
+tracking:
+  experiment: recommended-SingleTurn

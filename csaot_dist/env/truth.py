@@ -1,0 +1,42 @@
+"""Ground truth of one frame, as flat float32 vectors: labels for supervised first-layer agents and
+the privileged state of an asymmetric critic. Pure functions of a ``TrackingEnv`` info dict.
+
+Neither ever reaches an actor: the paper's agents see only the frame, speed, acceleration and
+steering. ``truth_vector`` feeds the supervised losses of ``agents.first_layer=supervised``,
+``privileged_vector`` the critic of ``agents.critic.privileged`` (both ``*-gt`` methods only).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+TRUTH_DIM = 6  # box x_l, y_l, x_r, y_r (zeros when not visible), visible, nearest-obstacle distance (m)
+PRIVILEGED_DIM = 11
+REL_SCALE = 20.0  # metres: relative positions are divided by this (about a map's sight range)
+
+
+def truth_vector(info: dict[str, Any]) -> np.ndarray:
+    """float32 [6]: the frame's true box, visibility (0/1) and LIDAR nearest distance (m)."""
+    box = np.asarray(info["target_bbox"], np.float32).reshape(4)
+    visible = bool(info["target_visible"])
+    return np.array([*(box if visible else np.zeros(4, np.float32)), float(visible), float(info["obstacle_distance"])],
+                    np.float32)
+
+
+def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_length: int) -> np.ndarray:
+    """float32 [11]: the target's position in the tracker's frame (x ahead, y left, / 20 m), sin and cos
+    of its heading relative to the tracker, visibility, true box, obstacle distance / range, and the
+    episode's progress (steps so far / max EL: the time left decides how much return is left)."""
+    x, y, yaw = (float(v) for v in info["tracker_pose"])
+    tx, ty, tyaw = (float(v) for v in info["target_pose"])
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = tx - x, ty - y
+    rel = math.remainder(tyaw - yaw, math.tau)
+    t = truth_vector(info)
+    return np.array([
+        (c * dx + s * dy) / REL_SCALE, (-s * dx + c * dy) / REL_SCALE, math.sin(rel), math.cos(rel),
+        t[4], *t[:4], t[5] / lidar_range, float(info["episode_length"]) / max(1, max_episode_length),
+    ], np.float32)

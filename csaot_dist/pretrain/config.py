@@ -1,0 +1,94 @@
+"""``PretrainConfig``: what ``csaot pretrain`` generates and how it trains (YAML + ``--set``, like ``csaot train``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from csaot_dist.config import ConfigError, _Section, apply_overrides, format_validation_error
+from csaot_dist.env.maps import PAPER_MAPS
+
+# Episode i of the data set resets its env with seed ``seed + i`` and procedural map k is generated
+# with seed ``seed + k``. Evaluation draws its reset seeds from its own space (``episode_seed``, far
+# above 10 million) and generalization's unseen maps use seeds 0, 1, ...; starting at 10 million keeps
+# the pretraining data off both (tests/test_pretrain.py checks the first).
+DATA_SEED_OFFSET = 10_000_000
+
+
+class PretrainConfig(_Section):
+    frame_size: tuple[int, int] = Field(
+        (64, 64), description="Camera frame (height, width); must equal env.frame_size of the runs that use the encoder.")
+    maps: list[str] = Field(default_factory=lambda: list(PAPER_MAPS), description="Shipped map names or map YAML paths.")
+    n_procedural: int = Field(8, ge=0, description="Procedural maps added to `maps` (seeds seed+0, seed+1, ...).")
+    procedural_difficulty: tuple[float, float] = Field(
+        (0.2, 0.9), description="Difficulty range the procedural maps are spread over (evenly).")
+    episodes: int = Field(2000, ge=1, description="Most episodes generated (episode i on map i mod len(maps)).")
+    frames: int = Field(40_000, ge=16, description="Frames budget: generation stops once it is reached.")
+    lost_patience: int = Field(
+        6, ge=0, le=20,
+        description="env.reward.lost_patience of the data episodes: lost-target frames before an episode ends.")
+    start_jitter: float = Field(1.5, ge=0, description="env.start_jitter of the data episodes (m, and m/10 rad).")
+    workers: int = Field(2, ge=1, description="Processes generating episodes (1: in this process).")
+    holdout: float = Field(0.1, gt=0, lt=1, description="Fraction of episodes (whole episodes) held out for the metrics.")
+    epochs: int = Field(15, ge=1)
+    batch_size: int = Field(128, ge=1)
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine-decayed to 5 % over the epochs).")
+    weight_decay: float = Field(0.0, ge=0)
+    box_weight: float = Field(10.0, ge=0, description="Weight of the box and centre losses (smooth L1, visible frames).")
+    seed: int = Field(DATA_SEED_OFFSET, ge=0, le=2**61,
+                      description="Data seed offset (see DATA_SEED_OFFSET); also seeds the model.")
+    feature_dim: int = Field(128, ge=8, description="Size of the encoder's feature vector.")
+    torch_threads: int = Field(1, ge=1, description="torch threads for training (1 holds up best on a shared machine).")
+    out: str = Field("pretrained_encoder.safetensors", description="Where the weights file goes.")
+    experiment: str = Field("pretrain", description="MLflow experiment name.")
+    uri: str | None = Field(None, description="MLflow tracking URI; default MLFLOW_TRACKING_URI or sqlite:///mlflow.db.")
+
+    @field_validator("maps")
+    @classmethod
+    def _some_map(cls, v: list[str]) -> list[str]:
+        if any(not m for m in v):
+            raise ValueError("map names must not be empty")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> "PretrainConfig":
+        if min(self.frame_size) < 36:
+            raise ValueError(f"frame_size {tuple(self.frame_size)}: the encoder needs at least 36x36 px")
+        lo, hi = self.procedural_difficulty
+        if not 0 <= lo <= hi <= 1:
+            raise ValueError(f"procedural_difficulty {self.procedural_difficulty} must be (lo, hi) with 0 <= lo <= hi <= 1")
+        if not self.maps and not self.n_procedural:
+            raise ValueError("no maps: give maps or n_procedural > 0")
+        return self
+
+
+def pretrain_config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> PretrainConfig:
+    try:
+        return PretrainConfig.model_validate(data or {})
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, f"invalid pretrain config ({source}):")) from None
+
+
+def load_pretrain_config(path: str | Path | None = None, overrides: list[str] | None = None) -> PretrainConfig:
+    """A YAML file (or the defaults) plus ``key=value`` overrides; bad keys fail by name (ConfigError)."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise ConfigError(f"pretrain config file not found: {p}")
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ConfigError(f"pretrain config file {p} is not valid YAML: {e}") from e
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"pretrain config file {p} must hold a mapping at the top level")
+        data = loaded or {}
+    if overrides:
+        data = apply_overrides(data, overrides)
+        source += " + --set"
+    return pretrain_config_from_dict(data, source)

@@ -1,0 +1,248 @@
+"""Pretrain the frame encoder on simulator ground truth and write it as a safetensors file.
+
+The model is the agents' own ``ConvEncoder`` (same layers, ``feature_dim`` features after a ReLU)
+with four linear heads on its features: box (4) and centre (2), smooth L1 on frames where the target
+is visible; visibility (1), BCE; nearest-obstacle distance / lidar_range (1), L1. Whole episodes
+(``holdout``) are held out, so the metrics measure frames the encoder has not seen the neighbours of.
+
+The file holds ``encoder.*`` (the ConvEncoder state: conv + fc) and ``heads.*`` tensors and string
+metadata (``PRETRAINED_SCHEMA``, frame_size, feature_dim, data seeds and size, held-out metrics);
+``csaot_dist.agents.encoders.load_pretrained_encoder`` reads it (``agents.encoder.kind: pretrained``).
+The run is logged to MLflow (experiment ``cfg.experiment``) with the file as an artifact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save_file
+from torch import nn
+
+from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder
+from csaot_dist.config import EnvConfig
+from csaot_dist.env.rewards import iou
+from csaot_dist.pretrain.config import PretrainConfig
+from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, VISIBLE, Dataset, generate, map_sources
+
+LIDAR_RANGE = float(EnvConfig.model_fields["lidar_range"].default)  # the data's distance label is divided by it
+
+
+class PretrainModel(nn.Module):
+    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
+        super().__init__()
+        self.encoder = ConvEncoder(frame_size, feature_dim)
+        self.heads = nn.ModuleDict({"box": nn.Linear(feature_dim, 4), "centre": nn.Linear(feature_dim, 2),
+                                    "visible": nn.Linear(feature_dim, 1), "distance": nn.Linear(feature_dim, 1)})
+
+    def forward(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
+        f = self.encoder(frames)
+        return {k: h(f) for k, h in self.heads.items()}
+
+
+def losses(out: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, torch.Tensor]:
+    vis = y[:, VISIBLE]
+    m = vis > 0.5
+    zero = out["box"].new_zeros(())
+    return {
+        "box": F.smooth_l1_loss(out["box"][m], y[m, BOX], beta=0.02) if m.any() else zero,
+        "centre": F.smooth_l1_loss(out["centre"][m], y[m, CENTRE], beta=0.02) if m.any() else zero,
+        "visible": F.binary_cross_entropy_with_logits(out["visible"][:, 0], vis),
+        "distance": F.l1_loss(out["distance"][:, 0], y[:, DISTANCE]),
+    }
+
+
+def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, held-out) frame indices; whole episodes are held out (at least one, if there are two)."""
+    n_ep = len(data.seeds)
+    if n_ep < 2:
+        raise ValueError(f"the data set has {n_ep} episode(s); holding out whole episodes needs at least 2 "
+                         "(raise frames or episodes)")
+    rng = np.random.default_rng([seed, 1])
+    held = rng.choice(n_ep, size=min(max(1, round(holdout * n_ep)), n_ep - 1), replace=False)
+    mask = np.isin(data.episode, held)
+    return np.flatnonzero(~mask), np.flatnonzero(mask)
+
+
+@torch.no_grad()
+def predict(model: PretrainModel, frames: torch.Tensor, batch: int = 512) -> dict[str, np.ndarray]:
+    model.eval()
+    outs = [model(frames[i:i + batch]) for i in range(0, len(frames), batch)]
+    return {k: torch.cat([o[k] for o in outs]).numpy() for k in outs[0]}
+
+
+def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LIDAR_RANGE,
+            mean_box: np.ndarray | None = None) -> dict[str, float]:
+    """Held-out metrics: box IoU and centre L1 (Manhattan) on visible frames, visibility accuracy,
+    distance MAE in metres; ``baseline_iou`` is the IoU of always predicting ``mean_box``."""
+    vis = y[:, VISIBLE] > 0.5
+    box = np.clip(pred["box"], 0.0, 1.0)
+    out = {
+        "visible_accuracy": float(np.mean((pred["visible"][:, 0] > 0) == vis)),
+        "distance_mae_m": float(np.mean(np.abs(np.clip(pred["distance"][:, 0], 0, 1) - y[:, DISTANCE])) * lidar_range),
+        "frames": float(len(y)),
+        "visible_frames": float(vis.sum()),
+    }
+    if vis.any():
+        out["iou"] = float(np.mean([iou(b, t) for b, t in zip(box[vis], y[vis, BOX])]))
+        out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
+        if mean_box is not None:
+            out["baseline_iou"] = float(np.mean([iou(mean_box, t) for t in y[vis, BOX]]))
+    return out
+
+
+@dataclass
+class PretrainResult:
+    path: Path
+    metrics: dict[str, float]
+    data_size: int
+    episodes: int
+    run_id: str | None
+    seconds: dict[str, float] = field(default_factory=dict)
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int], None] | None = None,
+        show_progress: bool = False) -> tuple[PretrainModel, dict[str, float]]:
+    """Train on ``data``; ``log(metrics, step)`` gets the per-epoch losses and held-out metrics."""
+    torch.manual_seed(cfg.seed)
+    train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
+    frames = torch.from_numpy(data.frames)
+    labels = torch.from_numpy(data.labels)
+    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim)
+    vis_train = data.labels[train_idx, VISIBLE] > 0.5
+    mean_box = data.labels[train_idx][vis_train, BOX].mean(axis=0) if vis_train.any() else np.zeros(4, np.float32)
+    with torch.no_grad():  # start the regression heads at the training means
+        model.heads["box"].bias.copy_(torch.from_numpy(mean_box))
+        model.heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, math.ceil(len(train_idx) / cfg.batch_size))
+    total = cfg.epochs * steps_per_epoch
+    cosine = lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / total, 1.0)))  # noqa: E731
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine)
+    rng = np.random.default_rng([cfg.seed, 2])
+    held_frames, held_y = frames[held_idx], data.labels[held_idx]
+
+    progress = None
+    if show_progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                            TimeElapsedColumn())
+        bar = progress.add_task("epochs", total=cfg.epochs, info="")
+        progress.start()
+    held: dict[str, float] = {}
+    try:
+        for epoch in range(1, cfg.epochs + 1):
+            model.train()
+            order = train_idx[rng.permutation(len(train_idx))]
+            sums: dict[str, float] = {}
+            for i in range(0, len(order), cfg.batch_size):
+                idx = torch.from_numpy(order[i:i + cfg.batch_size])
+                parts = losses(model(frames[idx]), labels[idx])
+                loss = cfg.box_weight * (parts["box"] + parts["centre"]) + parts["visible"] + parts["distance"]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                for k, v in {"loss": loss, **parts}.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(idx)
+            held = metrics(predict(model, held_frames), held_y, mean_box=mean_box)
+            row = {f"pretrain/{k}": v / len(order) for k, v in sums.items()}
+            row.update({f"holdout/{k}": v for k, v in held.items() if k not in ("frames", "visible_frames")})
+            if log is not None:
+                log(row, epoch)
+            if progress is not None:
+                progress.update(bar, completed=epoch, info=f"loss {row['pretrain/loss']:.3f}  held-out IoU "
+                                f"{held.get('iou', float('nan')):.3f}  vis acc {held['visible_accuracy']:.3f}")
+    finally:
+        if progress is not None:
+            progress.stop()
+    return model, held
+
+
+def save_weights(model: PretrainModel, path: str | Path, metadata: dict[str, str]) -> Path:
+    """The encoder and heads as safetensors with string metadata (written atomically)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tmp = p.with_name(p.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={k: str(v) for k, v in metadata.items()})
+    os.chmod(tmp, 0o644)  # safetensors writes 0600; a weights file is meant to be shared
+    os.replace(tmp, p)
+    return p
+
+
+def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult:
+    """Generate the data, train, write ``cfg.out``, and log it all as one MLflow run."""
+    from csaot_dist.config import flatten
+    from csaot_dist.tracking import Tracker
+    from csaot_dist.tracking.mlflow_tracker import git_commit
+
+    from csaot_dist.config import ConfigError
+    from csaot_dist.env.maps import MapError
+
+    try:
+        maps = map_sources(cfg)
+    except MapError as e:
+        raise ConfigError(f"maps: {e}") from None
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
+    tracker = Tracker(cfg.uri, cfg.experiment, run_name=f"pretrain-{cfg.frame_size[0]}x{cfg.frame_size[1]}",
+                      tags={"csaot.kind": "pretrain", "paper_faithful": "false", "git_commit": git_commit() or "unknown"})
+    status = "FAILED"
+    try:
+        tracker.log_params(flatten(cfg.model_dump(mode="json")))
+        t0 = time.perf_counter()
+        data = generate(cfg, show_progress=show_progress, maps=maps)
+        if len(data.seeds) < 2:
+            raise ConfigError(f"the data set has {len(data.seeds)} episode(s); holding out whole episodes needs at least 2 "
+                              "(raise frames or episodes)")
+        t1 = time.perf_counter()
+        seeds = {"episodes": [data.seeds[0], data.seeds[-1]], "procedural_maps": data.map_seeds}
+        tracker.log_params({"data.size": len(data), "data.episodes": len(data.seeds), "data.seeds": json.dumps(seeds),
+                            "data.visible_fraction": round(float(data.visible.mean()), 4)})
+
+        def log(row: dict[str, float], step: int) -> None:
+            tracker.log_metrics(row, step)
+            tracker.flush()
+
+        model, held = fit(cfg, data, log, show_progress)
+        t2 = time.perf_counter()
+        metadata = {
+            "schema": PRETRAINED_SCHEMA,
+            "frame_size": json.dumps(list(cfg.frame_size)),
+            "feature_dim": str(cfg.feature_dim),
+            "data_seeds": json.dumps(seeds),
+            "data_size": str(len(data)),
+            "data_episodes": str(len(data.seeds)),
+            "data_visible_fraction": f"{float(data.visible.mean()):.4f}",
+            "maps": json.dumps(sorted(set(data.episode_maps))),
+            "epochs": str(cfg.epochs),
+            "holdout_metrics": json.dumps({k: round(v, 4) for k, v in held.items()}),
+            "mlflow_run_id": tracker.run_id,
+            "git_commit": git_commit() or "unknown",
+        }
+        path = save_weights(model, cfg.out, metadata)
+        seconds = {"data_s": t1 - t0, "train_s": t2 - t1}
+        tracker.log_metrics({**{f"holdout/{k}": v for k, v in held.items()}, "perf/data_s": seconds["data_s"],
+                             "perf/train_s": seconds["train_s"], "perf/frames_per_s": len(data) / max(t1 - t0, 1e-9)},
+                            cfg.epochs)
+        tracker.log_artifact(path, "weights")
+        status = "FINISHED"
+        return PretrainResult(path=path, metrics=held, data_size=len(data), episodes=len(data.seeds),
+                              run_id=tracker.run_id, seconds=seconds, metadata=metadata)
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        tracker.finish(status)
+        torch.set_num_threads(threads)

@@ -1,0 +1,187 @@
+"""A seeded study of one or more configs: train each on N seeds, test each trained run on
+randomised episodes and with its frames blanked (the blind control), and write the results table
+beside the zero-action, random and FollowTarget baselines on the same maps and episodes.
+
+Each (config, seed) is one cell: a training run tagged ``study.cell`` in the config's MLflow
+experiment plus its two nested eval runs. A cell that already finished (in an earlier session, say)
+is reused, not retrained, so a long study is run in pieces: rerun the same command until it has
+every cell. The table's EL is the mean over seeds of each seed's mean over its test episodes, with
+a percentile bootstrap 95 % interval over the seeds (``tables.seed_means_ci``); full-length % and CR
+pool the episodes. The learning curves (training EL against env steps, binned, mean over seeds)
+and their area under the curve (AUC: the binned curve's mean, i.e. normalised by the budget) are
+written too.
+
+    python scripts/study.py configs/recommended/SingleTurn.yaml --seeds 0 1 2 3 4 \
+        --uri sqlite:///study.db --out docs/results/singleturn
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from csaot_dist.config import load_config
+from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run
+from csaot_dist.evaluate.tables import EpisodeResult, episodes_from_csv, markdown_table, seed_means_ci
+from csaot_dist.runtime.driver import train
+
+log = logging.getLogger("study")
+
+
+def _client(uri: str):
+    from mlflow import MlflowClient
+
+    return MlflowClient(uri)
+
+
+def _children(client, run) -> list:
+    return client.search_runs([run.info.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'")
+
+
+def _eval_episodes(client, eval_run) -> list[EpisodeResult]:
+    import mlflow
+
+    path = mlflow.artifacts.download_artifacts(run_id=eval_run.info.run_id, artifact_path="eval/episodes.csv",
+                                               tracking_uri=client.tracking_uri)
+    return episodes_from_csv(Path(path).read_text())
+
+
+def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], episodes: int, label: str) -> dict:
+    """Train (unless finished before) and evaluate (unless done before) one seed of one config."""
+    cfg = load_config(config, [*sets, f"runtime.seed={seed}", f"tracking.uri={uri}",
+                               f"tracking.run_name={label}-seed{seed}"])
+    client = _client(uri)
+    key = f"{label}/seed{seed}"
+    exp = client.get_experiment_by_name(cfg.tracking.experiment)
+    runs = [] if exp is None else client.search_runs(
+        [exp.experiment_id], f"tags.`study.cell` = '{key}' and attributes.status = 'FINISHED'")
+    if runs:
+        run = runs[0]
+        log.info("%s: reusing finished training run %s", key, run.info.run_id)
+    else:
+        t0 = time.monotonic()
+        result = train(cfg, show_progress=True)
+        client.set_tag(result.run_id, "study.cell", key)
+        client.set_tag(result.run_id, "study.train_wall_s", f"{time.monotonic() - t0:.1f}")
+        run = client.get_run(result.run_id)
+    out = {"run": run, "label": label, "seed": seed}
+    for blind in (False, True):
+        done = [c for c in _children(client, run) if c.data.tags.get("csaot.kind") == "eval"
+                and c.data.tags.get("blind") == str(blind).lower() and c.info.status == "FINISHED"
+                and c.data.params.get("eval.episodes") == str(episodes)
+                and c.data.tags.get("eval.maps") == ",".join(maps)]
+        if done:
+            out["blind" if blind else "eval"] = _eval_episodes(client, done[0])
+        else:
+            res = evaluate_run(run.info.run_id, maps=maps, episodes=episodes, uri=uri, blind=blind, show_progress=False)
+            out["blind" if blind else "eval"] = res.episodes
+    return out
+
+
+def learning_curve(client, run, map_name: str, budget: int, bins: int = 20) -> np.ndarray:
+    hist = client.get_metric_history(run.info.run_id, f"train/{map_name}/episode_length")
+    steps = np.array([m.step for m in hist], float)
+    vals = np.array([m.value for m in hist], float)
+    edges = np.linspace(0, budget, bins + 1)
+    curve = np.full(bins, np.nan)
+    for i in range(bins):
+        sel = (steps > edges[i]) & (steps <= edges[i + 1])
+        if sel.any():
+            curve[i] = vals[sel].mean()
+    # An empty bin (no episode ended in it) carries the previous bin's value.
+    for i in range(1, bins):
+        if np.isnan(curve[i]):
+            curve[i] = curve[i - 1]
+    return curve
+
+
+def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: str = "") -> list[str]:
+    eps = [e for s in per_seed for e in s if e.map == map_name]
+    mean, lo, hi = seed_means_ci([[e.length for e in s if e.map == map_name] for s in per_seed])
+    full = np.mean([e.success for e in eps])
+    coll = np.mean([e.collision for e in eps])
+    cr = np.array([e.cumulative_reward for e in eps])
+    ious = [e.iou for e in eps if e.iou is not None and np.isfinite(e.iou)]
+    return [label, map_name, str(len(per_seed)), str(len(eps)), f"{mean:.1f} [{lo:.1f}, {hi:.1f}] / {eps[0].max_length}",
+            f"{full:.0%}", f"{coll:.0%}", f"{cr.mean():.1f} ± {cr.std():.1f}",
+            f"{np.mean(ious):.2f}" if ious else "–", extra]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("configs", nargs="+", type=Path)
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="override for every config")
+    ap.add_argument("--maps", nargs="+", default=None, help="test maps (default: each config's env.map)")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--uri", default="sqlite:///mlflow.db")
+    ap.add_argument("--out", type=Path, required=True, help="folder for results.md, results.csv, curves.png")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    client = _client(args.uri)
+
+    cells: dict[str, list[dict]] = {}
+    maps_of: dict[str, list[str]] = {}
+    budgets: dict[str, int] = {}
+    for config in args.configs:
+        cfg = load_config(config, args.sets)
+        label = cfg.agents.method + ("" if config.stem in ("SingleTurn", "SimpleLoop", "SharpLoop", "Complex")
+                                     else f" ({config.stem})")
+        label = f"{cfg.agents.method} [{config.stem}]"
+        maps = args.maps or [cfg.env.map]
+        maps_of[label], budgets[label] = maps, int(cfg.runtime.budget.env_steps or 0)
+        cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]
+
+    all_maps = list(dict.fromkeys(m for ms in maps_of.values() for m in ms))
+    base = evaluate_baselines(maps=all_maps, episodes=args.episodes, uri=args.uri, show_progress=False,
+                              config=load_config(args.configs[0], args.sets))
+
+    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI over seeds]", "full-length",
+              "collision", "CR", "detection IoU", "train time / seed"]
+    rows = []
+    for label, cs in cells.items():
+        wall = np.mean([float(c["run"].data.tags.get("study.train_wall_s", "nan")) for c in cs])
+        for m in maps_of[label]:
+            rows.append(_row(label, [c["eval"] for c in cs], m, f"{wall / 60:.1f} min"))
+            rows.append(_row(f"{label} (blind)", [c["blind"] for c in cs], m))
+    for name, res in base.items():
+        for m in all_maps:
+            rows.append(_row(name, [res.episodes], m, "–"))
+    md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds}")
+
+    # Learning curves and their area.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    auc_rows = []
+    for label, cs in cells.items():
+        m = maps_of[label][0]
+        curves = np.array([learning_curve(client, c["run"], m, budgets[label]) for c in cs])
+        x = np.linspace(0, budgets[label], curves.shape[1] + 1)[1:]
+        mean = curves.mean(0)
+        ax.plot(x, mean, label=label)
+        ax.fill_between(x, curves.min(0), curves.max(0), alpha=0.2)
+        auc, lo, hi = seed_means_ci([[float(np.nanmean(c))] for c in curves])
+        auc_rows.append([label, m, f"{auc:.2f} [{lo:.2f}, {hi:.2f}]"])
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("training EL (stochastic policy)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(args.out / "curves.png", dpi=110)
+    md += "\n" + markdown_table(["method [config]", "map", "AUC of training EL [95 % CI over seeds]"], auc_rows,
+                                "Area under the learning curve (mean training EL over the budget)")
+    (args.out / "results.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
