@@ -120,6 +120,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--uri", default="sqlite:///mlflow.db")
     ap.add_argument("--out", type=Path, required=True, help="folder for results.md, results.csv, curves.png")
+    ap.add_argument("--auc-budget", type=int, default=None,
+                    help="env steps the learning curves and their AUC cover (default: each config's budget); "
+                         "compare methods at a budget where neither saturates")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -130,8 +133,6 @@ def main() -> None:
     budgets: dict[str, int] = {}
     for config in args.configs:
         cfg = load_config(config, args.sets)
-        label = cfg.agents.method + ("" if config.stem in ("SingleTurn", "SimpleLoop", "SharpLoop", "Complex")
-                                     else f" ({config.stem})")
         label = f"{cfg.agents.method} [{config.stem}]"
         maps = args.maps or [cfg.env.map]
         maps_of[label], budgets[label] = maps, int(cfg.runtime.budget.env_steps or 0)
@@ -164,20 +165,21 @@ def main() -> None:
     auc_rows = []
     for label, cs in cells.items():
         m = maps_of[label][0]
-        curves = np.array([learning_curve(client, c["run"], m, budgets[label]) for c in cs])
-        x = np.linspace(0, budgets[label], curves.shape[1] + 1)[1:]
+        span = args.auc_budget or budgets[label]
+        curves = np.array([learning_curve(client, c["run"], m, span) for c in cs])
+        x = np.linspace(0, span, curves.shape[1] + 1)[1:]
         mean = curves.mean(0)
         ax.plot(x, mean, label=label)
         ax.fill_between(x, curves.min(0), curves.max(0), alpha=0.2)
         auc, lo, hi = seed_means_ci([[float(np.nanmean(c))] for c in curves])
-        auc_rows.append([label, m, f"{auc:.2f} [{lo:.2f}, {hi:.2f}]"])
+        auc_rows.append([label, m, f"{span}", f"{auc:.2f} [{lo:.2f}, {hi:.2f}]"])
     ax.set_xlabel("env steps")
     ax.set_ylabel("training EL (stochastic policy)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(args.out / "curves.png", dpi=110)
-    md += "\n" + markdown_table(["method [config]", "map", "AUC of training EL [95 % CI over seeds]"], auc_rows,
+    md += "\n" + markdown_table(["method [config]", "map", "env steps", "AUC of training EL [95 % CI over seeds]"], auc_rows,
                                 "Area under the learning curve (mean training EL over the budget)")
     (args.out / "results.md").write_text(md)
     print(md)

@@ -1,4 +1,7 @@
 # Recommended for SingleTurn: csaot-gt (CSAOT with ground-truth training signals; NOT the paper's method).
+# Every role reads the frozen features of a frame encoder pre-trained on simulator labels (shipped:
+# configs/weights/encoder64.safetensors, made by `csaot pretrain --config configs/pretrain.yaml`,
+# 40k frames from data seeds 10,000,000+, never an evaluation seed; 3 min on this 2-core machine).
 # The first layer (detection, movement, obstacle) learns by supervised regression on the simulator's
 # ground truth of the frame it sees; navigation learns by PPO from the frame and the first layer's
 # estimates, with a privileged critic (the critic reads the target's true relative pose; the actor
@@ -12,7 +15,7 @@ agents:
   method: csaot-gt
   first_layer: supervised
   critic: {separate: true, privileged: true}
-  encoder: {kind: cnn, feature_dim: 128}
+  encoder: {kind: pretrained, weights_path: ../weights/encoder64.safetensors, freeze: true, feature_dim: 128}
   mlp_hidden: 64
   lstm_hidden: 64
 ppo:

@@ -21,8 +21,7 @@ import torch
 from torch import nn
 
 from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_np, sample_behaviour
-from csaot_dist.agents.encoders import load_backbone
-from csaot_dist.agents.resnet import ResNet50
+from csaot_dist.agents.encoders import Backbone, load_backbone
 from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import ROLES
@@ -43,7 +42,7 @@ class ActOutput:
 
 
 def build_role_agent(role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0,
-                     backbone: ResNet50 | None = None) -> RoleAgent:
+                     backbone: Backbone | None = None) -> RoleAgent:
     """A role agent whose initial weights depend only on (seed, role); the global RNG is left alone."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed * len(ROLES) + ROLES.index(role))
@@ -157,8 +156,9 @@ class Policy(nn.Module):
 
 
 def build_policy(agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0) -> Policy:
-    """All role agents of ``agents_cfg.method``, seeded; a ResNet50 backbone is loaded once and shared."""
-    backbone = load_backbone(agents_cfg.encoder)
+    """All role agents of ``agents_cfg.method``, seeded; a frozen backbone (ResNet50, pre-trained CNN) is
+    loaded once and shared."""
+    backbone = load_backbone(agents_cfg.encoder, tuple(env_cfg.frame_size))
     roles = roles_for(agents_cfg.method)
     agents = {r: build_role_agent(r, agents_cfg, env_cfg, seed, backbone) for r in roles}
     return Policy(agents, env_cfg.lidar_range, seed)
