@@ -374,22 +374,27 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Con
         raise ConfigError(format_validation_error(e, f"invalid config ({source}):")) from None
 
 
+def read_yaml_mapping(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """The mapping at the top of a YAML file, or a ConfigError that names the file and the problem."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} file not found: {p}")
+    try:
+        loaded = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{what} file {p} is not valid YAML: {e}") from e
+    if loaded is not None and not isinstance(loaded, dict):
+        raise ConfigError(f"{what} file {p} must hold a mapping at the top level")
+    return loaded or {}
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load a YAML config (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
     data: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
-        p = Path(path)
-        source = str(p)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            loaded = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {p} is not valid YAML: {e}") from e
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ConfigError(f"config file {p} must hold a mapping at the top level")
-        data = _paths_relative_to(loaded or {}, p.parent)
+        source = str(path)
+        data = _paths_relative_to(read_yaml_mapping(path), Path(path).parent)
     if overrides:
         data = apply_overrides(data, overrides)
     return config_from_dict(data, source)

@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from csaot_dist.config import TransportConfig
+from csaot_dist.fragment import SCHEMA_VERSION
 from csaot_dist.transport import (
     Bus, HandlerError, Message, TransportError, encode, fragment_message, parse_fragment, parse_weights,
     stats_message, traj_key, weights_key, weights_message,
@@ -175,7 +176,7 @@ def test_liveliness_appears_and_disappears(hub: Bus) -> None:
         assert wait_until(lambda: ("worker", "3", False) in events)
         assert hub.alive() == {("learner", "navigation")}
         with pytest.raises(TransportError, match="closed"):
-            m.publish("stats/x", {}, {"schema": "1", "kind": "stats"})
+            m.publish("stats/x", {}, {"schema": SCHEMA_VERSION, "kind": "stats"})
 
 
 _bad_payloads = [
@@ -266,7 +267,7 @@ def test_kind_checked_per_key_family(hub: Bus, member: Bus) -> None:
     got: list[Message] = []
     hub.subscribe("stats/*/*", got.append)  # stats/** holds several kinds (episode, steps, learner, ...)
     hub.subscribe("weights/*", got.append)
-    episode = ({"el": np.array([15])}, {"schema": "1", "kind": "episode"})
+    episode = ({"el": np.array([15])}, {"schema": SCHEMA_VERSION, "kind": "episode"})
     assert member.publisher("stats/episode/w1").wait_for_subscribers(5)
     assert member.publisher("weights/navigation").wait_for_subscribers(5)
     member.publish("stats/episode/w1", *episode)
@@ -343,7 +344,7 @@ def test_bus_cannot_be_pickled(hub: Bus) -> None:
 def test_sender_refuses_oversized(hub: Bus) -> None:
     small = Bus(hub.run_id, TransportConfig(max_payload_bytes=4096), role="member", connect=hub.endpoints)
     with small, pytest.raises(ValueError, match="exceeds transport.max_payload_bytes=4096"):
-        small.publish("stats/x", {"a": np.zeros(2048, np.float32)}, {"schema": "1", "kind": "stats"})
+        small.publish("stats/x", {"a": np.zeros(2048, np.float32)}, {"schema": SCHEMA_VERSION, "kind": "stats"})
 
 
 def test_close_leaves_nothing_that_blocks_exit() -> None:

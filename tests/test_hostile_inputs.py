@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from csaot_dist.config import load_config
+from csaot_dist.fragment import SCHEMA_VERSION
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = REPO / "configs" / "smoke.yaml"
@@ -99,7 +100,7 @@ def hostile(draw, template: bytes):
 
     n = draw(st.integers(1, 4))
     arrays = {f"a{i}": np.zeros(draw(st.integers(0, 5)), np.float32) for i in range(n)}
-    return encode(arrays, {"schema": "1", "kind": "fragment", "role": "navigation", "seq": "1"})
+    return encode(arrays, {"schema": SCHEMA_VERSION, "kind": "fragment", "role": "navigation", "seq": "1"})
 
 
 def test_fuzzed_messages_are_rejected_and_training_continues(live):
@@ -181,6 +182,7 @@ def test_unreachable_tracking_uri_fails_before_spawning(tmp_path):
     _nothing_spawned(proc, tmp_path)
 
 
+@pytest.mark.timeout(1500)  # the server's start and the run are waited for, however slow the machine
 def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     """The tracking server dies mid-run: training finishes, metrics land in the local fallback file."""
     from mlflow import MlflowClient
@@ -195,7 +197,8 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     uri = f"http://127.0.0.1:{port}"
     try:
         client = MlflowClient(uri)
-        deadline = time.monotonic() + 90
+        # Guards against a hang, not timings: a loaded 2-core machine can take minutes to start the server.
+        deadline = time.monotonic() + 600
         while True:
             try:
                 client.search_experiments()
@@ -210,7 +213,7 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
             [sys.executable, "-m", "csaot_dist.cli", "train", "--no-progress", "--config", str(SMOKE), "--mode", "serial",
              "--set", f"tracking.uri={uri}", "--set", "runtime.budget.env_steps=1200", "--set", "tracking.experiment=lost"],
             cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600
         run_id = None
         while run_id is None or "perf/env_steps" not in client.get_run(run_id).data.metrics:
             assert time.monotonic() < deadline and proc.poll() is None, "training did not log to the server"

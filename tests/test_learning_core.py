@@ -234,3 +234,38 @@ def test_a_checkpoint_of_another_method_is_refused(tmp_path: Path) -> None:
     PPOLearner("movement", cfg).save(tmp_path / "m.pt")
     with pytest.raises(CheckpointError, match="method 'csaot'.*'csaot-gt'"):
         PPOLearner.load(tmp_path / "m.pt", _gt_config())
+
+
+# --------------------------------------------------------------------------- update size (defect 5)
+def _kl_of_one_update(**ppo: object) -> float:
+    """KL(π_old‖π_new) (k3 estimator) on the batch of one update, on data that is on-policy for it."""
+    cfg = config_from_dict({"env": {"frame_size": [36, 36]},
+                            "agents": {"method": "single", "encoder": {"feature_dim": 16}, "mlp_hidden": 32,
+                                       "lstm_hidden": 32, "mop": {"hidden": 32}}, "ppo": ppo})
+    learner = PPOLearner("navigation", cfg, seed=0)
+    agent = learner.agent
+
+    def logprob(f: Fragment) -> torch.Tensor:
+        with torch.no_grad():
+            return agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                  torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None]).logprob[0]
+
+    frags = []
+    for f in _fragments(cfg, "navigation", cfg.ppo.batch_fragments):
+        lp = logprob(f).numpy()
+        frags.append(_with(f, logprob=lp, logprob_pi=lp))
+    learner.update(frags)
+    kls = []
+    for f in frags:
+        lr = logprob(f) - torch.from_numpy(f.logprob_pi)
+        kls.append(((lr.exp() - 1) - lr).mean().item())
+    return float(np.mean(kls))
+
+
+def test_an_update_moves_the_policy_far_more_than_the_old_settings() -> None:
+    """The smoke config's old update (2 epochs of 2 minibatches over 4 fragments: 4 Adam steps) moved
+    the policy by an approx-KL of ~1e-4 in training and never reached the clip; the defaults now take
+    4 epochs × 4 minibatches over 8 fragments (stopped early past ppo.target_kl)."""
+    old = _kl_of_one_update(epochs=2, batch_fragments=4, minibatches=2, normalize_returns=False, target_kl=None)
+    new = _kl_of_one_update()
+    assert new > 10 * old, (new, old)

@@ -38,6 +38,10 @@ def test_short_seeded_run_tracks_better_than_zero_action(mlflow_store, tmp_path)
     ])
     result = train(cfg, show_progress=False)
     assert result.status == "FINISHED" and result.env_steps >= BUDGET
+    from mlflow import MlflowClient
+
+    tags = MlflowClient(mlflow_store).get_run(result.run_id).data.tags
+    assert (tags["method"], tags["paper_faithful"]) == ("csaot-gt", "false")  # derived from the config
 
     spec = load_map("SingleTurn")
     seeds = [episode_seed(0, i) for i in range(EPISODES)]  # the evaluation seed space, never trained on

@@ -46,7 +46,8 @@ def test_cli_smoke_trains_end_to_end(ray_session, mlflow_store, tmp_path):
     (run,) = client.search_runs([exp.experiment_id])
     run_id = run.info.run_id
     assert run.info.status == "FINISHED"
-    assert run.data.tags["method"] == "CSAOT" and run.data.tags["train_map"] == "SingleTurn"
+    assert run.data.tags["method"] == "csaot" and run.data.tags["train_map"] == "SingleTurn"
+    assert run.data.tags["paper_faithful"] == "true"
     assert run.data.params["ppo.batch_fragments"] == "4"
     el_steps = _metric_steps(client, run_id, "train/SingleTurn/episode_length")
     cr_steps = _metric_steps(client, run_id, "train/SingleTurn/cumulative_reward")

@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from csaot_dist.config import ConfigError, _Section, apply_overrides, format_validation_error
+from csaot_dist.config import ConfigError, _Section, apply_overrides, format_validation_error, read_yaml_mapping
 from csaot_dist.env.maps import PAPER_MAPS
 
 # Episode i of the data set resets its env with seed ``seed + i`` and procedural map k is generated
@@ -77,17 +76,8 @@ def load_pretrain_config(path: str | Path | None = None, overrides: list[str] | 
     data: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
-        p = Path(path)
-        source = str(p)
-        if not p.is_file():
-            raise ConfigError(f"pretrain config file not found: {p}")
-        try:
-            loaded = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"pretrain config file {p} is not valid YAML: {e}") from e
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ConfigError(f"pretrain config file {p} must hold a mapping at the top level")
-        data = loaded or {}
+        source = str(path)
+        data = read_yaml_mapping(path, "pretrain config")
     if overrides:
         data = apply_overrides(data, overrides)
         source += " + --set"
