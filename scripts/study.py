@@ -26,7 +26,7 @@ import numpy as np
 
 from csaot_dist.config import load_config
 from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run
-from csaot_dist.evaluate.tables import EpisodeResult, episodes_from_csv, markdown_table, seed_means_ci
+from csaot_dist.evaluate.tables import EpisodeResult, bootstrap_ci, episodes_from_csv, markdown_table, seed_means_ci
 from csaot_dist.runtime.driver import train
 
 log = logging.getLogger("study")
@@ -101,7 +101,11 @@ def learning_curve(client, run, map_name: str, budget: int, bins: int = 20) -> n
 
 def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: str = "") -> list[str]:
     eps = [e for s in per_seed for e in s if e.map == map_name]
-    mean, lo, hi = seed_means_ci([[e.length for e in s if e.map == map_name] for s in per_seed])
+    if len(per_seed) == 1:  # a baseline (no training seeds): the interval is over its episodes
+        mean = float(np.mean([e.length for e in eps]))
+        lo, hi = bootstrap_ci([e.length for e in eps])
+    else:
+        mean, lo, hi = seed_means_ci([[e.length for e in s if e.map == map_name] for s in per_seed])
     full = np.mean([e.success for e in eps])
     coll = np.mean([e.collision for e in eps])
     cr = np.array([e.cumulative_reward for e in eps])
@@ -142,7 +146,7 @@ def main() -> None:
     base = evaluate_baselines(maps=all_maps, episodes=args.episodes, uri=args.uri, show_progress=False,
                               config=load_config(args.configs[0], args.sets))
 
-    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI over seeds]", "full-length",
+    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "full-length",
               "collision", "CR", "detection IoU", "train time / seed"]
     rows = []
     for label, cs in cells.items():
@@ -153,7 +157,8 @@ def main() -> None:
     for name, res in base.items():
         for m in all_maps:
             rows.append(_row(name, [res.episodes], m, "–"))
-    md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds}")
+    md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds} "
+                        "(CI over training seeds; over episodes for the baselines)")
 
     # Learning curves and their area.
     import matplotlib

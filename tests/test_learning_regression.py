@@ -30,23 +30,20 @@ def _mean_el(policy, env: MethodEnv, seeds: list[int]) -> float:
     return float(np.mean([run_episode(policy, env, s).length for s in seeds]))
 
 
-def test_short_seeded_run_tracks_better_than_zero_action(mlflow_store, tmp_path):
-    cfg = load_config(RECOMMENDED, [
+def regression_run(uri: str, tmp_path: Path, overrides: list[str] = ()) -> tuple[float, float, str]:
+    """(trained EL, zero-action EL, run id) of the short seeded run on the same test episodes."""
+    cfg = load_config(RECOMMENDED, [*overrides,
         "runtime.mode=serial", f"runtime.budget.env_steps={BUDGET}", "runtime.budget.wall_time_s=null",
-        f"runtime.checkpoint_dir={tmp_path / 'ckpt'}", f"tracking.uri={mlflow_store}", "runtime.seed=0",
+        f"runtime.checkpoint_dir={tmp_path / 'ckpt'}", f"tracking.uri={uri}", "runtime.seed=0",
         "tracking.experiment=learning-regression",
     ])
     result = train(cfg, show_progress=False)
     assert result.status == "FINISHED" and result.env_steps >= BUDGET
-    from mlflow import MlflowClient
-
-    tags = MlflowClient(mlflow_store).get_run(result.run_id).data.tags
-    assert (tags["method"], tags["paper_faithful"]) == ("csaot-gt", "false")  # derived from the config
 
     spec = load_map("SingleTurn")
     seeds = [episode_seed(0, i) for i in range(EPISODES)]  # the evaluation seed space, never trained on
     test_cfg = with_randomization(cfg, True)
-    policy = build_eval_policy(test_cfg, load_weights(test_cfg, result.run_id, mlflow_store,
+    policy = build_eval_policy(test_cfg, load_weights(test_cfg, result.run_id, uri,
                                                       {r: str(p) for r, p in result.checkpoints.items()}))
     env = MethodEnv(test_cfg, spec)
     base_cfg = with_randomization(baseline_config(cfg), True)
@@ -57,5 +54,14 @@ def test_short_seeded_run_tracks_better_than_zero_action(mlflow_store, tmp_path)
     finally:
         env.close()
         base_env.close()
+    return trained, zero, result.run_id
+
+
+def test_short_seeded_run_tracks_better_than_zero_action(mlflow_store, tmp_path):
+    from mlflow import MlflowClient
+
+    trained, zero, run_id = regression_run(mlflow_store, tmp_path)
+    tags = MlflowClient(mlflow_store).get_run(run_id).data.tags
+    assert (tags["method"], tags["paper_faithful"]) == ("csaot-gt", "false")  # derived from the config
     print(f"learning regression: trained EL {trained:.2f}, zero-action EL {zero:.2f} on {EPISODES} episodes")
     assert trained >= zero + MARGIN, f"trained EL {trained:.2f} vs zero-action {zero:.2f} (+{MARGIN} needed)"

@@ -20,6 +20,9 @@ agents:
   lstm_hidden: 64
 ppo:
   learning_rate: 0.0003
+  # 0.01 let 1 of 5 seeds collapse onto a memorised route (entropy -1.6, EL 10, the same blind);
+  # 0.03 kept every seed exploring (docs/results.md).
+  entropy_coef: 0.03
   epochs: 4
   minibatches: 4
   batch_fragments: 8
