@@ -1,0 +1,47 @@
+"""scripts/study.py's table rows and learning curves (the training and evaluation it drives are
+tested where they live)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+
+import study  # noqa: E402
+
+from csaot_dist.evaluate.tables import EpisodeResult  # noqa: E402
+
+
+def _ep(length: int, max_length: int = 15) -> EpisodeResult:
+    return EpisodeResult(map="SingleTurn", seed=0, length=length, cumulative_reward=-1.0, max_length=max_length,
+                         collision=False, iou=None)
+
+
+def test_row_interval_is_over_seeds_for_trained_rows_and_over_episodes_for_baselines() -> None:
+    # Two seeds whose means are 10 and 14: the interval is that of the two seed means.
+    row = study._row("m", [[_ep(10), _ep(10)], [_ep(14), _ep(14)]], "SingleTurn")
+    assert row[4] == "12.0 [10.0, 14.0] / 15" and row[5] == "0%"
+    # One group (a baseline): the bootstrap runs over its episodes, so equal episodes give a point.
+    assert study._row("b", [[_ep(8)] * 5], "SingleTurn")[4] == "8.0 [8.0, 8.0] / 15"
+    spread = study._row("b", [[_ep(5), _ep(15)] * 10], "SingleTurn")[4]
+    lo, hi = (float(x) for x in spread.split("[")[1].split("]")[0].split(","))
+    assert 5 < lo < 10 < hi < 15
+    assert study._row("f", [[_ep(15)] * 3], "SingleTurn")[5] == "100%"
+
+
+def test_learning_curve_bins_by_env_steps_and_carries_empty_bins() -> None:
+    points = [SimpleNamespace(step=s, value=v) for s, v in ((10, 4.0), (20, 6.0), (95, 12.0))]
+    client = SimpleNamespace(get_metric_history=lambda run_id, key: points)
+    run = SimpleNamespace(info=SimpleNamespace(run_id="r"))
+    curve = study.learning_curve(client, run, "SingleTurn", budget=100, bins=4)
+    np.testing.assert_allclose(curve, [5.0, 5.0, 5.0, 12.0])  # bins 2 and 3 had no episode end
+
+
+def test_row_refuses_no_seeds() -> None:
+    with pytest.raises(ValueError):
+        study._row("m", [], "SingleTurn")
