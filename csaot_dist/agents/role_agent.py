@@ -98,9 +98,6 @@ class StepOutput:
     experts: torch.Tensor | None  # [B, K] chosen experts (None without MoP)
     visibility: torch.Tensor | None = None  # [B] logit of "target visible" (supervised detection only)
 
-    def mean(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-        return low + (high - low) * self.alpha / (self.alpha + self.beta)
-
 
 @dataclass
 class EvalOutput:

@@ -51,6 +51,7 @@ class _Slot:
         self.roles = roles
         self.obs: dict[str, Any] | None = None
         self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
+        self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
         self.episode_id = 0
@@ -138,27 +139,28 @@ class Sampler:
         with torch.no_grad():
             outs = self.policy.act_batch([s.obs for s in slots], [s.state for s in slots], [s.start for s in slots],
                                          deterministic=False, epsilon=self.epsilon, rng=self.rng,
-                                         privileged=[self._privileged(s) for s in slots])
+                                         privileged=[s.privileged for s in slots])
         for slot, out in zip(slots, outs, strict=True):
             slot.pending_out = out
         self.timings["inference_s"] += time.perf_counter() - t
 
-    def _privileged(self, slot: _Slot) -> np.ndarray:
-        return privileged_vector(slot.info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
+    def _observe(self, slot: _Slot, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        slot.obs, slot.info = obs, info
+        slot.privileged = privileged_vector(info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
 
     def _reset_slot(self, slot: _Slot) -> None:
         # A distinct, reproducible seed per episode of this slot.
         seed = slot.seed + 7919 * slot.resets
         slot.resets += 1
         try:
-            slot.obs, slot.info = slot.adapter.reset(seed)
+            self._observe(slot, *slot.adapter.reset(seed))
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
             self.env_errors += 1
             log.exception("env reset failed on map %s (error %d); rebuilding the env", slot.adapter.map_name,
                           self.env_errors)
             slot.adapter.close()
             slot.adapter = MethodEnv(self.cfg, slot.map_source)
-            slot.obs, slot.info = slot.adapter.reset(seed + 1)
+            self._observe(slot, *slot.adapter.reset(seed + 1))
         slot.state = self.policy.initial_state()
         slot.start = True
         slot.ep_len, slot.ep_return = 0, 0.0
@@ -250,7 +252,7 @@ class Sampler:
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
         vec = obs_vector(slot.obs)
-        truth, priv = truth_vector(slot.info), self._privileged(slot)
+        truth, priv = truth_vector(slot.info), slot.privileged
         for r in self.roles:
             b = slot.buf[r]
             b["frame"].append(slot.obs["frame"])
@@ -280,7 +282,8 @@ class Sampler:
             slot.episode_id += 1
             self._reset_slot(slot)
         else:
-            slot.obs, slot.info, slot.state, slot.start = next_obs, info, out.state, False
+            self._observe(slot, next_obs, info)
+            slot.state, slot.start = out.state, False
 
     def close(self) -> None:
         for slot in self.slots:
