@@ -84,6 +84,20 @@ class EpisodeRandomization(_Section):
         return cls(target_speed=0.2, start_along=2.0, start_across=0.5, obstacle_phase=True)
 
 
+class RouteStart(_Section):
+    """Start-state curriculum (training): a share of episodes begin at a seeded point along the target's
+    route, the tracker a gap behind it on the route, both heading along it at their start speeds (a chase
+    configuration), so that a policy meets the bends from its first steps instead of only after it has
+    learned to survive the straight before them. Off by default; evaluation always starts at the map's start."""
+
+    probability: float = Field(0.0, ge=0, le=1, description="Share of episodes that start along the route (0: none).")
+    max_fraction: float = Field(
+        0.9, gt=0, le=1, description="The target starts U(0, x) of the route's length along it (0 = the map's start).")
+    gap: float = Field(
+        6.0, ge=4.0, description="Metres along the route from the tracker's centre back from the target's (>= 4: the "
+        "bodies never overlap).")
+
+
 class EnvConfig(_Section):
     map: str = Field("SingleTurn", description="A shipped map name or a path to a map-spec YAML.")
     frame_size: tuple[int, int] = Field((84, 84), description="Camera frame (height, width) in pixels.")
@@ -104,6 +118,8 @@ class EnvConfig(_Section):
     randomize: EpisodeRandomization = Field(
         default_factory=EpisodeRandomization, description="Per-episode variation of the map (all off by default)."
     )
+    route_start: RouteStart = Field(
+        default_factory=RouteStart, description="Start-state curriculum: episodes that begin along the route (training only).")
 
 
 # ------------------------------------------------------------------------------------------ agents
@@ -156,6 +172,21 @@ class CriticConfig(_Section):
     hidden: int = Field(128, ge=1, description="Width of the separate critic's MLP.")
 
 
+class TeacherConfig(_Section):
+    """Teacher–student (a *-gt switch): the privileged scripted ``FollowTarget`` labels every state the
+    student visits (DAgger's labelling; the student always acts, DAgger's β = 0 after its first round),
+    and navigation's PPO loss adds the imitation term ``coef · Σ((mean − teacher) / bound)²`` on its Beta
+    mean, decaying linearly to 0 over ``decay_steps`` env steps of learner data; from then on plain PPO
+    fine-tunes what was imitated. The student reads only the paper's observations; the teacher reads
+    the poses."""
+
+    enabled: bool = Field(False, description="Label the student's states with FollowTarget's actions (*-gt only).")
+    distance: float = Field(6.0, gt=0, description="FollowTarget's following gap in metres (SharpLoop: 7).")
+    coef: float = Field(1.0, gt=0, description="Initial weight of the imitation term in navigation's loss.")
+    decay_steps: int | None = Field(
+        30_000, ge=1, description="Env steps of learner data over which the weight falls linearly to 0 (None: constant).")
+
+
 PAPER_METHODS = ("csaot", "single")
 GT_METHODS = ("csaot-gt", "single-gt")
 
@@ -175,6 +206,7 @@ class AgentsConfig(_Section):
         "ppo", description="How detection, movement and obstacle learn: ppo on their task rewards (the paper), or "
         "supervised regression on the ground truth of the frame they see (csaot-gt only).")
     critic: CriticConfig = Field(default_factory=CriticConfig)
+    teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
 
     @property
@@ -191,7 +223,8 @@ class AgentsConfig(_Section):
         if self.paper_faithful:
             used = [name for name, on in (("agents.first_layer=supervised", self.first_layer == "supervised"),
                                           ("agents.critic.privileged=true", self.critic.privileged),
-                                          ("agents.encoder.kind=pretrained", self.encoder.kind == "pretrained"))
+                                          ("agents.encoder.kind=pretrained", self.encoder.kind == "pretrained"),
+                                          ("agents.teacher.enabled=true", self.teacher.enabled))
                     if on]
             if used:
                 raise ValueError(f"method {self.method!r} is the paper-faithful method and uses no ground truth; "
@@ -221,7 +254,17 @@ class PPOConfig(_Section):
     target_kl: float | None = Field(
         0.05, gt=0, description="Stop an update's epochs once the approx-KL of a minibatch exceeds this (None: never).")
     value_coef: float = Field(0.5, ge=0)
-    entropy_coef: float = Field(0.01, ge=0)
+    agac_coef: float = Field(
+        0.0, ge=0, description="AGAC directed exploration for navigation (ppo/agac.py): weight c of the advantage bonus "
+        "c·(log π_old(a) − log π_adv(a)) from an adversary that imitates the actor (0: off; no privileged input).")
+    agac_decay_steps: int | None = Field(
+        None, ge=1, description="Env steps of learner data over which agac_coef falls linearly to 0 (None: constant).")
+    agac_hidden: int = Field(64, ge=1, description="Width of the AGAC adversary's MLP.")
+    entropy_coef: float = Field(0.01, ge=0, description="Entropy bonus (the schedule's start when entropy_decay_steps is set).")
+    entropy_coef_final: float = Field(0.0, ge=0, description="Entropy bonus at the end of the schedule.")
+    entropy_decay_steps: int | None = Field(
+        None, ge=1, description="Env steps of learner data over which the bonus moves linearly from entropy_coef to "
+        "entropy_coef_final, then stays (None: constant entropy_coef).")
     max_grad_norm: float = Field(0.5, gt=0)
     normalize_advantages: bool = True
     normalize_returns: bool = Field(

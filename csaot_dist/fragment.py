@@ -19,7 +19,8 @@ import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "2"  # 2: logprob_pi, truth and privileged added (issue 11)
+SCHEMA_VERSION = "3"  # 2: logprob_pi, truth and privileged added (issue 11); 3: teacher (issue 12)
+TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 
 
 class FragmentError(ValueError):
@@ -49,6 +50,7 @@ class Fragment:
     episode_id: np.ndarray  # [T] int64: worker-local episode counter (stats, de-duplication)
     truth: np.ndarray  # [T, 6] float32: ground truth of each step's frame (``env.truth.truth_vector``)
     privileged: np.ndarray  # [T, P] float32: simulator state for a privileged critic (``env.truth.privileged_vector``)
+    teacher: np.ndarray  # [T, 2] float32: the teacher's navigation action for each step's state (zeros without one)
 
     @property
     def length(self) -> int:
@@ -97,7 +99,7 @@ class Fragment:
             "logprob": (np.float32, 1), "logprob_pi": (np.float32, 1), "value": (np.float32, 1), "reward": (np.float32, 1), "done": (np.bool_, 1),
             "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
             "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
-            "truth": (np.float32, 2), "privileged": (np.float32, 2),
+            "truth": (np.float32, 2), "privileged": (np.float32, 2), "teacher": (np.float32, 2),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)
@@ -112,6 +114,8 @@ class Fragment:
             raise FragmentError(f"truth: expected [T, {TRUTH_DIM}], got {self.truth.shape}")
         if self.privileged.shape[1] != PRIVILEGED_DIM:
             raise FragmentError(f"privileged: expected [T, {PRIVILEGED_DIM}], got {self.privileged.shape}")
+        if self.teacher.shape[1] != TEACHER_DIM:
+            raise FragmentError(f"teacher: expected [T, {TEACHER_DIM}], got {self.teacher.shape}")
         if self.vec.shape[1] != 3:
             raise FragmentError(f"vec: expected [T, 3], got {self.vec.shape}")
         if self.frame.shape[3] != 3:

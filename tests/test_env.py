@@ -257,7 +257,7 @@ def test_randomize_off_is_todays_reset_exactly():
     np.testing.assert_allclose(info["tracker_pose"], [x + dx, y + dy, yaw + dyaw], atol=1e-5)
     assert info["episode_params"] == {"start_jitter": [dx, dy, dyaw], "target_speed_scale": 1.0,
                                       "target_speed": env.map_spec.target.speed, "start_along": 0.0,
-                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3}
+                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3, "route_start": None}
     assert env.world.driver.cruise == env.map_spec.target.speed
     for o, spec in zip(env.world.dynamic, env.map_spec.dynamic_obstacles, strict=True):
         pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)
@@ -326,3 +326,64 @@ def test_follower_tracks_single_turn_under_eval_randomization():
         info, lost, terminated, truncated = run_follower(env, seed)
         assert truncated and not terminated and info["episode_length"] == 15, seed
     env.close()
+
+
+def test_route_start_places_a_chase_along_the_route_seeded():
+    """With ``route_start`` on, the target starts at the drawn arc length of its route, the tracker behind
+    it facing it (the target in the first frame), never inside anything; the same seed, the same start."""
+    from csaot_dist.config import RouteStart
+
+    env = TrackingEnv("SimpleLoop", frame_size=(32, 32), start_jitter=0.0,
+                      route_start=RouteStart(probability=1.0, max_fraction=0.9, gap=6.0))
+    route = env.world.driver.route
+    starts = []
+    for seed in range(10):
+        obs, info = env.reset(seed=seed)
+        s = info["episode_params"]["route_start"]
+        assert s is not None and 0.0 <= s <= 0.9 * route.length
+        starts.append(s)
+        np.testing.assert_allclose(info["target_pose"][:2], route.point_at(s), atol=1e-4)
+        assert info["target_pose"][2] == pytest.approx(route.heading_at(s), abs=1e-4)
+        assert env.world.driver.progress == pytest.approx(s)
+        # On a straight the gap is the route gap; across a bend the chord is shorter, never overlapping.
+        assert MIN_START_GAP - 1e-6 <= info["target_distance"] <= 6.0 + 1e-4 and not info["collision"]
+        x, y, yaw = info["tracker_pose"]
+        tx, ty, _ = info["target_pose"]
+        assert abs(np.arctan2(ty - y, tx - x) - yaw) < 1e-3  # facing the target
+        assert info["target_visible"]
+        obs2, info2 = env.reset(seed=seed)
+        assert info2["episode_params"] == info["episode_params"] and np.array_equal(obs2["frame"], obs["frame"])
+    assert len(set(starts)) == len(starts) and max(starts) - min(starts) > 0.3 * route.length
+    env.close()
+
+
+def test_route_start_share_and_open_route_start():
+    from csaot_dist.config import RouteStart
+
+    env = TrackingEnv("SingleTurn", frame_size=(16, 16), start_jitter=0.0,
+                      route_start=RouteStart(probability=0.5, max_fraction=0.5, gap=8.0))
+    draws = [env.reset(seed=seed)[1]["episode_params"]["route_start"] for seed in range(40)]
+    mid = [d for d in draws if d is not None]
+    assert 10 <= len(mid) <= 30  # about half the episodes start along the route
+    # Near an open route's start the tracker stands on the first segment extended backwards.
+    for seed in range(40):
+        _, info = env.reset(seed=seed)
+        s = info["episode_params"]["route_start"]
+        if s is not None and s < 8.0:
+            x0, y0 = env.world.driver.route.points[0]
+            h = env.world.driver.route.heading_at(0.0)
+            np.testing.assert_allclose(info["tracker_pose"][:2], [x0 + (s - 8.0) * np.cos(h), y0 + (s - 8.0) * np.sin(h)],
+                                       atol=1e-4)
+            break
+    else:
+        pytest.fail("no route start within the gap of the start in 40 seeds")
+    env.close()
+
+
+def test_evaluation_never_uses_the_route_start_curriculum():
+    from csaot_dist.config import Config, RouteStart
+    from csaot_dist.evaluate.evaluate import with_randomization
+
+    cfg = Config(env=EnvConfig(route_start=RouteStart(probability=1.0)))
+    for randomize in (True, False):
+        assert with_randomization(cfg, randomize).env.route_start.probability == 0.0

@@ -12,7 +12,7 @@ import torch
 from csaot_dist.agents import Policy, build_role_agent, obs_vector
 from csaot_dist.config import Config, config_from_dict
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
-from csaot_dist.fragment import Fragment
+from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.ppo import PPOLearner, gae
 
 FRAME = (36, 36)
@@ -123,6 +123,7 @@ class Collector:
             start=np.array(cols["start"]), h0=h0, c0=c0, bootstrap_value=np.array([boot], np.float32),
             policy_version=np.full(self.T, version, np.int64), episode_id=np.asarray(cols["episode_id"], np.int64),
             truth=np.zeros((self.T, TRUTH_DIM), np.float32), privileged=np.zeros((self.T, PRIVILEGED_DIM), np.float32),
+            teacher=np.zeros((self.T, TEACHER_DIM), np.float32),
         )
 
 

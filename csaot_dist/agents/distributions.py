@@ -62,6 +62,14 @@ class BoxBeta:
                    + (a + b - 2.0) * torch.digamma(a + b))
         return per_dim.sum(-1) + self.log_scale
 
+    def kl(self, other: "BoxBeta") -> torch.Tensor:
+        """KL(self ‖ other) over the same box, summed over dimensions -> [...] (the affine map cancels)."""
+        a1, b1, a2, b2 = self.alpha, self.beta, other.alpha, other.beta
+        lbeta = lambda a, b: torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b)  # noqa: E731
+        per_dim = (lbeta(a2, b2) - lbeta(a1, b1) + (a1 - a2) * torch.digamma(a1) + (b1 - b2) * torch.digamma(b1)
+                   + (a2 - a1 + b2 - b1) * torch.digamma(a1 + b1))
+        return per_dim.sum(-1)
+
 
 def log_prob_np(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, action: np.ndarray) -> float:
     """``BoxBeta.log_prob`` for one action, in float64 plain Python: at batch size 1 this is ~10× cheaper

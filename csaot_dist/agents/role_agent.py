@@ -108,6 +108,10 @@ class EvalOutput:
     experts: torch.Tensor | None  # [B, T, K] chosen experts (None without MoP)
     mean: torch.Tensor  # [B, T, A] the Beta means in env units (the supervised estimate)
     visibility: torch.Tensor | None  # [B, T] visibility logit (supervised detection only)
+    alpha: torch.Tensor | None = None  # [B, T, A] the policy's Beta parameters
+    beta: torch.Tensor | None = None
+    core: torch.Tensor | None = None  # [B, T, C] memory output, and the MLP's input [B, T, D]: what an
+    inputs: torch.Tensor | None = None  # AGAC adversary reads (detached there)
 
 
 class RoleAgent(nn.Module):
@@ -144,6 +148,7 @@ class RoleAgent(nn.Module):
                 else:
                     nn.init.zeros_(p)
         core = agents_cfg.lstm_hidden if agents_cfg.use_lstm else h
+        self.core_dim, self.input_dim = core, agents_cfg.encoder.feature_dim + 3 + self.extra_dim
 
         self.use_mop = agents_cfg.use_mop and base_method(self.method) == "csaot"
         out = 2 * self.action_dim  # α and β per action dimension
@@ -266,6 +271,8 @@ class RoleAgent(nn.Module):
             experts=None if experts is None else experts.view(B, T, -1),
             mean=(self.low + (self.high - self.low) * alpha / (alpha + beta)).view(B, T, -1),
             visibility=None if vis is None else vis.view(B, T),
+            alpha=alpha.view(B, T, -1), beta=beta.view(B, T, -1),
+            core=z.view(B, T, -1), inputs=inputs.view(B, T, -1),
         )
 
     # ------------------------------------------------------------------------------------ weights

@@ -41,6 +41,10 @@ class Polyline:
     def _segment(self, s: float) -> int:
         return min(max(bisect.bisect_right(self._cum, s) - 1, 0), self.n_segments - 1)
 
+    def segment_at(self, s: float) -> int:
+        """Index of the segment under arc length ``s`` (wrapped or clamped), for :meth:`advance`."""
+        return self._segment(self.wrap(s))
+
     def point_at(self, s: float) -> tuple[float, float]:
         """The point at arc length ``s`` (wrapped or clamped, see :meth:`wrap`)."""
         s = self.wrap(s)

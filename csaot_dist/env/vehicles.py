@@ -95,13 +95,15 @@ class PathDriver:
         self.car, self.route, self.cruise = car, route, speed
         self.segment, self.progress = 0, 0.0
 
-    def reset(self, speed: float | None = None) -> None:
-        """Back to the route's start, cruising at ``speed`` m/s from now on (None: the speed it has)."""
+    def reset(self, speed: float | None = None, start: float = 0.0) -> None:
+        """To arc length ``start`` of the route (0: its start), cruising at ``speed`` m/s from now on
+        (None: the speed it has)."""
         if speed is not None:
             self.cruise = speed
-        self.segment, self.progress = 0, 0.0
-        x, y = self.route.point_at(0.0)
-        self.car.reset(x, y, self.route.heading_at(0.0), self.cruise)
+        self.progress = self.route.wrap(start)
+        self.segment = self.route.segment_at(self.progress)
+        x, y = self.route.point_at(self.progress)
+        self.car.reset(x, y, self.route.heading_at(self.progress), self.cruise)
 
     def drive(self) -> None:
         pose = self.car.pose()

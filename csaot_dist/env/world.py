@@ -10,8 +10,9 @@ camera renders once and the LIDAR scans once.
 ``reset`` draws the episode's variation from the env's seeded generator: the tracker's start jitter
 (``EnvConfig.start_jitter``) and, when ``EnvConfig.randomize`` is on, the target's speed scale, the
 tracker's start shift along and across its heading, and each dynamic obstacle's starting point on
-its path (``episode_params`` records what was drawn). With randomisation off nothing beyond the
-jitter is drawn, so an episode is exactly what it was before randomisation existed.
+its path; then, when ``EnvConfig.route_start`` is on, whether and where along the route the episode
+starts (``episode_params`` records what was drawn). With both off nothing beyond the jitter is
+drawn, so an episode is exactly what it was before either existed.
 """
 
 from __future__ import annotations
@@ -101,35 +102,70 @@ class World:
     def reset(self, rng: np.random.Generator) -> Sensed:
         j = self.cfg.start_jitter
         dx, dy, dyaw = rng.uniform(-j, j), rng.uniform(-j, j), rng.uniform(-j, j) * 0.1
-        x, y, yaw = self.spec.tracker.start
-        x, y = x + dx, y + dy
         r = self.cfg.randomize
-        scale, along, across, phases = 1.0, 0.0, 0.0, [0.0] * len(self.dynamic)
+        scale, u, phases = 1.0, np.zeros(3), [0.0] * len(self.dynamic)
         if r.enabled:
             # Always the same draws in the same order, so turning one option on leaves the others' values.
             u = rng.uniform(-1.0, 1.0, size=3)
             f = rng.uniform(0.0, 1.0, size=len(self.dynamic))
             scale = 1.0 + r.target_speed * float(u[0])
-            along, across = r.start_along * float(u[1]), r.start_across * float(u[2])
-            c, s = math.cos(yaw), math.sin(yaw)
-            tx, ty = self.driver.route.point_at(0.0)
-            gap = (tx - x) * c + (ty - y) * s  # to the target's start, along the start heading
-            along = min(along, max(gap - MIN_START_GAP, 0.0))  # stay behind the target
-            x, y = x + along * c - across * s, y + along * s + across * c
             if r.obstacle_phase:
                 phases = [float(fi) * o.route.length for fi, o in zip(f, self.dynamic, strict=True)]
-        self.tracker.reset(x, y, yaw + dyaw, min(self.spec.tracker.speed, self.cfg.max_speed))
         self.driver.reset(self.spec.target.speed * scale)
         for o, phase in zip(self.dynamic, phases, strict=True):
             o.reset(phase)
+        rs = self.cfg.route_start
+        # Drawn after everything else and only when on, so that configs without it keep their episodes.
+        route_s = None
+        if rs.probability > 0 and rng.uniform() < rs.probability:
+            for _ in range(self.ROUTE_START_TRIES):  # a start inside an obstacle or the target is drawn again
+                route_s = float(rng.uniform(0.0, rs.max_fraction)) * self.driver.route.length
+                along, across = self._place(route_s, dx, dy, dyaw, u)
+                if not self._tracker_in_contact():
+                    break
+            else:
+                route_s = None
+        if route_s is None:
+            along, across = self._place(None, dx, dy, dyaw, u)
         self.episode_params = {
             "start_jitter": [float(dx), float(dy), float(dyaw)], "target_speed_scale": scale,
             "target_speed": self.driver.cruise, "start_along": along, "start_across": across,
-            "obstacle_phase": phases,
+            "obstacle_phase": phases, "route_start": route_s,
         }
+        return self._sense(collision=self._tracker_in_contact())
+
+    ROUTE_START_TRIES = 8
+
+    def _place(self, route_s: float | None, dx: float, dy: float, dyaw: float, u: np.ndarray) -> tuple[float, float]:
+        """Put the target at arc length ``route_s`` of its route (None: the map's start) and the tracker
+        behind it (the map's start, or ``route_start.gap`` back along the route facing the target), then
+        jitter and randomise the tracker's start; returns the (along, across) shift applied."""
+        route, r = self.driver.route, self.cfg.randomize
+        self.driver.reset(start=route_s or 0.0)
+        tx, ty = route.point_at(route_s or 0.0)
+        if route_s is None:
+            x, y, yaw = self.spec.tracker.start
+        else:
+            back = route_s - self.cfg.route_start.gap
+            if route.loop or back >= 0:
+                x, y = route.point_at(back)
+            else:  # an open route's start: extend its first segment backwards
+                h = route.heading_at(0.0)
+                x, y = route.points[0, 0] + back * math.cos(h), route.points[0, 1] + back * math.sin(h)
+            yaw = math.atan2(ty - y, tx - x)  # facing the target: it is in view from the first frame
+        x, y = x + dx, y + dy
+        along, across = r.start_along * float(u[1]), r.start_across * float(u[2])
+        c, s = math.cos(yaw), math.sin(yaw)
+        gap = (tx - x) * c + (ty - y) * s  # to the target, along the start heading
+        along = min(along, max(gap - MIN_START_GAP, 0.0))  # stay behind the target
+        x, y = x + along * c - across * s, y + along * s + across * c
+        self.tracker.reset(x, y, yaw + dyaw, min(self.spec.tracker.speed, self.cfg.max_speed))
+        return along, across
+
+    def _tracker_in_contact(self) -> bool:
         # One zero-length collision pass so that contacts reflect the new poses.
         p.performCollisionDetection(physicsClientId=self.client)
-        return self._sense(collision=bool(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client)))
+        return bool(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client))
 
     def step(self, accel: float, steer_left: float) -> Sensed:
         """Drive the tracker for one decision step: ``accel`` m/s², front-wheel angle ``steer_left`` rad (+ = left)."""

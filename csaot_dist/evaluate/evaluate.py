@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from csaot_dist.agents.role_agent import roles_for
-from csaot_dist.config import Config, ConfigError, EpisodeRandomization, config_from_dict
+from csaot_dist.config import Config, ConfigError, EpisodeRandomization, RouteStart, config_from_dict
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.env.rewards import iou
 from csaot_dist.evaluate.tables import EpisodeResult, MapSummary, episodes_csv, summarize, summary_csv, summary_markdown
@@ -285,8 +285,11 @@ def eval_randomization(randomize: bool | EpisodeRandomization) -> EpisodeRandomi
 
 
 def with_randomization(cfg: Config, randomize: bool | EpisodeRandomization) -> Config:
+    """``cfg`` set up for test episodes: the given randomisation, and every episode from the map's start
+    (a training config's ``env.route_start`` curriculum never reaches a test)."""
     data = cfg.model_dump(mode="json")
     data["env"]["randomize"] = eval_randomization(randomize).model_dump(mode="json")
+    data["env"]["route_start"] = RouteStart().model_dump(mode="json")
     return config_from_dict(data, "eval config")
 
 

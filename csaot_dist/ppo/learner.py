@@ -23,6 +23,12 @@ PPO: its Beta mean regresses the ground truth of the frame it saw (``fragment.tr
 L1 box loss on visible frames plus a visibility BCE, movement the L1 (Manhattan) distance of its
 centre, obstacle the L1 distance / range — the objectives of their task rewards, by gradient.
 
+Schedules count env steps of this learner's data (``steps_seen``): the entropy bonus may move linearly
+from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, and with ``agents.teacher`` (``*-gt``) the
+navigation loss adds ``coef · Σ((mean − teacher) / bound)²``, the squared gap between its Beta mean and
+the scripted teacher's action on the same state (``fragment.teacher``), its weight falling linearly to 0:
+imitation first, PPO fine-tuning after.
+
 Defaults versus the paper preset (``configs/paper/*.yaml``): the defaults use lr 3e-4 (the usual Adam
 rate for PPO with a CNN + LSTM; 3e-3 often destabilises such models), ε = 0 (with ε = 0.99 almost every
 early action is uniform, so π_θ/μ is far from 1 and mostly clipped — early updates then learn little,
@@ -45,8 +51,9 @@ from torch import nn
 
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.config import Config
-from csaot_dist.env.spaces import FIRST_LAYER
+from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
 from csaot_dist.fragment import Fragment
+from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.gae import gae
 
 CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics (issue 11)
@@ -81,6 +88,7 @@ class Batch:
     c0: torch.Tensor
     truth: torch.Tensor  # [B, T, 6]
     privileged: torch.Tensor  # [B, T, P]
+    teacher: torch.Tensor  # [B, T, 2] the teacher's navigation actions
     features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
 
 
@@ -110,6 +118,13 @@ class RunningMoments:
         self.mean, self.var, self.count = (float(x) for x in v)
 
 
+def linear_schedule(start: float, end: float, steps: int | None, t: int) -> float:
+    """``start`` moving linearly to ``end`` over ``steps`` (then ``end``); ``start`` when ``steps`` is None."""
+    if steps is None:
+        return start
+    return start + (end - start) * min(t / steps, 1.0)
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1)
 
@@ -133,6 +148,11 @@ class PPOLearner:
         self.agent: RoleAgent = build_role_agent(role, cfg.agents, cfg.env, seed).to(self.device)
         self._params = [p for p in self.agent.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5)
+        self.adversary: Adversary | None = None  # AGAC (ppo.agac_coef), navigation only, learner-only
+        if cfg.ppo.agac_coef > 0 and role == "navigation" and not self.agent.supervised:
+            a = self.agent
+            self.adversary = Adversary(a.input_dim, a.core_dim, a.action_dim, cfg.ppo.agac_hidden).to(self.device)
+            self.adversary_optimizer = torch.optim.Adam(self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
         self.version = 0
         self.epsilon = float(cfg.ppo.epsilon_greedy)
         self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
@@ -166,17 +186,22 @@ class PPOLearner:
                                      batch.start[idx], batch.h0[idx], batch.c0[idx], generator=self._gen,
                                      privileged=batch.privileged[idx] if agent.privileged_dim else None,
                                      backbone_features=None if batch.features is None else batch.features[idx])
+                adversary_loss = None
                 if agent.supervised:
                     loss, parts = self._supervised_loss(out, batch.truth[idx], mask)
                     loss = ppo.supervised_coef * loss + out.load_balance_loss
                     kl = 0.0
                 else:
-                    loss, parts = self._ppo_loss(out, batch, idx, mask)
+                    loss, parts, adversary_loss = self._ppo_loss(out, batch, idx, mask)
                     kl = parts["approx_kl"]
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = nn.utils.clip_grad_norm_(self._params, ppo.max_grad_norm)
                 self.optimizer.step()
+                if adversary_loss is not None:  # its own optimizer: never part of the actor's norm clip
+                    self.adversary_optimizer.zero_grad(set_to_none=True)
+                    adversary_loss.backward()
+                    self.adversary_optimizer.step()
 
                 with torch.no_grad():
                     for k, v in parts.items():
@@ -212,6 +237,25 @@ class PPOLearner:
         metrics["epsilon"] = self.epsilon
         return metrics
 
+    @property
+    def entropy_coef(self) -> float:
+        ppo = self.cfg.ppo
+        return linear_schedule(ppo.entropy_coef, ppo.entropy_coef_final, ppo.entropy_decay_steps, self.steps_seen)
+
+    @property
+    def agac_coef(self) -> float:
+        ppo = self.cfg.ppo
+        return linear_schedule(ppo.agac_coef, 0.0, ppo.agac_decay_steps, self.steps_seen)
+
+    @property
+    def teacher_on(self) -> bool:
+        return self.cfg.agents.teacher.enabled and self.role == "navigation"
+
+    @property
+    def teacher_coef(self) -> float:
+        t = self.cfg.agents.teacher
+        return linear_schedule(t.coef, 0.0, t.decay_steps, self.steps_seen)
+
     def _decay_epsilon(self, steps: int) -> None:
         ppo = self.cfg.ppo
         before = self.steps_seen // ppo.epsilon_decay_steps if ppo.epsilon_decay_steps else 0
@@ -219,7 +263,9 @@ class PPOLearner:
         n = (self.steps_seen // ppo.epsilon_decay_steps - before) if ppo.epsilon_decay_steps else 1
         self.epsilon = max(ppo.epsilon_min, self.epsilon * ppo.epsilon_decay**n)
 
-    def _ppo_loss(self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def _ppo_loss(self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor
+                  ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor | None]:
+        """(PPO loss, its metrics, the AGAC adversary's loss or None)."""
         ppo = self.cfg.ppo
         adv = batch.advantage[idx]
         if ppo.normalize_advantages:
@@ -227,6 +273,19 @@ class PPOLearner:
             std = _masked_mean((adv - mean) ** 2, mask).sqrt()
             adv = (adv - mean) / (std + 1e-8)
         old_pi, mu = batch.logprob_pi[idx], batch.logprob[idx]
+        agac: dict[str, float] = {}
+        adversary_loss = None
+        if self.adversary is not None:
+            actor = self.agent.distribution(out.alpha.flatten(0, 1), out.beta.flatten(0, 1))
+            adversary = self.agent.distribution(*self.adversary(out.inputs.flatten(0, 1), out.core.flatten(0, 1)))
+            bonus, kl_adv = agac_terms(actor, adversary, batch.action[idx].flatten(0, 1), old_pi.flatten(0, 1))
+            bonus, kl_adv = bonus.view_as(adv), kl_adv.view_as(adv)
+            c = self.agac_coef
+            # After the normalisation, so that c is in advantage standard deviations per nat whatever
+            # the reward scale (the paper adds it before; its rewards are in [0, 1]).
+            adv = adv + c * bonus
+            adversary_loss = _masked_mean(kl_adv, mask)
+            agac = {"agac_coef": c, "agac_bonus": _masked_mean(bonus, mask).item(), "adversary_kl": adversary_loss.item()}
         rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
         logratio = out.logprob - old_pi
         ratio = logratio.exp()
@@ -241,15 +300,27 @@ class PPOLearner:
             value_err = torch.max(value_err, (clipped - ret) ** 2)
         value_loss = 0.5 * _masked_mean(value_err, mask)
         entropy = _masked_mean(out.entropy, mask)
-        loss = policy_loss + ppo.value_coef * value_loss - ppo.entropy_coef * entropy + out.load_balance_loss
+        entropy_coef = self.entropy_coef
+        loss = policy_loss + ppo.value_coef * value_loss - entropy_coef * entropy + out.load_balance_loss
+        teacher = {}
+        if self.teacher_on:
+            # Imitation of the teacher's labels on the student's own states (agents.teacher).
+            err = (((out.mean - batch.teacher[idx]) / NAV_BOUND) ** 2).sum(-1)
+            imitation = _masked_mean(err, mask)
+            coef = self.teacher_coef
+            loss = loss + coef * imitation
+            with torch.no_grad():
+                steer_gap = (out.mean[..., 1] - batch.teacher[idx][..., 1]).abs()
+                teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef,
+                           "teacher_steer_agreement": _masked_mean((steer_gap < 0.1).float(), mask).item()}
         with torch.no_grad():
-            parts = {
+            parts = {**teacher, **agac, "entropy_coef": entropy_coef,
                 "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
                 "approx_kl": _masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
                 "clip_fraction": _masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
                 "is_weight": _masked_mean(rho, mask).item(),
             }
-        return loss, parts
+        return loss, parts, adversary_loss
 
     def _supervised_loss(self, out, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Regression of the Beta mean on the true labels of each step's frame (see the module doc)."""
@@ -319,6 +390,7 @@ class PPOLearner:
             c0=torch.from_numpy(np.stack([f.c0 for f in fragments])).to(self.device),
             truth=stack([f.truth for f in fragments]),
             privileged=stack([f.privileged for f in fragments]),
+            teacher=stack([f.teacher for f in fragments]),
             features=features,
         )
 
@@ -340,6 +412,8 @@ class PPOLearner:
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": self._rng.bit_generator.state,
             "torch_rng": self._gen.get_state(),
+            **({"adversary": self.adversary.state_dict(), "adversary_optimizer": self.adversary_optimizer.state_dict()}
+               if self.adversary is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -358,7 +432,13 @@ class PPOLearner:
             self.agent.load_role_weights(state["model"])
         except ValueError as e:
             raise CheckpointError(f"checkpoint does not fit the config's {self.role} agent: {e}") from None
+        if (self.adversary is not None) != ("adversary" in state):
+            raise CheckpointError(f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "
+                                  f"config's ppo.agac_coef is {self.cfg.ppo.agac_coef}")
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.adversary is not None:
+            self.adversary.load_state_dict(state["adversary"])
+            self.adversary_optimizer.load_state_dict(state["adversary_optimizer"])
         self.version = int(state["version"])
         self.epsilon = float(state["epsilon"])
         self.steps_seen = int(state["steps_seen"])

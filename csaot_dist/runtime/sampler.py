@@ -26,7 +26,8 @@ import torch
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
-from csaot_dist.fragment import Fragment
+from csaot_dist.env.scripted import FollowTarget
+from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.runtime.stats import EpisodeStat
 
@@ -52,6 +53,8 @@ class _Slot:
         self.obs: dict[str, Any] | None = None
         self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
         self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
+        self.teacher: FollowTarget | None = None  # agents.teacher: labels each observation once, in order
+        self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
         self.episode_id = 0
@@ -86,6 +89,9 @@ class Sampler:
             _Slot(MethodEnv(cfg, maps[i % len(maps)]), self.roles, maps[i % len(maps)], seed + 104729 * i)
             for i in range(cfg.runtime.envs_per_worker)
         ]
+        if cfg.agents.teacher.enabled:
+            for slot in self.slots:
+                slot.teacher = FollowTarget(cfg.env.control_period, cfg.agents.teacher.distance)
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
         self.timings = {"inference_s": 0.0, "env_s": 0.0, "weights_s": 0.0}
@@ -147,11 +153,15 @@ class Sampler:
     def _observe(self, slot: _Slot, obs: dict[str, Any], info: dict[str, Any]) -> None:
         slot.obs, slot.info = obs, info
         slot.privileged = privileged_vector(info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
+        if slot.teacher is not None:
+            slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
 
     def _reset_slot(self, slot: _Slot) -> None:
         # A distinct, reproducible seed per episode of this slot.
         seed = slot.seed + 7919 * slot.resets
         slot.resets += 1
+        if slot.teacher is not None:
+            slot.teacher.reset()
         try:
             self._observe(slot, *slot.adapter.reset(seed))
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
@@ -171,7 +181,7 @@ class Sampler:
         zero = self.policy.initial_state()
         slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
                                           "reward", "done", "terminated", "start", "policy_version", "episode_id",
-                                          "truth", "privileged")} for r in self.roles}
+                                          "truth", "privileged", "teacher")} for r in self.roles}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
             slot.h0[r], slot.c0[r] = np.asarray(h, np.float32).copy(), np.asarray(c, np.float32).copy()
@@ -199,6 +209,7 @@ class Sampler:
                 episode_id=np.asarray(b["episode_id"], np.int64),
                 truth=np.asarray(b["truth"], np.float32).reshape(-1, TRUTH_DIM),
                 privileged=np.asarray(b["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
+                teacher=np.asarray(b["teacher"], np.float32).reshape(-1, TEACHER_DIM),
             ))
             self.seq[r] += 1
         return frags
@@ -263,6 +274,7 @@ class Sampler:
             b["logprob_pi"].append(out.logprob_pi[r])
             b["truth"].append(truth)
             b["privileged"].append(priv)
+            b["teacher"].append(slot.teacher_action)
             b["value"].append(out.value[r])
             b["reward"].append(rewards[r])
             b["done"].append(done)

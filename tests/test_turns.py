@@ -1,0 +1,200 @@
+"""The ways past the bends (issue 12): the entropy schedule, and the teacher–student switch (FollowTarget
+labels the student's states, navigation imitates them with a decaying weight). The start-state
+curriculum (``env.route_start``) is tested with the env (tests/test_env.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from csaot_dist.config import ConfigError, config_from_dict
+from csaot_dist.env.scripted import FollowTarget
+from csaot_dist.fragment import Fragment
+from csaot_dist.ppo import PPOLearner
+from csaot_dist.ppo.learner import linear_schedule
+from tests.test_ppo import _fragments, small_config
+
+
+def _single_gt(teacher: dict | None = None, **ppo: object):
+    base = small_config(**ppo)
+    agents = {**base.agents.model_dump(), "method": "single-gt"}
+    if teacher is not None:
+        agents["teacher"] = teacher
+    return config_from_dict({**base.model_dump(), "agents": agents})
+
+
+def test_linear_schedule_by_hand() -> None:
+    assert linear_schedule(0.03, 0.0, None, 10**9) == 0.03
+    assert linear_schedule(0.03, 0.01, 100, 0) == pytest.approx(0.03)
+    assert linear_schedule(0.03, 0.01, 100, 50) == pytest.approx(0.02)
+    assert linear_schedule(0.03, 0.01, 100, 100) == pytest.approx(0.01)
+    assert linear_schedule(0.03, 0.01, 100, 250) == pytest.approx(0.01)
+
+
+def test_entropy_bonus_follows_its_schedule_in_env_steps() -> None:
+    cfg = small_config(entropy_coef=0.04, entropy_coef_final=0.0, entropy_decay_steps=64)
+    learner = PPOLearner("movement", cfg)
+    m = learner.update(_fragments(cfg, "movement", 2))  # 32 steps seen after this update
+    assert m["entropy_coef"] == pytest.approx(0.04)  # the schedule's value when the update ran
+    assert learner.entropy_coef == pytest.approx(0.02)
+    learner.update(_fragments(cfg, "movement", 4))
+    assert learner.entropy_coef == 0.0
+    assert PPOLearner("movement", small_config(entropy_coef=0.02)).entropy_coef == 0.02  # no schedule: constant
+
+
+def test_the_teacher_is_refused_in_paper_faithful_methods() -> None:
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.enabled=true need method csaot-gt"):
+        config_from_dict({"agents": {"method": "csaot", "teacher": {"enabled": True}}})
+    assert config_from_dict({"agents": {"method": "single-gt", "teacher": {"enabled": True}}}).agents.teacher.enabled
+
+
+def _labelled(cfg, n: int, label: tuple[float, float]) -> list[Fragment]:
+    return [Fragment(**{**f.__dict__, "teacher": np.tile(np.asarray(label, np.float32), (f.length, 1))})
+            for f in _fragments(cfg, "navigation", n)]
+
+
+def _mean_action(learner: PPOLearner, f: Fragment) -> np.ndarray:
+    with torch.no_grad():
+        out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                     torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+    return out.mean[0].numpy()
+
+
+def test_navigation_imitates_the_teacher_and_the_weight_decays() -> None:
+    label = (0.3, -0.35)
+    cfg = _single_gt({"enabled": True, "coef": 2.0, "decay_steps": 10**6}, target_kl=None)
+    learner = PPOLearner("navigation", cfg)
+    frags = _labelled(cfg, 4, label)
+    gap0 = np.abs(_mean_action(learner, frags[0]) - label).mean()
+    losses = [learner.update(frags)["teacher_loss"] for _ in range(30)]
+    gap1 = np.abs(_mean_action(learner, frags[0]) - label).mean()
+    assert losses[-1] < 0.25 * losses[0] and gap1 < 0.3 * gap0, (losses[0], losses[-1], gap0, gap1)
+    # Without the teacher the same updates leave the labels unread.
+    plain = PPOLearner("navigation", _single_gt(target_kl=None))
+    for _ in range(30):
+        m = plain.update(frags)
+    assert "teacher_loss" not in m
+    assert np.abs(_mean_action(plain, frags[0]) - label).mean() > 0.5 * gap0
+    # The weight falls linearly with the env steps of data seen, to 0.
+    decaying = PPOLearner("navigation", _single_gt({"enabled": True, "coef": 1.0, "decay_steps": 128}))
+    assert decaying.update(frags)["teacher_coef"] == pytest.approx(1.0)
+    assert decaying.teacher_coef == pytest.approx(0.5)  # 64 of 128 steps
+    decaying.update(frags)
+    assert decaying.teacher_coef == 0.0
+
+
+def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
+    """The label stored with step t is FollowTarget's action for the state of step t, the teacher fed every
+    observation of the episode in order (its trail) and reset at each episode start."""
+    from csaot_dist.runtime import sampler as sampler_mod
+
+    calls: list[tuple[float, np.ndarray]] = []
+
+    class Recording(FollowTarget):
+        def reset(self) -> None:
+            super().reset()
+            calls.append((float("nan"), np.full(2, np.nan, np.float32)))
+
+        def act(self, obs, info):
+            a = super().act(obs, info)
+            calls.append((float(obs["speed"][0]), a))
+            return a
+
+    cfg = config_from_dict({
+        "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+        "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8,
+                   "mop": {"hidden": 8}, "teacher": {"enabled": True, "distance": 6.0}},
+        "runtime": {"envs_per_worker": 1, "fragment_length": 24},
+    })
+    orig = sampler_mod.FollowTarget
+    sampler_mod.FollowTarget = Recording
+    try:
+        s = sampler_mod.Sampler(cfg, "w0", seed=3)
+        batch = s.sample()
+    finally:
+        sampler_mod.FollowTarget = orig
+    (frag,) = batch.fragments
+    # Replay the recorded calls: each reset starts an episode; each act labels the next stored step.
+    labels, speeds, starts = [], [], []
+    new_episode = False
+    for speed, a in calls:
+        if np.isnan(speed):
+            new_episode = True
+            continue
+        labels.append(a)
+        speeds.append(speed)
+        starts.append(new_episode)
+        new_episode = False
+    T = frag.length
+    np.testing.assert_array_equal(frag.teacher, np.stack(labels[:T]))
+    np.testing.assert_allclose(frag.vec[:, 0], speeds[:T], atol=1e-6)
+    np.testing.assert_array_equal(frag.start, starts[:T])
+    assert np.abs(frag.teacher).max() <= 0.5 and np.abs(frag.teacher).sum() > 0
+    s.close()
+
+
+# ------------------------------------------------------------------------------------------ AGAC
+def test_box_beta_kl_matches_torch() -> None:
+    from torch.distributions import Beta, kl_divergence
+
+    from csaot_dist.agents.distributions import BoxBeta
+
+    g = torch.Generator().manual_seed(0)
+    a1, b1, a2, b2 = (torch.rand(5, 2, generator=g) * 5 + 0.5 for _ in range(4))
+    low, high = torch.tensor([-0.5, -0.5]), torch.tensor([0.5, 0.5])
+    ours = BoxBeta(a1, b1, low, high).kl(BoxBeta(a2, b2, low, high))
+    torch.testing.assert_close(ours, kl_divergence(Beta(a1, b1), Beta(a2, b2)).sum(-1))
+    assert torch.all(BoxBeta(a1, b1, low, high).kl(BoxBeta(a1, b1, low, high)).abs() < 1e-6)
+
+
+def _on_policy(learner: PPOLearner, frags: list[Fragment]) -> list[Fragment]:
+    """The fragments relabelled as collected by the learner's own weights (ratio 1 at the first minibatch)."""
+    out = []
+    for f in frags:
+        with torch.no_grad():
+            ev = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                        torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+        lp = ev.logprob[0].numpy().astype(np.float32)
+        out.append(Fragment(**{**f.__dict__, "logprob_pi": lp, "logprob": lp,
+                               "reward": np.zeros_like(f.reward), "value": np.zeros_like(f.value),
+                               "bootstrap_value": np.zeros_like(f.bootstrap_value)}))
+    return out
+
+
+def test_agac_bonus_enters_the_advantage_with_its_weight() -> None:
+    """With zero rewards and values the PPO advantage is 0, so the first minibatch's policy loss at ratio 1
+    is exactly −c · mean(log π_old(a) − log π_adv(a))."""
+    cfg = small_config(agac_coef=0.7, epochs=1, minibatches=1, target_kl=None, normalize_returns=False)
+    cfg = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "method": "single"}})
+    learner = PPOLearner("navigation", cfg)
+    assert learner.adversary is not None
+    frags = _on_policy(learner, _fragments(cfg, "navigation", 2))
+    m = learner.update(frags)
+    assert m["agac_coef"] == 0.7 and m["agac_bonus"] != 0.0
+    assert m["policy_loss"] == pytest.approx(-0.7 * m["agac_bonus"], rel=1e-3, abs=1e-8)
+    # Off: no adversary, no bonus.
+    plain = PPOLearner("navigation", config_from_dict({**cfg.model_dump(), "ppo": {**cfg.ppo.model_dump(), "agac_coef": 0}}))
+    assert plain.adversary is None and "agac_bonus" not in plain.update(_on_policy(plain, frags))
+
+
+def test_agac_adversary_learns_to_predict_the_actor_and_checkpoints(tmp_path) -> None:
+    # Zero rewards and a tiny c: the actor stays (nearly) where it is, so the adversary chases a fixed target.
+    cfg = small_config(agac_coef=1e-6, learning_rate=3e-3, target_kl=None)
+    cfg = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "method": "single"}})
+    learner = PPOLearner("navigation", cfg)
+    with torch.no_grad():  # an actor far from the adversary's near-uniform start
+        learner.agent.head[-1].bias.copy_(torch.tensor([3.0, -1.0, 0.0, 2.5]))
+    frags = _on_policy(learner, _fragments(cfg, "navigation", 4))
+    kls = [learner.update(frags)["adversary_kl"] for _ in range(25)]
+    assert kls[0] > 0.1 and kls[-1] < 0.2 * kls[0], (kls[0], kls[-1])
+    learner.save(tmp_path / "nav.pt")
+    again = PPOLearner.load(tmp_path / "nav.pt", cfg)
+    for k, v in learner.adversary.state_dict().items():
+        torch.testing.assert_close(again.adversary.state_dict()[k], v)
+    # A checkpoint without an adversary does not load into a config that needs one (and back).
+    from csaot_dist.ppo.learner import CheckpointError
+
+    off = config_from_dict({**cfg.model_dump(), "ppo": {**cfg.ppo.model_dump(), "agac_coef": 0}})
+    with pytest.raises(CheckpointError, match="AGAC adversary"):
+        PPOLearner.load(tmp_path / "nav.pt", off)
