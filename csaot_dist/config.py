@@ -173,15 +173,19 @@ class CriticConfig(_Section):
 
 
 class TeacherConfig(_Section):
-    """Teacher–student (a *-gt switch): the privileged scripted ``FollowTarget`` labels every state the
+    """Teacher–student (a *-gt switch): a privileged scripted driver (``kind``) labels every state the
     student visits (DAgger's labelling; the student always acts, DAgger's β = 0 after its first round),
     and navigation's PPO loss adds the imitation term ``coef · Σ((mean − teacher) / bound)²`` on its Beta
-    mean, decaying linearly to 0 over ``decay_steps`` env steps of learner data; from then on plain PPO
-    fine-tunes what was imitated. The student reads only the paper's observations; the teacher reads
+    mean, decaying linearly to 0 over ``decay_steps`` env steps of learner data (``ppo.target_kl``'s early
+    stop is off while the weight is above 0); from then on plain PPO fine-tunes what was imitated. The student reads only the paper's observations; the teacher reads
     the poses."""
 
-    enabled: bool = Field(False, description="Label the student's states with FollowTarget's actions (*-gt only).")
-    distance: float = Field(6.0, gt=0, description="FollowTarget's following gap in metres (SharpLoop: 7).")
+    enabled: bool = Field(False, description="Label the student's states with a scripted teacher's actions (*-gt only).")
+    kind: Literal["follow-target", "route"] = Field(
+        "follow-target", description="follow-target: FollowTarget (the target's trail and a straight-line gap); route: "
+        "RouteFollower (drives the target's route, an arc-length gap behind; 20/20 randomised SimpleLoop episodes, "
+        "but not SharpLoop's corners). Both in env/scripted.py.")
+    distance: float = Field(6.0, gt=0, description="The teacher's following gap in metres (FollowTarget on SharpLoop: 7).")
     coef: float = Field(1.0, gt=0, description="Initial weight of the imitation term in navigation's loss.")
     decay_steps: int | None = Field(
         30_000, ge=1, description="Env steps of learner data over which the weight falls linearly to 0 (None: constant).")

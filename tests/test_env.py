@@ -387,3 +387,28 @@ def test_evaluation_never_uses_the_route_start_curriculum():
     cfg = Config(env=EnvConfig(route_start=RouteStart(probability=1.0)))
     for randomize in (True, False):
         assert with_randomization(cfg, randomize).env.route_start.probability == 0.0
+
+
+def _drive_episode(env: TrackingEnv, ctl, seed: int) -> dict:
+    ctl.reset()
+    obs, info = env.reset(seed=seed)
+    while True:
+        obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+        if terminated or truncated:
+            return info
+
+
+def test_route_follower_tracks_simple_loop_from_test_and_curriculum_starts():
+    """The route teacher tracks SimpleLoop under the evaluation randomisation (where FollowTarget meets the
+    target on a lobe in 5 of 20 test episodes) and from route starts of the curriculum."""
+    from csaot_dist.config import RouteStart
+    from csaot_dist.env.scripted import RouteFollower
+    from csaot_dist.evaluate.evaluate import episode_seed
+
+    for route_start in (RouteStart(), RouteStart(probability=1.0)):
+        env = TrackingEnv("SimpleLoop", frame_size=(32, 32), randomize=EVAL_RANDOM, route_start=route_start)
+        ctl = RouteFollower(env.map_spec.target_path(), env.config.control_period)
+        for i in range(4):
+            info = _drive_episode(env, ctl, episode_seed(0, i))
+            assert info["episode_length"] == 25 and not info["collision"], (route_start, i, info["episode_length"])
+        env.close()

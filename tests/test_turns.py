@@ -198,3 +198,12 @@ def test_agac_adversary_learns_to_predict_the_actor_and_checkpoints(tmp_path) ->
     off = config_from_dict({**cfg.model_dump(), "ppo": {**cfg.ppo.model_dump(), "agac_coef": 0}})
     with pytest.raises(CheckpointError, match="AGAC adversary"):
         PPOLearner.load(tmp_path / "nav.pt", off)
+
+
+def test_kl_early_stop_waits_while_imitating() -> None:
+    frags_cfg = _single_gt({"enabled": True, "coef": 5.0, "decay_steps": 64}, target_kl=1e-9, learning_rate=3e-3)
+    frags = _labelled(frags_cfg, 4, (0.4, 0.4))
+    learner = PPOLearner("navigation", frags_cfg)
+    assert learner.update(frags)["kl_early_stop"] == 0.0  # imitating: every epoch runs
+    assert learner.teacher_coef == 0.0  # 4 x 16 = 64 steps seen: the weight is spent
+    assert learner.update(frags[:2])["kl_early_stop"] == 1.0  # PPO alone: its trust region again

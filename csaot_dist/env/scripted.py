@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from csaot_dist.env.paths import Polyline
 from csaot_dist.env.spaces import NAV_BOUND
 from csaot_dist.env.vehicles import WHEELBASE
 
@@ -85,6 +86,78 @@ class FollowTarget:
             if cost < best_cost:
                 best, best_cost, best_end = float(steer_left), cost, (ex, ey)
         return best, best_end
+
+class RouteFollower:
+    """Privileged follower that drives the target's own route, ``distance`` metres of arc behind it.
+
+    It knows the route (the map spec's) and both poses: its speed law holds the gap along the route
+    (not the straight-line gap, which shrinks on every bend), and each step it picks the wheel angle
+    whose predicted pose after the step lies closest to the route point it should reach, heads along
+    the route, and keeps the target's predicted position within ``fov`` rad of straight ahead. Made as
+    a teacher for ``agents.teacher.kind: route``: under the evaluation randomisation it tracks
+    SimpleLoop in 20 of 20 test episodes where ``FollowTarget`` tracks 15 (its straight-line speed law
+    closes the gap on the loop's lobes and meets the target); on SharpLoop's 120-degree corners, which
+    the target turns tighter than the tracker can, it loses the target (use ``FollowTarget`` there).
+    """
+
+    STEER_CANDIDATES = np.linspace(-NAV_BOUND, NAV_BOUND, 41)
+    HEADING_LOOKAHEAD = 3.0  # metres of route ahead of the aim point that the heading term looks at
+
+    def __init__(self, route: Polyline, control_period: float = 1.0, distance: float = 6.0, gain: float = 0.5,
+                 heading_weight: float = 1.0, bearing_weight: float = 2.0, fov: float = 0.45) -> None:
+        self.route, self.period, self.distance, self.gain = route, control_period, distance, gain
+        self.heading_weight, self.bearing_weight, self.fov = heading_weight, bearing_weight, fov
+        self.reset()
+
+    def reset(self) -> None:
+        self._seg_tracker: int | None = None
+        self._seg_target: int | None = None
+        self._s_target: float | None = None
+
+    def _nearest_segment(self, x: float, y: float) -> int:
+        return min(range(self.route.n_segments), key=lambda i: self.route._project(i, x, y)[1])
+
+    def _gap(self, s_target: float, s_tracker: float, x: float, y: float) -> float:
+        r = self.route
+        if r.loop:
+            return (s_target - s_tracker) % r.length
+        if s_tracker <= 0.0:  # behind an open route's start: add the way along the first segment's extension
+            h, (x0, y0) = r.heading_at(0.0), r.points[0]
+            return s_target + max(0.0, -((x - x0) * math.cos(h) + (y - y0) * math.sin(h)))
+        return s_target - s_tracker
+
+    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        r, T = self.route, self.period
+        x, y, yaw = (float(v) for v in info["tracker_pose"])
+        tx, ty = (float(v) for v in info["target_pose"][:2])
+        speed = float(obs["speed"][0])
+        if self._seg_target is None:  # an episode's first step (it may start along the route): the nearest
+            self._seg_target, self._seg_tracker = self._nearest_segment(tx, ty), self._nearest_segment(x, y)
+        self._seg_target, s_target = r.advance(self._seg_target, tx, ty)  # then forward only
+        self._seg_tracker, s_tracker = r.advance(self._seg_tracker, x, y)
+        v_target = speed
+        if self._s_target is not None:
+            d = s_target - self._s_target
+            v_target = (d % r.length if r.loop else d) / T
+        self._s_target = s_target
+        want = max(v_target + self.gain * (self._gap(s_target, s_tracker, x, y) - self.distance), 0.0)
+        accel = min(max((want - speed) / T, -NAV_BOUND), NAV_BOUND)
+
+        s_aim = s_tracker + 0.5 * (2 * speed + accel * T) * T  # where the route says we will be
+        ax, ay = r.point_at(s_aim) if (r.loop or s_aim >= 0.0) else (None, None)
+        hx, hy = r.point_at(s_aim + self.HEADING_LOOKAHEAD)
+        px, py = r.point_at(s_target + v_target * T)  # the target after this step
+        best, best_cost = 0.0, math.inf
+        for steer_left in self.STEER_CANDIDATES:
+            ex, ey, eyaw = _drive(x, y, yaw, speed, accel, float(steer_left), T)
+            off_route = 0.0 if ax is None else math.hypot(ax - ex, ay - ey)
+            heading = abs(math.remainder(math.atan2(hy - ey, hx - ex) - eyaw, math.tau))
+            bearing = abs(math.remainder(math.atan2(py - ey, px - ex) - eyaw, math.tau))
+            cost = off_route + self.heading_weight * heading + self.bearing_weight * max(0.0, bearing - self.fov)
+            if cost < best_cost:
+                best, best_cost = float(steer_left), cost
+        return np.array([accel, -best], dtype=np.float32)
+
 
 def _drive(x: float, y: float, yaw: float, v: float, a: float, steer_left: float, T: float, n: int = 8) -> tuple[float, float, float]:
     """The tracker's pose after ``T`` s of the env's bicycle model (see ``vehicles``)."""

@@ -212,7 +212,10 @@ class PPOLearner:
                             sums["load_balance_loss"].append(out.load_balance_loss.item())
                         chosen = out.experts[batch.mask[idx]]  # type: ignore[index]
                         routed += torch.bincount(chosen.flatten(), minlength=routed.numel()).float()
-                if ppo.target_kl is not None and kl > ppo.target_kl:
+                # While imitating, the policy is meant to move to the teacher's labels: PPO's KL stop would
+                # end most updates after a minibatch (it fired in 80-95 % of them in the first probe).
+                imitating = self.teacher_on and self.teacher_coef > 0
+                if ppo.target_kl is not None and kl > ppo.target_kl and not imitating:
                     stopped_early = 1.0
                     break
             if stopped_early:

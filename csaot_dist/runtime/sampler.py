@@ -26,7 +26,7 @@ import torch
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
-from csaot_dist.env.scripted import FollowTarget
+from csaot_dist.env.scripted import FollowTarget, RouteFollower
 from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.runtime.stats import EpisodeStat
@@ -53,7 +53,7 @@ class _Slot:
         self.obs: dict[str, Any] | None = None
         self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
         self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
-        self.teacher: FollowTarget | None = None  # agents.teacher: labels each observation once, in order
+        self.teacher: FollowTarget | RouteFollower | None = None  # agents.teacher: labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
@@ -89,9 +89,11 @@ class Sampler:
             _Slot(MethodEnv(cfg, maps[i % len(maps)]), self.roles, maps[i % len(maps)], seed + 104729 * i)
             for i in range(cfg.runtime.envs_per_worker)
         ]
-        if cfg.agents.teacher.enabled:
+        teacher = cfg.agents.teacher
+        if teacher.enabled:
             for slot in self.slots:
-                slot.teacher = FollowTarget(cfg.env.control_period, cfg.agents.teacher.distance)
+                slot.teacher = (RouteFollower(slot.adapter.spec.target_path(), cfg.env.control_period, teacher.distance)
+                                if teacher.kind == "route" else FollowTarget(cfg.env.control_period, teacher.distance))
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
         self.timings = {"inference_s": 0.0, "env_s": 0.0, "weights_s": 0.0}
