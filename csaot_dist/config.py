@@ -244,6 +244,10 @@ class AgentsConfig(_Section):
 # --------------------------------------------------------------------------------------------- ppo
 class PPOConfig(_Section):
     learning_rate: float = Field(3e-4, gt=0, description="Adam learning rate (paper preset: 0.003).")
+    lr_kl_target: float | None = Field(
+        None, gt=0, description="Update sizing by measured KL: after each update the learning rate is divided by 1.5 "
+        "when its mean approx-KL exceeded 2x this, multiplied by 1.5 when it fell below half of it (None: fixed rate).")
+    lr_bounds: tuple[float, float] = Field((1e-5, 3e-3), description="The range lr_kl_target may move the rate in.")
     epochs: int = Field(4, ge=1, description="Passes over each batch (paper: 2 epochs per sample).")
     minibatches: int = Field(4, ge=1, description="Minibatches per epoch; each holds whole fragments (sequences).")
     batch_fragments: int = Field(8, ge=1, description="Fragments gathered before one update.")

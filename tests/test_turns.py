@@ -207,3 +207,26 @@ def test_kl_early_stop_waits_while_imitating() -> None:
     assert learner.update(frags)["kl_early_stop"] == 0.0  # imitating: every epoch runs
     assert learner.teacher_coef == 0.0  # 4 x 16 = 64 steps seen: the weight is spent
     assert learner.update(frags[:2])["kl_early_stop"] == 1.0  # PPO alone: its trust region again
+
+
+def test_learning_rate_is_sized_by_measured_kl() -> None:
+    cfg = small_config(lr_kl_target=0.01, lr_bounds=(1e-4, 1e-2), learning_rate=1e-3, target_kl=None)
+    learner = PPOLearner("movement", cfg)
+    frags = _fragments(cfg, "movement", 2)
+    learner._size_learning_rate(0.03)  # above 2x the target: smaller steps
+    assert learner.learning_rate == pytest.approx(1e-3 / 1.5)
+    learner._size_learning_rate(0.001)  # below half of it: larger steps
+    assert learner.learning_rate == pytest.approx(1e-3)
+    learner._size_learning_rate(0.01)  # on target: unchanged
+    assert learner.learning_rate == pytest.approx(1e-3)
+    for _ in range(20):
+        learner._size_learning_rate(1.0)
+    assert learner.learning_rate == pytest.approx(1e-4)  # bounded
+    m = learner.update(frags)
+    assert m["learning_rate"] == learner.learning_rate
+    expect = 1e-4 * (1.5 if m["approx_kl"] < 0.005 else 1.0) if m["approx_kl"] <= 0.02 else 1e-4
+    assert learner.learning_rate == pytest.approx(min(max(expect, 1e-4), 1e-2))
+    # Off by default: the configured rate stays.
+    fixed = PPOLearner("movement", small_config(learning_rate=1e-3))
+    fixed.update(frags)
+    assert fixed.learning_rate == 1e-3

@@ -234,6 +234,9 @@ class PPOLearner:
             metrics["return_mean"], metrics["return_std"] = self.returns.mean, self.returns.std
             metrics["kl_early_stop"] = stopped_early
         metrics["mean_policy_lag"] = lag
+        if ppo.lr_kl_target is not None and not agent.supervised:
+            self._size_learning_rate(metrics["approx_kl"])
+        metrics["learning_rate"] = self.learning_rate
         self.version += 1
         steps = int(batch.mask.sum().item())
         self._decay_epsilon(steps)
@@ -258,6 +261,21 @@ class PPOLearner:
     def teacher_coef(self) -> float:
         t = self.cfg.agents.teacher
         return linear_schedule(t.coef, 0.0, t.decay_steps, self.steps_seen)
+
+    @property
+    def learning_rate(self) -> float:
+        return float(self.optimizer.param_groups[0]["lr"])
+
+    def _size_learning_rate(self, kl: float) -> None:
+        """KL-adaptive rate (``ppo.lr_kl_target``): the next update's step size from this one's measured KL."""
+        ppo, lr = self.cfg.ppo, self.learning_rate
+        if kl > 2.0 * ppo.lr_kl_target:
+            lr /= 1.5
+        elif kl < 0.5 * ppo.lr_kl_target:
+            lr *= 1.5
+        lo, hi = ppo.lr_bounds
+        for group in self.optimizer.param_groups:
+            group["lr"] = min(max(lr, lo), hi)
 
     def _decay_epsilon(self, steps: int) -> None:
         ppo = self.cfg.ppo
