@@ -209,6 +209,10 @@ class AgentsConfig(_Section):
     first_layer: Literal["ppo", "supervised"] = Field(
         "ppo", description="How detection, movement and obstacle learn: ppo on their task rewards (the paper), or "
         "supervised regression on the ground truth of the frame they see (csaot-gt only).")
+    navigation_margin: float = Field(
+        0.0, ge=0, le=0.5, description="Navigation's Beta spans its action box widened by this on each side (the env "
+        "clips to ±0.5), so that its mean can reach full throttle or full lock: a Beta mean nears a bound only with "
+        "very large concentrations (an imitating student's steering stopped at 0.44 of the teacher's 0.5).")
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)

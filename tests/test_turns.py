@@ -230,3 +230,34 @@ def test_learning_rate_is_sized_by_measured_kl() -> None:
     fixed = PPOLearner("movement", small_config(learning_rate=1e-3))
     fixed.update(frags)
     assert fixed.learning_rate == 1e-3
+
+
+def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
+    """With a margin the navigation Beta spans a wider box; a mean past ±0.5 is clipped by the env, and a
+    modest concentration already asks for full lock."""
+    from csaot_dist.agents import build_policy
+    from csaot_dist.env.tracking_env import TrackingEnv
+
+    cfg = config_from_dict({"env": {"frame_size": [36, 36]},
+                            "agents": {"method": "single", "navigation_margin": 0.1, "encoder": {"feature_dim": 8},
+                                       "mlp_hidden": 8, "lstm_hidden": 8, "mop": {"hidden": 8}}})
+    nav = build_policy(cfg.agents, cfg.env).agents["navigation"]
+    np.testing.assert_allclose(nav.action_low, [-0.6, -0.6])
+    np.testing.assert_allclose(nav.action_high, [0.6, 0.6])
+    # Beta(12, 1) on [-0.6, 0.6]: mean 0.51 (full lock after the env's clip); on [-0.5, 0.5]: 0.42.
+    mean = lambda lo, hi: lo + (hi - lo) * 12 / 13  # noqa: E731
+    assert mean(-0.6, 0.6) > 0.5 > 0.45 > mean(-0.5, 0.5)
+    env = TrackingEnv("SingleTurn", frame_size=(8, 8))
+    env.reset(seed=0)
+    assert env.check_action(np.array([0.58, -0.6])) == (0.5, -0.5)
+    env.close()
+    # Only navigation widens: the first layer's boxes are what its task rewards score.
+    from csaot_dist.env.spaces import action_space
+
+    csaot = config_from_dict({"env": {"frame_size": [36, 36]},
+                              "agents": {"method": "csaot", "navigation_margin": 0.1, "encoder": {"feature_dim": 8},
+                                         "mlp_hidden": 8, "lstm_hidden": 8, "mop": {"hidden": 8}}})
+    agents = build_policy(csaot.agents, csaot.env).agents
+    for role in ("detection", "movement", "obstacle"):
+        np.testing.assert_array_equal(agents[role].action_high, action_space(role, csaot.env.lidar_range).high)
+    np.testing.assert_allclose(agents["navigation"].action_high, [0.6, 0.6])

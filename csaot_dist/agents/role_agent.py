@@ -121,8 +121,9 @@ class RoleAgent(nn.Module):
         self.extra_dim = extra_dim(role, self.method)
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
-        self.action_low = space.low.astype(np.float32)
-        self.action_high = space.high.astype(np.float32)
+        margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond
+        self.action_low = (space.low - margin).astype(np.float32)
+        self.action_high = (space.high + margin).astype(np.float32)
         self.register_buffer("low", torch.from_numpy(self.action_low.copy()), persistent=False)
         self.register_buffer("high", torch.from_numpy(self.action_high.copy()), persistent=False)
         self.register_buffer("log_scale", torch.log(self.high - self.low).sum(), persistent=False)
