@@ -208,6 +208,51 @@ def generalize(
 
 
 @app.command()
+def tune(
+    config: Path = typer.Option(..., "--config", "-c", help="Tune YAML, e.g. configs/tune/SingleTurn.yaml."),
+    set_: list[str] = typer.Option([], "--set", help="Override a key of the tune YAML: --set num_samples=4, "
+                                   "--set base=configs/single_single_turn.yaml (repeatable)."),
+    num_samples: Optional[int] = typer.Option(None, "--num-samples", "-n", min=1, help="Trials (sets num_samples)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Also write the best config (best.yaml) here."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
+    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+) -> None:
+    """Ray Tune search (ASHA) over a config's hyperparameters on validation episodes (never reported);
+    each trial a nested MLflow run; prints the best --set list and writes best.yaml."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    from csaot_dist.tune import TuneError, load_tune_config, run_tune
+    from csaot_dist.tune.search import trials_table
+
+    overrides = list(set_) + ([f"num_samples={num_samples}"] if num_samples else []) + \
+        ([f"tracking.uri={uri}"] if uri else [])
+    with _user_errors():
+        tc = load_tune_config(config, overrides)
+        try:
+            result = run_tune(tc, address=address, out=out, show_progress=progress)
+        except TuneError as e:
+            _fail(str(e), code=1)
+    table = Table(title=f"trials (validation {result.metric}, maximised; never a reported number)")
+    header, rows = trials_table(result.trials, tc)
+    for h in header:
+        table.add_column(h, overflow="fold")
+    for t, row in zip(result.trials, rows):
+        table.add_row(*(escape(c) for c in row), style="bold green" if t is result.best else None)
+    out_console = Console()
+    out_console.print(table)
+    out_console.print(
+        f"[bold green]done[/] tune run [cyan]{result.run_id}[/] ({len(result.trials)} trials); best trial "
+        f"{result.best.trial_id}: {result.metric} {result.best.metric(result.metric):.3f} at {result.best.env_steps} "
+        f"env steps\ntrain with it: [bold]csaot train --config {escape(str(tc.base_path))} "
+        f"{escape(result.set_args())}[/]"
+        + (f"\n  or: [bold]csaot train --config {escape(str(result.out))}[/]" if result.out else "")
+        + "\n(best.yaml and the trials table are artifacts of the tune run)",
+        highlight=False, soft_wrap=True)
+
+
+@app.command()
 def ui(
     port: int = typer.Option(5000, help="Port on 127.0.0.1."),
     uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),

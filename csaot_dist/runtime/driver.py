@@ -18,6 +18,7 @@ import socket
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,24 @@ class TrainResult:
     status: str = "FINISHED"
     restarts: int = 0
     recoveries: list[tuple[str, float]] = field(default_factory=list)  # (worker|learner, seconds to recover)
+
+
+@dataclass
+class TrainPoint:
+    """What a serial run's hook sees (``train(hook=...)``): ``csaot tune`` validates the policy here."""
+
+    env_steps: int
+    episodes: int
+    final: bool  # the budget is reached: these are the run's final weights
+    weights: dict[str, dict[str, Any]]  # role -> state tensors (``Policy.load_role_weights``)
+    tracker: Tracker  # the run's writer: what the hook logs lands in the training run
+
+
+TrainHook = Callable[[TrainPoint], None]
+
+
+class StopTraining(Exception):
+    """Raised by a hook to end a serial run early and cleanly (status FINISHED, final checkpoints)."""
 
 
 def _endpoint_in_use(endpoint: str) -> bool:
@@ -105,9 +124,11 @@ def _budget_done(cfg: Config, mon: Monitor, t0: float) -> bool:
             or (b.wall_time_s is not None and time.monotonic() - t0 >= b.wall_time_s))
 
 
-def _open_tracker(cfg: Config, resume: str | None, maps: list[str], parent_run_id: str | None) -> Tracker:
+def _open_tracker(cfg: Config, resume: str | None, maps: list[str], parent_run_id: str | None,
+                  extra_tags: dict[str, str] | None = None) -> Tracker:
     tags = {"method": cfg.agents.method, "paper_faithful": str(cfg.agents.paper_faithful).lower(),
-            "train_map": ",".join(maps), "git_commit": git_commit() or "unknown", "csaot.kind": "train"}
+            "train_map": ",".join(maps), "git_commit": git_commit() or "unknown", "csaot.kind": "train",
+            **(extra_tags or {})}
     tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment, run_id=resume, run_name=cfg.tracking.run_name,
                       tags=tags, parent_run_id=parent_run_id)
     if resume is None:
@@ -160,8 +181,10 @@ def _log_tick(tracker: Tracker, mon: Monitor) -> None:
 
 
 # ------------------------------------------------------------------------------------- serial mode
-def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, t0: float) -> TrainResult:
-    """Everything in one process, no Ray and no zenoh: the same sampler and learner rooms, for debugging."""
+def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, t0: float,
+                  hook: TrainHook | None = None, hook_every: int = 0) -> TrainResult:
+    """Everything in one process, no Ray and no zenoh: the same sampler and learner rooms, for debugging
+    (and for ``csaot tune``'s trials: ``hook`` sees the weights every ``hook_every`` env steps and at the end)."""
     import torch
 
     torch.set_num_threads(cfg.runtime.torch_threads)
@@ -173,6 +196,13 @@ def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progres
         sampler.set_weights(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
     seq = 0
     last_log = time.monotonic()
+    next_hook = hook_every
+
+    def call_hook(final: bool) -> None:
+        _log_tick(tracker, mon)  # the hook's metrics land after the training metrics they follow
+        hook(TrainPoint(mon.env_steps, mon.episodes, final, {r: lc.learner.weights() for r, lc in learners.items()},
+                        tracker))
+
     try:
         while not _budget_done(cfg, mon, t0):
             batch = sampler.sample()
@@ -193,6 +223,14 @@ def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progres
             if time.monotonic() - last_log >= cfg.runtime.stats_interval_s:
                 _log_tick(tracker, mon)
                 last_log = time.monotonic()
+            # A point between the start and the budget; the end gets its own (final) call below.
+            if hook is not None and mon.env_steps >= next_hook and not _budget_done(cfg, mon, t0):
+                call_hook(final=False)
+                next_hook = (mon.env_steps // hook_every + 1) * hook_every
+        if hook is not None:
+            call_hook(final=True)
+    except StopTraining:
+        log.info("serial run stopped by its hook at %d env steps", mon.env_steps)
     finally:
         sampler.close()
         checkpoints = {r: str(lc.save()) for r, lc in learners.items()}
@@ -449,9 +487,18 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
 
 # ------------------------------------------------------------------------------------------- entry
 def train(cfg: Config, *, address: str | None = None, resume: str | None = None, show_progress: bool = True,
-          parent_run_id: str | None = None) -> TrainResult:
-    """Train until the budget; ``parent_run_id`` nests the MLflow run (e.g. under a generalization study)."""
+          parent_run_id: str | None = None, tags: dict[str, str] | None = None, hook: TrainHook | None = None,
+          hook_every_steps: int | None = None) -> TrainResult:
+    """Train until the budget; ``parent_run_id`` nests the MLflow run (e.g. under a generalization study),
+    ``tags`` are added to (or replace) the run's tags. ``hook`` (serial mode only) is called with a
+    ``TrainPoint`` each time the env steps pass a multiple of ``hook_every_steps`` before the budget, and
+    once at the budget (``final``); it may raise ``StopTraining`` to end the run early."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if hook is not None:
+        if cfg.runtime.mode != "serial":
+            raise ConfigError("runtime.mode: a training hook needs runtime.mode=serial (weights in this process)")
+        if not hook_every_steps or hook_every_steps < 1:
+            raise ConfigError(f"hook_every_steps must be a positive number of env steps, got {hook_every_steps}")
     maps = preflight(cfg)
     # Actors (and restarted learners) find checkpoints by this path wherever their cwd is; on a
     # cluster it must be shared storage for a learner to resume on another node. The logged config
@@ -459,7 +506,7 @@ def train(cfg: Config, *, address: str | None = None, resume: str | None = None,
     cfg = cfg.model_copy(deep=True)
     cfg.runtime.checkpoint_dir = str(Path(cfg.runtime.checkpoint_dir).expanduser().resolve())
     try:
-        tracker = _open_tracker(cfg, resume, maps, parent_run_id)
+        tracker = _open_tracker(cfg, resume, maps, parent_run_id, tags)
     except TrackingError as e:
         raise ConfigError(f"tracking.uri: {e}") from None
     status = "FAILED"
@@ -480,7 +527,7 @@ def train(cfg: Config, *, address: str | None = None, resume: str | None = None,
         progress = Progress(cfg, enabled=show_progress)
         with progress:
             if cfg.runtime.mode == "serial":
-                result = _train_serial(cfg, tracker, mon, progress, t0)
+                result = _train_serial(cfg, tracker, mon, progress, t0, hook, hook_every_steps or 0)
             else:
                 result = _train_ray(cfg, tracker, mon, progress, t0, address)
         status = "FINISHED"

@@ -1,0 +1,365 @@
+"""``csaot tune``: a Ray Tune search (ASHA) over a training config's hyperparameters, on validation episodes.
+
+Each trial trains the base config with its sampled values in serial mode (one process, one Ray Tune
+trial) for at most ``scheduler.max_env_steps`` env steps; every ``report_every_steps`` env steps the
+driver's hook (``runtime.driver.train(hook=...)``) plays the current weights on the validation maps with
+validation seeds (``tune.validation``: a seed space no training reset and no test episode uses), logs
+``tune/val_el`` & co. in the trial's MLflow run and reports them to Tune, whose ASHA scheduler stops the
+trials behind. The final report is made after the trial's run has closed, so the scheduler's stop at
+the budget never cuts a run's own clean-up short. A trial the scheduler stops earlier ends with its
+process: its run holds everything up to the stop (flushed at every report), and the job closes it
+(``tune.outcome=stopped``).
+
+MLflow: one parent run (``csaot.kind=tune``) with the tune config, the trials table, ``best.yaml`` and
+the best ``--set`` list; one nested training run per trial (``csaot.kind=tune-trial``, tag
+``mlflow.parentRunId``). Every one of them carries ``tune.split=validation``: their numbers choose a
+config and are never reported; reported numbers come from ``csaot eval`` (test seeds, all maps) of a
+run trained with ``best.yaml``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import math
+import os
+import shlex
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from csaot_dist.config import Config, ConfigError, flatten
+from csaot_dist.tracking import Tracker, resolve_uri
+from csaot_dist.tune.config import Choice, LogUniform, RandInt, TuneConfig, Uniform, plain, with_values
+from csaot_dist.tune.validation import VAL_SALT
+
+log = logging.getLogger(__name__)
+
+TIME_ATTR = "env_steps"  # ASHA's clock: env steps, so every method is stopped on the same budget
+
+
+class TuneError(RuntimeError):
+    """A search that produced nothing to choose from (every trial failed)."""
+
+
+@dataclass
+class TrialSummary:
+    trial_id: str
+    values: dict[str, Any]
+    run_id: str | None
+    env_steps: int  # reached (== max_env_steps when it ran to the end)
+    metrics: dict[str, float]  # the last report
+    history: list[tuple[int, float]]  # (env steps, metric) per report
+    outcome: str  # completed | stopped (by ASHA) | error | no-report
+    error: str | None = None
+
+    def metric(self, name: str) -> float:
+        v = self.metrics.get(name)
+        return float(v) if v is not None else math.nan
+
+
+@dataclass
+class TuneResult:
+    run_id: str  # the parent run
+    metric: str
+    trials: list[TrialSummary]
+    best: TrialSummary
+    best_overrides: list[str]  # key=value, ready for --set
+    best_config: Config
+    best_yaml: str
+    storage: Path
+    out: Path | None = None
+    artifacts: list[str] = field(default_factory=list)
+
+    def set_args(self) -> str:
+        """The best overrides as a shell-ready ``--set`` list."""
+        return " ".join(f"--set {shlex.quote(o)}" for o in self.best_overrides)
+
+
+# -------------------------------------------------------------------------------------- helpers
+def absolute_uri(uri: str) -> str:
+    """A local store made absolute: trials run in other processes, each started in its own folder."""
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        return f"sqlite:///{Path(uri[len('sqlite:///'):]).expanduser().resolve()}"
+    if "://" not in uri and not uri.startswith("file:"):  # a plain path: MLflow's file store
+        return str(Path(uri).expanduser().resolve())
+    return uri
+
+
+def yaml_scalar(value: Any) -> str:
+    """A value as ``--set`` parses it back (YAML flow style: ``1.0e-05``, ``[64, 64]``, ``true``)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
+
+
+def overrides_list(values: dict[str, Any]) -> list[str]:
+    return [f"{k}={yaml_scalar(v)}" for k, v in values.items()]
+
+
+def ray_space(tc: TuneConfig) -> dict[str, Any]:
+    """The search space as Ray Tune sample objects, keyed by the dotted config keys."""
+    from ray import tune
+
+    out: dict[str, Any] = {}
+    for key, d in tc.space.items():
+        if isinstance(d, LogUniform):
+            out[key] = tune.loguniform(d.low, d.high)
+        elif isinstance(d, Uniform):
+            out[key] = tune.uniform(d.low, d.high)
+        elif isinstance(d, Choice):
+            out[key] = tune.choice(d.values)
+        elif isinstance(d, RandInt):
+            out[key] = tune.randint(d.low, d.high + 1)  # tune.randint's upper bound is exclusive
+        else:  # a new kind in config.py without its mapping here
+            raise ConfigError(f"space.{key}: distribution {d.kind!r} has no Ray Tune mapping")
+    return out
+
+
+def trial_config(job: dict[str, Any], values: dict[str, Any], name: str) -> Config:
+    """A trial's training config: the base, its values, one process, the job's budget and store."""
+    data = with_values(job["base"], values, f"tune trial {name}").model_dump(mode="json")
+    data["runtime"].update(mode="serial", budget={"env_steps": job["max_env_steps"]},
+                           checkpoint_dir=job["checkpoint_dir"])
+    # No checkpoint artifacts: a trial's weights are not a result (retrain with best.yaml), and a
+    # trial that the scheduler stops has little time left for uploads.
+    data["tracking"].update(uri=job["uri"], experiment=job["experiment"], run_name=name, log_checkpoints=False)
+    return with_values(data, {}, f"tune trial {name}")
+
+
+# ---------------------------------------------------------------------------------- one trial
+def tune_trial(values: dict[str, Any], job: dict[str, Any]) -> None:
+    """The body of one Ray Tune trial (runs in its own actor process)."""
+    from ray import tune
+
+    from csaot_dist.config import EpisodeRandomization
+    from csaot_dist.env.maps import MapSpec
+    from csaot_dist.runtime.driver import StopTraining, TrainPoint, train
+    from csaot_dist.tune.validation import Validator
+
+    # Tune starts a trial in its own folder; the base config's relative paths (maps) mean the caller's
+    # (on another node of a cluster that folder may not exist: paths there must be absolute anyway).
+    if Path(job["cwd"]).is_dir():
+        os.chdir(job["cwd"])
+    logging.getLogger("csaot_dist").setLevel(logging.WARNING)  # trials' INFO lines would flood the terminal
+    values = {k: plain(v) for k, v in values.items()}
+    trial_id = tune.get_context().get_trial_id()
+    cfg = trial_config(job, values, f"trial-{trial_id}")
+    val = job["validation"]
+    validator = Validator(cfg, [MapSpec.model_validate(s) for s in val["maps"]], val["episodes"], val["seed"],
+                          EpisodeRandomization.model_validate(val["randomize"]))
+    final: dict[str, Any] = {}
+
+    def hook(point: TrainPoint) -> None:
+        metrics = validator.run(point.weights).metrics()
+        for k, v in metrics.items():
+            point.tracker.log_metric(f"tune/{k}", v, point.env_steps)
+        point.tracker.flush()  # in the store before Tune hears of it (a stopped trial ends right after)
+        report = {**metrics, TIME_ATTR: point.env_steps, "episodes": point.episodes, "run_id": point.tracker.run_id}
+        if point.final:
+            final.update(report)
+            return
+        try:
+            tune.report(report)
+        except SystemExit:  # how Tune ends a trial's thread once its scheduler stops it
+            raise StopTraining from None
+
+    tags = {"csaot.kind": "tune-trial", "tune.split": "validation", "tune.job": job["parent_run_id"],
+            "tune.trial_id": trial_id, "tune.overrides": " ".join(overrides_list(values))}
+    try:
+        train(cfg, show_progress=False, parent_run_id=job["parent_run_id"], tags=tags, hook=hook,
+              hook_every_steps=job["report_every_steps"])
+    finally:
+        validator.close()
+    if final:
+        tune.report(final)
+
+
+# ---------------------------------------------------------------------------------------- job
+def _summaries(grid: Any, tc: TuneConfig) -> list[TrialSummary]:
+    out = []
+    for r in grid:
+        metrics = {k: v for k, v in (r.metrics or {}).items()
+                   if k.startswith("val_") or k in (TIME_ATTR, "episodes", "run_id", "trial_id")}
+        history: list[tuple[int, float]] = []
+        df = r.metrics_dataframe
+        if df is not None and tc.metric in df and TIME_ATTR in df:
+            history = [(int(s), float(v)) for s, v in zip(df[TIME_ATTR], df[tc.metric])]
+        steps = int(metrics.get(TIME_ATTR, 0))
+        if r.error is not None:
+            outcome = "error"
+        elif not history:
+            outcome = "no-report"
+        elif steps >= tc.scheduler.max_env_steps:
+            outcome = "completed"
+        else:
+            outcome = "stopped"
+        trial_id = str(metrics.get("trial_id") or Path(r.path).name)
+        out.append(TrialSummary(trial_id, {k: plain(r.config[k]) for k in tc.space}, metrics.get("run_id"), steps,
+                                {k: float(v) for k, v in metrics.items() if k.startswith("val_")}, history, outcome,
+                                None if r.error is None else f"{type(r.error).__name__}: {r.error}"))
+    return sorted(out, key=lambda t: t.trial_id)
+
+
+def best_trial(trials: list[TrialSummary], metric: str) -> TrialSummary | None:
+    """The highest last value among the trials that ran the whole budget (best.yaml is retrained for the
+    whole budget, and ASHA compares trials at equal budgets); without any, the trial kept longest."""
+    scored = [t for t in trials if t.history and math.isfinite(t.metric(metric))]
+    completed = [t for t in scored if t.outcome == "completed"]
+    if completed:  # env steps past the budget (the last sample's overshoot) must not rank them
+        return max(completed, key=lambda t: t.metric(metric))
+    return max(scored, key=lambda t: (t.env_steps, t.metric(metric))) if scored else None
+
+
+def _close_trial_runs(tracker: Tracker, trials: list[TrialSummary], parent_run_id: str, experiment_id: str) -> None:
+    """Tag each trial run with its outcome; a run whose process was ended mid clean-up (the scheduler
+    stops a trial by ending its process) is closed here, so no trial run stays RUNNING."""
+    client = tracker.client
+    by_trial = {r.data.tags.get("tune.trial_id"): r for r in client.search_runs(
+        [experiment_id], f"tags.`tune.job` = '{parent_run_id}'")}
+    for t in trials:
+        run = by_trial.get(t.trial_id)
+        if run is None:
+            continue
+        t.run_id = run.info.run_id
+        client.set_tag(t.run_id, "tune.outcome", t.outcome)
+        client.set_tag(t.run_id, "tune.env_steps_reached", str(t.env_steps))
+        if run.info.status == "RUNNING":
+            client.set_terminated(t.run_id, "FAILED" if t.outcome == "error" else "FINISHED")
+
+
+def trials_table(trials: list[TrialSummary], tc: TuneConfig) -> tuple[list[str], list[list[str]]]:
+    header = ["trial", *tc.space, "env steps", tc.metric, "outcome", "MLflow run"]
+    rows = []
+    for t in trials:
+        rows.append([t.trial_id, *(yaml_scalar(t.values[k]) for k in tc.space), str(t.env_steps),
+                     f"{t.metric(tc.metric):.3f}", t.outcome, t.run_id or "-"])
+    return header, rows
+
+
+def _table_csv(header: list[str], rows: list[list[str]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _table_md(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def best_yaml_text(tc: TuneConfig, best: TrialSummary, cfg: Config, parent_run_id: str) -> str:
+    head = [f"# csaot tune: the best trial ({best.trial_id}, {tc.metric} {best.metric(tc.metric):.3f} on VALIDATION "
+            f"episodes at {best.env_steps} env steps) of tune run {parent_run_id}:",
+            f"# the base config {tc.base_path} with " + " ".join([*tc.overrides, *overrides_list(best.values)]) + ".",
+            "# Validation numbers choose a config and are never reported: train with this file, then report csaot eval."]
+    return "\n".join(head) + "\n" + cfg.to_yaml()
+
+
+def run_tune(tc: TuneConfig, *, address: str | None = None, out: str | Path | None = None,
+             show_progress: bool = True) -> TuneResult:
+    """Run the search (see the module doc); returns the trials, the best one and its config."""
+    import ray
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from csaot_dist.evaluate.evaluate import EvalError, init_ray, resolve_maps
+    from csaot_dist.tune.progress import TrialProgress
+
+    # Everything that can fail on input fails before Ray starts.
+    base = tc.base_config()
+    tc.check_space(base)
+    try:
+        val_specs = resolve_maps(tc.validation.maps or [base.env.map])
+    except EvalError as e:
+        raise ConfigError(f"validation.maps: {e}") from None
+    uri = absolute_uri(resolve_uri(tc.tracking.uri or base.tracking.uri))
+    storage = Path(tc.storage_path or "tune_results").expanduser().resolve()
+    out_path = Path(out) if out is not None else None
+
+    parent = Tracker(uri, tc.tracking.experiment, run_name=tc.tracking.run_name or f"tune-{tc.base_path.stem}",
+                     tags={"csaot.kind": "tune", "tune.split": "validation", "method": base.agents.method,
+                           "paper_faithful": str(base.agents.paper_faithful).lower(),
+                           "train_map": ",".join(base.runtime.train_maps or [base.env.map]),
+                           "tune.val_maps": ",".join(s.name for s in val_specs)})
+    name = f"tune-{parent.run_id[:8]}"
+    status = "FAILED"
+    started_ray = False
+    try:
+        parent.log_params({**flatten(tc.model_dump(mode="json")), "tune.base_config": str(tc.base_path),
+                           "tune.budget_env_steps": tc.budget_env_steps, "tune.scheduler": tc.scheduler.kind,
+                           "tune.val_maps": ",".join(s.name for s in val_specs),
+                           "tune.val_seed_space": f"validation_seed salt {VAL_SALT:#x}"})
+        parent.log_text(yaml.safe_dump(tc.model_dump(mode="json"), sort_keys=False), "tune.yaml")
+        parent.log_text(base.to_yaml(), "base_config.yaml")
+
+        job = {"base": base.model_dump(mode="json"), "uri": uri, "experiment": tc.tracking.experiment,
+               "parent_run_id": parent.run_id, "cwd": str(Path.cwd()), "max_env_steps": tc.scheduler.max_env_steps,
+               "report_every_steps": tc.report_every_steps, "checkpoint_dir": str(storage / name / "checkpoints"),
+               "validation": {"maps": [s.model_dump(mode="json") for s in val_specs],
+                              "episodes": tc.validation.episodes, "seed": tc.validation.seed,
+                              "randomize": tc.validation.randomize.model_dump(mode="json")}}
+        trainable = tune.with_resources(tune.with_parameters(tune_trial, job=job), {"cpu": tc.cpus_per_trial})
+        scheduler = ASHAScheduler(time_attr=TIME_ATTR, max_t=tc.scheduler.max_env_steps,
+                                  grace_period=tc.scheduler.grace_period_steps,
+                                  reduction_factor=tc.scheduler.reduction_factor)
+        search = BasicVariantGenerator(max_concurrent=tc.max_concurrent_trials or 0, random_state=tc.seed)
+
+        started_ray = init_ray(address, num_cpus=tc.num_cpus or os.cpu_count() or 1)
+        with Progress(TextColumn("[bold]tune[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
+                      TimeElapsedColumn(), TextColumn("{task.fields[info]}"), disable=not show_progress) as bar:
+            task = bar.add_task("tune", total=tc.num_samples, info="starting")
+            tuner = tune.Tuner(
+                trainable, param_space=ray_space(tc),
+                tune_config=tune.TuneConfig(metric=tc.metric, mode="max", scheduler=scheduler, search_alg=search,
+                                            num_samples=tc.num_samples,
+                                            trial_dirname_creator=lambda trial: trial.trial_id),
+                run_config=tune.RunConfig(name=name, storage_path=str(storage), verbose=0,
+                                          callbacks=[TrialProgress(bar, task, tc.metric)]))
+            grid = tuner.fit()
+
+        trials = _summaries(grid, tc)
+        experiment_id = parent.client.get_run(parent.run_id).info.experiment_id
+        _close_trial_runs(parent, trials, parent.run_id, experiment_id)
+        header, rows = trials_table(trials, tc)
+        parent.log_text(_table_csv(header, rows), "tune/trials.csv")
+        parent.log_text(_table_md(header, rows), "tune/trials.md")
+        counts = {o: sum(t.outcome == o for t in trials) for o in ("completed", "stopped", "error", "no-report")}
+        parent.log_metrics({f"tune/trials_{o.replace('-', '_')}": n for o, n in counts.items()}, step=0)
+        parent.log_metrics({"tune/env_steps_trained": sum(t.env_steps for t in trials)}, step=0)
+
+        best = best_trial(trials, tc.metric)
+        if best is None:
+            first = next((t.error for t in trials if t.error), "no trial reported a validation result")
+            raise TuneError(f"no trial of tune run {parent.run_id} reported a validation result; the first error: "
+                            f"{first} (Ray Tune's logs: {storage / name})")
+        best_overrides = [*tc.overrides, *overrides_list(best.values)]  # on top of the base config file
+        best_cfg = with_values(base.model_dump(mode="json"), best.values, "best trial")
+        text = best_yaml_text(tc, best, best_cfg, parent.run_id)
+        result = TuneResult(parent.run_id, tc.metric, trials, best, best_overrides, best_cfg, text, storage / name)
+        parent.log_metrics({f"tune/best_{tc.metric}": best.metric(tc.metric)}, step=best.env_steps)
+        parent.set_tags({"tune.best_trial": best.trial_id, "tune.best_run_id": best.run_id or "",
+                         "tune.best_overrides": " ".join(best_overrides)})
+        parent.log_text(text, "best.yaml")
+        parent.log_text(result.set_args() + "\n", "best_overrides.txt")
+        result.artifacts += ["tune.yaml", "base_config.yaml", "tune/trials.csv", "tune/trials.md", "best.yaml",
+                             "best_overrides.txt"]
+        if out_path is not None:
+            out_path.parent.mkdir(parents=True, exist_ok=True)
+            out_path.write_text(text)
+            result.out = out_path
+        status = "FINISHED"
+        return result
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        parent.finish(status)
+        if started_ray:
+            ray.shutdown()
