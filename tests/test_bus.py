@@ -207,6 +207,11 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
     assert wait_until(lambda: hub.rejected == {"traj/navigation": len(bad)})
     assert len(rejects) == len(bad) and all(k == f"csaot/{hub.run_id}/traj/navigation" for k, _ in rejects)
     assert any("exceeds the limit" in str(e) for _, e in rejects)
+    # Another wire schema is told apart from damage: its sender runs another version of the package.
+    from csaot_dist.transport.codec import SchemaMismatch
+
+    assert [str(e) for _, e in rejects if isinstance(e, SchemaMismatch)] == ["unsupported schema '0' (this build "
+                                                                          f"speaks {SCHEMA_VERSION!r})"]
     assert all(parse_fragment(m).seq == 0 for m in got)
     hub.check()  # rejections are not handler errors
 
@@ -392,3 +397,15 @@ def test_killed_process_token_vanishes(hub: Bus) -> None:
     finally:
         child.kill()
         child.join()
+
+
+def test_driver_ends_a_run_whose_members_speak_another_schema() -> None:
+    """A driver that cannot read its workers' stats would never count their steps and would replace them
+    until the wall clock ran out (it happened to a study when the package changed under it): it stops."""
+    from csaot_dist.runtime.driver import _handle_stats
+    from csaot_dist.transport import TransportError
+    from csaot_dist.transport.codec import SchemaMismatch
+
+    err = SchemaMismatch(f"unsupported schema '3' (this build speaks {SCHEMA_VERSION!r})")
+    with pytest.raises(TransportError, match=r"another wire schema .*same csaot_dist version"):
+        _handle_stats("schema", ("csaot/run/stats/steps/w0-1", err), None, None)  # type: ignore[arg-type]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -221,8 +223,10 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
             runs = client.search_runs([exp.experiment_id]) if exp else []
             run_id = runs[0].info.run_id if runs else None
             time.sleep(0.5)
-        server.terminate()
-        server.wait(timeout=30)
+        # The server dies (its whole process group, at once: a graceful stop of its workers can take
+        # longer than any fixed wait on a loaded machine).
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait()
         out, err = proc.communicate(timeout=300)
     finally:
         if server.poll() is None:

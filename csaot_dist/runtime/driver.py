@@ -32,7 +32,8 @@ from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.tracking import Tracker, TrackingError
-from csaot_dist.transport.codec import CodecError
+from csaot_dist.transport.bus import TransportError
+from csaot_dist.transport.codec import CodecError, SchemaMismatch
 from csaot_dist.tracking.figures import learning_curves
 from csaot_dist.tracking.mlflow_tracker import git_commit
 
@@ -268,7 +269,14 @@ class _Health:
 
 
 def _handle_stats(kind: str, m: Any, mon: Monitor, health: _Health) -> None:
-    """Feed one inbox item to the monitor; a malformed stats message is logged and skipped."""
+    """Feed one inbox item to the monitor; a malformed stats message is logged and skipped, but one of
+    another wire schema ends the run: the driver could never count that member's steps, so the budget
+    would never be reached (a study that updated the package mid-run replaced its workers for 20 min)."""
+    if kind == "schema":
+        key, err = m
+        raise TransportError(f"a worker or learner of this run speaks another wire schema ({key}: {err}); every "
+                             "process of a run must run the same csaot_dist version: reinstall it on every node "
+                             "(or do not update it under a running job) and start the run again")
     try:
         if kind == "episode":
             mon.on_episode(msg.decode_episode(m))
@@ -344,8 +352,12 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
                 inbox.put((kind, m))
             return handler
 
+        def on_reject(key: str, err: Exception) -> None:
+            if isinstance(err, SchemaMismatch):  # a member of this run on other code: fatal, not noise
+                inbox.put(("schema", (key, err)))
+
         for kind in ("episode", "steps", "learner", "worker"):
-            bus.subscribe(f"stats/{kind}/*", sink(kind))
+            bus.subscribe(f"stats/{kind}/*", sink(kind), on_reject=on_reject)
         health = _Health()
 
         def on_alive(component: str, ident: str, is_alive: bool) -> None:

@@ -29,7 +29,7 @@ import safetensors.numpy
 from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError
 
 __all__ = [
-    "SCHEMA_VERSION", "CodecError", "Message", "Weights", "Stats", "encode", "decode",
+    "SCHEMA_VERSION", "CodecError", "SchemaMismatch", "Message", "Weights", "Stats", "encode", "decode",
     "weights_message", "parse_weights", "stats_message", "parse_stats", "fragment_message", "parse_fragment",
 ]
 
@@ -50,6 +50,10 @@ REQUIRED_META = ("schema", "kind")
 
 class CodecError(ValueError):
     """A payload that cannot be used: malformed, truncated, oversized or of the wrong schema/kind."""
+
+
+class SchemaMismatch(CodecError):
+    """A well-formed message of another wire schema: its sender runs another version of this package."""
 
 
 @dataclass
@@ -101,7 +105,7 @@ def decode(payload: bytes | bytearray | memoryview, *, max_bytes: int, kind: str
         raise CodecError(f"payload of {n} bytes exceeds the limit of {max_bytes} bytes")
     meta = _check_header(payload)
     if meta["schema"] != SCHEMA_VERSION:
-        raise CodecError(f"unsupported schema {meta['schema']!r} (this build speaks {SCHEMA_VERSION!r})")
+        raise SchemaMismatch(f"unsupported schema {meta['schema']!r} (this build speaks {SCHEMA_VERSION!r})")
     if kind is not None and meta["kind"] != kind:
         raise CodecError(f"expected a {kind!r} message, got {meta['kind']!r}")
     try:
