@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -422,11 +422,20 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return data
 
 
-def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Config:
+M = TypeVar("M", bound=BaseModel)
+
+
+def validate_model(model: type[M], data: dict[str, Any] | None, what: str, source: str) -> M:
+    """``model`` from ``data``, or a ConfigError with one line per bad key (the config trees of training,
+    ``csaot pretrain`` and ``csaot tune`` all load through here)."""
     try:
-        return Config.model_validate(data or {})
+        return model.model_validate(data or {})
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, f"invalid config ({source}):")) from None
+        raise ConfigError(format_validation_error(e, f"invalid {what} ({source}):")) from None
+
+
+def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Config:
+    return validate_model(Config, data, "config", source)
 
 
 def read_yaml_mapping(path: str | Path, what: str = "config") -> dict[str, Any]:

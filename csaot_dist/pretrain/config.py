@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from csaot_dist.config import ConfigError, _Section, apply_overrides, format_validation_error, read_yaml_mapping
+from csaot_dist.config import _Section, apply_overrides, read_yaml_mapping, validate_model
 from csaot_dist.env.maps import PAPER_MAPS
 
 # Episode i of the data set resets its env with seed ``seed + i`` and procedural map k is generated
@@ -65,10 +65,7 @@ class PretrainConfig(_Section):
 
 
 def pretrain_config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> PretrainConfig:
-    try:
-        return PretrainConfig.model_validate(data or {})
-    except ValidationError as e:
-        raise ConfigError(format_validation_error(e, f"invalid pretrain config ({source}):")) from None
+    return validate_model(PretrainConfig, data, "pretrain config", source)
 
 
 def load_pretrain_config(path: str | Path | None = None, overrides: list[str] | None = None) -> PretrainConfig:

@@ -13,10 +13,10 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, _Section, apply_overrides, config_from_dict,
-                               format_validation_error, load_config, read_yaml_mapping)
+                               load_config, read_yaml_mapping, validate_model)
 
 # Keys a trial's values must not touch: the tune job sets them (one process per trial, one budget for
 # all, the job's MLflow store), and a sampled one would silently break the comparison.
@@ -221,10 +221,7 @@ def plain(value: Any) -> Any:
 
 
 def tune_config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> TuneConfig:
-    try:
-        return TuneConfig.model_validate(data or {})
-    except ValidationError as e:
-        raise ConfigError(format_validation_error(e, f"invalid tune config ({source}):")) from None
+    return validate_model(TuneConfig, data, "tune config", source)
 
 
 def load_tune_config(path: str | Path, overrides: list[str] | None = None) -> TuneConfig:
