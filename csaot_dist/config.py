@@ -406,20 +406,28 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value, e.g. ppo.learning_rate=0.001")
         key, raw = item.split("=", 1)
-        parts = key.strip().split(".")
-        if not all(parts):
+        key = key.strip()
+        if not all(key.split(".")):
             raise ConfigError(f"--set {item!r}: empty key segment")
-        node = data
-        for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {item!r}: {p} is a value, not a section")
-            node = nxt
         try:
-            node[parts[-1]] = yaml.safe_load(raw) if raw != "" else ""
+            value = yaml.safe_load(raw) if raw != "" else ""
         except yaml.YAMLError as e:
             raise ConfigError(f"--set {item!r}: value is not valid YAML: {e}") from e
+        set_dotted(data, key, value, f"--set {item!r}")
     return data
+
+
+def set_dotted(data: dict[str, Any], key: str, value: Any, what: str = "") -> None:
+    """``data[a][b][c] = value`` for ``key`` ``a.b.c`` (sections made as needed); ``what`` names the key in
+    the error when a part of the path is a value, not a section."""
+    parts = key.split(".")
+    node = data
+    for p in parts[:-1]:
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{what or key}: {p} is a value, not a section")
+        node = nxt
+    node[parts[-1]] = value
 
 
 M = TypeVar("M", bound=BaseModel)

@@ -41,6 +41,10 @@ class Polyline:
     def _segment(self, s: float) -> int:
         return min(max(bisect.bisect_right(self._cum, s) - 1, 0), self.n_segments - 1)
 
+    def nearest_segment(self, x: float, y: float) -> int:
+        """Index of the segment closest to (x, y): where a follower joins the path (then :meth:`advance`)."""
+        return min(range(self.n_segments), key=lambda i: self._project(i, x, y)[1])
+
     def segment_at(self, s: float) -> int:
         """Index of the segment under arc length ``s`` (wrapped or clamped), for :meth:`advance`."""
         return self._segment(self.wrap(s))

@@ -114,9 +114,6 @@ class RouteFollower:
         self._seg_target: int | None = None
         self._s_target: float | None = None
 
-    def _nearest_segment(self, x: float, y: float) -> int:
-        return min(range(self.route.n_segments), key=lambda i: self.route._project(i, x, y)[1])
-
     def _gap(self, s_target: float, s_tracker: float, x: float, y: float) -> float:
         r = self.route
         if r.loop:
@@ -132,7 +129,7 @@ class RouteFollower:
         tx, ty = (float(v) for v in info["target_pose"][:2])
         speed = float(obs["speed"][0])
         if self._seg_target is None:  # an episode's first step (it may start along the route): the nearest
-            self._seg_target, self._seg_tracker = self._nearest_segment(tx, ty), self._nearest_segment(x, y)
+            self._seg_target, self._seg_tracker = r.nearest_segment(tx, ty), r.nearest_segment(x, y)
         self._seg_target, s_target = r.advance(self._seg_target, tx, ty)  # then forward only
         self._seg_tracker, s_tracker = r.advance(self._seg_tracker, x, y)
         v_target = speed

@@ -111,7 +111,7 @@ class World:
             scale = 1.0 + r.target_speed * float(u[0])
             if r.obstacle_phase:
                 phases = [float(fi) * o.route.length for fi, o in zip(f, self.dynamic, strict=True)]
-        self.driver.reset(self.spec.target.speed * scale)
+        cruise = self.spec.target.speed * scale
         for o, phase in zip(self.dynamic, phases, strict=True):
             o.reset(phase)
         rs = self.cfg.route_start
@@ -120,28 +120,32 @@ class World:
         if rs.probability > 0 and rng.uniform() < rs.probability:
             for _ in range(self.ROUTE_START_TRIES):  # a start inside an obstacle or the target is drawn again
                 route_s = float(rng.uniform(0.0, rs.max_fraction)) * self.driver.route.length
-                along, across = self._place(route_s, dx, dy, dyaw, u)
-                if not self._tracker_in_contact():
+                along, across = self._place(route_s, cruise, dx, dy, dyaw, u)
+                collision = self._tracker_in_contact()
+                if not collision:
                     break
             else:
                 route_s = None
         if route_s is None:
-            along, across = self._place(None, dx, dy, dyaw, u)
+            along, across = self._place(None, cruise, dx, dy, dyaw, u)
+            collision = self._tracker_in_contact()
         self.episode_params = {
             "start_jitter": [float(dx), float(dy), float(dyaw)], "target_speed_scale": scale,
             "target_speed": self.driver.cruise, "start_along": along, "start_across": across,
             "obstacle_phase": phases, "route_start": route_s,
         }
-        return self._sense(collision=self._tracker_in_contact())
+        return self._sense(collision=collision)
 
     ROUTE_START_TRIES = 8
 
-    def _place(self, route_s: float | None, dx: float, dy: float, dyaw: float, u: np.ndarray) -> tuple[float, float]:
-        """Put the target at arc length ``route_s`` of its route (None: the map's start) and the tracker
-        behind it (the map's start, or ``route_start.gap`` back along the route facing the target), then
-        jitter and randomise the tracker's start; returns the (along, across) shift applied."""
+    def _place(self, route_s: float | None, cruise: float, dx: float, dy: float, dyaw: float, u: np.ndarray
+               ) -> tuple[float, float]:
+        """Put the target at arc length ``route_s`` of its route (None: the map's start), cruising at
+        ``cruise`` m/s, and the tracker behind it (the map's start, or ``route_start.gap`` back along the
+        route facing the target), then jitter and randomise the tracker's start; returns the (along,
+        across) shift applied."""
         route, r = self.driver.route, self.cfg.randomize
-        self.driver.reset(start=route_s or 0.0)
+        self.driver.reset(cruise, start=route_s or 0.0)
         tx, ty = route.point_at(route_s or 0.0)
         if route_s is None:
             x, y, yaw = self.spec.tracker.start

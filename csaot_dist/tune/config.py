@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, _Section, apply_overrides, config_from_dict,
-                               load_config, read_yaml_mapping, validate_model)
+                               load_config, read_yaml_mapping, set_dotted, validate_model)
 
 # Keys a trial's values must not touch: the tune job sets them (one process per trial, one budget for
 # all, the job's MLflow store), and a sampled one would silently break the comparison.
@@ -24,34 +24,30 @@ RESERVED_KEYS = ("runtime.mode", "runtime.budget", "tracking")
 
 
 # -------------------------------------------------------------------------------- distributions
-class LogUniform(_Section):
-    kind: Literal["loguniform"]
-    low: float = Field(gt=0)
-    high: float = Field(gt=0)
+class _Range(_Section):
+    """A continuous range [low, high) of a search space."""
 
-    @model_validator(mode="after")
-    def _ordered(self) -> "LogUniform":
-        if not self.low < self.high:
-            raise ValueError(f"low ({self.low}) must be < high ({self.high})")
-        return self
-
-    def corners(self) -> list[Any]:
-        return [self.low, self.high]
-
-
-class Uniform(_Section):
-    kind: Literal["uniform"]
     low: float
     high: float
 
     @model_validator(mode="after")
-    def _ordered(self) -> "Uniform":
+    def _ordered(self) -> "_Range":
         if not self.low < self.high:
             raise ValueError(f"low ({self.low}) must be < high ({self.high})")
         return self
 
     def corners(self) -> list[Any]:
         return [self.low, self.high]
+
+
+class LogUniform(_Range):
+    kind: Literal["loguniform"]
+    low: float = Field(gt=0)
+    high: float = Field(gt=0)
+
+
+class Uniform(_Range):
+    kind: Literal["uniform"]
 
 
 class Choice(_Section):
@@ -187,18 +183,6 @@ class TuneConfig(_Section):
 
 
 # -------------------------------------------------------------------------------------- helpers
-def set_dotted(data: dict[str, Any], key: str, value: Any, what: str = "") -> None:
-    """``data[a][b][c] = value`` for ``key`` ``a.b.c`` (sections made as needed)."""
-    parts = key.split(".")
-    node = data
-    for p in parts[:-1]:
-        nxt = node.setdefault(p, {})
-        if not isinstance(nxt, dict):
-            raise ConfigError(f"{what or key}: {p} is a value, not a section")
-        node = nxt
-    node[parts[-1]] = value
-
-
 def with_values(data: dict[str, Any], values: dict[str, Any], source: str) -> Config:
     """A validated config: ``data`` (a dumped config) with the dotted ``values`` set."""
     data = copy.deepcopy(data)

@@ -19,8 +19,6 @@ run trained with ``best.yaml``.
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 import os
@@ -32,6 +30,7 @@ from typing import Any
 import yaml
 
 from csaot_dist.config import Config, ConfigError, flatten
+from csaot_dist.evaluate.tables import csv_text, markdown_table
 from csaot_dist.tracking import Tracker, resolve_uri
 from csaot_dist.tune.config import Choice, LogUniform, RandInt, TuneConfig, Uniform, plain, with_values
 from csaot_dist.tune.validation import VAL_SALT
@@ -238,20 +237,6 @@ def trials_table(trials: list[TrialSummary], tc: TuneConfig) -> tuple[list[str],
     return header, rows
 
 
-def _table_csv(header: list[str], rows: list[list[str]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    return buf.getvalue()
-
-
-def _table_md(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
-
-
 def best_yaml_text(tc: TuneConfig, best: TrialSummary, cfg: Config, parent_run_id: str) -> str:
     head = [f"# csaot tune: the best trial ({best.trial_id}, {tc.metric} {best.metric(tc.metric):.3f} on VALIDATION "
             f"episodes at {best.env_steps} env steps) of tune run {parent_run_id}:",
@@ -328,8 +313,8 @@ def run_tune(tc: TuneConfig, *, address: str | None = None, out: str | Path | No
         experiment_id = parent.client.get_run(parent.run_id).info.experiment_id
         _close_trial_runs(parent, trials, parent.run_id, experiment_id)
         header, rows = trials_table(trials, tc)
-        parent.log_text(_table_csv(header, rows), "tune/trials.csv")
-        parent.log_text(_table_md(header, rows), "tune/trials.md")
+        parent.log_text(csv_text(header, rows), "tune/trials.csv")
+        parent.log_text(markdown_table(header, rows), "tune/trials.md")
         counts = {o: sum(t.outcome == o for t in trials) for o in ("completed", "stopped", "error", "no-report")}
         parent.log_metrics({f"tune/trials_{o.replace('-', '_')}": n for o, n in counts.items()}, step=0)
         parent.log_metrics({"tune/env_steps_trained": sum(t.env_steps for t in trials)}, step=0)
