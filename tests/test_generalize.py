@@ -29,6 +29,29 @@ def test_shipped_config_gives_a_valid_config_for_every_cell():
     assert cell_config(g, "single", "SingleTurn", 0, 1.0, None).agents.task_rewards is False
 
 
+def test_gt_methods_keep_the_base_configs_encoder_and_get_their_own_difference_table():
+    from csaot_dist.evaluate.generalize import Cell, build_tables
+    from csaot_dist.evaluate.tables import EpisodeResult
+
+    base = REPO / "configs" / "recommended" / "SingleTurn.yaml"
+    g = load_generalization_config(SHIPPED, [f"base_config={base}", "methods=[csaot-gt, single-gt]"])
+    gt = cell_config(g, "csaot-gt", "SimpleLoop", 0, 1.0, None).agents
+    assert (gt.method, gt.first_layer, gt.critic.privileged, gt.encoder.kind) == ("csaot-gt", "supervised", True,
+                                                                                  "pretrained")
+    single = cell_config(g, "single-gt", "SimpleLoop", 0, 1.0, None).agents
+    assert (single.method, single.first_layer, single.critic.privileged, single.use_mop) == (
+        "single-gt", "ppo", True, False)
+
+    def ep(length: int) -> EpisodeResult:
+        return EpisodeResult(map="SingleTurn", seed=0, length=length, cumulative_reward=-1.0, max_length=15,
+                             collision=False)
+
+    cells = [Cell("csaot-gt", "SingleTurn", 0, "a", "b", [ep(15)]), Cell("single-gt", "SingleTurn", 0, "c", "d", [ep(11)])]
+    tables = build_tables(cells, ["csaot-gt", "single-gt"], ["SingleTurn"], ["SingleTurn"])
+    assert "el_diff" not in tables and "CSAOT-gt − SingleAgent-gt" in tables["el_diff_gt"].title
+    assert tables["el_diff_gt"].mean[0, 0] == pytest.approx(4.0)
+
+
 def test_budget_scaling_and_config_errors(tmp_path):
     assert scaled_budget(CellBudget(env_steps=1000, wall_time_s=60), 0.01) == {"env_steps": 10, "wall_time_s": 0.6}
     assert scaled_budget(CellBudget(episodes=3), 0.01) == {"episodes": 1}
@@ -106,9 +129,12 @@ def test_method_overrides_mean_what_the_cells_mean():
     from csaot_dist.evaluate.generalize import method_overrides
 
     g = load_generalization_config(SHIPPED)
-    for method in ("csaot", "single"):
+    for method in ("csaot", "single", "csaot-gt", "single-gt"):
         cell = cell_config(g, method, "SingleTurn", 0, 1.0, None).agents
         scripted = load_config(REPO / "configs" / "smoke.yaml", method_overrides(method)).agents
-        assert (scripted.method, scripted.use_mop, scripted.task_rewards) == (cell.method, cell.use_mop, cell.task_rewards)
+        fields = ("method", "use_mop", "task_rewards", "first_layer", "critic")
+        assert [getattr(scripted, f) for f in fields] == [getattr(cell, f) for f in fields]
+    assert method_overrides("csaot-gt") == ["agents.method=csaot-gt", "agents.first_layer=supervised",
+                                            "agents.critic.separate=true", "agents.critic.privileged=true"]
     with pytest.raises(ConfigError, match="unknown method 'pilot'"):
         method_overrides("pilot")

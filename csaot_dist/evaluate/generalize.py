@@ -6,7 +6,7 @@ then evaluates the cell's final checkpoints on the test maps plus seeded procedu
 unseen maps. MLflow layout: one parent run (``csaot.kind=generalize``) → a child training run per
 cell (tag ``mlflow.parentRunId``) → that run's nested eval run. The parent holds the train-map ×
 test-map tables of EL and CR per method (mean ± std over seeds and episodes, pooled) as CSV and
-Markdown, a heat map of each, the CSAOT − SingleAgent difference tables, the per-cell CSV, the
+Markdown, a heat map of each, the CSAOT − SingleAgent difference tables (and CSAOT-gt − SingleAgent-gt), the per-cell CSV, the
 generated map specs, the paper-format table (each map trained and tested on itself, beside the
 paper's Tables 2–3) and the learning curves (training EL against env steps, mean ± std over seeds).
 """
@@ -34,21 +34,41 @@ from csaot_dist.tracking import Tracker
 
 log = logging.getLogger(__name__)
 
-Method = Literal["csaot", "single"]
-METHOD_LABEL = {"csaot": "CSAOT", "single": "SingleAgent"}
-# What each method means on top of the base config (the same as configs/{csaot,single}_*.yaml).
+Method = Literal["csaot", "single", "csaot-gt", "single-gt"]
+METHOD_LABEL = {"csaot": "CSAOT", "single": "SingleAgent", "csaot-gt": "CSAOT-gt", "single-gt": "SingleAgent-gt"}
+# The pairs compared by a difference table: each paper-faithful method with its baseline, each -gt with its.
+METHOD_PAIRS = (("csaot", "single", ""), ("csaot-gt", "single-gt", "_gt"))
+_GT_CRITIC = {"separate": True, "privileged": True}
+# What each method means on top of the base config (the same as configs/{csaot,single}_*.yaml). The -gt
+# methods add the switches each can use (docs/results.md): the supervised first layer (csaot-gt only) and
+# the privileged critic; the encoder (a pre-trained one, say) comes from the base config.
 METHOD_PRESET: dict[str, dict[str, Any]] = {
     "csaot": {"agents": {"method": "csaot"}},
     "single": {"agents": {"method": "single", "use_mop": False, "task_rewards": False}},
+    "csaot-gt": {"agents": {"method": "csaot-gt", "first_layer": "supervised", "critic": _GT_CRITIC}},
+    "single-gt": {"agents": {"method": "single-gt", "use_mop": False, "task_rewards": False, "first_layer": "ppo",
+                             "critic": _GT_CRITIC}},
 }
+
+
+def _flatten(values: dict[str, Any], prefix: str) -> list[tuple[str, Any]]:
+    return [pair for key, v in values.items()
+            for pair in (_flatten(v, f"{prefix}{key}.") if isinstance(v, dict) else [(f"{prefix}{key}", v)])]
+
+
+def _merge(into: dict[str, Any], values: dict[str, Any]) -> None:
+    for key, v in values.items():
+        if isinstance(v, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], v)
+        else:
+            into[key] = dict(v) if isinstance(v, dict) else v
 
 
 def method_overrides(method: str) -> list[str]:
     """``METHOD_PRESET[method]`` as ``--set`` overrides (for scripts that build configs from a YAML)."""
     if method not in METHOD_PRESET:
         raise ConfigError(f"unknown method {method!r}; methods are {', '.join(METHOD_PRESET)}")
-    return [f"{section}.{key}={str(v).lower() if isinstance(v, bool) else v}"
-            for section, values in METHOD_PRESET[method].items() for key, v in values.items()]
+    return [f"{key}={str(v).lower() if isinstance(v, bool) else v}" for key, v in _flatten(METHOD_PRESET[method], "")]
 
 
 # The paper's Table 3 (its Table 2 repeats the CSAOT rows): (EL mean, std), (CR mean, std), train = test
@@ -161,8 +181,7 @@ def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int,
         base = base if base.is_absolute() else g._source_dir / base
         data = load_config(base).model_dump(mode="json")
     data = apply_overrides(data, g.overrides)
-    for section, values in METHOD_PRESET[method].items():
-        data.setdefault(section, {}).update(values)
+    _merge(data, METHOD_PRESET[method])
     data.setdefault("env", {})["map"] = train_map
     rt = data.setdefault("runtime", {})
     rt.update({"train_maps": [train_map], "seed": seed, "budget": scaled_budget(g.budget, budget_scale)})
@@ -217,8 +236,10 @@ def build_tables(cells: Sequence[Cell], methods: Sequence[str], train_maps: Sequ
                     if vals:
                         t.set(train, test, float(np.mean(vals)), float(np.std(vals)))
             tables[f"{key}_{m}"] = t
-        if "csaot" in methods and "single" in methods:
-            tables[f"{key}_diff"] = tables[f"{key}_csaot"].minus(tables[f"{key}_single"], f"{label}: CSAOT − SingleAgent")
+        for a, b, suffix in METHOD_PAIRS:
+            if a in methods and b in methods:
+                tables[f"{key}_diff{suffix}"] = tables[f"{key}_{a}"].minus(
+                    tables[f"{key}_{b}"], f"{label}: {METHOD_LABEL[a]} − {METHOD_LABEL[b]}")
     return tables
 
 
@@ -324,7 +345,7 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
         for key, table in result.tables.items():
             parent.log_text(table.to_csv(), f"tables/{key}.csv")
             parent.log_text(table.to_markdown(), f"tables/{key}.md")
-            fig = heatmap(table, center=key.endswith("_diff"))
+            fig = heatmap(table, center="_diff" in key)
             parent.log_figure(fig, f"figures/{key}.png")
             plt.close(fig)
             result.artifacts += [f"tables/{key}.csv", f"tables/{key}.md", f"figures/{key}.png"]
