@@ -1,4 +1,4 @@
-"""Baseline policies (zero-action, random, follow-target), the blind control, and the results table
+"""Baseline policies (zero-action, random, follow-target, route-follower), the blind control, and the results table
 with bootstrap intervals."""
 
 from __future__ import annotations
@@ -73,8 +73,10 @@ def test_baselines_act_in_the_navigation_box_and_follow_target_reads_info():
     r = RandomAction(5)
     many = np.array([r.act(obs, None, False).actions["navigation"] for _ in range(500)])
     assert many.dtype == np.float32 and many.min() >= -0.5 and many.max() <= 0.5 and many.std() > 0.2
-    with pytest.raises(ValueError, match="info"):
+    with pytest.raises(ValueError, match="follow-target reads the ground truth"):
         FollowTargetPolicy().act(obs, None, True)
+    with pytest.raises(ValueError, match="route-follower reads the ground truth"):
+        make_baseline("route-follower", load_map("SingleTurn")).act(obs, None, True)
     assert make_baseline("follow-target", load_map("SharpLoop")).driver.distance == 7.0
     env, cfg = _env()
     try:
@@ -89,11 +91,12 @@ def test_cli_baselines_log_a_run_per_baseline(mlflow_store):
                                    "--uri", mlflow_store, "--no-progress"])
     assert out.exit_code == 0, out.output
     assert "| zero-action |" in out.output and "| follow-target | 15.0 [15.0, 15.0] / 15 | 100% |" in out.output
+    assert "| route-follower | 15.0 [15.0, 15.0] / 15 | 100% |" in out.output
     client = MlflowClient(mlflow_store)
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
     parent = next(r for r in runs if r.data.tags["csaot.kind"] == "baselines")
     kids = {r.data.tags["method"]: r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id}
-    assert set(kids) == {"zero-action", "random", "follow-target"}
+    assert set(kids) == {"zero-action", "random", "follow-target", "route-follower"}
     for r in kids.values():
         assert r.data.tags["paper_faithful"] == "n/a" and r.data.tags["csaot.kind"] == "eval"
         assert r.data.params["env.frame_size"] == "[16, 16]" and r.data.params["eval.randomize.start_along"] == "2.0"

@@ -10,6 +10,9 @@ which ``evaluate.run_episode`` passes to any policy whose ``act`` has an ``info`
 - ``FollowTargetPolicy`` (``follow-target``): the privileged scripted driver ``env.scripted.FollowTarget``
   (reads the true poses; an upper reference, not a method), ``distance`` per map
   (``FOLLOW_DISTANCE``: 7 m on SharpLoop, see its docstring; 6 m elsewhere).
+- ``ScriptedPolicy(RouteFollower)`` (``route-follower``): the privileged ``env.scripted.RouteFollower``,
+  which also knows the target's route (the teacher of ``agents.teacher.kind: route``): a teacher is only
+  worth imitating where its own row tracks.
 - ``BlindPolicy(policy)``: the blind control: ``policy`` with every camera frame replaced by an
   all-zero (black) frame of the same shape, speed and commands untouched. A policy that tracks as
   well blind as sighted has not learned to use its camera. Black rather than a constant grey: it
@@ -27,7 +30,7 @@ import numpy as np
 
 from csaot_dist.agents.policy import ActOutput
 from csaot_dist.env.maps import MapSpec
-from csaot_dist.env.scripted import FollowTarget
+from csaot_dist.env.scripted import FollowTarget, RouteFollower
 from csaot_dist.env.spaces import NAV_BOUND
 
 NAV = "navigation"
@@ -67,21 +70,29 @@ class RandomAction:
         return ActOutput(actions={NAV: self.rng.uniform(-NAV_BOUND, NAV_BOUND, 2).astype(np.float32)}, state={})
 
 
-class FollowTargetPolicy:
-    """``FollowTarget`` as a policy; it needs ``info`` (the true tracker and target poses)."""
+class ScriptedPolicy:
+    """A privileged scripted driver (``reset()``, ``act(obs, info)``) as a policy; it needs ``info`` (the
+    true tracker and target poses)."""
 
     roles = (NAV,)
 
-    def __init__(self, control_period: float = 1.0, distance: float = 6.0) -> None:
-        self.driver = FollowTarget(control_period, distance=distance)
+    def __init__(self, driver: Any, name: str) -> None:
+        self.driver, self.name = driver, name
 
     def act(self, obs: dict[str, np.ndarray], state: Any, start: bool, deterministic: bool = True,
             info: dict[str, Any] | None = None) -> ActOutput:
         if info is None:
-            raise ValueError("follow-target reads the ground truth: call act(..., info=info)")
+            raise ValueError(f"{self.name} reads the ground truth: call act(..., info=info)")
         if start:
             self.driver.reset()
         return ActOutput(actions={NAV: self.driver.act(obs, info)}, state={})
+
+
+class FollowTargetPolicy(ScriptedPolicy):
+    """``FollowTarget`` as a policy."""
+
+    def __init__(self, control_period: float = 1.0, distance: float = 6.0) -> None:
+        super().__init__(FollowTarget(control_period, distance=distance), "follow-target")
 
 
 class BlindPolicy:
@@ -110,6 +121,8 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     "zero-action": lambda spec, period, seed: ZeroAction(),
     "random": lambda spec, period, seed: RandomAction(seed),
     "follow-target": lambda spec, period, seed: FollowTargetPolicy(period, FOLLOW_DISTANCE.get(spec.name, 6.0)),
+    "route-follower": lambda spec, period, seed: ScriptedPolicy(RouteFollower(spec.target_path(), period),
+                                                                "route-follower"),
 }
 
 
