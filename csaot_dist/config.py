@@ -306,6 +306,29 @@ class BudgetConfig(_Section):
         return self
 
 
+class ProceduralTrain(_Section):
+    """Generated training maps beside ``runtime.train_maps`` (a generalist's variety): ``count`` maps of
+    seeds ``seed .. seed + count - 1``, difficulties spread over ``difficulty`` (``procedural.procedural_pool``).
+    Keep the seeds apart from every test map's (``csaot generalize`` refuses an overlap)."""
+
+    count: int = Field(0, ge=0, le=100_000, description="Generated training maps (0: none).")
+    seed: int = Field(100_000, ge=0, description="Seed of the first; map k uses seed + k.")
+    difficulty: tuple[float, float] = Field((0.3, 0.8), description="[lowest, highest] generator difficulty, in [0, 1].")
+    share: float | None = Field(
+        None, ge=0, le=1, description="Share of episodes on a generated map (the rest on train_maps, each equally "
+        "often); None: every map of the pool equally often.")
+
+    @field_validator("difficulty")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= v[0] <= v[1] <= 1.0:
+            raise ValueError(f"needs 0 <= lowest <= highest <= 1, got {list(v)}")
+        return v
+
+    def seeds(self) -> range:
+        return range(self.seed, self.seed + self.count)
+
+
 class RuntimeConfig(_Section):
     mode: Literal["ray", "serial"] = Field("ray", description="ray: distributed; serial: one process, for debugging.")
     num_workers: int | None = Field(None, ge=1, description="Rollout workers; default fills the machine's cores.")
@@ -314,7 +337,11 @@ class RuntimeConfig(_Section):
         description="Envs each rollout worker steps in lockstep with one batched forward pass per step "
         "(CSAOT: 1.6x the env steps/s of 1 on 2 cores, docs/benchmarks.md).",
     )
-    train_maps: list[str] | None = Field(None, description="Maps the workers cycle through; default [env.map].")
+    train_maps: list[str] | None = Field(
+        None, description="Maps the workers train on (names, YAML paths, procedural:SEED[:DIFFICULTY]); default "
+        "[env.map]. Up to envs_per_worker maps: each env keeps one; more (with procedural_train): each env draws "
+        "its next episode's map, seeded.")
+    procedural_train: ProceduralTrain = Field(default_factory=ProceduralTrain)
     fragment_length: int = Field(32, ge=2, le=4096, description="Steps per trajectory fragment.")
     max_policy_lag: int = Field(4, ge=0, description="Fragments more versions behind than this are dropped (counted).")
     learner_queue: int = Field(64, ge=1, description="Bounded fragment queue per learner (backpressure beyond).")

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from csaot_dist.config import load_config
-from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run
+from csaot_dist.env.maps import load_map
+from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run, solvable_procedural
 from csaot_dist.evaluate.tables import EpisodeResult, bootstrap_ci, episodes_from_csv, markdown_table, seed_means_ci
 from csaot_dist.runtime.driver import train
 
@@ -115,12 +116,25 @@ def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: 
             f"{np.mean(ious):.2f}" if ious else "–", extra]
 
 
+def _worst(label: str, per_seed: list[list[EpisodeResult]], names: list[str]) -> list[str]:
+    """[label, the map of lowest mean EL / max EL, that share, how many maps reach 0.8 of their max]."""
+    share = {}
+    for n in names:
+        eps = [e for s in per_seed for e in s if e.map == n]
+        share[n] = float(np.mean([e.length for e in eps])) / eps[0].max_length
+    low = min(share, key=share.get)
+    return [label, low, f"{share[low]:.2f}", f"{sum(v >= 0.8 for v in share.values())} of {len(share)}"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("configs", nargs="+", type=Path)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--set", dest="sets", action="append", default=[], help="override for every config")
     ap.add_argument("--maps", nargs="+", default=None, help="test maps (default: each config's env.map)")
+    ap.add_argument("--procedural", action="append", default=[], metavar="COUNT:SEED:DIFFICULTY",
+                    help="add COUNT unseen generated test maps from SEED on, each checked solvable by FollowTarget "
+                         "(evaluate.solvable_procedural); repeatable, e.g. --procedural 5:7000:0.5 --procedural 5:7100:0.8")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--uri", default="sqlite:///mlflow.db")
     ap.add_argument("--out", type=Path, required=True, help="folder for results.md, results.csv, curves.png")
@@ -132,14 +146,23 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     client = _client(args.uri)
 
+    extra_maps = []
+    for spec in args.procedural:
+        try:
+            count, seed, difficulty = spec.split(":")
+            extra_maps += solvable_procedural(int(count), int(seed), float(difficulty))
+        except ValueError:
+            ap.error(f"--procedural {spec!r}: write COUNT:SEED:DIFFICULTY, e.g. 5:7000:0.8")
     cells: dict[str, list[dict]] = {}
     maps_of: dict[str, list[str]] = {}
+    train_map_of: dict[str, str] = {}
     budgets: dict[str, int] = {}
     for config in args.configs:
         cfg = load_config(config, args.sets)
         label = f"{cfg.agents.method} [{config.stem}]"
-        maps = args.maps or [cfg.env.map]
+        maps = [*(args.maps or ([] if extra_maps else [cfg.env.map])), *extra_maps]
         maps_of[label], budgets[label] = maps, int(cfg.runtime.budget.env_steps or 0)
+        train_map_of[label] = load_map(cfg.env.map).name
         cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]
 
     all_maps = list(dict.fromkeys(m for ms in maps_of.values() for m in ms))
@@ -148,17 +171,23 @@ def main() -> None:
 
     header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "full-length",
               "collision", "CR", "detection IoU", "train time / seed"]
-    rows = []
+    name_of = {m: load_map(m).name for m in all_maps}  # episodes carry the map's own name
+    rows, worst = [], []
     for label, cs in cells.items():
         wall = np.mean([float(c["run"].data.tags.get("study.train_wall_s", "nan")) for c in cs])
         for m in maps_of[label]:
-            rows.append(_row(label, [c["eval"] for c in cs], m, f"{wall / 60:.1f} min"))
-            rows.append(_row(f"{label} (blind)", [c["blind"] for c in cs], m))
+            rows.append(_row(label, [c["eval"] for c in cs], name_of[m], f"{wall / 60:.1f} min"))
+            rows.append(_row(f"{label} (blind)", [c["blind"] for c in cs], name_of[m]))
+        worst.append(_worst(label, [c["eval"] for c in cs], [name_of[m] for m in maps_of[label]]))
     for name, res in base.items():
         for m in all_maps:
-            rows.append(_row(name, [res.episodes], m, "–"))
+            rows.append(_row(name, [res.episodes], name_of[m], "–"))
+        worst.append(_worst(name, [res.episodes], list(name_of.values())))
     md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds} "
                         "(CI over training seeds; over episodes for the baselines)")
+    if len(all_maps) > 1:
+        md += "\n" + markdown_table(["method [config]", "worst map", "its EL / max EL", "maps at >= 0.8 of max EL"], worst,
+                                    "The worst test map (mean EL over seeds and episodes, as a share of the map's max EL)")
 
     # Learning curves and their area.
     import matplotlib
@@ -169,7 +198,7 @@ def main() -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     auc_rows = []
     for label, cs in cells.items():
-        m = maps_of[label][0]
+        m = train_map_of[label]
         span = args.auc_budget or budgets[label]
         curves = np.array([learning_curve(client, c["run"], m, span) for c in cs])
         x = np.linspace(0, span, curves.shape[1] + 1)[1:]

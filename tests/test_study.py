@@ -45,3 +45,12 @@ def test_learning_curve_bins_by_env_steps_and_carries_empty_bins() -> None:
 def test_row_refuses_no_seeds() -> None:
     with pytest.raises(ValueError):
         study._row("m", [], "SingleTurn")
+
+
+def test_worst_map_is_the_lowest_share_of_its_max_el() -> None:
+    def ep(name: str, length: int, max_length: int) -> EpisodeResult:
+        return EpisodeResult(map=name, seed=0, length=length, cumulative_reward=-1.0, max_length=max_length,
+                             collision=False, iou=None)
+
+    per_seed = [[ep("A", 15, 15), ep("B", 30, 50), ep("C", 45, 50)], [ep("A", 13, 15), ep("B", 40, 50), ep("C", 40, 50)]]
+    assert study._worst("m", per_seed, ["A", "B", "C"]) == ["m", "B", "0.70", "2 of 3"]

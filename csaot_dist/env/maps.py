@@ -164,11 +164,33 @@ def _read(path: Path) -> MapSpec:
     return parse_map(data, str(path))
 
 
+PROCEDURAL_REF = "procedural:"  # "procedural:SEED" or "procedural:SEED:DIFFICULTY": a generated map, by reference
+
+
+def _procedural(ref: str) -> MapSpec:
+    from csaot_dist.env.procedural import generate_map  # it imports this module
+
+    parts = ref[len(PROCEDURAL_REF):].split(":")
+    try:
+        if len(parts) > 2:
+            raise ValueError
+        seed, difficulty = int(parts[0]), float(parts[1]) if len(parts) == 2 else 0.5
+        if seed < 0:
+            raise ValueError
+        return generate_map(seed, difficulty)
+    except ValueError:
+        raise MapError(f"procedural map reference {ref!r}: write procedural:SEED or procedural:SEED:DIFFICULTY "
+                       "(a seed >= 0, a difficulty in [0, 1]), e.g. procedural:5000:0.8") from None
+
+
 def load_map(map: str | Path | MapSpec) -> MapSpec:
-    """A ``MapSpec`` from a shipped map name, a YAML path, or a spec (returned as is)."""
+    """A ``MapSpec`` from a shipped map name, a YAML path, a generated map's reference
+    (``procedural:SEED[:DIFFICULTY]``, the map ``procedural.generate_map`` makes), or a spec (returned as is)."""
     if isinstance(map, MapSpec):
         return map
     text = str(map)
+    if isinstance(map, str) and text.startswith(PROCEDURAL_REF):
+        return _procedural(text)
     names = shipped_maps()
     if isinstance(map, str) and text in names:
         return _read(MAP_DIR / f"{text}.yaml")
@@ -181,7 +203,8 @@ def load_map(map: str | Path | MapSpec) -> MapSpec:
     close = difflib.get_close_matches(text, names, n=1, cutoff=0.5)
     close = close or [n for n in names if n.lower() == text.lower()]
     hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise MapError(f"unknown map {text!r}{hint}. Shipped maps: {', '.join(names)}; or give a path to a map-spec YAML")
+    raise MapError(f"unknown map {text!r}{hint}. Shipped maps: {', '.join(names)}; or give a path to a map-spec YAML "
+                   "or a generated map as procedural:SEED[:DIFFICULTY]")
 
 
 def write_map(spec: MapSpec, path: str | Path) -> Path:

@@ -164,6 +164,18 @@ def generate_map(seed: int, difficulty: float = 0.5, name: str | None = None) ->
     return MapSpec.model_validate({**spec.model_dump(), "dynamic_obstacles": [d.model_dump() for d in dynamic]})
 
 
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def procedural_pool(count: int, seed: int, difficulty: tuple[float, float]) -> list[str]:
+    """References (``procedural:SEED:DIFFICULTY``, which ``maps.load_map`` generates) to ``count`` training
+    maps of seeds ``seed .. seed + count - 1``, their difficulties spread evenly over the range (a
+    golden-ratio sequence, so any first k of them cover it). References, not specs: a map costs ~0.1 s
+    to generate, so a worker generates only the maps it draws."""
+    lo, hi = difficulty
+    return [f"procedural:{seed + k}:{lo + (hi - lo) * ((k * GOLDEN) % 1.0):.2f}" for k in range(count)]
+
+
 def generate_maps(out_dir: str | Path, seeds: Iterable[int], difficulty: float) -> list[Path]:
     """Write one generated map per seed as ``{name}.yaml`` under ``out_dir``."""
     return [write_map(spec, Path(out_dir) / f"{spec.name}.yaml") for spec in (generate_map(s, difficulty) for s in seeds)]

@@ -413,6 +413,29 @@ def baseline_episodes(name: str, cfg: Config, spec: MapSpec, seeds: Sequence[int
         env.close()
 
 
+def solvable_procedural(count: int, seed: int, difficulty: float, *, config: Config | None = None,
+                        baseline: str = "follow-target", max_tries: int = 1000) -> list[str]:
+    """References (``procedural:SEED:DIFFICULTY``) to the first ``count`` generated maps from ``seed`` on
+    that ``baseline`` (the privileged ``FollowTarget``) tracks to full length as written (no collision,
+    never lost): unseen test maps that are known to be solvable. A seed that fails is skipped."""
+    from csaot_dist.env.maps import load_map
+
+    cfg = with_randomization(baseline_config(config), False)
+    found: list[str] = []
+    for s in range(seed, seed + max_tries):
+        if len(found) == count:
+            return found
+        ref = f"procedural:{s}:{difficulty:.2f}"
+        spec = load_map(ref)
+        (ep,) = baseline_episodes(baseline, cfg, spec, [episode_seed(0, 0)], 0)
+        if ep.length >= spec.max_episode_length and not ep.collision:
+            found.append(ref)
+    if len(found) < count:
+        raise EvalError(f"only {len(found)} of seeds {seed}..{seed + max_tries - 1} at difficulty {difficulty} are "
+                        f"solvable by {baseline}; asked for {count}")
+    return found
+
+
 def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes: int = 20, seed: int = 0,
                        config: Config | None = None, randomize: bool | EpisodeRandomization = True,
                        baselines: Sequence[str] | None = None, uri: str | None = None, experiment: str = "baselines",

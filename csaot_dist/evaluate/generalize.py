@@ -191,7 +191,13 @@ def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int,
                "log_checkpoints": True})
     if uri is not None:
         tr["uri"] = uri
-    return config_from_dict(data, f"generalization cell {method}/{train_map}/seed {seed}")
+    cfg = config_from_dict(data, f"generalization cell {method}/{train_map}/seed {seed}")
+    train_seeds = set(cfg.runtime.procedural_train.seeds())
+    test_seeds = set(range(g.procedural.seed, g.procedural.seed + g.procedural.count))
+    if train_seeds & test_seeds:  # an "unseen" test map must never be a training map
+        raise ConfigError(f"runtime.procedural_train seeds {min(train_seeds)}..{max(train_seeds)} overlap the unseen "
+                          f"test maps' seeds procedural.seed={g.procedural.seed}..{max(test_seeds)}; move one of them")
+    return cfg
 
 
 def procedural_specs(p: ProceduralMaps) -> list[MapSpec]:

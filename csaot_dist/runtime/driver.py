@@ -28,6 +28,7 @@ from csaot_dist.config import Config, ConfigError, config_from_dict
 from csaot_dist.env.maps import load_map
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore, checkpoint_path
+from csaot_dist.runtime.method_env import train_map_pool
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.sampler import Sampler
@@ -101,6 +102,10 @@ def preflight(cfg: Config) -> list[str]:
             names.append(load_map(m).name)
         except (FileNotFoundError, ValueError) as e:
             raise ConfigError(f"runtime.train_maps / env.map: {e}") from None
+    proc = cfg.runtime.procedural_train
+    if proc.count:  # the workers generate the maps they draw; one here proves the generator runs
+        load_map(train_map_pool(cfg)[len(maps)])
+        names.append(f"procedural[{proc.seed}..{proc.seed + proc.count - 1}]@{proc.difficulty[0]}-{proc.difficulty[1]}")
     if cfg.agents.encoder.kind == "pretrained":  # the weights file exists and fits env.frame_size
         from csaot_dist.agents.encoders import load_pretrained_encoder
 

@@ -16,6 +16,15 @@ from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec
 
 
+def train_map_pool(cfg: Config) -> list[str]:
+    """Every map a run trains on: ``runtime.train_maps`` (default ``[env.map]``) then references to the
+    generated ``runtime.procedural_train`` maps."""
+    from csaot_dist.env.procedural import procedural_pool
+
+    p = cfg.runtime.procedural_train
+    return [*(cfg.runtime.train_maps or [cfg.env.map]), *procedural_pool(p.count, p.seed, p.difficulty)]
+
+
 class MethodEnv:
     def __init__(self, cfg: Config, map: str | Path | MapSpec, render_mode: str | None = None) -> None:
         from csaot_dist.env import TrackingEnv, parallel_env

@@ -8,6 +8,8 @@ from collections import defaultdict, deque
 
 from csaot_dist.runtime.stats import EpisodeStat
 
+PROCEDURAL_PREFIX = "Procedural-"  # procedural.generate_map's names (the maps of runtime.procedural_train)
+
 
 class Monitor:
     def __init__(self, start_steps: int = 0, start_episodes: int = 0) -> None:
@@ -38,12 +40,14 @@ class Monitor:
 
     def on_episode(self, ep: EpisodeStat) -> None:
         self.episodes += 1
-        self.history[ep.map].append((self.env_steps, float(ep.length), ep.cumulative_reward))
+        # Generated training maps (runtime.procedural_train, hundreds of them) share one set of metrics.
+        name = "procedural" if ep.map.startswith(PROCEDURAL_PREFIX) else ep.map
+        self.history[name].append((self.env_steps, float(ep.length), ep.cumulative_reward))
         self.recent.append(ep)
-        self._pending.append((f"train/{ep.map}/episode_length", float(ep.length), self.env_steps))
-        self._pending.append((f"train/{ep.map}/cumulative_reward", ep.cumulative_reward, self.env_steps))
+        self._pending.append((f"train/{name}/episode_length", float(ep.length), self.env_steps))
+        self._pending.append((f"train/{name}/cumulative_reward", ep.cumulative_reward, self.env_steps))
         # 1 when the episode ended in a collision: tells "learned to crash" apart from "lost the target".
-        self._pending.append((f"train/{ep.map}/collision", float(ep.collision), self.env_steps))
+        self._pending.append((f"train/{name}/collision", float(ep.collision), self.env_steps))
 
     def on_learner(self, role: str, metrics: dict[str, float]) -> None:
         self.learner[role] = metrics

@@ -25,10 +25,11 @@ import torch
 
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
+from csaot_dist.env.maps import MapSpec, load_map
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.env.scripted import FollowTarget, RouteFollower
 from csaot_dist.fragment import TEACHER_DIM, Fragment
-from csaot_dist.runtime.method_env import MethodEnv
+from csaot_dist.runtime.method_env import MethodEnv, train_map_pool
 from csaot_dist.runtime.stats import EpisodeStat
 
 log = logging.getLogger(__name__)
@@ -41,12 +42,16 @@ class SampleBatch:
     steps: int  # env steps delivered in these fragments (each step counted once, not per role)
 
 
+MAP_DRAW_SALT = 0x3A95  # draw mode: env k's map sequence is SeedSequence([MAP_DRAW_SALT, its seed])
+
+
 class _Slot:
     """Per-env state: observation, LSTM state, episode counters, fragment buffers."""
 
     def __init__(self, adapter: MethodEnv, roles: tuple[str, ...], map_source: str, seed: int) -> None:
         self.adapter = adapter
-        self.map_source = map_source  # name or path, to rebuild the env
+        self.map_source = map_source  # name, path or procedural reference, to rebuild the env
+        self.draw_rng: np.random.Generator | None = None  # draw mode: picks each episode's map
         self.seed = seed
         self.resets = 0
         self.roles = roles
@@ -84,16 +89,21 @@ class Sampler:
         self._pending_weights: dict[str, tuple[int, dict[str, torch.Tensor], float]] = {}
         self._weights_lock = threading.Lock()  # set_weights runs on the transport's receive thread
         self._shapes: dict[str, dict[str, tuple]] = {}
-        maps = maps or cfg.runtime.train_maps or [cfg.env.map]
-        self.slots = [
-            _Slot(MethodEnv(cfg, maps[i % len(maps)]), self.roles, maps[i % len(maps)], seed + 104729 * i)
-            for i in range(cfg.runtime.envs_per_worker)
-        ]
-        teacher = cfg.agents.teacher
-        if teacher.enabled:
-            for slot in self.slots:
-                slot.teacher = (RouteFollower(slot.adapter.spec.target_path(), cfg.env.control_period, teacher.distance)
-                                if teacher.kind == "route" else FollowTarget(cfg.env.control_period, teacher.distance))
+        self.pool = list(maps or train_map_pool(cfg))
+        self._generated = 0 if maps else cfg.runtime.procedural_train.count  # the pool's last entries
+        self._specs: dict[str, MapSpec] = {}  # the maps this worker has loaded (generated ones cost ~0.1 s)
+        # Up to one map per env: each env keeps its map. More maps than envs: each env draws the map of its
+        # next episode (seeded per env), rebuilding its world when the map changes (~40 ms, a few % of an episode).
+        self.draw = len(self.pool) > cfg.runtime.envs_per_worker
+        self.slots = []
+        for i in range(cfg.runtime.envs_per_worker):
+            slot_seed = seed + 104729 * i
+            draw_rng = np.random.default_rng([MAP_DRAW_SALT, slot_seed]) if self.draw else None
+            source = self._draw(draw_rng) if draw_rng else self.pool[i % len(self.pool)]
+            slot = _Slot(MethodEnv(cfg, self._spec(source)), self.roles, source, slot_seed)
+            slot.draw_rng = draw_rng
+            slot.teacher = self._teacher(slot)
+            self.slots.append(slot)
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
         self.timings = {"inference_s": 0.0, "env_s": 0.0, "weights_s": 0.0}
@@ -158,7 +168,43 @@ class Sampler:
         if slot.teacher is not None:
             slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
 
+    def _teacher(self, slot: _Slot) -> FollowTarget | RouteFollower | None:
+        """agents.teacher for the map of ``slot``'s env (the route teacher knows the route)."""
+        teacher, period = self.cfg.agents.teacher, self.cfg.env.control_period
+        if not teacher.enabled:
+            return None
+        if teacher.kind == "route":
+            return RouteFollower(slot.adapter.spec.target_path(), period, teacher.distance)
+        return FollowTarget(period, teacher.distance)
+
+    def _next_map(self, slot: _Slot) -> None:
+        """In draw mode: the map of ``slot``'s next episode; a new one rebuilds its env (and teacher)."""
+        if slot.draw_rng is None or slot.resets == 0:  # the first episode plays the map drawn at construction
+            return
+        source = self._draw(slot.draw_rng)
+        if source != slot.map_source:
+            slot.adapter.close()
+            slot.adapter, slot.map_source = MethodEnv(self.cfg, self._spec(source)), source
+            slot.teacher = self._teacher(slot)
+
+    def _draw(self, rng: np.random.Generator) -> str:
+        share = self.cfg.runtime.procedural_train.share
+        split = len(self.pool) - self._generated
+        named, generated = self.pool[:split], self.pool[split:]
+        if share is None or not named or not generated:
+            return self.pool[int(rng.integers(len(self.pool)))]
+        group = generated if rng.random() < share else named
+        return group[int(rng.integers(len(group)))]
+
+    def _spec(self, source: str | MapSpec) -> MapSpec:
+        if isinstance(source, MapSpec):
+            return source
+        if source not in self._specs:
+            self._specs[source] = load_map(source)
+        return self._specs[source]
+
     def _reset_slot(self, slot: _Slot) -> None:
+        self._next_map(slot)
         # A distinct, reproducible seed per episode of this slot.
         seed = slot.seed + 7919 * slot.resets
         slot.resets += 1
@@ -171,7 +217,7 @@ class Sampler:
             log.exception("env reset failed on map %s (error %d); rebuilding the env", slot.adapter.map_name,
                           self.env_errors)
             slot.adapter.close()
-            slot.adapter = MethodEnv(self.cfg, slot.map_source)
+            slot.adapter = MethodEnv(self.cfg, self._spec(slot.map_source))
             self._observe(slot, *slot.adapter.reset(seed + 1))
         slot.state = self.policy.initial_state()
         slot.start = True
