@@ -1,13 +1,23 @@
 """Ablations the paper's discussion asks for: CSAOT with one part removed or swapped, same budget.
 
     python scripts/ablations.py --map SingleTurn --seeds 0 1 2 --env-steps 15000      (or: csaot bench ablations)
+    python scripts/ablations.py --method csaot-gt --base recommended/SimpleLoop.yaml --map SimpleLoop \
+        --env-steps 150000 --episodes 20
 
-Variants (each a set of ``--set`` overrides on top of ``--base``):
+Variants of ``--method csaot`` (the paper's method; each a set of ``--set`` overrides on top of ``--base``):
   full        CSAOT as shipped: MoP heads (softmax gate), LSTM, task rewards
   no-mop      a plain MLP policy head per agent (``agents.use_mop=false``)
   noisy-gate  the MoP's noisy top-K gate with its load-balancing loss (``agents.mop.gate=noisy``)
   no-task     the first layer learns from the global reward (``agents.task_rewards=false``)
   no-lstm     no memory (``agents.use_lstm=false``)
+Variants of ``--method csaot-gt`` (each of its switches removed, one at a time, from a ``--base`` that
+uses them all, e.g. ``recommended/SimpleLoop.yaml``):
+  full                   the base as it is
+  no-curriculum          no start-state curriculum (``env.route_start.probability=0``)
+  no-teacher             no teacher (``agents.teacher.enabled=false``)
+  no-privileged-critic   the critic reads what the actor reads (``agents.critic.privileged=false``)
+  no-pretrained-encoder  a CNN trained from scratch instead of the pre-trained encoder (``agents.encoder.kind=cnn``)
+  no-supervised          the first layer on PPO and its task rewards (``agents.first_layer=ppo``)
 Each variant runs through ``csaot generalize``'s machinery (train on the map, test on it
 deterministically), so every cell is an ordinary MLflow training run with a nested eval run.
 ``--reuse VARIANT=PARENT_RUN_ID`` takes a variant's cells from an earlier generalization run (e.g.
@@ -32,25 +42,36 @@ VARIANTS: dict[str, list[str]] = {
     "no-task": ["agents.task_rewards=false"],
     "no-lstm": ["agents.use_lstm=false"],
 }
+GT_VARIANTS: dict[str, list[str]] = {
+    "full": [],
+    "no-curriculum": ["env.route_start.probability=0"],
+    "no-teacher": ["agents.teacher.enabled=false"],
+    "no-privileged-critic": ["agents.critic.privileged=false"],
+    "no-pretrained-encoder": ["agents.encoder.kind=cnn"],
+    "no-supervised": ["agents.first_layer=ppo"],
+}
+METHOD_VARIANTS = {"csaot": VARIANTS, "csaot-gt": GT_VARIANTS}
 
 
 def generalization_config(variant: str, map_name: str, seeds: list[int], env_steps: int, episodes: int,
-                          base: str, extra: list[str]):
-    """The one-map, CSAOT-only generalization job that trains and tests ``variant``."""
+                          base: str, extra: list[str], method: str = "csaot"):
+    """The one-map, one-method generalization job that trains and tests ``variant`` of ``method``."""
     from csaot_dist.evaluate import load_generalization_config
 
-    if variant not in VARIANTS:
-        raise SystemExit(f"unknown variant {variant!r}; variants are {', '.join(VARIANTS)}")
-    overrides = [*extra, *VARIANTS[variant]]
+    variants = METHOD_VARIANTS[method]
+    if variant not in variants:
+        raise SystemExit(f"unknown {method} variant {variant!r}; variants are {', '.join(variants)}")
+    overrides = [*extra, *variants[variant]]
+    suffix = "" if method == "csaot" else f"-{method}"
     return load_generalization_config(REPO / "configs" / "generalization.yaml", [
-        f"experiment=ablations-{map_name}", f"run_name={variant}", f"base_config={base}", "methods=[csaot]",
+        f"experiment=ablations{suffix}-{map_name}", f"run_name={variant}", f"base_config={base}", f"methods=[{method}]",
         f"train_maps=[{map_name}]", f"test_maps=[{map_name}]", f"seeds=[{', '.join(map(str, seeds))}]",
         f"budget={{env_steps: {env_steps}}}", f"eval={{episodes: {episodes}, seed: 0}}", "procedural.count=0",
         f"overrides=[{', '.join(repr(o) for o in overrides)}]"])
 
 
-def cells_from_run(uri: str, parent_run_id: str, map_name: str):
-    """The (train run, eval episodes) of every CSAOT cell of an earlier generalization run on ``map_name``."""
+def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "csaot"):
+    """The (train run, eval episodes) of every ``method`` cell of an earlier generalization run on ``map_name``."""
     from mlflow import MlflowClient
 
     import tempfile
@@ -63,7 +84,7 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str):
                               f"tags.mlflow.parentRunId = '{parent_run_id}'")
     cells = []
     for r in runs:
-        if r.data.params.get("agents.method") != "csaot" or r.data.params.get("env.map") != map_name:
+        if r.data.params.get("agents.method") != method or r.data.params.get("env.map") != map_name:
             continue
         evals = client.search_runs([r.info.experiment_id], f"tags.mlflow.parentRunId = '{r.info.run_id}'")
         if not evals:
@@ -71,10 +92,10 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str):
         with tempfile.TemporaryDirectory() as tmp:
             text = Path(client.download_artifacts(evals[0].info.run_id, "eval/episodes.csv", tmp)).read_text()
         episodes = [e for e in episodes_from_csv(text) if e.map == map_name]
-        cells.append(Cell("csaot", map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id,
+        cells.append(Cell(method, map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id,
                           episodes))
     if not cells:
-        raise SystemExit(f"no CSAOT cells on {map_name} with an eval run under generalization run {parent_run_id}")
+        raise SystemExit(f"no {method} cells on {map_name} with an eval run under generalization run {parent_run_id}")
     return cells
 
 
@@ -92,13 +113,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--env-steps", type=int, default=15000, help="training budget per cell")
     ap.add_argument("--episodes", type=int, default=5, help="deterministic test episodes per cell")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--method", default="csaot", choices=list(METHOD_VARIANTS),
+                    help="csaot: the paper's parts; csaot-gt: each ground-truth switch removed in turn")
+    ap.add_argument("--variants", nargs="+", default=None,
+                    help=f"csaot: {', '.join(VARIANTS)}; csaot-gt: {', '.join(GT_VARIANTS)} (default: all of the method's)")
     ap.add_argument("--base", default="smoke.yaml", help="experiment YAML in configs/ every cell starts from")
     ap.add_argument("--set", dest="extra", action="append", default=[], help="override for every cell")
     ap.add_argument("--reuse", action="append", default=[], metavar="VARIANT=PARENT_RUN_ID")
     ap.add_argument("--uri", default=None, help="tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     ap.add_argument("--figure", type=Path, default=REPO / "docs" / "figures" / "ablations.png")
     args = ap.parse_args()
+    variants = args.variants or list(METHOD_VARIANTS[args.method])
 
     from csaot_dist.evaluate import generalize
     from csaot_dist.evaluate.generalize import training_curves
@@ -111,11 +136,12 @@ def main() -> None:
     uri = resolve_uri(args.uri)
     reuse = dict(r.split("=", 1) for r in args.reuse)
     results, curves = {}, {}
-    for variant in args.variants:
+    for variant in variants:
         if variant in reuse:
-            cells = cells_from_run(uri, reuse[variant], args.map)
+            cells = cells_from_run(uri, reuse[variant], args.map, args.method)
         else:
-            g = generalization_config(variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra)
+            g = generalization_config(variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra,
+                                      args.method)
             cells = generalize(g, uri=uri, show_progress=False).cells
         results[variant] = cells
         for (_, name), per_seed in training_curves(cells, uri).items():
@@ -124,7 +150,7 @@ def main() -> None:
 
     print(markdown_table(["variant", "seeds", "EL", "CR", "full-length", "collision"],
                          [row(v, c) for v, c in results.items()],
-                         f"Ablations on {args.map}, {args.env_steps} env steps per seed"))
+                         f"Ablations of {args.method} on {args.map}, {args.env_steps} env steps per seed"))
     args.figure.parent.mkdir(parents=True, exist_ok=True)
     fig = seed_curves(curves, {args.map: load_map(args.map).max_episode_length},
                       title=f"Ablations on {args.map}: training EL (mean ± std over seeds)")

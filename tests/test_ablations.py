@@ -35,5 +35,25 @@ def test_each_variant_changes_only_its_part(ablations):
         assert got == {"use_mop": True, "gate": "softmax", "task_rewards": True, "use_lstm": True, **changes}, variant
         assert cfg.runtime.budget.env_steps == 1234 and cfg.runtime.envs_per_worker == 2 and cfg.runtime.seed == 4
         assert cfg.env.frame_size == (64, 64)  # from the smoke base config
-    with pytest.raises(SystemExit, match="unknown variant"):
+    with pytest.raises(SystemExit, match="unknown csaot variant 'no-brain'"):
         ablations.generalization_config("no-brain", "SimpleLoop", [0], 10, 1, "smoke.yaml", [])
+
+
+def test_each_gt_variant_removes_only_its_switch(ablations):
+    def switches(cfg):
+        a = cfg.agents
+        return {"curriculum": cfg.env.route_start.probability > 0, "teacher": a.teacher.enabled,
+                "privileged": a.critic.privileged, "pretrained": a.encoder.kind == "pretrained",
+                "supervised": a.first_layer == "supervised"}
+
+    removed = {"full": None, "no-curriculum": "curriculum", "no-teacher": "teacher",
+               "no-privileged-critic": "privileged", "no-pretrained-encoder": "pretrained",
+               "no-supervised": "supervised"}
+    assert set(ablations.GT_VARIANTS) == set(removed)
+    for variant, switch in removed.items():
+        g = ablations.generalization_config(variant, "SimpleLoop", [0], 1234, 3, "recommended/SimpleLoop.yaml", [],
+                                            method="csaot-gt")
+        assert g.methods == ["csaot-gt"] and g.experiment == "ablations-csaot-gt-SimpleLoop"
+        cfg = cell_config(g, "csaot-gt", "SimpleLoop", 0, 1.0, None)
+        assert cfg.agents.method == "csaot-gt"
+        assert switches(cfg) == {k: k != switch for k in switches(cfg)}, variant

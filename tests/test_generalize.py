@@ -61,6 +61,12 @@ def test_budget_scaling_and_config_errors(tmp_path):
         load_generalization_config(SHIPPED, ["train_mapz=[SingleTurn]"])
     with pytest.raises(ConfigError, match="seeds: .*listed twice: 1"):
         load_generalization_config(SHIPPED, ["seeds=[1, 1]"])
+    with pytest.raises(ConfigError, match="a cell's method comes from `methods`, not from the overrides"):
+        load_generalization_config(SHIPPED, ["overrides=[agents.method=single]"])
+    # The overrides come after the method's preset: an ablation can take a -gt switch away.
+    g = load_generalization_config(SHIPPED, ["overrides=[agents.first_layer=ppo, agents.critic.privileged=false]"])
+    cell = cell_config(g, "csaot-gt", "SingleTurn", 0, 1.0, None).agents
+    assert (cell.method, cell.first_layer, cell.critic.privileged) == ("csaot-gt", "ppo", False)
     with pytest.raises(ConfigError, match="generalization config not found"):
         load_generalization_config(tmp_path / "missing.yaml")
 

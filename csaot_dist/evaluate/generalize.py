@@ -122,6 +122,14 @@ class GeneralizationConfig(_Section):
     procedural: ProceduralMaps = Field(default_factory=ProceduralMaps)
     _source_dir: Path = PrivateAttr(default_factory=Path.cwd)  # base_config is relative to the YAML file
 
+    @field_validator("overrides")
+    @classmethod
+    def _not_the_method(cls, v: list[str]) -> list[str]:
+        bad = [o for o in v if o.split("=", 1)[0].strip() == "agents.method"]
+        if bad:
+            raise ValueError(f"{bad[0]!r}: a cell's method comes from `methods`, not from the overrides")
+        return v
+
     @field_validator("methods", "train_maps", "test_maps", "seeds")
     @classmethod
     def _unique(cls, v: list) -> list:
@@ -173,15 +181,16 @@ def scaled_budget(budget: CellBudget, scale: float) -> dict[str, Any]:
 
 def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int, budget_scale: float,
                 uri: str | None) -> Config:
-    """The full experiment config of one cell: base → overrides → method preset → cell values."""
+    """The full experiment config of one cell: base → method preset → overrides → cell values (the
+    overrides come after the preset, so that an ablation can take one of a method's switches away)."""
     if g.base_config is None:
         data: dict[str, Any] = {}
     else:
         base = Path(g.base_config)
         base = base if base.is_absolute() else g._source_dir / base
         data = load_config(base).model_dump(mode="json")
-    data = apply_overrides(data, g.overrides)
     _merge(data, METHOD_PRESET[method])
+    data = apply_overrides(data, g.overrides)
     data.setdefault("env", {})["map"] = train_map
     rt = data.setdefault("runtime", {})
     rt.update({"train_maps": [train_map], "seed": seed, "budget": scaled_budget(g.budget, budget_scale)})
