@@ -27,7 +27,8 @@ import numpy as np
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run, solvable_procedural
-from csaot_dist.evaluate.tables import EpisodeResult, bootstrap_ci, episodes_from_csv, markdown_table, seed_means_ci
+from csaot_dist.evaluate.tables import (EpisodeResult, bootstrap_ci, episodes_from_csv, iqm_ci, markdown_table,
+                                        probability_of_improvement, seed_means_ci)
 from csaot_dist.runtime.driver import train
 
 log = logging.getLogger("study")
@@ -111,9 +112,21 @@ def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: 
     coll = np.mean([e.collision for e in eps])
     cr = np.array([e.cumulative_reward for e in eps])
     ious = [e.iou for e in eps if e.iou is not None and np.isfinite(e.iou)]
+    q, qlo, qhi = iqm_ci([[e.length for e in s if e.map == map_name] for s in per_seed])
     return [label, map_name, str(len(per_seed)), str(len(eps)), f"{mean:.1f} [{lo:.1f}, {hi:.1f}] / {eps[0].max_length}",
+            f"{q:.1f}" if len(per_seed) == 1 else f"{q:.1f} [{qlo:.1f}, {qhi:.1f}]",
             f"{full:.0%}", f"{coll:.0%}", f"{cr.mean():.1f} ± {cr.std():.1f}",
             f"{np.mean(ious):.2f}" if ious else "–", extra]
+
+
+def _improvement(a: str, b: str, per_seed_a: list[list[EpisodeResult]], per_seed_b: list[list[EpisodeResult]],
+                 map_name: str) -> list[str]:
+    """[a, b, map, P(a > b) [95 % CI]] over the two methods' per-seed mean EL on ``map_name``."""
+    def means(per_seed):
+        return [float(np.mean([e.length for e in s if e.map == map_name])) for s in per_seed]
+
+    p, lo, hi = probability_of_improvement(means(per_seed_a), means(per_seed_b))
+    return [a, b, map_name, f"{p:.2f} [{lo:.2f}, {hi:.2f}]"]
 
 
 def _worst(label: str, per_seed: list[list[EpisodeResult]], names: list[str]) -> list[str]:
@@ -169,7 +182,7 @@ def main() -> None:
     base = evaluate_baselines(maps=all_maps, episodes=args.episodes, uri=args.uri, show_progress=False,
                               config=load_config(args.configs[0], args.sets))
 
-    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "full-length",
+    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "EL IQM [95 % CI]", "full-length",
               "collision", "CR", "detection IoU", "train time / seed"]
     name_of = {m: load_map(m).name for m in all_maps}  # episodes carry the map's own name
     rows, worst = [], []
@@ -185,6 +198,12 @@ def main() -> None:
         worst.append(_worst(name, [res.episodes], list(name_of.values())))
     md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds} "
                         "(CI over training seeds; over episodes for the baselines)")
+    labels = list(cells)
+    pairs = [_improvement(a, b, [c["eval"] for c in cells[a]], [c["eval"] for c in cells[b]], name_of[m])
+             for i, a in enumerate(labels) for b in labels[i + 1:] for m in maps_of[a] if m in maps_of[b]]
+    if pairs:
+        md += "\n" + markdown_table(["method A", "method B", "map", "P(A > B) [95 % CI]"], pairs,
+                                    "Probability of improvement (a seed of A against a seed of B, mean test EL)")
     if len(all_maps) > 1:
         md += "\n" + markdown_table(["method [config]", "worst map", "its EL / max EL", "maps at >= 0.8 of max EL"], worst,
                                     "The worst test map (mean EL over seeds and episodes, as a share of the map's max EL)")

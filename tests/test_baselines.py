@@ -151,3 +151,28 @@ def test_results_table_rows_are_methods_and_columns_maps():
     assert md[6].startswith("| zero-action | 3.0 [3.0, 3.0] / 15 | 0% | -3.0 ± 0.0 | – | – | – |")
     rows_csv = list(csv.DictReader(io.StringIO(t.to_csv())))
     assert len(rows_csv) == 4 and rows_csv[0]["method"] == "csaot" and rows_csv[0]["el_ci_low"] == "15.0000"
+
+
+# ------------------------------------------------------------- IQM and probability of improvement
+def test_iqm_against_hand_computed_values():
+    from csaot_dist.evaluate.tables import iqm
+
+    assert iqm([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx((3 + 4 + 5 + 6) / 4)  # the middle half, 100 ignored
+    # 3 values: each covers a third; [0.25, 0.75) takes 1/12 of the lowest, all of the middle, 1/12 of the top.
+    assert iqm([0.0, 6.0, 12.0]) == pytest.approx((0 * 1 / 12 + 6 * 1 / 3 + 12 * 1 / 12) / 0.5)
+    assert iqm([7.0]) == 7.0 and iqm([9.0, 1.0]) == pytest.approx(5.0)
+    with pytest.raises(ValueError):
+        iqm([])
+
+
+def test_iqm_ci_resamples_seeds_and_probability_of_improvement_counts_pairs():
+    from csaot_dist.evaluate.tables import iqm_ci, probability_of_improvement
+
+    # Pooled: four 9s and eight 15s; the middle six sorted values are one 9 and five 15s.
+    point, lo, hi = iqm_ci([[15.0] * 4, [15.0] * 4, [9.0] * 4])
+    assert point == pytest.approx(14.0) and lo == pytest.approx(9.0) and hi == pytest.approx(15.0)
+    assert iqm_ci([[3.0, 5.0]]) == (4.0, 4.0, 4.0)
+    # All 9 pairs of X = (3, 4, 5) against Y = (1, 4, 6): 3>1, 4>1, 5>1, 5>4, 4=4 (half) → 4.5 of 9.
+    p, lo, hi = probability_of_improvement([3, 4, 5], [1, 4, 6])
+    assert p == pytest.approx(0.5) and 0.0 <= lo <= p <= hi <= 1.0
+    assert probability_of_improvement([15, 15, 15], [9, 10, 11])[:3] == (1.0, 1.0, 1.0)

@@ -25,13 +25,15 @@ def _ep(length: int, max_length: int = 15) -> EpisodeResult:
 def test_row_interval_is_over_seeds_for_trained_rows_and_over_episodes_for_baselines() -> None:
     # Two seeds whose means are 10 and 14: the interval is that of the two seed means.
     row = study._row("m", [[_ep(10), _ep(10)], [_ep(14), _ep(14)]], "SingleTurn")
-    assert row[4] == "12.0 [10.0, 14.0] / 15" and row[5] == "0%"
+    assert row[4] == "12.0 [10.0, 14.0] / 15" and row[6] == "0%"
+    assert row[5] == "12.0 [10.0, 14.0]"  # the IQM of the pooled episodes, its interval over seeds
     # One group (a baseline): the bootstrap runs over its episodes, so equal episodes give a point.
     assert study._row("b", [[_ep(8)] * 5], "SingleTurn")[4] == "8.0 [8.0, 8.0] / 15"
     spread = study._row("b", [[_ep(5), _ep(15)] * 10], "SingleTurn")[4]
     lo, hi = (float(x) for x in spread.split("[")[1].split("]")[0].split(","))
     assert 5 < lo < 10 < hi < 15
-    assert study._row("f", [[_ep(15)] * 3], "SingleTurn")[5] == "100%"
+    assert study._row("f", [[_ep(15)] * 3], "SingleTurn")[6] == "100%"
+    assert study._row("b", [[_ep(8)] * 5], "SingleTurn")[5] == "8.0"  # a baseline: the IQM, no interval
 
 
 def test_learning_curve_bins_by_env_steps_and_carries_empty_bins() -> None:
@@ -54,3 +56,11 @@ def test_worst_map_is_the_lowest_share_of_its_max_el() -> None:
 
     per_seed = [[ep("A", 15, 15), ep("B", 30, 50), ep("C", 45, 50)], [ep("A", 13, 15), ep("B", 40, 50), ep("C", 40, 50)]]
     assert study._worst("m", per_seed, ["A", "B", "C"]) == ["m", "B", "0.70", "2 of 3"]
+
+
+def test_improvement_compares_seed_means() -> None:
+    a = [[_ep(15), _ep(15)], [_ep(15), _ep(13)], [_ep(15), _ep(15)]]
+    b = [[_ep(9), _ep(9)], [_ep(14), _ep(14)], [_ep(10), _ep(10)]]
+    # Seed means A (15, 14, 15) against B (9, 14, 10): 8 pairs won, one tie (14 = 14) → 8.5 / 9.
+    row = study._improvement("A", "B", a, b, "SingleTurn")
+    assert row[:3] == ["A", "B", "SingleTurn"] and row[3].startswith("0.94 [")

@@ -123,6 +123,56 @@ def seed_means_ci(per_seed: Mapping[object, Sequence[float]] | Sequence[Sequence
     return float(means.mean()), lo, hi
 
 
+def iqm(values: Sequence[float] | np.ndarray) -> float:
+    """Interquartile mean (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice"): the
+    mean of the middle 50 % of the values, each value weighted by how much of it lies in [25 %, 75 %]
+    of the sorted sample (so it is defined for any count, and equals the mean of the middle half when
+    the count is a multiple of 4). Robust to one collapsed seed, unlike the mean; less noisy than the median."""
+    x = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    n = x.size
+    if n == 0:
+        raise ValueError("iqm needs at least one value")
+    # Value i covers [i/n, (i+1)/n) of the sample; its weight is the part of that inside [0.25, 0.75).
+    lo, hi = np.arange(n) / n, np.arange(1, n + 1) / n
+    w = np.clip(np.minimum(hi, 0.75) - np.maximum(lo, 0.25), 0.0, None)
+    return float((w * x).sum() / w.sum())
+
+
+def iqm_ci(per_seed: Sequence[Sequence[float]], confidence: float = 0.95, n_boot: int = 2_000,
+           seed: int = 0) -> tuple[float, float, float]:
+    """(IQM, lo, hi) of the pooled values of all seeds, with a percentile bootstrap that resamples seeds
+    (each resample pools the episodes of the seeds it drew), as rliable's stratified bootstrap does over runs."""
+    groups = [np.asarray(g, np.float64) for g in per_seed]
+    if not groups or any(g.size == 0 for g in groups):
+        raise ValueError("iqm_ci needs at least one seed, each with at least one value")
+    point = iqm(np.concatenate(groups))
+    if len(groups) == 1:
+        return point, point, point
+    rng = np.random.default_rng(seed)
+    boots = [iqm(np.concatenate([groups[i] for i in rng.integers(0, len(groups), len(groups))])) for _ in range(n_boot)]
+    lo, hi = np.quantile(boots, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return point, float(lo), float(hi)
+
+
+def probability_of_improvement(x: Sequence[float], y: Sequence[float], confidence: float = 0.95, n_boot: int = 2_000,
+                               seed: int = 0) -> tuple[float, float, float]:
+    """(P(X > Y), lo, hi): the chance that a run of method X scores above a run of method Y (ties count
+    half; the Mann–Whitney U statistic over all pairs, as in rliable), with a percentile bootstrap over
+    each method's runs (e.g. seeds' mean EL)."""
+    a, b = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if a.size == 0 or b.size == 0:
+        raise ValueError("probability_of_improvement needs at least one run of each method")
+
+    def p(u: np.ndarray, v: np.ndarray) -> float:
+        d = u[:, None] - v[None, :]
+        return float(((d > 0) + 0.5 * (d == 0)).mean())
+
+    rng = np.random.default_rng(seed)
+    boots = [p(a[rng.integers(0, a.size, a.size)], b[rng.integers(0, b.size, b.size)]) for _ in range(n_boot)]
+    lo, hi = np.quantile(boots, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return p(a, b), float(lo), float(hi)
+
+
 def full_length_rate(episodes: Sequence[EpisodeResult]) -> float:
     """The share of episodes that reached their map's max EL (the paper's "tracked")."""
     if not episodes:
