@@ -83,7 +83,9 @@ def pretrain(
     uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
 ) -> None:
-    """Pre-train the frame encoder on simulator ground truth (agents.encoder.kind: pretrained); logged to MLflow."""
+    """Pre-train the frame encoder on simulator frames: on their ground truth (agents.encoder.kind: pretrained,
+    -gt methods) or, with --set objective=reconstruction, on the frames alone (kind: autoencoder, any method);
+    logged to MLflow."""
     from csaot_dist.pretrain import load_pretrain_config
 
     with _user_errors():
@@ -96,13 +98,17 @@ def pretrain(
 
         result = run_pretrain(cfg, show_progress=progress)
     m = result.metrics
+    label_free = cfg.objective == "reconstruction"
+    use = ("--set agents.encoder.kind=autoencoder" if label_free
+           else "--set agents.method=csaot-gt --set agents.encoder.kind=pretrained")
     Console().print(
         f"[bold green]done[/] wrote [cyan]{result.path}[/] ({result.path.stat().st_size / 1e6:.2f} MB) from "
-        f"{result.data_size} frames of {result.episodes} episodes in {sum(result.seconds.values()):.0f} s; held out: "
+        f"{result.data_size} frames of {result.episodes} episodes in {sum(result.seconds.values()):.0f} s; held out"
+        f"{' (a linear probe of the frozen features)' if label_free else ''}: "
         f"box IoU {m.get('iou', float('nan')):.3f}, visibility accuracy {m['visible_accuracy']:.3f}, centre L1 "
         f"{m.get('centre_l1', float('nan')):.3f}, distance MAE {m['distance_mae_m']:.2f} m; MLflow run "
         f"[cyan]{result.run_id}[/] (experiment '{cfg.experiment}')\n"
-        f"use it with: --set agents.method=csaot-gt --set agents.encoder.kind=pretrained "
+        f"use it with: {use} "
         f"--set agents.encoder.weights_path={result.path} --set env.frame_size=[{cfg.frame_size[0]},{cfg.frame_size[1]}]",
         highlight=False,
     )

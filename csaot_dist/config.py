@@ -124,9 +124,11 @@ class EnvConfig(_Section):
 
 # ------------------------------------------------------------------------------------------ agents
 class EncoderConfig(_Section):
-    kind: Literal["cnn", "resnet50", "pretrained"] = Field(
+    kind: Literal["cnn", "resnet50", "pretrained", "autoencoder"] = Field(
         "cnn", description="cnn: compact CNN trained end to end; resnet50: frozen, local weights; pretrained: the CNN "
-        "pre-trained on simulator ground truth by `csaot pretrain` (a csaot-gt/single-gt variant).")
+        "pre-trained on simulator ground truth by `csaot pretrain` (a csaot-gt/single-gt variant); autoencoder: the "
+        "CNN pre-trained WITHOUT labels (`csaot pretrain --set objective=reconstruction`: frames only, as the paper's "
+        "ImageNet ResNet50 knows nothing of this task), allowed in the paper-faithful methods.")
     weights_path: str | None = Field(
         None, description="Local weights file: a ResNet50 state_dict (kind=resnet50) or a `csaot pretrain` safetensors "
         "file (kind=pretrained). Relative paths in a YAML file are relative to that file's folder.")
@@ -137,10 +139,11 @@ class EncoderConfig(_Section):
 
     @model_validator(mode="after")
     def _resnet_needs_weights(self) -> "EncoderConfig":
-        if self.kind in ("resnet50", "pretrained") and not self.weights_path:
+        if self.kind in ("resnet50", "pretrained", "autoencoder") and not self.weights_path:
             raise ValueError(f"encoder.kind={self.kind} needs encoder.weights_path (a local file; nothing is downloaded)")
         if self.kind == "resnet50" and not self.freeze:
-            raise ValueError("encoder.freeze=false is for kind=pretrained; the resnet50 backbone is always frozen")
+            raise ValueError("encoder.freeze=false is for kind=pretrained or autoencoder; the resnet50 backbone is "
+                             "always frozen")
         return self
 
 

@@ -214,3 +214,60 @@ def test_cli_pretrain_smoke_and_bad_input(tmp_path: Path, mlflow_store: str) -> 
                        (["--set", "bogus=1"], "bogus"), (["--config", str(tmp_path / "none.yaml")], "none.yaml")):
         bad = runner.invoke(app, ["pretrain", *args, "--out", str(tmp_path / "x.safetensors"), "--no-progress"])
         assert bad.exit_code == 2 and name in bad.output, bad.output
+
+
+# ------------------------------------------------------------- label-free: objective reconstruction
+def test_reconstruction_never_reads_the_labels_and_probes_its_features(tiny) -> None:
+    from csaot_dist.pretrain.data import Dataset
+    from csaot_dist.pretrain.train import fit_reconstruction
+
+    cfg, data = tiny
+    cfg = cfg.model_copy(update={"objective": "reconstruction", "epochs": 2})
+    model, held = fit_reconstruction(cfg, data)
+    # The same frames with scrambled labels train the same weights: labels only feed the final probe.
+    scrambled = Dataset(**{**data.__dict__, "labels": np.random.default_rng(0).permutation(data.labels)})
+    again, held2 = fit_reconstruction(cfg, scrambled)
+    for (k, a), b in zip(model.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert held["reconstruction_loss"] == held2["reconstruction_loss"]
+    assert {"iou", "visible_accuracy", "distance_mae_m"} <= set(held) and 0.0 <= held["iou"] <= 1.0
+
+
+def test_linear_probe_recovers_a_linear_label() -> None:
+    from csaot_dist.pretrain.train import linear_probe
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(400, 6)).astype(np.float32)
+    y = np.zeros((400, 8), np.float32)
+    y[:, BOX] = 0.5 + 0.05 * x[:, :4]  # box = an affine map of the features
+    y[:, CENTRE] = 0.5 + 0.05 * x[:, 4:6]
+    y[:, VISIBLE] = (x[:, 0] > 0).astype(np.float32)
+    y[:, DISTANCE] = 0.3 + 0.1 * x[:, 5]
+    pred = linear_probe(x[:300], y[:300], x[300:], y[300:])
+    vis = y[300:, VISIBLE] > 0.5
+    np.testing.assert_allclose(pred["box"][vis], y[300:][vis][:, BOX], atol=5e-3)  # ridge shrinks a little
+    np.testing.assert_allclose(pred["distance"][:, 0], y[300:, DISTANCE], atol=5e-3)
+    assert np.mean((pred["visible"][:, 0] > 0) == vis) > 0.8
+
+
+def test_autoencoder_kind_serves_the_paper_method_and_refuses_a_supervised_file(tiny, weights: Path,
+                                                                                tmp_path: Path) -> None:
+    from csaot_dist.pretrain.train import fit_reconstruction
+
+    cfg, data = tiny
+    model, held = fit_reconstruction(cfg.model_copy(update={"objective": "reconstruction"}), data)
+    path = save_weights(model, tmp_path / "ae.safetensors",
+                        {"schema": PRETRAINED_SCHEMA, "objective": "reconstruction", "frame_size": json.dumps(list(SIZE)),
+                         "feature_dim": "16"})
+    paper = config_from_dict({"env": {"frame_size": list(SIZE)},
+                              "agents": {"method": "csaot", "mlp_hidden": 16, "lstm_hidden": 8, "mop": {"hidden": 8},
+                                         "encoder": {"kind": "autoencoder", "weights_path": str(path), "feature_dim": 12}}})
+    assert paper.agents.paper_faithful
+    policy = build_policy(paper.agents, paper.env)
+    encoders = [policy.agents[r].encoder for r in ROLES]
+    assert all(isinstance(e, PretrainedEncoder) and e.shared_backbone for e in encoders)
+    torch.testing.assert_close(encoders[0].backbone.fc.weight, model.encoder.fc.weight)
+    with pytest.raises(ValueError, match=r"enc\.safetensors was pre-trained on simulator labels \(objective 'supervised'\)"):
+        load_pretrained_encoder(weights, SIZE, label_free=True)
+    with pytest.raises(ConfigError, match="weights_path"):
+        load_config(None, ["agents.encoder.kind=autoencoder"])

@@ -9,10 +9,11 @@ frozen backbone shared by a worker's agents runs once per step (``shared_backbon
   its copy because each role has its own learner (decentralised training).
 - ``ResNetEncoder`` (paper): a frozen ResNet-50 from a local weights file plus a trainable linear
   projection. The backbone is shared between agents and excluded from weights that are shipped.
-- ``PretrainedEncoder``: a ``ConvEncoder`` pre-trained on the simulator's ground truth by ``csaot
-  pretrain`` (a safetensors file, ``load_pretrained_encoder``) plus a trainable linear projection.
-  Frozen (``freeze``, default) it is shared and excluded like the ResNet; fine-tuned, every role
-  trains and ships its own copy.
+- ``PretrainedEncoder``: a ``ConvEncoder`` pre-trained by ``csaot pretrain`` (a safetensors file,
+  ``load_pretrained_encoder``) plus a trainable linear projection: on the simulator's ground truth
+  (kind ``pretrained``, the -gt methods) or on frames alone (kind ``autoencoder``, objective
+  ``reconstruction``: the paper-faithful stand-in for its ImageNet ResNet-50). Frozen (``freeze``,
+  default) it is shared and excluded like the ResNet; fine-tuned, every role trains and ships its own copy.
 """
 
 from __future__ import annotations
@@ -144,11 +145,19 @@ def pretrained_metadata(path: str | Path) -> dict[str, str]:
         raise ValueError(f"encoder.weights_path {p} is not a safetensors file: {e}") from None
 
 
-def load_pretrained_encoder(path: str | Path, frame_size: tuple[int, int] | None = None) -> ConvEncoder:
+def pretrain_objective(meta: dict[str, str]) -> str:
+    """``supervised`` (simulator labels) or ``reconstruction`` (frames only) of a `csaot pretrain` file's
+    metadata; files from before the objective existed are supervised."""
+    return meta.get("objective", "supervised")
+
+
+def load_pretrained_encoder(path: str | Path, frame_size: tuple[int, int] | None = None,
+                            label_free: bool = False) -> ConvEncoder:
     """The pre-trained ``ConvEncoder`` of a `csaot pretrain` file (eval mode, gradients on).
 
-    Refuses, naming the file and the field, a file of another schema or, when ``frame_size`` is
-    given, one pre-trained on frames of another size than ``env.frame_size``."""
+    Refuses, naming the file and the field, a file of another schema, when ``frame_size`` is given
+    one pre-trained on frames of another size than ``env.frame_size``, and with ``label_free`` (encoder
+    kind ``autoencoder``) one that was trained on ground-truth labels."""
     from safetensors.torch import load_file
 
     p = Path(path)
@@ -156,6 +165,11 @@ def load_pretrained_encoder(path: str | Path, frame_size: tuple[int, int] | None
     if meta.get("schema") != PRETRAINED_SCHEMA:
         raise ValueError(f"encoder.weights_path {p}: metadata schema {meta.get('schema')!r} is not "
                          f"{PRETRAINED_SCHEMA!r} (not a `csaot pretrain` weights file, or another version of it)")
+    if label_free and pretrain_objective(meta) != "reconstruction":
+        raise ValueError(f"encoder.weights_path {p} was pre-trained on simulator labels (objective "
+                         f"{pretrain_objective(meta)!r}), which encoder.kind=autoencoder refuses: make a label-free one "
+                         "with `csaot pretrain --set objective=reconstruction`, or use encoder.kind=pretrained with a "
+                         "-gt method")
     try:
         size = tuple(int(v) for v in json.loads(meta["frame_size"]))
         feature_dim = int(meta["feature_dim"])
@@ -183,9 +197,9 @@ def load_backbone(cfg: EncoderConfig, frame_size: tuple[int, int] | None = None)
     if cfg.kind == "resnet50":
         assert cfg.weights_path is not None  # guaranteed by EncoderConfig's validator
         return load_resnet50(cfg.weights_path)
-    if cfg.kind == "pretrained":
+    if cfg.kind in ("pretrained", "autoencoder"):
         assert cfg.weights_path is not None
-        encoder = load_pretrained_encoder(cfg.weights_path, frame_size)
+        encoder = load_pretrained_encoder(cfg.weights_path, frame_size, label_free=cfg.kind == "autoencoder")
         for p in encoder.parameters():
             p.requires_grad_(not cfg.freeze)
         return encoder
@@ -198,9 +212,9 @@ def build_encoder(cfg: EncoderConfig, frame_size: tuple[int, int], backbone: Bac
     if backbone is None:
         backbone = load_backbone(cfg, frame_size)
     assert backbone is not None
-    if cfg.kind == "pretrained":
+    if cfg.kind in ("pretrained", "autoencoder"):
         if not isinstance(backbone, ConvEncoder):
-            raise TypeError(f"encoder.kind=pretrained needs a pre-trained ConvEncoder backbone, got {type(backbone).__name__}")
+            raise TypeError(f"encoder.kind={cfg.kind} needs a pre-trained ConvEncoder backbone, got {type(backbone).__name__}")
         if backbone.frame_size != tuple(frame_size):
             raise ValueError(f"encoder.weights_path {cfg.weights_path} was pre-trained at frame_size "
                              f"{list(backbone.frame_size)}, but env.frame_size is {list(frame_size)}; run `csaot pretrain "

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -37,6 +37,14 @@ class PretrainConfig(_Section):
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine-decayed to 5 % over the epochs).")
     weight_decay: float = Field(0.0, ge=0)
     box_weight: float = Field(10.0, ge=0, description="Weight of the box and centre losses (smooth L1, visible frames).")
+    objective: Literal["supervised", "reconstruction"] = Field(
+        "supervised", description="supervised: the encoder learns the frames' labels (box, centre, visibility, "
+        "distance; agents.encoder.kind=pretrained, -gt methods). reconstruction: an autoencoder learns the frames "
+        "alone, labels unused except to measure a linear probe on held-out episodes (agents.encoder.kind="
+        "autoencoder, allowed in the paper-faithful methods).")
+    saliency_weight: float = Field(
+        10.0, ge=0, description="reconstruction: each pixel's squared error is weighted 1 + this x its distance from "
+        "the mean training frame, so small objects unlike the background (the cars, obstacles) are not averaged away.")
     seed: int = Field(DATA_SEED_OFFSET, ge=0, le=2**61,
                       description="Data seed offset (see DATA_SEED_OFFSET); also seeds the model.")
     feature_dim: int = Field(128, ge=8, description="Size of the encoder's feature vector.")

@@ -1,13 +1,18 @@
-"""Pretrain the frame encoder on simulator ground truth and write it as a safetensors file.
+"""Pretrain the frame encoder on simulator frames and write it as a safetensors file.
 
-The model is the agents' own ``ConvEncoder`` (same layers, ``feature_dim`` features after a ReLU)
-with four linear heads on its features: box (4) and centre (2), smooth L1 on frames where the target
-is visible; visibility (1), BCE; nearest-obstacle distance / lidar_range (1), L1. Whole episodes
-(``holdout``) are held out, so the metrics measure frames the encoder has not seen the neighbours of.
+The model is the agents' own ``ConvEncoder`` (same layers, ``feature_dim`` features after a ReLU).
+``objective: supervised`` (default) puts four linear heads on its features, trained on the simulator's
+ground truth: box (4) and centre (2), smooth L1 on frames where the target is visible; visibility (1),
+BCE; nearest-obstacle distance / lidar_range (1), L1. ``objective: reconstruction`` trains it as the
+encoder of an autoencoder on the frames alone (a saliency-weighted squared error, labels unused), the
+paper-faithful stand-in for the paper's ImageNet ResNet-50; its held-out metrics are those of a linear
+probe fitted on its frozen features. Whole episodes (``holdout``) are held out, so the metrics measure
+frames the encoder has not seen the neighbours of.
 
-The file holds ``encoder.*`` (the ConvEncoder state: conv + fc) and ``heads.*`` tensors and string
-metadata (``PRETRAINED_SCHEMA``, frame_size, feature_dim, data seeds and size, held-out metrics);
-``csaot_dist.agents.encoders.load_pretrained_encoder`` reads it (``agents.encoder.kind: pretrained``).
+The file holds ``encoder.*`` (the ConvEncoder state: conv + fc) and ``heads.*`` (or ``decoder.*``)
+tensors and string metadata (``PRETRAINED_SCHEMA``, objective, frame_size, feature_dim, data seeds and
+size, held-out metrics); ``csaot_dist.agents.encoders.load_pretrained_encoder`` reads it
+(``agents.encoder.kind: pretrained``, or ``autoencoder`` for a reconstruction file).
 The run is logged to MLflow (experiment ``cfg.experiment``) with the file as an artifact.
 """
 
@@ -27,7 +32,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 from torch import nn
 
-from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder
+from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder, _to_float
 from csaot_dist.config import EnvConfig
 from csaot_dist.env.rewards import iou
 from csaot_dist.pretrain.config import PretrainConfig
@@ -46,6 +51,77 @@ class PretrainModel(nn.Module):
     def forward(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
         f = self.encoder(frames)
         return {k: h(f) for k, h in self.heads.items()}
+
+
+class Decoder(nn.Module):
+    """Features -> frame [N, 3, H, W] in [0, 1]: a linear map onto an 8×8 grid, then three ×2
+    transposed convolutions, resized to the frame (the reconstruction objective's only use)."""
+
+    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
+        super().__init__()
+        self.frame_size = (int(frame_size[0]), int(frame_size[1]))
+        self.fc = nn.Linear(feature_dim, 32 * 8 * 8)
+        self.net = nn.Sequential(nn.ReLU(), nn.ConvTranspose2d(32, 32, 4, 2, 1), nn.ReLU(),
+                                 nn.ConvTranspose2d(32, 16, 4, 2, 1), nn.ReLU(), nn.ConvTranspose2d(16, 3, 4, 2, 1))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        out = self.net(self.fc(features).view(-1, 32, 8, 8))
+        if tuple(out.shape[-2:]) != self.frame_size:
+            out = F.interpolate(out, size=self.frame_size, mode="bilinear", align_corners=False)
+        return torch.sigmoid(out)
+
+
+class ReconstructionModel(nn.Module):
+    """The agents' ``ConvEncoder`` and a ``Decoder``: an autoencoder of frames (no labels)."""
+
+    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
+        super().__init__()
+        self.encoder = ConvEncoder(frame_size, feature_dim)
+        self.decoder = Decoder(frame_size, feature_dim)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.encoder(frames))
+
+
+def reconstruction_loss(model: ReconstructionModel, frames: torch.Tensor, mean_frame: torch.Tensor,
+                        saliency_weight: float) -> torch.Tensor:
+    """Squared error per pixel, weighted 1 + w·|x − mean frame| (summed over channels): label-free
+    emphasis on whatever differs from the usual background."""
+    x = _to_float(frames)
+    weight = 1.0 + saliency_weight * (x - mean_frame).abs().sum(dim=1, keepdim=True)
+    return (weight * (model(frames) - x) ** 2).mean()
+
+
+@torch.no_grad()
+def encode(encoder: nn.Module, frames: torch.Tensor, batch: int = 512) -> np.ndarray:
+    encoder.eval()
+    return torch.cat([encoder(frames[i:i + batch]) for i in range(0, len(frames), batch)]).numpy()
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> np.ndarray:
+    """Weights (and a last row of intercepts, not shrunk) of a ridge regression of ``y`` on ``x``."""
+    a = np.hstack([x, np.ones((len(x), 1), x.dtype)]).astype(np.float64)
+    shrink = alpha * np.eye(a.shape[1])
+    shrink[-1, -1] = 0.0
+    return np.linalg.solve(a.T @ a + shrink, a.T @ y)
+
+
+def linear_probe(train_features: np.ndarray, train_y: np.ndarray, held_features: np.ndarray,
+                 held_y: np.ndarray) -> dict[str, np.ndarray]:
+    """Predictions on the held-out frames of ridge regressions fitted on frozen features: box and centre
+    on visible training frames, visibility (±1 targets, logit-like output) and distance on all. How
+    much of each label a linear read-out finds in the features: labels measure them, never train them."""
+    vis = train_y[:, VISIBLE] > 0.5
+    ones = np.ones((len(held_features), 1), held_features.dtype)
+    h = np.hstack([held_features, ones]).astype(np.float64)
+    out = {"distance": h @ _ridge(train_features, train_y[:, [DISTANCE]]),
+           "visible": h @ _ridge(train_features, train_y[:, [VISIBLE]] * 2.0 - 1.0)}
+    if vis.any():
+        out["box"] = h @ _ridge(train_features[vis], train_y[vis][:, BOX])
+        out["centre"] = h @ _ridge(train_features[vis], train_y[vis][:, CENTRE])
+    else:
+        out["box"], out["centre"] = np.zeros((len(h), 4)), np.zeros((len(h), 2))
+    return out
 
 
 def losses(out: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -169,7 +245,72 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
     return model, held
 
 
-def save_weights(model: PretrainModel, path: str | Path, metadata: dict[str, str]) -> Path:
+def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int], None] | None = None,
+                       show_progress: bool = False) -> tuple[ReconstructionModel, dict[str, float]]:
+    """Train the autoencoder on ``data``'s frames alone; the held-out metrics are its reconstruction
+    loss and, after the last epoch, a linear probe of the labels from its frozen features (``metrics``
+    of ``linear_probe``'s predictions: the labels measure the features, they never train them)."""
+    torch.manual_seed(cfg.seed)
+    train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
+    frames = torch.from_numpy(data.frames)
+    model = ReconstructionModel(tuple(cfg.frame_size), cfg.feature_dim)
+    rng = np.random.default_rng([cfg.seed, 2])
+    mean_frame = _to_float(frames[rng.choice(train_idx, min(len(train_idx), 4096), replace=False)]).mean(0, keepdim=True)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, math.ceil(len(train_idx) / cfg.batch_size))
+    total = cfg.epochs * steps_per_epoch
+    cosine = lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / total, 1.0)))  # noqa: E731
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine)
+    held_frames = frames[held_idx]
+
+    progress = None
+    if show_progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                            TimeElapsedColumn())
+        bar = progress.add_task("epochs", total=cfg.epochs, info="")
+        progress.start()
+    held: dict[str, float] = {}
+    try:
+        for epoch in range(1, cfg.epochs + 1):
+            model.train()
+            order = train_idx[rng.permutation(len(train_idx))]
+            total_loss = 0.0
+            for i in range(0, len(order), cfg.batch_size):
+                idx = torch.from_numpy(order[i:i + cfg.batch_size])
+                loss = reconstruction_loss(model, frames[idx], mean_frame, cfg.saliency_weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                total_loss += float(loss.detach()) * len(idx)
+            model.eval()
+            with torch.no_grad():
+                held_loss = float(np.mean([float(reconstruction_loss(model, held_frames[i:i + 512], mean_frame,
+                                                                     cfg.saliency_weight))
+                                           for i in range(0, len(held_frames), 512)]))
+            row = {"pretrain/loss": total_loss / len(order), "holdout/reconstruction_loss": held_loss}
+            if epoch == cfg.epochs:  # the probe reads every training frame's features: once, at the end
+                vis = data.labels[train_idx, VISIBLE] > 0.5
+                mean_box = data.labels[train_idx][vis, BOX].mean(axis=0) if vis.any() else np.zeros(4, np.float32)
+                pred = linear_probe(encode(model.encoder, frames[train_idx]), data.labels[train_idx],
+                                    encode(model.encoder, held_frames), data.labels[held_idx])
+                held = {"reconstruction_loss": held_loss,
+                        **metrics(pred, data.labels[held_idx], mean_box=mean_box)}
+                row.update({f"holdout/probe_{k}": v for k, v in held.items()
+                            if k not in ("frames", "visible_frames", "reconstruction_loss")})
+            if log is not None:
+                log(row, epoch)
+            if progress is not None:
+                progress.update(bar, completed=epoch, info=f"loss {row['pretrain/loss']:.4f}  held-out {held_loss:.4f}")
+    finally:
+        if progress is not None:
+            progress.stop()
+    return model, held
+
+
+def save_weights(model: nn.Module, path: str | Path, metadata: dict[str, str]) -> Path:
     """The encoder and heads as safetensors with string metadata (written atomically)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -197,7 +338,10 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads)
     tracker = Tracker(cfg.uri, cfg.experiment, run_name=f"pretrain-{cfg.frame_size[0]}x{cfg.frame_size[1]}",
-                      tags={"csaot.kind": "pretrain", "paper_faithful": "false", "git_commit": git_commit() or "unknown"})
+                      tags={"csaot.kind": "pretrain", "pretrain.objective": cfg.objective,
+                            # Label-free features may serve the paper's methods (as its ImageNet ResNet50 does).
+                            "paper_faithful": str(cfg.objective == "reconstruction").lower(),
+                            "git_commit": git_commit() or "unknown"})
     status = "FAILED"
     try:
         tracker.log_params(flatten(cfg.model_dump(mode="json")))
@@ -215,10 +359,12 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
             tracker.log_metrics(row, step)
             tracker.flush()
 
-        model, held = fit(cfg, data, log, show_progress)
+        trainer = fit_reconstruction if cfg.objective == "reconstruction" else fit
+        model, held = trainer(cfg, data, log, show_progress)
         t2 = time.perf_counter()
         metadata = {
             "schema": PRETRAINED_SCHEMA,
+            "objective": cfg.objective,
             "frame_size": json.dumps(list(cfg.frame_size)),
             "feature_dim": str(cfg.feature_dim),
             "data_seeds": json.dumps(seeds),

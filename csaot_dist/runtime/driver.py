@@ -106,11 +106,12 @@ def preflight(cfg: Config) -> list[str]:
     if proc.count:  # the workers generate the maps they draw; one here proves the generator runs
         load_map(train_map_pool(cfg)[len(maps)])
         names.append(f"procedural[{proc.seed}..{proc.seed + proc.count - 1}]@{proc.difficulty[0]}-{proc.difficulty[1]}")
-    if cfg.agents.encoder.kind == "pretrained":  # the weights file exists and fits env.frame_size
+    if cfg.agents.encoder.kind in ("pretrained", "autoencoder"):  # the weights file exists and fits env.frame_size
         from csaot_dist.agents.encoders import load_pretrained_encoder
 
         try:
-            load_pretrained_encoder(cfg.agents.encoder.weights_path or "", tuple(cfg.env.frame_size))
+            load_pretrained_encoder(cfg.agents.encoder.weights_path or "", tuple(cfg.env.frame_size),
+                                    label_free=cfg.agents.encoder.kind == "autoencoder")
         except (FileNotFoundError, ValueError) as e:
             raise ConfigError(str(e)) from None
     if cfg.runtime.mode == "ray":
