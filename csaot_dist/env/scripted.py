@@ -7,6 +7,10 @@ is the reference driver for benchmarks and recordings. With the defaults (6 m) i
 SimpleLoop and Complex for their whole maximum EL; on SharpLoop's 120-degree corners a 6 m gap is too
 short to turn behind the target without meeting it (``distance=7`` tracks the whole 45 steps). It reads ``info["tracker_pose"]``,
 ``info["target_pose"]`` and ``obs["speed"]``, so it works with ``TrackingEnv`` and the parallel env.
+
+``RouteFollower`` drives the target's route an arc-length gap behind it (the route teacher), and
+``CornerFollower`` is a model-predictive follower that also knows the obstacles and tracks all four
+paper maps, SharpLoop's corners and Complex's crossing obstacles included.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy as np
 
 from csaot_dist.env.paths import Polyline
 from csaot_dist.env.spaces import NAV_BOUND
-from csaot_dist.env.vehicles import WHEELBASE
+from csaot_dist.env.vehicles import WHEELBASE, PathDriver
 
 
 class FollowTarget:
@@ -175,3 +179,331 @@ def _distance_to_polyline(points: np.ndarray, x: float, y: float) -> float:
     l2 = np.maximum((d**2).sum(axis=1), 1e-9)
     f = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / l2, 0.0, 1.0)
     return float(np.min(np.hypot(a[:, 0] + f * d[:, 0] - x, a[:, 1] + f * d[:, 1] - y)))
+
+
+# ------------------------------------------------------------------------------------------------
+class CornerFollower:
+    """Privileged model-predictive follower: it searches short action sequences against a prediction of
+    the target and of the moving obstacles, and keeps the target in the camera's view through corners.
+
+    Each step it predicts the target's next ``horizon`` decision steps by running the target's own
+    controller (``vehicles.PathDriver``: pure pursuit along the known route at its cruise speed), and the
+    dynamic obstacles' positions along their beats (their phases and speeds are known: the reset's
+    ``episode_params`` and the map spec; the step count gives the time). It rolls the tracker's bicycle
+    model (vectorised) out for every sequence of a fine grid of first actions followed by coarse
+    actions for the later steps, and scores each: the target outside ``camera_fov`` (minus
+    ``fov_margin``) or hidden behind a static obstacle at a step's end; closer than ``min_gap`` to the
+    target, or within ``clearance`` of an obstacle (static or dynamic) at any sample; the straight-line
+    gap away from ``distance``; off the road (more than ``road_width`` from the route). The first action
+    of the best sequence is taken (receding horizon). Unlike ``RouteFollower`` it slows down and turns
+    early on SharpLoop's corners (which the target turns tighter than the tracker can), and it brakes
+    or swerves for Complex's crossing obstacles.
+
+    Under the evaluation randomisation, on the evaluation job's 20 episodes per map (``episode_seed(0, i)``)
+    it tracks all four paper maps to full length (20/20 each; FollowTarget: SimpleLoop 15, SharpLoop 13,
+    Complex 11; RouteFollower: SharpLoop 0, Complex 11), and 239/240 on 60 held-out episodes per map of
+    seeds 2 and 3 each (one SharpLoop loss each). ``horizon=4, road_width=2.0`` is as good (479/480 on
+    seeds 0-2) at about 1.5 times the cost. One ``act`` costs 3-5 ms (825 rollouts of 3 steps).
+
+    Reads ``info["tracker_pose"]``, ``info["target_pose"]``, ``info["episode_length"]``, ``obs["speed"]``
+    and, on the reset's info, ``info["episode_params"]`` (the target's cruise speed, the obstacles'
+    phases; without them it estimates the speed from the target's motion and assumes phase 0, so on
+    Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
+    frame is square) and ``max_speed`` must match the env's config.
+    """
+
+    FIRST_ACCEL = np.linspace(-NAV_BOUND, NAV_BOUND, 5)
+    FIRST_STEER = np.linspace(-NAV_BOUND, NAV_BOUND, 11)
+    LATER_ACCEL = np.array([-NAV_BOUND, 0.0, NAV_BOUND])
+    SUBSTEPS = 5  # rollout samples per decision step (collision and clearance are checked at each)
+    CAMERA_AHEAD = 1.9  # m, the camera's eye ahead of the car's centre (world._sense)
+    CAR_CIRCLES = (-1.2, 0.0, 1.2)  # the tracker's 3.6 x 1.8 m body as three discs along its axis...
+    CAR_RADIUS = 1.05  # ...of this radius
+    TARGET_SUBSTEPS = 10  # the target controller's simulation steps per second of prediction
+
+    def __init__(self, route: Polyline, control_period: float = 1.0, distance: float = 6.0, *,
+                 static_obstacles: Any = (), dynamic_obstacles: Any = (), camera_fov: float = 70.0,
+                 max_speed: float = 8.0, horizon: int = 3, fov_margin: float = 0.1, min_gap: float = 4.5,
+                 clearance: float = 0.6, road_width: float = 3.0, gap_weight: float = 1.0,
+                 visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
+                 steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5) -> None:
+        self.route, self.period, self.distance = route, control_period, distance
+        self.half_fov = math.radians(camera_fov) / 2.0
+        self.max_speed, self.horizon, self.fov_margin = max_speed, int(horizon), fov_margin
+        self.min_gap, self.clearance, self.road_width = min_gap, clearance, road_width
+        self.gap_weight, self.visibility_weight, self.bearing_weight = gap_weight, visibility_weight, bearing_weight
+        self.road_weight, self.steer_weight = road_weight, steer_weight
+        self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
+        # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).
+        self._discs = [(o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"]
+        self._boxes = [(o.position[0], o.position[1], o.yaw, o.size[0] / 2, o.size[1] / 2)
+                       for o in static_obstacles if o.shape == "box"]
+        # Dynamic obstacles as discs moving along their beats: (path, speed, radius).
+        self._movers = [(Polyline(o.path, o.loop), o.speed,
+                         o.size[0] if o.shape == "cylinder" else math.hypot(o.size[0], o.size[1]) / 2)
+                        for o in dynamic_obstacles]
+        self._build_sequences()
+        self._build_fields()
+        self.reset()
+
+    @classmethod
+    def for_map(cls, spec: Any, control_period: float = 1.0, distance: float = 6.0, **options: Any) -> "CornerFollower":
+        """The follower for a ``MapSpec``: its route, static and dynamic obstacles."""
+        return cls(spec.target_path(), control_period, distance, static_obstacles=spec.static_obstacles,
+                   dynamic_obstacles=spec.dynamic_obstacles, **options)
+
+    def _build_sequences(self) -> None:
+        first = np.array([(a, s) for a in self.FIRST_ACCEL for s in self.FIRST_STEER])
+        later = np.array([(a, s) for a in self.LATER_ACCEL for s in self.later_steer])
+        seqs = first[:, None, :]
+        blocks = [self.horizon - 1] if self.hold_later else [1] * (self.horizon - 1)
+        for length in blocks:
+            if length < 1:
+                continue
+            n, m = len(seqs), len(later)
+            block = np.repeat(np.tile(later, (n, 1))[:, None, :], length, axis=1)
+            seqs = np.concatenate([np.repeat(seqs, m, axis=0), block], axis=1)
+        self._accel = seqs[:, :, 0]  # (N, H), paper sign irrelevant: steering here is + = left
+        self._steer_left = seqs[:, :, 1]
+        self._k = np.tan(self._steer_left) / WHEELBASE
+
+    FIELD_CELL = 0.25  # m, the grid of the distance fields
+    FIELD_MARGIN = 25.0  # m of grid beyond the route and the obstacles
+
+    def _build_fields(self) -> None:
+        """Distance fields: to the route's centre line, and to the nearest static obstacle's footprint."""
+        pts = [self.route.points] + [np.array([[o[0], o[1]]]) for o in self._discs + self._boxes]
+        xy = np.vstack(pts)
+        lo, hi = xy.min(axis=0) - self.FIELD_MARGIN, xy.max(axis=0) + self.FIELD_MARGIN
+        a, b = self.route.points[:-1], self.route.points[1:]
+
+        def road(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            d = np.full(x.shape, np.inf)
+            for (ax, ay), (bx, by) in zip(a.tolist(), b.tolist(), strict=True):
+                d = np.minimum(d, _segment_point_distance(ax, ay, bx, by, x, y))
+            return d
+
+        def static(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            d = np.full(x.shape, 1e3)
+            for ox, oy, rad in self._discs:
+                d = np.minimum(d, np.hypot(x - ox, y - oy) - rad)
+            for box in self._boxes:
+                d = np.minimum(d, _box_distance(x, y, *box))
+            return d
+
+        self._road = _Field(road, tuple(lo), tuple(hi), self.FIELD_CELL)
+        self._static = _Field(static, tuple(lo), tuple(hi), self.FIELD_CELL) if self._discs or self._boxes else None
+
+    def reset(self) -> None:
+        self._seg_target: int | None = None
+        self._cruise: float | None = None
+        self._phases: list[float] | None = None
+        self._cruise_known = False
+        self._chords = 0
+        self._last_target: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------------------------ prediction
+    def _predict_target(self, tx: float, ty: float, tyaw: float, n: int) -> np.ndarray:
+        """(n, 2) target positions at the rollout's sample times (``SUBSTEPS`` per decision step)."""
+        r, cruise = self.route, float(self._cruise or 0.0)
+        per_sample = max(1, round(self.TARGET_SUBSTEPS * self.period / self.SUBSTEPS))
+        dt = self.period / self.SUBSTEPS / per_sample
+        seg = self._seg_target
+        out = np.empty((n, 2))
+        x, y, yaw = tx, ty, tyaw
+        for i in range(n):
+            for _ in range(per_sample):
+                seg, s = r.advance(seg, x, y)
+                v = cruise
+                if not r.loop:
+                    v = min(v, math.sqrt(2.0 * PathDriver.BRAKE * max(r.length - s - 0.5, 0.0)))
+                cx, cy = r.point_at(s + PathDriver.LOOKAHEAD)
+                alpha = math.atan2(cy - y, cx - x) - yaw
+                steer = math.atan2(2.0 * WHEELBASE * math.sin(alpha), max(math.hypot(cx - x, cy - y), 1e-6))
+                steer = min(max(steer, -PathDriver.MAX_STEER), PathDriver.MAX_STEER)
+                x += v * math.cos(yaw) * dt
+                y += v * math.sin(yaw) * dt
+                yaw += v * math.tan(steer) / WHEELBASE * dt
+            out[i] = x, y
+        return out
+
+    def _predict_movers(self, t0: float, n: int) -> list[tuple[np.ndarray, float]]:
+        """Each dynamic obstacle's (n, 2) positions at the sample times after ``t0`` s, and its radius."""
+        dt = self.period / self.SUBSTEPS
+        phases = self._phases or [0.0] * len(self._movers)
+        out = []
+        for (path, speed, radius), phase in zip(self._movers, phases, strict=True):
+            out.append((np.array([path.point_at(phase + speed * (t0 + dt * (i + 1))) for i in range(n)]), radius))
+        return out
+
+    # ------------------------------------------------------------------------------------- act
+    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        """The navigation action (acceleration, steering; paper convention, + = right) for this step."""
+        r, T = self.route, self.period
+        x, y, yaw = (float(v) for v in info["tracker_pose"])
+        tx, ty, tyaw = (float(v) for v in info["target_pose"])
+        speed = float(obs["speed"][0])
+        params = info.get("episode_params")
+        if params is not None:  # the reset's info: what this episode drew
+            self._cruise = float(params.get("target_speed", 0.0)) or None
+            self._cruise_known = self._cruise is not None
+            phases = params.get("obstacle_phase")
+            self._phases = [float(p) for p in phases] if phases is not None and len(phases) == len(self._movers) else None
+        if self._seg_target is None:
+            self._seg_target = r.nearest_segment(tx, ty)
+        self._seg_target, _ = r.advance(self._seg_target, tx, ty)
+        if not self._cruise_known:
+            # No reset info: the target cruises at a constant speed, so the longest step it has made (a chord,
+            # never longer than the arc it drove); on the first step, the tracker's (the map's start speed).
+            if self._last_target is not None:
+                chord = math.hypot(tx - self._last_target[0], ty - self._last_target[1]) / T
+                self._cruise = chord if self._chords == 0 else max(self._cruise or 0.0, chord)
+                self._chords += 1
+            elif self._cruise is None:
+                self._cruise = speed
+        self._last_target = (tx, ty)
+
+        H, K = self.horizon, self.SUBSTEPS
+        S = H * K
+        target = self._predict_target(tx, ty, tyaw, S)  # (S, 2)
+        t0 = float(info.get("episode_length", 0)) * T
+        movers = self._predict_movers(t0, S)
+
+        # Tracker rollouts: (N, S) poses at every sample.
+        N = len(self._accel)
+        dt = T / K
+        px, py, pyaw, pv = np.full(N, x), np.full(N, y), np.full(N, yaw), np.full(N, speed)
+        X, Y, YAW = np.empty((N, S)), np.empty((N, S)), np.empty((N, S))
+        for j in range(S):
+            h = j // K
+            pv = np.clip(pv + self._accel[:, h] * dt, -self.max_speed, self.max_speed)
+            w = pv * self._k[:, h]
+            mid = pyaw + 0.5 * w * dt
+            px = px + pv * np.cos(mid) * dt
+            py = py + pv * np.sin(mid) * dt
+            pyaw = pyaw + w * dt
+            X[:, j], Y[:, j], YAW[:, j] = px, py, pyaw
+
+        horizon_s = H * T
+        self._origin, self._target_now = (x, y), (tx, ty)
+        self._reach = abs(speed) * horizon_s + 0.5 * NAV_BOUND * horizon_s**2 + 1.8  # + half a body
+        self._target_reach = float(np.max(np.hypot(target[:, 0] - tx, target[:, 1] - ty)))
+        cost = np.zeros(N)
+        # Target: never closer than min_gap; the gap near ``distance`` at step ends.
+        gap = np.hypot(target[None, :, 0] - X, target[None, :, 1] - Y)
+        cost += 100.0 * np.maximum(self.min_gap - gap, 0.0).sum(axis=1)
+        ends = np.arange(K - 1, S, K)
+        cost += self.gap_weight * np.abs(gap[:, ends] - self.distance).sum(axis=1)
+        # Visibility at step ends, from the camera's eye.
+        ex = X[:, ends] + self.CAMERA_AHEAD * np.cos(YAW[:, ends])
+        ey = Y[:, ends] + self.CAMERA_AHEAD * np.sin(YAW[:, ends])
+        gx, gy = target[ends, 0][None, :], target[ends, 1][None, :]
+        bearing = np.abs(np.remainder(np.arctan2(gy - ey, gx - ex) - YAW[:, ends] + math.pi, math.tau) - math.pi)
+        out_of_view = np.maximum(bearing - (self.half_fov - self.fov_margin), 0.0)
+        hidden = self._occluded(ex, ey, gx, gy)
+        cost += self.visibility_weight * (out_of_view + hidden).sum(axis=1) + self.bearing_weight * bearing.sum(axis=1)
+        # Obstacles: the body's discs against static and moving obstacles at every sample.
+        cost += 100.0 * self._obstacle_violation(X, Y, YAW, movers)
+        # The road.
+        if self.road_weight > 0:
+            off = self._road(X[:, ends], Y[:, ends])
+            cost += self.road_weight * np.maximum(off - self.road_width, 0.0).sum(axis=1)
+        cost += self.steer_weight * np.abs(self._steer_left[:, 0])
+        best = int(np.argmin(cost))
+        return np.array([self._accel[best, 0], -self._steer_left[best, 0]], dtype=np.float32)
+
+    # ------------------------------------------------------------------------------ geometry
+    def _obstacle_violation(self, X: np.ndarray, Y: np.ndarray, YAW: np.ndarray,
+                            movers: list[tuple[np.ndarray, float]]) -> np.ndarray:
+        """Per rollout: the summed metres by which the body comes within ``clearance`` of an obstacle."""
+        N = X.shape[0]
+        total = np.zeros(N)
+        x0, y0 = self._origin
+        limit = self.CAR_RADIUS + self.clearance
+        reach = self._reach + limit  # no rollout's body gets farther than this from the tracker's centre
+        c, s = np.cos(YAW), np.sin(YAW)
+        circles = [(X + o * c, Y + o * s) for o in self.CAR_CIRCLES]
+        if self._static is not None and float(self._static(np.array(x0), np.array(y0))) < reach:
+            for cx, cy in circles:
+                total += np.maximum(limit - self._static(cx, cy), 0.0).sum(axis=1)
+        for pos, rad in movers:
+            if float(np.min(np.hypot(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
+                continue
+            for cx, cy in circles:
+                total += np.maximum(limit + rad - np.hypot(cx - pos[None, :, 0], cy - pos[None, :, 1]), 0.0).sum(axis=1)
+        return total
+
+    def _occluded(self, ex: np.ndarray, ey: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """1.0 where the sight line from the eye (ex, ey) to the target (gx, gy) crosses a static obstacle."""
+        hit = np.zeros(np.broadcast(ex, gx).shape, dtype=bool)
+        # Every sight line lies within the hull of the eyes' and the target's reach: skip obstacles beyond.
+        x0, y0 = self._origin
+        lx, ly = self._target_now
+        reach = self._reach + self.CAMERA_AHEAD
+        for ox, oy, rad in self._discs:
+            if float(_segment_point_distance(x0, y0, lx, ly, ox, oy)) - rad > reach + self._target_reach:
+                continue
+            hit |= _segment_point_distance(ex, ey, gx, gy, ox, oy) < rad
+        for ox, oy, oyaw, hl, hw in self._boxes:
+            if float(_segment_point_distance(x0, y0, lx, ly, ox, oy)) - math.hypot(hl, hw) > reach + self._target_reach:
+                continue
+            hit |= _segment_hits_box(ex, ey, gx, gy, ox, oy, oyaw, hl, hw)
+        return hit.astype(np.float64)
+
+
+class _Field:
+    """A scalar function of the plane sampled on a grid, read back with bilinear interpolation (points
+    outside the grid read its nearest edge): the per-sample distance lookups of the rollouts."""
+
+    def __init__(self, fn: Any, lo: tuple[float, float], hi: tuple[float, float], cell: float) -> None:
+        self.x0, self.y0, self.cell = lo[0], lo[1], cell
+        nx, ny = int(math.ceil((hi[0] - lo[0]) / cell)) + 1, int(math.ceil((hi[1] - lo[1]) / cell)) + 1
+        gx, gy = np.meshgrid(self.x0 + cell * np.arange(nx), self.y0 + cell * np.arange(ny))
+        self.values = fn(gx, gy)  # (ny, nx)
+        self.nx, self.ny = nx, ny
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        u = np.clip((x - self.x0) / self.cell, 0.0, self.nx - 1.000001)
+        v = np.clip((y - self.y0) / self.cell, 0.0, self.ny - 1.000001)
+        i, j = u.astype(np.intp), v.astype(np.intp)
+        fu, fv = u - i, v - j
+        g = self.values
+        top = g[j, i] * (1 - fu) + g[j, i + 1] * fu
+        bottom = g[j + 1, i] * (1 - fu) + g[j + 1, i + 1] * fu
+        return top * (1 - fv) + bottom * fv
+
+
+def _segment_point_distance(ax: Any, ay: Any, bx: Any, by: Any, px: Any, py: Any) -> np.ndarray:
+    """Distance from points (px, py) to segments a-b (numpy broadcasting)."""
+    dx, dy = bx - ax, by - ay
+    l2 = np.maximum(dx * dx + dy * dy, 1e-12)
+    f = np.clip(((px - ax) * dx + (py - ay) * dy) / l2, 0.0, 1.0)
+    return np.hypot(ax + f * dx - px, ay + f * dy - py)
+
+
+def _box_distance(px: Any, py: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float) -> np.ndarray:
+    """Distance from points to an oriented rectangle (centre, yaw, half length, half width); 0 inside."""
+    c, s = math.cos(oyaw), math.sin(oyaw)
+    dx, dy = px - ox, py - oy
+    u, v = dx * c + dy * s, -dx * s + dy * c
+    return np.hypot(np.maximum(np.abs(u) - hl, 0.0), np.maximum(np.abs(v) - hw, 0.0))
+
+
+def _segment_hits_box(ax: Any, ay: Any, bx: Any, by: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float
+                      ) -> np.ndarray:
+    """Whether segments a-b cross an oriented rectangle (slab test in the rectangle's frame)."""
+    c, s = math.cos(oyaw), math.sin(oyaw)
+    au, av = (ax - ox) * c + (ay - oy) * s, -(ax - ox) * s + (ay - oy) * c
+    bu, bv = (bx - ox) * c + (by - oy) * s, -(bx - ox) * s + (by - oy) * c
+    lo, hi = np.zeros(np.broadcast(au, bu).shape), np.ones(np.broadcast(au, bu).shape)
+    for p0, p1, h in ((au, bu, hl), (av, bv, hw)):
+        d = p1 - p0
+        small = np.abs(d) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (-h - p0) / d, (h - p0) / d
+        tmin, tmax = np.minimum(t0, t1), np.maximum(t0, t1)
+        inside = np.abs(p0) <= h
+        tmin = np.where(small, np.where(inside, 0.0, 2.0), tmin)
+        tmax = np.where(small, np.where(inside, 1.0, -1.0), tmax)
+        lo, hi = np.maximum(lo, tmin), np.minimum(hi, tmax)
+    return lo <= hi

@@ -1,0 +1,123 @@
+"""CornerFollower (env/scripted.py): its geometry helpers against hand-computed values, its predictions
+against the simulation, and full-length tracking of each paper map on seeded randomised test episodes."""
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from csaot_dist.config import EpisodeRandomization
+from csaot_dist.env.scripted import (CornerFollower, _box_distance, _Field, _segment_hits_box,
+                                     _segment_point_distance)
+from csaot_dist.env.tracking_env import TrackingEnv
+from csaot_dist.evaluate.evaluate import episode_seed
+
+EVAL_RANDOM = EpisodeRandomization.evaluation()
+
+
+# ------------------------------------------------------------------------------------ geometry
+def test_segment_point_distance():
+    # Segment (0,0)-(4,0): a point above its middle, beyond its end, before its start.
+    d = _segment_point_distance(0.0, 0.0, 4.0, 0.0, np.array([2.0, 7.0, -3.0]), np.array([3.0, 4.0, -4.0]))
+    np.testing.assert_allclose(d, [3.0, 5.0, 5.0])
+    # A degenerate (zero-length) segment is its point.
+    assert float(_segment_point_distance(1.0, 1.0, 1.0, 1.0, 4.0, 5.0)) == pytest.approx(5.0)
+
+
+def test_box_distance():
+    # A 4 x 2 box at (10, 0): beside a long face, off a corner, inside.
+    d = _box_distance(np.array([10.0, 15.0, 10.5]), np.array([4.0, 5.0, 0.2]), 10.0, 0.0, 0.0, 2.0, 1.0)
+    np.testing.assert_allclose(d, [3.0, 5.0, 0.0])
+    # Turned by 90 degrees its long axis is y: (10, 4) is 2 m beyond the end face, (13, 0) 2 m off a side.
+    d = _box_distance(np.array([10.0, 13.0]), np.array([4.0, 0.0]), 10.0, 0.0, math.pi / 2, 2.0, 1.0)
+    np.testing.assert_allclose(d, [2.0, 2.0], atol=1e-12)
+
+
+def test_segment_hits_box():
+    box = (0.0, 0.0, 0.0, 1.0, 1.0)  # the unit square [-1, 1]^2
+    ax = np.array([-5.0, -5.0, -5.0, 0.0, -5.0, 0.0])
+    ay = np.array([0.0, 2.0, -5.0, 0.0, 0.5, 5.0])
+    bx = np.array([5.0, 5.0, 5.0, 0.2, -2.0, 0.0])
+    by = np.array([0.0, 2.0, 5.0, 0.1, 0.5, 1.2])
+    # Through, above (parallel), the diagonal, inside, stops short, stops short (vertical).
+    np.testing.assert_array_equal(_segment_hits_box(ax, ay, bx, by, *box), [True, False, True, True, False, False])
+    # A box turned 45 degrees: its corner reaches sqrt(2) along x, so a vertical line at x = 1.3 crosses it.
+    turned = (0.0, 0.0, math.pi / 4, 1.0, 1.0)
+    assert _segment_hits_box(np.array(1.3), np.array(-3.0), np.array(1.3), np.array(3.0), *turned)
+    assert not _segment_hits_box(np.array(1.5), np.array(-3.0), np.array(1.5), np.array(3.0), *turned)
+
+
+def test_field_interpolates_bilinearly_and_clamps():
+    f = _Field(lambda x, y: 2.0 * x - y + 0.5 * x * y, (0.0, 0.0), (4.0, 3.0), 0.5)
+    x, y = np.array([0.3, 1.75, 3.9]), np.array([0.2, 2.1, 0.05])
+    # Bilinear interpolation is exact for a function bilinear in x and y.
+    np.testing.assert_allclose(f(x, y), 2.0 * x - y + 0.5 * x * y, atol=1e-9)
+    # Outside the grid: the nearest edge.
+    assert float(f(np.array(-3.0), np.array(1.0))) == pytest.approx(-1.0)
+    assert float(f(np.array(10.0), np.array(10.0))) == pytest.approx(2.0 * 4.0 - 3.0 + 0.5 * 12.0, abs=1e-4)
+
+
+# ---------------------------------------------------------------------------------- prediction
+def test_predictions_match_the_simulation():
+    """The target's predicted path (its own pure-pursuit controller) and the dynamic obstacles' predicted
+    positions (phases from the reset's info) agree with where the world puts them a step later."""
+    env = TrackingEnv("Complex", frame_size=(16, 16), randomize=EVAL_RANDOM)
+    ctl = CornerFollower.for_map(env.map_spec, env.config.control_period)
+    K = ctl.SUBSTEPS
+    obs, info = env.reset(seed=episode_seed(0, 1))
+    worst_target = worst_mover = 0.0
+    for _ in range(40):
+        action = ctl.act(obs, info)
+        t = info["target_pose"]
+        predicted = ctl._predict_target(float(t[0]), float(t[1]), float(t[2]), K)[K - 1]
+        movers = [pos[K - 1] for pos, _ in ctl._predict_movers(info["episode_length"] * env.config.control_period, K)]
+        obs, _, terminated, truncated, info = env.step(action)
+        worst_target = max(worst_target, math.dist(predicted, info["target_pose"][:2]))
+        for o, q in zip(env.world.dynamic, movers, strict=True):
+            pos = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)[0]
+            worst_mover = max(worst_mover, math.dist(q, pos[:2]))
+        assert not (terminated or truncated)
+    env.close()
+    assert worst_target < 0.15 and worst_mover < 1e-3, (worst_target, worst_mover)
+
+
+# ------------------------------------------------------------------------------------ tracking
+def _episode(env: TrackingEnv, ctl: CornerFollower, seed: int) -> dict:
+    obs, info = env.reset(seed=seed)
+    ctl.reset()
+    while True:
+        obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+        if terminated or truncated:
+            return info
+
+
+# Evaluation-job episodes (episode_seed(0, i)) where FollowTarget or RouteFollower fail: SimpleLoop 4
+# (FollowTarget meets the target on a lobe), SharpLoop 0 and 4 (FollowTarget loses it / meets it; the
+# RouteFollower loses it in every episode), Complex 1 and 9 (both hit a crossing obstacle).
+@pytest.mark.parametrize(("map_name", "episodes"), [("SingleTurn", (0, 1)), ("SimpleLoop", (0, 4)),
+                                                    ("SharpLoop", (0, 4)), ("Complex", (1, 9))])
+def test_corner_follower_tracks_randomised_test_episodes_to_full_length(map_name, episodes):
+    env = TrackingEnv(map_name, frame_size=(32, 32), randomize=EVAL_RANDOM)
+    ctl = CornerFollower.for_map(env.map_spec, env.config.control_period)
+    for i in episodes:
+        info = _episode(env, ctl, episode_seed(0, i))
+        assert info["episode_length"] == env.map_spec.max_episode_length and not info["collision"], (
+            map_name, i, info["episode_length"], info["collision"])
+    env.close()
+
+
+def test_corner_follower_without_the_reset_info_estimates_the_target_speed():
+    """Started mid-way (no ``episode_params``), it takes the target's speed from its motion."""
+    env = TrackingEnv("SharpLoop", frame_size=(32, 32), randomize=EVAL_RANDOM)
+    ctl = CornerFollower.for_map(env.map_spec, env.config.control_period)
+    obs, info = env.reset(seed=episode_seed(0, 0))
+    info = {k: v for k, v in info.items() if k != "episode_params"}
+    cruise = env.world.driver.cruise
+    while True:
+        obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+        if terminated or truncated:
+            break
+    assert ctl._cruise == pytest.approx(cruise, rel=0.05)
+    assert info["episode_length"] == 45 and not info["collision"]
+    env.close()
