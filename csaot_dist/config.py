@@ -184,10 +184,12 @@ class TeacherConfig(_Section):
     the poses."""
 
     enabled: bool = Field(False, description="Label the student's states with a scripted teacher's actions (*-gt only).")
-    kind: Literal["follow-target", "route"] = Field(
+    kind: Literal["follow-target", "route", "corner"] = Field(
         "follow-target", description="follow-target: FollowTarget (the target's trail and a straight-line gap); route: "
         "RouteFollower (drives the target's route, an arc-length gap behind; 20/20 randomised SimpleLoop episodes, "
-        "but not SharpLoop's corners). Both in env/scripted.py.")
+        "but not SharpLoop's corners); corner: CornerFollower (a receding-horizon search against predictions of the "
+        "target and the moving obstacles; 20/20 randomised episodes on all four maps, ~4 ms a step). All in "
+        "env/scripted.py.")
     distance: float = Field(6.0, gt=0, description="The teacher's following gap in metres (FollowTarget on SharpLoop: 7).")
     coef: float = Field(1.0, gt=0, description="Initial weight of the imitation term in navigation's loss.")
     decay_steps: int | None = Field(

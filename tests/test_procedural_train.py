@@ -155,3 +155,26 @@ def test_solvable_procedural_keeps_only_maps_follow_target_tracks_as_written():
         assert ep.length == spec.max_episode_length and not ep.collision
     with pytest.raises(EvalError, match="only 0 of seeds 4000..4000 at difficulty 0.3 are solvable by random"):
         solvable_procedural(1, 4000, 0.3, config=cfg, baseline="random", max_tries=1)
+
+
+def test_corner_teachers_are_built_once_per_map_and_env_and_label_every_step():
+    from csaot_dist.env.scripted import CornerFollower
+    from csaot_dist.runtime.sampler import Sampler
+
+    cfg = _cfg(train_maps=["SingleTurn", "SimpleLoop"], procedural_train={"count": 1, "seed": 900})
+    cfg.agents.teacher.kind = "corner"
+    s = Sampler(cfg, "w0", seed=4)
+    try:
+        made = {}
+        for _ in range(6):
+            batch = s.sample()
+            slot = s.slots[0]
+            assert isinstance(slot.teacher, CornerFollower)
+            assert np.array_equal(slot.teacher.route.points, slot.adapter.spec.target_path().points)
+            made.setdefault(slot.map_source, slot.teacher)
+            assert made[slot.map_source] is slot.teacher  # the same map's teacher again, not a rebuilt one
+            (frag,) = [f for f in batch.fragments if f.role == "navigation"]
+            assert (np.abs(frag.teacher).sum(axis=1) > 0).mean() > 0.8 and len(np.unique(frag.teacher, axis=0)) > 3
+        assert len(made) >= 2
+    finally:
+        s.close()

@@ -13,6 +13,9 @@ which ``evaluate.run_episode`` passes to any policy whose ``act`` has an ``info`
 - ``ScriptedPolicy(RouteFollower)`` (``route-follower``): the privileged ``env.scripted.RouteFollower``,
   which also knows the target's route (the teacher of ``agents.teacher.kind: route``): a teacher is only
   worth imitating where its own row tracks.
+- ``ScriptedPolicy(CornerFollower)`` (``corner-follower``): the privileged receding-horizon
+  ``env.scripted.CornerFollower`` (route, obstacles and their motion known; ``agents.teacher.kind:
+  corner``). Built with the env's default camera and speed limit.
 - ``BlindPolicy(policy)``: the blind control: ``policy`` with every camera frame replaced by an
   all-zero (black) frame of the same shape, speed and commands untouched. A policy that tracks as
   well blind as sighted has not learned to use its camera. Black rather than a constant grey: it
@@ -30,7 +33,7 @@ import numpy as np
 
 from csaot_dist.agents.policy import ActOutput
 from csaot_dist.env.maps import MapSpec
-from csaot_dist.env.scripted import FollowTarget, RouteFollower
+from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
 from csaot_dist.env.spaces import NAV_BOUND
 
 NAV = "navigation"
@@ -123,6 +126,7 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     "follow-target": lambda spec, period, seed: FollowTargetPolicy(period, FOLLOW_DISTANCE.get(spec.name, 6.0)),
     "route-follower": lambda spec, period, seed: ScriptedPolicy(RouteFollower(spec.target_path(), period),
                                                                 "route-follower"),
+    "corner-follower": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period), "corner-follower"),
 }
 
 

@@ -15,7 +15,7 @@ Test episodes vary: by default the env runs with ``EpisodeRandomization.evaluati
 drawn from each episode's seed, so a policy cannot pass by replaying one memorised trajectory;
 ``randomize=False`` (``--no-randomize``) evaluates the maps exactly as written. ``blind=True`` is the
 blind control (``baselines.BlindPolicy``: all-zero frames), a separate nested run tagged
-``blind=true``. ``evaluate_baselines`` logs the zero-action, random, follow-target and route-follower rows
+``blind=true``. ``evaluate_baselines`` logs the zero-action, random and scripted-driver (follow-target, route-follower, corner-follower) rows
 (``baselines.py``) on the same maps and seeds.
 """
 
@@ -440,7 +440,7 @@ def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes:
                        config: Config | None = None, randomize: bool | EpisodeRandomization = True,
                        baselines: Sequence[str] | None = None, uri: str | None = None, experiment: str = "baselines",
                        show_progress: bool = True) -> dict[str, EvalResult]:
-    """Zero-action, random, follow-target and route-follower (``baselines.BASELINES``) on ``maps``, the same episodes
+    """Zero-action, random and the scripted drivers (``baselines.BASELINES``) on ``maps``, the same episodes
     (seeds, randomisation) ``evaluate_run`` uses. MLflow: a parent run (``csaot.kind=baselines``) with
     the results table (``tables/results.md|csv``), and a nested eval run per baseline (tags ``method`` =
     the baseline's name, ``paper_faithful=n/a``) with what an eval run logs. Serial in this process:

@@ -27,7 +27,7 @@ from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec, load_map
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
-from csaot_dist.env.scripted import FollowTarget, RouteFollower
+from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
 from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv, train_map_pool
 from csaot_dist.runtime.stats import EpisodeStat
@@ -42,6 +42,7 @@ class SampleBatch:
     steps: int  # env steps delivered in these fragments (each step counted once, not per role)
 
 
+Teacher = FollowTarget | RouteFollower | CornerFollower
 MAP_DRAW_SALT = 0x3A95  # draw mode: env k's map sequence is SeedSequence([MAP_DRAW_SALT, its seed])
 
 
@@ -58,7 +59,7 @@ class _Slot:
         self.obs: dict[str, Any] | None = None
         self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
         self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
-        self.teacher: FollowTarget | RouteFollower | None = None  # agents.teacher: labels each observation once, in order
+        self.teacher: Any = None  # agents.teacher (sampler.Teacher): labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
@@ -92,6 +93,7 @@ class Sampler:
         self.pool = list(maps or train_map_pool(cfg))
         self._generated = 0 if maps else cfg.runtime.procedural_train.count  # the pool's last entries
         self._specs: dict[str, MapSpec] = {}  # the maps this worker has loaded (generated ones cost ~0.1 s)
+        self._teachers: dict[tuple[int, str], Teacher] = {}
         # Up to one map per env: each env keeps its map. More maps than envs: each env draws the map of its
         # next episode (seeded per env), rebuilding its world when the map changes (~40 ms, a few % of an episode).
         self.draw = len(self.pool) > cfg.runtime.envs_per_worker
@@ -168,14 +170,24 @@ class Sampler:
         if slot.teacher is not None:
             slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
 
-    def _teacher(self, slot: _Slot) -> FollowTarget | RouteFollower | None:
-        """agents.teacher for the map of ``slot``'s env (the route teacher knows the route)."""
-        teacher, period = self.cfg.agents.teacher, self.cfg.env.control_period
+    def _teacher(self, slot: _Slot) -> Teacher | None:
+        """agents.teacher for the map of ``slot``'s env (route and corner teachers know the map), one per
+        map and slot: a corner teacher's obstacle grids take up to a second to build."""
+        teacher, env = self.cfg.agents.teacher, self.cfg.env
         if not teacher.enabled:
             return None
-        if teacher.kind == "route":
-            return RouteFollower(slot.adapter.spec.target_path(), period, teacher.distance)
-        return FollowTarget(period, teacher.distance)
+        key = (id(slot), str(slot.map_source))
+        if key not in self._teachers:
+            spec = slot.adapter.spec
+            if teacher.kind == "route":
+                made: Teacher = RouteFollower(spec.target_path(), env.control_period, teacher.distance)
+            elif teacher.kind == "corner":
+                made = CornerFollower.for_map(spec, env.control_period, teacher.distance, camera_fov=env.camera_fov,
+                                              max_speed=env.max_speed)
+            else:
+                made = FollowTarget(env.control_period, teacher.distance)
+            self._teachers[key] = made
+        return self._teachers[key]
 
     def _next_map(self, slot: _Slot) -> None:
         """In draw mode: the map of ``slot``'s next episode; a new one rebuilds its env (and teacher)."""
