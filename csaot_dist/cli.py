@@ -293,6 +293,7 @@ def _run_script(name: str, args: list[str]) -> None:
 _BENCHES = {
     "env": ("bench_env.py", "Env steps/s split into physics, rendering and LIDAR."),
     "agents": ("bench_agents.py", "Per-step inference time of the role agents."),
+    "learner": ("bench_learner.py", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
     "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
     "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),

@@ -180,3 +180,18 @@ def test_cli_lists_the_new_benchmarks():
 
     out = CliRunner().invoke(app, ["bench", "--help"]).output
     assert "scaling" in out and "profile" in out
+
+
+def test_bench_learner_times_both_replays_and_finds_them_equal(capsys) -> None:
+    import bench_learner
+
+    sys_argv = sys.argv
+    sys.argv = ["bench_learner.py", "--config", str(REPO / "configs" / "smoke.yaml"), "--repeats", "1", "--samples", "1",
+                "--set", "env.frame_size=[36,36]", "--set", "runtime.envs_per_worker=1", "--set", "runtime.fragment_length=16"]
+    try:
+        bench_learner.main()
+    finally:
+        sys.argv = sys_argv
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "ms" not in line]
+    assert {r.split("|")[1].strip() for r in rows} == {"detection", "movement", "obstacle", "navigation"}
+    assert all(float(r.split("|")[5]) < 1e-5 for r in rows)  # the same update either way

@@ -207,6 +207,41 @@ class RoleAgent(nn.Module):
         h, c = self.lstm(x, state)
         return h, (h, c)
 
+    fused_replay = True  # False: step the cell through t (the reference the fused path is tested and benchmarked against)
+
+    def _replay_stepped(self, x: torch.Tensor, start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
+        state, zs = (h0, c0), []
+        for t in range(x.shape[1]):
+            z, state = self._recur(x[:, t], state, start[:, t])
+            zs.append(z)
+        return torch.stack(zs, dim=1)
+
+    def _replay(self, x: torch.Tensor, start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
+        """The memory over whole sequences: x [B, T, h], start [B, T] -> [B, T, core]. The same function
+        as stepping ``_recur`` through t (the state zeroed in a row where it starts an episode), computed
+        as one fused multi-step LSTM call per stretch between the times at which any row starts: a few
+        calls per fragment instead of one Python step per time step."""
+        if self.lstm is None:
+            return x
+        if not self.fused_replay:
+            return self._replay_stepped(x, start, h0, c0)
+        B, T = x.shape[:2]
+        cell = self.lstm
+        weights = [cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh]  # nn.LSTM's layer-0 layout
+        keep = (~start).to(x.dtype)
+        h, c = h0 * keep[:, :1], c0 * keep[:, :1]
+        cuts = [0, *sorted({int(t) for t in torch.nonzero(start[:, 1:].any(dim=0)).flatten() + 1}), T]
+        out = []
+        for t0, t1 in zip(cuts[:-1], cuts[1:]):
+            if t0 > 0:  # rows that start an episode at t0 begin it from a zero state
+                h, c = h * keep[:, t0:t0 + 1], c * keep[:, t0:t0 + 1]
+            # torch.lstm(input, (h, c), params, has_biases, num_layers, dropout, train, bidirectional, batch_first)
+            z, hn, cn = torch.lstm(x[:, t0:t1], (h.unsqueeze(0), c.unsqueeze(0)), weights, True, 1, 0.0,
+                                   self.training, False, True)
+            out.append(z)
+            h, c = hn[0], cn[0]
+        return torch.cat(out, dim=1)
+
     def _value(self, z: torch.Tensor, inputs: torch.Tensor, privileged: torch.Tensor | None) -> torch.Tensor:
         """[N, core], [N, D], [N, P] | None -> [N] (zeros for a supervised agent, which has no critic)."""
         if self.value_head is None:
@@ -255,12 +290,7 @@ class RoleAgent(nn.Module):
         feats = None if backbone_features is None else backbone_features.flatten(0, 1)
         x, inputs = self._embed(frames.flatten(0, 1), vec.flatten(0, 1), extra.flatten(0, 1), feats)
         x = x.view(B, T, -1)
-        state = (h0, c0)
-        zs = []
-        for t in range(T):
-            z, state = self._recur(x[:, t], state, start[:, t])
-            zs.append(z)
-        z = torch.stack(zs, dim=1).flatten(0, 1)
+        z = self._replay(x, start, h0, c0).flatten(0, 1)
         alpha, beta, experts, lb, vis = self._heads(z, generator)
         value = self._value(z, inputs, None if privileged is None else privileged.flatten(0, 1))
         dist = self.distribution(alpha, beta)

@@ -147,7 +147,8 @@ class PPOLearner:
         self.device = resolve_device(cfg.ppo.device)
         self.agent: RoleAgent = build_role_agent(role, cfg.agents, cfg.env, seed).to(self.device)
         self._params = [p for p in self.agent.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5)
+        # foreach: one fused pass over the many small tensors (same arithmetic as the per-tensor loop).
+        self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5, foreach=True)
         self.adversary: Adversary | None = None  # AGAC (ppo.agac_coef), navigation only, learner-only
         if cfg.ppo.agac_coef > 0 and role == "navigation" and not self.agent.supervised:
             a = self.agent
