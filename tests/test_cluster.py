@@ -136,8 +136,10 @@ def test_two_node_cluster_trains_with_workers_on_both_nodes_and_evaluates(mlflow
     # Its own process: a ray.cluster_utils.Cluster cannot share the session's Ray instance.
     script = tmp_path / "cluster_job.py"
     script.write_text(_CLUSTER_JOB)
+    # The timeout only guards against a hang: the job's own budget is in env steps, and on a machine busy
+    # with other work it took over 240 s (the old guard), so the guard is generous.
     proc = subprocess.run([sys.executable, str(script), str(REPO / "configs" / "smoke.yaml")], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=240)
+                          capture_output=True, text=True, timeout=1200)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-6000:]
     out = json.loads(lines[-1][len("RESULT "):])
