@@ -186,6 +186,27 @@ class PretrainResult:
     metadata: dict[str, str] = field(default_factory=dict)
 
 
+def _optimiser(cfg: PretrainConfig, model: nn.Module, n_train: int):
+    """Adam with the learning rate cosine-decayed to 5 % over all the epochs' steps."""
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total = cfg.epochs * max(1, math.ceil(n_train / cfg.batch_size))
+    cosine = lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / total, 1.0)))  # noqa: E731
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, cosine)
+
+
+def _epoch_bar(cfg: PretrainConfig, show_progress: bool):
+    """(a started rich progress bar over the epochs and its task, or (None, None))."""
+    if not show_progress:
+        return None, None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                        TimeElapsedColumn())
+    bar = progress.add_task("epochs", total=cfg.epochs, info="")
+    progress.start()
+    return progress, bar
+
+
 def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int], None] | None = None,
         show_progress: bool = False) -> tuple[PretrainModel, dict[str, float]]:
     """Train on ``data``; ``log(metrics, step)`` gets the per-epoch losses and held-out metrics."""
@@ -199,22 +220,10 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
     with torch.no_grad():  # start the regression heads at the training means
         model.heads["box"].bias.copy_(torch.from_numpy(mean_box))
         model.heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = max(1, math.ceil(len(train_idx) / cfg.batch_size))
-    total = cfg.epochs * steps_per_epoch
-    cosine = lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / total, 1.0)))  # noqa: E731
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine)
+    opt, sched = _optimiser(cfg, model, len(train_idx))
     rng = np.random.default_rng([cfg.seed, 2])
     held_frames, held_y = frames[held_idx], data.labels[held_idx]
-
-    progress = None
-    if show_progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                            TimeElapsedColumn())
-        bar = progress.add_task("epochs", total=cfg.epochs, info="")
-        progress.start()
+    progress, bar = _epoch_bar(cfg, show_progress)
     held: dict[str, float] = {}
     try:
         for epoch in range(1, cfg.epochs + 1):
@@ -256,21 +265,9 @@ def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[s
     model = ReconstructionModel(tuple(cfg.frame_size), cfg.feature_dim)
     rng = np.random.default_rng([cfg.seed, 2])
     mean_frame = _to_float(frames[rng.choice(train_idx, min(len(train_idx), 4096), replace=False)]).mean(0, keepdim=True)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = max(1, math.ceil(len(train_idx) / cfg.batch_size))
-    total = cfg.epochs * steps_per_epoch
-    cosine = lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / total, 1.0)))  # noqa: E731
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine)
+    opt, sched = _optimiser(cfg, model, len(train_idx))
     held_frames = frames[held_idx]
-
-    progress = None
-    if show_progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                            TimeElapsedColumn())
-        bar = progress.add_task("epochs", total=cfg.epochs, info="")
-        progress.start()
+    progress, bar = _epoch_bar(cfg, show_progress)
     held: dict[str, float] = {}
     try:
         for epoch in range(1, cfg.epochs + 1):
