@@ -178,3 +178,12 @@ def test_corner_teachers_are_built_once_per_map_and_env_and_label_every_step():
         assert len(made) >= 2
     finally:
         s.close()
+    one_map = _cfg(envs_per_worker=2, train_maps=["Complex"])
+    one_map.agents.teacher.kind = "corner"
+    two = Sampler(one_map, "w1", seed=4)
+    try:
+        a, b = two.slots  # two envs on one map: their own teachers over the same obstacle grids
+        assert a.map_source == b.map_source == "Complex"
+        assert a.teacher is not b.teacher and a.teacher._road is b.teacher._road and a.teacher._static is b.teacher._static
+    finally:
+        two.close()

@@ -14,6 +14,7 @@ pass over 4 rows costs about 1.3 times a pass over 1 (``scripts/bench_agents.py`
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 import time
@@ -94,6 +95,7 @@ class Sampler:
         self._generated = 0 if maps else cfg.runtime.procedural_train.count  # the pool's last entries
         self._specs: dict[str, MapSpec] = {}  # the maps this worker has loaded (generated ones cost ~0.1 s)
         self._teachers: dict[tuple[int, str], Teacher] = {}
+        self._corner_grids: dict[str, CornerFollower] = {}  # one per map: the slots' corner teachers copy it
         # Up to one map per env: each env keeps its map. More maps than envs: each env draws the map of its
         # next episode (seeded per env), rebuilding its world when the map changes (~40 ms, a few % of an episode).
         self.draw = len(self.pool) > cfg.runtime.envs_per_worker
@@ -172,7 +174,8 @@ class Sampler:
 
     def _teacher(self, slot: _Slot) -> Teacher | None:
         """agents.teacher for the map of ``slot``'s env (route and corner teachers know the map), one per
-        map and slot: a corner teacher's obstacle grids take up to a second to build."""
+        map and slot. A corner teacher's obstacle grids (up to a second and ~5 MB a map) are built once per
+        map and shared by the slots' shallow copies (its per-episode state is reassigned, never mutated)."""
         teacher, env = self.cfg.agents.teacher, self.cfg.env
         if not teacher.enabled:
             return None
@@ -182,8 +185,12 @@ class Sampler:
             if teacher.kind == "route":
                 made: Teacher = RouteFollower(spec.target_path(), env.control_period, teacher.distance)
             elif teacher.kind == "corner":
-                made = CornerFollower.for_map(spec, env.control_period, teacher.distance, camera_fov=env.camera_fov,
-                                              max_speed=env.max_speed)
+                source = str(slot.map_source)
+                if source not in self._corner_grids:
+                    self._corner_grids[source] = CornerFollower.for_map(
+                        spec, env.control_period, teacher.distance, camera_fov=env.camera_fov, max_speed=env.max_speed)
+                made = copy.copy(self._corner_grids[source])
+                made.reset()
             else:
                 made = FollowTarget(env.control_period, teacher.distance)
             self._teachers[key] = made
