@@ -14,8 +14,10 @@ import psutil
 
 from conftest import free_port
 
-START_TIMEOUT_S = 90.0
-STOP_TIMEOUT_S = 15.0
+# Hang guards, not timings: the test waits for the server to answer (or die); 90 s was too short once on
+# a machine busy with a training study (MLflow's server starts several processes and migrates the store).
+START_TIMEOUT_S = 600.0
+STOP_TIMEOUT_S = 60.0
 
 
 def _group_alive(pgid: int) -> bool:
@@ -33,8 +35,10 @@ def _listeners(port: int) -> set[str]:
 def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
     port = free_port()
     # Its own session: the UI's server workers share one process group we can stop as a whole.
+    # Its output goes to a file: a pipe nobody reads while waiting could fill up and stall the server.
+    log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (closed in finally)
     proc = subprocess.Popen([sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+                            cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     pgid = proc.pid
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -47,7 +51,7 @@ def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
                 break
             except (urllib.error.URLError, ConnectionError, TimeoutError):
                 time.sleep(0.5)
-        assert proc.poll() is None, f"csaot ui exited with {proc.returncode}: {proc.stdout.read().decode()[-2000:]}"
+        assert proc.poll() is None, f"csaot ui exited with {proc.returncode}: {(tmp_path / 'ui.log').read_text()[-2000:]}"
         assert status == 200, f"no HTTP answer on 127.0.0.1:{port} within {START_TIMEOUT_S}s"
         assert "mlflow" in body.lower()
         assert _listeners(port) == {"127.0.0.1"}  # loopback only, never all interfaces
@@ -62,5 +66,5 @@ def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
         if orphans:
             os.killpg(pgid, signal.SIGKILL)
         proc.wait(timeout=STOP_TIMEOUT_S)
-        proc.stdout.close()
+        log.close()
     assert not orphans, "processes of csaot ui outlived SIGTERM"
