@@ -33,6 +33,7 @@ CLEARANCE = 4.0  # metres from the route's centre line to any static obstacle
 TRACKER_BEHIND = 6.0  # the tracker starts this far behind the target, on the route's first heading
 SPEED = 3.0  # target cruise speed, m/s
 CONTROL_PERIOD = 1.0  # the EnvConfig default the episode length is sized for
+NAME_PREFIX = "Procedural-"  # generate_map's default names: Procedural-SEED-DIFFICULTY
 
 
 def route(moves: Iterable[Move], start: tuple[float, float] = (0.0, 0.0), heading: float = 0.0, step: float = 2.0) -> list[tuple[float, float]]:
@@ -119,7 +120,7 @@ def generate_map(seed: int, difficulty: float = 0.5, name: str | None = None) ->
     heading = math.atan2(*(p1 - p0)[::-1])
     start = p0 - TRACKER_BEHIND * np.array([math.cos(heading), math.sin(heading)])
     spec = MapSpec(
-        name=name or f"Procedural-{seed}-{difficulty:.2f}",
+        name=name or f"{NAME_PREFIX}{seed}-{difficulty:.2f}",
         description=f"procedural map, seed {seed}, difficulty {difficulty:.2f}, route {length:.0f} m",
         max_episode_length=max(10, math.ceil(length / (SPEED * CONTROL_PERIOD))),
         min_cumulative_reward=-150,

@@ -175,10 +175,8 @@ def _drive(x: float, y: float, yaw: float, v: float, a: float, steer_left: float
 def _distance_to_polyline(points: np.ndarray, x: float, y: float) -> float:
     if len(points) == 1:
         return math.hypot(points[0, 0] - x, points[0, 1] - y)
-    a, d = points[:-1], np.diff(points, axis=0)
-    l2 = np.maximum((d**2).sum(axis=1), 1e-9)
-    f = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / l2, 0.0, 1.0)
-    return float(np.min(np.hypot(a[:, 0] + f * d[:, 0] - x, a[:, 1] + f * d[:, 1] - y)))
+    a, b = points[:-1], points[1:]
+    return float(np.min(_segment_point_distance(a[:, 0], a[:, 1], b[:, 0], b[:, 1], x, y, min_l2=1e-9)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -473,10 +471,11 @@ class _Field:
         return top * (1 - fv) + bottom * fv
 
 
-def _segment_point_distance(ax: Any, ay: Any, bx: Any, by: Any, px: Any, py: Any) -> np.ndarray:
-    """Distance from points (px, py) to segments a-b (numpy broadcasting)."""
+def _segment_point_distance(ax: Any, ay: Any, bx: Any, by: Any, px: Any, py: Any, min_l2: float = 1e-12) -> np.ndarray:
+    """Distance from points (px, py) to segments a-b (numpy broadcasting); ``min_l2`` floors a segment's
+    squared length (a zero-length segment is its point)."""
     dx, dy = bx - ax, by - ay
-    l2 = np.maximum(dx * dx + dy * dy, 1e-12)
+    l2 = np.maximum(dx * dx + dy * dy, min_l2)
     f = np.clip(((px - ax) * dx + (py - ay) * dy) / l2, 0.0, 1.0)
     return np.hypot(ax + f * dx - px, ay + f * dy - py)
 

@@ -26,7 +26,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
 from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, apply_overrides, config_from_dict, flatten,
-                               load_config)
+                               load_config, set_dotted)
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
@@ -51,24 +51,11 @@ METHOD_PRESET: dict[str, dict[str, Any]] = {
 }
 
 
-def _flatten(values: dict[str, Any], prefix: str) -> list[tuple[str, Any]]:
-    return [pair for key, v in values.items()
-            for pair in (_flatten(v, f"{prefix}{key}.") if isinstance(v, dict) else [(f"{prefix}{key}", v)])]
-
-
-def _merge(into: dict[str, Any], values: dict[str, Any]) -> None:
-    for key, v in values.items():
-        if isinstance(v, dict) and isinstance(into.get(key), dict):
-            _merge(into[key], v)
-        else:
-            into[key] = dict(v) if isinstance(v, dict) else v
-
-
 def method_overrides(method: str) -> list[str]:
     """``METHOD_PRESET[method]`` as ``--set`` overrides (for scripts that build configs from a YAML)."""
     if method not in METHOD_PRESET:
         raise ConfigError(f"unknown method {method!r}; methods are {', '.join(METHOD_PRESET)}")
-    return [f"{key}={str(v).lower() if isinstance(v, bool) else v}" for key, v in _flatten(METHOD_PRESET[method], "")]
+    return [f"{key}={str(v).lower() if isinstance(v, bool) else v}" for key, v in flatten(METHOD_PRESET[method]).items()]
 
 
 # The paper's Table 3 (its Table 2 repeats the CSAOT rows): (EL mean, std), (CR mean, std), train = test
@@ -189,7 +176,8 @@ def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int,
         base = Path(g.base_config)
         base = base if base.is_absolute() else g._source_dir / base
         data = load_config(base).model_dump(mode="json")
-    _merge(data, METHOD_PRESET[method])
+    for key, value in flatten(METHOD_PRESET[method]).items():
+        set_dotted(data, key, value, f"method {method!r}")
     data = apply_overrides(data, g.overrides)
     data.setdefault("env", {})["map"] = train_map
     rt = data.setdefault("runtime", {})

@@ -6,9 +6,8 @@ import statistics
 import time
 from collections import defaultdict, deque
 
+from csaot_dist.env.procedural import NAME_PREFIX as PROCEDURAL_PREFIX  # the maps of runtime.procedural_train
 from csaot_dist.runtime.stats import EpisodeStat
-
-PROCEDURAL_PREFIX = "Procedural-"  # procedural.generate_map's names (the maps of runtime.procedural_train)
 
 
 class Monitor:

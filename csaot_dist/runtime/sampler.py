@@ -215,9 +215,7 @@ class Sampler:
         group = generated if rng.random() < share else named
         return group[int(rng.integers(len(group)))]
 
-    def _spec(self, source: str | MapSpec) -> MapSpec:
-        if isinstance(source, MapSpec):
-            return source
+    def _spec(self, source: str) -> MapSpec:
         if source not in self._specs:
             self._specs[source] = load_map(source)
         return self._specs[source]
