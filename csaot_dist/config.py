@@ -106,6 +106,9 @@ class EnvConfig(_Section):
     )
     control_period: float = Field(1.0, gt=0, description="Simulated seconds per decision step.")
     physics_hz: int = Field(60, ge=30, le=1000, description="PyBullet substeps per simulated second.")
+    physics: Literal["kinematic", "stepped"] = Field(
+        "kinematic", description="kinematic: the cars' substeps integrated in Python and the engine stepped only "
+        "near a contact (the same trajectories, faster); stepped: every substep through PyBullet (the reference).")
     camera_fov: float = Field(70.0, gt=10, lt=170, description="Vertical field of view of the tracker camera, degrees.")
     lidar_rays: int = Field(36, ge=4, le=1024, description="LIDAR rays in a horizontal circle.")
     lidar_range: float = Field(20.0, gt=0, description="LIDAR range in metres; also the obstacle agent's action bound.")

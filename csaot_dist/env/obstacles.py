@@ -8,6 +8,8 @@ substep is the honest model of a body whose motion nothing can disturb.
 
 from __future__ import annotations
 
+import math
+
 import pybullet as p
 
 from csaot_dist.env.maps import DynamicObstacleSpec, StaticObstacleSpec
@@ -43,6 +45,8 @@ class DynamicObstacle:
         self.speed = spec.speed
         col, vis, height = _shapes(client, spec.shape, spec.size, DYNAMIC_RGBA)
         self.z = height / 2
+        # Centre to the farthest point in the ground plane: bounds how far a turn of the body moves any point.
+        self.radius = math.hypot(spec.size[0] / 2, spec.size[1] / 2) if spec.shape == "box" else spec.size[0]
         self.body = p.createMultiBody(0.0, col, vis, [0, 0, self.z], physicsClientId=client)
         self.distance = 0.0
 
@@ -54,6 +58,15 @@ class DynamicObstacle:
     def move(self, dt: float) -> None:
         """Advance ``dt`` seconds along the path (stopping at the end of an open one), facing along it."""
         self.distance += self.speed * dt
+        self.place()
+
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, heading) at the current distance along the path."""
         x, y = self.route.point_at(self.distance)
-        orn = p.getQuaternionFromEuler([0.0, 0.0, self.route.heading_at(self.distance)])
+        return x, y, self.route.heading_at(self.distance)
+
+    def place(self) -> None:
+        """Put the body where its distance along the path says."""
+        x, y, heading = self.pose()
+        orn = p.getQuaternionFromEuler([0.0, 0.0, heading])
         p.resetBasePositionAndOrientation(self.body, [x, y, self.z], orn, physicsClientId=self.client)

@@ -31,6 +31,9 @@ class Polyline:
         self._pts: list[list[float]] = self.points.tolist()
         self._cum: list[float] = self.cum.tolist()
         self.n_segments = len(self._pts) - 1
+        # Per segment (x0, y0, dx, dy, dx²+dy², length): what every projection and lookup reads.
+        self._seg = [(x0, y0, x1 - x0, y1 - y0, (x1 - x0) ** 2 + (y1 - y0) ** 2, self._cum[i + 1] - self._cum[i])
+                     for i, ((x0, y0), (x1, y1)) in enumerate(zip(self._pts, self._pts[1:]))]
 
     def wrap(self, s: float) -> float:
         """Arc length folded into the path: modulo the length on loops, clamped on open paths."""
@@ -39,7 +42,8 @@ class Polyline:
         return min(max(s, 0.0), self.length)
 
     def _segment(self, s: float) -> int:
-        return min(max(bisect.bisect_right(self._cum, s) - 1, 0), self.n_segments - 1)
+        i = bisect.bisect_right(self._cum, s) - 1
+        return 0 if i < 0 else (i if i < self.n_segments else self.n_segments - 1)
 
     def nearest_segment(self, x: float, y: float) -> int:
         """Index of the segment closest to (x, y): where a follower joins the path (then :meth:`advance`)."""
@@ -53,9 +57,9 @@ class Polyline:
         """The point at arc length ``s`` (wrapped or clamped, see :meth:`wrap`)."""
         s = self.wrap(s)
         i = self._segment(s)
-        (x0, y0), (x1, y1) = self._pts[i], self._pts[i + 1]
-        f = (s - self._cum[i]) / (self._cum[i + 1] - self._cum[i])
-        return x0 + f * (x1 - x0), y0 + f * (y1 - y0)
+        x0, y0, dx, dy, _, length = self._seg[i]
+        f = (s - self._cum[i]) / length
+        return x0 + f * dx, y0 + f * dy
 
     def heading_at(self, s: float) -> float:
         """Direction (rad) of the segment under arc length ``s``."""
@@ -65,9 +69,9 @@ class Polyline:
 
     def _project(self, segment: int, x: float, y: float) -> tuple[float, float]:
         """(Clamped fraction along ``segment``, squared distance) of the closest point to (x, y)."""
-        (x0, y0), (x1, y1) = self._pts[segment], self._pts[segment + 1]
-        dx, dy = x1 - x0, y1 - y0
-        f = min(max(((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+        x0, y0, dx, dy, len2, _ = self._seg[segment]
+        f = ((x - x0) * dx + (y - y0) * dy) / len2
+        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)  # min/max, without their call overhead
         return f, (x0 + f * dx - x) ** 2 + (y0 + f * dy - y) ** 2
 
     def _next(self, segment: int) -> int | None:
@@ -82,16 +86,27 @@ class Polyline:
         (a car cutting a sharp corner never reaches the end of the incoming segment), and never by
         a global nearest-point search, so a self-crossing figure-eight does not jump branches.
         """
-        f, d = self._project(segment, x, y)
-        for _ in range(self.n_segments):  # bounded; a closed path cannot advance forever
-            nxt = self._next(segment)
-            if nxt is None:
+        # _project and _next inlined: this runs once per physics substep for the target.
+        seg, n, loop = self._seg, self.n_segments, self.loop
+        x0, y0, dx, dy, len2, length = seg[segment]
+        f = ((x - x0) * dx + (y - y0) * dy) / len2
+        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+        d = (x0 + f * dx - x) ** 2 + (y0 + f * dy - y) ** 2
+        for _ in range(n):  # bounded; a closed path cannot advance forever
+            if segment + 1 < n:
+                nxt = segment + 1
+            elif loop:
+                nxt = 0
+            else:
                 break
-            f1, d1 = self._project(nxt, x, y)
+            x0, y0, dx, dy, len2, length1 = seg[nxt]
+            f1 = ((x - x0) * dx + (y - y0) * dy) / len2
+            f1 = 0.0 if f1 < 0.0 else (1.0 if f1 > 1.0 else f1)
+            d1 = (x0 + f1 * dx - x) ** 2 + (y0 + f1 * dy - y) ** 2
             if d1 > d and f < 1.0:
                 break
-            segment, f, d = nxt, f1, d1
-        return segment, self._cum[segment] + f * (self._cum[segment + 1] - self._cum[segment])
+            segment, f, d, length = nxt, f1, d1, length1
+        return segment, self._cum[segment] + f * length
 
     def min_distance(self, x: float, y: float) -> float:
         """Distance from (x, y) to the whole path (for clearance checks)."""

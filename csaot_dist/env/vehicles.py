@@ -21,6 +21,7 @@ import pybullet as p
 from csaot_dist.env.paths import Polyline
 
 LENGTH, WIDTH, HEIGHT = 3.6, 1.8, 1.4  # body box, metres
+RADIUS = math.hypot(LENGTH / 2, WIDTH / 2)  # centre to a corner in the ground plane: how far a turn moves a point
 CLEARANCE = 0.1  # gap between body and ground, so the box never touches the (visual) ground
 WHEELBASE = 2.5
 MASS = 1200.0
@@ -69,6 +70,11 @@ class Car:
         p.resetBasePositionAndOrientation(self.body, [x, y, self.z], orn, physicsClientId=self.client)
         self.drive(speed, 0.0, Pose(x, y, yaw))
 
+    def place(self, x: float, y: float, yaw: float) -> None:
+        """Move the body to a pose without touching its commanded speed and steering."""
+        orn = p.getQuaternionFromEuler([0.0, 0.0, yaw])
+        p.resetBasePositionAndOrientation(self.body, [x, y, self.z], orn, physicsClientId=self.client)
+
     def pose(self) -> Pose:
         pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
         return Pose(pos[0], pos[1], yaw_of(orn))
@@ -107,15 +113,19 @@ class PathDriver:
 
     def drive(self) -> None:
         pose = self.car.pose()
-        self.segment, self.progress = self.route.advance(self.segment, pose.x, pose.y)
+        self.car.drive(*self.command(pose.x, pose.y, pose.yaw), pose)
+
+    def command(self, x: float, y: float, yaw: float) -> tuple[float, float]:
+        """(speed m/s, wheel angle rad) for the target now at (x, y, yaw); advances its route progress."""
+        route = self.route
+        self.segment, self.progress = route.advance(self.segment, x, y)
         speed = self.cruise
-        if not self.route.loop:
+        if not route.loop:
             # v² = 2·a·d: the speed from which the car stops exactly at the route's end.
-            remaining = self.route.length - self.progress
+            remaining = route.length - self.progress
             speed = min(speed, math.sqrt(2.0 * self.BRAKE * max(remaining - 0.5, 0.0)))
-        cx, cy = self.route.point_at(self.progress + self.LOOKAHEAD)
-        dx, dy = cx - pose.x, cy - pose.y
-        alpha = math.atan2(dy, dx) - pose.yaw
-        dist = math.hypot(dx, dy)
-        steer = math.atan2(2.0 * WHEELBASE * math.sin(alpha), max(dist, 1e-6))
-        self.car.drive(speed, min(max(steer, -self.MAX_STEER), self.MAX_STEER), pose)
+        cx, cy = route.point_at(self.progress + self.LOOKAHEAD)
+        dx, dy = cx - x, cy - y
+        steer = math.atan2(2.0 * WHEELBASE * math.sin(math.atan2(dy, dx) - yaw), max(math.hypot(dx, dy), 1e-6))
+        m = self.MAX_STEER
+        return speed, (-m if steer < -m else (m if steer > m else steer))

@@ -1,0 +1,87 @@
+"""Record the env's trajectories for seeded episodes and fixed action streams, the reference that
+``tests/test_env_reference.py`` holds every later change of the simulation to (issue 13: within 1 cm
+and 0.01 rad per step, the same collisions and the same sensed target box).
+
+The episodes cover what a faster physics path must not change: each shipped map and a hard
+procedural one; randomised starts and the start-state curriculum; a driver that follows the target
+closely (``FollowTarget`` with noise: near-contacts with the target, obstacles passed at a hand's
+breadth) and random actions (collisions, reversing, spins). The actions are recorded too, so the
+test replays them open-loop and never depends on a policy.
+
+    python scripts/record_env_reference.py tests/data/env_reference.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import csaot_dist  # noqa: F401  (registers csaot/Tracking-v0)
+from csaot_dist.env.scripted import FollowTarget
+
+MAPS = ["SingleTurn", "SimpleLoop", "SharpLoop", "Complex", "procedural:4242:0.8"]
+# (name, env options, driver): the randomised test episodes, the curriculum's route starts, and both drivers.
+CASES = [
+    ("follow", {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
+     "follow"),
+    ("route", {"randomize": {"target_speed": 0.2, "obstacle_phase": True},
+               "route_start": {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0}}, "follow"),
+    ("random", {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
+     "random"),
+]
+EPISODES = 2  # per (map, case)
+
+
+def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np.ndarray]:
+    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), **options)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    follow = FollowTarget()
+    follow.reset()
+    rows: dict[str, list] = {k: [] for k in ("action", "tracker", "target", "speed", "collision", "visible",
+                                             "bbox", "lidar")}
+    done = False
+    while not done:
+        if driver == "follow":
+            a = np.clip(follow.act(obs, info) + rng.normal(0.0, 0.1, 2), -0.5, 0.5)
+        else:
+            a = rng.uniform(-0.5, 0.5, 2)
+        obs, _, term, trunc, info = env.step(a)
+        done = term or trunc
+        rows["action"].append(a)
+        rows["tracker"].append(info["tracker_pose"])
+        rows["target"].append(info["target_pose"])
+        rows["speed"].append(obs["speed"][0])
+        rows["collision"].append(info["collision"])
+        rows["visible"].append(info["target_visible"])
+        rows["bbox"].append(info["target_bbox"])
+        rows["lidar"].append(info["obstacle_distance"])
+    env.close()
+    return {k: np.asarray(v) for k, v in rows.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", type=Path)
+    args = ap.parse_args()
+    arrays, n_collisions = {}, 0
+    for map_ref in MAPS:
+        for name, options, driver in CASES:
+            for i in range(EPISODES):
+                seed = 1000 + 17 * i + 101 * MAPS.index(map_ref)
+                rec = episode(map_ref, options, driver, seed)
+                n_collisions += int(rec["collision"].any())
+                key = f"{map_ref}|{name}|{seed}"
+                for k, v in rec.items():
+                    arrays[f"{key}|{k}"] = v
+                print(f"{key}: {len(rec['action'])} steps, collision={bool(rec['collision'].any())}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(args.out, **arrays)
+    print(f"wrote {args.out} ({n_collisions} episodes end in a collision)")
+
+
+if __name__ == "__main__":
+    main()
