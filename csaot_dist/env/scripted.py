@@ -457,7 +457,9 @@ class _Field:
         self.x0, self.y0, self.cell = lo[0], lo[1], cell
         nx, ny = int(math.ceil((hi[0] - lo[0]) / cell)) + 1, int(math.ceil((hi[1] - lo[1]) / cell)) + 1
         gx, gy = np.meshgrid(self.x0 + cell * np.arange(nx), self.y0 + cell * np.arange(ny))
-        self.values = fn(gx, gy)  # (ny, nx)
+        # (ny, nx); float32 halves what each map's teacher keeps (the generalist holds hundreds of maps)
+        # and is far finer than the 0.6 m obstacle margin it is read against.
+        self.values = fn(gx, gy).astype(np.float32)
         self.nx, self.ny = nx, ny
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
