@@ -197,6 +197,18 @@ class TeacherConfig(_Section):
     coef: float = Field(1.0, gt=0, description="Initial weight of the imitation term in navigation's loss.")
     decay_steps: int | None = Field(
         30_000, ge=1, description="Env steps of learner data over which the weight falls linearly to 0 (None: constant).")
+    drive: float = Field(
+        0.0, ge=0, le=1, description="DAgger's β: the probability that a training episode is driven by the teacher (its "
+        "actions executed, the student's only labelled) rather than by the student; those steps train navigation by "
+        "imitation and value regression only, never by PPO. 0: the student always drives.")
+    drive_decay_steps: int | None = Field(
+        None, ge=1, description="Env steps of learner data over which β falls linearly to 0 (None: constant).")
+
+    @model_validator(mode="after")
+    def _drive_needs_teacher(self) -> "TeacherConfig":
+        if self.drive > 0 and not self.enabled:
+            raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
+        return self
 
 
 PAPER_METHODS = ("csaot", "single")

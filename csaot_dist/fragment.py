@@ -19,7 +19,7 @@ import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "3"  # 2: logprob_pi, truth and privileged added (issue 11); 3: teacher (issue 12)
+SCHEMA_VERSION = "4"  # 2: logprob_pi, truth and privileged added (issue 11); 3: teacher; 4: teacher_drove (issue 12)
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 
 
@@ -51,6 +51,9 @@ class Fragment:
     truth: np.ndarray  # [T, 6] float32: ground truth of each step's frame (``env.truth.truth_vector``)
     privileged: np.ndarray  # [T, P] float32: simulator state for a privileged critic (``env.truth.privileged_vector``)
     teacher: np.ndarray  # [T, 2] float32: the teacher's navigation action for each step's state (zeros without one)
+    # [T] bool: the teacher's navigation action was the one executed (DAgger's β, ``agents.teacher.drive``), so the
+    # step is no sample of the student's policy: its navigation learner imitates it and fits values, no PPO.
+    teacher_drove: np.ndarray
 
     @property
     def length(self) -> int:
@@ -100,6 +103,7 @@ class Fragment:
             "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
             "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
             "truth": (np.float32, 2), "privileged": (np.float32, 2), "teacher": (np.float32, 2),
+            "teacher_drove": (np.bool_, 1),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)

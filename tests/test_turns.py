@@ -135,6 +135,72 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
 
 
 # ------------------------------------------------------------------------------------------ AGAC
+def _drive_config(drive: float, **teacher: object):
+    return config_from_dict({
+        "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+        "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8,
+                   "mop": {"hidden": 8}, "teacher": {"enabled": True, "distance": 6.0, "drive": drive, **teacher}},
+        "runtime": {"envs_per_worker": 2, "fragment_length": 24},
+    })
+
+
+def test_driving_teacher_needs_a_teacher() -> None:
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.drive > 0 needs agents\.teacher\.enabled=true"):
+        config_from_dict({"agents": {"method": "single-gt", "teacher": {"drive": 0.5}}})
+
+
+def test_the_teacher_drives_its_episodes_and_they_are_not_reported() -> None:
+    """drive=1: every executed navigation action is the teacher's label of that state, flagged, and the
+    episodes do not count as the student's; drive=0: the same sampler as without the option."""
+    from csaot_dist.runtime.sampler import Sampler
+
+    s = Sampler(_drive_config(1.0), "w0", seed=3)
+    batch = s.sample()
+    for frag in batch.fragments:
+        assert frag.teacher_drove.all()
+        np.testing.assert_array_equal(frag.action, frag.teacher)
+    assert batch.episodes == []  # SingleTurn's episodes are 15 steps: some ended, none reported
+    assert any(f.done.any() for f in batch.fragments)
+    # The teacher tracks: its episodes run to the map's full length, untouched by the student's policy.
+    assert all(f.start.sum() <= 2 for f in batch.fragments)
+    s.close()
+
+    off, plain = Sampler(_drive_config(0.0), "w0", seed=3), Sampler(_drive_config(0.0, enabled=False), "w0", seed=3)
+    a, b = off.sample(), plain.sample()
+    for fa, fb in zip(a.fragments, b.fragments, strict=True):
+        assert not fa.teacher_drove.any()
+        np.testing.assert_array_equal(fa.action, fb.action)  # the option's draws leave the student's stream alone
+    off.close()
+    plain.close()
+
+
+def test_beta_decays_with_the_navigation_version() -> None:
+    from csaot_dist.runtime.sampler import Sampler
+
+    s = Sampler(_drive_config(1.0, drive_decay_steps=4 * 8 * 24), "w0", seed=0)  # 4 updates of 8 fragments x 24
+    slot = s.slots[0]
+    assert s._teacher_drives(slot)  # version -1: β = 1
+    s.versions["navigation"] = 4
+    assert not any(s._teacher_drives(slot) for _ in range(50))  # β = 0 from then on
+    s.versions["navigation"] = 2
+    share = np.mean([s._teacher_drives(slot) for _ in range(2000)])
+    assert 0.45 < share < 0.55  # β = 0.5
+    s.close()
+
+
+def test_ppo_skips_the_steps_the_teacher_drove() -> None:
+    """On steps the teacher drove, navigation's update is imitation and value regression only: with every
+    step flagged the policy loss and entropy are exactly 0; unflagged, the same batch has a policy loss."""
+    cfg = _single_gt({"enabled": True, "coef": 1.0, "decay_steps": None}, target_kl=None)
+    frags = _labelled(cfg, 4, (0.3, -0.35))
+    driven = [Fragment(**{**f.__dict__, "teacher_drove": np.ones(f.length, np.bool_)}) for f in frags]
+    m = PPOLearner("navigation", cfg).update(driven)
+    assert m["policy_loss"] == 0.0 and m["entropy"] == 0.0 and m["approx_kl"] == 0.0
+    assert m["teacher_drove"] == 1.0 and m["teacher_loss"] > 0 and m["value_loss"] > 0
+    m2 = PPOLearner("navigation", cfg).update(frags)
+    assert m2["policy_loss"] != 0.0 and m2["entropy"] != 0.0 and m2["teacher_drove"] == 0.0
+
+
 def test_box_beta_kl_matches_torch() -> None:
     from torch.distributions import Beta, kl_divergence
 

@@ -89,6 +89,7 @@ class Batch:
     truth: torch.Tensor  # [B, T, 6]
     privileged: torch.Tensor  # [B, T, P]
     teacher: torch.Tensor  # [B, T, 2] the teacher's navigation actions
+    teacher_drove: torch.Tensor  # [B, T] bool: the teacher's action was executed (no sample of π)
     features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
 
 
@@ -289,6 +290,11 @@ class PPOLearner:
                   ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor | None]:
         """(PPO loss, its metrics, the AGAC adversary's loss or None)."""
         ppo = self.cfg.ppo
+        value_mask = mask
+        if self.role == "navigation":
+            # Steps that the teacher drove (agents.teacher.drive) are no samples of π: no policy gradient,
+            # no entropy bonus; their values are still fitted and their labels imitated.
+            mask = mask * (~batch.teacher_drove[idx]).to(mask.dtype)
         adv = batch.advantage[idx]
         if ppo.normalize_advantages:
             mean = _masked_mean(adv, mask)
@@ -309,7 +315,7 @@ class PPOLearner:
             adversary_loss = _masked_mean(kl_adv, mask)
             agac = {"agac_coef": c, "agac_bonus": _masked_mean(bonus, mask).item(), "adversary_kl": adversary_loss.item()}
         rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
-        logratio = out.logprob - old_pi
+        logratio = torch.where(mask > 0, out.logprob - old_pi, torch.zeros_like(old_pi))
         ratio = logratio.exp()
         adv = adv * rho
         policy_loss = _masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
@@ -320,7 +326,7 @@ class PPOLearner:
         if ppo.clip_value:
             clipped = old_value + (out.value - old_value).clamp(-ppo.clip, ppo.clip)
             value_err = torch.max(value_err, (clipped - ret) ** 2)
-        value_loss = 0.5 * _masked_mean(value_err, mask)
+        value_loss = 0.5 * _masked_mean(value_err, value_mask)
         entropy = _masked_mean(out.entropy, mask)
         entropy_coef = self.entropy_coef
         loss = policy_loss + ppo.value_coef * value_loss - entropy_coef * entropy + out.load_balance_loss
@@ -328,13 +334,14 @@ class PPOLearner:
         if self.teacher_on:
             # Imitation of the teacher's labels on the student's own states (agents.teacher).
             err = (((out.mean - batch.teacher[idx]) / NAV_BOUND) ** 2).sum(-1)
-            imitation = _masked_mean(err, mask)
+            imitation = _masked_mean(err, value_mask)
             coef = self.teacher_coef
             loss = loss + coef * imitation
             with torch.no_grad():
                 steer_gap = (out.mean[..., 1] - batch.teacher[idx][..., 1]).abs()
                 teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef,
-                           "teacher_steer_agreement": _masked_mean((steer_gap < 0.1).float(), mask).item()}
+                           "teacher_steer_agreement": _masked_mean((steer_gap < 0.1).float(), value_mask).item(),
+                           "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item()}
         with torch.no_grad():
             parts = {**teacher, **agac, "entropy_coef": entropy_coef,
                 "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
@@ -413,6 +420,7 @@ class PPOLearner:
             truth=stack([f.truth for f in fragments]),
             privileged=stack([f.privileged for f in fragments]),
             teacher=stack([f.teacher for f in fragments]),
+            teacher_drove=stack([f.teacher_drove for f in fragments], fill=False),
             features=features,
         )
 

@@ -45,6 +45,7 @@ class SampleBatch:
 
 Teacher = FollowTarget | RouteFollower | CornerFollower
 MAP_DRAW_SALT = 0x3A95  # draw mode: env k's map sequence is SeedSequence([MAP_DRAW_SALT, its seed])
+DRIVE_SALT = 0x5D21  # agents.teacher.drive: who drives each episode, a stream of its own (the others keep theirs)
 
 
 class _Slot:
@@ -62,6 +63,7 @@ class _Slot:
         self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
         self.teacher: Any = None  # agents.teacher (sampler.Teacher): labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
+        self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
         self.episode_id = 0
@@ -81,6 +83,7 @@ class Sampler:
         self.worker_id = worker_id
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
+        self._drive_rng = np.random.default_rng([DRIVE_SALT, seed])
         self.policy = build_policy(cfg.agents, cfg.env)
         self.policy.eval()
         self.roles: tuple[str, ...] = tuple(self.policy.roles)
@@ -227,6 +230,7 @@ class Sampler:
         slot.resets += 1
         if slot.teacher is not None:
             slot.teacher.reset()
+        slot.teacher_drives = self._teacher_drives(slot)
         try:
             self._observe(slot, *slot.adapter.reset(seed))
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
@@ -242,11 +246,24 @@ class Sampler:
         slot.role_returns = {r: 0.0 for r in self.roles}
         slot.pending_out = None
 
+    def _teacher_drives(self, slot: _Slot) -> bool:
+        """DAgger's β (``agents.teacher.drive``): whether the next episode executes the teacher's actions. Its
+        decay counts env steps of learner data as the navigation weights' version × the steps of one update."""
+        t = self.cfg.agents.teacher
+        if t.drive <= 0 or slot.teacher is None:
+            return False
+        beta = t.drive
+        if t.drive_decay_steps:
+            steps = max(self.versions.get("navigation", 0), 0) * self.cfg.ppo.batch_fragments * self.cfg.runtime.fragment_length
+            beta *= max(0.0, 1.0 - steps / t.drive_decay_steps)
+        return bool(self._drive_rng.random() < beta)
+
     def _new_buffers(self, slot: _Slot) -> None:
         zero = self.policy.initial_state()
         slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
                                           "reward", "done", "terminated", "start", "policy_version", "episode_id",
-                                          "truth", "privileged", "teacher")} for r in self.roles}
+                                          "truth", "privileged", "teacher", "teacher_drove")}
+                    for r in self.roles}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
             slot.h0[r], slot.c0[r] = np.asarray(h, np.float32).copy(), np.asarray(c, np.float32).copy()
@@ -275,6 +292,7 @@ class Sampler:
                 truth=np.asarray(b["truth"], np.float32).reshape(-1, TRUTH_DIM),
                 privileged=np.asarray(b["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
                 teacher=np.asarray(b["teacher"], np.float32).reshape(-1, TEACHER_DIM),
+                teacher_drove=np.asarray(b["teacher_drove"], np.bool_),
             ))
             self.seq[r] += 1
         return frags
@@ -314,8 +332,13 @@ class Sampler:
     def _step_slot(self, slot: _Slot, out, episodes: list[EpisodeStat]) -> None:
         """Step one env with the chosen actions and append the step to the slot's buffers."""
         t = time.perf_counter()
+        actions, logprob, logprob_pi = out.actions, out.logprob, out.logprob_pi
+        if slot.teacher_drives:
+            # The teacher's action is executed; the student's log-densities are of no use (PPO skips the step).
+            actions = {**actions, "navigation": slot.teacher_action.copy()}
+            logprob, logprob_pi = {**logprob, "navigation": 0.0}, {**logprob_pi, "navigation": 0.0}
         try:
-            next_obs, rewards, term, trunc, info = slot.adapter.step(out.actions)
+            next_obs, rewards, term, trunc, info = slot.adapter.step(actions)
         except Exception:  # a broken env costs its partial fragment, never the worker
             self.env_errors += 1
             log.exception("env step failed on map %s (error %d); resetting it and dropping the partial "
@@ -334,12 +357,13 @@ class Sampler:
             b["frame"].append(slot.obs["frame"])
             b["vec"].append(vec)
             b["extra"].append(out.extra[r])
-            b["action"].append(out.actions[r])
-            b["logprob"].append(out.logprob[r])
-            b["logprob_pi"].append(out.logprob_pi[r])
+            b["action"].append(actions[r])
+            b["logprob"].append(logprob[r])
+            b["logprob_pi"].append(logprob_pi[r])
             b["truth"].append(truth)
             b["privileged"].append(priv)
             b["teacher"].append(slot.teacher_action)
+            b["teacher_drove"].append(slot.teacher_drives)
             b["value"].append(out.value[r])
             b["reward"].append(rewards[r])
             b["done"].append(done)
@@ -352,10 +376,11 @@ class Sampler:
         slot.ep_return += rewards["navigation"]
         slot.n += 1
         if done:
-            episodes.append(EpisodeStat(
-                map=slot.adapter.map_name, length=slot.ep_len, cumulative_reward=slot.ep_return,
-                terminated=term, collision=bool(info.get("collision", False)), worker_id=self.worker_id,
-                role_returns=dict(slot.role_returns)))
+            if not slot.teacher_drives:  # the teacher's episodes are no measure of the student (nor counted)
+                episodes.append(EpisodeStat(
+                    map=slot.adapter.map_name, length=slot.ep_len, cumulative_reward=slot.ep_return,
+                    terminated=term, collision=bool(info.get("collision", False)), worker_id=self.worker_id,
+                    role_returns=dict(slot.role_returns)))
             slot.episode_id += 1
             self._reset_slot(slot)
         else:
