@@ -467,9 +467,9 @@ class _Field:
         v = np.clip((y - self.y0) / self.cell, 0.0, self.ny - 1.000001)
         i, j = u.astype(np.intp), v.astype(np.intp)
         fu, fv = u - i, v - j
-        g = self.values
-        top = g[j, i] * (1 - fu) + g[j, i + 1] * fu
-        bottom = g[j + 1, i] * (1 - fu) + g[j + 1, i + 1] * fu
+        g, k = self.values.ravel(), j * self.nx + i  # flat indices: one gather per corner, no fancy 2-D indexing
+        top = g.take(k) * (1 - fu) + g.take(k + 1) * fu
+        bottom = g.take(k + self.nx) * (1 - fu) + g.take(k + self.nx + 1) * fu
         return top * (1 - fv) + bottom * fv
 
 
