@@ -304,6 +304,10 @@ class PPOConfig(_Section):
         "unscaled, the value loss swamps the policy loss).")
     clip_value: bool = Field(False, description="Clip the value update like the policy ratio.")
     supervised_coef: float = Field(1.0, gt=0, description="Weight of the supervised loss (agents.first_layer=supervised).")
+    supervised_epochs: int | None = Field(
+        None, ge=1, description="Passes over each batch for the supervised first layer (agents.first_layer=supervised; "
+        "None: epochs). A regression on frozen features needs fewer than PPO, and its three learners were half "
+        "of a csaot-gt run's CPU at 4.")
     epsilon_greedy: float = Field(0.0, ge=0, le=1, description="Initial ε of ε-greedy exploration (paper: 0.99).")
     epsilon_decay: float = Field(0.9, gt=0, le=1, description="ε multiplied by this once per decay interval (paper: 0.9).")
     epsilon_decay_steps: int | None = Field(

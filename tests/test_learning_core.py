@@ -157,6 +157,23 @@ def test_supervised_first_layer_regresses_the_frames_truth(role: str, row: list[
     assert check(out.mean[0, -1].numpy(), vis), (out.mean[0, -1], vis)
 
 
+def _adam_steps(learner: PPOLearner) -> int:
+    return max(int(st["step"]) for st in learner.optimizer.state.values())
+
+
+def test_supervised_epochs_apply_to_the_supervised_first_layer_only() -> None:
+    base = _gt_config()
+    cfg = config_from_dict({**base.model_dump(), "ppo": {**base.ppo.model_dump(), "epochs": 3, "minibatches": 2,
+                                                          "supervised_epochs": 1, "target_kl": None}})
+    sup = PPOLearner("obstacle", cfg)
+    sup.update(_labelled(cfg, "obstacle", 4, np.array([0, 0, 0, 0, 0, 7.5], np.float32)))
+    assert _adam_steps(sup) == 1 * 2  # one pass of two minibatches
+    single = config_from_dict({**cfg.model_dump(), "agents": {**small_config().agents.model_dump(), "method": "single"}})
+    nav = PPOLearner("navigation", single)
+    nav.update(_fragments(single, "navigation", 4))
+    assert _adam_steps(nav) == 3 * 2  # PPO keeps ppo.epochs
+
+
 def test_supervised_agents_act_with_their_estimate() -> None:
     from csaot_dist.agents import build_policy
     from tests.test_agents import observations

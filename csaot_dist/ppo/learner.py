@@ -180,7 +180,8 @@ class PPOLearner:
         routed = torch.zeros(agent.mop.n_experts if agent.mop is not None else 0, device=self.device)
         n_mb = min(ppo.minibatches, len(fragments))
         stopped_early = 0.0
-        for _ in range(ppo.epochs):
+        epochs = ppo.supervised_epochs if (agent.supervised and ppo.supervised_epochs) else ppo.epochs
+        for _ in range(epochs):
             for mb in np.array_split(self._rng.permutation(len(fragments)), n_mb):
                 idx = torch.as_tensor(mb, device=self.device)
                 mask = batch.mask[idx].float()
