@@ -355,6 +355,10 @@ class ProceduralTrain(_Section):
 
 class RuntimeConfig(_Section):
     mode: Literal["ray", "serial"] = Field("ray", description="ray: distributed; serial: one process, for debugging.")
+    ship_features: bool = Field(
+        True, description="With one frozen encoder shared by every role (agents.encoder freeze), fragments carry its "
+        "features of each frame (0.5 KB a step) instead of the pixels (12 KB at 64x64); the learners read them as "
+        "they are. Off: the frames travel (e.g. to inspect them).")
     num_workers: int | None = Field(None, ge=1, description="Rollout workers; default fills the machine's cores.")
     envs_per_worker: int = Field(
         4, ge=1, le=64,

@@ -19,7 +19,7 @@ import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "4"  # 2: logprob_pi, truth and privileged added (issue 11); 3: teacher; 4: teacher_drove (issue 12)
+SCHEMA_VERSION = "5"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 
 
@@ -32,7 +32,7 @@ class Fragment:
     role: str
     worker_id: str
     seq: int  # per (worker, role) sequence number, for de-duplication
-    frame: np.ndarray  # [T, H, W, 3] uint8
+    frame: np.ndarray  # [T, H, W, 3] uint8; [T, 0, 0, 3] when ``features`` travel instead
     vec: np.ndarray  # [T, 3] float32: speed, acceleration, steering
     extra: np.ndarray  # [T, E] float32 (E = 0 except navigation: first-layer actions)
     action: np.ndarray  # [T, A] float32
@@ -54,6 +54,9 @@ class Fragment:
     # [T] bool: the teacher's navigation action was the one executed (DAgger's β, ``agents.teacher.drive``), so the
     # step is no sample of the student's policy: its navigation learner imitates it and fits values, no PPO.
     teacher_drove: np.ndarray
+    # [T, F] float32: a frozen encoder's backbone features of each step's frame, shared by every role of the
+    # worker (``runtime.ship_features``): 0.5 KB a step instead of 12 KB of pixels. F = 0: the frames travel.
+    features: np.ndarray
 
     @property
     def length(self) -> int:
@@ -103,7 +106,7 @@ class Fragment:
             "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
             "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
             "truth": (np.float32, 2), "privileged": (np.float32, 2), "teacher": (np.float32, 2),
-            "teacher_drove": (np.bool_, 1),
+            "teacher_drove": (np.bool_, 1), "features": (np.float32, 2),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)
@@ -130,7 +133,9 @@ class Fragment:
             raise FragmentError(f"h0 {self.h0.shape} and c0 {self.c0.shape} differ")
         if role is not None and self.role != role:
             raise FragmentError(f"fragment for role {self.role!r} sent to role {role!r}")
-        if frame_shape is not None and tuple(self.frame.shape[1:]) != tuple(frame_shape):
+        if self.features.shape[1] > 0 and self.frame.shape[1:3] != (0, 0):
+            raise FragmentError(f"features and frames both carry data ({self.features.shape}, {self.frame.shape}): one or the other")
+        if frame_shape is not None and self.features.shape[1] == 0 and tuple(self.frame.shape[1:]) != tuple(frame_shape):
             raise FragmentError(f"frame: expected [T, {frame_shape}], got {self.frame.shape}")
         if action_dim is not None and self.action.shape[1] != action_dim:
             raise FragmentError(f"action: expected dim {action_dim}, got {self.action.shape[1]}")

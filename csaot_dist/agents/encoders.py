@@ -101,7 +101,7 @@ class ResNetEncoder(nn.Module):
 class PretrainedEncoder(nn.Module):
     """``backbone``: a pre-trained ``ConvEncoder`` (conv + fc + ReLU -> its features); ``fc``: a
     trainable projection to ``feature_dim``. ``freeze``: the backbone gets no gradients and is shared
-    (``shared_backbone``, computed once per frame for all roles, never shipped); else it is trained."""
+    (``shared_backbone``, computed once per frame for all roles; its features travel instead of the frames, ``runtime.ship_features``); else it is trained."""
 
     def __init__(self, backbone: ConvEncoder, feature_dim: int, freeze: bool = True):
         super().__init__()

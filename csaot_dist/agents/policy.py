@@ -39,6 +39,7 @@ class ActOutput:
     state: State = field(default_factory=dict)  # after this step
     state_in: State = field(default_factory=dict)  # used by this step (zeros if start): a fragment's h0/c0
     expert_indices: dict[str, np.ndarray] = field(default_factory=dict)  # int64 [K] (empty without MoP)
+    features: np.ndarray | None = None  # float32 [F]: the shared frozen backbone's features (``shared_features``)
 
 
 def build_role_agent(role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0,
@@ -141,7 +142,18 @@ class Policy(nn.Module):
                 estimates[i][role] = mean
                 if role == "detection":
                     visible[i] = float(vis[i]) if vis is not None else box_visible(mean)
+        if self.shared_features and shared:
+            (feats,) = shared.values()
+            for out, row in zip(outs, feats.cpu().numpy(), strict=True):
+                out.features = row
         return outs
+
+    @property
+    def shared_features(self) -> bool:
+        """Whether every role reads one frozen backbone, whose features of a frame then stand for the frame."""
+        encoders = [a.encoder for a in self.agents.values()]  # type: ignore[attr-defined]
+        return (all(e.shared_backbone for e in encoders)
+                and len({id(e.backbone) for e in encoders}) == 1)
 
     def role_weights(self, role: str) -> dict[str, torch.Tensor]:
         return self._agent(role).role_weights()

@@ -38,6 +38,7 @@ preset keeps the paper's lr 0.003, γ = 1, ε = 0.99 with decay 0.9.
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from collections import defaultdict
@@ -52,7 +53,7 @@ from torch import nn
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.config import Config
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
-from csaot_dist.fragment import Fragment
+from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.gae import gae
 
@@ -172,6 +173,9 @@ class PPOLearner:
         for f in fragments:
             f.validate(role=self.role, frame_shape=(*self.cfg.env.frame_size, 3), action_dim=agent.action_dim,
                        extra_dim=agent.extra_dim, state_dim=agent.state_dim)
+            if f.features.shape[1] and f.features.shape[1] != self.feature_dim:
+                raise FragmentError(f"features: expected [T, {self.feature_dim}] (this learner's frozen encoder), "
+                                    f"got {f.features.shape}")
         batch = self._batch(fragments)
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 
@@ -255,6 +259,15 @@ class PPOLearner:
     def agac_coef(self) -> float:
         ppo = self.cfg.ppo
         return linear_schedule(ppo.agac_coef, 0.0, ppo.agac_decay_steps, self.steps_seen)
+
+    @functools.cached_property
+    def feature_dim(self) -> int:
+        """Width of the frozen backbone's features (what fragments with ``features`` must carry); 0 if trained."""
+        if not self.agent.encoder.shared_backbone:
+            return 0
+        h, w = self.cfg.env.frame_size
+        with torch.no_grad():
+            return int(self.agent.features(torch.zeros(1, h, w, 3, dtype=torch.uint8, device=self.device)).shape[-1])
 
     @property
     def teacher_on(self) -> bool:
@@ -399,11 +412,21 @@ class PPOLearner:
         def stack(arrays: list[np.ndarray], fill: Any = 0) -> torch.Tensor:
             return torch.from_numpy(np.stack([pad(a, fill) for a in arrays])).to(self.device)
 
-        frame = stack([f.frame for f in fragments])
         features = None
-        if self.agent.encoder.shared_backbone:  # frozen: once per frame, not once per epoch
-            with torch.no_grad():
-                features = self.agent.features(frame.flatten(0, 1)).view(*frame.shape[:2], -1)
+        if any(f.features.shape[1] for f in fragments):
+            # The worker's frozen encoder already saw the frames (runtime.ship_features): its features stand for them.
+            if not self.agent.encoder.shared_backbone:
+                raise FragmentError(f"{self.role}: fragments carry encoder features, but this learner's encoder is "
+                                    "trained and needs the frames (runtime.ship_features applies to frozen encoders)")
+            if not all(f.features.shape[1] for f in fragments):
+                raise FragmentError(f"{self.role}: a batch mixes fragments with frames and with features")
+            features = stack([f.features for f in fragments])
+            frame = torch.zeros((*features.shape[:2], 0, 0, 3), dtype=torch.uint8, device=self.device)
+        else:
+            frame = stack([f.frame for f in fragments])
+            if self.agent.encoder.shared_backbone:  # frozen: once per frame, not once per epoch
+                with torch.no_grad():
+                    features = self.agent.features(frame.flatten(0, 1)).view(*frame.shape[:2], -1)
         return Batch(
             frame=frame,
             vec=stack([f.vec for f in fragments]),

@@ -87,6 +87,8 @@ class Sampler:
         self.policy = build_policy(cfg.agents, cfg.env)
         self.policy.eval()
         self.roles: tuple[str, ...] = tuple(self.policy.roles)
+        # One frozen encoder for every role: its features of each frame travel instead of the pixels.
+        self.ship_features = cfg.runtime.ship_features and self.policy.shared_features
         # -1: the worker's own random init; any learner version replaces it.
         self.versions = {r: -1 for r in self.roles}
         self.epsilon = {r: 0.0 for r in self.roles}
@@ -262,7 +264,7 @@ class Sampler:
         zero = self.policy.initial_state()
         slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
                                           "reward", "done", "terminated", "start", "policy_version", "episode_id",
-                                          "truth", "privileged", "teacher", "teacher_drove")}
+                                          "truth", "privileged", "teacher", "teacher_drove", "features")}
                     for r in self.roles}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
@@ -274,7 +276,10 @@ class Sampler:
             b = slot.buf[r]
             frags.append(Fragment(
                 role=r, worker_id=self.worker_id, seq=self.seq[r],
-                frame=np.stack(b["frame"]).astype(np.uint8, copy=False),
+                frame=(np.zeros((len(b["action"]), 0, 0, 3), np.uint8) if self.ship_features
+                       else np.stack(b["frame"]).astype(np.uint8, copy=False)),
+                features=(np.asarray(b["features"], np.float32) if self.ship_features
+                          else np.zeros((len(b["action"]), 0), np.float32)),
                 vec=np.asarray(b["vec"], np.float32),
                 extra=np.asarray(b["extra"], np.float32).reshape(len(b["extra"]), -1),
                 action=np.asarray(b["action"], np.float32),
@@ -354,7 +359,8 @@ class Sampler:
         truth, priv = truth_vector(slot.info), slot.privileged
         for r in self.roles:
             b = slot.buf[r]
-            b["frame"].append(slot.obs["frame"])
+            b["features" if self.ship_features else "frame"].append(
+                out.features if self.ship_features else slot.obs["frame"])
             b["vec"].append(vec)
             b["extra"].append(out.extra[r])
             b["action"].append(actions[r])
