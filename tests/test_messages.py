@@ -57,3 +57,15 @@ def test_monitor_counts_steps_once_and_names_metrics():
     assert keys["learner/navigation/policy_loss"] == 0.1
     assert keys["perf/env_steps"] == 64.0
     assert "train/SimpleLoop/episode_length" not in {k for k, _, _ in mon.drain_metrics()}  # drained once
+
+
+def test_resident_memory_is_reported_for_the_largest_worker():
+    from csaot_dist.runtime.stats import process_rss_mb
+
+    mine = process_rss_mb()
+    assert 10 < mine < 1e6  # this test process: some MiB
+    mon = Monitor()
+    mon.on_worker("w0-a", {"rss_mb": 300.0, "env_frac": 0.5})
+    mon.on_worker("w1-a", {"rss_mb": 410.0, "env_frac": 0.4})
+    keys = {k: v for k, v, _ in mon.drain_metrics()}
+    assert keys["perf/worker_rss_mb_max"] == 410.0

@@ -20,6 +20,7 @@ from csaot_dist.config import Config, config_from_dict
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore
 from csaot_dist.runtime.sampler import Sampler
+from csaot_dist.runtime.stats import process_rss_mb
 from csaot_dist.transport import Bus
 from csaot_dist.transport.codec import CodecError, parse_fragment
 
@@ -129,6 +130,7 @@ class RolloutWorker:
                         "transport_bytes_per_s": (bus.bytes_sent - bytes0) / wall,
                         "steps": float(sampler.steps_done), "env_errors": float(sampler.env_errors),
                         "weights_received": float(sampler.weights_received),
+                        "rss_mb": process_rss_mb(),
                         **{f"version/{r}": float(v) for r, v in sampler.versions.items()},
                     }
                     bus.publish(f"stats/worker/{self.worker_id}", *msg.encode_scalars("worker", self.worker_id, perf))

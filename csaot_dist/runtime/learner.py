@@ -22,6 +22,7 @@ import numpy as np
 from csaot_dist.config import Config
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo import PPOLearner
+from csaot_dist.runtime.stats import process_rss_mb
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +129,7 @@ class LearnerCore:
             "version": float(self.learner.version), "update_s": dt, "queue": float(self.queue.qsize()),
             "policy_lag_median": float(np.median(lags)), "policy_lag_max": float(max(lags)),
             "accepted": float(self.accepted), **{f"dropped_{k}": float(v) for k, v in self.dropped.items()},
+            "rss_mb": process_rss_mb(),
         })
         self.updates_since_ckpt += 1
         if self.updates_since_ckpt >= self.cfg.runtime.checkpoint_every:

@@ -85,6 +85,9 @@ class Monitor:
                 vals = [p[k] for p in self.worker_perf.values() if k in p]
                 if vals:
                     out.append((f"perf/worker_{k}", statistics.fmean(vals) if "frac" in k else sum(vals), now))
+            rss = [p["rss_mb"] for p in self.worker_perf.values() if "rss_mb" in p]
+            if rss:  # the largest worker: a leak shows there first
+                out.append(("perf/worker_rss_mb_max", max(rss), now))
         upd = [m.get("updates_per_s") for m in self.learner.values() if "updates_per_s" in m]
         if upd:
             out.append(("perf/learner_updates_per_s", sum(upd), now))

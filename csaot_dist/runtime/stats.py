@@ -14,3 +14,10 @@ class EpisodeStat:
     collision: bool
     worker_id: str
     role_returns: dict[str, float] = field(default_factory=dict)
+
+
+def process_rss_mb() -> float:
+    """Resident memory of this process in MiB (workers and learners report it: the leak check)."""
+    import psutil
+
+    return psutil.Process().memory_info().rss / 2**20
