@@ -398,6 +398,8 @@ class PPOLearner:
         ppo, T = self.cfg.ppo, max(f.length for f in fragments)
 
         def pad(a: np.ndarray, fill: Any = 0) -> np.ndarray:
+            if a.shape[0] == T:  # the common case: every fragment is full length
+                return a
             widths = [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1)
             return np.pad(a, widths, constant_values=fill)
 
