@@ -35,6 +35,13 @@ CASES = [
 EPISODES = 2  # per (map, case)
 
 
+def observed(obs: dict, info: dict) -> dict:
+    """What the reference records of one step (and the test compares)."""
+    return {"tracker": info["tracker_pose"], "target": info["target_pose"], "speed": obs["speed"][0],
+            "collision": info["collision"], "visible": info["target_visible"], "bbox": info["target_bbox"],
+            "lidar": info["obstacle_distance"]}
+
+
 def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np.ndarray]:
     env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), **options)
     rng = np.random.default_rng(seed)
@@ -52,13 +59,8 @@ def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np
         obs, _, term, trunc, info = env.step(a)
         done = term or trunc
         rows["action"].append(a)
-        rows["tracker"].append(info["tracker_pose"])
-        rows["target"].append(info["target_pose"])
-        rows["speed"].append(obs["speed"][0])
-        rows["collision"].append(info["collision"])
-        rows["visible"].append(info["target_visible"])
-        rows["bbox"].append(info["target_bbox"])
-        rows["lidar"].append(info["obstacle_distance"])
+        for k, v in observed(obs, info).items():
+            rows[k].append(v)
     env.close()
     return {k: np.asarray(v) for k, v in rows.items()}
 

@@ -18,13 +18,20 @@ REC = np.load(DATA)
 EPISODES = sorted({k.rsplit("|", 1)[0] for k in REC.files})
 
 
-def _options(case: str) -> dict:
+def _recorder():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("rec", Path(__file__).parents[1] / "scripts" / "record_env_reference.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return {name: options for name, options, _ in mod.CASES}[case]
+    return mod
+
+
+RECORDER = _recorder()
+
+
+def _options(case: str) -> dict:
+    return {name: options for name, options, _ in RECORDER.CASES}[case]
 
 
 def _replay(key: str, physics: str) -> dict[str, np.ndarray]:
@@ -35,13 +42,8 @@ def _replay(key: str, physics: str) -> dict[str, np.ndarray]:
                                             "done")}
     for a in REC[f"{key}|action"]:
         obs, _, term, trunc, info = env.step(a)
-        out["tracker"].append(info["tracker_pose"])
-        out["target"].append(info["target_pose"])
-        out["speed"].append(obs["speed"][0])
-        out["collision"].append(info["collision"])
-        out["visible"].append(info["target_visible"])
-        out["bbox"].append(info["target_bbox"])
-        out["lidar"].append(info["obstacle_distance"])
+        for k, v in RECORDER.observed(obs, info).items():
+            out[k].append(v)
         out["done"].append(term or trunc)
     world = env.unwrapped.world
     out["engine_share"] = world.timings["engine_substeps"] / (world.substeps * world.timings["steps"])
