@@ -78,10 +78,9 @@ def test_a_trained_encoder_refuses_features_and_the_option_leaves_it_frames(both
     s = Sampler(cnn, "w0", seed=5)
     assert not s.ship_features  # trained encoders need the frames
     s.close()
-    learner = PPOLearner("navigation", config_from_dict({**cnn.model_dump(), "agents": {
-        **cnn.agents.model_dump(), "method": "single"}}))
+    learner = PPOLearner("navigation", cnn)
     nav = [f for f in both[True] if f.role == "navigation"]
     with pytest.raises(FragmentError, match="needs the frames"):
-        learner._batch(nav)
+        learner.update(nav)
     with pytest.raises(FragmentError, match="one or the other"):
         Fragment(**{**nav[0].__dict__, "frame": np.zeros((nav[0].length, 64, 64, 3), np.uint8)}).validate()

@@ -173,7 +173,8 @@ class PPOLearner:
         for f in fragments:
             f.validate(role=self.role, frame_shape=(*self.cfg.env.frame_size, 3), action_dim=agent.action_dim,
                        extra_dim=agent.extra_dim, state_dim=agent.state_dim)
-            if f.features.shape[1] and f.features.shape[1] != self.feature_dim:
+            # A learner with a trained encoder refuses features in _batch, with the reason.
+            if f.features.shape[1] and self.feature_dim and f.features.shape[1] != self.feature_dim:
                 raise FragmentError(f"features: expected [T, {self.feature_dim}] (this learner's frozen encoder), "
                                     f"got {f.features.shape}")
         batch = self._batch(fragments)
