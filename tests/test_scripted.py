@@ -121,3 +121,24 @@ def test_corner_follower_without_the_reset_info_estimates_the_target_speed():
     assert ctl._cruise == pytest.approx(cruise, rel=0.05)
     assert info["episode_length"] == 45 and not info["collision"]
     env.close()
+
+
+def test_obstacle_violation_skips_only_discs_that_cannot_touch():
+    """The front and rear discs are read only where the centre disc is near an obstacle (a Lipschitz
+    bound of the field): the violations equal reading every disc at every sample."""
+    from csaot_dist.env.maps import load_map
+
+    ctl = CornerFollower.for_map(load_map("Complex"), 1.0, 6.0)
+    rng = np.random.default_rng(3)
+    ox, oy, _ = ctl._discs[0] if ctl._discs else ctl._boxes[0][:3]
+    # Rollouts (rows) scattered around a static obstacle, each sample near its row's centre: some touch.
+    X = ox + rng.uniform(-10.0, 10.0, (300, 1)) + rng.uniform(-1.0, 1.0, (300, 15))
+    Y = oy + rng.uniform(-10.0, 10.0, (300, 1)) + rng.uniform(-1.0, 1.0, (300, 15))
+    YAW = rng.uniform(-math.pi, math.pi, (300, 15))
+    ctl._origin, ctl._reach = (ox, oy), 10.0
+    got = ctl._obstacle_violation(X, Y, YAW, [])
+    limit = ctl.CAR_RADIUS + ctl.clearance
+    want = sum(np.maximum(limit - ctl._static(X + o * np.cos(YAW), Y + o * np.sin(YAW)), 0.0).sum(axis=1)
+               for o in ctl.CAR_CIRCLES)
+    assert (got > 0).sum() > 10 and (got == 0).sum() > 10
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)

@@ -372,9 +372,11 @@ class CornerFollower:
         dt = T / K
         px, py, pyaw, pv = np.full(N, x), np.full(N, y), np.full(N, yaw), np.full(N, speed)
         X, Y, YAW = np.empty((N, S)), np.empty((N, S)), np.empty((N, S))
+        # np.minimum/np.maximum, not np.clip: the same values at a fifth of the call overhead (825-row arrays).
+        vmax, vmin = self.max_speed, -self.max_speed
         for j in range(S):
             h = j // K
-            pv = np.clip(pv + self._accel[:, h] * dt, -self.max_speed, self.max_speed)
+            pv = np.minimum(np.maximum(pv + self._accel[:, h] * dt, vmin), vmax)
             w = pv * self._k[:, h]
             mid = pyaw + 0.5 * w * dt
             px = px + pv * np.cos(mid) * dt
@@ -422,8 +424,21 @@ class CornerFollower:
         c, s = np.cos(YAW), np.sin(YAW)
         circles = [(X + o * c, Y + o * s) for o in self.CAR_CIRCLES]
         if self._static is not None and float(self._static(np.array(x0), np.array(y0))) < reach:
-            for cx, cy in circles:
-                total += np.maximum(limit - self._static(cx, cy), 0.0).sum(axis=1)
+            # The body's centre disc everywhere; the front and rear discs only where the centre is near an
+            # obstacle: the field is bilinear over a 1-Lipschitz distance, so it changes by at most sqrt(2)
+            # per metre, and a disc ``o`` metres from the centre reads at least centre - sqrt(2)·|o|.
+            centre = self._static(X, Y)
+            total += np.maximum(limit - centre, 0.0).sum(axis=1)
+            near = centre < limit + math.sqrt(2.0) * max(abs(o) for o in self.CAR_CIRCLES) + 1e-3
+            if near.any():
+                rows = np.flatnonzero(near.any(axis=1))
+                sub = near[rows]
+                for o, (cx, cy) in zip(self.CAR_CIRCLES, circles, strict=True):
+                    if o == 0.0:
+                        continue
+                    d = np.full(sub.shape, np.inf)
+                    d[sub] = self._static(cx[rows][sub], cy[rows][sub])
+                    total[rows] += np.maximum(limit - d, 0.0).sum(axis=1)
         for pos, rad in movers:
             if float(np.min(np.hypot(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
                 continue
@@ -463,13 +478,15 @@ class _Field:
         self.nx, self.ny = nx, ny
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        u = np.clip((x - self.x0) / self.cell, 0.0, self.nx - 1.000001)
-        v = np.clip((y - self.y0) / self.cell, 0.0, self.ny - 1.000001)
+        # np.minimum/np.maximum rather than np.clip: the same values, less call overhead (the rollouts' hot path).
+        u = np.minimum(np.maximum((x - self.x0) / self.cell, 0.0), self.nx - 1.000001)
+        v = np.minimum(np.maximum((y - self.y0) / self.cell, 0.0), self.ny - 1.000001)
         i, j = u.astype(np.intp), v.astype(np.intp)
         fu, fv = u - i, v - j
+        gu = 1 - fu
         g, k = self.values.ravel(), j * self.nx + i  # flat indices: one gather per corner, no fancy 2-D indexing
-        top = g.take(k) * (1 - fu) + g.take(k + 1) * fu
-        bottom = g.take(k + self.nx) * (1 - fu) + g.take(k + self.nx + 1) * fu
+        top = g.take(k) * gu + g.take(k + 1) * fu
+        bottom = g.take(k + self.nx) * gu + g.take(k + self.nx + 1) * fu
         return top * (1 - fv) + bottom * fv
 
 
