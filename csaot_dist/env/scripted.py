@@ -378,7 +378,8 @@ class CornerFollower:
             h = j // K
             pv = np.minimum(np.maximum(pv + self._accel[:, h] * dt, vmin), vmax)
             w = pv * self._k[:, h]
-            mid = pyaw + 0.5 * w * dt
+            # float32 trigonometry: SIMD in numpy, a quarter of float64's cost; 1e-7 relative on a 0.2 s chord.
+            mid = (pyaw + 0.5 * w * dt).astype(np.float32)
             px = px + pv * np.cos(mid) * dt
             py = py + pv * np.sin(mid) * dt
             pyaw = pyaw + w * dt
@@ -387,10 +388,10 @@ class CornerFollower:
         horizon_s = H * T
         self._origin, self._target_now = (x, y), (tx, ty)
         self._reach = abs(speed) * horizon_s + 0.5 * NAV_BOUND * horizon_s**2 + 1.8  # + half a body
-        self._target_reach = float(np.max(np.hypot(target[:, 0] - tx, target[:, 1] - ty)))
+        self._target_reach = float(np.max(_norm(target[:, 0] - tx, target[:, 1] - ty)))
         cost = np.zeros(N)
         # Target: never closer than min_gap; the gap near ``distance`` at step ends.
-        gap = np.hypot(target[None, :, 0] - X, target[None, :, 1] - Y)
+        gap = _norm(target[None, :, 0] - X, target[None, :, 1] - Y)
         cost += 100.0 * np.maximum(self.min_gap - gap, 0.0).sum(axis=1)
         ends = np.arange(K - 1, S, K)
         cost += self.gap_weight * np.abs(gap[:, ends] - self.distance).sum(axis=1)
@@ -421,29 +422,42 @@ class CornerFollower:
         x0, y0 = self._origin
         limit = self.CAR_RADIUS + self.clearance
         reach = self._reach + limit  # no rollout's body gets farther than this from the tracker's centre
-        c, s = np.cos(YAW), np.sin(YAW)
-        circles = [(X + o * c, Y + o * s) for o in self.CAR_CIRCLES]
+        # The centre disc at every sample; the other discs only where the centre is near an obstacle (they
+        # lie ``|o|`` metres from it). Exact: a moving obstacle by the triangle inequality; the static field,
+        # bilinear over a 1-Lipschitz distance, changes by at most sqrt(2) per metre.
+        offsets = [o for o in self.CAR_CIRCLES if o != 0.0]
+        far = max((abs(o) for o in offsets), default=0.0)
+
+        def off_centre(near: np.ndarray, violation: Any) -> None:
+            rows = np.flatnonzero(near.any(axis=1))
+            if not len(rows):
+                return
+            sub = near[rows]
+            xs, ys, yaws = X[rows][sub], Y[rows][sub], YAW[rows][sub]
+            c, s = np.cos(yaws), np.sin(yaws)  # the costly part: only for the samples that need it
+            for o in offsets:
+                v = np.zeros(sub.shape)
+                v[sub] = violation(xs + o * c, ys + o * s, sub)
+                total[rows] += v.sum(axis=1)
+
         if self._static is not None and float(self._static(np.array(x0), np.array(y0))) < reach:
-            # The body's centre disc everywhere; the front and rear discs only where the centre is near an
-            # obstacle: the field is bilinear over a 1-Lipschitz distance, so it changes by at most sqrt(2)
-            # per metre, and a disc ``o`` metres from the centre reads at least centre - sqrt(2)·|o|.
             centre = self._static(X, Y)
             total += np.maximum(limit - centre, 0.0).sum(axis=1)
-            near = centre < limit + math.sqrt(2.0) * max(abs(o) for o in self.CAR_CIRCLES) + 1e-3
-            if near.any():
-                rows = np.flatnonzero(near.any(axis=1))
-                sub = near[rows]
-                for o, (cx, cy) in zip(self.CAR_CIRCLES, circles, strict=True):
-                    if o == 0.0:
-                        continue
-                    d = np.full(sub.shape, np.inf)
-                    d[sub] = self._static(cx[rows][sub], cy[rows][sub])
-                    total[rows] += np.maximum(limit - d, 0.0).sum(axis=1)
+            off_centre(centre < limit + math.sqrt(2.0) * far + 1e-3,
+                       lambda cx, cy, _sub: np.maximum(limit - self._static(cx, cy), 0.0))
+        S = X.shape[1]
         for pos, rad in movers:
-            if float(np.min(np.hypot(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
+            if float(np.min(_norm(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
                 continue
-            for cx, cy in circles:
-                total += np.maximum(limit + rad - np.hypot(cx - pos[None, :, 0], cy - pos[None, :, 1]), 0.0).sum(axis=1)
+            centre = _norm(X - pos[None, :, 0], Y - pos[None, :, 1])
+            total += np.maximum(limit + rad - centre, 0.0).sum(axis=1)
+            px, py = np.broadcast_to(pos[None, :, 0], (N, S)), np.broadcast_to(pos[None, :, 1], (N, S))
+
+            def moving(cx: np.ndarray, cy: np.ndarray, sub: np.ndarray, rad: float = rad, px=px, py=py) -> np.ndarray:
+                rows = np.flatnonzero(sub.any(axis=1))  # the same rows off_centre picked
+                return np.maximum(limit + rad - _norm(cx - px[rows][sub], cy - py[rows][sub]), 0.0)
+
+            off_centre(centre < limit + rad + far, moving)
         return total
 
     def _occluded(self, ex: np.ndarray, ey: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
@@ -490,13 +504,19 @@ class _Field:
         return top * (1 - fv) + bottom * fv
 
 
+def _norm(dx: Any, dy: Any) -> Any:
+    """sqrt(dx² + dy²): np.hypot guards against overflow that metre-scale coordinates never reach, at ten
+    times the cost on the rollouts' arrays."""
+    return np.sqrt(dx * dx + dy * dy)
+
+
 def _segment_point_distance(ax: Any, ay: Any, bx: Any, by: Any, px: Any, py: Any, min_l2: float = 1e-12) -> np.ndarray:
     """Distance from points (px, py) to segments a-b (numpy broadcasting); ``min_l2`` floors a segment's
     squared length (a zero-length segment is its point)."""
     dx, dy = bx - ax, by - ay
     l2 = np.maximum(dx * dx + dy * dy, min_l2)
     f = np.clip(((px - ax) * dx + (py - ay) * dy) / l2, 0.0, 1.0)
-    return np.hypot(ax + f * dx - px, ay + f * dy - py)
+    return _norm(ax + f * dx - px, ay + f * dy - py)
 
 
 def _box_distance(px: Any, py: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float) -> np.ndarray:
@@ -504,7 +524,7 @@ def _box_distance(px: Any, py: Any, ox: float, oy: float, oyaw: float, hl: float
     c, s = math.cos(oyaw), math.sin(oyaw)
     dx, dy = px - ox, py - oy
     u, v = dx * c + dy * s, -dx * s + dy * c
-    return np.hypot(np.maximum(np.abs(u) - hl, 0.0), np.maximum(np.abs(v) - hw, 0.0))
+    return _norm(np.maximum(np.abs(u) - hl, 0.0), np.maximum(np.abs(v) - hw, 0.0))
 
 
 def _segment_hits_box(ax: Any, ay: Any, bx: Any, by: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float
