@@ -1,5 +1,6 @@
-"""One PPO update per role on a fixed batch of real fragments, the LSTM replayed step by step (the
-reference) against the fused per-stretch replay, side by side in one process.
+"""One PPO update per role on a fixed batch of real fragments: the learner as issue 13 found it (the LSTM
+replayed step by step, Adam with ``foreach``) against today's (the fused per-stretch replay, fused Adam),
+side by side in one process.
 
     python scripts/bench_learner.py --config configs/smoke.yaml --repeats 5      (or: csaot bench learner)
 
@@ -41,7 +42,7 @@ def main() -> None:
         sampler.close()
     print(f"config {args.config.name} ({cfg.agents.method}), {len(frags)} fragments of {cfg.runtime.fragment_length} "
           f"steps, ppo {cfg.ppo.epochs} epochs x {cfg.ppo.minibatches} minibatches")
-    print("| role | update, stepped LSTM (ms) | update, fused LSTM (ms) | ratio | max parameter difference |")
+    print("| role | update, stepped LSTM + foreach Adam (ms) | update, fused LSTM + fused Adam (ms) | ratio | max parameter difference |")
     print("|---|---:|---:|---:|---:|")
     for role in sorted({f.role for f in frags}):
         batch = [f for f in frags if f.role == role]
@@ -52,6 +53,8 @@ def main() -> None:
             for fused in (False, True):
                 learner = copy.deepcopy(base)
                 RoleAgent.fused_replay = fused
+                if not fused:  # the reference's optimizer: the same Adam, one foreach pass instead of the fused kernel
+                    learner.optimizer = torch.optim.Adam(learner._params, lr=cfg.ppo.learning_rate, eps=1e-5, foreach=True)
                 t0 = time.perf_counter()
                 learner.update(batch)
                 times[fused].append(time.perf_counter() - t0)

@@ -149,13 +149,15 @@ class PPOLearner:
         self.device = resolve_device(cfg.ppo.device)
         self.agent: RoleAgent = build_role_agent(role, cfg.agents, cfg.env, seed).to(self.device)
         self._params = [p for p in self.agent.parameters() if p.requires_grad]
-        # foreach: one fused pass over the many small tensors (same arithmetic as the per-tensor loop).
-        self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5, foreach=True)
+        # fused: one kernel over the many small tensors, 0.36x foreach's step on CPU (the same update to float
+        # rounding; scripts/bench_learner.py).
+        self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5, fused=True)
         self.adversary: Adversary | None = None  # AGAC (ppo.agac_coef), navigation only, learner-only
         if cfg.ppo.agac_coef > 0 and role == "navigation" and not self.agent.supervised:
             a = self.agent
             self.adversary = Adversary(a.input_dim, a.core_dim, a.action_dim, cfg.ppo.agac_hidden).to(self.device)
-            self.adversary_optimizer = torch.optim.Adam(self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
+            self.adversary_optimizer = torch.optim.Adam(self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5,
+                                                         fused=True)
         self.version = 0
         self.epsilon = float(cfg.ppo.epsilon_greedy)
         self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
