@@ -412,3 +412,30 @@ def test_route_follower_tracks_simple_loop_from_test_and_curriculum_starts():
             info = _drive_episode(env, ctl, episode_seed(0, i))
             assert info["episode_length"] == 25 and not info["collision"], (route_start, i, info["episode_length"])
         env.close()
+
+
+def test_info_says_which_moving_obstacles_the_frame_shows():
+    """``dynamic_obstacles_in_view`` (one flag per moving obstacle) and their box come from the frame's
+    segmentation: a mover placed ahead and to the left of the tracker shows (in the frame's left half, beside
+    the target), ones put far behind it do not."""
+    env = TrackingEnv(map="Complex", frame_size=(64, 64))
+    try:
+        obs, info = env.reset(seed=0)
+        n = len(env.map_spec.dynamic_obstacles)
+        assert n > 0 and info["dynamic_obstacles_in_view"].shape == (n,)
+        w = env.world
+        x, y, yaw = info["tracker_pose"]
+        mover = w.dynamic[0]
+        for k, o in enumerate(w.dynamic):  # every mover far behind the tracker; then mover 0 8 m ahead, 3 m left
+            p.resetBasePositionAndOrientation(o.body, [x - 60 * np.cos(yaw) + 5 * k, y - 60 * np.sin(yaw), o.z], [0, 0, 0, 1],
+                                              physicsClientId=w.client)
+        hidden = w._sense(False)
+        assert not any(hidden.dynamic_in_view) and hidden.dynamic_bbox is None
+        ahead = [x + 8 * np.cos(yaw) - 3 * np.sin(yaw), y + 8 * np.sin(yaw) + 3 * np.cos(yaw), mover.z]
+        p.resetBasePositionAndOrientation(mover.body, ahead, [0, 0, 0, 1], physicsClientId=w.client)
+        shown = w._sense(False)
+        assert shown.dynamic_in_view[0] and not any(shown.dynamic_in_view[1:])
+        box = shown.dynamic_bbox
+        assert box is not None and 0 <= box[0] < box[2] <= 0.5 and 0 <= box[1] < box[3] <= 1  # the left half
+    finally:
+        env.close()

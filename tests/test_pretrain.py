@@ -17,7 +17,7 @@ from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, PretrainedEncoder, loa
 from csaot_dist.config import ConfigError, config_from_dict, load_config
 from csaot_dist.env.spaces import ROLES
 from csaot_dist.pretrain import DATA_SEED_OFFSET, PretrainConfig, load_pretrain_config
-from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, VISIBLE, generate
+from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, LABELS, MOVER_BOX, MOVER_VISIBLE, VISIBLE, generate
 from csaot_dist.pretrain.train import fit, save_weights
 
 REPO = Path(__file__).resolve().parent.parent
@@ -54,7 +54,7 @@ def test_data_labels_are_consistent(tiny) -> None:
     cfg, data = tiny
     n = len(data)
     assert n == cfg.frames and data.frames.shape == (n, *SIZE, 3) and data.frames.dtype == np.uint8
-    assert data.labels.shape == (n, 8) and data.labels.dtype == np.float32
+    assert data.labels.shape == (n, len(LABELS)) and data.labels.dtype == np.float32
     vis = data.labels[:, VISIBLE] > 0.5
     assert vis.any()
     box = data.labels[:, BOX]
@@ -63,6 +63,11 @@ def test_data_labels_are_consistent(tiny) -> None:
     assert np.allclose(data.labels[vis, CENTRE], (box[vis, :2] + box[vis, 2:]) / 2)
     assert np.all(data.labels[~vis, :VISIBLE + 1] == 0)  # box, centre and visible are zeros
     assert np.all((data.labels[:, DISTANCE] >= 0) & (data.labels[:, DISTANCE] <= 1))  # 0 on a crash
+    movers = data.labels[:, MOVER_VISIBLE] > 0.5  # Complex's moving obstacles show in some frames
+    mbox = data.labels[:, MOVER_BOX]
+    assert movers.any() and (~movers).any()
+    assert np.all((mbox[movers, 2] > mbox[movers, 0]) & (mbox[movers, 3] > mbox[movers, 1]))
+    assert np.all(mbox[~movers] == 0)
     assert data.seeds == [cfg.seed + i for i in range(len(data.seeds))] and set(data.episode) == set(range(len(data.seeds)))
     assert set(data.episode_maps) >= {"SingleTurn", "Complex"} and list(data.map_seeds.values()) == [cfg.seed]
 
@@ -271,3 +276,25 @@ def test_autoencoder_kind_serves_the_paper_method_and_refuses_a_supervised_file(
         load_pretrained_encoder(weights, SIZE, label_free=True)
     with pytest.raises(ConfigError, match="weights_path"):
         load_config(None, ["agents.encoder.kind=autoencoder"])
+
+
+def test_mover_heads_learn_from_their_labels_and_are_left_out_of_the_encoder(tiny, tmp_path: Path) -> None:
+    """mover_weight > 0 adds the moving-obstacle heads: they train on their labels (a loss that falls),
+    report held-out metrics, and the agents load the encoder alone from the file."""
+    cfg, data = tiny
+    cfg = cfg.model_copy(update={"mover_weight": 1.0, "epochs": 3})
+    rows: list[dict] = []
+    model, held = fit(cfg, data, log=lambda row, step: rows.append(row))
+    assert {"mover_box", "mover_visible"} <= set(model.heads)
+    assert "mover_visible_accuracy" in held and rows[-1]["pretrain/mover_visible"] < rows[0]["pretrain/mover_visible"]
+    path = save_weights(model, tmp_path / "m.safetensors", {"schema": PRETRAINED_SCHEMA, "frame_size": json.dumps(list(SIZE)),
+                                                             "feature_dim": "16"})
+    assert load_pretrained_encoder(path, SIZE).fc.out_features == 16
+    plain, _ = fit(cfg.model_copy(update={"mover_weight": 0.0, "epochs": 1}), data)
+    assert "mover_box" not in plain.heads
+
+
+def test_mover_heads_need_the_supervised_objective() -> None:
+    with pytest.raises(Exception, match="mover_weight"):
+        PretrainConfig(**TINY, mover_weight=1.0, objective="reconstruction")
+    assert load_pretrain_config(REPO / "configs" / "pretrain_movers.yaml").mover_weight > 0

@@ -142,3 +142,29 @@ def test_obstacle_violation_skips_only_discs_that_cannot_touch():
                for o in ctl.CAR_CIRCLES)
     assert (got > 0).sum() > 10 and (got == 0).sum() > 10
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_seen_movers_enter_the_plan_only_once_the_frame_showed_them():
+    from csaot_dist.env.maps import load_map
+
+    with pytest.raises(ValueError, match="movers"):
+        CornerFollower.for_map(load_map("Complex"), 1.0, 6.0, movers="psychic")
+    env = TrackingEnv(map="Complex", frame_size=(64, 64))
+    try:
+        obs, info = env.reset(seed=0)
+        ctl = CornerFollower.for_map(env.map_spec, 1.0, 6.0, movers="seen")
+        n = len(ctl._movers)
+        with pytest.raises(KeyError, match="dynamic_obstacles_in_view"):
+            ctl.act(obs, {k: v for k, v in info.items() if k != "dynamic_obstacles_in_view"})
+        ctl.reset()
+        ctl.act(obs, {**info, "dynamic_obstacles_in_view": np.zeros(n, bool)})
+        assert ctl._predict_movers(0.0, 5) == []  # none shown yet: none planned around
+        shown = np.zeros(n, bool)
+        shown[1] = True
+        ctl.act(obs, {**info, "dynamic_obstacles_in_view": shown})
+        ctl.act(obs, {**info, "dynamic_obstacles_in_view": np.zeros(n, bool)})  # out of view again: remembered
+        assert len(ctl._predict_movers(0.0, 5)) == 1
+        ctl.reset()
+        assert ctl._seen == [False] * n
+    finally:
+        env.close()

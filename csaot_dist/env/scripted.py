@@ -224,8 +224,15 @@ class CornerFollower:
                  max_speed: float = 8.0, horizon: int = 3, fov_margin: float = 0.1, min_gap: float = 4.5,
                  clearance: float = 0.6, road_width: float = 3.0, gap_weight: float = 1.0,
                  visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
-                 steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5) -> None:
+                 steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5,
+                 movers: str = "known") -> None:
+        if movers not in ("known", "seen"):
+            raise ValueError(f"movers must be 'known' or 'seen', got {movers!r}")
         self.route, self.period, self.distance = route, control_period, distance
+        # "seen": a dynamic obstacle enters the plan only from the first frame that shows it
+        # (info["dynamic_obstacles_in_view"]); from then on its whole beat is known. An upper bound for a
+        # policy that reads only the frame, which must also infer a mover's motion from what it saw.
+        self.movers = movers
         self.half_fov = math.radians(camera_fov) / 2.0
         self.max_speed, self.horizon, self.fov_margin = max_speed, int(horizon), fov_margin
         self.min_gap, self.clearance, self.road_width = min_gap, clearance, road_width
@@ -299,6 +306,7 @@ class CornerFollower:
         self._cruise_known = False
         self._chords = 0
         self._last_target: tuple[float, float] | None = None
+        self._seen = [False] * len(self._movers)
 
     # ------------------------------------------------------------------------------ prediction
     def _predict_target(self, tx: float, ty: float, tyaw: float, n: int) -> np.ndarray:
@@ -330,7 +338,9 @@ class CornerFollower:
         dt = self.period / self.SUBSTEPS
         phases = self._phases or [0.0] * len(self._movers)
         out = []
-        for (path, speed, radius), phase in zip(self._movers, phases, strict=True):
+        for (path, speed, radius), phase, seen in zip(self._movers, phases, self._seen, strict=True):
+            if self.movers == "seen" and not seen:
+                continue
             out.append((np.array([path.point_at(phase + speed * (t0 + dt * (i + 1))) for i in range(n)]), radius))
         return out
 
@@ -347,6 +357,10 @@ class CornerFollower:
             self._cruise_known = self._cruise is not None
             phases = params.get("obstacle_phase")
             self._phases = [float(p) for p in phases] if phases is not None and len(phases) == len(self._movers) else None
+        if self.movers == "seen" and self._movers:
+            if "dynamic_obstacles_in_view" not in info:
+                raise KeyError("CornerFollower(movers='seen') reads info['dynamic_obstacles_in_view'] (TrackingEnv's info)")
+            self._seen = [a or bool(b) for a, b in zip(self._seen, info["dynamic_obstacles_in_view"], strict=True)]
         if self._seg_target is None:
             self._seg_target = r.nearest_segment(tx, ty)
         self._seg_target, _ = r.advance(self._seg_target, tx, ty)

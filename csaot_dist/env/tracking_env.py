@@ -66,7 +66,9 @@ class TrackingEnv(gym.Env):
     ``info`` (from reset and every step; fresh objects each call):
         ``target_bbox`` np.float32[4] normalised (x_l, y_l, x_r, y_r), zeros when not visible;
         ``target_visible`` bool; ``obstacle_distance`` float, nearest LIDAR hit (m, ``lidar_range`` if
-        none; the target counts as an obstacle); ``collision`` bool; ``target_distance`` float,
+        none; the target counts as an obstacle); ``dynamic_obstacles_in_view`` bool[n], per dynamic
+        obstacle (map order), whether the frame shows any of its pixels; ``dynamic_obstacles_bbox``
+        np.float32[4], the normalised box around all their pixels (zeros when none shows); ``collision`` bool; ``target_distance`` float,
         centre to centre (m); ``tracker_pose``, ``target_pose`` np.float32[3] (x, y, yaw),
         privileged, for scripted controllers; ``episode_length`` int; ``cumulative_reward`` float;
         ``reward_terms`` dict of the global reward's components (``track nav move steer diff lost``,
@@ -188,6 +190,9 @@ class TrackingEnv(gym.Env):
             "target_bbox": s.bbox.copy() if s.bbox is not None else np.zeros(4, dtype=np.float32),
             "target_visible": s.bbox is not None,
             "obstacle_distance": s.obstacle_distance,
+            "dynamic_obstacles_in_view": np.array(s.dynamic_in_view, dtype=bool),
+            "dynamic_obstacles_bbox": (s.dynamic_bbox.copy() if s.dynamic_bbox is not None
+                                       else np.zeros(4, dtype=np.float32)),
             "collision": s.collision,
             "target_distance": s.target_distance,
             "lost_steps": self._lost_steps,

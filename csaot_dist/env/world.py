@@ -54,6 +54,9 @@ class Sensed:
     tracker: Pose
     target: Pose
     tracker_speed: float
+    # Per dynamic obstacle (map order): whether any of its pixels is in the frame (the segmentation mask).
+    dynamic_in_view: tuple[bool, ...] = ()
+    dynamic_bbox: np.ndarray | None = None  # normalised box around every dynamic obstacle's pixels, None if none
 
     @property
     def target_distance(self) -> float:
@@ -312,11 +315,15 @@ class World:
         look = (eye[0] + math.cos(tr.yaw), eye[1] + math.sin(tr.yaw), CAMERA_HEIGHT)
         frame, seg = self.camera.capture(eye, look)
         bbox = bbox_from_mask(seg == self.target.body)
+        masks = [seg == o.body for o in self.dynamic]
+        in_view = tuple(bool(m.any()) for m in masks)
+        dynamic_bbox = bbox_from_mask(np.logical_or.reduce(masks)) if any(in_view) else None
         t1 = time.perf_counter()
         distance = self.lidar.scan(tr.x, tr.y, tr.yaw)
         self.timings["render_s"] += t1 - t0
         self.timings["lidar_s"] += time.perf_counter() - t1
-        return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed)
+        return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed, in_view,
+                      dynamic_bbox)
 
     def render_chase(self) -> np.ndarray:
         """A third-person view from behind and above the tracker."""

@@ -16,6 +16,9 @@ which ``evaluate.run_episode`` passes to any policy whose ``act`` has an ``info`
 - ``ScriptedPolicy(CornerFollower)`` (``corner-follower``): the privileged receding-horizon
   ``env.scripted.CornerFollower`` (route, obstacles and their motion known; ``agents.teacher.kind:
   corner``). Built with the env's default camera and speed limit.
+- ``corner-follower-seen``: the same planner, told of a moving obstacle only from the first frame that
+  shows it (``info["dynamic_obstacles_in_view"]``; then its whole beat). What any policy that sees only
+  the camera could at best do about crossing obstacles: the bound of a frame-only student's collisions.
 - ``BlindPolicy(policy)``: the blind control: ``policy`` with every camera frame replaced by an
   all-zero (black) frame of the same shape, speed and commands untouched. A policy that tracks as
   well blind as sighted has not learned to use its camera. Black rather than a constant grey: it
@@ -127,6 +130,8 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     "route-follower": lambda spec, period, seed: ScriptedPolicy(RouteFollower(spec.target_path(), period),
                                                                 "route-follower"),
     "corner-follower": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period), "corner-follower"),
+    "corner-follower-seen": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period, movers="seen"),
+                                                                      "corner-follower-seen"),
 }
 
 

@@ -37,6 +37,10 @@ class PretrainConfig(_Section):
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (cosine-decayed to 5 % over the epochs).")
     weight_decay: float = Field(0.0, ge=0)
     box_weight: float = Field(10.0, ge=0, description="Weight of the box and centre losses (smooth L1, visible frames).")
+    mover_weight: float = Field(
+        0.0, ge=0, description="Weight of two more heads (supervised objective): the box around the moving obstacles' "
+        "pixels (smooth L1 x box_weight, frames that show one) and their visibility (BCE). 0: no such heads. "
+        "Beyond the paper: features that carry what crosses the road (configs/pretrain_movers.yaml).")
     objective: Literal["supervised", "reconstruction"] = Field(
         "supervised", description="supervised: the encoder learns the frames' labels (box, centre, visibility, "
         "distance; agents.encoder.kind=pretrained, -gt methods). reconstruction: an autoencoder learns the frames "
@@ -69,6 +73,9 @@ class PretrainConfig(_Section):
             raise ValueError(f"procedural_difficulty {self.procedural_difficulty} must be (lo, hi) with 0 <= lo <= hi <= 1")
         if not self.maps and not self.n_procedural:
             raise ValueError("no maps: give maps or n_procedural > 0")
+        if self.mover_weight > 0 and self.objective != "supervised":
+            raise ValueError(f"mover_weight {self.mover_weight}: the moving-obstacle heads are supervised; "
+                             "objective reconstruction uses no labels (set mover_weight: 0)")
         return self
 
 

@@ -6,7 +6,8 @@ action segments, and sometimes a late start, so the frames cover a tracked, a pa
 target. Every frame (from reset on) is labelled from the same step's ``info``:
 
     box (x_l, y_l, x_r, y_r; zeros when not visible), centre (2; zeros when not visible),
-    visible (0/1), nearest obstacle distance / lidar_range (clipped to [0, 1]).
+    visible (0/1), nearest obstacle distance / lidar_range (clipped to [0, 1]), and the box around
+    the moving obstacles' pixels (4; zeros when none shows) with its visibility (0/1).
 
 Episode i runs on map ``i mod len(maps)`` with reset seed ``cfg.seed + i`` (``DATA_SEED_OFFSET``);
 generation stops at the frames budget, cutting the last episode, so the data set depends on the
@@ -31,14 +32,16 @@ from csaot_dist.pretrain.config import PretrainConfig
 
 log = logging.getLogger(__name__)
 
-LABELS = ("x_l", "y_l", "x_r", "y_r", "centre_x", "centre_y", "visible", "distance")
+LABELS = ("x_l", "y_l", "x_r", "y_r", "centre_x", "centre_y", "visible", "distance",
+          "mover_x_l", "mover_y_l", "mover_x_r", "mover_y_r", "mover_visible")
 BOX, CENTRE, VISIBLE, DISTANCE = slice(0, 4), slice(4, 6), 6, 7
+MOVER_BOX, MOVER_VISIBLE = slice(8, 12), 12
 
 
 @dataclass
 class Dataset:
     frames: np.ndarray  # uint8 [N, H, W, 3]
-    labels: np.ndarray  # float32 [N, 8], columns LABELS
+    labels: np.ndarray  # float32 [N, len(LABELS)], columns LABELS
     episode: np.ndarray  # int32 [N], index into ``seeds``
     seeds: list[int] = field(default_factory=list)  # env reset seed of each episode
     episode_maps: list[str] = field(default_factory=list)  # map name of each episode
@@ -78,7 +81,7 @@ def env_options(cfg: PretrainConfig) -> dict[str, Any]:
 
 
 def run_episode(env: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """One perturbed follower episode: frames uint8 [T, H, W, 3] and labels float32 [T, 8]."""
+    """One perturbed follower episode: frames uint8 [T, H, W, 3] and labels float32 [T, len(LABELS)]."""
     from csaot_dist.env.rewards import centre
     from csaot_dist.env.scripted import FollowTarget
 
@@ -96,6 +99,8 @@ def run_episode(env: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
             box = np.asarray(info["target_bbox"], np.float32)
             row[BOX], row[CENTRE], row[VISIBLE] = box, centre(box), 1.0
         row[DISTANCE] = min(float(info["obstacle_distance"]) / lidar_range, 1.0)
+        if np.any(info["dynamic_obstacles_in_view"]):
+            row[MOVER_BOX], row[MOVER_VISIBLE] = np.asarray(info["dynamic_obstacles_bbox"], np.float32), 1.0
         frames.append(np.asarray(obs["frame"], np.uint8))
         labels.append(row)
 

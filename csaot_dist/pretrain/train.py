@@ -36,17 +36,24 @@ from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder, _to_float
 from csaot_dist.config import EnvConfig
 from csaot_dist.env.rewards import iou
 from csaot_dist.pretrain.config import PretrainConfig
-from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, VISIBLE, Dataset, generate, map_sources
+from csaot_dist.pretrain.data import (BOX, CENTRE, DISTANCE, MOVER_BOX, MOVER_VISIBLE, VISIBLE, Dataset, generate,
+                                      map_sources)
 
 LIDAR_RANGE = float(EnvConfig.model_fields["lidar_range"].default)  # the data's distance label is divided by it
 
 
 class PretrainModel(nn.Module):
-    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
+    """The agents' ``ConvEncoder`` with linear heads; ``movers``: also the moving obstacles' box and
+    visibility (``mover_weight`` > 0), so that the features carry what crosses the road."""
+
+    def __init__(self, frame_size: tuple[int, int], feature_dim: int, movers: bool = False):
         super().__init__()
         self.encoder = ConvEncoder(frame_size, feature_dim)
-        self.heads = nn.ModuleDict({"box": nn.Linear(feature_dim, 4), "centre": nn.Linear(feature_dim, 2),
-                                    "visible": nn.Linear(feature_dim, 1), "distance": nn.Linear(feature_dim, 1)})
+        heads = {"box": nn.Linear(feature_dim, 4), "centre": nn.Linear(feature_dim, 2),
+                 "visible": nn.Linear(feature_dim, 1), "distance": nn.Linear(feature_dim, 1)}
+        if movers:
+            heads.update(mover_box=nn.Linear(feature_dim, 4), mover_visible=nn.Linear(feature_dim, 1))
+        self.heads = nn.ModuleDict(heads)
 
     def forward(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
         f = self.encoder(frames)
@@ -128,12 +135,25 @@ def losses(out: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, torch.Ten
     vis = y[:, VISIBLE]
     m = vis > 0.5
     zero = out["box"].new_zeros(())
-    return {
+    parts = {
         "box": F.smooth_l1_loss(out["box"][m], y[m, BOX], beta=0.02) if m.any() else zero,
         "centre": F.smooth_l1_loss(out["centre"][m], y[m, CENTRE], beta=0.02) if m.any() else zero,
         "visible": F.binary_cross_entropy_with_logits(out["visible"][:, 0], vis),
         "distance": F.l1_loss(out["distance"][:, 0], y[:, DISTANCE]),
     }
+    if "mover_box" in out:
+        mv = y[:, MOVER_VISIBLE]
+        mm = mv > 0.5
+        parts["mover_box"] = F.smooth_l1_loss(out["mover_box"][mm], y[mm, MOVER_BOX], beta=0.02) if mm.any() else zero
+        parts["mover_visible"] = F.binary_cross_entropy_with_logits(out["mover_visible"][:, 0], mv)
+    return parts
+
+
+def total_loss(cfg: PretrainConfig, parts: dict[str, torch.Tensor]) -> torch.Tensor:
+    loss = cfg.box_weight * (parts["box"] + parts["centre"]) + parts["visible"] + parts["distance"]
+    if "mover_box" in parts:
+        loss = loss + cfg.mover_weight * (cfg.box_weight * parts["mover_box"] + parts["mover_visible"])
+    return loss
 
 
 def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -167,6 +187,13 @@ def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LID
         "frames": float(len(y)),
         "visible_frames": float(vis.sum()),
     }
+    if "mover_visible" in pred:
+        mv, said = y[:, MOVER_VISIBLE] > 0.5, pred["mover_visible"][:, 0] > 0
+        out["mover_visible_accuracy"] = float(np.mean(said == mv))
+        if mv.any() and (~mv).any():  # the movers show in a few % of frames: accuracy alone says little
+            out["mover_balanced_accuracy"] = float(0.5 * (np.mean(said[mv]) + np.mean(~said[~mv])))
+            mbox = np.clip(pred["mover_box"], 0.0, 1.0)
+            out["mover_iou"] = float(np.mean([iou(b, t) for b, t in zip(mbox[mv], y[mv, MOVER_BOX])]))
     if vis.any():
         out["iou"] = float(np.mean([iou(b, t) for b, t in zip(box[vis], y[vis, BOX])]))
         out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
@@ -214,12 +241,15 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
     train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
     frames = torch.from_numpy(data.frames)
     labels = torch.from_numpy(data.labels)
-    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim)
+    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim, movers=cfg.mover_weight > 0)
     vis_train = data.labels[train_idx, VISIBLE] > 0.5
     mean_box = data.labels[train_idx][vis_train, BOX].mean(axis=0) if vis_train.any() else np.zeros(4, np.float32)
     with torch.no_grad():  # start the regression heads at the training means
         model.heads["box"].bias.copy_(torch.from_numpy(mean_box))
         model.heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
+        mover_train = data.labels[train_idx, MOVER_VISIBLE] > 0.5
+        if "mover_box" in model.heads and mover_train.any():
+            model.heads["mover_box"].bias.copy_(torch.from_numpy(data.labels[train_idx][mover_train, MOVER_BOX].mean(axis=0)))
     opt, sched = _optimiser(cfg, model, len(train_idx))
     rng = np.random.default_rng([cfg.seed, 2])
     held_frames, held_y = frames[held_idx], data.labels[held_idx]
@@ -233,7 +263,7 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
             for i in range(0, len(order), cfg.batch_size):
                 idx = torch.from_numpy(order[i:i + cfg.batch_size])
                 parts = losses(model(frames[idx]), labels[idx])
-                loss = cfg.box_weight * (parts["box"] + parts["centre"]) + parts["visible"] + parts["distance"]
+                loss = total_loss(cfg, parts)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -362,6 +392,7 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
         metadata = {
             "schema": PRETRAINED_SCHEMA,
             "objective": cfg.objective,
+            "mover_weight": str(cfg.mover_weight),
             "frame_size": json.dumps(list(cfg.frame_size)),
             "feature_dim": str(cfg.feature_dim),
             "data_seeds": json.dumps(seeds),
