@@ -1,0 +1,34 @@
+# Recommended for Complex: csaot-gt (CSAOT with ground-truth training signals; NOT the paper's method).
+# As configs/recommended/SharpLoop.yaml (frozen pre-trained encoder, supervised first layer, privileged
+# critic, randomised training episodes, start-state curriculum, the CornerFollower teacher with a constant
+# imitation term and DAgger's beta 0.5 -> 0 at 120k env steps, 2 supervised passes, 30 minutes), with
+# the encoder pre-trained with the moving obstacles labelled too (configs/pretrain_movers.yaml; beyond
+# the paper): with the shipped encoder64 the student tracked Complex like a planner blind to the crossing
+# obstacles (67 of 80; docs/results.md, "Complex: the crossing obstacles").
+env:
+  map: Complex
+  frame_size: [64, 64]
+  randomize: {target_speed: 0.2, start_along: 2.0, start_across: 0.5, obstacle_phase: true}
+  route_start: {probability: 0.5, max_fraction: 0.9, gap: 6.0}
+agents:
+  method: csaot-gt
+  first_layer: supervised
+  critic: {separate: true, privileged: true}
+  encoder: {kind: pretrained, weights_path: ../weights/encoder64_movers.safetensors, freeze: true, feature_dim: 128}
+  teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
+            drive_decay_steps: 120000}
+  mlp_hidden: 64
+  lstm_hidden: 64
+ppo:
+  learning_rate: 0.0003
+  entropy_coef: 0.03
+  epochs: 4
+  supervised_epochs: 2
+  minibatches: 4
+  batch_fragments: 8
+runtime:
+  envs_per_worker: 4
+  fragment_length: 32
+  budget: {env_steps: 400000, wall_time_s: 1800}  # the 30-minute target: the clock decides
+tracking:
+  experiment: recommended-Complex
