@@ -166,13 +166,13 @@ def baselines(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Experiment YAML whose env section to use "
                                           "(default: built-in defaults)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: --set env.frame_size=[64,64]."),
-    only: list[str] = typer.Option([], "--only", help="Some baselines: zero-action, random, follow-target, route-follower, corner-follower, corner-follower-seen."),
+    only: list[str] = typer.Option([], "--only", help="Some baselines: zero-action, random, follow-target, route-follower, corner-follower (the default set); the opt-in bounds corner-follower-seen, -visible, -no-movers."),
     randomize: bool = typer.Option(True, "--randomize/--no-randomize", help="Randomised test episodes (as csaot eval)."),
     experiment: str = typer.Option("baselines", "--experiment", help="MLflow experiment."),
     uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
-    """Zero-action, random and the privileged scripted drivers (follow-target, route-follower, corner-follower, corner-follower-seen) on the eval episodes; one MLflow
+    """Zero-action, random and the privileged scripted drivers (follow-target, route-follower, corner-follower) on the eval episodes; one MLflow
     run per baseline (tag method, paper_faithful=n/a) under a parent run with the results table."""
     from csaot_dist.evaluate.evaluate import evaluate_baselines
     from csaot_dist.evaluate.tables import results_table

@@ -97,7 +97,7 @@ def test_cli_baselines_log_a_run_per_baseline(mlflow_store):
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
     parent = next(r for r in runs if r.data.tags["csaot.kind"] == "baselines")
     kids = {r.data.tags["method"]: r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id}
-    assert set(kids) == {"zero-action", "random", "follow-target", "route-follower", "corner-follower", "corner-follower-seen"}
+    assert set(kids) == {"zero-action", "random", "follow-target", "route-follower", "corner-follower"}
     for r in kids.values():
         assert r.data.tags["paper_faithful"] == "n/a" and r.data.tags["csaot.kind"] == "eval"
         assert r.data.params["env.frame_size"] == "[16, 16]" and r.data.params["eval.randomize.start_along"] == "2.0"

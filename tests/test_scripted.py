@@ -166,5 +166,15 @@ def test_seen_movers_enter_the_plan_only_once_the_frame_showed_them():
         assert len(ctl._predict_movers(0.0, 5)) == 1
         ctl.reset()
         assert ctl._seen == [False] * n
+        now = CornerFollower.for_map(env.map_spec, 1.0, 6.0, movers="visible")  # no memory: only while shown
+        now.act(obs, {**info, "dynamic_obstacles_in_view": shown})
+        assert len(now._predict_movers(0.0, 5)) == 1
+        now.act(obs, {**info, "dynamic_obstacles_in_view": np.zeros(n, bool)})
+        assert now._predict_movers(0.0, 5) == []
+        with pytest.raises(ValueError, match="flags"):
+            now.act(obs, {**info, "dynamic_obstacles_in_view": np.zeros(n + 1, bool)})
+        blind = CornerFollower.for_map(env.map_spec, 1.0, 6.0, movers="none")
+        blind.act(obs, info)
+        assert blind._predict_movers(0.0, 5) == []
     finally:
         env.close()

@@ -180,6 +180,9 @@ def _distance_to_polyline(points: np.ndarray, x: float, y: float) -> float:
 
 
 # ------------------------------------------------------------------------------------------------
+MOVER_KNOWLEDGE = ("known", "seen", "visible", "none")  # CornerFollower(movers=...): see its __init__
+
+
 class CornerFollower:
     """Privileged model-predictive follower: it searches short action sequences against a prediction of
     the target and of the moving obstacles, and keeps the target in the camera's view through corners.
@@ -226,12 +229,13 @@ class CornerFollower:
                  visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
                  steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5,
                  movers: str = "known") -> None:
-        if movers not in ("known", "seen"):
-            raise ValueError(f"movers must be 'known' or 'seen', got {movers!r}")
+        if movers not in MOVER_KNOWLEDGE:
+            raise ValueError(f"movers must be one of {', '.join(MOVER_KNOWLEDGE)}, got {movers!r}")
         self.route, self.period, self.distance = route, control_period, distance
-        # "seen": a dynamic obstacle enters the plan only from the first frame that shows it
-        # (info["dynamic_obstacles_in_view"]); from then on its whole beat is known. An upper bound for a
-        # policy that reads only the frame, which must also infer a mover's motion from what it saw.
+        # What the planner knows of the moving obstacles (MOVER_KNOWLEDGE): "known", all of them always;
+        # "seen", each from the first frame that shows it (info["dynamic_obstacles_in_view"]), its whole
+        # beat from then on (an upper bound for a policy that reads only the frame, which must also infer
+        # the motion from what it saw); "visible", each only while the frame shows it (no memory); "none".
         self.movers = movers
         self.half_fov = math.radians(camera_fov) / 2.0
         self.max_speed, self.horizon, self.fov_margin = max_speed, int(horizon), fov_margin
@@ -339,7 +343,7 @@ class CornerFollower:
         phases = self._phases or [0.0] * len(self._movers)
         out = []
         for (path, speed, radius), phase, seen in zip(self._movers, phases, self._seen, strict=True):
-            if self.movers == "seen" and not seen:
+            if self.movers == "none" or (self.movers in ("seen", "visible") and not seen):
                 continue
             out.append((np.array([path.point_at(phase + speed * (t0 + dt * (i + 1))) for i in range(n)]), radius))
         return out
@@ -357,10 +361,14 @@ class CornerFollower:
             self._cruise_known = self._cruise is not None
             phases = params.get("obstacle_phase")
             self._phases = [float(p) for p in phases] if phases is not None and len(phases) == len(self._movers) else None
-        if self.movers == "seen" and self._movers:
+        if self.movers in ("seen", "visible") and self._movers:
             if "dynamic_obstacles_in_view" not in info:
-                raise KeyError("CornerFollower(movers='seen') reads info['dynamic_obstacles_in_view'] (TrackingEnv's info)")
-            self._seen = [a or bool(b) for a, b in zip(self._seen, info["dynamic_obstacles_in_view"], strict=True)]
+                raise KeyError(f"CornerFollower(movers={self.movers!r}) reads info['dynamic_obstacles_in_view'] (TrackingEnv's info)")
+            shown = [bool(b) for b in info["dynamic_obstacles_in_view"]]
+            if len(shown) != len(self._movers):
+                raise ValueError(f"info['dynamic_obstacles_in_view'] has {len(shown)} flags; the map has {len(self._movers)} "
+                                 "moving obstacles")
+            self._seen = shown if self.movers == "visible" else [a or b for a, b in zip(self._seen, shown, strict=True)]
         if self._seg_target is None:
             self._seg_target = r.nearest_segment(tx, ty)
         self._seg_target, _ = r.advance(self._seg_target, tx, ty)

@@ -16,9 +16,10 @@ which ``evaluate.run_episode`` passes to any policy whose ``act`` has an ``info`
 - ``ScriptedPolicy(CornerFollower)`` (``corner-follower``): the privileged receding-horizon
   ``env.scripted.CornerFollower`` (route, obstacles and their motion known; ``agents.teacher.kind:
   corner``). Built with the env's default camera and speed limit.
-- ``corner-follower-seen``: the same planner, told of a moving obstacle only from the first frame that
-  shows it (``info["dynamic_obstacles_in_view"]``; then its whole beat). What any policy that sees only
-  the camera could at best do about crossing obstacles: the bound of a frame-only student's collisions.
+- ``corner-follower-seen``, ``-visible``, ``-no-movers`` (opt-in, never in the default set): the same
+  planner told of a moving obstacle from the first frame that shows it on (``info["dynamic_obstacles_in_view"]``;
+  its whole beat from then on), only while a frame shows it, or never. Bounds for a student that reads
+  only the camera: with memory and perfect inference of a mover's motion, without memory, and blind to movers.
 - ``BlindPolicy(policy)``: the blind control: ``policy`` with every camera frame replaced by an
   all-zero (black) frame of the same shape, speed and commands untouched. A policy that tracks as
   well blind as sighted has not learned to use its camera. Black rather than a constant grey: it
@@ -130,9 +131,16 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     "route-follower": lambda spec, period, seed: ScriptedPolicy(RouteFollower(spec.target_path(), period),
                                                                 "route-follower"),
     "corner-follower": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period), "corner-follower"),
-    "corner-follower-seen": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period, movers="seen"),
-                                                                      "corner-follower-seen"),
 }
+# Bounds, opt-in (``csaot baselines --only ...``): what the planner knows of the moving obstacles.
+BASELINES.update({
+    f"corner-follower-{suffix}": (lambda spec, period, seed, movers=movers, name=f"corner-follower-{suffix}":
+                                  ScriptedPolicy(CornerFollower.for_map(spec, period, movers=movers), name))
+    for suffix, movers in (("seen", "seen"), ("visible", "visible"), ("no-movers", "none"))
+})
+
+
+DEFAULT_BASELINES = ("zero-action", "random", "follow-target", "route-follower", "corner-follower")
 
 
 def make_baseline(name: str, spec: MapSpec, control_period: float = 1.0, seed: int = 0) -> Any:

@@ -440,19 +440,20 @@ def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes:
                        config: Config | None = None, randomize: bool | EpisodeRandomization = True,
                        baselines: Sequence[str] | None = None, uri: str | None = None, experiment: str = "baselines",
                        show_progress: bool = True) -> dict[str, EvalResult]:
-    """Zero-action, random and the scripted drivers (``baselines.BASELINES``) on ``maps``, the same episodes
+    """Zero-action, random and the scripted drivers (``baselines.DEFAULT_BASELINES``, or the ``baselines``
+    named, any of ``baselines.BASELINES``) on ``maps``, the same episodes
     (seeds, randomisation) ``evaluate_run`` uses. MLflow: a parent run (``csaot.kind=baselines``) with
     the results table (``tables/results.md|csv``), and a nested eval run per baseline (tags ``method`` =
     the baseline's name, ``paper_faithful=n/a``) with what an eval run logs. Serial in this process:
     no network runs, an episode is a few hundred milliseconds."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from csaot_dist.evaluate.baselines import BASELINES
+    from csaot_dist.evaluate.baselines import BASELINES, DEFAULT_BASELINES
     from csaot_dist.evaluate.tables import results_table
 
     if episodes < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")
-    names = list(baselines or BASELINES)
+    names = list(baselines or DEFAULT_BASELINES)
     unknown = [b for b in names if b not in BASELINES]
     if unknown:
         raise EvalError(f"unknown baseline(s) {', '.join(unknown)}; baselines are {', '.join(BASELINES)}")
