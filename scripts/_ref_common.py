@@ -48,7 +48,7 @@ def rllib_env_creator(env_config: dict) -> gym.Env:
     return make_env(env_config["map"], tuple(env_config["frame"]))
 
 
-def standalone_args(doc: str, count_help: str) -> argparse.Namespace:
+def standalone_args(doc: str, count_help: str, multi_agent: bool = False) -> argparse.Namespace:
     """The standalone command line both references take: ``--n`` processes, seconds, warm-up, map, frame."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", "--envs", "--workers", dest="n", type=int, default=1, help=count_help)
@@ -56,4 +56,50 @@ def standalone_args(doc: str, count_help: str) -> argparse.Namespace:
     ap.add_argument("--warmup", type=float, default=5.0)
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
+    if multi_agent:
+        ap.add_argument("--multi-agent", action="store_true", help="four policies, one per CSAOT role (PettingZoo face)")
     return ap.parse_args()
+
+
+def rllib_multi_agent_env_creator(env_config: dict):
+    """RLlib's creator for the multi-agent reference: the PettingZoo face's four roles as an RLlib
+    ``MultiAgentEnv``, each agent seeing the frame alone (as ``FrameOnly``) with its own action space and
+    reward (``TrackingParallelEnv``'s task rewards; navigation the global one). Written against RLlib's
+    ``MultiAgentEnv`` directly: its PettingZoo wrappers assume one action space for every agent."""
+    import torch
+    from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+    from csaot_dist.config import EnvConfig
+    from csaot_dist.env.parallel import TrackingParallelEnv
+    from csaot_dist.env.spaces import ROLES
+
+    torch.set_num_threads(1)
+
+    class RolesFrameOnly(MultiAgentEnv):
+        def __init__(self, config: dict) -> None:
+            super().__init__()
+            frame = tuple(config["frame"])
+            self.par = TrackingParallelEnv(map=config["map"], config=EnvConfig(map=config["map"], frame_size=frame))
+            self.agents = self.possible_agents = list(ROLES)
+            space = gym.spaces.Box(0.0, 1.0, shape=(*frame, 3), dtype=np.float32)
+            self.observation_spaces = dict.fromkeys(ROLES, space)
+            self.action_spaces = {r: self.par.action_space(r) for r in ROLES}
+
+        @staticmethod
+        def _frames(obs: dict) -> dict:
+            return {r: np.asarray(o["frame"], np.float32) * np.float32(1.0 / 255.0) for r, o in obs.items()}
+
+        def reset(self, *, seed=None, options=None):
+            obs, _ = self.par.reset(seed=seed, options=options)
+            return self._frames(obs), {r: {} for r in obs}
+
+        def step(self, actions: dict):
+            obs, rewards, term, trunc, _ = self.par.step(actions)
+            done, cut = any(term.values()), any(trunc.values())  # the roles end together
+            return (self._frames(obs), {r: float(v) for r, v in rewards.items()}, {**term, "__all__": done},
+                    {**trunc, "__all__": cut}, {r: {} for r in obs})
+
+        def close(self) -> None:
+            self.par.close()
+
+    return RolesFrameOnly(env_config)

@@ -5,7 +5,8 @@
 1. raw env: N processes stepping TrackingEnv with random actions (the ceiling);
 2. references (``--references``, default both; ``--references none`` or nothing skips them):
    ``rllib``: Ray RLlib PPO on the new API stack, N env runners (scripts/ref_rllib.py; needs the
-   ``bench`` extra, skipped with a message when RLlib is not importable);
+   ``bench`` extra, skipped with a message when RLlib is not importable); ``rllib-ma``: the same with
+   four policies, one per CSAOT role, on the PettingZoo face (equal work: the ratio column compares with it);
    ``cleanrl``: CleanRL-style PPO, N env processes and one learner process (scripts/ref_cleanrl.py).
    Both train on the frame only, without LSTM or MoP; their module docstrings say what else differs;
 3. CSAOT: the full system (N Ray rollout workers, four PPO learners, zenoh, MLflow), once per
@@ -14,13 +15,14 @@
 4. SingleAgent: the same runtime with one learner, likewise.
 Throughput of 2 to 4 is the slope of env steps over the steady part of the run (the first
 ``--warmup`` seconds of sampling are left out, so Ray start-up and the first weights do not count).
-Prints a Markdown table with the ratios to the raw env (and to RLlib, when its row is there), and
+Prints a Markdown table with the ratios to the raw env (and to RLlib multi-agent, when its row is there), and
 where our workers' time went.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import multiprocessing as mp
 import os
 import sys
@@ -34,7 +36,8 @@ REPO = SCRIPTS.parent
 # scripts/ is no package; `csaot bench train` runs this file through runpy, so put its folder on the path.
 sys.path.insert(0, str(SCRIPTS))
 
-REFERENCES = {"rllib": "RLlib PPO (new API stack)", "cleanrl": "CleanRL-style PPO (1 process)"}
+REFERENCES = {"rllib": "RLlib PPO (new API stack)", "rllib-ma": "RLlib multi-agent PPO (4 policies, one per role)",
+              "cleanrl": "CleanRL-style PPO (1 process)"}
 
 
 def _raw_env_worker(args: tuple[str, tuple[int, int], float, int, "mp.Queue"]) -> None:
@@ -80,7 +83,7 @@ def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: 
 def reference(name: str, n: int, map_name: str, frame: tuple[int, int], seconds: float,
               warmup: float) -> dict[str, float] | None:
     """One reference row, or None (with a printed reason) when it cannot run here."""
-    if name == "rllib":
+    if name in ("rllib", "rllib-ma"):
         import ref_rllib
 
         why = ref_rllib.available()
@@ -88,7 +91,7 @@ def reference(name: str, n: int, map_name: str, frame: tuple[int, int], seconds:
             print(f"skipping the RLlib reference: RLlib is not importable ({why}); "
                   'install it with pip install -e ".[bench]"', flush=True)
             return None
-        run = ref_rllib.rllib_ppo
+        run = functools.partial(ref_rllib.rllib_ppo, multi_agent=name == "rllib-ma")
     else:
         import ref_cleanrl
 
@@ -125,7 +128,7 @@ def main() -> None:
         res = reference(name, args.workers, args.map, frame, args.seconds, args.warmup)
         if res is not None:
             rows.append((REFERENCES[name], res["steps_per_s"], res))
-            if name == "rllib" and res["steps_per_s"] > 0:
+            if name == "rllib-ma" and res["steps_per_s"] > 0:  # equal work: CSAOT's rows are compared with it
                 rllib = res["steps_per_s"]
     for method in args.methods:
         for e in args.envs_per_worker:

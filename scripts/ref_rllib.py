@@ -57,15 +57,21 @@ def available() -> str | None:
     return None
 
 
-def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int):
+MULTI_ENV_NAME = "csaot-roles-frame-only"
+
+
+def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int, multi_agent: bool = False):
+    """``multi_agent``: the four CSAOT roles as four policies (one default PPO RLModule each, agent id =
+    module id) on the PettingZoo face (``_ref_common.rllib_multi_agent_env_creator``): CSAOT's work at
+    RLlib's hands. Every env step then trains four modules on the same epochs x minibatches."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
-    return (
+    config = (
         PPOConfig()
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
         .framework("torch")
-        .environment(env=ENV_NAME, env_config={"map": map_name, "frame": list(frame)})
+        .environment(env=MULTI_ENV_NAME if multi_agent else ENV_NAME, env_config={"map": map_name, "frame": list(frame)})
         .env_runners(num_env_runners=n, num_envs_per_env_runner=1,
                      num_cpus_per_env_runner=1 if n <= cpus else cpus / n,
                      rollout_fragment_length=FRAGMENT)
@@ -77,11 +83,17 @@ def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int):
                                                    vf_share_layers=True))
         .debugging(seed=0, log_level="ERROR")
     )
+    if multi_agent:
+        from csaot_dist.env.spaces import ROLES
+
+        config = config.multi_agent(policies=set(ROLES), policy_mapping_fn=lambda agent_id, episode, **kw: agent_id)
+    return config
 
 
 def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-              init_ray: bool = True, verbose: bool = False) -> dict[str, float]:
-    """Train for ``warmup + seconds`` after the first iteration; {"steps_per_s": ..., ...}.
+              init_ray: bool = True, verbose: bool = False, multi_agent: bool = False) -> dict[str, float]:
+    """Train for ``warmup + seconds`` after the first iteration; {"steps_per_s": ..., ...} (env steps:
+    one per step of the world, however many agents act in it).
 
     ``init_ray``: start (and afterwards shut down) a fresh local Ray instance with all the cores;
     False uses the caller's (e.g. the tests' session fixture) and leaves it running.
@@ -107,8 +119,9 @@ def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, war
     algo = None
     try:
         register_env(ENV_NAME, _ref_common.rllib_env_creator)
+        register_env(MULTI_ENV_NAME, _ref_common.rllib_multi_agent_env_creator)
         cpus = int(ray.cluster_resources().get("CPU", cpus))
-        algo = build_config(n, map_name, frame, cpus).build_algo()
+        algo = build_config(n, map_name, frame, cpus, multi_agent).build_algo()
         marks: list[tuple[float, int]] = []
         returns: list[float] = []
         deadline = math.inf
@@ -143,12 +156,12 @@ def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, war
 def main() -> None:
     from _ref_common import standalone_args
 
-    a = standalone_args(__doc__, "env runners (one env each)")
+    a = standalone_args(__doc__, "env runners (one env each)", multi_agent=True)
     why = available()
     if why:
         sys.exit(f"RLlib is not importable ({why}); pip install -e \".[bench]\"")
-    res = rllib_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
-    print(f"\nRLlib PPO, {a.n} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
+    res = rllib_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True, multi_agent=a.multi_agent)
+    print(f"\nRLlib PPO{' (4 policies, one per role)' if a.multi_agent else ''}, {a.n} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
           f"after {a.warmup:.0f} s warm-up; episode return mean {res.get('episode_return_mean', float('nan')):.2f}")
 
 

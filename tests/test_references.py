@@ -92,6 +92,29 @@ def test_rllib_ppo_smoke(ray_session):
     assert res["iterations"] >= 3
 
 
+@pytest.mark.slow
+def test_rllib_multi_agent_ppo_smoke(ray_session):
+    """Four policies, one per role, on the PettingZoo face: the equal-work reference of `csaot bench train`."""
+    import _ref_common
+    import ref_rllib
+
+    why = ref_rllib.available()
+    if why:
+        pytest.skip(why)
+    env = _ref_common.rllib_multi_agent_env_creator({"map": "SingleTurn", "frame": [48, 48]})
+    try:
+        obs, _ = env.reset(seed=0)
+        assert set(obs) == {"detection", "movement", "obstacle", "navigation"} and obs["navigation"].shape == (48, 48, 3)
+        assert env.action_spaces["detection"].shape == (4,) and env.action_spaces["obstacle"].shape == (1,)
+        _, rewards, term, trunc, _ = env.step({a: env.action_spaces[a].sample() for a in env.agents})
+        assert set(rewards) == set(obs) and "__all__" in term and "__all__" in trunc
+    finally:
+        env.close()
+    res = ref_rllib.rllib_ppo(1, "SingleTurn", (64, 64), seconds=3.0, warmup=1.0, init_ray=False, multi_agent=True)
+    assert math.isfinite(res["steps_per_s"]) and res["steps_per_s"] > 0
+    assert res["iterations"] >= 3
+
+
 def test_bench_skips_the_rllib_row_when_rllib_is_not_importable(monkeypatch, capsys):
     import runpy
 
