@@ -195,3 +195,30 @@ def test_bench_learner_times_both_replays_and_finds_them_equal(capsys) -> None:
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "ms" not in line]
     assert {r.split("|")[1].strip() for r in rows} == {"detection", "movement", "obstacle", "navigation"}
     assert all(float(r.split("|")[5]) < 1e-5 for r in rows)  # the same update either way
+
+
+def test_bench_memory_reports_growth_after_the_first_minute_and_flags_a_leak(mlflow_store, capsys):
+    import bench_memory
+    from mlflow import MlflowClient
+
+    client = MlflowClient(mlflow_store)
+    exp = client.create_experiment("mem")
+
+    def run(worker_end: float) -> str:
+        r = client.create_run(exp)
+        t0 = r.info.start_time
+        for minute, (worker, learner) in enumerate([(900.0, 500.0), (600.0, 530.0), (601.0, 531.0), (worker_end, 532.0)]):
+            ts = t0 + minute * 60_000 + 1  # the first sample (start-up) is before the first minute
+            client.log_metric(r.info.run_id, "perf/worker_rss_mb_max", worker, timestamp=ts)
+            client.log_metric(r.info.run_id, "learner/navigation/rss_mb", learner, timestamp=ts)
+        client.set_terminated(r.info.run_id)
+        return r.info.run_id
+
+    flat = run(606.0)
+    assert bench_memory.main(["--uri", mlflow_store, "--run", flat]) == 0
+    out = capsys.readouterr().out
+    assert "| `perf/worker_rss_mb_max` | 600.0 | 606.0 | +1.00 % | 3.0 |" in out
+    assert "| `learner/navigation/rss_mb` | 530.0 | 532.0 | +0.38 % | 3.0 |" in out
+    assert bench_memory.main(["--uri", mlflow_store, "--run", run(660.0)]) == 1  # +10 %: flagged
+    assert "LEAK?" in capsys.readouterr().out
+    assert bench_memory.main(["--uri", mlflow_store, "--run", "0" * 32]) == 2
