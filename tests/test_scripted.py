@@ -125,7 +125,8 @@ def test_corner_follower_without_the_reset_info_estimates_the_target_speed():
 
 def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     """The front and rear discs are read only where the centre disc is near an obstacle (a Lipschitz
-    bound of the field): the violations equal reading every disc at every sample."""
+    bound of the static field, the triangle inequality for a moving one): the violations equal reading
+    every disc at every sample."""
     from csaot_dist.env.maps import load_map
 
     ctl = CornerFollower.for_map(load_map("Complex"), 1.0, 6.0)
@@ -136,12 +137,19 @@ def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     Y = oy + rng.uniform(-10.0, 10.0, (300, 1)) + rng.uniform(-1.0, 1.0, (300, 15))
     YAW = rng.uniform(-math.pi, math.pi, (300, 15))
     ctl._origin, ctl._reach = (ox, oy), 10.0
-    got = ctl._obstacle_violation(X, Y, YAW, [])
+    # A moving obstacle crossing the same patch: one position per sample.
+    mover = (np.stack([ox + np.linspace(-8.0, 8.0, 15), oy + np.linspace(5.0, -5.0, 15)], axis=1), 0.8)
     limit = ctl.CAR_RADIUS + ctl.clearance
-    want = sum(np.maximum(limit - ctl._static(X + o * np.cos(YAW), Y + o * np.sin(YAW)), 0.0).sum(axis=1)
-               for o in ctl.CAR_CIRCLES)
-    assert (got > 0).sum() > 10 and (got == 0).sum() > 10
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    for movers in ([], [mover]):
+        got = ctl._obstacle_violation(X, Y, YAW, movers)
+        want = np.zeros(len(X))
+        for o in ctl.CAR_CIRCLES:
+            cx, cy = X + o * np.cos(YAW), Y + o * np.sin(YAW)
+            want += np.maximum(limit - ctl._static(cx, cy), 0.0).sum(axis=1)
+            for pos, rad in movers:
+                want += np.maximum(limit + rad - np.hypot(cx - pos[None, :, 0], cy - pos[None, :, 1]), 0.0).sum(axis=1)
+        assert (got > 0).sum() > 10 and (got == 0).sum() > 10
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
 
 def test_seen_movers_enter_the_plan_only_once_the_frame_showed_them():

@@ -451,33 +451,33 @@ class CornerFollower:
         far = max((abs(o) for o in offsets), default=0.0)
 
         def off_centre(near: np.ndarray, violation: Any) -> None:
+            """Add the off-centre discs' violations at the samples ``near`` (N, S) marks; ``violation(cx,
+            cy, samples)`` gets those discs' centres and each one's sample index (column)."""
             rows = np.flatnonzero(near.any(axis=1))
             if not len(rows):
                 return
             sub = near[rows]
+            samples = np.nonzero(sub)[1]  # in the order boolean indexing picks them
             xs, ys, yaws = X[rows][sub], Y[rows][sub], YAW[rows][sub]
             c, s = np.cos(yaws), np.sin(yaws)  # the costly part: only for the samples that need it
             for o in offsets:
                 v = np.zeros(sub.shape)
-                v[sub] = violation(xs + o * c, ys + o * s, sub)
+                v[sub] = violation(xs + o * c, ys + o * s, samples)
                 total[rows] += v.sum(axis=1)
 
         if self._static is not None and float(self._static(np.array(x0), np.array(y0))) < reach:
             centre = self._static(X, Y)
             total += np.maximum(limit - centre, 0.0).sum(axis=1)
             off_centre(centre < limit + math.sqrt(2.0) * far + 1e-3,
-                       lambda cx, cy, _sub: np.maximum(limit - self._static(cx, cy), 0.0))
-        S = X.shape[1]
+                       lambda cx, cy, _samples: np.maximum(limit - self._static(cx, cy), 0.0))
         for pos, rad in movers:
             if float(np.min(_norm(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
                 continue
             centre = _norm(X - pos[None, :, 0], Y - pos[None, :, 1])
             total += np.maximum(limit + rad - centre, 0.0).sum(axis=1)
-            px, py = np.broadcast_to(pos[None, :, 0], (N, S)), np.broadcast_to(pos[None, :, 1], (N, S))
 
-            def moving(cx: np.ndarray, cy: np.ndarray, sub: np.ndarray, rad: float = rad, px=px, py=py) -> np.ndarray:
-                rows = np.flatnonzero(sub.any(axis=1))  # the same rows off_centre picked
-                return np.maximum(limit + rad - _norm(cx - px[rows][sub], cy - py[rows][sub]), 0.0)
+            def moving(cx: np.ndarray, cy: np.ndarray, samples: np.ndarray, rad: float = rad, pos=pos) -> np.ndarray:
+                return np.maximum(limit + rad - _norm(cx - pos[samples, 0], cy - pos[samples, 1]), 0.0)
 
             off_centre(centre < limit + rad + far, moving)
         return total
