@@ -175,6 +175,9 @@ class CriticConfig(_Section):
     privileged: bool = Field(
         False, description="Asymmetric actor-critic: the critic also reads the simulator's state (relative pose and "
         "speed of the target, true box, episode progress). Not paper-faithful: only in *-gt methods.")
+    movers: bool = Field(
+        False, description="With privileged: the critic also reads the nearest moving obstacle's position and "
+        "velocity in the tracker's frame, so that its values can foresee a crossing (Complex).")
     hidden: int = Field(128, ge=1, description="Width of the separate critic's MLP.")
 
 
@@ -262,6 +265,9 @@ class AgentsConfig(_Section):
                              f"{self.method}")
         if self.critic.privileged and not self.critic.separate:
             raise ValueError("agents.critic.privileged needs agents.critic.separate=true (the actor must not read it)")
+        if self.critic.movers and not self.critic.privileged:
+            raise ValueError("agents.critic.movers needs agents.critic.privileged=true (the moving obstacles are "
+                             "part of the privileged state)")
         return self
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "5"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features
+SCHEMA_VERSION = "6"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 
 

@@ -424,6 +424,9 @@ def test_info_says_which_moving_obstacles_the_frame_shows():
         n = len(env.map_spec.dynamic_obstacles)
         assert n > 0 and info["dynamic_obstacles_in_view"].shape == (n,)
         w = env.world
+        state = info["dynamic_obstacles_state"]  # privileged: x, y, heading, speed of each
+        assert state.shape == (n, 4)
+        np.testing.assert_allclose(state, [(*o.pose(), o.speed) for o in w.dynamic], atol=1e-5)
         x, y, yaw = info["tracker_pose"]
         mover = w.dynamic[0]
         for k, o in enumerate(w.dynamic):  # every mover far behind the tracker; then mover 0 8 m ahead, 3 m left

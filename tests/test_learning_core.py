@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from csaot_dist.config import ConfigError, config_from_dict
-from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
+from csaot_dist.env.truth import PRIVILEGED_BASE_DIM, PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.ppo.learner import CheckpointError, RunningMoments
@@ -210,7 +210,6 @@ def test_privileged_critic_reads_the_simulator_state() -> None:
     cfg = config_from_dict({**base.model_dump(), "agents": {**base.agents.model_dump(), "method": "single-gt",
                                                              "critic": {"privileged": True}}})
     nav = PPOLearner("navigation", cfg).agent
-    assert nav.privileged_dim == PRIVILEGED_DIM
     f = _fragments(cfg, "navigation", 1)[0]
     args = [torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)]
     h0, c0 = torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None]
@@ -221,6 +220,22 @@ def test_privileged_critic_reads_the_simulator_state() -> None:
         a1 = nav.evaluate(*args, h0, c0, privileged=torch.ones(1, f.length, PRIVILEGED_DIM)).logprob
     assert not torch.allclose(v0, v1)  # the critic reads it ...
     torch.testing.assert_close(a0, a1, rtol=0, atol=0)  # ... the actor never does
+    # By default the critic reads the leading PRIVILEGED_BASE_DIM (not the moving obstacles) ...
+    assert nav.privileged_dim == PRIVILEGED_BASE_DIM
+    movers_only = torch.zeros(1, f.length, PRIVILEGED_DIM)
+    movers_only[..., PRIVILEGED_BASE_DIM:] = 1.0
+    with torch.no_grad():
+        torch.testing.assert_close(nav.evaluate(*args, h0, c0, privileged=movers_only).value, v0, rtol=0, atol=0)
+    # ... and all of it with critic.movers.
+    cfg_m = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(),
+                                                             "critic": {"privileged": True, "movers": True}}})
+    nav_m = PPOLearner("navigation", cfg_m).agent
+    assert nav_m.privileged_dim == PRIVILEGED_DIM
+    with torch.no_grad():
+        assert not torch.allclose(nav_m.evaluate(*args, h0, c0, privileged=movers_only).value,
+                                  nav_m.evaluate(*args, h0, c0, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value)
+    with pytest.raises(ConfigError, match="critic.movers needs"):
+        config_from_dict({"agents": {"method": "csaot-gt", "critic": {"movers": True}}})
 
 
 def test_truth_and_privileged_vectors_by_hand() -> None:
@@ -230,9 +245,19 @@ def test_truth_and_privileged_vectors_by_hand() -> None:
     np.testing.assert_allclose(truth_vector(info), [0.2, 0.3, 0.4, 0.7, 1.0, 5.0], rtol=1e-6)
     p = privileged_vector(info, lidar_range=20.0, max_episode_length=15)
     # 10 m straight ahead of a tracker facing +y: x_ahead = 0.5 (of 20 m), y_left = 0, same heading.
-    np.testing.assert_allclose(p, [0.5, 0.0, 0.0, 1.0, 1.0, 0.2, 0.3, 0.4, 0.7, 0.25, 0.2], atol=1e-5)
+    np.testing.assert_allclose(p[:11], [0.5, 0.0, 0.0, 1.0, 1.0, 0.2, 0.3, 0.4, 0.7, 0.25, 0.2], atol=1e-5)
     hidden = {**info, "target_visible": False}
     assert truth_vector(hidden)[:5].tolist() == [0, 0, 0, 0, 0] and truth_vector(hidden).shape == (TRUTH_DIM,)
+    # Two moving obstacles; the nearer, 4 m to the tracker's left (-x in the world), moving at 2 m/s
+    # along +y (the tracker's heading): position (0, 0.2), velocity (0.2, 0) in the tracker's frame.
+    movers = np.array([[-3.0, 2.0, np.pi / 2, 2.0], [30.0, 2.0, 0.0, 1.0]], np.float32)
+    q = privileged_vector({**info, "dynamic_obstacles_state": movers}, lidar_range=20.0, max_episode_length=15)
+    assert q.shape == (PRIVILEGED_DIM,)
+    np.testing.assert_allclose(q[:11], p[:11])
+    np.testing.assert_allclose(q[11:], [0.0, 0.2, 0.2, 0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(p[11:], 0.0)  # no movers: zeros and no presence
+    assert np.all(privileged_vector({**info, "dynamic_obstacles_state": np.zeros((0, 4), np.float32)},
+                                    20.0, 15)[11:] == 0)
 
 
 # ---------------------------------------------------------------------------------- checkpoints

@@ -36,7 +36,7 @@ from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
 
-from csaot_dist.env.truth import PRIVILEGED_DIM
+from csaot_dist.env.truth import PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
 
 NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
@@ -164,7 +164,8 @@ class RoleAgent(nn.Module):
         # The critic: none for a supervised agent, a separate MLP (gradient stopped at its inputs), or
         # the paper's linear head on the shared trunk.
         crit = agents_cfg.critic
-        self.privileged_dim = PRIVILEGED_DIM if crit.privileged else 0
+        # The leading part of privileged_vector it reads: the moving obstacles only with critic.movers.
+        self.privileged_dim = (PRIVILEGED_DIM if crit.movers else PRIVILEGED_BASE_DIM) if crit.privileged else 0
         self.separate_critic = crit.separate and not self.supervised
         self.value_head: nn.Module | None
         if self.supervised:
@@ -252,7 +253,7 @@ class RoleAgent(nn.Module):
         if self.privileged_dim:
             if privileged is None:  # acting without the simulator's state (evaluation): values unused
                 privileged = z.new_zeros(z.shape[0], self.privileged_dim)
-            parts.append(privileged)
+            parts.append(privileged[..., :self.privileged_dim])
         return self.value_head(torch.cat(parts, dim=-1)).squeeze(-1)
 
     def _heads(self, z: torch.Tensor, generator: torch.Generator | None = None

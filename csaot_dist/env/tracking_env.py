@@ -68,7 +68,9 @@ class TrackingEnv(gym.Env):
         ``target_visible`` bool; ``obstacle_distance`` float, nearest LIDAR hit (m, ``lidar_range`` if
         none; the target counts as an obstacle); ``dynamic_obstacles_in_view`` bool[n], per dynamic
         obstacle (map order), whether the frame shows any of its pixels; ``dynamic_obstacles_bbox``
-        np.float32[4], the normalised box around all their pixels (zeros when none shows); ``collision`` bool; ``target_distance`` float,
+        np.float32[4], the normalised box around all their pixels (zeros when none shows);
+        ``dynamic_obstacles_state`` np.float32[n, 4], each one's x, y, heading (direction of travel) and
+        speed (m/s), privileged; ``collision`` bool; ``target_distance`` float,
         centre to centre (m); ``tracker_pose``, ``target_pose`` np.float32[3] (x, y, yaw),
         privileged, for scripted controllers; ``episode_length`` int; ``cumulative_reward`` float;
         ``reward_terms`` dict of the global reward's components (``track nav move steer diff lost``,
@@ -193,6 +195,7 @@ class TrackingEnv(gym.Env):
             "dynamic_obstacles_in_view": np.array(s.dynamic_in_view, dtype=bool),
             "dynamic_obstacles_bbox": (s.dynamic_bbox.copy() if s.dynamic_bbox is not None
                                        else np.zeros(4, dtype=np.float32)),
+            "dynamic_obstacles_state": np.array(s.dynamic_state, dtype=np.float32).reshape(-1, 4),
             "collision": s.collision,
             "target_distance": s.target_distance,
             "lost_steps": self._lost_steps,

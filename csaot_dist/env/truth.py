@@ -14,8 +14,11 @@ from typing import Any
 import numpy as np
 
 TRUTH_DIM = 6  # box x_l, y_l, x_r, y_r (zeros when not visible), visible, nearest-obstacle distance (m)
-PRIVILEGED_DIM = 11
+PRIVILEGED_BASE_DIM = 11  # what a privileged critic reads by default (agents.critic.movers: false)
+MOVER_DIM = 5  # the nearest moving obstacle: position and velocity in the tracker's frame, and whether there is one
+PRIVILEGED_DIM = PRIVILEGED_BASE_DIM + MOVER_DIM  # what fragments carry
 REL_SCALE = 20.0  # metres: relative positions are divided by this (about a map's sight range)
+SPEED_SCALE = 10.0  # m/s: velocities are divided by this
 
 
 def truth_vector(info: dict[str, Any]) -> np.ndarray:
@@ -27,16 +30,27 @@ def truth_vector(info: dict[str, Any]) -> np.ndarray:
 
 
 def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_length: int) -> np.ndarray:
-    """float32 [11]: the target's position in the tracker's frame (x ahead, y left, / 20 m), sin and cos
+    """float32 [16]: the target's position in the tracker's frame (x ahead, y left, / 20 m), sin and cos
     of its heading relative to the tracker, visibility, true box, obstacle distance / range, and the
-    episode's progress (steps so far / max EL: the time left decides how much return is left)."""
+    episode's progress (steps so far / max EL: the time left decides how much return is left); then the
+    nearest moving obstacle (centre to centre): its position (/ 20 m) and velocity (/ 10 m/s) in the
+    tracker's frame and 1, or zeros where the map has none (``info["dynamic_obstacles_state"]`` absent
+    or empty). A critic reads the first 11 only unless ``agents.critic.movers``."""
     x, y, yaw = (float(v) for v in info["tracker_pose"])
     tx, ty, tyaw = (float(v) for v in info["target_pose"])
     c, s = math.cos(yaw), math.sin(yaw)
     dx, dy = tx - x, ty - y
     rel = math.remainder(tyaw - yaw, math.tau)
     t = truth_vector(info)
+    mover = [0.0] * MOVER_DIM
+    movers = np.asarray(info.get("dynamic_obstacles_state", ()), np.float64).reshape(-1, 4)
+    if len(movers):
+        k = int(np.argmin(np.hypot(movers[:, 0] - x, movers[:, 1] - y)))
+        mx, my, heading, speed = movers[k]
+        vx, vy = speed * math.cos(heading), speed * math.sin(heading)
+        mover = [(c * (mx - x) + s * (my - y)) / REL_SCALE, (-s * (mx - x) + c * (my - y)) / REL_SCALE,
+                 (c * vx + s * vy) / SPEED_SCALE, (-s * vx + c * vy) / SPEED_SCALE, 1.0]
     return np.array([
         (c * dx + s * dy) / REL_SCALE, (-s * dx + c * dy) / REL_SCALE, math.sin(rel), math.cos(rel),
-        t[4], *t[:4], t[5] / lidar_range, float(info["episode_length"]) / max(1, max_episode_length),
+        t[4], *t[:4], t[5] / lidar_range, float(info["episode_length"]) / max(1, max_episode_length), *mover,
     ], np.float32)

@@ -57,6 +57,7 @@ class Sensed:
     # Per dynamic obstacle (map order): whether any of its pixels is in the frame (the segmentation mask).
     dynamic_in_view: tuple[bool, ...] = ()
     dynamic_bbox: np.ndarray | None = None  # normalised box around every dynamic obstacle's pixels, None if none
+    dynamic_state: tuple[tuple[float, float, float, float], ...] = ()  # per dynamic obstacle: x, y, heading, speed
 
     @property
     def target_distance(self) -> float:
@@ -323,7 +324,7 @@ class World:
         self.timings["render_s"] += t1 - t0
         self.timings["lidar_s"] += time.perf_counter() - t1
         return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed, in_view,
-                      dynamic_bbox)
+                      dynamic_bbox, tuple((*o.pose(), o.speed) for o in self.dynamic))
 
     def render_chase(self) -> np.ndarray:
         """A third-person view from behind and above the tracker."""
