@@ -298,6 +298,7 @@ _BENCHES = {
     "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
     "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
+    "teacher": ("bench_teacher.py", "The corner teacher's act() on recorded states, optionally against a git revision."),
     "memory": ("bench_memory.py", "Leak check: resident memory of a finished run's workers and learners over time."),
     "profile": ("profile_system.py", "cProfile of a rollout worker and a learner, time by bucket."),
     "ablations": ("ablations.py", "CSAOT with MoP, gate, task rewards or LSTM changed: train and test, 3 seeds."),

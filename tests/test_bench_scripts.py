@@ -222,3 +222,19 @@ def test_bench_memory_reports_growth_after_the_first_minute_and_flags_a_leak(mlf
     assert bench_memory.main(["--uri", mlflow_store, "--run", run(660.0)]) == 1  # +10 %: flagged
     assert "LEAK?" in capsys.readouterr().out
     assert bench_memory.main(["--uri", mlflow_store, "--run", "0" * 32]) == 2
+
+
+def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
+    """Against HEAD the working tree's CornerFollower (the same file in a clean checkout) gives the same actions."""
+    import subprocess
+
+    import bench_teacher
+
+    if subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", "HEAD:csaot_dist/env/scripted.py"]).returncode:
+        pytest.skip("not a git checkout with history")
+    bench_teacher.main(["--episodes", "1", "--repeats", "1", "--against", "HEAD"])
+    out = capsys.readouterr().out
+    assert "| now |" in out and "| HEAD |" in out
+    dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env/scripted.py"]).returncode
+    if not dirty:
+        assert "actions differ on 0 of" in out
