@@ -17,7 +17,7 @@ from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, PretrainedEncoder, loa
 from csaot_dist.config import ConfigError, config_from_dict, load_config
 from csaot_dist.env.spaces import ROLES
 from csaot_dist.pretrain import DATA_SEED_OFFSET, PretrainConfig, load_pretrain_config
-from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, LABELS, MOVER_BOX, MOVER_VISIBLE, VISIBLE, generate
+from csaot_dist.pretrain.data import BOX, CENTRE, DISTANCE, LABELS, MOVER_BOX, MOVER_VISIBLE, ROAD, VISIBLE, generate
 from csaot_dist.pretrain.train import fit, save_weights
 
 REPO = Path(__file__).resolve().parent.parent
@@ -68,6 +68,12 @@ def test_data_labels_are_consistent(tiny) -> None:
     assert movers.any() and (~movers).any()
     assert np.all((mbox[movers, 2] > mbox[movers, 0]) & (mbox[movers, 3] > mbox[movers, 1]))
     assert np.all(mbox[~movers] == 0)
+    road = data.labels[:, ROAD]  # (sin, cos) pairs of the route's heading 8 and 16 m ahead, relative to the tracker's
+    np.testing.assert_allclose(road[:, 0] ** 2 + road[:, 1] ** 2, 1.0, atol=1e-5)
+    np.testing.assert_allclose(road[:, 2] ** 2 + road[:, 3] ** 2, 1.0, atol=1e-5)
+    first = data.episode == 0  # episode 0 starts on SingleTurn's first straight, facing along it
+    assert data.episode_maps[0] == "SingleTurn" and road[first][0, 1] > 0.95
+    assert (road[:, 1] < 0.7).any()  # and some frames see a bend ahead
     assert data.seeds == [cfg.seed + i for i in range(len(data.seeds))] and set(data.episode) == set(range(len(data.seeds)))
     assert set(data.episode_maps) >= {"SingleTurn", "Complex"} and list(data.map_seeds.values()) == [cfg.seed]
 
@@ -278,7 +284,7 @@ def test_autoencoder_kind_serves_the_paper_method_and_refuses_a_supervised_file(
         load_config(None, ["agents.encoder.kind=autoencoder"])
 
 
-def test_mover_heads_learn_from_their_labels_and_are_left_out_of_the_encoder(tiny, tmp_path: Path) -> None:
+def test_mover_and_road_heads_learn_from_their_labels_and_are_left_out_of_the_encoder(tiny, tmp_path: Path) -> None:
     """mover_weight > 0 adds the moving-obstacle heads: they train on their labels (a loss that falls),
     report held-out metrics, and the agents load the encoder alone from the file."""
     cfg, data = tiny
@@ -291,10 +297,17 @@ def test_mover_heads_learn_from_their_labels_and_are_left_out_of_the_encoder(tin
                                                              "feature_dim": "16"})
     assert load_pretrained_encoder(path, SIZE).fc.out_features == 16
     plain, _ = fit(cfg.model_copy(update={"mover_weight": 0.0, "epochs": 1}), data)
-    assert "mover_box" not in plain.heads
+    assert "mover_box" not in plain.heads and "road" not in plain.heads
+    rows.clear()
+    road, held = fit(cfg.model_copy(update={"mover_weight": 0.0, "road_weight": 1.0}), data, log=lambda row, step: rows.append(row))
+    assert "road" in road.heads and "road_r2" in held and rows[-1]["pretrain/road"] < rows[0]["pretrain/road"]
 
 
 def test_mover_heads_need_the_supervised_objective() -> None:
     with pytest.raises(Exception, match="mover_weight"):
         PretrainConfig(**TINY, mover_weight=1.0, objective="reconstruction")
+    with pytest.raises(Exception, match="road_weight"):
+        PretrainConfig(**TINY, road_weight=1.0, objective="reconstruction")
     assert load_pretrain_config(REPO / "configs" / "pretrain_movers.yaml").mover_weight > 0
+    scene = load_pretrain_config(REPO / "configs" / "pretrain_scene.yaml")
+    assert scene.mover_weight > 0 and scene.road_weight > 0

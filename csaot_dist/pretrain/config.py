@@ -41,6 +41,10 @@ class PretrainConfig(_Section):
         0.0, ge=0, description="Weight of two more heads (supervised objective): the box around the moving obstacles' "
         "pixels (smooth L1 x box_weight, frames that show one) and their visibility (BCE). 0: no such heads. "
         "Beyond the paper: features that carry what crosses the road (configs/pretrain_movers.yaml).")
+    road_weight: float = Field(
+        0.0, ge=0, description="Weight of a head on the road ahead (supervised objective): sine and cosine of the route's "
+        "heading 8 and 16 m on, relative to the tracker's (MSE). 0: no such head. Beyond the paper: features that "
+        "show a corner coming (configs/pretrain_scene.yaml).")
     objective: Literal["supervised", "reconstruction"] = Field(
         "supervised", description="supervised: the encoder learns the frames' labels (box, centre, visibility, "
         "distance; agents.encoder.kind=pretrained, -gt methods). reconstruction: an autoencoder learns the frames "
@@ -73,9 +77,10 @@ class PretrainConfig(_Section):
             raise ValueError(f"procedural_difficulty {self.procedural_difficulty} must be (lo, hi) with 0 <= lo <= hi <= 1")
         if not self.maps and not self.n_procedural:
             raise ValueError("no maps: give maps or n_procedural > 0")
-        if self.mover_weight > 0 and self.objective != "supervised":
-            raise ValueError(f"mover_weight {self.mover_weight}: the moving-obstacle heads are supervised; "
-                             "objective reconstruction uses no labels (set mover_weight: 0)")
+        for name in ("mover_weight", "road_weight"):
+            if getattr(self, name) > 0 and self.objective != "supervised":
+                raise ValueError(f"{name} {getattr(self, name)}: its heads are supervised; objective reconstruction "
+                                 f"uses no labels (set {name}: 0)")
         return self
 
 

@@ -6,8 +6,10 @@ action segments, and sometimes a late start, so the frames cover a tracked, a pa
 target. Every frame (from reset on) is labelled from the same step's ``info``:
 
     box (x_l, y_l, x_r, y_r; zeros when not visible), centre (2; zeros when not visible),
-    visible (0/1), nearest obstacle distance / lidar_range (clipped to [0, 1]), and the box around
-    the moving obstacles' pixels (4; zeros when none shows) with its visibility (0/1).
+    visible (0/1), nearest obstacle distance / lidar_range (clipped to [0, 1]), the box around
+    the moving obstacles' pixels (4; zeros when none shows) with its visibility (0/1), and the road
+    ahead: sine and cosine of the target route's heading 8 m and 16 m further along it than the point
+    nearest the tracker, relative to the tracker's heading (4; how the road bends ahead).
 
 Episode i runs on map ``i mod len(maps)`` with reset seed ``cfg.seed + i`` (``DATA_SEED_OFFSET``);
 generation stops at the frames budget, cutting the last episode, so the data set depends on the
@@ -17,6 +19,7 @@ config only, not on the number of worker processes.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 from collections import deque
 from collections.abc import Callable
@@ -33,9 +36,12 @@ from csaot_dist.pretrain.config import PretrainConfig
 log = logging.getLogger(__name__)
 
 LABELS = ("x_l", "y_l", "x_r", "y_r", "centre_x", "centre_y", "visible", "distance",
-          "mover_x_l", "mover_y_l", "mover_x_r", "mover_y_r", "mover_visible")
+          "mover_x_l", "mover_y_l", "mover_x_r", "mover_y_r", "mover_visible",
+          "road_sin_8", "road_cos_8", "road_sin_16", "road_cos_16")
 BOX, CENTRE, VISIBLE, DISTANCE = slice(0, 4), slice(4, 6), 6, 7
 MOVER_BOX, MOVER_VISIBLE = slice(8, 12), 12
+ROAD = slice(13, 17)
+ROAD_AHEAD = (8.0, 16.0)  # metres along the route beyond the tracker's nearest point
 
 
 @dataclass
@@ -91,7 +97,20 @@ def run_episode(env: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
     p_random = float(rng.choice([0.0, 0.08, 0.2]))  # chance per step that a random segment starts
     wait = int(rng.integers(1, 6)) if rng.random() < 0.25 else 0  # steps standing still at the start
     lidar_range = env.config.lidar_range
+    route = env.map_spec.target_path()
+    segment: list[int | None] = [None]  # the tracker's progress along the route, advanced like a follower's
     frames, labels = [], []
+
+    def road_ahead(info: dict[str, Any]) -> list[float]:
+        x, y, yaw = (float(v) for v in info["tracker_pose"])
+        if segment[0] is None:
+            segment[0] = route.nearest_segment(x, y)
+        segment[0], s = route.advance(segment[0], x, y)
+        out = []
+        for ahead in ROAD_AHEAD:
+            d = math.remainder(route.heading_at(s + ahead) - yaw, math.tau)
+            out += [math.sin(d), math.cos(d)]
+        return out
 
     def record(obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
         row = np.zeros(len(LABELS), np.float32)
@@ -101,6 +120,7 @@ def run_episode(env: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
         row[DISTANCE] = min(float(info["obstacle_distance"]) / lidar_range, 1.0)
         if np.any(info["dynamic_obstacles_in_view"]):
             row[MOVER_BOX], row[MOVER_VISIBLE] = np.asarray(info["dynamic_obstacles_bbox"], np.float32), 1.0
+        row[ROAD] = road_ahead(info)
         frames.append(np.asarray(obs["frame"], np.uint8))
         labels.append(row)
 

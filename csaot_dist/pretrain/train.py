@@ -36,23 +36,26 @@ from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder, _to_float
 from csaot_dist.config import EnvConfig
 from csaot_dist.env.rewards import iou
 from csaot_dist.pretrain.config import PretrainConfig
-from csaot_dist.pretrain.data import (BOX, CENTRE, DISTANCE, MOVER_BOX, MOVER_VISIBLE, VISIBLE, Dataset, generate,
-                                      map_sources)
+from csaot_dist.pretrain.data import (BOX, CENTRE, DISTANCE, MOVER_BOX, MOVER_VISIBLE, ROAD, VISIBLE, Dataset,
+                                      generate, map_sources)
 
 LIDAR_RANGE = float(EnvConfig.model_fields["lidar_range"].default)  # the data's distance label is divided by it
 
 
 class PretrainModel(nn.Module):
     """The agents' ``ConvEncoder`` with linear heads; ``movers``: also the moving obstacles' box and
-    visibility (``mover_weight`` > 0), so that the features carry what crosses the road."""
+    visibility (``mover_weight`` > 0), so that the features carry what crosses the road; ``road``: also
+    the road's bend ahead (``road_weight`` > 0), what a driver reads to slow down before a corner."""
 
-    def __init__(self, frame_size: tuple[int, int], feature_dim: int, movers: bool = False):
+    def __init__(self, frame_size: tuple[int, int], feature_dim: int, movers: bool = False, road: bool = False):
         super().__init__()
         self.encoder = ConvEncoder(frame_size, feature_dim)
         heads = {"box": nn.Linear(feature_dim, 4), "centre": nn.Linear(feature_dim, 2),
                  "visible": nn.Linear(feature_dim, 1), "distance": nn.Linear(feature_dim, 1)}
         if movers:
             heads.update(mover_box=nn.Linear(feature_dim, 4), mover_visible=nn.Linear(feature_dim, 1))
+        if road:
+            heads["road"] = nn.Linear(feature_dim, 4)
         self.heads = nn.ModuleDict(heads)
 
     def forward(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -146,6 +149,8 @@ def losses(out: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, torch.Ten
         mm = mv > 0.5
         parts["mover_box"] = F.smooth_l1_loss(out["mover_box"][mm], y[mm, MOVER_BOX], beta=0.02) if mm.any() else zero
         parts["mover_visible"] = F.binary_cross_entropy_with_logits(out["mover_visible"][:, 0], mv)
+    if "road" in out:
+        parts["road"] = F.mse_loss(out["road"], y[:, ROAD])
     return parts
 
 
@@ -153,6 +158,8 @@ def total_loss(cfg: PretrainConfig, parts: dict[str, torch.Tensor]) -> torch.Ten
     loss = cfg.box_weight * (parts["box"] + parts["centre"]) + parts["visible"] + parts["distance"]
     if "mover_box" in parts:
         loss = loss + cfg.mover_weight * (cfg.box_weight * parts["mover_box"] + parts["mover_visible"])
+    if "road" in parts:
+        loss = loss + cfg.road_weight * parts["road"]
     return loss
 
 
@@ -194,6 +201,9 @@ def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LID
             out["mover_balanced_accuracy"] = float(0.5 * (np.mean(said[mv]) + np.mean(~said[~mv])))
             mbox = np.clip(pred["mover_box"], 0.0, 1.0)
             out["mover_iou"] = float(np.mean([iou(b, t) for b, t in zip(mbox[mv], y[mv, MOVER_BOX])]))
+    if "road" in pred:  # how much of the road's bend the head explains (R² of each label, averaged)
+        r = y[:, ROAD]
+        out["road_r2"] = float(np.mean(1.0 - ((pred["road"] - r) ** 2).sum(0) / np.maximum(((r - r.mean(0)) ** 2).sum(0), 1e-12)))
     if vis.any():
         out["iou"] = float(np.mean([iou(b, t) for b, t in zip(box[vis], y[vis, BOX])]))
         out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
@@ -241,7 +251,7 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
     train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
     frames = torch.from_numpy(data.frames)
     labels = torch.from_numpy(data.labels)
-    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim, movers=cfg.mover_weight > 0)
+    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim, movers=cfg.mover_weight > 0, road=cfg.road_weight > 0)
     vis_train = data.labels[train_idx, VISIBLE] > 0.5
     mean_box = data.labels[train_idx][vis_train, BOX].mean(axis=0) if vis_train.any() else np.zeros(4, np.float32)
     with torch.no_grad():  # start the regression heads at the training means
@@ -393,6 +403,7 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
             "schema": PRETRAINED_SCHEMA,
             "objective": cfg.objective,
             "mover_weight": str(cfg.mover_weight),
+            "road_weight": str(cfg.road_weight),
             "frame_size": json.dumps(list(cfg.frame_size)),
             "feature_dim": str(cfg.feature_dim),
             "data_seeds": json.dumps(seeds),
