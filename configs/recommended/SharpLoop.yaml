@@ -5,6 +5,8 @@
 # tracks 20/20 randomised SharpLoop test episodes; the student reads only the paper's observations) and
 # DAgger's beta (agents.teacher.drive): half the training episodes are driven by the teacher at first
 # (imitated, never PPO's samples), none from 120k env steps on. Trained for the issue's 30 minutes.
+# navigation_margin 0.1: navigation's Beta spans +-0.6 (the env clips to +-0.5), so its mean can reach the
+# teacher's full lock and full braking at the 120-degree corners (35.3 -> 38.2 of 45 on seed 0).
 # Figures and the command that produced them: docs/results.md ("The turns").
 env:
   map: SharpLoop
@@ -19,6 +21,7 @@ agents:
   # A constant weight: with it falling to 0 over 40k steps (plain PPO after) the same run reached EL 10.6.
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
             drive_decay_steps: 120000}
+  navigation_margin: 0.1
   mlp_hidden: 64
   lstm_hidden: 64
 ppo:
