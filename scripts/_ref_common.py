@@ -23,7 +23,12 @@ class FrameOnly(gym.ObservationWrapper):
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(h, w, c), dtype=np.float32)
 
     def observation(self, observation: dict) -> np.ndarray:
-        return np.asarray(observation["frame"], dtype=np.float32) * np.float32(1.0 / 255.0)
+        return frame_only(observation)
+
+
+def frame_only(observation: dict) -> np.ndarray:
+    """TrackingEnv's observation as the references see it: the uint8 frame as float32 in [0, 1]."""
+    return np.asarray(observation["frame"], dtype=np.float32) * np.float32(1.0 / 255.0)
 
 
 def make_tracking_env(map_name: str = "SingleTurn", frame: tuple[int, int] = (64, 64)) -> gym.Env:
@@ -87,7 +92,7 @@ def rllib_multi_agent_env_creator(env_config: dict):
 
         @staticmethod
         def _frames(obs: dict) -> dict:
-            return {r: np.asarray(o["frame"], np.float32) * np.float32(1.0 / 255.0) for r, o in obs.items()}
+            return {r: frame_only(o) for r, o in obs.items()}
 
         def reset(self, *, seed=None, options=None):
             obs, _ = self.par.reset(seed=seed, options=options)

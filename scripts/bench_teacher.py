@@ -33,7 +33,7 @@ def record(episodes: int) -> list[tuple[str, list]]:
     from csaot_dist.env.scripted import FollowTarget
     from csaot_dist.evaluate.evaluate import episode_seed
 
-    rand = EpisodeRandomization(target_speed=0.2, start_along=2.0, start_across=0.5, obstacle_phase=True)
+    rand = EpisodeRandomization.evaluation()  # csaot eval's test setting
     cases = []
     for m in MAPS:
         env = gym.make("csaot/Tracking-v0", map=m, frame_size=(64, 64), randomize=rand.model_dump())
