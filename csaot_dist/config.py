@@ -206,6 +206,11 @@ class TeacherConfig(_Section):
         "imitation and value regression only, never by PPO. 0: the student always drives.")
     drive_decay_steps: int | None = Field(
         None, ge=1, description="Env steps of learner data over which β falls linearly to 0 (None: constant).")
+    mover_weight: float = Field(
+        0.0, ge=0, description="Extra weight of the imitation term on steps with a moving obstacle's centre within "
+        "mover_radius of the tracker's (read from the privileged state): the term becomes a weighted mean with "
+        "weights 1 + mover_weight there, 1 elsewhere. The teacher's evasions are rare; 0: a plain mean.")
+    mover_radius: float = Field(10.0, gt=0, description="Metres: what counts as near for mover_weight.")
 
     @model_validator(mode="after")
     def _drive_needs_teacher(self) -> "TeacherConfig":

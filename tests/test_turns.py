@@ -327,3 +327,42 @@ def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
     for role in ("detection", "movement", "obstacle"):
         np.testing.assert_array_equal(agents[role].action_high, action_space(role, csaot.env.lidar_range).high)
     np.testing.assert_allclose(agents["navigation"].action_high, [0.6, 0.6])
+
+
+def test_imitation_weights_by_hand() -> None:
+    from csaot_dist.env.truth import PRIVILEGED_DIM
+    from csaot_dist.ppo.learner import imitation_weights
+
+    priv = torch.zeros(4, PRIVILEGED_DIM)
+    priv[0, 11:16] = torch.tensor([0.3, 0.4, 0.0, 0.0, 1.0])  # (6 m, 8 m): 10 m away, not within 10
+    priv[1, 11:16] = torch.tensor([0.15, -0.2, 0.5, 0.0, 1.0])  # 5 m away: near
+    priv[2, 11:16] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0])  # no mover on this map
+    priv[3, 11:16] = torch.tensor([-0.1, 0.0, 0.0, 0.0, 1.0])  # 2 m behind: near
+    assert imitation_weights(priv, 4.0, 10.0).tolist() == [1.0, 5.0, 1.0, 5.0]
+    assert imitation_weights(priv, 4.0, 10.5).tolist() == [5.0, 5.0, 1.0, 5.0]
+
+
+def test_mover_weight_makes_imitation_a_weighted_mean() -> None:
+    """One epoch, one minibatch: the reported imitation loss is that of the weights before the step, so it
+    must equal the weighted mean computed here from the agent's own means."""
+    teacher = {"enabled": True, "coef": 1.0, "decay_steps": None, "mover_weight": 3.0, "mover_radius": 8.0}
+    cfg = _single_gt(teacher, target_kl=None, epochs=1, minibatches=1)
+    learner = PPOLearner("navigation", cfg)
+    frags = _labelled(cfg, 2, (0.3, -0.35))
+    rng = np.random.default_rng(0)
+    for f in frags:
+        f.privileged[:, 11:16] = 0.0
+        near = rng.random(f.length) < 0.3
+        f.privileged[near, 11:16] = [0.1, 0.1, 0.0, 0.0, 1.0]  # 2.8 m away
+        f.teacher[:] = rng.uniform(-0.5, 0.5, f.teacher.shape)
+    num = den = 0.0
+    for f in frags:
+        err = (((_mean_action(learner, f) - f.teacher) / 0.5) ** 2).sum(-1)
+        w = np.where(f.privileged[:, 15] > 0.5, 4.0, 1.0)
+        num, den = num + float((w * err).sum()), den + float(w.sum())
+    m = learner.update(frags)
+    assert m["teacher_loss"] == pytest.approx(num / den, rel=1e-5)
+    near_share = np.mean(np.concatenate([f.privileged[:, 15] for f in frags]))
+    assert m["teacher_near_mover"] == pytest.approx(near_share)
+    plain = PPOLearner("navigation", _single_gt({**teacher, "mover_weight": 0.0}, target_kl=None, epochs=1, minibatches=1))
+    assert "teacher_near_mover" not in plain.update(frags)

@@ -53,6 +53,7 @@ from torch import nn
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.config import Config
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
+from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, REL_SCALE
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.gae import gae
@@ -129,6 +130,16 @@ def linear_schedule(start: float, end: float, steps: int | None, t: int) -> floa
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1)
+
+
+def imitation_weights(privileged: torch.Tensor, weight: float, radius: float) -> torch.Tensor:
+    """Per-step weights of the imitation term (``agents.teacher.mover_weight``): 1, plus ``weight`` where a
+    moving obstacle's centre is within ``radius`` m of the tracker's (privileged [..., 16], see env/truth.py).
+    The evasions that a teacher makes near movers are a few per cent of the steps, so a plain mean lets
+    the plain tracking of all other steps decide the fit."""
+    mover = privileged[..., PRIVILEGED_BASE_DIM:PRIVILEGED_BASE_DIM + MOVER_DIM]
+    near = (mover[..., 4] > 0.5) & (torch.hypot(mover[..., 0], mover[..., 1]) * REL_SCALE < radius)
+    return 1.0 + weight * near.to(privileged.dtype)
 
 
 def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -351,7 +362,14 @@ class PPOLearner:
         if self.teacher_on:
             # Imitation of the teacher's labels on the student's own states (agents.teacher).
             err = (((out.mean - batch.teacher[idx]) / NAV_BOUND) ** 2).sum(-1)
-            imitation = _masked_mean(err, value_mask)
+            t = self.cfg.agents.teacher
+            weights = None
+            if t.mover_weight > 0:
+                # A weighted mean: the term's scale (coef) stays; its weight moves to the steps near movers.
+                weights = imitation_weights(batch.privileged[idx], t.mover_weight, t.mover_radius)
+                imitation = _masked_mean(err, value_mask * weights)
+            else:
+                imitation = _masked_mean(err, value_mask)
             coef = self.teacher_coef
             loss = loss + coef * imitation
             with torch.no_grad():
@@ -359,6 +377,8 @@ class PPOLearner:
                 teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef,
                            "teacher_steer_agreement": _masked_mean((steer_gap < 0.1).float(), value_mask).item(),
                            "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item()}
+                if weights is not None:
+                    teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
         with torch.no_grad():
             parts = {**teacher, **agac, "entropy_coef": entropy_coef,
                 "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
