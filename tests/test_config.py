@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 
 from csaot_dist.config import Config, ConfigError, apply_overrides, load_config
@@ -57,9 +59,18 @@ def test_missing_file_and_non_mapping(tmp_path):
 
 @pytest.mark.parametrize("name", ["smoke", "csaot_single_turn", "single_complex", "paper/csaot", "paper/single"])
 def test_shipped_configs_load(name):
-    from pathlib import Path
-
     path = Path(__file__).resolve().parent.parent / "configs" / f"{name}.yaml"
     if not path.is_file():
         pytest.fail(f"shipped config {path} missing")
     load_config(path)
+
+
+_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+@pytest.mark.parametrize("path", sorted([*(_CONFIGS / "recommended").glob("*.yaml"), *(_CONFIGS / "studies").glob("*.yaml")]),
+                         ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_every_recommended_and_study_config_loads(path):
+    cfg = load_config(path)
+    if cfg.agents.encoder.weights_path is not None:  # a shipped encoder, resolved against the YAML's folder
+        assert Path(cfg.agents.encoder.weights_path).is_file(), cfg.agents.encoder.weights_path
