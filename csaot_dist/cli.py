@@ -295,6 +295,7 @@ _BENCHES = {
     "agents": ("bench_agents.py", "Per-step inference time of the role agents."),
     "learner": ("bench_learner.py", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
     "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
+    "wire": ("bench_wire.py", "Bytes on the wire per env step: whole fragments, shared observations, compressed frames."),
     "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
     "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),

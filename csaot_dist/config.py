@@ -370,6 +370,10 @@ class RuntimeConfig(_Section):
         True, description="With one frozen encoder shared by every role (agents.encoder freeze), fragments carry its "
         "features of each frame (0.5 KB a step) instead of the pixels (12 KB at 64x64); the learners read them as "
         "they are. Off: the frames travel (e.g. to inspect them).")
+    share_observations: bool = Field(
+        True, description="Each env window's observations (frames or features, and their ground truth) travel once "
+        "per worker on traj/obs/{worker}, not once in every role's fragment; the learners join them back. Off: "
+        "every role's fragment carries its own copy (4x the frames' bytes with CSAOT's four roles).")
     num_workers: int | None = Field(None, ge=1, description="Rollout workers; default fills the machine's cores.")
     envs_per_worker: int = Field(
         4, ge=1, le=64,

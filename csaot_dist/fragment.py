@@ -9,10 +9,19 @@ learner's parameter version travels with the data so policy lag is measured, not
 
 Arrays only; ``to_arrays``/``from_arrays`` map it to the flat ``dict[str, np.ndarray]`` that the
 transport codec writes as safetensors. ``validate`` checks shapes and dtypes of untrusted input.
+
+Every role's fragment of one env window holds the same observations (``SHARED``: the frames or the
+frozen encoder's features, their ground truth, the episode boundaries). On the wire a worker sends them once per window
+(``observations_payload``, kind ``observations``) and each role's fragment without them, naming the
+window (``stripped_payload``: meta ``obs_ref``); a learner joins the two (``join``) before validating.
+The observations message carries the frames zlib-compressed (level 1): rendered 64x64 scenes shrink
+10-40x for ~0.07 ms a frame (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import math
+import zlib
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -21,6 +30,12 @@ from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
 SCHEMA_VERSION = "6"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
+
+
+# The arrays that every role's fragment of one env window holds alike: the observations, their ground
+# truth, the episode boundaries and the teacher's labels (what differs: the role's actions, values, rewards).
+SHARED = ("frame", "features", "vec", "truth", "privileged", "done", "terminated", "start", "episode_id", "teacher",
+          "teacher_drove")
 
 
 class FragmentError(ValueError):
@@ -80,6 +95,8 @@ class Fragment:
     def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> "Fragment":
         if meta.get("schema") != SCHEMA_VERSION or meta.get("kind") != "fragment":
             raise FragmentError(f"not a fragment of schema {SCHEMA_VERSION}: {meta.get('kind')!r}/{meta.get('schema')!r}")
+        if "obs_ref" in meta:
+            raise FragmentError("a fragment sent without its observations (obs_ref): join it with them first")
         names = [f.name for f in fields(cls) if f.name not in cls._META]
         missing = [n for n in names if n not in arrays]
         unknown = [n for n in arrays if n not in names]
@@ -143,3 +160,69 @@ class Fragment:
             raise FragmentError(f"extra: expected dim {extra_dim}, got {self.extra.shape[1]}")
         if state_dim is not None and self.h0.shape[0] != state_dim:
             raise FragmentError(f"h0: expected size {state_dim}, got {self.h0.shape[0]}")
+
+
+MAX_FRAMES_BYTES = 1 << 28  # what a compressed frames array may claim to inflate to (a hostile sender's bomb)
+
+
+def observations_payload(frag: Fragment, ref: int, *, compress: bool = True) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The ``SHARED`` arrays of ``frag``'s window, once for all its roles; ``ref`` numbers the window
+    among its worker's (unique per worker incarnation, as ``worker_id`` is). ``compress``: the frames as
+    zlib bytes, their shape in meta ``frame_zlib``."""
+    arrays = {n: np.ascontiguousarray(getattr(frag, n)) for n in SHARED}
+    meta = {"schema": SCHEMA_VERSION, "kind": "observations", "worker_id": frag.worker_id, "obs_ref": str(ref)}
+    if compress and frag.frame.size:
+        arrays["frame"] = np.frombuffer(zlib.compress(arrays["frame"].tobytes(), 1), np.uint8)
+        meta["frame_zlib"] = ",".join(str(d) for d in frag.frame.shape)
+    return arrays, meta
+
+
+def _inflate_frames(data: np.ndarray, shape_text: str) -> np.ndarray:
+    """The uint8 frames of a ``frame_zlib`` array, refusing anything but exactly the declared size."""
+    try:
+        shape = tuple(int(d) for d in shape_text.split(","))
+    except ValueError as e:
+        raise FragmentError(f"frame_zlib shape invalid: {shape_text[:100]!r}") from e
+    n = math.prod(shape)
+    if len(shape) != 4 or min(shape) < 0 or n > MAX_FRAMES_BYTES:
+        raise FragmentError(f"frame_zlib shape invalid: {shape_text[:100]!r} (4 dims, at most {MAX_FRAMES_BYTES} bytes)")
+    if not isinstance(data, np.ndarray) or data.dtype != np.uint8 or data.ndim != 1:
+        raise FragmentError("frame_zlib: the frames must be a 1-d uint8 array of zlib bytes")
+    inflater = zlib.decompressobj()
+    try:
+        raw = inflater.decompress(data.tobytes(), n + 1)  # one byte more than declared reveals a liar
+    except zlib.error as e:
+        raise FragmentError(f"frame_zlib: not zlib data: {e}") from e
+    if len(raw) != n or not inflater.eof:
+        raise FragmentError(f"frame_zlib: inflates to {'more than ' if len(raw) > n else ''}{len(raw)} bytes, "
+                            f"shape {shape} needs {n}")
+    return np.frombuffer(raw, np.uint8).reshape(shape)
+
+
+def stripped_payload(frag: Fragment, ref: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """``frag`` without the ``SHARED`` arrays, naming the window whose observations complete it."""
+    arrays, meta = frag.to_arrays()
+    return {k: v for k, v in arrays.items() if k not in SHARED}, {**meta, "obs_ref": str(ref)}
+
+
+def window_key(meta: dict[str, str]) -> tuple[str, int]:
+    """(worker, window) that a stripped fragment or an observations message names."""
+    try:
+        return str(meta["worker_id"]), int(meta["obs_ref"])
+    except (KeyError, ValueError) as e:
+        raise FragmentError(f"window reference invalid: worker {meta.get('worker_id')!r}, obs_ref {meta.get('obs_ref')!r}") from e
+
+
+def join(own: tuple[dict[str, np.ndarray], dict[str, str]],
+         observations: tuple[dict[str, np.ndarray], dict[str, str]]) -> Fragment:
+    """The whole fragment from a stripped one and its window's observations (validated, as ``from_arrays``)."""
+    (arrays, meta), (obs, obs_meta) = own, observations
+    if obs_meta.get("kind") != "observations" or obs_meta.get("schema") != SCHEMA_VERSION:
+        raise FragmentError(f"not observations of schema {SCHEMA_VERSION}: {obs_meta.get('kind')!r}/{obs_meta.get('schema')!r}")
+    if window_key(meta) != window_key(obs_meta):
+        raise FragmentError(f"observations of window {window_key(obs_meta)} offered to a fragment of {window_key(meta)}")
+    if set(obs) != set(SHARED) or set(arrays) & set(SHARED):
+        raise FragmentError(f"observations must carry exactly {list(SHARED)} (got {sorted(obs)}), the fragment none of them")
+    if "frame_zlib" in obs_meta:
+        obs = {**obs, "frame": _inflate_frames(obs["frame"], obs_meta["frame_zlib"])}
+    return Fragment.from_arrays({**arrays, **obs}, {k: v for k, v in meta.items() if k != "obs_ref"})

@@ -238,3 +238,15 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
     dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env/scripted.py"]).returncode
     if not dirty:
         assert "actions differ on 0 of" in out
+
+
+def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:
+    import bench_wire
+
+    bench_wire.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--maps", "SingleTurn", "--windows", "2",
+                     "--set", "runtime.envs_per_worker=2", "--set", "runtime.fragment_length=8"])
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| SingleTurn"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    whole, shared, zipped = (float(c.replace(",", "")) for c in cells[2:5])
+    assert cells[1] == "frames, 4 roles" and zipped < shared < whole / 3.5
+    assert float(cells[5]) == pytest.approx(zipped / whole, abs=1e-3)

@@ -21,7 +21,7 @@ from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.stats import process_rss_mb
-from csaot_dist.transport import Bus
+from csaot_dist.transport import OBS_ALL, Bus, traj_key
 from csaot_dist.transport.codec import CodecError, parse_fragment
 
 log = logging.getLogger(__name__)
@@ -104,17 +104,18 @@ class RolloutWorker:
                             break
                     if time.monotonic() > deadline:
                         raise TimeoutError(f"worker {self.worker_id}: no weights for role {role!r} after {WEIGHTS_WAIT_S}s")
-            pubs = {r: bus.publisher(f"traj/{r}") for r in sampler.roles}
-            steps_seq = 0
+            share = cfg.runtime.share_observations and len(sampler.roles) > 1
+            steps_seq = windows_sent = 0
             t_start, transport_s, bytes0 = time.perf_counter(), 0.0, bus.bytes_sent
             last_perf = time.monotonic()
             while not self._stop.is_set():
                 batch = sampler.sample()
                 t = time.perf_counter()
-                for frag in batch.fragments:
-                    arrays, meta = frag.to_arrays()
-                    pubs[frag.role].put(arrays, meta)
-                    self.fragments_sent += 1
+                for window in batch.windows:
+                    for key, arrays, meta in msg.window_messages(window, windows_sent, share):
+                        bus.publish(key, arrays, meta)
+                    self.fragments_sent += len(window)
+                    windows_sent += 1
                 for ep in batch.episodes:
                     bus.publish(f"stats/episode/{self.worker_id}", *msg.encode_episode(ep))
                 # Steps are reported only with delivered fragments, so a crash never counts a partial one.
@@ -123,11 +124,13 @@ class RolloutWorker:
                 transport_s += time.perf_counter() - t
                 if time.monotonic() - last_perf > 2.0:
                     wall = time.perf_counter() - t_start
+                    sent = bus.bytes_sent - bytes0
                     perf = {
                         "inference_frac": sampler.timings["inference_s"] / wall,
                         "env_frac": sampler.timings["env_s"] / wall,
                         "transport_frac": transport_s / wall,
-                        "transport_bytes_per_s": (bus.bytes_sent - bytes0) / wall,
+                        "transport_bytes_per_s": sent / wall,
+                        "transport_bytes_per_step": sent / max(1, sampler.steps_done),
                         "steps": float(sampler.steps_done), "env_errors": float(sampler.env_errors),
                         "weights_received": float(sampler.weights_received),
                         "rss_mb": process_rss_mb(),
@@ -203,6 +206,9 @@ class RoleLearner:
                 self.rejected += 1
 
             def on_fragment(m) -> None:
+                if "obs_ref" in m.meta:  # sent without its window's observations: joined with them first
+                    core.add_part(m.arrays, m.meta)
+                    return
                 try:
                     frag = parse_fragment(m)
                 except CodecError as e:
@@ -215,7 +221,11 @@ class RoleLearner:
             bus.queryable(f"weights/{role}", provide)
             weights_pub = bus.publisher(f"weights/{role}")
             weights_pub.put(*current["payload"])
-            bus.subscribe(f"traj/{role}", on_fragment, on_reject=on_reject)
+            def on_observations(m) -> None:
+                core.add_part(m.arrays, m.meta)  # the bus checked the kind; the join checks the rest
+
+            bus.subscribe(traj_key(role), on_fragment, on_reject=on_reject)
+            bus.subscribe(OBS_ALL, on_observations, on_reject=on_reject)
             self._ready.set()
             t0, n_updates = time.perf_counter(), 0
             while not self._stop.is_set():

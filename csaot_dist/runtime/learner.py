@@ -4,6 +4,9 @@ Transport-free, so the serial runner and the Ray learner actor share it. Admissi
 duplicates (same worker incarnation and sequence number) are dropped, fragments more than
 ``max_policy_lag`` versions behind are dropped, and a full queue makes the producer wait up to
 ``put_timeout`` before the fragment is dropped; every drop is counted by reason, never silent.
+Fragments that travelled without their window's observations (``fragment.stripped_payload``) wait in a
+``WindowJoin`` for them (or the observations for the fragment: the two use different keys); the
+oldest of too many waiting is evicted and counted (``unjoined``).
 Checkpoints are written atomically (temp file + rename) every ``checkpoint_every`` updates.
 """
 
@@ -16,17 +19,65 @@ import threading
 import time
 from collections import OrderedDict, deque
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from csaot_dist.config import Config
-from csaot_dist.fragment import Fragment, FragmentError
+from csaot_dist.fragment import Fragment, FragmentError, join, window_key
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.runtime.stats import process_rss_mb
 
 log = logging.getLogger(__name__)
 
 _DEDUP_WINDOW = 100_000  # (worker, seq) pairs remembered
+
+
+Payload = tuple[dict[str, np.ndarray], dict[str, str]]
+
+
+class WindowJoin:
+    """Pairs stripped fragments with their window's observations, whichever arrives first.
+
+    Thread-safe (zenoh delivers the two keys' messages on its own threads). At most ``capacity`` of
+    each kind wait; beyond that the oldest is evicted and ``on_evict`` is called, so a lost partner (a
+    worker that died between its two messages, a learner that subscribed late) costs a count, never
+    unbounded memory."""
+
+    def __init__(self, capacity: int, on_evict: Callable[[], object]) -> None:
+        self.capacity, self.on_evict = capacity, on_evict
+        self._waiting: dict[str, OrderedDict[tuple[str, int], Payload]] = {"fragment": OrderedDict(),
+                                                                             "observations": OrderedDict()}
+        self._lock = threading.Lock()
+
+    def waiting(self) -> int:
+        with self._lock:
+            return sum(len(w) for w in self._waiting.values())
+
+    def offer(self, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> Fragment | None:
+        """The joined fragment once both halves are here, else None; FragmentError for a bad half."""
+        kind = meta.get("kind")
+        if kind not in self._waiting:
+            raise FragmentError(f"expected a stripped fragment or observations, got kind {kind!r}")
+        key = window_key(meta)
+        other = "observations" if kind == "fragment" else "fragment"
+        evicted = 0
+        with self._lock:
+            partner = self._waiting[other].pop(key, None)
+            if partner is None:
+                mine = self._waiting[kind]
+                if key in mine:
+                    raise FragmentError(f"a second {kind} message for window {key}")
+                mine[key] = (arrays, meta)
+                while len(mine) > self.capacity:
+                    mine.popitem(last=False)
+                    evicted += 1
+        for _ in range(evicted):
+            self.on_evict()
+        if partner is None:
+            return None
+        own, obs = ((arrays, meta), partner) if kind == "fragment" else (partner, (arrays, meta))
+        return join(own, obs)
 
 
 def checkpoint_path(cfg: Config, run_id: str, role: str) -> Path:
@@ -46,7 +97,7 @@ class LearnerCore:
             self.learner = PPOLearner(role, cfg, seed=seed)
         self.queue: queue.Queue[Fragment] = queue.Queue(maxsize=cfg.runtime.learner_queue)
         self.put_timeout = put_timeout
-        self.dropped = {"stale": 0, "duplicate": 0, "queue_full": 0, "invalid": 0}
+        self.dropped = {"stale": 0, "duplicate": 0, "queue_full": 0, "invalid": 0, "unjoined": 0}
         self.accepted = 0
         self.updates_since_ckpt = 0
         self._seen: OrderedDict[tuple[str, int], None] = OrderedDict()
@@ -54,6 +105,7 @@ class LearnerCore:
         self.lags: deque[int] = deque(maxlen=10_000)
         self._partial: list[Fragment] = []
         self.update_time_s = 0.0
+        self.windows = WindowJoin(4 * cfg.runtime.learner_queue, lambda: self._drop("unjoined"))
 
     @property
     def version(self) -> int:
@@ -62,6 +114,21 @@ class LearnerCore:
     def _stale(self, frag: Fragment) -> bool:
         return self.learner.version - int(frag.policy_version.min()) > self.cfg.runtime.max_policy_lag
 
+    def _invalid(self, err: Exception, source: str) -> str:
+        reason = self._drop("invalid")
+        if math.log10(self.dropped["invalid"]).is_integer():  # 1st, 10th, 100th...: never a flood
+            log.warning("learner %s rejected fragment #%d from %s: %s", self.role, self.dropped["invalid"], source, err)
+        return reason
+
+    def add_part(self, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> str | None:
+        """Offer half of a fragment sent as two messages (a stripped fragment or its window's
+        observations); the whole one goes through ``add`` once both are here. None: queued or waiting."""
+        try:
+            frag = self.windows.offer(arrays, meta)
+        except FragmentError as e:
+            return self._invalid(e, str(meta.get("worker_id", "?"))[:100])
+        return None if frag is None else self.add(frag)
+
     def add(self, frag: Fragment) -> str | None:
         """Offer a fragment; returns None when queued, else the drop reason (also counted)."""
         agent = self.learner.agent
@@ -69,11 +136,7 @@ class LearnerCore:
             frag.validate(role=self.role, action_dim=agent.action_dim, extra_dim=agent.extra_dim,
                           state_dim=agent.state_dim, frame_shape=(*self.cfg.env.frame_size, 3))
         except FragmentError as e:
-            reason = self._drop("invalid")
-            if math.log10(self.dropped["invalid"]).is_integer():  # 1st, 10th, 100th...: never a flood
-                log.warning("learner %s rejected fragment #%d from %s: %s", self.role, self.dropped["invalid"],
-                            frag.worker_id, e)
-            return reason
+            return self._invalid(e, frag.worker_id)
         key = (frag.worker_id, frag.seq)
         with self._lock:
             duplicate = key in self._seen

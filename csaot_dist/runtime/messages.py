@@ -1,6 +1,6 @@
 """Runtime messages on top of the transport codec's typed helpers (weights, stats).
 
-Keys (relative to ``csaot/{run}/``): ``traj/{role}``, ``weights/{role}``, ``stats/episode/{worker}``,
+Keys (relative to ``csaot/{run}/``): ``traj/{role}``, ``traj/obs/{worker}``, ``weights/{role}``, ``stats/episode/{worker}``,
 ``stats/steps/{worker}``, ``stats/learner/{role}``, ``stats/worker/{worker}``. Stats travel as JSON
 scalars in the safetensors metadata (``kind: stats``); ``source`` says what they are
 (``episode/<worker>``, ``steps/<worker>``, ``learner/<role>``, ``worker/<worker>``). Decoders raise
@@ -14,7 +14,9 @@ import math
 import numpy as np
 import torch
 
+from csaot_dist.fragment import Fragment, observations_payload, stripped_payload
 from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.transport import obs_key, traj_key
 from csaot_dist.transport.codec import CodecError, Message, parse_stats, parse_weights, stats_message, weights_message
 
 MAX_NAME = 200
@@ -34,6 +36,17 @@ def _number(values: dict, name: str, *, integer: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)) or not math.isfinite(v):
         raise CodecError(f"stats value {name!r}: expected a finite {'integer' if integer else 'number'}, got {v!r}")
     return v
+
+
+# ---------------------------------------------------------------------------------- trajectories
+def window_messages(window: list[Fragment], ref: int, share: bool):
+    """(key, arrays, meta) of one env window's messages, in sending order. ``share``: the window's
+    observations once on ``traj/obs/{worker}`` (``ref`` numbers the window), then every role's fragment
+    without them on ``traj/{role}``; else every role's whole fragment."""
+    if not share:
+        return [(traj_key(f.role), *f.to_arrays()) for f in window]
+    return [(obs_key(window[0].worker_id), *observations_payload(window[0], ref)),
+            *((traj_key(f.role), *stripped_payload(f, ref)) for f in window)]
 
 
 # ------------------------------------------------------------------------------------- weights

@@ -80,11 +80,12 @@ class Monitor:
         out.append(("perf/env_steps", float(self.env_steps), now))
         out.append(("perf/episodes", float(self.episodes), now))
         if self.worker_perf:
-            for k in ("inference_frac", "env_frac", "transport_frac", "transport_bytes_per_s", "weights_received",
-                      "env_errors"):
+            for k in ("inference_frac", "env_frac", "transport_frac", "transport_bytes_per_s", "transport_bytes_per_step",
+                      "weights_received", "env_errors"):
                 vals = [p[k] for p in self.worker_perf.values() if k in p]
-                if vals:
-                    out.append((f"perf/worker_{k}", statistics.fmean(vals) if "frac" in k else sum(vals), now))
+                if vals:  # shares and per-step figures are a mean over workers, rates and counts a sum
+                    mean = "frac" in k or k.endswith("per_step")
+                    out.append((f"perf/worker_{k}", statistics.fmean(vals) if mean else sum(vals), now))
             rss = [p["rss_mb"] for p in self.worker_perf.values() if "rss_mb" in p]
             if rss:  # the largest worker: a leak shows there first
                 out.append(("perf/worker_rss_mb_max", max(rss), now))

@@ -29,7 +29,7 @@ from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec, load_map
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
-from csaot_dist.fragment import TEACHER_DIM, Fragment
+from csaot_dist.fragment import SHARED, TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv, train_map_pool
 from csaot_dist.runtime.stats import EpisodeStat
 
@@ -38,9 +38,14 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class SampleBatch:
-    fragments: list[Fragment]
+    # One list per env window: every role's fragment of the same T steps, so of the same observations.
+    windows: list[list[Fragment]]
     episodes: list[EpisodeStat]
     steps: int  # env steps delivered in these fragments (each step counted once, not per role)
+
+    @property
+    def fragments(self) -> list[Fragment]:
+        return [f for window in self.windows for f in window]
 
 
 Teacher = FollowTarget | RouteFollower | CornerFollower
@@ -70,7 +75,8 @@ class _Slot:
         self.ep_len = 0
         self.ep_return = 0.0
         self.role_returns = {r: 0.0 for r in roles}
-        self.buf: dict[str, dict[str, list]] = {}
+        self.buf: dict[str, dict[str, list]] = {}  # per role: what differs between the roles
+        self.obs_buf: dict[str, list] = {}  # fragment.SHARED: what every role's fragment of the window holds
         self.h0: dict[str, np.ndarray] = {}
         self.c0: dict[str, np.ndarray] = {}
         self.pending_out = None  # the act() output for self.obs, computed before the step
@@ -262,42 +268,46 @@ class Sampler:
 
     def _new_buffers(self, slot: _Slot) -> None:
         zero = self.policy.initial_state()
-        slot.buf = {r: {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
-                                          "reward", "done", "terminated", "start", "policy_version", "episode_id",
-                                          "truth", "privileged", "teacher", "teacher_drove", "features")}
+        slot.buf = {r: {k: [] for k in ("extra", "action", "logprob", "logprob_pi", "value", "reward", "policy_version")}
                     for r in self.roles}
+        slot.obs_buf = {k: [] for k in SHARED}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
             slot.h0[r], slot.c0[r] = np.asarray(h, np.float32).copy(), np.asarray(c, np.float32).copy()
 
     def _emit(self, slot: _Slot, bootstrap: dict[str, float]) -> list[Fragment]:
+        """Every role's fragment of the slot's window; what they hold alike (fragment.SHARED) is built
+        once and shared by all of them."""
+        ob = slot.obs_buf
+        n = len(ob["truth"])
+        shared = {
+            "frame": (np.zeros((n, 0, 0, 3), np.uint8) if self.ship_features
+                      else np.stack(ob["frame"]).astype(np.uint8, copy=False)),
+            "features": (np.asarray(ob["features"], np.float32) if self.ship_features else np.zeros((n, 0), np.float32)),
+            "vec": np.asarray(ob["vec"], np.float32),
+            "truth": np.asarray(ob["truth"], np.float32).reshape(-1, TRUTH_DIM),
+            "privileged": np.asarray(ob["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
+            "done": np.asarray(ob["done"], np.bool_),
+            "terminated": np.asarray(ob["terminated"], np.bool_),
+            "start": np.asarray(ob["start"], np.bool_),
+            "episode_id": np.asarray(ob["episode_id"], np.int64),
+            "teacher": np.asarray(ob["teacher"], np.float32).reshape(-1, TEACHER_DIM),
+            "teacher_drove": np.asarray(ob["teacher_drove"], np.bool_),
+        }
         frags = []
         for r in self.roles:
             b = slot.buf[r]
             frags.append(Fragment(
-                role=r, worker_id=self.worker_id, seq=self.seq[r],
-                frame=(np.zeros((len(b["action"]), 0, 0, 3), np.uint8) if self.ship_features
-                       else np.stack(b["frame"]).astype(np.uint8, copy=False)),
-                features=(np.asarray(b["features"], np.float32) if self.ship_features
-                          else np.zeros((len(b["action"]), 0), np.float32)),
-                vec=np.asarray(b["vec"], np.float32),
+                role=r, worker_id=self.worker_id, seq=self.seq[r], **shared,
                 extra=np.asarray(b["extra"], np.float32).reshape(len(b["extra"]), -1),
                 action=np.asarray(b["action"], np.float32),
                 logprob=np.asarray(b["logprob"], np.float32),
                 logprob_pi=np.asarray(b["logprob_pi"], np.float32),
                 value=np.asarray(b["value"], np.float32),
                 reward=np.asarray(b["reward"], np.float32),
-                done=np.asarray(b["done"], np.bool_),
-                terminated=np.asarray(b["terminated"], np.bool_),
-                start=np.asarray(b["start"], np.bool_),
                 h0=slot.h0[r], c0=slot.c0[r],
                 bootstrap_value=np.asarray([bootstrap[r]], np.float32),
                 policy_version=np.asarray(b["policy_version"], np.int64),
-                episode_id=np.asarray(b["episode_id"], np.int64),
-                truth=np.asarray(b["truth"], np.float32).reshape(-1, TRUTH_DIM),
-                privileged=np.asarray(b["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
-                teacher=np.asarray(b["teacher"], np.float32).reshape(-1, TEACHER_DIM),
-                teacher_drove=np.asarray(b["teacher_drove"], np.bool_),
             ))
             self.seq[r] += 1
         return frags
@@ -305,7 +315,7 @@ class Sampler:
     def sample(self) -> SampleBatch:
         """Run every env slot until it completes one fragment; return the fragments and finished episodes."""
         T = self.cfg.runtime.fragment_length
-        fragments: list[Fragment] = []
+        windows: list[list[Fragment]] = []
         episodes: list[EpisodeStat] = []
         steps = 0
         for slot in self.slots:
@@ -325,14 +335,14 @@ class Sampler:
                 out = slot.pending_out
                 if slot.n == T:
                     # This forward pass also chooses the next fragment's first action: keep it pending.
-                    fragments.extend(self._emit(slot, {r: float(out.value[r]) for r in self.roles}))
+                    windows.append(self._emit(slot, {r: float(out.value[r]) for r in self.roles}))
                     steps += T
                     active.remove(slot)
                     continue
                 slot.pending_out = None
                 self._step_slot(slot, out, episodes)
         self.steps_done += steps
-        return SampleBatch(fragments, episodes, steps)
+        return SampleBatch(windows, episodes, steps)
 
     def _step_slot(self, slot: _Slot, out, episodes: list[EpisodeStat]) -> None:
         """Step one env with the chosen actions and append the step to the slot's buffers."""
@@ -355,28 +365,21 @@ class Sampler:
             return
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
-        vec = obs_vector(slot.obs)
-        truth, priv = truth_vector(slot.info), slot.privileged
+        ob = slot.obs_buf
+        ob["features" if self.ship_features else "frame"].append(out.features if self.ship_features else slot.obs["frame"])
+        for k, v in (("vec", obs_vector(slot.obs)), ("truth", truth_vector(slot.info)), ("privileged", slot.privileged),
+                     ("done", done), ("terminated", term), ("start", slot.start), ("episode_id", slot.episode_id),
+                     ("teacher", slot.teacher_action), ("teacher_drove", slot.teacher_drives)):
+            ob[k].append(v)
         for r in self.roles:
             b = slot.buf[r]
-            b["features" if self.ship_features else "frame"].append(
-                out.features if self.ship_features else slot.obs["frame"])
-            b["vec"].append(vec)
             b["extra"].append(out.extra[r])
             b["action"].append(actions[r])
             b["logprob"].append(logprob[r])
             b["logprob_pi"].append(logprob_pi[r])
-            b["truth"].append(truth)
-            b["privileged"].append(priv)
-            b["teacher"].append(slot.teacher_action)
-            b["teacher_drove"].append(slot.teacher_drives)
             b["value"].append(out.value[r])
             b["reward"].append(rewards[r])
-            b["done"].append(done)
-            b["terminated"].append(term)
-            b["start"].append(slot.start)
             b["policy_version"].append(self.versions[r])
-            b["episode_id"].append(slot.episode_id)
             slot.role_returns[r] += rewards[r]
         slot.ep_len += 1
         slot.ep_return += rewards["navigation"]

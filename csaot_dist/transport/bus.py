@@ -14,7 +14,8 @@ connection drops. The price: members cannot talk while the hub (driver) is down.
 
 Keys are always ``csaot/{run}/{key}`` (DESIGN.md "Transport"): the run id scopes everything, so two
 runs on one network never mix. Every received payload is decoded with the size limit and the kind
-the key implies (``traj/`` → fragment, ``weights/`` → weights; ``stats/`` takes any kind); a payload that
+the key implies (``traj/obs/`` → observations, other ``traj/`` → fragment, ``weights/`` → weights; ``stats/``
+takes any kind); a payload that
 fails is counted in ``bus.rejected[key]``, reported to ``on_reject`` and dropped — it never reaches
 the handler nor crashes the receiver. A handler that raises is logged, counted and kept; ``check()``
 re-raises it in the caller's thread.
@@ -48,14 +49,15 @@ from csaot_dist.transport.codec import CodecError, Message, decode, encode
 
 __all__ = [
     "Bus", "BusStats", "HandlerError", "Publisher", "Subscription", "TransportError",
-    "traj_key", "weights_key", "stats_key", "STATS_ALL",
+    "traj_key", "obs_key", "OBS_ALL", "weights_key", "stats_key", "STATS_ALL",
 ]
 
 log = logging.getLogger(__name__)
 
 _PART = re.compile(r"[A-Za-z0-9_.:+=,-]+")  # no zenoh specials (* $ # ? /), no '@' (admin/verbatim chunks)
-# The one message kind each key family carries; stats/** is a namespace of several kinds.
-_KIND_OF_KEY = {"traj": "fragment", "weights": "weights"}
+# The one message kind each key family carries (the longest matching prefix decides); stats/** is a
+# namespace of several kinds.
+_KIND_OF_KEY = {"traj": "fragment", "traj/obs": "observations", "weights": "weights"}
 _BLOCK_WAIT_US = 120_000_000  # 2 min before zenoh gives up on a blocked link (its default: 5 s)
 # zenoh reassembles a message before handing it over; cap that at our limit plus framing headroom so
 # a hostile sender cannot make a receiver buffer zenoh's default of 1 GiB. Payloads between the two
@@ -79,6 +81,14 @@ def traj_key(role: str) -> str:
     return f"traj/{role}"
 
 
+def obs_key(worker_id: str) -> str:
+    """A worker's observations, sent once per env window for all its roles' fragments (``OBS_ALL``)."""
+    return f"traj/obs/{worker_id}"
+
+
+OBS_ALL = "traj/obs/*"
+
+
 def weights_key(role: str) -> str:
     return f"weights/{role}"
 
@@ -95,6 +105,15 @@ def _check_part(part: str, what: str) -> str:
         raise ValueError(f"invalid {what} {part!r}: must be non-empty and use only letters, digits and "
                          "_ . : + = , - (no '*', '$', '/', '#', '?', '@' or spaces)")
     return part
+
+
+def _kind_of_key(key: str) -> str | None:
+    """The message kind that ``key`` carries (``_KIND_OF_KEY``), or None where several may."""
+    parts = key.split("/")
+    for n in range(len(parts), 0, -1):
+        if (kind := _KIND_OF_KEY.get("/".join(parts[:n]))) is not None:
+            return kind
+    return None
 
 
 def _check_key(key: str, *, pattern: bool = False) -> str:
@@ -327,7 +346,7 @@ class Bus:
         self._check_usable()
         _check_key(key, pattern=True)
         sub = Subscription(key)
-        kind = _KIND_OF_KEY.get(key.split("/")[0])
+        kind = _kind_of_key(key)
         counters, limit, strip = self._counters, self.cfg.max_payload_bytes, len(self.prefix) + 1
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -408,7 +427,7 @@ class Bus:
         """Query ``key``; the first valid reply, or None when no queryable answers within ``timeout``."""
         self._check_usable()
         _check_key(key)
-        kind = _KIND_OF_KEY.get(key.split("/")[0])
+        kind = _kind_of_key(key)
         for reply in self._session.get(self._full(key), timeout=timeout):
             if reply.ok is None:
                 log.warning("query %s answered with an error: %s", self._full(key), reply.err.payload.to_bytes()[:500])
