@@ -7,6 +7,9 @@
 # (imitated, never PPO's samples), none from 120k env steps on. Trained for the issue's 30 minutes.
 # navigation_margin 0.1: navigation's Beta spans +-0.6 (the env clips to +-0.5), so its mean can reach the
 # teacher's full lock and full braking at the 120-degree corners (35.3 -> 38.2 of 45 on seed 0).
+# The encoder pre-trained with the moving obstacles and the road ahead labelled too (configs/pretrain_scene.yaml;
+# beyond the paper): the student must brake a step before the corner, reading the bend from its frame
+# (38.2 -> 45.0 of 45, 20/20 full length, on seed 0).
 # Figures and the command that produced them: docs/results.md ("The turns").
 env:
   map: SharpLoop
@@ -17,7 +20,7 @@ agents:
   method: csaot-gt
   first_layer: supervised
   critic: {separate: true, privileged: true}
-  encoder: {kind: pretrained, weights_path: ../weights/encoder64.safetensors, freeze: true, feature_dim: 128}
+  encoder: {kind: pretrained, weights_path: ../weights/encoder64_scene.safetensors, freeze: true, feature_dim: 128}
   # A constant weight: with it falling to 0 over 40k steps (plain PPO after) the same run reached EL 10.6.
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
             drive_decay_steps: 120000}
