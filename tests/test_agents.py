@@ -223,6 +223,24 @@ def test_epsilon_greedy_behaviour_density_is_exact(epsilon: float) -> None:
     assert abs(samples.mean() - expected_mean) < 0.15
 
 
+@pytest.mark.parametrize("epsilon", [0.0, 0.4])
+def test_row_helpers_equal_the_per_row_reference(epsilon: float) -> None:
+    """act_batch's vectorised draws and log-densities are the per-row ones: the same rng gives the same
+    actions (row-major order), and the densities agree to float64 rounding."""
+    from csaot_dist.agents.distributions import log_prob_np, log_prob_rows, sample_rows
+
+    gen = np.random.default_rng(5)
+    alpha, beta = (1 + 5 * gen.random((6, 4))).astype(np.float32), (1 + 5 * gen.random((6, 4))).astype(np.float32)
+    low, high = np.array([0, 0, 0, -1], np.float32), np.array([1, 1, 1, 20], np.float32)
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    rows = np.stack([sample_behaviour(alpha[i], beta[i], low, high, epsilon, a) for i in range(6)])
+    together = sample_rows(alpha, beta, low, high, epsilon, b)
+    np.testing.assert_array_equal(together, rows)
+    assert a.random() == b.random()  # and the stream is left where the rows left it
+    expect = [log_prob_np(alpha[i], beta[i], low, high, rows[i]) for i in range(6)]
+    np.testing.assert_allclose(log_prob_rows(alpha, beta, low, high, rows), expect, rtol=0, atol=1e-10)
+
+
 # ------------------------------------------------------------------------------------- weights
 def test_save_load_gives_identical_actions(tmp_path: Path) -> None:
     agents, env = small()

@@ -82,6 +82,32 @@ def log_prob_np(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.n
     return total
 
 
+def _lgamma(v: np.ndarray) -> np.ndarray:
+    return np.array([math.lgamma(t) for t in v.ravel().tolist()], np.float64).reshape(v.shape)
+
+
+def log_prob_rows(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray,
+                  action: np.ndarray) -> np.ndarray:
+    """``log_prob_np`` for every row of [B, A] arrays at once -> float64 [B] (one numpy pass per role
+    instead of B Python loops; equal to it to float64 rounding)."""
+    a, b = alpha.astype(np.float64), beta.astype(np.float64)
+    lo, hi = low.astype(np.float64), high.astype(np.float64)
+    x = np.clip((action.astype(np.float64) - lo) / (hi - lo), _EDGE, 1.0 - _EDGE)
+    per_dim = ((a - 1.0) * np.log(x) + (b - 1.0) * np.log1p(-x) - (_lgamma(a) + _lgamma(b) - _lgamma(a + b))
+               - np.log(hi - lo))
+    return per_dim.sum(-1)
+
+
+def sample_rows(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, epsilon: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """``sample_behaviour`` for every row of [B, A] arrays, drawing from ``rng`` in the same order (so
+    the same actions): with ε = 0 one vectorised Beta draw (row-major, as the rows one after another)."""
+    if epsilon > 0.0:
+        return np.stack([sample_behaviour(alpha[i], beta[i], low, high, epsilon, rng) for i in range(len(alpha))])
+    x = rng.beta(alpha.astype(np.float64), beta.astype(np.float64))
+    return np.minimum(np.maximum((low + (high - low) * x).astype(np.float32), low), high)
+
+
 def uniform_log_prob(low: np.ndarray, high: np.ndarray) -> float:
     """Log-density of Uniform(Box) in env units."""
     return -float(np.sum(np.log(high.astype(np.float64) - low.astype(np.float64))))

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_np, sample_behaviour
+from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_rows, sample_rows
 from csaot_dist.agents.encoders import Backbone, load_backbone
 from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
@@ -124,14 +124,13 @@ class Policy(nn.Module):
             vis = None if step.visibility is None else torch.sigmoid(step.visibility).cpu().numpy()
             low, high = agent.action_low, agent.action_high
             eps = 0.0 if (deterministic or agent.supervised) else float((epsilon or {}).get(role, 0.0))
+            # Every row at once (per-row numpy calls cost more than the role's forward pass).
+            means = np.clip((low + (high - low) * alpha / (alpha + beta)).astype(np.float32), low, high)
+            actions = means if (deterministic or agent.supervised) else sample_rows(alpha, beta, low, high, eps, rng)
+            log_pis = log_prob_rows(alpha, beta, low, high, actions).tolist()
             for i, out in enumerate(outs):
-                mean = np.clip((low + (high - low) * alpha[i] / (alpha[i] + beta[i])).astype(np.float32), low, high)
-                if deterministic or agent.supervised:
-                    action = mean
-                else:
-                    action = sample_behaviour(alpha[i], beta[i], low, high, eps, rng)
-                log_pi = log_prob_np(alpha[i], beta[i], low, high, action)
-                out.actions[role] = action
+                mean, log_pi = means[i], log_pis[i]
+                out.actions[role] = actions[i]
                 out.logprob[role] = behaviour_log_prob(log_pi, eps, low, high)
                 out.logprob_pi[role] = float(log_pi)
                 out.value[role] = float(value[i])
