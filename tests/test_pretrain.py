@@ -311,3 +311,19 @@ def test_mover_heads_need_the_supervised_objective() -> None:
     assert load_pretrain_config(REPO / "configs" / "pretrain_movers.yaml").mover_weight > 0
     scene = load_pretrain_config(REPO / "configs" / "pretrain_scene.yaml")
     assert scene.mover_weight > 0 and scene.road_weight > 0
+
+
+def test_held_out_metrics_by_hand() -> None:
+    """Two frames, the target seen in the first only; a mover seen in the second only."""
+    from csaot_dist.pretrain.train import metrics
+
+    y = np.zeros((2, len(LABELS)), np.float32)
+    y[0, BOX], y[0, VISIBLE], y[:, DISTANCE] = [0.0, 0.0, 0.5, 0.5], 1.0, [0.2, 0.4]
+    y[1, MOVER_BOX], y[1, MOVER_VISIBLE] = [0.5, 0.5, 1.0, 1.0], 1.0
+    pred = {"box": np.array([[0.0, 0.0, 0.5, 0.25], [0, 0, 1, 1]]), "visible": np.array([[1.0], [-1.0]]),
+            "centre": np.zeros((2, 2)), "distance": np.array([[0.2], [0.5]]),
+            "mover_visible": np.array([[-1.0], [1.0]]), "mover_box": np.array([[0, 0, 1, 1], [0.5, 0.5, 1.0, 0.75]])}
+    m = metrics(pred, y, lidar_range=10.0, mean_box=np.array([0.0, 0.0, 0.25, 0.5]))
+    assert m["iou"] == pytest.approx(0.5) and m["baseline_iou"] == pytest.approx(0.5)
+    assert m["mover_iou"] == pytest.approx(0.5) and m["mover_balanced_accuracy"] == 1.0
+    assert m["visible_accuracy"] == 1.0 and m["distance_mae_m"] == pytest.approx(0.5)

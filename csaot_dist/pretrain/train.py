@@ -182,6 +182,12 @@ def predict(model: PretrainModel, frames: torch.Tensor, batch: int = 512) -> dic
     return {k: torch.cat([o[k] for o in outs]).numpy() for k in outs[0]}
 
 
+def _mean_iou(boxes: np.ndarray, targets: np.ndarray) -> float:
+    """Mean IoU of predicted boxes [N, 4] (or one box [4] for every target) against targets [N, 4]."""
+    boxes = np.broadcast_to(boxes, targets.shape)
+    return float(np.mean([iou(b, t) for b, t in zip(boxes, targets, strict=True)]))
+
+
 def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LIDAR_RANGE,
             mean_box: np.ndarray | None = None) -> dict[str, float]:
     """Held-out metrics: box IoU and centre L1 (Manhattan) on visible frames, visibility accuracy,
@@ -200,15 +206,15 @@ def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LID
         if mv.any() and (~mv).any():  # the movers show in a few % of frames: accuracy alone says little
             out["mover_balanced_accuracy"] = float(0.5 * (np.mean(said[mv]) + np.mean(~said[~mv])))
             mbox = np.clip(pred["mover_box"], 0.0, 1.0)
-            out["mover_iou"] = float(np.mean([iou(b, t) for b, t in zip(mbox[mv], y[mv, MOVER_BOX])]))
+            out["mover_iou"] = _mean_iou(mbox[mv], y[mv, MOVER_BOX])
     if "road" in pred:  # how much of the road's bend the head explains (R² of each label, averaged)
         r = y[:, ROAD]
         out["road_r2"] = float(np.mean(1.0 - ((pred["road"] - r) ** 2).sum(0) / np.maximum(((r - r.mean(0)) ** 2).sum(0), 1e-12)))
     if vis.any():
-        out["iou"] = float(np.mean([iou(b, t) for b, t in zip(box[vis], y[vis, BOX])]))
+        out["iou"] = _mean_iou(box[vis], y[vis, BOX])
         out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
         if mean_box is not None:
-            out["baseline_iou"] = float(np.mean([iou(mean_box, t) for t in y[vis, BOX]]))
+            out["baseline_iou"] = _mean_iou(mean_box, y[vis, BOX])
     return out
 
 
