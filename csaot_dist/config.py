@@ -241,6 +241,11 @@ class AgentsConfig(_Section):
         0.0, ge=0, le=0.5, description="Navigation's Beta spans its action box widened by this on each side (the env "
         "clips to ±0.5), so that its mean can reach full throttle or full lock: a Beta mean nears a bound only with "
         "very large concentrations (an imitating student's steering stopped at 0.44 of the teacher's 0.5).")
+    mover_aux: float = Field(
+        0.0, ge=0, description="Weight of an auxiliary loss on navigation (*-gt only; beyond the paper): a linear "
+        "head on its memory's output predicts the nearest moving obstacle's position and velocity in the "
+        "tracker's frame and its presence (the privileged state), so that the memory the actor reads tracks "
+        "the movers it must evade. 0: off (no head).")
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
@@ -260,7 +265,8 @@ class AgentsConfig(_Section):
             used = [name for name, on in (("agents.first_layer=supervised", self.first_layer == "supervised"),
                                           ("agents.critic.privileged=true", self.critic.privileged),
                                           ("agents.encoder.kind=pretrained", self.encoder.kind == "pretrained"),
-                                          ("agents.teacher.enabled=true", self.teacher.enabled))
+                                          ("agents.teacher.enabled=true", self.teacher.enabled),
+                                          ("agents.mover_aux > 0", self.mover_aux > 0))
                     if on]
             if used:
                 raise ValueError(f"method {self.method!r} is the paper-faithful method and uses no ground truth; "

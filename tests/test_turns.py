@@ -366,3 +366,28 @@ def test_mover_weight_makes_imitation_a_weighted_mean() -> None:
     assert m["teacher_near_mover"] == pytest.approx(near_share)
     plain = PPOLearner("navigation", _single_gt({**teacher, "mover_weight": 0.0}, target_kl=None, epochs=1, minibatches=1))
     assert "teacher_near_mover" not in plain.update(frags)
+
+
+def test_mover_aux_is_a_gt_switch_whose_head_learns_the_movers_state() -> None:
+    with pytest.raises(ConfigError, match=r"agents\.mover_aux > 0 need method csaot-gt"):
+        config_from_dict({"agents": {"method": "csaot", "mover_aux": 1.0}})
+    cfg = _single_gt(target_kl=None, epochs=1, minibatches=1)
+    cfg = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "mover_aux": 2.0}})
+    learner = PPOLearner("navigation", cfg)
+    assert "mover_head.weight" in learner.agent.role_weights()  # it travels with the role's weights
+    frags = _fragments(cfg, "navigation", 3)
+    state = np.array([0.2, -0.1, 0.3, 0.0, 1.0], np.float32)  # a mover 4 m ahead, 2 m right, crossing
+    for f in frags:
+        f.privileged[:, 11:16] = state
+    # One epoch, one minibatch: the reported loss is the one before the step, computed here by hand.
+    num = den = 0.0
+    with torch.no_grad():
+        for f in frags:
+            out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                         torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+            err = ((learner.agent.mover_head(out.core)[0].numpy() - state) ** 2).sum(-1)
+            num, den = num + float(err.sum()), den + len(err)
+    losses = [learner.update(frags)["mover_aux_loss"] for _ in range(40)]
+    assert losses[0] == pytest.approx(num / den, rel=1e-4)
+    assert losses[-1] < 0.2 * losses[0], (losses[0], losses[-1])
+    assert "mover_aux_loss" not in PPOLearner("navigation", _single_gt(target_kl=None)).update(frags)

@@ -36,7 +36,7 @@ from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
 
-from csaot_dist.env.truth import PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
+from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
 
 NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
@@ -161,6 +161,8 @@ class RoleAgent(nn.Module):
             self.head = nn.Sequential(_linear(core, agents_cfg.mop.hidden, 2**0.5), nn.Tanh(),
                                       _linear(agents_cfg.mop.hidden, out, 0.01))
         self.visibility_head = _linear(core, 1, 0.01) if (self.supervised and role == "detection") else None
+        # agents.mover_aux: the memory's output predicts the nearest mover's privileged state (training only).
+        self.mover_head = _linear(core, MOVER_DIM, 1.0) if (agents_cfg.mover_aux > 0 and role == "navigation") else None
         # The critic: none for a supervised agent, a separate MLP (gradient stopped at its inputs), or
         # the paper's linear head on the shared trunk.
         crit = agents_cfg.critic

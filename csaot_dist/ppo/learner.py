@@ -379,8 +379,16 @@ class PPOLearner:
                            "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item()}
                 if weights is not None:
                     teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
+        aux = {}
+        if self.agent.mover_head is not None:
+            # agents.mover_aux: the memory predicts the nearest mover's state (env/truth.py: position and
+            # velocity in the tracker's frame, scaled, and presence); on every step, the teacher's included.
+            target = batch.privileged[idx][..., PRIVILEGED_BASE_DIM:PRIVILEGED_BASE_DIM + MOVER_DIM]
+            mover_loss = _masked_mean(((self.agent.mover_head(out.core) - target) ** 2).sum(-1), value_mask)
+            loss = loss + self.cfg.agents.mover_aux * mover_loss
+            aux = {"mover_aux_loss": mover_loss.item()}
         with torch.no_grad():
-            parts = {**teacher, **agac, "entropy_coef": entropy_coef,
+            parts = {**teacher, **agac, **aux, "entropy_coef": entropy_coef,
                 "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
                 "approx_kl": _masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
                 "clip_fraction": _masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
