@@ -107,9 +107,13 @@ class MixtureOfPolicies(nn.Module):
         return torch.cat(rows)
 
     def _dense(self, x: torch.Tensor) -> torch.Tensor:
-        """Run every expert (activation applied): [B, in] -> [B, n, out]."""
-        hid = torch.tanh(torch.einsum("bi,nhi->bnh", x, self.w1) + self.b1)
-        return self.activation(torch.einsum("bnh,noh->bno", hid, self.w2) + self.b2)
+        """Run every expert (activation applied): [B, in] -> [B, n, out]. The first layers of all experts
+        are one linear map (their weights stacked), the second one batched matmul over experts: two
+        kernels where einsum's Python-side parsing cost more than its arithmetic at these sizes."""
+        n, h, i = self.w1.shape
+        hid = torch.tanh(F.linear(x, self.w1.reshape(n * h, i), self.b1.reshape(n * h))).view(-1, n, h)
+        out = torch.baddbmm(self.b2.unsqueeze(1), hid.transpose(0, 1), self.w2.transpose(1, 2))  # [n, B, out]
+        return self.activation(out.transpose(0, 1))
 
     def forward(self, x: torch.Tensor, dense: bool | None = None, generator: torch.Generator | None = None) -> MoPOutput:
         """``dense=None`` picks sparse at batch size 1 and dense otherwise."""
@@ -118,7 +122,7 @@ class MixtureOfPolicies(nn.Module):
             dense = x.shape[0] > 1
         if dense:
             full = torch.zeros(x.shape[0], self.n_experts, device=x.device, dtype=weights.dtype).scatter(1, idx, weights)
-            params = (full.unsqueeze(-1) * self._dense(x)).sum(1)
+            params = torch.bmm(full.unsqueeze(1), self._dense(x)).squeeze(1)
         else:
             params = self._sparse(x, idx, weights)
         return MoPOutput(params=params, experts=idx, weights=weights, load_balance_loss=lb_loss)
