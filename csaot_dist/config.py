@@ -393,6 +393,11 @@ class RuntimeConfig(_Section):
     procedural_train: ProceduralTrain = Field(default_factory=ProceduralTrain)
     fragment_length: int = Field(32, ge=2, le=4096, description="Steps per trajectory fragment.")
     max_policy_lag: int = Field(4, ge=0, description="Fragments more versions behind than this are dropped (counted).")
+    weights_interval_s: float = Field(
+        0.0, ge=0, description="A learner publishes its weights at most this often (the newest then, when the "
+        "interval has passed); its queryable always answers with the newest. Every publish reaches every worker, "
+        "so at scale the weights fan-out (workers x updates/s x size) is the first limit (docs/benchmarks.md, "
+        "'Scale on paper'); a longer interval shows as policy lag. 0: after every update.")
     learner_queue: int = Field(64, ge=1, description="Bounded fragment queue per learner (backpressure beyond).")
     worker_cpus: float = Field(0.5, gt=0, description="Ray CPU request per worker (fractional is fine).")
     learner_cpus: float = Field(0.25, gt=0, description="Ray CPU request per learner.")

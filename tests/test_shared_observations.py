@@ -181,18 +181,23 @@ def test_a_learner_counts_what_it_could_not_join(windows) -> None:
     assert core.dropped["unjoined"] == 1 and core.dropped["invalid"] == 1
 
 
-def test_a_live_learner_trains_on_split_windows_from_a_real_hub(tmp_path) -> None:
+@pytest.mark.parametrize("interval", [0.0, 3600.0])
+def test_a_live_learner_trains_on_split_windows_from_a_real_hub(tmp_path, interval: float) -> None:
     """A RoleLearner on a real zenoh hub (loopback) hears the worker's messages for every window
-    (window_messages, as RolloutWorker sends them) and trains on the joined fragments: nothing unjoined."""
+    (window_messages, as RolloutWorker sends them) and trains on the joined fragments: nothing unjoined.
+    Its weights go out after every update, or (runtime.weights_interval_s) at most once an interval,
+    while its queryable answers with the newest."""
     from conftest import free_port
 
     from csaot_dist.runtime.actors import RoleLearner
     from csaot_dist.transport import Bus
 
-    cfg = _config(False, {"checkpoint_dir": str(tmp_path)}, ppo={"batch_fragments": 2},
+    cfg = _config(False, {"checkpoint_dir": str(tmp_path), "weights_interval_s": interval}, ppo={"batch_fragments": 2},
                   transport={"listen": [f"tcp/127.0.0.1:{free_port()}"]})
     run_id = uuid.uuid4().hex
     hub = Bus(run_id, cfg.transport, role="hub")
+    heard: list[int] = []
+    hub.subscribe("weights/obstacle", lambda m: heard.append(msg.decode_weights(m)[1]))
     learner = RoleLearner(cfg.model_dump(mode="json"), "obstacle", run_id, hub.endpoints, 0)
     result: dict = {}
     thread = threading.Thread(target=lambda: result.update(learner.run()), daemon=True)
@@ -201,7 +206,7 @@ def test_a_live_learner_trains_on_split_windows_from_a_real_hub(tmp_path) -> Non
     try:
         learner.wait_ready(60)
         ref, deadline = 0, time.monotonic() + 600  # a condition, with a bound only against a hang
-        while learner.core.version < 2 and time.monotonic() < deadline:
+        while learner.core.version < 3 and time.monotonic() < deadline:
             w = learner.core.learner
             sampler.set_weights("obstacle", w.version, w.weights(), w.epsilon)
             for window in sampler.sample().windows:
@@ -210,9 +215,18 @@ def test_a_live_learner_trains_on_split_windows_from_a_real_hub(tmp_path) -> Non
                 ref += 1
         assert learner.core.dropped["unjoined"] == 0 and learner.core.dropped["invalid"] == 0
         assert learner.rejected == 0
+        newest = learner.core.version
+        assert msg.decode_weights(hub.get("weights/obstacle", timeout=10.0))[1] >= newest  # queued data may add one
+        if interval:
+            assert set(heard) <= {0}, heard  # only the first publish (if heard at all): the interval holds
+        else:
+            deadline = time.monotonic() + 60
+            while not {1, 2} <= set(heard) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert {1, 2} <= set(heard), heard
     finally:
         learner.stop()
         thread.join(timeout=60)
         sampler.close()
         hub.close()
-    assert result["version"] >= 2 and result["accepted"] >= 4
+    assert result["version"] >= 3 and result["accepted"] >= 6

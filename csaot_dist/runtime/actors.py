@@ -228,17 +228,26 @@ class RoleLearner:
             bus.subscribe(OBS_ALL, on_observations, on_reject=on_reject)
             self._ready.set()
             t0, n_updates = time.perf_counter(), 0
+            interval, last_put, unsent = self.cfg.runtime.weights_interval_s, time.monotonic(), False
+            n_published = 1
             while not self._stop.is_set():
                 metrics = core.train(timeout=0.5)
+                if metrics is not None:
+                    n_updates += 1
+                    payload = msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights())
+                    with weights_lock:
+                        current["payload"] = payload
+                    unsent = True
+                if unsent and time.monotonic() - last_put >= interval:  # runtime.weights_interval_s
+                    with weights_lock:
+                        payload = current["payload"]
+                    weights_pub.put(*payload)
+                    last_put, unsent, n_published = time.monotonic(), False, n_published + 1
                 if metrics is None:
                     continue
-                n_updates += 1
-                payload = msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights())
-                with weights_lock:
-                    current["payload"] = payload
-                weights_pub.put(*payload)
                 metrics["updates_per_s"] = n_updates / (time.perf_counter() - t0)
                 metrics["rejected"] = float(self.rejected)
+                metrics["weights_published"] = float(n_published)
                 bus.publish(f"stats/learner/{role}", *msg.encode_scalars("learner", role, metrics))
             path = core.save()
             return {"role": role, "version": core.version, "checkpoint": str(path), "dropped": dict(core.dropped),
