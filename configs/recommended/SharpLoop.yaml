@@ -9,7 +9,7 @@
 # teacher's full lock and full braking at the 120-degree corners (35.3 -> 38.2 of 45 on seed 0).
 # The encoder pre-trained with the moving obstacles and the road ahead labelled too (configs/pretrain_scene.yaml;
 # beyond the paper): the student must brake a step before the corner, reading the bend from its frame
-# (38.2 -> 45.0 of 45, 20/20 full length, on seed 0).
+# (38.2 -> 45.0 of 45, 20/20 full length, on seed 0; 41.2 over seeds 0-2).
 # Figures and the command that produced them: docs/results.md ("The turns").
 env:
   map: SharpLoop
