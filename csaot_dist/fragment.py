@@ -30,6 +30,7 @@ from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
 SCHEMA_VERSION = "6"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
+Payload = tuple[dict[str, np.ndarray], dict[str, str]]  # (arrays, meta): what the transport codec encodes
 
 
 # The arrays that every role's fragment of one env window holds alike: the observations, their ground
@@ -79,7 +80,7 @@ class Fragment:
 
     _META = ("role", "worker_id", "seq")
 
-    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    def to_arrays(self) -> Payload:
         arrays = {f.name: np.ascontiguousarray(getattr(self, f.name)) for f in fields(self) if f.name not in self._META}
         meta = {
             "schema": SCHEMA_VERSION,
@@ -165,7 +166,7 @@ class Fragment:
 MAX_FRAMES_BYTES = 1 << 28  # what a compressed frames array may claim to inflate to (a hostile sender's bomb)
 
 
-def observations_payload(frag: Fragment, ref: int, *, compress: bool = True) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+def observations_payload(frag: Fragment, ref: int, *, compress: bool = True) -> Payload:
     """The ``SHARED`` arrays of ``frag``'s window, once for all its roles; ``ref`` numbers the window
     among its worker's (unique per worker incarnation, as ``worker_id`` is). ``compress``: the frames as
     zlib bytes, their shape in meta ``frame_zlib``."""
@@ -199,7 +200,7 @@ def _inflate_frames(data: np.ndarray, shape_text: str) -> np.ndarray:
     return np.frombuffer(raw, np.uint8).reshape(shape)
 
 
-def stripped_payload(frag: Fragment, ref: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+def stripped_payload(frag: Fragment, ref: int) -> Payload:
     """``frag`` without the ``SHARED`` arrays, naming the window whose observations complete it."""
     arrays, meta = frag.to_arrays()
     return {k: v for k, v in arrays.items() if k not in SHARED}, {**meta, "obs_ref": str(ref)}
@@ -213,8 +214,7 @@ def window_key(meta: dict[str, str]) -> tuple[str, int]:
         raise FragmentError(f"window reference invalid: worker {meta.get('worker_id')!r}, obs_ref {meta.get('obs_ref')!r}") from e
 
 
-def join(own: tuple[dict[str, np.ndarray], dict[str, str]],
-         observations: tuple[dict[str, np.ndarray], dict[str, str]]) -> Fragment:
+def join(own: Payload, observations: Payload) -> Fragment:
     """The whole fragment from a stripped one and its window's observations (validated, as ``from_arrays``)."""
     (arrays, meta), (obs, obs_meta) = own, observations
     if obs_meta.get("kind") != "observations" or obs_meta.get("schema") != SCHEMA_VERSION:

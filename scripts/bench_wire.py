@@ -21,17 +21,15 @@ import numpy as np
 
 from csaot_dist.config import load_config
 from csaot_dist.fragment import join, observations_payload, stripped_payload
+from csaot_dist.runtime.messages import window_messages
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.transport.codec import decode, encode
 
 LIMIT = 1 << 28
 
 
-def _ways(window, ref):
-    whole = [f.to_arrays() for f in window]
-    shared = [observations_payload(window[0], ref, compress=False), *(stripped_payload(f, ref) for f in window)]
-    zipped = [observations_payload(window[0], ref), *(stripped_payload(f, ref) for f in window)]
-    return {"whole": whole, "shared": shared, "shared+zlib": zipped}
+# way -> (share, compress) of runtime.messages.window_messages, what a worker sends
+WAYS = {"whole": (False, False), "shared": (True, False), "shared+zlib": (True, True)}
 
 
 def measure(cfg_path: str, map_name: str, n_windows: int, overrides: list[str]) -> dict:
@@ -45,13 +43,13 @@ def measure(cfg_path: str, map_name: str, n_windows: int, overrides: list[str]) 
         sampler.close()
     windows = windows[:n_windows]
     steps = sum(w[0].length for w in windows)
-    sizes = {k: 0 for k in ("whole", "shared", "shared+zlib")}
+    sizes = {k: 0 for k in WAYS}
     enc_s = {k: 0.0 for k in sizes}
     join_s = 0.0
     for ref, window in enumerate(windows):
         for way in sizes:
             t = time.perf_counter()
-            payloads = [encode(a, m) for a, m in _ways(window, ref)[way]]
+            payloads = [encode(a, m) for _, a, m in window_messages(window, ref, *WAYS[way])]
             enc_s[way] += time.perf_counter() - t
             sizes[way] += sum(len(p) for p in payloads)
         obs, frag = encode(*observations_payload(window[0], ref)), encode(*stripped_payload(window[-1], ref))

@@ -225,9 +225,9 @@ def test_epsilon_greedy_behaviour_density_is_exact(epsilon: float) -> None:
 
 @pytest.mark.parametrize("epsilon", [0.0, 0.4])
 def test_row_helpers_equal_the_per_row_reference(epsilon: float) -> None:
-    """act_batch's vectorised draws and log-densities are the per-row ones: the same rng gives the same
-    actions (row-major order), and the densities agree to float64 rounding."""
-    from csaot_dist.agents.distributions import log_prob_np, log_prob_rows, sample_rows
+    """act_batch's vectorised draws are the per-row ones (the same rng gives the same actions, row-major
+    order), and its log-densities are the learner's BoxBeta ones, to float64 rounding."""
+    from csaot_dist.agents.distributions import log_prob_rows, sample_rows
 
     gen = np.random.default_rng(5)
     alpha, beta = (1 + 5 * gen.random((6, 4))).astype(np.float32), (1 + 5 * gen.random((6, 4))).astype(np.float32)
@@ -237,7 +237,8 @@ def test_row_helpers_equal_the_per_row_reference(epsilon: float) -> None:
     together = sample_rows(alpha, beta, low, high, epsilon, b)
     np.testing.assert_array_equal(together, rows)
     assert a.random() == b.random()  # and the stream is left where the rows left it
-    expect = [log_prob_np(alpha[i], beta[i], low, high, rows[i]) for i in range(6)]
+    f64 = lambda a: torch.from_numpy(np.asarray(a, np.float64))  # noqa: E731
+    expect = BoxBeta(f64(alpha), f64(beta), f64(low), f64(high)).log_prob(f64(rows)).numpy()
     np.testing.assert_allclose(log_prob_rows(alpha, beta, low, high, rows), expect, rtol=0, atol=1e-10)
 
 

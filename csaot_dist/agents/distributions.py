@@ -71,25 +71,15 @@ class BoxBeta:
         return per_dim.sum(-1)
 
 
-def log_prob_np(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, action: np.ndarray) -> float:
-    """``BoxBeta.log_prob`` for one action, in float64 plain Python: at batch size 1 this is ~10× cheaper
-    than a dozen tiny torch ops. The learner recomputes it with ``BoxBeta`` (equal to ~1e-6)."""
-    total = 0.0
-    for a, b, lo, hi, u in zip(alpha.tolist(), beta.tolist(), low.tolist(), high.tolist(), action.tolist()):
-        x = min(max((u - lo) / (hi - lo), _EDGE), 1.0 - _EDGE)
-        total += ((a - 1.0) * math.log(x) + (b - 1.0) * math.log1p(-x)
-                  - (math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)) - math.log(hi - lo))
-    return total
-
-
 def _lgamma(v: np.ndarray) -> np.ndarray:
     return np.array([math.lgamma(t) for t in v.ravel().tolist()], np.float64).reshape(v.shape)
 
 
 def log_prob_rows(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray,
                   action: np.ndarray) -> np.ndarray:
-    """``log_prob_np`` for every row of [B, A] arrays at once -> float64 [B] (one numpy pass per role
-    instead of B Python loops; equal to it to float64 rounding)."""
+    """``BoxBeta.log_prob`` for every row of [B, A] numpy arrays -> float64 [B], in plain numpy: at act
+    time one pass per role costs a fraction of a dozen tiny torch ops. The learner recomputes it with
+    ``BoxBeta`` (equal to float rounding)."""
     a, b = alpha.astype(np.float64), beta.astype(np.float64)
     lo, hi = low.astype(np.float64), high.astype(np.float64)
     x = np.clip((action.astype(np.float64) - lo) / (hi - lo), _EDGE, 1.0 - _EDGE)

@@ -17,6 +17,7 @@ TRUTH_DIM = 6  # box x_l, y_l, x_r, y_r (zeros when not visible), visible, neare
 PRIVILEGED_BASE_DIM = 11  # what a privileged critic reads by default (agents.critic.movers: false)
 MOVER_DIM = 5  # the nearest moving obstacle: position and velocity in the tracker's frame, and whether there is one
 PRIVILEGED_DIM = PRIVILEGED_BASE_DIM + MOVER_DIM  # what fragments carry
+MOVER_STATE = slice(PRIVILEGED_BASE_DIM, PRIVILEGED_DIM)  # the nearest mover's part: x, y, vx, vy (scaled), present
 REL_SCALE = 20.0  # metres: relative positions are divided by this (about a map's sight range)
 SPEED_SCALE = 10.0  # m/s: velocities are divided by this
 

@@ -53,7 +53,7 @@ from torch import nn
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.config import Config
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
-from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, REL_SCALE
+from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.gae import gae
@@ -137,7 +137,7 @@ def imitation_weights(privileged: torch.Tensor, weight: float, radius: float) ->
     moving obstacle's centre is within ``radius`` m of the tracker's (privileged [..., 16], see env/truth.py).
     The evasions that a teacher makes near movers are a few per cent of the steps, so a plain mean lets
     the plain tracking of all other steps decide the fit."""
-    mover = privileged[..., PRIVILEGED_BASE_DIM:PRIVILEGED_BASE_DIM + MOVER_DIM]
+    mover = privileged[..., MOVER_STATE]
     near = (mover[..., 4] > 0.5) & (torch.hypot(mover[..., 0], mover[..., 1]) * REL_SCALE < radius)
     return 1.0 + weight * near.to(privileged.dtype)
 
@@ -383,7 +383,7 @@ class PPOLearner:
         if self.agent.mover_head is not None:
             # agents.mover_aux: the memory predicts the nearest mover's state (env/truth.py: position and
             # velocity in the tracker's frame, scaled, and presence); on every step, the teacher's included.
-            target = batch.privileged[idx][..., PRIVILEGED_BASE_DIM:PRIVILEGED_BASE_DIM + MOVER_DIM]
+            target = batch.privileged[idx][..., MOVER_STATE]
             mover_loss = _masked_mean(((self.agent.mover_head(out.core) - target) ** 2).sum(-1), value_mask)
             loss = loss + self.cfg.agents.mover_aux * mover_loss
             aux = {"mover_aux_loss": mover_loss.item()}

@@ -24,16 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from csaot_dist.config import Config
-from csaot_dist.fragment import Fragment, FragmentError, join, window_key
+from csaot_dist.fragment import Fragment, FragmentError, Payload, join, window_key
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.runtime.stats import process_rss_mb
 
 log = logging.getLogger(__name__)
 
 _DEDUP_WINDOW = 100_000  # (worker, seq) pairs remembered
-
-
-Payload = tuple[dict[str, np.ndarray], dict[str, str]]
 
 
 class WindowJoin:

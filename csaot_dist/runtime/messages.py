@@ -39,13 +39,13 @@ def _number(values: dict, name: str, *, integer: bool = False) -> float:
 
 
 # ---------------------------------------------------------------------------------- trajectories
-def window_messages(window: list[Fragment], ref: int, share: bool):
+def window_messages(window: list[Fragment], ref: int, share: bool, compress: bool = True):
     """(key, arrays, meta) of one env window's messages, in sending order. ``share``: the window's
-    observations once on ``traj/obs/{worker}`` (``ref`` numbers the window), then every role's fragment
-    without them on ``traj/{role}``; else every role's whole fragment."""
+    observations once on ``traj/obs/{worker}`` (``ref`` numbers the window; ``compress``: frames as
+    zlib), then every role's fragment without them on ``traj/{role}``; else every role's whole fragment."""
     if not share:
         return [(traj_key(f.role), *f.to_arrays()) for f in window]
-    return [(obs_key(window[0].worker_id), *observations_payload(window[0], ref)),
+    return [(obs_key(window[0].worker_id), *observations_payload(window[0], ref, compress=compress)),
             *((traj_key(f.role), *stripped_payload(f, ref)) for f in window)]
 
 
