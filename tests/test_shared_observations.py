@@ -181,52 +181,59 @@ def test_a_learner_counts_what_it_could_not_join(windows) -> None:
     assert core.dropped["unjoined"] == 1 and core.dropped["invalid"] == 1
 
 
-@pytest.mark.parametrize("interval", [0.0, 3600.0])
-def test_a_live_learner_trains_on_split_windows_from_a_real_hub(tmp_path, interval: float) -> None:
-    """A RoleLearner on a real zenoh hub (loopback) hears the worker's messages for every window
-    (window_messages, as RolloutWorker sends them) and trains on the joined fragments: nothing unjoined.
-    Its weights go out after every update, or (runtime.weights_interval_s) at most once an interval,
-    while its queryable answers with the newest."""
+def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
+    """RoleLearners on a real zenoh hub (loopback) hear the worker's messages for every window
+    (window_messages, as RolloutWorker sends them) and train on the joined fragments: nothing unjoined.
+    One publishes its weights after every update, the other (runtime.weights_interval_s) at most once
+    an interval; both queryables answer with the newest. One sampler feeds both: the costly part."""
     from conftest import free_port
 
     from csaot_dist.runtime.actors import RoleLearner
     from csaot_dist.transport import Bus
 
-    cfg = _config(False, {"checkpoint_dir": str(tmp_path), "weights_interval_s": interval}, ppo={"batch_fragments": 2},
-                  transport={"listen": [f"tcp/127.0.0.1:{free_port()}"]})
     run_id = uuid.uuid4().hex
-    hub = Bus(run_id, cfg.transport, role="hub")
-    heard: list[int] = []
-    hub.subscribe("weights/obstacle", lambda m: heard.append(msg.decode_weights(m)[1]))
-    learner = RoleLearner(cfg.model_dump(mode="json"), "obstacle", run_id, hub.endpoints, 0)
-    result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(learner.run()), daemon=True)
-    thread.start()
-    sampler = Sampler(cfg, "w1-live", seed=4)
+    listen = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
+    intervals = {"obstacle": 0.0, "movement": 3600.0}
+    cfgs = {role: _config(False, {"checkpoint_dir": str(tmp_path / role), "weights_interval_s": iv},
+                          ppo={"batch_fragments": 2}, transport=listen) for role, iv in intervals.items()}
+    hub = Bus(run_id, cfgs["obstacle"].transport, role="hub")
+    heard: dict[str, list[int]] = {role: [] for role in intervals}
+    learners, threads, results = {}, [], {role: {} for role in intervals}
+    for role in intervals:
+        hub.subscribe(f"weights/{role}", lambda m, r=role: heard[r].append(msg.decode_weights(m)[1]))
+        learners[role] = RoleLearner(cfgs[role].model_dump(mode="json"), role, run_id, hub.endpoints, 0)
+        threads.append(threading.Thread(target=lambda r=role: results[r].update(learners[r].run()), daemon=True))
+        threads[-1].start()
+    sampler = Sampler(cfgs["obstacle"], "w1-live", seed=4)
     try:
-        learner.wait_ready(60)
+        for learner in learners.values():
+            learner.wait_ready(60)
         ref, deadline = 0, time.monotonic() + 600  # a condition, with a bound only against a hang
-        while learner.core.version < 3 and time.monotonic() < deadline:
-            w = learner.core.learner
-            sampler.set_weights("obstacle", w.version, w.weights(), w.epsilon)
+        while min(lr.core.version for lr in learners.values()) < 3 and time.monotonic() < deadline:
+            for role, learner in learners.items():
+                w = learner.core.learner
+                sampler.set_weights(role, w.version, w.weights(), w.epsilon)
             for window in sampler.sample().windows:
                 for key, arrays, meta in msg.window_messages(window, ref, share=True):
                     hub.publish(key, arrays, meta)
                 ref += 1
-        assert learner.core.dropped["unjoined"] == 0 and learner.core.dropped["invalid"] == 0
-        assert learner.rejected == 0
-        newest = learner.core.version
-        assert msg.decode_weights(hub.get("weights/obstacle", timeout=10.0))[1] >= newest  # queued data may add one
-        if interval:
-            assert set(heard) <= {0}, heard  # only the first publish (if heard at all): the interval holds
-        else:
-            deadline = time.monotonic() + 60
-            while not {1, 2} <= set(heard) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert {1, 2} <= set(heard), heard
+        for role, learner in learners.items():
+            assert learner.core.dropped["unjoined"] == 0 and learner.core.dropped["invalid"] == 0, role
+            assert learner.rejected == 0, role
+            newest = learner.core.version
+            got = msg.decode_weights(hub.get(f"weights/{role}", timeout=10.0))[1]
+            assert got >= newest, role  # queued data may add one
+        assert set(heard["movement"]) <= {0}, heard  # only the first publish (if heard at all): the interval holds
+        deadline = time.monotonic() + 60
+        while not {1, 2} <= set(heard["obstacle"]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert {1, 2} <= set(heard["obstacle"]), heard
     finally:
-        learner.stop()
-        thread.join(timeout=60)
+        for learner in learners.values():
+            learner.stop()
+        for thread in threads:
+            thread.join(timeout=60)
         sampler.close()
         hub.close()
-    assert result["version"] >= 3 and result["accepted"] >= 6
+    for role in intervals:
+        assert results[role]["version"] >= 3 and results[role]["accepted"] >= 6, role
