@@ -98,9 +98,32 @@ def steady_rate(store: str, run_id: str, warmup: float) -> tuple[float, float]:
     return (steady[-1].value - steady[0].value) / window, window
 
 
+def run_figures(metrics: dict[str, float]) -> dict[str, float]:
+    """From a finished run's final metrics: where the workers' time went, the learners' busy cores,
+    the worst role's median policy lag, and the share of fragments the learners dropped."""
+    out: dict[str, float] = {}
+    for k in ("inference_frac", "env_frac", "transport_frac"):
+        if f"perf/worker_{k}" in metrics:
+            out[k] = metrics[f"perf/worker_{k}"]
+    upd = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/update_s")}
+    ups = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/updates_per_s")}
+    if upd and ups:
+        out["learner_busy"] = sum(upd[r] * ups[r] for r in upd if r in ups)
+    # Only samples the learners use count (issue 13): the share of fragments dropped, any reason.
+    accepted = sum(v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/accepted"))
+    dropped = sum(v for k, v in metrics.items() if k.startswith("learner/") and "/dropped_" in k)
+    if accepted + dropped:
+        out["dropped_frac"] = dropped / (accepted + dropped)
+    lags = [v for k, v in metrics.items() if k.endswith("/policy_lag_median")]
+    if lags:
+        out["policy_lag_median"] = max(lags)
+    return out
+
+
 def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
                startup: float, store: str, ckpt: str, *, address: str | None = None, node_cpus: float | None = None,
-               nodes: int = 1, config: str | None = None, extra: list[str] | None = None) -> dict[str, Any]:
+               nodes: int = 1, config: str | None = None, extra: list[str] | None = None,
+               preset: bool = True) -> dict[str, Any]:
     """One training run of the full system with ``n`` workers; its steady steps/s and where the time went."""
     from mlflow import MlflowClient
 
@@ -110,7 +133,8 @@ def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], secon
     worker_cpus, learner_cpus = resource_requests(n, n_learners(method), node_cpus or float(os.cpu_count() or 1), nodes)
     from csaot_dist.evaluate.generalize import method_overrides
 
-    overrides = [*method_overrides(method), f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
+    # preset=False: the config (e.g. a recommended one) brings its own method; no preset over it.
+    overrides = [*(method_overrides(method) if preset else []), f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
                  f"runtime.num_workers={n}", "runtime.budget.env_steps=100000000",
                  f"runtime.budget.wall_time_s={startup + warmup + seconds}", f"runtime.worker_cpus={worker_cpus}",
                  f"runtime.learner_cpus={learner_cpus}", f"tracking.uri={store}",
@@ -122,16 +146,7 @@ def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], secon
     metrics = MlflowClient(store).get_run(result.run_id).data.metrics
     out: dict[str, Any] = {"system_steps_per_s": rate, "window_s": window, "run_id": result.run_id,
                            "nodes_used": len({s.get("node") for s in result.worker_summaries if s.get("node")})}
-    for k in ("inference_frac", "env_frac", "transport_frac"):
-        if f"perf/worker_{k}" in metrics:
-            out[k] = metrics[f"perf/worker_{k}"]
-    upd = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/update_s")}
-    ups = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/updates_per_s")}
-    if upd and ups:
-        out["learner_busy"] = sum(upd[r] * ups[r] for r in upd if r in ups)
-    lags = [v for k, v in metrics.items() if k.endswith("/policy_lag_median")]
-    if lags:
-        out["policy_lag_median"] = max(lags)
+    out.update(run_figures(metrics))
     return out
 
 

@@ -71,12 +71,14 @@ def raw_env(n: int, map_name: str, frame: tuple[int, int], seconds: float) -> fl
 
 
 def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-           store: str, ckpt: str, envs_per_worker: int = 1, startup: float = 30.0) -> dict[str, float]:
-    """One training run of our system; measured as every system point of bench_scaling.py is."""
+           store: str, ckpt: str, envs_per_worker: int = 1, startup: float = 30.0,
+           config: str | None = None) -> dict[str, float]:
+    """One training run of our system; measured as every system point of bench_scaling.py is.
+    ``config``: a YAML of its own (its method, networks, teacher) instead of the smoke config."""
     from bench_scaling import run_system
 
-    res = run_system(method, n, map_name, frame, seconds, warmup, startup, store, ckpt,
-                     extra=[f"runtime.envs_per_worker={envs_per_worker}"])
+    res = run_system(method, n, map_name, frame, seconds, warmup, startup, store, ckpt, config=config,
+                     preset=config is None, extra=[f"runtime.envs_per_worker={envs_per_worker}"])
     return {"steps_per_s": res["system_steps_per_s"], **res}
 
 
@@ -111,9 +113,13 @@ def main() -> None:
     ap.add_argument("--warmup", type=float, default=20.0)
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
-    ap.add_argument("--methods", nargs="+", default=["csaot", "single"])
+    ap.add_argument("--methods", nargs="*", default=["csaot", "single"],
+                    help="methods on the smoke config (one row per --envs-per-worker value; none: only --configs)")
     ap.add_argument("--envs-per-worker", type=int, nargs="+", default=[1, 4],
                     help="runtime.envs_per_worker values to run each method with (one row each)")
+    ap.add_argument("--configs", nargs="*", default=[], metavar="YAML",
+                    help="also run these configs (e.g. configs/recommended/SingleTurn.yaml: the one that reaches the "
+                         "learning targets), one row per config and --envs-per-worker value; their map is --map")
     ap.add_argument("--references", nargs="*", default=list(REFERENCES), choices=[*REFERENCES, "none"],
                     help="reference trainers to run after the raw env (none, or nothing: skip them)")
     args = ap.parse_args()
@@ -135,12 +141,20 @@ def main() -> None:
             res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e)
             label = "CSAOT (4 learners)" if method == "csaot" else "SingleAgent (1 learner)"
             rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
+    for config in args.configs:
+        from csaot_dist.config import load_config
+
+        method = load_config(config).agents.method
+        for e in args.envs_per_worker:
+            res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e,
+                         config=str(Path(config).resolve()))
+            rows.append((f"`{config}` ({method}), {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     print(f"\n{args.workers} workers/processes, map {args.map}, frame {frame[0]}x{frame[1]}, "
           f"{args.seconds:.0f} s measured after {args.warmup:.0f} s warm-up, {os.cpu_count()} cores\n")
     vs_rllib = " ratio to RLlib |" if rllib is not None else ""
     print(f"| system | env steps/s | ratio to raw env |{vs_rllib} worker time: inference | env | transport | "
-          "learner CPU (cores busy) | policy lag (median) |")
-    print("| --- " * (8 + (rllib is not None)) + "|")
+          "learner CPU (cores busy) | policy lag (median) | fragments dropped |")
+    print("| --- " * (9 + (rllib is not None)) + "|")
     for name, rate, res in rows:
         def pct(k: str, res: dict = res) -> str:
             return f"{res[k] * 100:.0f} %" if k in res else "-"
@@ -148,8 +162,9 @@ def main() -> None:
         lag = f"{res['policy_lag_median']:.1f}" if "policy_lag_median" in res else "-"
         busy = f"{res['learner_busy']:.2f}" if "learner_busy" in res else "-"
         ratio_rllib = f" {rate / rllib:.2f} |" if rllib is not None else ""
+        drop = f"{res['dropped_frac'] * 100:.1f} %" if "dropped_frac" in res else "-"
         print(f"| {name} | {rate:.1f} | {rate / raw:.2f} |{ratio_rllib} {pct('inference_frac')} | {pct('env_frac')} | "
-              f"{pct('transport_frac')} | {busy} | {lag} |")
+              f"{pct('transport_frac')} | {busy} | {lag} | {drop} |")
 
 
 if __name__ == "__main__":
