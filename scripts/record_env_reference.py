@@ -9,11 +9,17 @@ breadth) and random actions (collisions, reversing, spins). The actions are reco
 test replays them open-loop and never depends on a policy.
 
     python scripts/record_env_reference.py tests/data/env_reference.npz
+
+``--frames`` adds to an existing reference the SHA-256 of every step's camera frame, replaying its
+recorded actions on the default (kinematic) physics: what a faster renderer must leave pixel for pixel
+the same (the frames are the policies' input, and the pre-trained encoders were fitted to them).
 """
+
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 from pathlib import Path
 
 import gymnasium as gym
@@ -65,10 +71,37 @@ def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
+def frame_digest(frame: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(frame, dtype=np.uint8).tobytes()).hexdigest()
+
+
+def replay_frames(key: str, actions: np.ndarray) -> np.ndarray:
+    """Each step's frame digest, the recorded actions replayed open-loop (kinematic physics)."""
+    map_ref, case, seed = key.split("|")
+    options = {name: opts for name, opts, _ in CASES}[case]
+    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), **options)
+    env.reset(seed=int(seed))
+    out = [frame_digest(env.step(a)[0]["frame"]) for a in actions]
+    env.close()
+    return np.asarray(out)
+
+
+def add_frames(path: Path) -> None:
+    rec = dict(np.load(path))
+    for key in sorted({k.rsplit("|", 1)[0] for k in rec}):
+        rec[f"{key}|frame_sha"] = replay_frames(key, rec[f"{key}|action"])
+        print(f"{key}: {len(rec[f'{key}|frame_sha'])} frame digests")
+    np.savez_compressed(path, **rec)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", type=Path)
+    ap.add_argument("--frames", action="store_true", help="add frame digests to the existing reference OUT")
     args = ap.parse_args()
+    if args.frames:
+        add_frames(args.out)
+        return
     arrays, n_collisions = {}, 0
     for map_ref in MAPS:
         for name, options, driver in CASES:

@@ -1,7 +1,8 @@
 """The env's trajectories against poses recorded before the kinematic physics path existed
 (``scripts/record_env_reference.py``, run on the stepped loop): the same seeded episodes, replayed
 with the recorded actions, stay within 1 cm and 0.01 rad per step, with the same collisions, the
-same target visibility and box, and the same length. Both physics modes are held to it."""
+same target visibility and box, and the same length. Both physics modes are held to it; on the
+default (kinematic) one every camera frame is also the recorded one, pixel for pixel (``--frames``)."""
 
 from __future__ import annotations
 
@@ -39,12 +40,13 @@ def _replay(key: str, physics: str) -> dict[str, np.ndarray]:
     env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), physics=physics, **_options(case))
     env.reset(seed=int(seed))
     out: dict[str, list] = {k: [] for k in ("tracker", "target", "speed", "collision", "visible", "bbox", "lidar",
-                                            "done")}
+                                            "done", "frame_sha")}
     for a in REC[f"{key}|action"]:
         obs, _, term, trunc, info = env.step(a)
         for k, v in RECORDER.observed(obs, info).items():
             out[k].append(v)
         out["done"].append(term or trunc)
+        out["frame_sha"].append(RECORDER.frame_digest(obs["frame"]))
     world = env.unwrapped.world
     out["engine_share"] = world.timings["engine_substeps"] / (world.substeps * world.timings["steps"])
     env.close()
@@ -72,6 +74,9 @@ def test_trajectory_matches_the_recorded_reference(key: str, physics: str) -> No
     np.testing.assert_allclose(got["bbox"], REC[f"{key}|bbox"], atol=2.0 / 64)  # within two pixels
     np.testing.assert_allclose(got["lidar"], REC[f"{key}|lidar"], atol=0.02)
     assert n == len(REC[f"{key}|action"])
+    if physics == "kinematic":  # the frames were recorded on it (record_env_reference.py --frames)
+        same = got["frame_sha"] == REC[f"{key}|frame_sha"]
+        assert same.all(), f"{key}: the camera frame differs at steps {np.flatnonzero(~same)[:10].tolist()}"
 
 
 def test_reference_covers_collisions_and_full_episodes() -> None:
