@@ -296,6 +296,7 @@ _BENCHES = {
     "learner": ("bench_learner.py", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
     "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
     "wire": ("bench_wire.py", "Bytes on the wire per env step: whole fragments, shared observations, compressed frames."),
+    "fanin": ("bench_fanin.py", "Many simulated workers' messages on loopback against one learner's receive path."),
     "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
     "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),

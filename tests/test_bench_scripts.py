@@ -265,3 +265,17 @@ def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:
     whole, shared, zipped = (float(c.replace(",", "")) for c in cells[2:5])
     assert cells[1] == "frames, 4 roles" and zipped < shared < whole / 3.5
     assert float(cells[5]) == pytest.approx(zipped / whole, abs=1e-3)
+
+
+def test_bench_fanin_delivers_every_simulated_workers_window_to_the_learner(capsys) -> None:
+    """Three simulated workers on two publisher processes, through a loopback hub, into a learner's
+    receive path: every window's navigation fragment joined with its observations, nothing lost."""
+    import bench_fanin
+
+    (row,) = bench_fanin.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--workers", "3", "--seconds", "2",
+                               "--steps-per-s", "64", "--set", "runtime.envs_per_worker=1",
+                               "--set", "runtime.fragment_length=8"])
+    assert row["offered_windows"] >= 3 * 2  # 8 windows/s each, 2 s: the schedule ran
+    assert row["accepted"] == row["expected_fragments"] == row["offered_windows"] and row["lost"] == 0
+    assert row["rejected"] == 0 and not any(row["dropped"].values()) and row["unjoined_waiting"] == 0
+    assert "| 3 |" in capsys.readouterr().out
