@@ -211,11 +211,19 @@ class TeacherConfig(_Section):
         "mover_radius of the tracker's (read from the privileged state): the term becomes a weighted mean with "
         "weights 1 + mover_weight there, 1 elsewhere. The teacher's evasions are rare; 0: a plain mean.")
     mover_radius: float = Field(10.0, gt=0, description="Metres: what counts as near for mover_weight.")
+    movers: Literal["known", "seen", "visible", "none"] = Field(
+        "known", description="What the corner teacher knows of the moving obstacles: known, every one always; seen, "
+        "each from the first frame that shows it (the student's camera), its whole beat from then on; visible, each "
+        "only while a frame shows it; none. Labels from less than the teacher knows agree better with what the "
+        "student can know (kind: corner only).")
 
     @model_validator(mode="after")
     def _drive_needs_teacher(self) -> "TeacherConfig":
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
+        if self.movers != "known" and self.kind != "corner":
+            raise ValueError(f"agents.teacher.movers={self.movers!r} needs agents.teacher.kind=corner (only the corner "
+                             f"teacher plans around moving obstacles), got kind {self.kind!r}")
         return self
 
 

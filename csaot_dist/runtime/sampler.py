@@ -199,7 +199,8 @@ class Sampler:
                 source = str(slot.map_source)
                 if source not in self._corner_grids:
                     self._corner_grids[source] = CornerFollower.for_map(
-                        spec, env.control_period, teacher.distance, camera_fov=env.camera_fov, max_speed=env.max_speed)
+                        spec, env.control_period, teacher.distance, camera_fov=env.camera_fov, max_speed=env.max_speed,
+                        movers=teacher.movers)
                 made = copy.copy(self._corner_grids[source])
                 made.reset()
             else:
