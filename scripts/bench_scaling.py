@@ -164,7 +164,8 @@ def cluster_child(spec: dict[str, Any]) -> dict[str, Any]:
         cluster.wait_for_nodes()
         out = run_system(spec["method"], int(spec["workers"]), spec["map"], tuple(spec["frame"]), spec["seconds"],
                          spec["warmup"], spec["startup"], spec["store"], spec["ckpt"], address=cluster.address,
-                         node_cpus=cpus, nodes=nodes, config=spec.get("config"), extra=spec.get("extra"))
+                         node_cpus=cpus, nodes=nodes, config=spec.get("config"), extra=spec.get("extra"),
+                         preset=spec.get("preset", True))
         return out
     finally:
         if ray.is_initialized():
@@ -310,7 +311,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="allowance for Ray/actor start-up inside each run's wall-time budget")
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
-    ap.add_argument("--methods", nargs="+", default=["csaot"], choices=["csaot", "single"])
+    ap.add_argument("--methods", nargs="+", default=["csaot"], choices=["csaot", "single", "config"],
+                    help="method presets over the config; config: the --config YAML's own method, no preset over it "
+                         "(e.g. --config configs/recommended/SingleTurn.yaml --methods config)")
     ap.add_argument("--config", default=None, help="base experiment YAML (default configs/smoke.yaml)")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     help="config override for every system run, e.g. --set runtime.envs_per_worker=4")
@@ -329,6 +332,14 @@ def main(argv: list[str] | None = None) -> None:
 
     from bench_train import raw_env
 
+    if "config" in args.methods and args.config is None:
+        ap.error("--methods config needs --config (a YAML whose own method runs)")
+    # label -> (the method that sizes the learners, whether its preset goes over the config)
+    runs = {m: (m, True) for m in args.methods if m != "config"}
+    if "config" in args.methods:
+        from csaot_dist.config import load_config
+
+        runs["config"] = (load_config(args.config).agents.method, False)
     workers = sorted(set(args.workers))
     cluster_workers = sorted(set(args.cluster_workers or [max(workers)])) if args.nodes >= 2 else []
     frame = tuple(args.frame)
@@ -347,8 +358,8 @@ def main(argv: list[str] | None = None) -> None:
         for n in workers:
             print(f"{method}, {n} worker(s), local Ray ...", flush=True)
             try:
-                res = run_system(method, n, args.map, frame, args.seconds, args.warmup, args.startup, store,
-                                 f"{tmp}/ckpt", config=args.config, extra=args.overrides)
+                res = run_system(runs[method][0], n, args.map, frame, args.seconds, args.warmup, args.startup, store,
+                                 f"{tmp}/ckpt", config=args.config, extra=args.overrides, preset=runs[method][1])
             except Exception as e:  # one failed point must not lose the others
                 failures.append(f"{method}, {n} workers, local: {type(e).__name__}: {e}")
                 print(f"  failed: {e}", flush=True)
@@ -360,7 +371,8 @@ def main(argv: list[str] | None = None) -> None:
     for method in args.methods:
         for n in cluster_workers:
             print(f"{method}, {n} worker(s), {args.nodes}-node cluster ({args.node_cpus:g} CPUs each) ...", flush=True)
-            spec = {"method": method, "workers": n, "map": args.map, "frame": list(frame), "seconds": args.seconds,
+            spec = {"method": runs[method][0], "preset": runs[method][1], "workers": n, "map": args.map,
+                    "frame": list(frame), "seconds": args.seconds,
                     "warmup": args.warmup, "startup": args.startup, "store": store, "ckpt": f"{tmp}/ckpt",
                     "nodes": args.nodes, "node_cpus": args.node_cpus, "config": args.config,
                     "extra": args.overrides}
