@@ -214,26 +214,6 @@ def test_render_is_a_chase_view():
     env.close()
 
 
-def test_the_chase_view_shows_the_tracker_the_front_camera_skips():
-    """TinyRenderer: the tracker is drawn only for the chase view (its own camera never sees it), and is
-    hidden again after it, whatever the colours of its two shapes."""
-    env = TrackingEnv("SingleTurn", render_mode="rgb_array", render_size=(60, 80))
-    env.reset(seed=0)
-    world = env.world
-    alphas = lambda: [v[7][3] for v in p.getVisualShapeData(world.tracker.body, physicsClientId=world.client)]  # noqa: E731
-    assert alphas() == [0.0, 0.0]
-    shown = env.render()
-    assert alphas() == [0.0, 0.0]
-    tr = world.tracker.pose()
-    eye = (tr.x - 10.0 * np.cos(tr.yaw), tr.y - 10.0 * np.sin(tr.yaw), 6.0)
-    look = (tr.x + 6.0 * np.cos(tr.yaw), tr.y + 6.0 * np.sin(tr.yaw), 0.5)
-    hidden = world.chase.capture(eye, look, segmentation=False)[0]
-    assert (shown != hidden).any(-1).sum() > 20  # the car, both shapes, in its own colours
-    body, cabin = (np.array(c[:3]) * 255 for c in world._tracker_colours)
-    assert not np.allclose(body, cabin)
-    env.close()
-
-
 def test_timings_split_physics_render_lidar():
     env = TrackingEnv("SingleTurn", frame_size=(16, 16))
     env.reset(seed=0)

@@ -19,17 +19,7 @@ ROAD_WIDTH = 6.0
 ROAD_HEIGHT, ROAD_THICKNESS = 0.02, 0.01
 
 
-def create_ground(client: int, half_size: float, top_only: bool = False) -> int:
-    """A flat square whose top face lies at z = 0. ``top_only``: that face alone, two triangles with the
-    box's upward normal (the same pixels from any camera above it). TinyRenderer fills each triangle's
-    screen bounding box, and the box's other ten span the whole frame: the top face alone renders a
-    64x64 frame ~0.4 ms faster. The EGL renderer draws no meshes given by vertices: the box for it."""
-    if top_only:
-        h = half_size
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]],
-                                  indices=[0, 1, 2, 0, 2, 3], normals=[[0, 0, 1]] * 4, rgbaColor=GROUND_RGBA,
-                                  physicsClientId=client)
-        return p.createMultiBody(0.0, -1, vis, [0, 0, 0], physicsClientId=client)
+def create_ground(client: int, half_size: float) -> int:
     vis = p.createVisualShape(
         p.GEOM_BOX, halfExtents=[half_size, half_size, 0.01], rgbaColor=GROUND_RGBA, physicsClientId=client
     )

@@ -89,7 +89,7 @@ class World:
 
         route = spec.target_path()
         xy = np.vstack([route.points, [spec.tracker.start[:2]]])
-        scenery.create_ground(c, float(np.abs(xy).max()) + GROUND_MARGIN, top_only=self._egl is None)
+        scenery.create_ground(c, float(np.abs(xy).max()) + GROUND_MARGIN)
         scenery.create_road(c, route)
         self._static = static = [obstacles.create_static(c, o) for o in spec.static_obstacles]
         self.dynamic = [obstacles.DynamicObstacle(c, o) for o in spec.dynamic_obstacles]
@@ -101,13 +101,6 @@ class World:
         for body in static + [o.body for o in self.dynamic]:
             p.setCollisionFilterPair(self.target.body, body, -1, -1, 0, physicsClientId=c)
 
-        # The front camera sits ahead of the tracker's bumper and never sees its own car; TinyRenderer
-        # skips fully transparent shapes (~0.1-0.4 ms a frame: the car's triangles reach behind the
-        # camera), so the tracker stays invisible except for the chase view (``render_chase``).
-        self._tracker_colours = [v[7] for v in p.getVisualShapeData(self.tracker.body, physicsClientId=c)]
-        self._hide_tracker = self._egl is None
-        if self._hide_tracker:
-            self._tracker_visible(False)
         self.camera = Camera(c, cfg.frame_size, cfg.camera_fov, flag)
         self.chase = Camera(c, cfg.render_size, 60.0, flag)
         self.lidar = Lidar(c, cfg.lidar_rays, cfg.lidar_range)
@@ -333,24 +326,13 @@ class World:
         return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed, in_view,
                       dynamic_bbox, tuple((*o.pose(), o.speed) for o in self.dynamic))
 
-    def _tracker_visible(self, visible: bool) -> None:
-        for i, rgba in enumerate(self._tracker_colours):
-            p.changeVisualShape(self.tracker.body, -1, shapeIndex=i, rgbaColor=rgba if visible else (0, 0, 0, 0),
-                                physicsClientId=self.client)
-
     def render_chase(self) -> np.ndarray:
         """A third-person view from behind and above the tracker."""
         tr = self.tracker.pose()
         c, s = math.cos(tr.yaw), math.sin(tr.yaw)
         eye = (tr.x - 10.0 * c, tr.y - 10.0 * s, 6.0)
         look = (tr.x + 6.0 * c, tr.y + 6.0 * s, 0.5)
-        if self._hide_tracker:
-            self._tracker_visible(True)
-        try:
-            return self.chase.capture(eye, look, segmentation=False)[0]
-        finally:
-            if self._hide_tracker:
-                self._tracker_visible(False)
+        return self.chase.capture(eye, look, segmentation=False)[0]
 
     def close(self) -> None:
         if self.client < 0:
