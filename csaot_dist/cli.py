@@ -12,7 +12,6 @@ import typer
 from rich.console import Console
 
 from csaot_dist.config import ConfigError, load_config
-from csaot_dist.tracking import TrackingError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed CSAOT active-object-tracking trainer.")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (results go to docs/benchmarks.md).")
@@ -25,18 +24,28 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _user_error(e: Exception) -> bool:
+    """A bad-input error of ours. The evaluation and tracking modules (torch, mlflow: seconds to import)
+    are looked up only if loaded: one that never was cannot have raised, so a bad config fails fast."""
+    if isinstance(e, ConfigError):
+        return True
+    kinds = [getattr(sys.modules.get(mod), name, None) for mod, name in
+             (("csaot_dist.evaluate.evaluate", "EvalError"), ("csaot_dist.tracking.mlflow_tracker", "TrackingError"))]
+    return any(k is not None and isinstance(e, k) for k in kinds)
+
+
 @contextmanager
 def _user_errors():
     """Bad input: one clear line and exit 2 (no traceback). Ctrl-C: exit 130."""
-    from csaot_dist.evaluate import EvalError
-
     try:
         yield
-    except (ConfigError, EvalError, TrackingError) as e:
-        _fail(str(e))
     except KeyboardInterrupt:
         err.print("[yellow]interrupted[/]")
         raise typer.Exit(130) from None
+    except Exception as e:
+        if not _user_error(e):
+            raise
+        _fail(str(e))
 
 
 @app.command()
@@ -49,12 +58,11 @@ def train(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Train CSAOT or SingleAgent; metrics, config and checkpoints go to MLflow."""
-    from csaot_dist.runtime.driver import load_run_config, train as run_train
-
     overrides = list(set_) + ([f"runtime.mode={mode}"] if mode else [])
     with _user_errors():
         if resume and config is None:  # the run's own resolved config, then the overrides
             from csaot_dist.config import apply_overrides, config_from_dict
+            from csaot_dist.runtime.driver import load_run_config
 
             # The store to find the run in: a --set tracking.uri=..., else MLFLOW_TRACKING_URI or the default.
             uri = next((o.split("=", 1)[1] for o in overrides if o.startswith("tracking.uri=")), None)
@@ -62,6 +70,8 @@ def train(
             cfg = config_from_dict(apply_overrides(base, overrides), f"run {resume} + --set")
         else:
             cfg = load_config(config, overrides)
+        from csaot_dist.runtime.driver import train as run_train  # torch, Ray, MLflow: after the config is good
+
         result = run_train(cfg, address=address, resume=resume, show_progress=progress)
     from csaot_dist.tracking import resolve_uri
 
