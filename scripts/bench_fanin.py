@@ -29,7 +29,6 @@ import heapq
 import multiprocessing as mp
 import os
 import queue
-import socket
 import tempfile
 import threading
 import time
@@ -38,12 +37,6 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def sample_window(cfg) -> list:
@@ -101,38 +94,26 @@ def _learner(cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready
     """``RoleLearner``'s receive path, its queue emptied by a thread instead of PPO updates;
     ``progress``: fragments accepted or dropped so far, for the caller to wait on."""
     from csaot_dist.config import config_from_dict
-    from csaot_dist.transport.codec import parse_fragment
     from csaot_dist.runtime.learner import LearnerCore
-    from csaot_dist.transport import Bus
-    from csaot_dist.transport import OBS_ALL, traj_key
+    from csaot_dist.transport import OBS_ALL, Bus, traj_key
 
     cfg = config_from_dict(cfg_dict)
     core = LearnerCore(cfg, role, run_id, seed=0, resume=False)
     bus = Bus(run_id, cfg.transport, role="member", connect=endpoints)
-    drained = {"n": 0}
     done = threading.Event()
 
     def drain() -> None:
         while not done.is_set():
             try:
                 core.queue.get(timeout=0.1)
-                drained["n"] += 1
             except queue.Empty:
                 pass
             progress.value = core.accepted + sum(core.dropped.values())
 
-    def on_fragment(m) -> None:
-        if "obs_ref" in m.meta:
-            core.add_part(m.arrays, m.meta)
-        else:
-            core.add(parse_fragment(m))
-
     thread = threading.Thread(target=drain, daemon=True)
     thread.start()
-    rejected = {"n": 0}
-    bus.subscribe(traj_key(role), on_fragment, on_reject=lambda *_: rejected.__setitem__("n", rejected["n"] + 1))
-    bus.subscribe(OBS_ALL, lambda m: core.add_part(m.arrays, m.meta),
-                  on_reject=lambda *_: rejected.__setitem__("n", rejected["n"] + 1))
+    bus.subscribe(traj_key(role), core.add_message)  # as RoleLearner: the bus counts what it rejects
+    bus.subscribe(OBS_ALL, lambda m: core.add_part(m.arrays, m.meta))
     ready.set()
     cpu0 = time.process_time()
     stop.wait()
@@ -140,8 +121,9 @@ def _learner(cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready
     done.set()
     thread.join(timeout=5)
     stats = bus.stats
-    out.put({"accepted": core.accepted, "drained": drained["n"], "dropped": dict(core.dropped),
-             "rejected": rejected["n"], "messages": stats.messages_received, "bytes": stats.bytes_received,
+    out.put({"accepted": core.accepted, "dropped": dict(core.dropped),
+             "rejected": sum(stats.rejected.values()) + sum(stats.handler_errors.values()),
+             "messages": stats.messages_received, "bytes": stats.bytes_received,
              "cpu_s": cpu, "waiting": sum(len(v) for v in core.windows._waiting.values())})
     bus.close()
 
@@ -169,7 +151,7 @@ def run_point(cfg, window: list, workers: int, steps_per_s: float, seconds: floa
     ctx = mp.get_context("spawn")
     run_id = uuid.uuid4().hex
     cfg_dict = cfg.model_dump(mode="json")
-    hub = Bus(run_id, cfg.transport, role="hub", listen=[f"tcp/127.0.0.1:{_free_port()}"])
+    hub = Bus(run_id, cfg.transport, role="hub")  # transport.listen: loopback, a free port by default
     q_learner, q_pub = ctx.Queue(), ctx.Queue()
     ready, stop = ctx.Event(), ctx.Event()
     progress = ctx.Value("q", 0)

@@ -22,7 +22,7 @@ from csaot_dist.runtime.learner import LearnerCore
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.stats import process_rss_mb
 from csaot_dist.transport import OBS_ALL, Bus, traj_key
-from csaot_dist.transport.codec import CodecError, parse_fragment
+from csaot_dist.transport.codec import CodecError
 
 log = logging.getLogger(__name__)
 
@@ -206,17 +206,12 @@ class RoleLearner:
                 self.rejected += 1
 
             def on_fragment(m) -> None:
-                if "obs_ref" in m.meta:  # sent without its window's observations: joined with them first
-                    core.add_part(m.arrays, m.meta)
-                    return
                 try:
-                    frag = parse_fragment(m)
+                    core.add_message(m)
                 except CodecError as e:
                     self.rejected += 1
                     if math.log10(self.rejected).is_integer():  # 1st, 10th, 100th...: visible, never a flood
                         log.warning("learner %s rejected message #%d: %s", role, self.rejected, e)
-                    return
-                core.add(frag)
 
             bus.queryable(f"weights/{role}", provide)
             weights_pub = bus.publisher(f"weights/{role}")

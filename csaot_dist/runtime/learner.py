@@ -27,6 +27,7 @@ from csaot_dist.config import Config
 from csaot_dist.fragment import Fragment, FragmentError, Payload, join, window_key
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.runtime.stats import process_rss_mb
+from csaot_dist.transport.codec import Message, parse_fragment
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +117,13 @@ class LearnerCore:
         if math.log10(self.dropped["invalid"]).is_integer():  # 1st, 10th, 100th...: never a flood
             log.warning("learner %s rejected fragment #%d from %s: %s", self.role, self.dropped["invalid"], source, err)
         return reason
+
+    def add_message(self, m: Message) -> str | None:
+        """A message heard on ``traj/{role}``: a stripped fragment (``obs_ref``: waits for its window's
+        observations) or a whole one. Raises ``CodecError`` for a whole one that does not decode."""
+        if "obs_ref" in m.meta:
+            return self.add_part(m.arrays, m.meta)
+        return self.add(parse_fragment(m))
 
     def add_part(self, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> str | None:
         """Offer half of a fragment sent as two messages (a stripped fragment or its window's
