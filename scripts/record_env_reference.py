@@ -75,11 +75,15 @@ def frame_digest(frame: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(frame, dtype=np.uint8).tobytes()).hexdigest()
 
 
+def case_options(case: str) -> dict:
+    """The env options of a case of ``CASES`` by its name."""
+    return {name: opts for name, opts, _ in CASES}[case]
+
+
 def replay_frames(key: str, actions: np.ndarray) -> np.ndarray:
     """Each step's frame digest, the recorded actions replayed open-loop (kinematic physics)."""
     map_ref, case, seed = key.split("|")
-    options = {name: opts for name, opts, _ in CASES}[case]
-    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), **options)
+    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), **case_options(case))
     env.reset(seed=int(seed))
     out = [frame_digest(env.step(a)[0]["frame"]) for a in actions]
     env.close()

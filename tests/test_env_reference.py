@@ -31,13 +31,9 @@ def _recorder():
 RECORDER = _recorder()
 
 
-def _options(case: str) -> dict:
-    return {name: options for name, options, _ in RECORDER.CASES}[case]
-
-
 def _replay(key: str, physics: str) -> dict[str, np.ndarray]:
     map_ref, case, seed = key.split("|")
-    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), physics=physics, **_options(case))
+    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), physics=physics, **RECORDER.case_options(case))
     env.reset(seed=int(seed))
     out: dict[str, list] = {k: [] for k in ("tracker", "target", "speed", "collision", "visible", "bbox", "lidar",
                                             "done", "frame_sha")}
