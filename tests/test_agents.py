@@ -155,38 +155,45 @@ def test_recurrent_replay_reproduces_rollout_logprobs_and_values(gate: str) -> N
 
 
 def test_segment_replay_equals_stepping_the_cell_in_values_and_gradients() -> None:
-    """The fused per-stretch LSTM replay (``_replay``) is the step-by-step recurrence: outputs and the
-    gradients of the cell's weights agree to 1e-5, rows starting episodes at different times included."""
+    """The fused per-stretch LSTM replay (``_replay``) is the step-by-step recurrence, rows starting
+    episodes at different times included: in float64 outputs and the cell's weight gradients agree to
+    1e-9 (the identity itself); in float32 outputs to 1e-5 absolute and gradients to 1e-5 relative
+    (a gradient sums 128 steps of magnitude ~50, so float32 summation order alone moves it by ~1e-5)."""
     from csaot_dist.agents.role_agent import RoleAgent
 
     agents, env = small()
-    agent = RoleAgent("navigation", agents, env)
     B, T = 4, 32
     gen = torch.Generator().manual_seed(3)
-    x = torch.randn(B, T, agents.mlp_hidden, generator=gen)
+    x32 = torch.randn(B, T, agents.mlp_hidden, generator=gen)
     start = torch.rand(B, T, generator=gen) < 0.12
     start[0, 0], start[2, 31], start[3] = True, True, False  # a start at 0, one at the end, a row with none
-    h0, c0 = torch.randn(B, agents.lstm_hidden, generator=gen), torch.randn(B, agents.lstm_hidden, generator=gen)
+    h032, c032 = torch.randn(B, agents.lstm_hidden, generator=gen), torch.randn(B, agents.lstm_hidden, generator=gen)
 
-    def loss_and_grads(fn):
-        agent.zero_grad()
-        z = fn()
-        (z * torch.linspace(-1, 1, z.shape[-1])).sum().backward()
-        return z.detach(), [p.grad.clone() for p in agent.lstm.parameters()]
+    for dtype, atol, grad_tol in ((torch.float64, 1e-9, {"atol": 1e-9, "rtol": 0}),
+                                  (torch.float32, 1e-5, {"atol": 1e-5, "rtol": 1e-5})):
+        torch.manual_seed(0)
+        agent = RoleAgent("navigation", agents, env).to(dtype)
+        x, h0, c0 = x32.to(dtype), h032.to(dtype), c032.to(dtype)
 
-    def stepped():
-        state, zs = (h0, c0), []
-        for t in range(T):
-            z, state = agent._recur(x[:, t], state, start[:, t])
-            zs.append(z)
-        return torch.stack(zs, dim=1)
+        def loss_and_grads(fn):
+            agent.zero_grad()
+            z = fn()
+            (z * torch.linspace(-1, 1, z.shape[-1], dtype=dtype)).sum().backward()
+            return z.detach(), [p.grad.clone() for p in agent.lstm.parameters()]
 
-    z_ref, g_ref = loss_and_grads(stepped)
-    torch.testing.assert_close(agent._replay_stepped(x, start, h0, c0), z_ref, atol=0, rtol=0)
-    z_new, g_new = loss_and_grads(lambda: agent._replay(x, start, h0, c0))
-    torch.testing.assert_close(z_new, z_ref, atol=1e-5, rtol=0)
-    for a, b in zip(g_new, g_ref, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+        def stepped():
+            state, zs = (h0, c0), []
+            for t in range(T):
+                z, state = agent._recur(x[:, t], state, start[:, t])
+                zs.append(z)
+            return torch.stack(zs, dim=1)
+
+        z_ref, g_ref = loss_and_grads(stepped)
+        torch.testing.assert_close(agent._replay_stepped(x, start, h0, c0), z_ref, atol=0, rtol=0)
+        z_new, g_new = loss_and_grads(lambda: agent._replay(x, start, h0, c0))
+        torch.testing.assert_close(z_new, z_ref, atol=atol, rtol=0)
+        for a, b in zip(g_new, g_ref, strict=True):
+            torch.testing.assert_close(a, b, **grad_tol)
     no_memory = RoleAgent("navigation", small(use_lstm=False)[0], env)
     assert no_memory._replay(x, start, h0, c0) is x
 
