@@ -216,11 +216,20 @@ class TeacherConfig(_Section):
         "each from the first frame that shows it (the student's camera), its whole beat from then on; visible, each "
         "only while a frame shows it; none. Labels from less than the teacher knows agree better with what the "
         "student can know (kind: corner only).")
+    aggregate: int = Field(
+        0, ge=0, description="DAgger's aggregated data set: navigation's learner keeps the last N labelled fragments "
+        "(in memory: ~20 KB each with a frozen encoder's features, ~0.4 MB with 64x64 frames) and after each update "
+        "takes aggregate_minibatches imitation-only steps on minibatches drawn from all of them (ppo/dagger.py). "
+        "0: off, each batch is imitated only during its own update.")
+    aggregate_minibatches: int = Field(8, ge=1, description="Imitation steps on the aggregated set per update.")
+    aggregate_fragments: int = Field(16, ge=1, description="Fragments in each of those minibatches.")
 
     @model_validator(mode="after")
     def _drive_needs_teacher(self) -> "TeacherConfig":
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
+        if self.aggregate > 0 and not self.enabled:
+            raise ValueError("agents.teacher.aggregate > 0 needs agents.teacher.enabled=true (a teacher's labels to keep)")
         if self.movers != "known" and self.kind != "corner":
             raise ValueError(f"agents.teacher.movers={self.movers!r} needs agents.teacher.kind=corner (only the corner "
                              f"teacher plans around moving obstacles), got kind {self.kind!r}")

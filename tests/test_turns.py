@@ -391,3 +391,66 @@ def test_mover_aux_is_a_gt_switch_whose_head_learns_the_movers_state() -> None:
     assert losses[0] == pytest.approx(num / den, rel=1e-4)
     assert losses[-1] < 0.2 * losses[0], (losses[0], losses[-1])
     assert "mover_aux_loss" not in PPOLearner("navigation", _single_gt(target_kl=None)).update(frags)
+
+
+def test_the_imitation_set_is_a_ring_of_whole_fragments() -> None:
+    """agents.teacher.aggregate: the set keeps the last N fragments of the batches, each as it came (labels,
+    stored state, starts), shorter ones padded as the learner pads them, and draws whole fragments."""
+    from csaot_dist.ppo.dagger import ImitationSet
+
+    cfg = _single_gt({"enabled": True})
+    learner = PPOLearner("navigation", cfg)
+    frags = _labelled(cfg, 5, (0.1, 0.2))
+    for i, f in enumerate(frags):
+        f.h0[:] = i  # a marker per fragment
+        f.teacher[:] = i / 10
+    short = Fragment(**{k: (v[:5] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == frags[4].length else v)
+                        for k, v in frags[4].__dict__.items()})
+    s = ImitationSet(3, learner.device)
+    s.add(learner._batch(frags[:2]))
+    assert s.size == 2
+    s.add(learner._batch(frags[2:4]))
+    assert s.size == 3
+    drawn = s.sample(3, np.random.default_rng(0))
+    assert sorted(drawn["h0"][:, 0].tolist()) == [1.0, 2.0, 3.0]  # fragment 0 was overwritten by 3
+    for row in range(3):
+        i = int(drawn["h0"][row, 0])
+        np.testing.assert_array_equal(drawn["teacher"][row].numpy(), frags[i].teacher)
+        np.testing.assert_array_equal(drawn["start"][row].numpy(), frags[i].start)
+        assert drawn["mask"][row].all()
+    s.add(learner._batch([short]))  # 5 of 16 steps: padding as in the learner's batches
+    newest = s.sample(3, np.random.default_rng(1))
+    row = int(np.nonzero(newest["h0"][:, 0].numpy() == 4.0)[0][0])
+    assert newest["mask"][row].tolist() == [True] * 5 + [False] * (frags[4].length - 5)
+    assert newest["start"][row, 5:].all() and not newest["teacher"][row, 5:].any()
+    with pytest.raises(ValueError, match="empty imitation set"):
+        ImitationSet(2, learner.device).sample(1, np.random.default_rng(0))
+
+
+def test_dagger_aggregate_keeps_imitating_earlier_states() -> None:
+    """With the aggregated set, states labelled only in an early batch are still imitated after later
+    batches of other states; without it the later batches alone move the policy."""
+    with pytest.raises(ConfigError, match="agents.teacher.aggregate > 0 needs agents.teacher.enabled=true"):
+        config_from_dict({"agents": {"method": "single-gt", "teacher": {"aggregate": 4}}})
+    teacher = {"enabled": True, "coef": 2.0, "decay_steps": None}
+    early = (0.3, -0.35)
+
+    def gap_after(aggregate: int) -> tuple[float, dict]:
+        cfg = _single_gt({**teacher, "aggregate": aggregate, "aggregate_minibatches": 4, "aggregate_fragments": 4},
+                         target_kl=None)
+        learner = PPOLearner("navigation", cfg)
+        first = _labelled(cfg, 4, early)
+        for f in first:
+            f.vec[:] = 1.0  # states that the later ones are told apart from
+        learner.update(first)
+        for _ in range(12):  # other states, labelled otherwise
+            later = [Fragment(**{**f.__dict__, "teacher": -f.teacher, "vec": -np.ones_like(f.vec)})
+                     for f in _labelled(cfg, 4, early)]
+            m = learner.update(later)
+        return float(np.abs(_mean_action(learner, first[0]) - early).mean()), m
+
+    with_set, m = gap_after(64)
+    without, plain = gap_after(0)
+    assert m["dagger_size"] == 52 and 0 <= m["dagger_steer_agreement"] <= 1 and m["dagger_loss"] >= 0
+    assert "dagger_loss" not in plain
+    assert with_set < 0.5 * without, (with_set, without)  # measured 0.014 against 0.048

@@ -27,7 +27,8 @@ Schedules count env steps of this learner's data (``steps_seen``): the entropy b
 from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, and with ``agents.teacher`` (``*-gt``) the
 navigation loss adds ``coef · Σ((mean − teacher) / bound)²``, the squared gap between its Beta mean and
 the scripted teacher's action on the same state (``fragment.teacher``), its weight falling linearly to 0:
-imitation first, PPO fine-tuning after.
+imitation first, PPO fine-tuning after. With ``agents.teacher.aggregate`` the learner also keeps DAgger's
+aggregated set of labelled fragments and takes imitation-only steps on it after each update (ppo/dagger.py).
 
 Defaults versus the paper preset (``configs/paper/*.yaml``): the defaults use lr 3e-4 (the usual Adam
 rate for PPO with a CNN + LSTM; 3e-3 often destabilises such models), ε = 0 (with ε = 0.99 almost every
@@ -56,6 +57,7 @@ from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
 from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo.agac import Adversary, agac_terms
+from csaot_dist.ppo.dagger import ImitationSet
 from csaot_dist.ppo.gae import gae
 
 CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics (issue 11)
@@ -169,6 +171,9 @@ class PPOLearner:
             self.adversary = Adversary(a.input_dim, a.core_dim, a.action_dim, cfg.ppo.agac_hidden).to(self.device)
             self.adversary_optimizer = torch.optim.Adam(self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5,
                                                          fused=True)
+        self.dagger: ImitationSet | None = None  # agents.teacher.aggregate, navigation only
+        if self.teacher_on and cfg.agents.teacher.aggregate > 0:
+            self.dagger = ImitationSet(cfg.agents.teacher.aggregate, self.device)
         self.version = 0
         self.epsilon = float(cfg.ppo.epsilon_greedy)
         self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
@@ -241,6 +246,11 @@ class PPOLearner:
                     break
             if stopped_early:
                 break
+        if self.dagger is not None:
+            self.dagger.add(batch)
+            if self.teacher_coef > 0:
+                for k, v in self._aggregate_steps().items():
+                    sums[k].append(v)
         agent.eval()
 
         metrics = {k: float(np.mean(v)) for k, v in sums.items()}
@@ -395,6 +405,34 @@ class PPOLearner:
                 "is_weight": _masked_mean(rho, mask).item(),
             }
         return loss, parts, adversary_loss
+
+    def _aggregate_steps(self) -> dict[str, float]:
+        """agents.teacher.aggregate: imitation-only steps on minibatches of the aggregated set (ppo/dagger.py),
+        at the imitation term's current weight; returns the mean loss and steering agreement over them."""
+        t, agent, dagger = self.cfg.agents.teacher, self.agent, self.dagger
+        assert dagger is not None
+        losses, agreements = [], []
+        for _ in range(t.aggregate_minibatches):
+            mb = dagger.sample(t.aggregate_fragments, self._rng)
+            mask = mb["mask"].float()
+            out = agent.evaluate(mb["frame"], mb["vec"], mb["extra"], mb["action"], mb["start"], mb["h0"], mb["c0"],
+                                 generator=self._gen, privileged=mb["privileged"] if agent.privileged_dim else None,
+                                 backbone_features=mb.get("features"))
+            err = (((out.mean - mb["teacher"]) / NAV_BOUND) ** 2).sum(-1)
+            if t.mover_weight > 0:
+                imitation = _masked_mean(err, mask * imitation_weights(mb["privileged"], t.mover_weight, t.mover_radius))
+            else:
+                imitation = _masked_mean(err, mask)
+            self.optimizer.zero_grad(set_to_none=True)
+            (self.teacher_coef * imitation).backward()
+            nn.utils.clip_grad_norm_(self._params, self.cfg.ppo.max_grad_norm)
+            self.optimizer.step()
+            with torch.no_grad():
+                losses.append(imitation.item())
+                gap = (out.mean[..., 1] - mb["teacher"][..., 1]).abs()
+                agreements.append(_masked_mean((gap < 0.1).float(), mask).item())
+        return {"dagger_loss": float(np.mean(losses)), "dagger_steer_agreement": float(np.mean(agreements)),
+                "dagger_size": float(dagger.size)}
 
     def _supervised_loss(self, out, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Regression of the Beta mean on the true labels of each step's frame (see the module doc)."""
