@@ -216,6 +216,10 @@ class TeacherConfig(_Section):
         "each from the first frame that shows it (the student's camera), its whole beat from then on; visible, each "
         "only while a frame shows it; none. Labels from less than the teacher knows agree better with what the "
         "student can know (kind: corner only).")
+    smooth: float = Field(
+        0.0, ge=0, description="The corner teacher's cost per unit of steering change from what the car holds: "
+        "smoother labels (without it its steering flips between near-equal choices from step to step; kind: "
+        "corner only). 0: off.")
     aggregate: int = Field(
         0, ge=0, description="DAgger's aggregated data set: navigation's learner keeps the last N labelled fragments "
         "(in memory: ~20 KB each with a frozen encoder's features, ~0.4 MB with 64x64 frames) and after each update "
@@ -228,6 +232,8 @@ class TeacherConfig(_Section):
     def _drive_needs_teacher(self) -> "TeacherConfig":
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
+        if self.smooth > 0 and self.kind != "corner":
+            raise ValueError(f"agents.teacher.smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:
             raise ValueError("agents.teacher.aggregate > 0 needs agents.teacher.enabled=true (a teacher's labels to keep)")
         if self.movers != "known" and self.kind != "corner":

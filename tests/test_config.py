@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from csaot_dist.config import Config, ConfigError, apply_overrides, load_config
+from csaot_dist.config import Config, ConfigError, apply_overrides, config_from_dict, load_config
 
 
 def test_defaults_validate_and_flatten():
@@ -74,3 +74,10 @@ def test_every_recommended_and_study_config_loads(path):
     cfg = load_config(path)
     if cfg.agents.encoder.weights_path is not None:  # a shipped encoder, resolved against the YAML's folder
         assert Path(cfg.agents.encoder.weights_path).is_file(), cfg.agents.encoder.weights_path
+
+
+def test_teacher_smoothing_is_for_the_corner_teacher():
+    with pytest.raises(ConfigError, match="agents.teacher.smooth > 0 needs agents.teacher.kind=corner"):
+        config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "smooth": 1.0}}})
+    cfg = config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "kind": "corner", "smooth": 1.0}}})
+    assert cfg.agents.teacher.smooth == 1.0

@@ -186,3 +186,19 @@ def test_seen_movers_enter_the_plan_only_once_the_frame_showed_them():
         assert blind._predict_movers(0.0, 5) == []
     finally:
         env.close()
+
+
+def test_smooth_weight_holds_the_steering_the_car_has():
+    """smooth_weight costs each unit of change from obs["steering"] (paper convention, + = right): very
+    large, the first steering is the held one's grid cell; 0, the plan is the one without the term."""
+    env = TrackingEnv(map="SingleTurn", frame_size=(32, 32))
+    try:
+        obs, info = env.reset(seed=0)
+        plain = CornerFollower.for_map(env.map_spec, 1.0, 6.0).act(obs, info)
+        assert np.array_equal(CornerFollower.for_map(env.map_spec, 1.0, 6.0, smooth_weight=0.0).act(obs, info), plain)
+        for held in (-0.3, 0.2, 0.5):
+            ctl = CornerFollower.for_map(env.map_spec, 1.0, 6.0, smooth_weight=1e4)
+            action = ctl.act({**obs, "steering": np.array([held], np.float32)}, info)
+            assert action[1] == pytest.approx(held, abs=1e-6), (held, action)
+    finally:
+        env.close()

@@ -207,7 +207,7 @@ class CornerFollower:
     seeds 0-2) at about 1.5 times the cost. One ``act`` costs 3-5 ms (825 rollouts of 3 steps).
 
     Reads ``info["tracker_pose"]``, ``info["target_pose"]``, ``info["episode_length"]``, ``obs["speed"]``
-    and, on the reset's info, ``info["episode_params"]`` (the target's cruise speed, the obstacles'
+    (and ``obs["steering"]`` with ``smooth_weight``) and, on the reset's info, ``info["episode_params"]`` (the target's cruise speed, the obstacles'
     phases; without them it estimates the speed from the target's motion and assumes phase 0, so on
     Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
     frame is square) and ``max_speed`` must match the env's config.
@@ -228,7 +228,7 @@ class CornerFollower:
                  clearance: float = 0.6, road_width: float = 3.0, gap_weight: float = 1.0,
                  visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
                  steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5,
-                 movers: str = "known") -> None:
+                 movers: str = "known", smooth_weight: float = 0.0) -> None:
         if movers not in MOVER_KNOWLEDGE:
             raise ValueError(f"movers must be one of {', '.join(MOVER_KNOWLEDGE)}, got {movers!r}")
         self.route, self.period, self.distance = route, control_period, distance
@@ -242,6 +242,10 @@ class CornerFollower:
         self.min_gap, self.clearance, self.road_width = min_gap, clearance, road_width
         self.gap_weight, self.visibility_weight, self.bearing_weight = gap_weight, visibility_weight, bearing_weight
         self.road_weight, self.steer_weight = road_weight, steer_weight
+        # Cost per unit of change from the steering the car holds (obs["steering"]): without it the search's
+        # first steering flips between near-equal grid cells (Complex: a mean |change| of 0.19 a step against
+        # a mean |steer| of 0.17), labels that a student cannot fit from what it observes.
+        self.smooth_weight = float(smooth_weight)
         self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
         # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).
         self._discs = [(o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"]
@@ -432,6 +436,9 @@ class CornerFollower:
             off = self._road(X[:, ends], Y[:, ends])
             cost += self.road_weight * np.maximum(off - self.road_width, 0.0).sum(axis=1)
         cost += self.steer_weight * np.abs(self._steer_left[:, 0])
+        if self.smooth_weight > 0:
+            held_left = -float(obs["steering"][0])  # obs: the paper's convention, + = right
+            cost += self.smooth_weight * np.abs(self._steer_left[:, 0] - held_left)
         best = int(np.argmin(cost))
         return np.array([self._accel[best, 0], -self._steer_left[best, 0]], dtype=np.float32)
 
