@@ -371,21 +371,12 @@ class PPOLearner:
         teacher = {}
         if self.teacher_on:
             # Imitation of the teacher's labels on the student's own states (agents.teacher).
-            err = (((out.mean - batch.teacher[idx]) / NAV_BOUND) ** 2).sum(-1)
-            t = self.cfg.agents.teacher
-            weights = None
-            if t.mover_weight > 0:
-                # A weighted mean: the term's scale (coef) stays; its weight moves to the steps near movers.
-                weights = imitation_weights(batch.privileged[idx], t.mover_weight, t.mover_radius)
-                imitation = _masked_mean(err, value_mask * weights)
-            else:
-                imitation = _masked_mean(err, value_mask)
+            imitation, agreement, weights = self._imitation(out.mean, batch.teacher[idx], value_mask,
+                                                            batch.privileged[idx])
             coef = self.teacher_coef
             loss = loss + coef * imitation
             with torch.no_grad():
-                steer_gap = (out.mean[..., 1] - batch.teacher[idx][..., 1]).abs()
-                teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef,
-                           "teacher_steer_agreement": _masked_mean((steer_gap < 0.1).float(), value_mask).item(),
+                teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef, "teacher_steer_agreement": agreement,
                            "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item()}
                 if weights is not None:
                     teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
@@ -406,6 +397,19 @@ class PPOLearner:
             }
         return loss, parts, adversary_loss
 
+    def _imitation(self, mean: torch.Tensor, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
+                   ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
+        """The imitation term ``Σ((mean − teacher) / bound)²`` as a masked mean (weighted towards the steps near
+        a mover with ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of
+        steps whose steering is within 0.1 of the teacher's, and the per-step weights (None: a plain mean)."""
+        t = self.cfg.agents.teacher
+        err = (((mean - teacher) / NAV_BOUND) ** 2).sum(-1)
+        weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
+        imitation = _masked_mean(err, mask if weights is None else mask * weights)
+        with torch.no_grad():
+            agreement = _masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()
+        return imitation, agreement, weights
+
     def _aggregate_steps(self) -> dict[str, float]:
         """agents.teacher.aggregate: imitation-only steps on minibatches of the aggregated set (ppo/dagger.py),
         at the imitation term's current weight; returns the mean loss and steering agreement over them."""
@@ -418,19 +422,13 @@ class PPOLearner:
             out = agent.evaluate(mb["frame"], mb["vec"], mb["extra"], mb["action"], mb["start"], mb["h0"], mb["c0"],
                                  generator=self._gen, privileged=mb["privileged"] if agent.privileged_dim else None,
                                  backbone_features=mb.get("features"))
-            err = (((out.mean - mb["teacher"]) / NAV_BOUND) ** 2).sum(-1)
-            if t.mover_weight > 0:
-                imitation = _masked_mean(err, mask * imitation_weights(mb["privileged"], t.mover_weight, t.mover_radius))
-            else:
-                imitation = _masked_mean(err, mask)
+            imitation, agreement, _ = self._imitation(out.mean, mb["teacher"], mask, mb["privileged"])
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()
             nn.utils.clip_grad_norm_(self._params, self.cfg.ppo.max_grad_norm)
             self.optimizer.step()
-            with torch.no_grad():
-                losses.append(imitation.item())
-                gap = (out.mean[..., 1] - mb["teacher"][..., 1]).abs()
-                agreements.append(_masked_mean((gap < 0.1).float(), mask).item())
+            losses.append(imitation.item())
+            agreements.append(agreement)
         return {"dagger_loss": float(np.mean(losses)), "dagger_steer_agreement": float(np.mean(agreements)),
                 "dagger_size": float(dagger.size)}
 
