@@ -269,6 +269,11 @@ class AgentsConfig(_Section):
         "head on its memory's output predicts the nearest moving obstacle's position and velocity in the "
         "tracker's frame and its presence (the privileged state), so that the memory the actor reads tracks "
         "the movers it must evade. 0: off (no head).")
+    mover_input: bool = Field(
+        False, description="A diagnostic, not a camera-only student (*-gt only; beyond the paper): navigation's input "
+        "also carries the privileged nearest-mover state (position and velocity in the tracker's frame, presence; "
+        "env/truth.py), at training and at evaluation. Whether a student that is told the movers learns to evade "
+        "them tells a perception limit from a control one.")
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
@@ -289,7 +294,8 @@ class AgentsConfig(_Section):
                                           ("agents.critic.privileged=true", self.critic.privileged),
                                           ("agents.encoder.kind=pretrained", self.encoder.kind == "pretrained"),
                                           ("agents.teacher.enabled=true", self.teacher.enabled),
-                                          ("agents.mover_aux > 0", self.mover_aux > 0))
+                                          ("agents.mover_aux > 0", self.mover_aux > 0),
+                                          ("agents.mover_input=true", self.mover_input))
                     if on]
             if used:
                 raise ValueError(f"method {self.method!r} is the paper-faithful method and uses no ground truth; "

@@ -454,3 +454,38 @@ def test_dagger_aggregate_keeps_imitating_earlier_states() -> None:
     assert m["dagger_size"] == 52 and 0 <= m["dagger_steer_agreement"] <= 1 and m["dagger_loss"] >= 0
     assert "dagger_loss" not in plain
     assert with_set < 0.5 * without, (with_set, without)  # measured 0.014 against 0.048
+
+
+@pytest.mark.parametrize("method", ["csaot-gt", "single-gt"])
+def test_mover_input_diagnostic_reads_the_privileged_mover_state_at_acting_and_evaluation(method) -> None:
+    """agents.mover_input: navigation's extra ends with the privileged nearest-mover state, which changes its
+    action; acting without the privileged vector is refused by name; the evaluation episode passes it."""
+    from csaot_dist.agents import build_policy
+    from csaot_dist.env.truth import MOVER_STATE, PRIVILEGED_DIM
+    from csaot_dist.evaluate.evaluate import run_episode
+    from csaot_dist.runtime.method_env import MethodEnv
+
+    with pytest.raises(ConfigError, match=r"agents\.mover_input=true need method csaot-gt"):
+        config_from_dict({"agents": {"method": "csaot", "mover_input": True}})
+    base = small_config()
+    cfg = config_from_dict({**base.model_dump(), "env": {**base.env.model_dump(), "map": "Complex"},
+                            "agents": {**base.agents.model_dump(), "method": method, "mover_input": True}})
+    policy = build_policy(cfg.agents, cfg.env)
+    assert policy.reads_privileged and policy.agents["navigation"].extra_dim == (13 if method == "csaot-gt" else 5)
+    env = MethodEnv(cfg, "Complex")
+    try:
+        obs, _ = env.reset(0)
+        with pytest.raises(ValueError, match="agents.mover_input"):
+            policy.act(obs, None, start=True)
+        priv = np.zeros(PRIVILEGED_DIM, np.float32)
+        near = priv.copy()
+        near[MOVER_STATE] = [0.2, -0.1, 0.3, 0.0, 1.0]
+        a = policy.act(obs, None, start=True, deterministic=True, privileged=priv)
+        b = policy.act(obs, None, start=True, deterministic=True, privileged=near)
+        np.testing.assert_array_equal(b.extra["navigation"][-5:], near[MOVER_STATE])
+        assert not np.array_equal(a.actions["navigation"], b.actions["navigation"])
+        assert run_episode(policy, env, 3).length >= 1  # the evaluation's episode gives it the state
+    finally:
+        env.close()
+    plain = build_policy(small_config().agents, small_config().env)
+    assert not plain.reads_privileged

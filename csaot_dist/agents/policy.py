@@ -25,6 +25,7 @@ from csaot_dist.agents.encoders import Backbone, load_backbone
 from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import ROLES
+from csaot_dist.env.truth import MOVER_DIM, MOVER_STATE
 
 State = dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (h, c), float32 [lstm_hidden]
 
@@ -58,6 +59,8 @@ class Policy(nn.Module):
         self.lidar_range = lidar_range
         self._rng = np.random.default_rng(seed)
         self.eval()  # acting never adds gate noise
+        #: agents.mover_input (a diagnostic): act needs ``privileged`` for an actor too, evaluation included
+        self.reads_privileged = any(a.mover_input for a in agents.values())
 
     def initial_state(self) -> State:
         return {r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()}
@@ -69,7 +72,8 @@ class Policy(nn.Module):
 
         ``deterministic`` returns each Beta's mean and ignores ε (its log-prob is then log π).
         ``epsilon`` maps role -> ε of that role's learner (missing roles: 0). ``privileged`` (float32
-        [PRIVILEGED_DIM]) reaches a privileged critic only, never an actor.
+        [PRIVILEGED_DIM]) reaches a privileged critic only, never an actor, except with the diagnostic
+        ``agents.mover_input`` (``reads_privileged``).
         """
         return self.act_batch([obs], [state], [start], deterministic, epsilon, rng,
                               None if privileged is None else [privileged])[0]
@@ -104,8 +108,15 @@ class Policy(nn.Module):
         visible = [1.0] * B
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
-            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.extra_dim
+            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range)
+                              if agent.extra_dim - (MOVER_DIM if agent.mover_input else 0)
                               else np.zeros(0, np.float32) for i in range(B)])
+            if agent.mover_input:  # agents.mover_input, a diagnostic: the privileged nearest-mover state
+                if privileged is None:
+                    raise ValueError(f"the {role} agent reads the privileged mover state (agents.mover_input, a "
+                                     "diagnostic): act needs privileged=privileged_vector(info, ...)")
+                movers = np.stack([np.asarray(p, np.float32)[MOVER_STATE] for p in privileged])
+                extra = np.concatenate([extra, movers], axis=1)
             hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
             h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
             c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)

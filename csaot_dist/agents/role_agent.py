@@ -36,7 +36,7 @@ from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
 
-from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
+from csaot_dist.env.truth import MOVER_DIM, MOVER_STATE, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
 
 NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
@@ -118,7 +118,9 @@ class RoleAgent(nn.Module):
     def __init__(self, role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, backbone: nn.Module | None = None):
         super().__init__()
         self.role, self.method = role, agents_cfg.method
-        self.extra_dim = extra_dim(role, self.method)
+        # agents.mover_input (a diagnostic): navigation's extra also carries the privileged nearest-mover state.
+        self.mover_input = agents_cfg.mover_input and role == "navigation"
+        self.extra_dim = extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
         margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond

@@ -36,6 +36,7 @@ from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError, EpisodeRandomization, RouteStart, config_from_dict
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.env.rewards import iou
+from csaot_dist.env.truth import privileged_vector
 from csaot_dist.evaluate.tables import EpisodeResult, MapSummary, episodes_csv, summarize, summary_csv, summary_markdown
 from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.tracking import Tracker, resolve_uri
@@ -90,6 +91,9 @@ def run_episode(policy: Any, env: MethodEnv, seed: int,
     while True:
         if with_info:
             out = policy.act(obs, state, start=start, deterministic=True, info=info)
+        elif getattr(policy, "reads_privileged", False):  # agents.mover_input, a diagnostic
+            out = policy.act(obs, state, start=start, deterministic=True,
+                             privileged=privileged_vector(info, env.lidar_range, env.spec.max_episode_length))
         else:
             out = policy.act(obs, state, start=start, deterministic=True)
         # The detection action is a box for THIS frame, so it is scored against this frame's truth,

@@ -31,6 +31,7 @@ class MethodEnv:
 
         self.csaot = cfg.agents.base_method == "csaot"
         self.task_rewards = cfg.agents.task_rewards
+        self.lidar_range = cfg.env.lidar_range
         if self.csaot:
             self.env = parallel_env(map=map, config=cfg.env, render_mode=render_mode)
             self.spec: MapSpec = self.env.env.map_spec
