@@ -279,3 +279,13 @@ def test_bench_fanin_delivers_every_simulated_workers_window_to_the_learner(caps
     assert row["accepted"] == row["expected_fragments"] == row["offered_windows"] and row["lost"] == 0
     assert row["rejected"] == 0 and not any(row["dropped"].values()) and row["unjoined_waiting"] == 0
     assert "| 3 |" in capsys.readouterr().out
+
+
+def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys):
+    import teacher_labels
+
+    teacher_labels.main(["--weights", "0", "1000", "--maps", "SingleTurn", "--episodes", "1"])
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [r[0].strip() for r in rows] == ["0", "1000"] and all(r[1].strip() == "SingleTurn" for r in rows)
+    plain, held = (float(r[5]) for r in rows)
+    assert held < plain  # a very large weight holds the steering the car has

@@ -1,0 +1,79 @@
+"""The corner teacher's labels as a student sees them: for each ``smooth_weight`` and map, the teacher's
+test EL and full-length episodes on the evaluation's randomised episodes (``episode_seed(0, i)``, the
+episodes every results table uses), and how much its steering label changes from one step to the next.
+
+    python scripts/teacher_labels.py --weights 0 0.5 1 2 [--movers known] [--maps Complex] [--episodes 20]
+
+Each map uses its recommended config (``configs/recommended/MAP.yaml``: frame size, teacher distance).
+A label that flips between neighbouring grid cells from step to step cannot be fitted from what the
+student observes; ``agents.teacher.smooth`` is the weight a training run gives the teacher.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+MAPS = ("SimpleLoop", "SharpLoop", "Complex", "SingleTurn")
+
+
+def measure(map_name: str, weight: float, movers: str, episodes: int) -> dict[str, float]:
+    from csaot_dist.config import load_config
+    from csaot_dist.env.maps import load_map
+    from csaot_dist.env.scripted import CornerFollower
+    from csaot_dist.evaluate.evaluate import baseline_config, episode_seed, with_randomization
+    from csaot_dist.runtime.method_env import MethodEnv
+
+    cfg = load_config(REPO / "configs" / "recommended" / f"{map_name}.yaml")
+    spec = load_map(map_name)
+    env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
+    teacher = CornerFollower.for_map(spec, cfg.env.control_period, cfg.agents.teacher.distance,
+                                     camera_fov=cfg.env.camera_fov, max_speed=cfg.env.max_speed, movers=movers,
+                                     smooth_weight=weight)
+    lengths, full, steer, change = [], 0, [], []
+    try:
+        for i in range(episodes):
+            obs, info = env.reset(episode_seed(0, i))
+            teacher.reset()
+            previous, n = None, 0
+            while True:
+                action = teacher.act(obs, info)
+                n += 1
+                steer.append(abs(float(action[1])))
+                if previous is not None:
+                    change.append(abs(float(action[1]) - previous))
+                previous = float(action[1])
+                obs, _, term, trunc, info = env.step({"navigation": action})
+                if term or trunc:
+                    break
+            lengths.append(n)
+            full += int(n == spec.max_episode_length and not info["collision"])
+    finally:
+        env.close()
+    change_a = np.asarray(change)
+    return {"el": float(np.mean(lengths)), "max": spec.max_episode_length, "full": full, "episodes": episodes,
+            "steer": float(np.mean(steer)), "change": float(change_a.mean()),
+            "big": float((change_a >= 0.2 - 1e-6).mean())}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0])
+    ap.add_argument("--movers", default="known", choices=("known", "seen", "visible", "none"))
+    ap.add_argument("--maps", nargs="+", default=list(MAPS))
+    ap.add_argument("--episodes", type=int, default=20)
+    args = ap.parse_args(argv)
+    print(f"| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 |")
+    print("|---:|---|---:|---:|---:|---:|---:|")
+    for w in args.weights:
+        for m in args.maps:
+            r = measure(m, w, args.movers, args.episodes)
+            print(f"| {w:g} | {m} | {r['el']:.1f} / {r['max']} | {r['full']}/{r['episodes']} | {r['steer']:.3f} | "
+                  f"{r['change']:.3f} | {100 * r['big']:.0f} % |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
