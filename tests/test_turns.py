@@ -462,6 +462,7 @@ def test_mover_input_diagnostic_reads_the_privileged_mover_state_at_acting_and_e
     action; acting without the privileged vector is refused by name; the evaluation episode passes it."""
     from csaot_dist.agents import build_policy
     from csaot_dist.env.truth import MOVER_STATE, PRIVILEGED_DIM
+    from csaot_dist.evaluate.baselines import BlindPolicy
     from csaot_dist.evaluate.evaluate import run_episode
     from csaot_dist.runtime.method_env import MethodEnv
 
@@ -485,6 +486,7 @@ def test_mover_input_diagnostic_reads_the_privileged_mover_state_at_acting_and_e
         np.testing.assert_array_equal(b.extra["navigation"][-5:], near[MOVER_STATE])
         assert not np.array_equal(a.actions["navigation"], b.actions["navigation"])
         assert run_episode(policy, env, 3).length >= 1  # the evaluation's episode gives it the state
+        assert run_episode(BlindPolicy(policy), env, 3).length >= 1  # and so does the blind control's
     finally:
         env.close()
     plain = build_policy(small_config().agents, small_config().env)

@@ -88,14 +88,12 @@ def run_episode(policy: Any, env: MethodEnv, seed: int,
     length, cr, collision = 0, 0.0, False
     ious: list[float] = []
     with_info = accepts_info(policy)  # baselines read the ground truth; a trained Policy never does
+    with_privileged = getattr(policy, "reads_privileged", False)  # agents.mover_input, a diagnostic
     while True:
-        if with_info:
-            out = policy.act(obs, state, start=start, deterministic=True, info=info)
-        elif getattr(policy, "reads_privileged", False):  # agents.mover_input, a diagnostic
-            out = policy.act(obs, state, start=start, deterministic=True,
-                             privileged=privileged_vector(info, env.lidar_range, env.spec.max_episode_length))
-        else:
-            out = policy.act(obs, state, start=start, deterministic=True)
+        kwargs: dict[str, Any] = {"info": info} if with_info else {}
+        if with_privileged:
+            kwargs["privileged"] = privileged_vector(info, env.lidar_range, env.spec.max_episode_length)
+        out = policy.act(obs, state, start=start, deterministic=True, **kwargs)
         # The detection action is a box for THIS frame, so it is scored against this frame's truth,
         # with the IoU of the detection reward (an inverted box scores 0).
         if "detection" in out.actions and bool(info["target_visible"]):
