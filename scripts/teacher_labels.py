@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--maps", nargs="+", default=list(MAPS))
     ap.add_argument("--episodes", type=int, default=20)
     args = ap.parse_args(argv)
-    print(f"| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 |")
+    print("| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     for w in args.weights:
         for m in args.maps:

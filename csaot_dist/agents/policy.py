@@ -25,7 +25,7 @@ from csaot_dist.agents.encoders import Backbone, load_backbone
 from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import ROLES
-from csaot_dist.env.truth import MOVER_DIM, MOVER_STATE
+from csaot_dist.env.truth import MOVER_STATE
 
 State = dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (h, c), float32 [lstm_hidden]
 
@@ -108,8 +108,7 @@ class Policy(nn.Module):
         visible = [1.0] * B
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
-            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range)
-                              if agent.extra_dim - (MOVER_DIM if agent.mover_input else 0)
+            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.reads_estimates
                               else np.zeros(0, np.float32) for i in range(B)])
             if agent.mover_input:  # agents.mover_input, a diagnostic: the privileged nearest-mover state
                 if privileged is None:

@@ -120,6 +120,7 @@ class RoleAgent(nn.Module):
         self.role, self.method = role, agents_cfg.method
         # agents.mover_input (a diagnostic): navigation's extra also carries the privileged nearest-mover state.
         self.mover_input = agents_cfg.mover_input and role == "navigation"
+        self.reads_estimates = extra_dim(role, self.method) > 0  # CSAOT navigation: the first layer's estimates
         self.extra_dim = extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])

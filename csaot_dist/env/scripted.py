@@ -207,9 +207,9 @@ class CornerFollower:
     seeds 0-2) at about 1.5 times the cost. One ``act`` costs 3-5 ms (825 rollouts of 3 steps).
 
     Reads ``info["tracker_pose"]``, ``info["target_pose"]``, ``info["episode_length"]``, ``obs["speed"]``
-    (and ``obs["steering"]`` with ``smooth_weight``) and, on the reset's info, ``info["episode_params"]`` (the target's cruise speed, the obstacles'
-    phases; without them it estimates the speed from the target's motion and assumes phase 0, so on
-    Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
+    (and ``obs["steering"]`` with ``smooth_weight``) and, on the reset's info, ``info["episode_params"]``
+    (the target's cruise speed, the obstacles' phases; without them it estimates the speed from the
+    target's motion and assumes phase 0, so on Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
     frame is square) and ``max_speed`` must match the env's config.
     """
 
@@ -243,8 +243,8 @@ class CornerFollower:
         self.gap_weight, self.visibility_weight, self.bearing_weight = gap_weight, visibility_weight, bearing_weight
         self.road_weight, self.steer_weight = road_weight, steer_weight
         # Cost per unit of change from the steering the car holds (obs["steering"]): without it the search's
-        # first steering flips between near-equal grid cells (Complex: a mean |change| of 0.19 a step against
-        # a mean |steer| of 0.17), labels that a student cannot fit from what it observes.
+        # first steering flips between near-equal grid cells (Complex: a mean |change| of 0.164 a step against
+        # a mean |steer| of 0.145; scripts/teacher_labels.py), labels that a student cannot fit from what it observes.
         self.smooth_weight = float(smooth_weight)
         self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
         # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).

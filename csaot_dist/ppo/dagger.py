@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from csaot_dist.ppo.learner import Batch
 
 FIELDS = ("frame", "features", "vec", "extra", "action", "start", "mask", "h0", "c0", "teacher", "privileged")
+PER_FRAGMENT = ("h0", "c0")  # the others are per step: [n, T, ...]
 
 
 class ImitationSet:
@@ -42,22 +43,20 @@ class ImitationSet:
         if not self._data:
             self._data = {k: torch.zeros((self.capacity, *v.shape[1:]), dtype=v.dtype, device=self.device)
                           for k, v in rows.items()}
-            self._data["start"].fill_(True)
-        if set(rows) != set(self._data) or T > self._data["mask"].shape[1]:
+        length = self._data["mask"].shape[1]
+        if set(rows) != set(self._data) or T > length:
             raise ValueError(f"a batch of {sorted(rows)} over {T} steps does not fit an imitation set of "
-                             f"{sorted(self._data)} over {self._data['mask'].shape[1]} steps")
-        for i in range(n):
-            slot = self._next
-            for k, v in rows.items():
-                if v.dim() >= 2 and k not in ("h0", "c0"):  # per step: [T, ...], padded to the set's length
-                    self._data[k][slot].zero_()
-                    if k == "start":
-                        self._data[k][slot].fill_(True)
-                    self._data[k][slot, :T] = v[i]
-                else:
-                    self._data[k][slot] = v[i]
-            self._next = (slot + 1) % self.capacity
-            self.size = min(self.size + 1, self.capacity)
+                             f"{sorted(self._data)} over {length} steps")
+        if n > self.capacity:  # only the newest fit (and a slot written twice in one call has no defined winner)
+            rows, n = {k: v[-self.capacity:] for k, v in rows.items()}, self.capacity
+        slots = torch.arange(self._next, self._next + n, device=self.device) % self.capacity
+        for k, v in rows.items():
+            if k not in PER_FRAGMENT and T < length:  # padded as the learner pads: starts set, the rest zeros
+                pad = torch.full((n, length - T, *v.shape[2:]), k == "start", dtype=v.dtype, device=v.device)
+                v = torch.cat([v, pad], dim=1)
+            self._data[k][slots] = v.to(self.device)
+        self._next = (self._next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
 
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         """``n`` fragments drawn uniformly (without replacement when the set holds that many)."""
