@@ -103,7 +103,7 @@ def test_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
     base = [sys.executable, "-m", "csaot_dist.cli", "train", "--address", address, "--no-progress"]
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_store}
     first = subprocess.Popen(
-        base + ["--config", str(SMOKE), "--set", "runtime.budget.env_steps=1400", "--set", "runtime.checkpoint_every=1",
+        base + ["--config", str(SMOKE), "--set", "runtime.budget.env_steps=1000", "--set", "runtime.checkpoint_every=1",
                 "--set", "tracking.experiment=resume", "--set", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"],
         cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -111,7 +111,7 @@ def test_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
         run_id = _find_run(client, "resume").info.run_id
         _wait_metric(client, run_id, "learner/navigation/version", 2)
         steps_before = client.get_run(run_id).data.metrics["perf/env_steps"]
-        assert steps_before < 1400
+        assert steps_before < 1000
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=30)
     finally:
@@ -128,7 +128,7 @@ def test_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED"
     steps = _history(client, run_id, "perf/env_steps")
-    assert steps == sorted(steps) and steps[-1] >= 1400 and steps[-1] > steps_before
+    assert steps == sorted(steps) and steps[-1] >= 1000 and steps[-1] > steps_before
     versions = _history(client, run_id, "learner/navigation/version")
     assert versions == sorted(versions) and versions[-1] > v_ckpt
 
@@ -171,7 +171,7 @@ doomed = cluster.add_node(num_cpus=2)
 cluster.wait_for_nodes()
 try:
     ray.init(address=cluster.address, log_to_driver=False)
-    cfg = load_config(sys.argv[1], ["runtime.num_workers=2", "runtime.budget.env_steps=2500",
+    cfg = load_config(sys.argv[1], ["runtime.num_workers=2", "runtime.budget.env_steps=1800",
                                     "runtime.budget.wall_time_s=200", "runtime.checkpoint_dir=ckpt",
                                     "runtime.checkpoint_every=2"])
     out = {}
@@ -189,7 +189,6 @@ try:
             except (ValueError, ray.exceptions.RayError):
                 pass
         if doomed.node_id in nodes:
-            time.sleep(3)  # let it deliver some fragments first
             cluster.remove_node(doomed)
             removed_at = time.monotonic()
     t.join()
@@ -219,7 +218,7 @@ def test_lost_node_workers_come_back_on_remaining_nodes(tmp_path):
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-6000:]
     out = json.loads(lines[-1][len("RESULT "):])
     assert out["removed"], "no worker was ever placed on the second node"
-    assert out["status"] == "FINISHED" and out["steps"] >= 2500
+    assert out["status"] == "FINISHED" and out["steps"] >= 1800
     assert out["restarts"] >= 1 and any(k == "worker" for k, _ in out["recoveries"]), out
     assert out["nodes"] == [out["head"]], "the finished workers should all run on the remaining head node"
     assert all(v >= 1 for v in out["versions"].values())

@@ -9,6 +9,8 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 import uuid
 from pathlib import Path
 
@@ -200,15 +202,18 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     try:
         client = MlflowClient(uri)
         # Guards against a hang, not timings: a loaded 2-core machine can take minutes to start the server.
+        # Polled with a plain 2-s request: the MLflow client's own retries with backoff would add their
+        # sleeps to every attempt made before the server is up.
         deadline = time.monotonic() + 600
         while True:
             try:
-                client.search_experiments()
-                break
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(1)
+                with urllib.request.urlopen(f"{uri}/health", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            assert time.monotonic() < deadline and server.poll() is None, "the MLflow server did not start"
+            time.sleep(0.5)
         work = tmp_path / "work"
         work.mkdir()
         proc = subprocess.Popen(
