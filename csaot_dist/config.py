@@ -220,6 +220,11 @@ class TeacherConfig(_Section):
         0.0, ge=0, description="The corner teacher's cost per unit of steering change from what the car holds: "
         "smoother labels (without it its steering flips between near-equal choices from step to step; kind: "
         "corner only). 0: off.")
+    loss: Literal["mse", "l1", "nll"] = Field(
+        "mse", description="The imitation term per step: mse, Σ((mean − teacher) / bound)², the squared error of the "
+        "Beta's mean (its fit is the teacher's mean action given what the student observes); l1, Σ|mean − teacher| / "
+        "bound, whose fit is the median, decisive where the teacher swerves on most but not all similar steps; nll, "
+        "−log π(teacher), the Beta's log-likelihood of the label (it also fits the spread).")
     aggregate: int = Field(
         0, ge=0, description="DAgger's aggregated data set: navigation's learner keeps the last N labelled fragments "
         "(in memory: ~20 KB each with a frozen encoder's features, ~0.4 MB with 64x64 frames) and after each update "
@@ -305,6 +310,9 @@ class AgentsConfig(_Section):
                              f"{self.method}")
         if self.critic.privileged and not self.critic.separate:
             raise ValueError("agents.critic.privileged needs agents.critic.separate=true (the actor must not read it)")
+        if self.teacher.loss == "nll" and self.navigation_margin <= 0:
+            raise ValueError("agents.teacher.loss=nll needs agents.navigation_margin > 0: the teacher's labels reach the "
+                             "action bounds (full lock), where a Beta on the box itself has an unbounded density")
         if self.critic.movers and not self.critic.privileged:
             raise ValueError("agents.critic.movers needs agents.critic.privileged=true (the moving obstacles are "
                              "part of the privileged state)")

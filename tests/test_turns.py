@@ -491,3 +491,46 @@ def test_mover_input_diagnostic_reads_the_privileged_mover_state_at_acting_and_e
         env.close()
     plain = build_policy(small_config().agents, small_config().env)
     assert not plain.reads_privileged
+
+
+@pytest.mark.parametrize("loss", ["mse", "l1", "nll"])
+def test_imitation_loss_kinds_by_hand(loss) -> None:
+    """One epoch, one minibatch: the reported imitation term is that of the weights before the step; here it is
+    recomputed from the agent's own Beta (mean, or the log-density written out with lgamma)."""
+    from math import lgamma
+
+    base = small_config(target_kl=None, epochs=1, minibatches=1)
+    cfg = config_from_dict({**base.model_dump(), "agents": {
+        **base.agents.model_dump(), "method": "single-gt", "navigation_margin": 0.1,
+        "teacher": {"enabled": True, "coef": 1.0, "decay_steps": None, "loss": loss}}})
+    learner = PPOLearner("navigation", cfg)
+    frags = _labelled(cfg, 2, (0.0, 0.0))
+    rng = np.random.default_rng(1)
+    for f in frags:
+        f.teacher[:] = rng.uniform(-0.5, 0.5, f.teacher.shape)
+        f.teacher[::5, 1] = 0.5  # full lock, inside the widened box
+    lo, hi = -0.6, 0.6
+    per_step = []
+    for f in frags:
+        with torch.no_grad():
+            out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                         torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+        mean, a, b = (t[0].double().numpy() for t in (out.mean, out.alpha, out.beta))
+        if loss == "mse":
+            per_step.append((((mean - f.teacher) / 0.5) ** 2).sum(-1))
+        elif loss == "l1":
+            per_step.append((np.abs(mean - f.teacher) / 0.5).sum(-1))
+        else:
+            x = (f.teacher - lo) / (hi - lo)
+            lbeta = np.vectorize(lambda p, q: lgamma(p) + lgamma(q) - lgamma(p + q))(a, b)
+            logpdf = (a - 1) * np.log(x) + (b - 1) * np.log1p(-x) - lbeta - np.log(hi - lo)
+            per_step.append(-logpdf.sum(-1))
+    m = learner.update(frags)
+    assert m["teacher_loss"] == pytest.approx(float(np.concatenate(per_step).mean()), rel=1e-4)
+
+
+def test_nll_imitation_needs_a_widened_box() -> None:
+    with pytest.raises(ConfigError, match="navigation_margin"):
+        _single_gt({"enabled": True, "loss": "nll"})
+    with pytest.raises(ConfigError, match="loss"):
+        _single_gt({"enabled": True, "loss": "huber"})

@@ -371,7 +371,7 @@ class PPOLearner:
         teacher = {}
         if self.teacher_on:
             # Imitation of the teacher's labels on the student's own states (agents.teacher).
-            imitation, agreement, weights = self._imitation(out.mean, batch.teacher[idx], value_mask,
+            imitation, agreement, weights = self._imitation(out, batch.teacher[idx], value_mask,
                                                             batch.privileged[idx])
             coef = self.teacher_coef
             loss = loss + coef * imitation
@@ -397,13 +397,20 @@ class PPOLearner:
             }
         return loss, parts, adversary_loss
 
-    def _imitation(self, mean: torch.Tensor, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
+    def _imitation(self, out, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
                    ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
-        """The imitation term ``Σ((mean − teacher) / bound)²`` as a masked mean (weighted towards the steps near
-        a mover with ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of
-        steps whose steering is within 0.1 of the teacher's, and the per-step weights (None: a plain mean)."""
+        """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
+        ``evaluate`` output as a masked mean (weighted towards the steps near a mover with
+        ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of steps whose
+        steering is within 0.1 of the teacher's, and the per-step weights (None: a plain mean)."""
         t = self.cfg.agents.teacher
-        err = (((mean - teacher) / NAV_BOUND) ** 2).sum(-1)
+        mean = out.mean
+        if t.loss == "mse":
+            err = (((mean - teacher) / NAV_BOUND) ** 2).sum(-1)
+        elif t.loss == "l1":
+            err = ((mean - teacher).abs() / NAV_BOUND).sum(-1)
+        else:  # nll: the label's log-density under the policy's Beta, in env units
+            err = -self.agent.distribution(out.alpha, out.beta).log_prob(teacher)
         weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
         imitation = _masked_mean(err, mask if weights is None else mask * weights)
         with torch.no_grad():
@@ -422,7 +429,7 @@ class PPOLearner:
             out = agent.evaluate(mb["frame"], mb["vec"], mb["extra"], mb["action"], mb["start"], mb["h0"], mb["c0"],
                                  generator=self._gen, privileged=mb["privileged"] if agent.privileged_dim else None,
                                  backbone_features=mb.get("features"))
-            imitation, agreement, _ = self._imitation(out.mean, mb["teacher"], mask, mb["privileged"])
+            imitation, agreement, _ = self._imitation(out, mb["teacher"], mask, mb["privileged"])
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()
             nn.utils.clip_grad_norm_(self._params, self.cfg.ppo.max_grad_norm)
