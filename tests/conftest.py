@@ -18,6 +18,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_for_http(url: str, proc, timeout: float) -> tuple[int | None, str]:
+    """Poll ``url`` with plain 2-s requests until it answers, ``proc`` (the server's process) exits or
+    ``timeout`` s pass: (HTTP status, up to 4 KB of the body), or (None, "") without an answer. Plain
+    requests, not a client with its own retries and backoff, whose sleeps would add to every attempt."""
+    import time
+    import urllib.error
+    import urllib.request
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                return r.status, r.read(4096).decode(errors="replace")
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            time.sleep(0.5)
+    return None, ""
+
+
 @pytest.fixture(autouse=True)
 def _one_torch_thread():
     """Small models on a shared 2-core machine: extra OpenMP threads only spin against other processes."""

@@ -9,8 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 import uuid
 from pathlib import Path
 
@@ -191,7 +189,7 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     """The tracking server dies mid-run: training finishes, metrics land in the local fallback file."""
     from mlflow import MlflowClient
 
-    from conftest import free_port
+    from conftest import free_port, wait_for_http
 
     port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
@@ -202,18 +200,8 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     try:
         client = MlflowClient(uri)
         # Guards against a hang, not timings: a loaded 2-core machine can take minutes to start the server.
-        # Polled with a plain 2-s request: the MLflow client's own retries with backoff would add their
-        # sleeps to every attempt made before the server is up.
-        deadline = time.monotonic() + 600
-        while True:
-            try:
-                with urllib.request.urlopen(f"{uri}/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except (urllib.error.URLError, ConnectionError, TimeoutError):
-                pass
-            assert time.monotonic() < deadline and server.poll() is None, "the MLflow server did not start"
-            time.sleep(0.5)
+        status, _ = wait_for_http(f"{uri}/health", server, 600)
+        assert status == 200, "the MLflow server did not start"
         work = tmp_path / "work"
         work.mkdir()
         proc = subprocess.Popen(

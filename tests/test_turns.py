@@ -16,9 +16,9 @@ from csaot_dist.ppo.learner import linear_schedule
 from tests.test_ppo import _fragments, small_config
 
 
-def _single_gt(teacher: dict | None = None, **ppo: object):
+def _single_gt(teacher: dict | None = None, agents_overrides: dict | None = None, **ppo: object):
     base = small_config(**ppo)
-    agents = {**base.agents.model_dump(), "method": "single-gt"}
+    agents = {**base.agents.model_dump(), "method": "single-gt", **(agents_overrides or {})}
     if teacher is not None:
         agents["teacher"] = teacher
     return config_from_dict({**base.model_dump(), "agents": agents})
@@ -54,11 +54,15 @@ def _labelled(cfg, n: int, label: tuple[float, float]) -> list[Fragment]:
             for f in _fragments(cfg, "navigation", n)]
 
 
-def _mean_action(learner: PPOLearner, f: Fragment) -> np.ndarray:
+def _evaluate(learner: PPOLearner, f: Fragment):
+    """The learner's agent replaying one fragment (a batch of one), without gradients."""
     with torch.no_grad():
-        out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                     torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
-    return out.mean[0].numpy()
+        return learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                                      torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+
+
+def _mean_action(learner: PPOLearner, f: Fragment) -> np.ndarray:
+    return _evaluate(learner, f).mean[0].numpy()
 
 
 def test_navigation_imitates_the_teacher_and_the_weight_decays() -> None:
@@ -218,10 +222,7 @@ def _on_policy(learner: PPOLearner, frags: list[Fragment]) -> list[Fragment]:
     """The fragments relabelled as collected by the learner's own weights (ratio 1 at the first minibatch)."""
     out = []
     for f in frags:
-        with torch.no_grad():
-            ev = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                        torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
-        lp = ev.logprob[0].numpy().astype(np.float32)
+        lp = _evaluate(learner, f).logprob[0].numpy().astype(np.float32)
         out.append(Fragment(**{**f.__dict__, "logprob_pi": lp, "logprob": lp,
                                "reward": np.zeros_like(f.reward), "value": np.zeros_like(f.value),
                                "bootstrap_value": np.zeros_like(f.bootstrap_value)}))
@@ -383,8 +384,7 @@ def test_mover_aux_is_a_gt_switch_whose_head_learns_the_movers_state() -> None:
     num = den = 0.0
     with torch.no_grad():
         for f in frags:
-            out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                         torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+            out = _evaluate(learner, f)
             err = ((learner.agent.mover_head(out.core)[0].numpy() - state) ** 2).sum(-1)
             num, den = num + float(err.sum()), den + len(err)
     losses = [learner.update(frags)["mover_aux_loss"] for _ in range(40)]
@@ -499,10 +499,8 @@ def test_imitation_loss_kinds_by_hand(loss) -> None:
     recomputed from the agent's own Beta (mean, or the log-density written out with lgamma)."""
     from math import lgamma
 
-    base = small_config(target_kl=None, epochs=1, minibatches=1)
-    cfg = config_from_dict({**base.model_dump(), "agents": {
-        **base.agents.model_dump(), "method": "single-gt", "navigation_margin": 0.1,
-        "teacher": {"enabled": True, "coef": 1.0, "decay_steps": None, "loss": loss}}})
+    cfg = _single_gt({"enabled": True, "coef": 1.0, "decay_steps": None, "loss": loss}, {"navigation_margin": 0.1},
+                     target_kl=None, epochs=1, minibatches=1)
     learner = PPOLearner("navigation", cfg)
     frags = _labelled(cfg, 2, (0.0, 0.0))
     rng = np.random.default_rng(1)
@@ -512,9 +510,7 @@ def test_imitation_loss_kinds_by_hand(loss) -> None:
     lo, hi = -0.6, 0.6
     per_step = []
     for f in frags:
-        with torch.no_grad():
-            out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                         torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+        out = _evaluate(learner, f)
         mean, a, b = (t[0].double().numpy() for t in (out.mean, out.alpha, out.beta))
         if loss == "mse":
             per_step.append((((mean - f.teacher) / 0.5) ** 2).sum(-1))

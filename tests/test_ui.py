@@ -7,12 +7,10 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 
 import psutil
 
-from conftest import free_port
+from conftest import free_port, wait_for_http
 
 # Hang guards, not timings: the test waits for the server to answer (or die); 90 s was too short once on
 # a machine busy with a training study (MLflow's server starts several processes and migrates the store).
@@ -41,16 +39,7 @@ def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
                             cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     pgid = proc.pid
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        status = None
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as r:
-                    status = r.status
-                    body = r.read(4096).decode(errors="replace")
-                break
-            except (urllib.error.URLError, ConnectionError, TimeoutError):
-                time.sleep(0.5)
+        status, body = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
         assert proc.poll() is None, f"csaot ui exited with {proc.returncode}: {(tmp_path / 'ui.log').read_text()[-2000:]}"
         assert status == 200, f"no HTTP answer on 127.0.0.1:{port} within {START_TIMEOUT_S}s"
         assert "mlflow" in body.lower()

@@ -52,6 +52,7 @@ import torch
 from torch import nn
 
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
+from csaot_dist.agents.role_agent import EvalOutput
 from csaot_dist.config import Config
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
 from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
@@ -397,7 +398,7 @@ class PPOLearner:
             }
         return loss, parts, adversary_loss
 
-    def _imitation(self, out, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
+    def _imitation(self, out: EvalOutput, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
                    ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
         """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
         ``evaluate`` output as a masked mean (weighted towards the steps near a mover with
