@@ -96,6 +96,22 @@ class RouteStart(_Section):
     gap: float = Field(
         6.0, ge=4.0, description="Metres along the route from the tracker's centre back from the target's (>= 4: the "
         "bodies never overlap).")
+    encounter: float = Field(
+        0.0, ge=0, le=1, description="Share of the route starts placed so that the tracker meets a dynamic obstacle "
+        "where its beat crosses the route: the tracker starts encounter_lead seconds of the target's cruise before a "
+        "crossing drawn uniformly, and that obstacle is phased to be there then, give or take encounter_spread "
+        "(0: none; a map with no such crossing gets plain route starts).")
+    encounter_lead: tuple[float, float] = Field(
+        (3.0, 10.0), description="Seconds (min, max), drawn uniformly, until the tracker reaches the crossing.")
+    encounter_spread: float = Field(
+        2.0, ge=0, description="Metres, drawn uniformly ±, of the obstacle from the crossing when the tracker reaches it.")
+
+    @model_validator(mode="after")
+    def _lead_range(self) -> RouteStart:
+        lo, hi = self.encounter_lead
+        if not 0 < lo <= hi:
+            raise ValueError(f"encounter_lead must be (min, max) with 0 < min <= max, got {self.encounter_lead}")
+        return self
 
 
 class EnvConfig(_Section):

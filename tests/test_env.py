@@ -257,7 +257,8 @@ def test_randomize_off_is_todays_reset_exactly():
     np.testing.assert_allclose(info["tracker_pose"], [x + dx, y + dy, yaw + dyaw], atol=1e-5)
     assert info["episode_params"] == {"start_jitter": [dx, dy, dyaw], "target_speed_scale": 1.0,
                                       "target_speed": env.map_spec.target.speed, "start_along": 0.0,
-                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3, "route_start": None}
+                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3, "route_start": None,
+                                      "encounter": None}
     assert env.world.driver.cruise == env.map_spec.target.speed
     for o, spec in zip(env.world.dynamic, env.map_spec.dynamic_obstacles, strict=True):
         pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)
@@ -378,6 +379,73 @@ def test_route_start_share_and_open_route_start():
     else:
         pytest.fail("no route start within the gap of the start in 40 seeds")
     env.close()
+
+
+def test_crossings_by_hand():
+    from csaot_dist.env.paths import Polyline, crossings
+
+    route = Polyline([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], loop=False)  # 10 m east, then 10 m north
+    beat = Polyline([[4.0, -2.0], [4.0, 2.0]], loop=True)  # 4 m north across it at x = 4, and back
+    # Out at 2 m along the beat (northbound), back at 4 + 2 = 6 m (southbound); both at 4 m along the route.
+    assert crossings(route, beat) == [(pytest.approx(4.0), pytest.approx(2.0)), (pytest.approx(4.0), pytest.approx(6.0))]
+    diagonal = Polyline([[12.0, 5.0], [8.0, 9.0]], loop=False)  # crosses the northbound leg at (10, 7)
+    assert crossings(route, diagonal) == [(pytest.approx(17.0), pytest.approx(2.0 * 2**0.5))]
+    assert crossings(route, Polyline([[0.0, 1.0], [9.0, 1.0]], loop=False)) == []  # parallel, apart
+
+
+def test_encounter_starts_meet_a_crossing_obstacle():
+    """An encounter start puts the tracker ``lead`` seconds of cruise before a crossing of a mover's beat with
+    the route and phases that mover to be there then: FollowTarget, blind to movers, hits most of them; the
+    CornerFollower, which plans around them, none; seeded like every start."""
+    from csaot_dist.config import RouteStart
+    from csaot_dist.env.scripted import CornerFollower
+
+    rs = RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0))
+    env = TrackingEnv("Complex", frame_size=(16, 16), start_jitter=0.0, route_start=rs)
+    w = env.world
+    assert [(i, round(s)) for i, s, _ in w._crossings] == [(0, 45), (0, 45), (1, 138), (1, 138), (2, 188), (2, 188)]
+    hits = {"follow": 0, "corner": 0}
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        p_ = info["episode_params"]
+        e = p_["encounter"]
+        assert 4.0 <= e["lead"] <= 8.0 and abs(e["offset"]) <= rs.encounter_spread
+        i, beat = e["obstacle"], w.dynamic[e["obstacle"]].route
+        # After ``lead`` seconds the mover is ``offset`` metres along its beat from one of its crossings.
+        there = beat.wrap(e["phase"] + w.dynamic[i].speed * e["lead"] - e["offset"])
+        assert any(c[:2] == (i, e["crossing"]) and np.allclose(beat.point_at(there), beat.point_at(c[2]))
+                   for c in w._crossings)
+        assert p_["route_start"] == pytest.approx(e["crossing"] - p_["target_speed"] * e["lead"] + rs.gap)
+        assert p_["obstacle_phase"][i] == e["phase"] and w.dynamic[i].distance == e["phase"]
+        _, again = env.reset(seed=seed)
+        assert again["episode_params"] == p_
+        for name, ctl in (("follow", FollowTarget(1.0)), ("corner", CornerFollower.for_map(env.map_spec, 1.0))):
+            obs, info = env.reset(seed=seed)
+            for _ in range(int(e["lead"]) + 4):
+                obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+                if terminated or truncated:
+                    break
+            hits[name] += info["collision"]
+    assert hits["corner"] == 0 and hits["follow"] >= 4, hits
+    env.close()
+
+
+def test_encounter_starts_leave_maps_without_crossings_and_other_configs_unchanged():
+    from csaot_dist.config import RouteStart
+
+    for name in ("SimpleLoop", "Complex"):
+        plain = TrackingEnv(name, frame_size=(16, 16), randomize=EVAL_RANDOM, route_start=RouteStart(probability=0.5))
+        meet = TrackingEnv(name, frame_size=(16, 16), randomize=EVAL_RANDOM,
+                           route_start=RouteStart(probability=0.5, encounter=0.0 if name == "Complex" else 1.0))
+        for seed in range(6):
+            a, b = plain.reset(seed=seed)[1]["episode_params"], meet.reset(seed=seed)[1]["episode_params"]
+            assert a == b and a["encounter"] is None, (name, seed)
+        plain.close()
+        meet.close()
+    from csaot_dist.config import config_from_dict
+
+    with pytest.raises(ConfigError, match=r"env\.route_start.*encounter_lead"):
+        config_from_dict({"env": {"route_start": {"encounter_lead": [5.0, 2.0]}}})
 
 
 def test_evaluation_never_uses_the_route_start_curriculum():

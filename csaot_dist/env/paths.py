@@ -123,3 +123,22 @@ class Polyline:
         if self.loop:
             h = np.concatenate([h, h[:1]])
         return np.abs((np.diff(h) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def crossings(a: Polyline, b: Polyline) -> list[tuple[float, float]]:
+    """Every point where ``a`` and ``b`` cross, as (arc length along ``a``, arc length along ``b``),
+    in ``a``'s order: where a dynamic obstacle's beat crosses the target's route (a two-point beat
+    crosses twice per lap, once each way)."""
+    out = []
+    for i in range(a.n_segments):
+        x0, y0, dx, dy, _, la = a._seg[i]
+        for j in range(b.n_segments):
+            u0, v0, du, dv, _, lb = b._seg[j]
+            den = dx * dv - dy * du
+            if abs(den) < 1e-12:  # parallel segments: no single crossing point
+                continue
+            t = ((u0 - x0) * dv - (v0 - y0) * du) / den  # fraction along a's segment
+            w = ((u0 - x0) * dy - (v0 - y0) * dx) / den  # fraction along b's segment
+            if 0.0 <= t < 1.0 and 0.0 <= w < 1.0:
+                out.append((a._cum[i] + t * la, b._cum[j] + w * lb))
+    return sorted(out)

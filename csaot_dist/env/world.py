@@ -13,7 +13,8 @@ the same substeps are computed in Python and the engine steps only those near a 
 (``EnvConfig.start_jitter``) and, when ``EnvConfig.randomize`` is on, the target's speed scale, the
 tracker's start shift along and across its heading, and each dynamic obstacle's starting point on
 its path; then, when ``EnvConfig.route_start`` is on, whether and where along the route the episode
-starts (``episode_params`` records what was drawn). With both off nothing beyond the jitter is
+starts, and whether it is an encounter start, one placed to meet a dynamic obstacle where its beat crosses
+the route (``episode_params`` records what was drawn). With both off nothing beyond the jitter is
 drawn, so an episode is exactly what it was before either existed.
 """
 
@@ -27,7 +28,7 @@ import numpy as np
 import pybullet as p
 
 from csaot_dist.config import EnvConfig
-from csaot_dist.env import obstacles, scenery
+from csaot_dist.env import obstacles, paths, scenery
 from csaot_dist.env.camera import Camera, bbox_from_mask, choose_renderer
 from csaot_dist.env.lidar import Lidar
 from csaot_dist.env.maps import MapSpec
@@ -97,6 +98,8 @@ class World:
         self.tracker = Car(c, TRACKER_RGBA)
         self.target = Car(c, TARGET_RGBA)
         self.driver = PathDriver(self.target, route, spec.target.speed)
+        # (obstacle index, arc length on the route, arc length on its beat) per crossing, for encounter starts.
+        self._crossings = [(i, s_r, s_o) for i, o in enumerate(self.dynamic) for s_r, s_o in paths.crossings(route, o.route)]
         # The scripted target must never be derailed by scenery; only the tracker can hit it.
         for body in static + [o.body for o in self.dynamic]:
             p.setCollisionFilterPair(self.target.body, body, -1, -1, 0, physicsClientId=c)
@@ -123,27 +126,52 @@ class World:
             o.reset(phase)
         rs = self.cfg.route_start
         # Drawn after everything else and only when on, so that configs without it keep their episodes.
-        route_s = None
+        route_s, encounter = None, None
         if rs.probability > 0 and rng.uniform() < rs.probability:
+            # Drawn only when on and the map has a crossing, so that other configs keep their episodes.
+            meet = rs.encounter > 0 and bool(self._crossings) and rng.uniform() < rs.encounter
             for _ in range(self.ROUTE_START_TRIES):  # a start inside an obstacle or the target is drawn again
-                route_s = float(rng.uniform(0.0, rs.max_fraction)) * self.driver.route.length
+                if meet:
+                    route_s, encounter = self._encounter(rng, cruise)
+                else:
+                    route_s = float(rng.uniform(0.0, rs.max_fraction)) * self.driver.route.length
                 along, across = self._place(route_s, cruise, dx, dy, dyaw, u)
                 collision = self._tracker_in_contact()
                 if not collision:
                     break
             else:
-                route_s = None
+                route_s, encounter = None, None
+                for o, phase in zip(self.dynamic, phases, strict=True):  # undo the encounter's phasing
+                    o.reset(phase)
+        if encounter is not None:
+            phases = list(phases)
+            phases[encounter["obstacle"]] = encounter["phase"]
         if route_s is None:
             along, across = self._place(None, cruise, dx, dy, dyaw, u)
             collision = self._tracker_in_contact()
         self.episode_params = {
             "start_jitter": [float(dx), float(dy), float(dyaw)], "target_speed_scale": scale,
             "target_speed": self.driver.cruise, "start_along": along, "start_across": across,
-            "obstacle_phase": phases, "route_start": route_s,
+            "obstacle_phase": phases, "route_start": route_s, "encounter": encounter,
         }
         return self._sense(collision=collision)
 
     ROUTE_START_TRIES = 8
+
+    def _encounter(self, rng: np.random.Generator, cruise: float) -> tuple[float, dict]:
+        """Draw an encounter start (``route_start.encounter``): a crossing of a dynamic obstacle's beat with
+        the route, the lead in seconds until the tracker gets there and the obstacle's offset from it then;
+        phase that obstacle to match. Returns the target's arc length and what was drawn."""
+        rs = self.cfg.route_start
+        i, s_route, s_beat = self._crossings[int(rng.integers(len(self._crossings)))]
+        lead = float(rng.uniform(*rs.encounter_lead))
+        offset = float(rng.uniform(-rs.encounter_spread, rs.encounter_spread))
+        o = self.dynamic[i]
+        phase = o.route.wrap(s_beat + offset - o.speed * lead)
+        o.reset(phase)
+        # The tracker starts ``gap`` behind the target and cruises at about the target's speed.
+        route_s = min(max(s_route - cruise * lead + rs.gap, 0.0), self.driver.route.length)
+        return route_s, {"obstacle": i, "crossing": s_route, "lead": lead, "offset": offset, "phase": phase}
 
     def _place(self, route_s: float | None, cruise: float, dx: float, dy: float, dyaw: float, u: np.ndarray
                ) -> tuple[float, float]:
