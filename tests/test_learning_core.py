@@ -16,7 +16,7 @@ from csaot_dist.env.truth import PRIVILEGED_BASE_DIM, PRIVILEGED_DIM, TRUTH_DIM,
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.ppo.learner import CheckpointError, RunningMoments
-from tests.test_ppo import _fragments, small_config
+from tests.test_ppo import _fragments, replay, small_config
 
 DATA = Path(__file__).parent / "data"
 
@@ -42,8 +42,7 @@ def test_ratio_is_centred_at_the_old_policy_under_epsilon_greedy() -> None:
     relabelled = []
     for f in frags:
         with torch.no_grad():
-            out = agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                 torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+            out = replay(agent, f)
         log_pi = out.logprob[0].numpy().astype(np.float32)
         mu = np.array([behaviour_log_prob(float(lp), 0.9, agent.action_low, agent.action_high) for lp in log_pi],
                       np.float32)
@@ -89,8 +88,7 @@ def test_value_loss_reaches_the_actor_trunk_only_with_a_shared_critic(separate: 
     learner = PPOLearner("movement", cfg)
     agent = learner.agent
     f = _fragments(cfg, "movement", 1)[0]
-    out = agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                         torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+    out = replay(agent, f)
     out.value.pow(2).mean().backward()
     trunk = [p.grad for n, p in agent.named_parameters() if n.startswith(("encoder.", "mlp.", "lstm."))]
     reached = any(g is not None and g.abs().sum() > 0 for g in trunk)
@@ -151,8 +149,7 @@ def test_supervised_first_layer_regresses_the_frames_truth(role: str, row: list[
     assert "supervised_loss" in m and "policy_loss" not in m
     f = frags[0]
     with torch.no_grad():
-        out = learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                     torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+        out = replay(learner.agent, f)
     vis = None if out.visibility is None else torch.sigmoid(out.visibility[0, -1]).item()
     assert check(out.mean[0, -1].numpy(), vis), (out.mean[0, -1], vis)
 
@@ -211,13 +208,11 @@ def test_privileged_critic_reads_the_simulator_state() -> None:
                                                              "critic": {"privileged": True}}})
     nav = PPOLearner("navigation", cfg).agent
     f = _fragments(cfg, "navigation", 1)[0]
-    args = [torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)]
-    h0, c0 = torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None]
     with torch.no_grad():
-        v0 = nav.evaluate(*args, h0, c0, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value
-        v1 = nav.evaluate(*args, h0, c0, privileged=torch.ones(1, f.length, PRIVILEGED_DIM)).value
-        a0 = nav.evaluate(*args, h0, c0, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).logprob
-        a1 = nav.evaluate(*args, h0, c0, privileged=torch.ones(1, f.length, PRIVILEGED_DIM)).logprob
+        v0 = replay(nav, f, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value
+        v1 = replay(nav, f, privileged=torch.ones(1, f.length, PRIVILEGED_DIM)).value
+        a0 = replay(nav, f, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).logprob
+        a1 = replay(nav, f, privileged=torch.ones(1, f.length, PRIVILEGED_DIM)).logprob
     assert not torch.allclose(v0, v1)  # the critic reads it ...
     torch.testing.assert_close(a0, a1, rtol=0, atol=0)  # ... the actor never does
     # By default the critic reads the leading PRIVILEGED_BASE_DIM (not the moving obstacles) ...
@@ -225,15 +220,15 @@ def test_privileged_critic_reads_the_simulator_state() -> None:
     movers_only = torch.zeros(1, f.length, PRIVILEGED_DIM)
     movers_only[..., PRIVILEGED_BASE_DIM:] = 1.0
     with torch.no_grad():
-        torch.testing.assert_close(nav.evaluate(*args, h0, c0, privileged=movers_only).value, v0, rtol=0, atol=0)
+        torch.testing.assert_close(replay(nav, f, privileged=movers_only).value, v0, rtol=0, atol=0)
     # ... and all of it with critic.movers.
     cfg_m = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(),
                                                              "critic": {"privileged": True, "movers": True}}})
     nav_m = PPOLearner("navigation", cfg_m).agent
     assert nav_m.privileged_dim == PRIVILEGED_DIM
     with torch.no_grad():
-        assert not torch.allclose(nav_m.evaluate(*args, h0, c0, privileged=movers_only).value,
-                                  nav_m.evaluate(*args, h0, c0, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value)
+        assert not torch.allclose(replay(nav_m, f, privileged=movers_only).value,
+                                  replay(nav_m, f, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value)
     with pytest.raises(ConfigError, match="critic.movers needs"):
         config_from_dict({"agents": {"method": "csaot-gt", "critic": {"movers": True}}})
 
@@ -289,8 +284,7 @@ def _kl_of_one_update(**ppo: object) -> float:
 
     def logprob(f: Fragment) -> torch.Tensor:
         with torch.no_grad():
-            return agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                  torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None]).logprob[0]
+            return replay(agent, f).logprob[0]
 
     frags = []
     for f in _fragments(cfg, "navigation", cfg.ppo.batch_fragments):

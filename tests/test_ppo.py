@@ -183,6 +183,12 @@ def _fragments(cfg: Config, role: str, n: int, version: int = 0, seed: int = 0) 
     return [collector.fragment(version) for _ in range(n)]
 
 
+def replay(agent, f: Fragment, **kw):
+    """``agent`` replaying one fragment as a batch of one, from the fragment's stored LSTM state."""
+    return agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+                          torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None], **kw)
+
+
 def test_update_reports_metrics_and_decays_epsilon() -> None:
     cfg = small_config(epsilon_greedy=0.99, epsilon_decay=0.9, epsilon_min=0.5)
     cfg.agents = cfg.agents.model_copy(update={"mop": cfg.agents.mop.model_copy(update={"gate": "noisy"})})

@@ -13,7 +13,7 @@ from csaot_dist.env.scripted import FollowTarget
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.ppo.learner import linear_schedule
-from tests.test_ppo import _fragments, small_config
+from tests.test_ppo import _fragments, replay, small_config
 
 
 def _single_gt(teacher: dict | None = None, agents_overrides: dict | None = None, **ppo: object):
@@ -57,8 +57,7 @@ def _labelled(cfg, n: int, label: tuple[float, float]) -> list[Fragment]:
 def _evaluate(learner: PPOLearner, f: Fragment):
     """The learner's agent replaying one fragment (a batch of one), without gradients."""
     with torch.no_grad():
-        return learner.agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                                      torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None])
+        return replay(learner.agent, f)
 
 
 def _mean_action(learner: PPOLearner, f: Fragment) -> np.ndarray:
