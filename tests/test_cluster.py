@@ -1,6 +1,6 @@
 """cluster/: the launcher files parse and validate with Ray's and zenoh's own parsers, a standalone zenoh
-router carries csaot traffic, and a 2-node Ray cluster on one machine trains and evaluates the smoke
-config with rollout workers on both nodes."""
+router carries csaot traffic, and a 2-node Ray cluster on one machine trains the smoke config with
+rollout workers on both nodes, survives losing one node and evaluates."""
 
 from __future__ import annotations
 
@@ -84,47 +84,62 @@ def test_standalone_router_config_carries_csaot_traffic():
 
 
 _CLUSTER_JOB = textwrap.dedent("""
-    import json, sys, threading
+    import json, sys, threading, time
     import ray
     from ray.cluster_utils import Cluster
     from csaot_dist.config import load_config
     from csaot_dist.evaluate import evaluate_run
     from csaot_dist.runtime.driver import train
 
-    def watch_workers(placed, stop):
-        # Ask every rollout worker the driver starts where it runs (RolloutWorker.node), while it lives.
-        while not stop.is_set():
-            for a in ray.util.list_named_actors(all_namespaces=True):
-                if "-worker-" in a["name"] and a["name"] not in placed:
-                    try:
-                        actor = ray.get_actor(a["name"], namespace=a["namespace"])
-                        placed[a["name"]] = ray.get(actor.node.remote(), timeout=30)
-                    except (ValueError, ray.exceptions.RayError):
-                        pass  # not up yet or already stopped: the next round asks again
-            stop.wait(0.5)
+    def workers():
+        # (name, actor) of every rollout worker the driver has started and Ray still has.
+        for a in ray.util.list_named_actors(all_namespaces=True):
+            if "-worker-" in a["name"]:
+                try:
+                    yield a["name"], ray.get_actor(a["name"], namespace=a["namespace"])
+                except ValueError:
+                    pass  # already gone
 
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
-    cluster.add_node(num_cpus=2)
+    doomed = cluster.add_node(num_cpus=2)
     cluster.wait_for_nodes()
     try:
         ray.init(address=cluster.address, log_to_driver=False)
         nodes = sorted(n["NodeID"] for n in ray.nodes() if n["Alive"])
-        cfg = load_config(sys.argv[1], ["runtime.num_workers=2", "runtime.budget.env_steps=256",
-                                        "runtime.budget.wall_time_s=120", "runtime.checkpoint_dir=ckpt"])
-        placed, stop = {}, threading.Event()
-        watcher = threading.Thread(target=watch_workers, args=(placed, stop), daemon=True)
-        watcher.start()
-        try:
-            result = train(cfg, address=cluster.address, show_progress=False)
-        finally:
-            stop.set()
-            watcher.join(timeout=60)
-        ev = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, show_progress=False)
+        cfg = load_config(sys.argv[1], ["runtime.num_workers=2", "runtime.budget.env_steps=1800",
+                                        "runtime.budget.wall_time_s=200", "runtime.checkpoint_dir=ckpt",
+                                        "runtime.checkpoint_every=2"])
+        out = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", train(cfg, address=cluster.address,
+                                                                      show_progress=False)))
+        t.start()
+        # Record where each worker runs; once the worker on the second node has sent fragments and applied
+        # a published update (zenoh across the nodes both ways), remove that node.
+        placed, doomed_progress = {}, None
+        while t.is_alive() and doomed_progress is None:
+            time.sleep(0.5)
+            for name, actor in workers():
+                try:
+                    if name not in placed:
+                        placed[name] = ray.get(actor.node.remote(), timeout=10)
+                    node = placed[name]
+                    if node == doomed.node_id and len(set(placed.values())) == 2:
+                        p = ray.get(actor.progress.remote(), timeout=10)
+                        if p["fragments_sent"] > 0 and p["weights_received"] > 4:
+                            doomed_progress = p
+                except ray.exceptions.RayError:
+                    pass  # not up yet: the next round asks again
+        if doomed_progress is not None:
+            cluster.remove_node(doomed)
+        t.join()
+        r = out["r"]
+        ev = evaluate_run(r.run_id, maps=["SingleTurn"], episodes=1, show_progress=False)
         print("RESULT " + json.dumps({
-            "nodes": nodes, "placed": placed,
-            "workers": [{k: s[k] for k in ("fragments_sent", "weights_received")} for s in result.worker_summaries],
-            "versions": result.learner_versions, "checkpoints": sorted(result.checkpoints),
-            "eval_el": ev.summaries["SingleTurn"].el_mean, "eval_run": ev.run_id, "train_run": result.run_id}))
+            "nodes": nodes, "placed": placed, "doomed": doomed.node_id, "head": cluster.head_node.node_id,
+            "doomed_progress": doomed_progress, "steps": r.env_steps, "status": r.status, "restarts": r.restarts,
+            "recoveries": r.recoveries, "versions": r.learner_versions, "checkpoints": sorted(r.checkpoints),
+            "workers": [{k: s[k] for k in ("node", "fragments_sent", "weights_received")} for s in r.worker_summaries],
+            "eval_el": ev.summaries["SingleTurn"].el_mean, "eval_run": ev.run_id, "train_run": r.run_id}))
     finally:
         ray.shutdown()
         cluster.shutdown()
@@ -132,22 +147,27 @@ _CLUSTER_JOB = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_two_node_cluster_trains_with_workers_on_both_nodes_and_evaluates(mlflow_store, tmp_path):
-    # Its own process: a ray.cluster_utils.Cluster cannot share the session's Ray instance.
+def test_two_node_cluster_trains_on_both_nodes_survives_losing_one_and_evaluates(mlflow_store, tmp_path):
+    """A 2-node Ray cluster on one machine trains the smoke config with a rollout worker on each node
+    (zenoh across the nodes both ways); the node holding one worker is removed mid-run, the run finishes
+    its budget with that worker restarted on the remaining node, and the trained run evaluates as a
+    nested MLflow run. (Its own process: a ray.cluster_utils.Cluster cannot share the session's Ray
+    instance. One cluster for both halves: a cluster's start costs more than the assertions.)"""
     script = tmp_path / "cluster_job.py"
     script.write_text(_CLUSTER_JOB)
-    # The timeout only guards against a hang: the job's own budget is in env steps, and on a machine busy
-    # with other work it took over 240 s (the old guard), so the guard is generous.
+    # The timeout only guards against a hang: the job's own budget is in env steps.
     proc = subprocess.run([sys.executable, str(script), str(REPO / "configs" / "smoke.yaml")], cwd=tmp_path,
                           capture_output=True, text=True, timeout=1200)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-6000:]
     out = json.loads(lines[-1][len("RESULT "):])
     assert len(out["nodes"]) == 2
-    assert len(out["placed"]) == 2, out["placed"]
-    assert sorted(out["placed"].values()) == out["nodes"], "rollout workers were not spread over both nodes"
-    # zenoh across the nodes: every worker published fragments and received the learners' weights.
-    assert len(out["workers"]) == 2
+    assert sorted(set(out["placed"].values())) == out["nodes"], "rollout workers were not spread over both nodes"
+    # zenoh across the nodes: the second node's worker published fragments and applied published weights.
+    assert out["doomed_progress"], "the worker on the second node never sent fragments and got an update"
+    assert out["status"] == "FINISHED" and out["steps"] >= 1800
+    assert out["restarts"] >= 1 and any(k == "worker" for k, _ in out["recoveries"]), out
+    assert [w["node"] for w in out["workers"]] == [out["head"]] * 2, "the finished workers run on the head node"
     assert all(w["fragments_sent"] > 0 and w["weights_received"] >= 4 for w in out["workers"])
     assert out["checkpoints"] == ["detection", "movement", "navigation", "obstacle"]
     assert all(v >= 1 for v in out["versions"].values())

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +16,7 @@ import pytest
 from mlflow import MlflowClient
 
 from csaot_dist.config import load_config
+from tests.test_train_e2e import _csaot_actors_alive, _metric_steps
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = REPO / "configs" / "smoke.yaml"
@@ -96,19 +99,23 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
         assert received <= result.env_steps // frag_len + 2 * 2, s
 
 
-def test_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
-    """SIGKILL the whole driver, then `csaot train --resume RUN_ID`: the same MLflow run continues,
-    step counters continue upward, learners continue from their checkpoints."""
-    address = ray_session.get_runtime_context().gcs_address
+def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
+    """`csaot train --config configs/smoke.yaml` on the shared Ray instance, SIGKILLed mid-run, then
+    `csaot train --resume RUN_ID`: the same MLflow run continues and finishes (exit 0), step counters and
+    learner versions continue upward from the checkpoints, workers receive new weights, MLflow holds EL and
+    CR at step = env steps, the artifacts are there, nothing is left behind. (The CLI's smoke test too: one
+    CLI run that is killed and resumed costs one driver start less than two separate tests.)"""
+    ray = ray_session
+    address = ray.get_runtime_context().gcs_address
     base = [sys.executable, "-m", "csaot_dist.cli", "train", "--address", address, "--no-progress"]
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_store}
     first = subprocess.Popen(
         base + ["--config", str(SMOKE), "--set", "runtime.budget.env_steps=1000", "--set", "runtime.checkpoint_every=1",
-                "--set", "tracking.experiment=resume", "--set", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"],
+                "--set", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"],
         cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         client = MlflowClient(mlflow_store)
-        run_id = _find_run(client, "resume").info.run_id
+        run_id = _find_run(client, "smoke").info.run_id
         _wait_metric(client, run_id, "learner/navigation/version", 2)
         steps_before = client.get_run(run_id).data.metrics["perf/env_steps"]
         assert steps_before < 1000
@@ -124,13 +131,34 @@ def test_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
     v_ckpt = torch.load(ckpt, weights_only=True)["version"]
     second = subprocess.run(base + ["--resume", run_id], cwd=tmp_path, env=env, capture_output=True, text=True,
                             timeout=400)
-    assert second.returncode == 0, second.stderr[-4000:]
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-6000:]
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED"
+    assert run.data.tags["method"] == "csaot" and run.data.tags["train_map"] == "SingleTurn"
+    assert run.data.tags["paper_faithful"] == "true"
+    assert run.data.params["ppo.batch_fragments"] == "4"
     steps = _history(client, run_id, "perf/env_steps")
     assert steps == sorted(steps) and steps[-1] >= 1000 and steps[-1] > steps_before
     versions = _history(client, run_id, "learner/navigation/version")
     assert versions == sorted(versions) and versions[-1] > v_ckpt
+    for role in ROLES:
+        assert run.data.metrics[f"learner/{role}/version"] >= 1, role
+    el_steps = _metric_steps(client, run_id, "train/SingleTurn/episode_length")
+    cr_steps = _metric_steps(client, run_id, "train/SingleTurn/cumulative_reward")
+    assert el_steps and len(el_steps) == len(cr_steps)
+    assert el_steps == sorted(el_steps) and max(el_steps) <= run.data.metrics["perf/env_steps"]
+    # Every worker fetched each role's weights once at start; more means it applied published updates.
+    assert run.data.metrics["perf/worker_weights_received"] > 2 * len(ROLES)
+    arts = {a.path for a in client.list_artifacts(run_id)}
+    assert {"config.yaml", "checkpoints", "figures"} <= arts
+    assert {a.path for a in client.list_artifacts(run_id, "checkpoints")} == {f"checkpoints/{r}.pt" for r in ROLES}
+    assert not _csaot_actors_alive(ray, run_id)
+    # The hub listened on loopback only, and its port is closed again.
+    ports = re.findall(r"zenoh hub listening on .*?tcp/127\.0\.0\.1:(\d+)", second.stderr)
+    assert ports, second.stderr[-3000:]
+    assert "0.0.0.0" not in second.stderr.split("zenoh hub listening on", 1)[1].splitlines()[0]
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", int(ports[0]))) != 0
 
 
 def test_env_that_throws_is_reset_and_counted(tmp_path):
@@ -157,71 +185,6 @@ def test_env_that_throws_is_reset_and_counted(tmp_path):
     assert all(bool(f.start[0]) for f in batch.fragments)
     assert {f.seq for f in batch.fragments} == {0}
     sampler.close()
-
-
-_NODE_LOSS_JOB = """
-import json, sys, threading, time
-import ray
-from ray.cluster_utils import Cluster
-from csaot_dist.config import load_config
-from csaot_dist.runtime.driver import train
-
-cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
-doomed = cluster.add_node(num_cpus=2)
-cluster.wait_for_nodes()
-try:
-    ray.init(address=cluster.address, log_to_driver=False)
-    cfg = load_config(sys.argv[1], ["runtime.num_workers=2", "runtime.budget.env_steps=1800",
-                                    "runtime.budget.wall_time_s=200", "runtime.checkpoint_dir=ckpt",
-                                    "runtime.checkpoint_every=2"])
-    out = {}
-    t = threading.Thread(target=lambda: out.setdefault("r", train(cfg, address=cluster.address, show_progress=False)))
-    t.start()
-    # Wait until some worker runs on the doomed node and the run has made progress, then remove the node.
-    removed_at = None
-    while t.is_alive() and removed_at is None:
-        time.sleep(1)
-        workers = [a for a in ray.util.list_named_actors(all_namespaces=True) if "-worker-" in a["name"]]
-        nodes = []
-        for a in workers:
-            try:
-                nodes.append(ray.get(ray.get_actor(a["name"], namespace=a["namespace"]).node.remote(), timeout=10))
-            except (ValueError, ray.exceptions.RayError):
-                pass
-        if doomed.node_id in nodes:
-            cluster.remove_node(doomed)
-            removed_at = time.monotonic()
-    t.join()
-    r = out["r"]
-    print("RESULT " + json.dumps({"removed": removed_at is not None, "steps": r.env_steps, "status": r.status,
-                                  "restarts": r.restarts, "recoveries": r.recoveries,
-                                  "versions": r.learner_versions,
-                                  "nodes": sorted({s.get("node", "") for s in r.worker_summaries}),
-                                  "head": cluster.head_node.node_id, "doomed": doomed.node_id}))
-finally:
-    ray.shutdown()
-    cluster.shutdown()
-"""
-
-
-def test_lost_node_workers_come_back_on_remaining_nodes(tmp_path):
-    """A 2-node Ray cluster on one machine; the node holding a rollout worker is removed mid-run.
-    The run finishes its budget with that worker restarted on the remaining node. (Own process: a
-    ray.cluster_utils.Cluster cannot share the session's Ray instance.)"""
-    import json
-
-    script = tmp_path / "node_loss.py"
-    script.write_text(_NODE_LOSS_JOB)
-    proc = subprocess.run([sys.executable, str(script), str(SMOKE)], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'm.db'}"})
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-6000:]
-    out = json.loads(lines[-1][len("RESULT "):])
-    assert out["removed"], "no worker was ever placed on the second node"
-    assert out["status"] == "FINISHED" and out["steps"] >= 1800
-    assert out["restarts"] >= 1 and any(k == "worker" for k, _ in out["recoveries"]), out
-    assert out["nodes"] == [out["head"]], "the finished workers should all run on the remaining head node"
-    assert all(v >= 1 for v in out["versions"].values())
 
 
 def test_weights_that_do_not_fit_are_refused_before_use():

@@ -46,6 +46,7 @@ class RolloutWorker:
         self._runs = 0
         self.fragments_sent = 0
         self.rejected_weights = 0
+        self._sampler: Sampler | None = None  # the running incarnation's, for progress()
 
     def stop(self) -> None:
         self._stop.set()
@@ -54,6 +55,13 @@ class RolloutWorker:
         import ray
 
         return ray.get_runtime_context().get_node_id()
+
+    def progress(self) -> dict[str, Any]:
+        """The running incarnation's counters so far (run() returns them at the end): a health probe,
+        answered while run() samples (the actor serves several calls at once)."""
+        s = self._sampler
+        return {"worker_id": self.worker_id, "fragments_sent": self.fragments_sent,
+                "weights_received": s.weights_received if s else 0, "steps": s.steps_done if s else 0}
 
     def _reject_weights(self, err: Exception) -> None:
         self.rejected_weights += 1
@@ -72,7 +80,7 @@ class RolloutWorker:
         bus = Bus(self.run_id, cfg.transport, role="member", connect=self.endpoints)
         sampler: Sampler | None = None
         try:
-            sampler = Sampler(cfg, self.worker_id, seed)
+            sampler = self._sampler = Sampler(cfg, self.worker_id, seed)
             bus.declare_alive("worker", self.worker_id)
 
             def on_weights(m) -> None:
@@ -144,6 +152,7 @@ class RolloutWorker:
                     "fragments_sent": self.fragments_sent}
         finally:
             if sampler is not None:
+                self._sampler = None
                 sampler.close()
             bus.close()
 
