@@ -128,6 +128,9 @@ class EnvConfig(_Section):
     camera_fov: float = Field(70.0, gt=10, lt=170, description="Vertical field of view of the tracker camera, degrees.")
     lidar_rays: int = Field(36, ge=4, le=1024, description="LIDAR rays in a horizontal circle.")
     lidar_range: float = Field(20.0, gt=0, description="LIDAR range in metres; also the obstacle agent's action bound.")
+    lidar_observation: bool = Field(
+        False, description="Observe the LIDAR scan too: obs['lidar'], each ray's range / lidar_range (1: nothing hit), "
+        "ray 0 straight ahead, then counter-clockwise (beyond the paper, which uses the LIDAR for the reward only).")
     max_speed: float = Field(8.0, gt=0, description="Tracker speed limit in m/s.")
     start_jitter: float = Field(
         0.5, ge=0, description="Seeded uniform ±jitter of the tracker's start: metres in x and y, jitter/10 rad in yaw."
@@ -295,6 +298,10 @@ class AgentsConfig(_Section):
         "also carries the privileged nearest-mover state (position and velocity in the tracker's frame, presence; "
         "env/truth.py), at training and at evaluation. Whether a student that is told the movers learns to evade "
         "them tells a perception limit from a control one.")
+    lidar_input: bool = Field(
+        False, description="Navigation's input also carries the LIDAR scan (beyond the paper, not ground truth: the "
+        "tracker's own sensor, at training and at evaluation; needs env.lidar_observation=true), so that it can "
+        "place the obstacles, moving ones included, around the car without reading them from the frame.")
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
@@ -321,6 +328,9 @@ class AgentsConfig(_Section):
             if used:
                 raise ValueError(f"method {self.method!r} is the paper-faithful method and uses no ground truth; "
                                  f"{', '.join(used)} need method {self.method}-gt")
+            if self.lidar_input:
+                raise ValueError(f"method {self.method!r} is the paper-faithful method, whose navigation reads no LIDAR; "
+                                 f"agents.lidar_input=true needs method {self.method}-gt")
         if self.base_method == "single" and self.first_layer == "supervised":
             raise ValueError("agents.first_layer=supervised needs a first layer: method csaot-gt, not "
                              f"{self.method}")
@@ -503,6 +513,12 @@ class Config(_Section):
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
     transport: TransportConfig = Field(default_factory=TransportConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+
+    @model_validator(mode="after")
+    def _lidar_observed(self) -> Config:
+        if self.agents.lidar_input and not self.env.lidar_observation:
+            raise ValueError("agents.lidar_input=true needs env.lidar_observation=true (the scan navigation reads)")
+        return self
 
     def flat(self) -> dict[str, Any]:
         """The config as dotted keys, for MLflow params."""

@@ -50,7 +50,7 @@ class Fragment:
     seq: int  # per (worker, role) sequence number, for de-duplication
     frame: np.ndarray  # [T, H, W, 3] uint8; [T, 0, 0, 3] when ``features`` travel instead
     vec: np.ndarray  # [T, 3] float32: speed, acceleration, steering
-    extra: np.ndarray  # [T, E] float32 (E = 0 except navigation: first-layer actions)
+    extra: np.ndarray  # [T, E] float32 (E = 0 except navigation: first-layer actions, then any mover/LIDAR input)
     action: np.ndarray  # [T, A] float32
     logprob: np.ndarray  # [T] float32, behaviour policy log-density of ``action`` (log μ, ε-greedy included)
     logprob_pi: np.ndarray  # [T] float32, log π_old(action) of the acting weights without ε (PPO's clip centre)

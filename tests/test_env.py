@@ -510,3 +510,23 @@ def test_info_says_which_moving_obstacles_the_frame_shows():
         assert box is not None and 0 <= box[0] < box[2] <= 0.5 and 0 <= box[1] < box[3] <= 1  # the left half
     finally:
         env.close()
+
+
+def test_lidar_observation_is_the_scan_the_obstacle_distance_comes_from():
+    """``env.lidar_observation``: obs['lidar'] holds each ray's range / lidar_range, ray 0 straight ahead;
+    its minimum is the obstacle distance; off by default (the observation as before)."""
+    assert "lidar" not in TrackingEnv("SingleTurn", frame_size=(16, 16)).reset(seed=0)[0]
+    env = TrackingEnv("SingleTurn", frame_size=(16, 16), start_jitter=0.0, lidar_observation=True, lidar_rays=24)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    scan = obs["lidar"]
+    assert scan.shape == (24,) and scan.dtype == np.float32 and env.observation_space["lidar"].contains(scan)
+    assert scan.min() * 20.0 == pytest.approx(info["obstacle_distance"], abs=1e-4)
+    # The target stands straight ahead of the tracker at the start: ray 0 meets its rear, half a car
+    # length (1.8 m) short of its centre; the rays to the side and behind meet nothing on the open road.
+    assert scan[0] * 20.0 == pytest.approx(info["target_distance"] - 1.8, abs=0.05)
+    assert scan[6] == 1.0 and scan[12] == 1.0
+    for _ in range(3):
+        obs, *_ , info = env.step(np.zeros(2, np.float32))
+        assert obs["lidar"].min() * 20.0 == pytest.approx(info["obstacle_distance"], abs=1e-4)
+    env.close()

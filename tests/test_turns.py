@@ -529,3 +529,40 @@ def test_nll_imitation_needs_a_widened_box() -> None:
         _single_gt({"enabled": True, "loss": "nll"})
     with pytest.raises(ConfigError, match="loss"):
         _single_gt({"enabled": True, "loss": "huber"})
+
+
+def test_lidar_input_reaches_navigation_only_and_trains() -> None:
+    """``agents.lidar_input``: navigation's extra ends with the observed LIDAR scan (the first layer's agents
+    and the paper-faithful methods never read it); a real worker's fragments train with it."""
+    from csaot_dist.agents import build_policy
+    from csaot_dist.env.tracking_env import TrackingEnv
+    from csaot_dist.runtime.sampler import Sampler
+
+    base = small_config()
+    data = {**base.model_dump(), "env": {**base.env.model_dump(), "lidar_observation": True, "lidar_rays": 12},
+            "agents": {**base.agents.model_dump(), "method": "csaot-gt", "lidar_input": True}}
+    cfg = config_from_dict(data)
+    policy = build_policy(cfg.agents, cfg.env)
+    assert policy.agents["navigation"].extra_dim == 8 + 12
+    assert all(policy.agents[r].extra_dim == 0 for r in ("detection", "movement", "obstacle"))
+    env = TrackingEnv(cfg.env.map, cfg.env)
+    obs, _ = env.reset(seed=0)
+    out = policy.act(obs, None, True)
+    np.testing.assert_array_equal(out.extra["navigation"][-12:], obs["lidar"])
+    with pytest.raises(ValueError, match="no 'lidar'"):
+        policy.act({k: v for k, v in obs.items() if k != "lidar"}, None, True)
+    env.close()
+
+    sampler = Sampler(config_from_dict({**data, "runtime": {"envs_per_worker": 1, "fragment_length": 8}}), "w0", seed=0)
+    frags = [f for f in sampler.sample().fragments if f.role == "navigation"]
+    sampler.close()
+    assert frags and all(f.extra.shape[1] == 20 for f in frags)
+    learner = PPOLearner("navigation", cfg)
+    before = [p.detach().clone() for p in learner.agent.parameters()]
+    m = learner.update(frags * cfg.ppo.batch_fragments)
+    assert np.isfinite(m["policy_loss"]) and any(not torch.equal(a, b) for a, b in zip(before, learner.agent.parameters()))
+
+    with pytest.raises(ConfigError, match=r"agents\.lidar_input=true needs method csaot-gt"):
+        config_from_dict({**data, "agents": {**data["agents"], "method": "csaot"}})
+    with pytest.raises(ConfigError, match=r"env\.lidar_observation=true"):
+        config_from_dict({**data, "env": {**data["env"], "lidar_observation": False}})

@@ -116,6 +116,11 @@ class Policy(nn.Module):
                                      "diagnostic): act needs privileged=privileged_vector(info, ...)")
                 movers = np.stack([np.asarray(p, np.float32)[MOVER_STATE] for p in privileged])
                 extra = np.concatenate([extra, movers], axis=1)
+            if agent.lidar_input:  # agents.lidar_input: the tracker's LIDAR scan
+                if any("lidar" not in o for o in obs):
+                    raise ValueError(f"the {role} agent reads the LIDAR scan (agents.lidar_input): the observation "
+                                     "has no 'lidar' (env.lidar_observation=true)")
+                extra = np.concatenate([extra, np.stack([np.asarray(o["lidar"], np.float32) for o in obs])], axis=1)
             hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
             h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
             c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)

@@ -1,4 +1,5 @@
-"""A horizontal ring of LIDAR rays (``rayTestBatch``) on the tracker: the nearest-obstacle distance."""
+"""A horizontal ring of LIDAR rays (``rayTestBatch``) on the tracker: the nearest-obstacle distance, and
+every ray's range (``Lidar.ranges``)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ class Lidar:
         self._angles = np.linspace(0.0, 2 * np.pi, n_rays, endpoint=False)
         self._buf_from = np.zeros((n_rays, 3))
         self._buf_to = np.zeros((n_rays, 3))
+        # The last scan per ray, as a fraction of the range (1: no hit), ray 0 straight ahead, then
+        # counter-clockwise: the tracker's own sensor, observed when EnvConfig.lidar_observation is on.
+        self.ranges = np.ones(n_rays, np.float32)
 
     def scan(self, x: float, y: float, yaw: float) -> float:
         """Nearest hit (m, from the tracker's centre); ``range`` if none.
@@ -27,7 +31,9 @@ class Lidar:
         self._buf_to[:, 2] = self.HEIGHT
         hits = p.rayTestBatch(self._buf_from, self._buf_to, physicsClientId=self.client)
         nearest = 1.0
-        for uid, _, fraction, _, _ in hits:
-            if uid >= 0 and fraction < nearest:
-                nearest = fraction
+        for i, (uid, _, fraction, _, _) in enumerate(hits):
+            f = fraction if uid >= 0 else 1.0
+            self.ranges[i] = f
+            if f < nearest:
+                nearest = f
         return nearest * self.range

@@ -15,8 +15,11 @@ FIRST_LAYER: tuple[str, ...] = ("detection", "movement", "obstacle")
 NAV_BOUND = 0.5
 
 
-def observation_space(frame_size: tuple[int, int] = (84, 84), max_speed: float = 8.0) -> spaces.Dict:
+def observation_space(frame_size: tuple[int, int] = (84, 84), max_speed: float = 8.0,
+                      lidar_rays: int | None = None) -> spaces.Dict:
+    """``lidar_rays``: also the LIDAR scan (``EnvConfig.lidar_observation``), each ray's range / lidar range."""
     h, w = frame_size
+    extra = {} if lidar_rays is None else {"lidar": spaces.Box(0.0, 1.0, shape=(lidar_rays,), dtype=np.float32)}
     return spaces.Dict(
         {
             "frame": spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8),
@@ -26,6 +29,7 @@ def observation_space(frame_size: tuple[int, int] = (84, 84), max_speed: float =
             "acceleration": spaces.Box(-NAV_BOUND, NAV_BOUND, shape=(1,), dtype=np.float32),
             # The steering angle in force (the last navigation action's second entry), rad.
             "steering": spaces.Box(-NAV_BOUND, NAV_BOUND, shape=(1,), dtype=np.float32),
+            **extra,
         }
     )
 

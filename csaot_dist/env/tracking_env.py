@@ -53,7 +53,8 @@ class TrackingEnv(gym.Env):
     clipped to the bounds; non-finite or wrongly shaped actions raise ``ValueError``.
 
     Observation: ``spaces.observation_space(frame_size, max_speed)``: the camera frame, the speed,
-    and the acceleration and steering commands in force (zeros after reset).
+    and the acceleration and steering commands in force (zeros after reset); with
+    ``EnvConfig.lidar_observation`` also ``lidar``, the scan (each ray's range / ``lidar_range``).
 
     Reward: the paper's global reward, see ``rewards.global_terms``; ``RewardConfig.collision``
     (−50) on a colliding step; ``RewardConfig.lost_end`` (−40) added on the step that ends the episode
@@ -99,7 +100,8 @@ class TrackingEnv(gym.Env):
         self.render_mode = render_mode
         # One frame per decision step, so recordings play in simulated time.
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.control_period}
-        self.observation_space = spaces.observation_space(self.config.frame_size, self.config.max_speed)
+        self.observation_space = spaces.observation_space(
+            self.config.frame_size, self.config.max_speed, self.config.lidar_rays if self.config.lidar_observation else None)
         self.action_space = spaces.action_space("navigation", self.config.lidar_range)
         self.world = World(self.map_spec, self.config)
         self.renderer = self.world.renderer  # the one in use: "tiny" or "egl"
@@ -179,12 +181,15 @@ class TrackingEnv(gym.Env):
     # ----------------------------------------------------------------------------------- helpers
     def _observation(self) -> dict[str, np.ndarray]:
         s = self.sensed
-        return {
+        obs = {
             "frame": s.frame,
             "speed": np.array([s.tracker_speed], dtype=np.float32),
             "acceleration": np.array([self._accel], dtype=np.float32),
             "steering": np.array([self._steer], dtype=np.float32),
         }
+        if self.config.lidar_observation:
+            obs["lidar"] = s.lidar.copy()
+        return obs
 
     def _info(self, terms: dict[str, float]) -> dict[str, Any]:
         s = self.sensed

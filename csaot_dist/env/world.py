@@ -59,6 +59,7 @@ class Sensed:
     dynamic_in_view: tuple[bool, ...] = ()
     dynamic_bbox: np.ndarray | None = None  # normalised box around every dynamic obstacle's pixels, None if none
     dynamic_state: tuple[tuple[float, float, float, float], ...] = ()  # per dynamic obstacle: x, y, heading, speed
+    lidar: np.ndarray | None = None  # float32 [rays]: each ray's range / lidar_range (1: nothing hit), ray 0 ahead
 
     @property
     def target_distance(self) -> float:
@@ -352,7 +353,7 @@ class World:
         self.timings["render_s"] += t1 - t0
         self.timings["lidar_s"] += time.perf_counter() - t1
         return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed, in_view,
-                      dynamic_bbox, tuple((*o.pose(), o.speed) for o in self.dynamic))
+                      dynamic_bbox, tuple((*o.pose(), o.speed) for o in self.dynamic), self.lidar.ranges.copy())
 
     def render_chase(self) -> np.ndarray:
         """A third-person view from behind and above the tracker."""
