@@ -239,6 +239,10 @@ class TeacherConfig(_Section):
         0.0, ge=0, description="The corner teacher's cost per unit of steering change from what the car holds: "
         "smoother labels (without it its steering flips between near-equal choices from step to step; kind: "
         "corner only). 0: off.")
+    clearance: float | None = Field(
+        None, gt=0, description="The corner teacher's clearance in metres from any obstacle's disc along its rollouts "
+        "(None: the planner's 0.6). Larger: its evasions start earlier and pass wider, leaving an imitating student "
+        "more room for error (Complex: 1.2 still tracks the 20 test episodes; kind: corner only).")
     loss: Literal["mse", "l1", "nll"] = Field(
         "mse", description="The imitation term per step: mse, Σ((mean − teacher) / bound)², the squared error of the "
         "Beta's mean (its fit is the teacher's mean action given what the student observes); l1, Σ|mean − teacher| / "
@@ -258,6 +262,8 @@ class TeacherConfig(_Section):
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
         if self.smooth > 0 and self.kind != "corner":
             raise ValueError(f"agents.teacher.smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
+        if self.clearance is not None and self.kind != "corner":
+            raise ValueError(f"agents.teacher.clearance needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:
             raise ValueError("agents.teacher.aggregate > 0 needs agents.teacher.enabled=true (a teacher's labels to keep)")
         if self.movers != "known" and self.kind != "corner":

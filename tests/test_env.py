@@ -530,3 +530,32 @@ def test_lidar_observation_is_the_scan_the_obstacle_distance_comes_from():
         obs, *_ , info = env.step(np.zeros(2, np.float32))
         assert obs["lidar"].min() * 20.0 == pytest.approx(info["obstacle_distance"], abs=1e-4)
     env.close()
+
+
+def test_a_wider_corner_teacher_clearance_passes_movers_wider():
+    """``CornerFollower(clearance=...)`` (``agents.teacher.clearance``): on encounter starts a larger clearance
+    keeps the tracker farther from the mover it meets (the room an imitating student has for error), and
+    still never hits it."""
+    from csaot_dist.config import RouteStart
+    from csaot_dist.env.scripted import CornerFollower
+
+    env = TrackingEnv("Complex", frame_size=(16, 16), start_jitter=0.0,
+                      route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0)))
+    closest: dict[float, list[float]] = {0.6: [], 1.2: []}
+    for seed in range(6):
+        for clearance, out in closest.items():
+            ctl = CornerFollower.for_map(env.map_spec, 1.0, clearance=clearance)
+            obs, info = env.reset(seed=seed)
+            e = info["episode_params"]["encounter"]
+            near = np.inf
+            for _ in range(int(e["lead"]) + 4):
+                obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+                mover = info["dynamic_obstacles_state"][e["obstacle"]]
+                near = min(near, float(np.hypot(*(mover[:2] - info["tracker_pose"][:2]))))
+                assert not info["collision"], (seed, clearance)
+                if terminated or truncated:
+                    break
+            out.append(near)
+    gain = np.array(closest[1.2]) - np.array(closest[0.6])
+    assert gain.mean() > 0.3 and (gain > -0.1).all(), closest
+    env.close()
