@@ -1,5 +1,5 @@
 """One PPO update per role on a fixed batch of real fragments: the learner as issue 13 found it (the LSTM
-replayed step by step, Adam with ``foreach``) against today's (the fused per-stretch replay, fused Adam),
+replayed step by step, Adam with ``foreach``) against today's (the replay re-laid into one fused call, fused Adam),
 side by side in one process.
 
     python scripts/bench_learner.py --config configs/smoke.yaml --repeats 5      (or: csaot bench learner)

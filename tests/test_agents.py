@@ -155,7 +155,7 @@ def test_recurrent_replay_reproduces_rollout_logprobs_and_values(gate: str) -> N
 
 
 def test_segment_replay_equals_stepping_the_cell_in_values_and_gradients() -> None:
-    """The fused per-stretch LSTM replay (``_replay``) is the step-by-step recurrence, rows starting
+    """The re-laid single-call LSTM replay (``_replay``) is the step-by-step recurrence, rows starting
     episodes at different times included: in float64 outputs and the cell's weight gradients agree to
     1e-9 (the identity itself); in float32 outputs to 1e-5 absolute and gradients to 1e-5 relative
     (a gradient sums 128 steps of magnitude ~50, so float32 summation order alone moves it by ~1e-5)."""

@@ -228,28 +228,32 @@ class RoleAgent(nn.Module):
     def _replay(self, x: torch.Tensor, start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
         """The memory over whole sequences: x [B, T, h], start [B, T] -> [B, T, core]. The same function
         as stepping ``_recur`` through t (the state zeroed in a row where it starts an episode), computed
-        as one fused multi-step LSTM call per stretch between the times at which any row starts: a few
-        calls per fragment instead of one Python step per time step."""
+        as ONE fused multi-step LSTM call: each row is cut into its segments between episode starts, the
+        segments are laid out as rows of their own (padded at the end, which an LSTM's earlier outputs never
+        see), a segment that begins an episode starts from zeros and a row's first segment otherwise from
+        the stored state, and the outputs are gathered back into place."""
         if self.lstm is None:
             return x
         if not self.fused_replay:
             return self._replay_stepped(x, start, h0, c0)
-        B, T = x.shape[:2]
+        B, T, H = x.shape
         cell = self.lstm
         weights = [cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh]  # nn.LSTM's layer-0 layout
-        keep = (~start).to(x.dtype)
-        h, c = h0 * keep[:, :1], c0 * keep[:, :1]
-        cuts = [0, *sorted({int(t) for t in torch.nonzero(start[:, 1:].any(dim=0)).flatten() + 1}), T]
-        out = []
-        for t0, t1 in zip(cuts[:-1], cuts[1:]):
-            if t0 > 0:  # rows that start an episode at t0 begin it from a zero state
-                h, c = h * keep[:, t0:t0 + 1], c * keep[:, t0:t0 + 1]
-            # torch.lstm(input, (h, c), params, has_biases, num_layers, dropout, train, bidirectional, batch_first)
-            z, hn, cn = torch.lstm(x[:, t0:t1], (h.unsqueeze(0), c.unsqueeze(0)), weights, True, 1, 0.0,
-                                   self.training, False, True)
-            out.append(z)
-            h, c = hn[0], cn[0]
-        return torch.cat(out, dim=1)
+        begins = start.clone()
+        begins[:, 0] = True  # every row's first step begins a segment (from h0 unless it starts an episode)
+        flat = begins.flatten()
+        first = torch.nonzero(flat).flatten()  # [S] flat index of each segment's first step
+        seg = flat.long().cumsum(0) - 1  # [B*T] the segment of every step (segments never span rows)
+        pos = torch.arange(B * T, device=x.device) - first[seg]  # the step's place in its segment
+        length = int(pos.max()) + 1
+        laid = x.new_zeros(first.numel(), length, H).index_put((seg, pos), x.flatten(0, 1))
+        carry = ((first % T) == 0) & ~start.flatten()[first]  # a row's first segment that continues an episode
+        row = (first // T).unsqueeze(-1)
+        h = torch.where(carry.unsqueeze(-1), h0[row.squeeze(-1)], h0.new_zeros(()))
+        c = torch.where(carry.unsqueeze(-1), c0[row.squeeze(-1)], c0.new_zeros(()))
+        # torch.lstm(input, (h, c), params, has_biases, num_layers, dropout, train, bidirectional, batch_first)
+        z, _, _ = torch.lstm(laid, (h.unsqueeze(0), c.unsqueeze(0)), weights, True, 1, 0.0, self.training, False, True)
+        return z[seg, pos].view(B, T, -1)
 
     def _value(self, z: torch.Tensor, inputs: torch.Tensor, privileged: torch.Tensor | None) -> torch.Tensor:
         """[N, core], [N, D], [N, P] | None -> [N] (zeros for a supervised agent, which has no critic)."""
