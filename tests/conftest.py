@@ -18,6 +18,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def metric_steps(client, run_id: str, key: str) -> list[int]:
+    """The steps at which an MLflow run logged ``key``, in logging order."""
+    return [m.step for m in client.get_metric_history(run_id, key)]
+
+
+def csaot_actors_alive(ray, run_id: str) -> list[str]:
+    """Named actors of this run still registered in any namespace (killed ones are removed)."""
+    named = ray.util.list_named_actors(all_namespaces=True)
+    return [a["name"] for a in named if a["name"].startswith(f"csaot-{run_id[:8]}")]
+
+
 def wait_for_http(url: str, proc, timeout: float) -> tuple[int | None, str]:
     """Poll ``url`` with plain 2-s requests until it answers, ``proc`` (the server's process) exits or
     ``timeout`` s pass: (HTTP status, up to 4 KB of the body), or (None, "") without an answer. Plain

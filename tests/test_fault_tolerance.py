@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
+from conftest import csaot_actors_alive, metric_steps
+
 from csaot_dist.config import load_config
-from tests.test_train_e2e import _csaot_actors_alive, _metric_steps
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = REPO / "configs" / "smoke.yaml"
@@ -143,8 +144,8 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     assert versions == sorted(versions) and versions[-1] > v_ckpt
     for role in ROLES:
         assert run.data.metrics[f"learner/{role}/version"] >= 1, role
-    el_steps = _metric_steps(client, run_id, "train/SingleTurn/episode_length")
-    cr_steps = _metric_steps(client, run_id, "train/SingleTurn/cumulative_reward")
+    el_steps = metric_steps(client, run_id, "train/SingleTurn/episode_length")
+    cr_steps = metric_steps(client, run_id, "train/SingleTurn/cumulative_reward")
     assert el_steps and len(el_steps) == len(cr_steps)
     assert el_steps == sorted(el_steps) and max(el_steps) <= run.data.metrics["perf/env_steps"]
     # Every worker fetched each role's weights once at start; more means it applied published updates.
@@ -152,7 +153,7 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     arts = {a.path for a in client.list_artifacts(run_id)}
     assert {"config.yaml", "checkpoints", "figures"} <= arts
     assert {a.path for a in client.list_artifacts(run_id, "checkpoints")} == {f"checkpoints/{r}.pt" for r in ROLES}
-    assert not _csaot_actors_alive(ray, run_id)
+    assert not csaot_actors_alive(ray, run_id)
     # The hub listened on loopback only, and its port is closed again.
     ports = re.findall(r"zenoh hub listening on .*?tcp/127\.0\.0\.1:(\d+)", second.stderr)
     assert ports, second.stderr[-3000:]

@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
+from conftest import csaot_actors_alive, metric_steps
+
 from csaot_dist.config import load_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -14,16 +16,6 @@ SMOKE = REPO / "configs" / "smoke.yaml"
 ROLES = ("detection", "movement", "obstacle", "navigation")
 
 pytestmark = pytest.mark.slow
-
-
-def _metric_steps(client: MlflowClient, run_id: str, key: str) -> list[int]:
-    return [m.step for m in client.get_metric_history(run_id, key)]
-
-
-def _csaot_actors_alive(ray, run_id: str) -> list[str]:
-    """Named actors of this run still registered in any namespace (killed ones are removed)."""
-    named = ray.util.list_named_actors(all_namespaces=True)
-    return [a["name"] for a in named if a["name"].startswith(f"csaot-{run_id[:8]}")]
 
 
 @pytest.mark.parametrize("method", ["single"])
@@ -38,7 +30,7 @@ def test_single_agent_trains_through_the_same_runtime(ray_session, mlflow_store,
     assert set(result.learner_versions) == {"navigation"} and result.learner_versions["navigation"] >= 1
     assert Path(result.checkpoints["navigation"]).is_file()
     assert result.worker_summaries and result.worker_summaries[0]["weights_received"] >= 2
-    assert not _csaot_actors_alive(ray_session, result.run_id)
+    assert not csaot_actors_alive(ray_session, result.run_id)
 
 
 def test_serial_mode_runs_without_ray(mlflow_store, tmp_path):

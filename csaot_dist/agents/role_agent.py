@@ -248,9 +248,9 @@ class RoleAgent(nn.Module):
         length = int(pos.max()) + 1
         laid = x.new_zeros(first.numel(), length, H).index_put((seg, pos), x.flatten(0, 1))
         carry = ((first % T) == 0) & ~start.flatten()[first]  # a row's first segment that continues an episode
-        row = (first // T).unsqueeze(-1)
-        h = torch.where(carry.unsqueeze(-1), h0[row.squeeze(-1)], h0.new_zeros(()))
-        c = torch.where(carry.unsqueeze(-1), c0[row.squeeze(-1)], c0.new_zeros(()))
+        row, carry = first // T, carry.unsqueeze(-1)
+        h = torch.where(carry, h0[row], h0.new_zeros(()))
+        c = torch.where(carry, c0[row], c0.new_zeros(()))
         # torch.lstm(input, (h, c), params, has_biases, num_layers, dropout, train, bidirectional, batch_first)
         z, _, _ = torch.lstm(laid, (h.unsqueeze(0), c.unsqueeze(0)), weights, True, 1, 0.0, self.training, False, True)
         return z[seg, pos].view(B, T, -1)
