@@ -91,15 +91,17 @@ def main(argv: list[str] | None = None) -> None:
                 teacher = teachers[(k, m)]
                 teacher.reset()
                 for obs, info in case:
-                    t = time.perf_counter()
+                    # CPU time of this (single-threaded) process, not wall time: on a busy machine a
+                    # preemption inside one act would otherwise count against whichever teacher it hit.
+                    t = time.process_time()
                     a = teacher.act(obs, info)
-                    seconds[k] += time.perf_counter() - t
+                    seconds[k] += time.process_time() - t
                     if rep == 0:
                         actions[k].append(a)
         n += sum(len(c) for _, c in cases)
     print(f"{n // args.repeats} states ({args.episodes} FollowTarget episodes on each of {', '.join(MAPS)}), "
           f"{args.repeats} repeats")
-    print("| CornerFollower | ms per act | ratio |")
+    print("| CornerFollower | CPU ms per act | ratio |")
     print("|---|---:|---:|")
     base = seconds[args.against] if args.against else seconds["now"]
     for k in mods:

@@ -8,7 +8,8 @@ import pybullet as p
 import pytest
 
 from csaot_dist.config import EpisodeRandomization
-from csaot_dist.env.scripted import (CornerFollower, _box_distance, _Field, _segment_hits_box,
+from csaot_dist.env.maps import load_map
+from csaot_dist.env.scripted import (CornerFollower, _box_distance, _drive, _Field, _segment_hits_box,
                                      _segment_point_distance)
 from csaot_dist.env.tracking_env import TrackingEnv
 from csaot_dist.evaluate.evaluate import episode_seed
@@ -56,6 +57,35 @@ def test_field_interpolates_bilinearly_and_clamps():
     # Outside the grid: the nearest edge.
     assert float(f(np.array(-3.0), np.array(1.0))) == pytest.approx(-1.0)
     assert float(f(np.array(10.0), np.array(10.0))) == pytest.approx(2.0 * 4.0 - 3.0 + 0.5 * 12.0, abs=1e-4)
+
+
+def _rollouts_by_sample(ctl: CornerFollower, x: float, y: float, yaw: float, speed: float):
+    """The rollouts as a loop over samples: the speed clamped at each, then the chord at the mid heading."""
+    dt, n = ctl.period / ctl.SUBSTEPS, len(ctl._accel)
+    px, py, pyaw, pv = np.full(n, x), np.full(n, y), np.full(n, yaw), np.full(n, speed)
+    out = []
+    for j in range(ctl.horizon * ctl.SUBSTEPS):
+        h = j // ctl.SUBSTEPS
+        pv = np.clip(pv + ctl._accel[:, h] * dt, -ctl.max_speed, ctl.max_speed)
+        w = pv * ctl._k[:, h]
+        mid = (pyaw + 0.5 * w * dt).astype(np.float32)
+        px, py, pyaw = px + pv * np.cos(mid) * dt, py + pv * np.sin(mid) * dt, pyaw + w * dt
+        out.append((px, py, pyaw))
+    return [np.stack([o[i] for o in out], axis=1) for i in range(3)]
+
+
+@pytest.mark.parametrize("speed", [0.0, 4.3, 7.6, -7.9])  # the last two reach the speed limit within the horizon
+def test_rollouts_are_the_sample_by_sample_bicycle_to_the_bit(speed):
+    ctl = CornerFollower.for_map(load_map("Complex"), 1.0, 6.0, max_speed=8.0)
+    got = ctl._rollouts(3.0, -2.0, 0.7, speed)
+    for a, b in zip(got, _rollouts_by_sample(ctl, 3.0, -2.0, 0.7, speed), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # After one decision step each sequence's pose is near the bicycle model's exact arc (_drive finely
+    # integrated): five samples a step put it within a few cm even at full lock.
+    for i in (0, 27, len(ctl._accel) - 1):
+        end = _drive(3.0, -2.0, 0.7, speed, float(ctl._accel[i, 0]), float(ctl._steer_left[i, 0]), 1.0, n=2000)
+        if abs(speed) + 0.5 < ctl.max_speed:  # _drive knows no speed limit
+            np.testing.assert_allclose([got[k][i, ctl.SUBSTEPS - 1] for k in range(3)], end, atol=0.06)
 
 
 # ---------------------------------------------------------------------------------- prediction

@@ -279,6 +279,38 @@ class CornerFollower:
         self._accel = seqs[:, :, 0]  # (N, H), paper sign irrelevant: steering here is + = left
         self._steer_left = seqs[:, :, 1]
         self._k = np.tan(self._steer_left) / WHEELBASE
+        # Per rollout sample (SUBSTEPS per decision step): the speed change and the curvature it applies.
+        self._accel_dt = np.repeat(self._accel, self.SUBSTEPS, axis=1) * (self.period / self.SUBSTEPS)
+        self._k_samples = np.repeat(self._k, self.SUBSTEPS, axis=1)
+
+    def _rollouts(self, x: float, y: float, yaw: float, speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, S) tracker positions and headings at every rollout sample of every action sequence.
+
+        Each sample is one semi-implicit bicycle step (the speed, then the chord at the mid heading), the
+        speed held within the env's limit. The steps are running sums along the samples: np.add.accumulate
+        adds left to right, so each value is a sample-by-sample loop's to the bit, from a dozen calls on the
+        whole array instead of a dozen per sample."""
+        N, dt = len(self._accel), self.period / self.SUBSTEPS
+        PV = np.add.accumulate(np.concatenate([np.full((N, 1), speed), self._accel_dt], axis=1), axis=1)[:, 1:]
+        if np.abs(PV).max() > self.max_speed:  # a rollout reaches the speed limit: clamp sample by sample
+            PV = self._clamped_speeds(speed)
+        W = PV * self._k_samples
+        yaws = np.add.accumulate(np.concatenate([np.full((N, 1), yaw), W * dt], axis=1), axis=1)
+        # float32 trigonometry: SIMD in numpy, a quarter of float64's cost; 1e-7 relative on a 0.2 s chord.
+        mid = (yaws[:, :-1] + 0.5 * W * dt).astype(np.float32)
+        X = np.add.accumulate(np.concatenate([np.full((N, 1), x), PV * np.cos(mid) * dt], axis=1), axis=1)[:, 1:]
+        Y = np.add.accumulate(np.concatenate([np.full((N, 1), y), PV * np.sin(mid) * dt], axis=1), axis=1)[:, 1:]
+        return X, Y, yaws[:, 1:]
+
+    def _clamped_speeds(self, speed: float) -> np.ndarray:
+        """(N, S) speeds at the samples with the env's speed limit applied at each (the rare case in which
+        a rollout reaches it; otherwise the running sum is the same)."""
+        out, pv = np.empty(self._accel_dt.shape), np.full(len(self._accel_dt), float(speed))
+        for j in range(out.shape[1]):
+            # np.minimum/np.maximum, not np.clip: the same values at a fifth of the call overhead.
+            pv = np.minimum(np.maximum(pv + self._accel_dt[:, j], -self.max_speed), self.max_speed)
+            out[:, j] = pv
+        return out
 
     FIELD_CELL = 0.25  # m, the grid of the distance fields
     FIELD_MARGIN = 25.0  # m of grid beyond the route and the obstacles
@@ -393,29 +425,13 @@ class CornerFollower:
         t0 = float(info.get("episode_length", 0)) * T
         movers = self._predict_movers(t0, S)
 
-        # Tracker rollouts: (N, S) poses at every sample.
-        N = len(self._accel)
-        dt = T / K
-        px, py, pyaw, pv = np.full(N, x), np.full(N, y), np.full(N, yaw), np.full(N, speed)
-        X, Y, YAW = np.empty((N, S)), np.empty((N, S)), np.empty((N, S))
-        # np.minimum/np.maximum, not np.clip: the same values at a fifth of the call overhead (825-row arrays).
-        vmax, vmin = self.max_speed, -self.max_speed
-        for j in range(S):
-            h = j // K
-            pv = np.minimum(np.maximum(pv + self._accel[:, h] * dt, vmin), vmax)
-            w = pv * self._k[:, h]
-            # float32 trigonometry: SIMD in numpy, a quarter of float64's cost; 1e-7 relative on a 0.2 s chord.
-            mid = (pyaw + 0.5 * w * dt).astype(np.float32)
-            px = px + pv * np.cos(mid) * dt
-            py = py + pv * np.sin(mid) * dt
-            pyaw = pyaw + w * dt
-            X[:, j], Y[:, j], YAW[:, j] = px, py, pyaw
+        X, Y, YAW = self._rollouts(x, y, yaw, speed)  # (N, S) tracker poses at every sample
 
         horizon_s = H * T
         self._origin, self._target_now = (x, y), (tx, ty)
         self._reach = abs(speed) * horizon_s + 0.5 * NAV_BOUND * horizon_s**2 + 1.8  # + half a body
         self._target_reach = float(np.max(_norm(target[:, 0] - tx, target[:, 1] - ty)))
-        cost = np.zeros(N)
+        cost = np.zeros(len(X))
         # Target: never closer than min_gap; the gap near ``distance`` at step ends.
         gap = _norm(target[None, :, 0] - X, target[None, :, 1] - Y)
         cost += 100.0 * np.maximum(self.min_gap - gap, 0.0).sum(axis=1)
