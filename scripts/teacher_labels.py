@@ -2,11 +2,12 @@
 test EL and full-length episodes on the evaluation's randomised episodes (``episode_seed(0, i)``, the
 episodes every results table uses), and how much its steering label changes from one step to the next.
 
-    python scripts/teacher_labels.py --weights 0 0.5 1 2 [--movers known] [--maps Complex] [--episodes 20]
+    python scripts/teacher_labels.py --weights 0 0.5 1 2 [--movers known] [--clearance 1.2] [--maps Complex] [--episodes 20]
 
 Each map uses its recommended config (``configs/recommended/MAP.yaml``: frame size, teacher distance).
 A label that flips between neighbouring grid cells from step to step cannot be fitted from what the
-student observes; ``agents.teacher.smooth`` is the weight a training run gives the teacher.
+student observes; ``agents.teacher.smooth`` is the weight a training run gives the teacher, and
+``--clearance`` is ``agents.teacher.clearance`` (the teacher's clearance from obstacles; default its own).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ REPO = Path(__file__).resolve().parent.parent
 MAPS = ("SimpleLoop", "SharpLoop", "Complex", "SingleTurn")
 
 
-def measure(map_name: str, weight: float, movers: str, episodes: int) -> dict[str, float]:
+def measure(map_name: str, weight: float, movers: str, episodes: int, clearance: float | None = None) -> dict[str, float]:
     from csaot_dist.config import load_config
     from csaot_dist.env.maps import load_map
     from csaot_dist.env.scripted import CornerFollower
@@ -32,7 +33,7 @@ def measure(map_name: str, weight: float, movers: str, episodes: int) -> dict[st
     env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
     teacher = CornerFollower.for_map(spec, cfg.env.control_period, cfg.agents.teacher.distance,
                                      camera_fov=cfg.env.camera_fov, max_speed=cfg.env.max_speed, movers=movers,
-                                     smooth_weight=weight)
+                                     smooth_weight=weight, **({} if clearance is None else {"clearance": clearance}))
     lengths, full, steer, change = [], 0, [], []
     try:
         for i in range(episodes):
@@ -65,12 +66,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--movers", default="known", choices=("known", "seen", "visible", "none"))
     ap.add_argument("--maps", nargs="+", default=list(MAPS))
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--clearance", type=float, default=None, help="the teacher's clearance from obstacles, m "
+                    "(agents.teacher.clearance; default: CornerFollower's own)")
     args = ap.parse_args(argv)
     print("| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 |")
     print("|---:|---|---:|---:|---:|---:|---:|")
     for w in args.weights:
         for m in args.maps:
-            r = measure(m, w, args.movers, args.episodes)
+            r = measure(m, w, args.movers, args.episodes, args.clearance)
             print(f"| {w:g} | {m} | {r['el']:.1f} / {r['max']} | {r['full']}/{r['episodes']} | {r['steer']:.3f} | "
                   f"{r['change']:.3f} | {100 * r['big']:.0f} % |", flush=True)
 
