@@ -5,9 +5,12 @@ sampling, log-probs) for three policy heads: MoP with the sparse path (only the 
 run; the default at batch size 1), MoP forced onto the dense path (all n experts), and a plain MLP
 head (``use_mop=False``). Also reports the frame encoders' share, and ``Policy.act_batch`` per env
 step for a worker with B envs (``runtime.envs_per_worker``: one forward pass for all of them).
-Prints Markdown tables.
+With ``--config`` (a training YAML, e.g. ``configs/recommended/Complex.yaml``) it also times that
+config's ``act_batch`` with the first layer's agents fused into one batched pass per layer
+(``agents/fused.py``, the default where their shapes allow) against one pass per role, the two
+alternating in one process, in CPU time (so a busy machine shifts both alike). Prints Markdown tables.
 
-    python scripts/bench_agents.py [--steps 300] [--repeats 5] [--frame 84 84] [--batches 1 2 4 8]
+    python scripts/bench_agents.py [--steps 300] [--repeats 5] [--frame 84 84] [--batches 1 2 4 8] [--config YAML]
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--frame", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4, 8], help="envs per worker to time")
+    ap.add_argument("--config", help="also time this training config's act_batch, fused first layer against per role")
     args = ap.parse_args()
     torch.set_num_threads(1)
     frame = tuple(args.frame)
@@ -89,6 +93,41 @@ def main() -> None:
                                                          rng=rng), max(args.steps // b, 20), args.repeats)
         base = base or med
         print(f"| {b} | {med:.2f} | {med / b:.2f} | {base / (med / b):.1f} x |")
+    if args.config:
+        fused_against_per_role(args.config, args.batches, args.steps, args.repeats)
+
+
+def fused_against_per_role(config: str, batches: list[int], steps: int, repeats: int) -> None:
+    """The config's ``act_batch`` with ``Policy.fuse_first_layer`` on and off, alternating, in CPU ms."""
+    from csaot_dist.config import load_config
+
+    cfg = load_config(config)
+    policy = build_policy(cfg.agents, cfg.env)
+    fused = policy._first_layer_fusion()[0]
+    space = observation_space(tuple(cfg.env.frame_size), cfg.env.max_speed, lidar_rays=cfg.env.lidar_rays
+                              if cfg.env.lidar_observation else None)
+    space.seed(1)
+    rng = np.random.default_rng(1)
+    print(f"\n{config}: first-layer roles fused: {', '.join(fused) or 'none (shapes differ)'}; CPU ms per env step, "
+          f"{repeats} alternating repeats of {steps} env steps")
+    print("| envs per worker | one pass per role | fused first layer | ratio |")
+    print("|---:|---:|---:|---:|")
+    for b in batches:
+        many = [space.sample() for _ in range(b)]
+        states = [o.state for o in policy.act_batch(many, [None] * b, [True] * b, rng=rng)]
+        cpu = {True: 0.0, False: 0.0}
+        calls = max(steps // b, 20)
+        for rep in range(repeats):
+            for fuse in ((False, True) if rep % 2 == 0 else (True, False)):
+                policy.fuse_first_layer = fuse
+                for _ in range(10):  # warm-up
+                    policy.act_batch(many, states, [False] * b, rng=rng)
+                t = time.process_time()
+                for _ in range(calls):
+                    policy.act_batch(many, states, [False] * b, rng=rng)
+                cpu[fuse] += time.process_time() - t
+        per_step = {k: 1e3 * v / (repeats * calls * b) for k, v in cpu.items()}
+        print(f"| {b} | {per_step[False]:.3f} | {per_step[True]:.3f} | {per_step[True] / per_step[False]:.2f} |")
 
 
 if __name__ == "__main__":

@@ -289,3 +289,14 @@ def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys
     assert [r[0].strip() for r in rows] == ["0", "1000"] and all(r[1].strip() == "SingleTurn" for r in rows)
     plain, held = (float(r[5]) for r in rows)
     assert held < plain  # a very large weight holds the steering the car has
+
+
+def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(capsys) -> None:
+    import bench_agents
+
+    bench_agents.fused_against_per_role(str(REPO / "configs" / "recommended" / "Complex.yaml"), [2], 4, 2)
+    out = capsys.readouterr().out
+    assert "first-layer roles fused: detection, movement, obstacle" in out
+    row = next(line for line in out.splitlines() if line.startswith("| 2 |"))
+    per_role, fused, ratio = (float(v) for v in row.strip("|").split("|")[1:])
+    assert per_role > 0 and fused > 0 and ratio == pytest.approx(fused / per_role, abs=0.02)

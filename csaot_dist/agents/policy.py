@@ -22,9 +22,10 @@ from torch import nn
 
 from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_rows, sample_rows
 from csaot_dist.agents.encoders import Backbone, load_backbone
-from csaot_dist.agents.role_agent import RoleAgent, box_visible, navigation_extra, obs_vector, roles_for
+from csaot_dist.agents.fused import FusedRoles, fusable
+from csaot_dist.agents.role_agent import RoleAgent, StepOutput, box_visible, navigation_extra, obs_vector, roles_for
 from csaot_dist.config import AgentsConfig, EnvConfig
-from csaot_dist.env.spaces import ROLES
+from csaot_dist.env.spaces import FIRST_LAYER, ROLES
 from csaot_dist.env.truth import MOVER_STATE
 
 State = dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (h, c), float32 [lstm_hidden]
@@ -61,6 +62,20 @@ class Policy(nn.Module):
         self.eval()  # acting never adds gate noise
         #: agents.mover_input (a diagnostic): act needs ``privileged`` for an actor too, evaluation included
         self.reads_privileged = any(a.mover_input for a in agents.values())
+        #: step the first layer's agents as one batched pass per layer where their shapes allow (agents/fused.py);
+        #: False: one pass per role (the reference the fused pass is tested and benchmarked against)
+        self.fuse_first_layer = True
+        self._fused: tuple[tuple[bool, ...], tuple[str, ...], FusedRoles | None] | None = None
+
+    def _first_layer_fusion(self) -> tuple[tuple[str, ...], FusedRoles | None]:
+        """The first-layer roles that ``act_batch`` steps together and their ``FusedRoles`` (none: ``(), None``),
+        decided once per train/eval mode."""
+        modes = tuple(a.training for a in self.agents.values())
+        if self._fused is None or self._fused[0] != modes:
+            roles = tuple(r for r in self.roles if r in FIRST_LAYER)
+            agents = [self.agents[r] for r in roles]
+            self._fused = (modes, roles, FusedRoles(agents)) if fusable(agents) else (modes, (), None)
+        return self._fused[1], self._fused[2]
 
     def initial_state(self) -> State:
         return {r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()}
@@ -106,6 +121,18 @@ class Policy(nn.Module):
         priv = None if privileged is None else torch.from_numpy(np.stack(privileged).astype(np.float32)).to(device)
         estimates: list[dict[str, np.ndarray]] = [{} for _ in range(B)]
         visible = [1.0] * B
+        prestepped: dict[str, StepOutput] = {}  # role -> its step in the fused first-layer pass
+        fused, fusion = self._first_layer_fusion() if self.fuse_first_layer else ((), None)
+        if fusion is not None:
+            first = self.agents[fused[0]]
+            features = first.encoder.backbone_features(frame)
+            shared[id(first.encoder.backbone)] = features
+            hcs = []
+            for role in fused:
+                hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
+                hcs.append((torch.from_numpy(np.stack([x[0] for x in hc])).to(device),
+                            torch.from_numpy(np.stack([x[1] for x in hc])).to(device)))
+            prestepped = dict(zip(fused, fusion.step(features, vec, hcs, priv), strict=True))
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
             extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.reads_estimates
@@ -122,16 +149,18 @@ class Policy(nn.Module):
                                      "has no 'lidar' (env.lidar_observation=true)")
                 extra = np.concatenate([extra, np.stack([np.asarray(o["lidar"], np.float32) for o in obs])], axis=1)
             hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
-            h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
-            c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)
-            features = None
-            if agent.encoder.shared_backbone:
-                key = id(agent.encoder.backbone)
-                if key not in shared:
-                    shared[key] = agent.encoder.backbone_features(frame)
-                features = shared[key]
-            step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features,
-                              priv if agent.privileged_dim else None)
+            step = prestepped.get(role)
+            if step is None:
+                h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
+                c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)
+                features = None
+                if agent.encoder.shared_backbone:
+                    key = id(agent.encoder.backbone)
+                    if key not in shared:
+                        shared[key] = agent.encoder.backbone_features(frame)
+                    features = shared[key]
+                step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features,
+                                  priv if agent.privileged_dim else None)
             alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
             value = step.value.cpu().numpy()
             h_out, c_out = step.state[0].cpu().numpy(), step.state[1].cpu().numpy()
