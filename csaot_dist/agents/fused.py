@@ -146,17 +146,11 @@ def _stacked(layers: Sequence[nn.Linear]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _stacked_mlp(modules: Sequence[nn.Module]) -> list[tuple[torch.Tensor, torch.Tensor] | str]:
-    """An nn.Sequential of Linear and Tanh layers, the same for every role: stacked linears and "tanh"."""
+    """An nn.Sequential of Linear and Tanh layers (``_plain``; ``fusable`` admits no other), the same for
+    every role: stacked linears and "tanh"."""
     per_role = [list(m.children()) for m in modules]
-    out: list[tuple[torch.Tensor, torch.Tensor] | str] = []
-    for i, layer in enumerate(per_role[0]):
-        if isinstance(layer, nn.Linear):
-            out.append(_stacked([layers[i] for layers in per_role]))
-        elif isinstance(layer, nn.Tanh):
-            out.append("tanh")
-        else:
-            raise TypeError(f"FusedRoles knows Linear and Tanh layers, not {type(layer).__name__}")
-    return out
+    return [_stacked([layers[i] for layers in per_role]) if isinstance(layer, nn.Linear) else "tanh"
+            for i, layer in enumerate(per_role[0])]
 
 
 def _affine(x: torch.Tensor, stacked: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:

@@ -121,18 +121,22 @@ class Policy(nn.Module):
         priv = None if privileged is None else torch.from_numpy(np.stack(privileged).astype(np.float32)).to(device)
         estimates: list[dict[str, np.ndarray]] = [{} for _ in range(B)]
         visible = [1.0] * B
+        # each role's (h, c) per row entering this step
+        entering = {role: [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
+                    for role in self.roles}
+
+        def stacked(role: str) -> tuple[torch.Tensor, torch.Tensor]:
+            hc = entering[role]
+            return (torch.from_numpy(np.stack([x[0] for x in hc])).to(device),
+                    torch.from_numpy(np.stack([x[1] for x in hc])).to(device))
+
         prestepped: dict[str, StepOutput] = {}  # role -> its step in the fused first-layer pass
         fused, fusion = self._first_layer_fusion() if self.fuse_first_layer else ((), None)
         if fusion is not None:
             first = self.agents[fused[0]]
             features = first.encoder.backbone_features(frame)
             shared[id(first.encoder.backbone)] = features
-            hcs = []
-            for role in fused:
-                hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
-                hcs.append((torch.from_numpy(np.stack([x[0] for x in hc])).to(device),
-                            torch.from_numpy(np.stack([x[1] for x in hc])).to(device)))
-            prestepped = dict(zip(fused, fusion.step(features, vec, hcs, priv), strict=True))
+            prestepped = dict(zip(fused, fusion.step(features, vec, [stacked(r) for r in fused], priv), strict=True))
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
             extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.reads_estimates
@@ -148,18 +152,16 @@ class Policy(nn.Module):
                     raise ValueError(f"the {role} agent reads the LIDAR scan (agents.lidar_input): the observation "
                                      "has no 'lidar' (env.lidar_observation=true)")
                 extra = np.concatenate([extra, np.stack([np.asarray(o["lidar"], np.float32) for o in obs])], axis=1)
-            hc = [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
+            hc = entering[role]
             step = prestepped.get(role)
             if step is None:
-                h = torch.from_numpy(np.stack([x[0] for x in hc])).to(device)
-                c = torch.from_numpy(np.stack([x[1] for x in hc])).to(device)
                 features = None
                 if agent.encoder.shared_backbone:
                     key = id(agent.encoder.backbone)
                     if key not in shared:
                         shared[key] = agent.encoder.backbone_features(frame)
                     features = shared[key]
-                step = agent.step(frame, vec, torch.from_numpy(extra).to(device), (h, c), False, features,
+                step = agent.step(frame, vec, torch.from_numpy(extra).to(device), stacked(role), False, features,
                                   priv if agent.privileged_dim else None)
             alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
             value = step.value.cpu().numpy()
