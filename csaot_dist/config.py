@@ -131,6 +131,10 @@ class EnvConfig(_Section):
     lidar_observation: bool = Field(
         False, description="Observe the LIDAR scan too: obs['lidar'], each ray's range / lidar_range (1: nothing hit), "
         "ray 0 straight ahead, then counter-clockwise (beyond the paper, which uses the LIDAR for the reward only).")
+    lidar_rate: bool = Field(
+        False, description="With lidar_observation, also obs['lidar_rate']: each ray's change since the last step "
+        "(this scan minus the last, in the scan's units; zeros after reset), so that what moves across the rays "
+        "(a crossing obstacle) differs from what the tracker's own motion sweeps past in one step's input.")
     max_speed: float = Field(8.0, gt=0, description="Tracker speed limit in m/s.")
     start_jitter: float = Field(
         0.5, ge=0, description="Seeded uniform ±jitter of the tracker's start: metres in x and y, jitter/10 rad in yaw."
@@ -142,6 +146,12 @@ class EnvConfig(_Section):
     )
     route_start: RouteStart = Field(
         default_factory=RouteStart, description="Start-state curriculum: episodes that begin along the route (training only).")
+
+    @model_validator(mode="after")
+    def _rate_of_an_observed_scan(self) -> EnvConfig:
+        if self.lidar_rate and not self.lidar_observation:
+            raise ValueError("lidar_rate=true needs lidar_observation=true (the rate is the observed scan's change)")
+        return self
 
 
 # ------------------------------------------------------------------------------------------ agents
@@ -306,7 +316,8 @@ class AgentsConfig(_Section):
         "them tells a perception limit from a control one.")
     lidar_input: bool = Field(
         False, description="Navigation's input also carries the LIDAR scan (beyond the paper, not ground truth: the "
-        "tracker's own sensor, at training and at evaluation; needs env.lidar_observation=true), so that it can "
+        "tracker's own sensor, at training and at evaluation; needs env.lidar_observation=true; with env.lidar_rate "
+        "also the scan's change since the last step), so that it can "
         "place the obstacles, moving ones included, around the car without reading them from the frame.")
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)

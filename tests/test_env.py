@@ -532,6 +532,37 @@ def test_lidar_observation_is_the_scan_the_obstacle_distance_comes_from():
     env.close()
 
 
+def test_lidar_rate_is_the_scans_change_since_the_last_step():
+    """``env.lidar_rate``: obs['lidar_rate'] is this step's scan minus the last one (zeros after reset), the
+    scan itself unchanged by it (an encounter start, so that a mover crosses the rays); needs the observed scan."""
+    from csaot_dist.config import RouteStart
+
+    kw = dict(frame_size=(16, 16), start_jitter=0.0, lidar_observation=True,
+              route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(3.0, 3.0)))
+    env, plain = TrackingEnv("Complex", lidar_rate=True, **kw), TrackingEnv("Complex", **kw)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    ref, _ = plain.reset(seed=3)
+    assert "lidar_rate" not in ref and env.observation_space["lidar_rate"].contains(obs["lidar_rate"])
+    assert not obs["lidar_rate"].any()
+    last, biggest = obs["lidar"], 0.0
+    for _ in range(6):
+        obs, _, terminated, truncated, info = env.step(np.array([0.1, 0.0], np.float32))
+        ref, *_ = plain.step(np.array([0.1, 0.0], np.float32))
+        np.testing.assert_array_equal(obs["lidar"], ref["lidar"])
+        np.testing.assert_allclose(obs["lidar_rate"], obs["lidar"] - last, atol=1e-7)
+        assert obs["lidar_rate"].dtype == np.float32 and env.observation_space["lidar_rate"].contains(obs["lidar_rate"])
+        biggest = max(biggest, float(np.abs(obs["lidar_rate"]).max()))
+        last = obs["lidar"]
+        if terminated or truncated:
+            break
+    assert biggest > 0.05
+    env.close()
+    plain.close()
+    with pytest.raises(ConfigError, match="lidar_rate=true needs lidar_observation=true"):
+        TrackingEnv("SingleTurn", frame_size=(16, 16), lidar_rate=True)
+
+
 def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     """``CornerFollower(clearance=...)`` (``agents.teacher.clearance``): on encounter starts a larger clearance
     keeps the tracker farther from the mover it meets (the room an imitating student has for error), and

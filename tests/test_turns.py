@@ -566,3 +566,17 @@ def test_lidar_input_reaches_navigation_only_and_trains() -> None:
         config_from_dict({**data, "agents": {**data["agents"], "method": "csaot"}})
     with pytest.raises(ConfigError, match=r"env\.lidar_observation=true"):
         config_from_dict({**data, "env": {**data["env"], "lidar_observation": False}})
+
+    # env.lidar_rate: the scan's change follows the scan in navigation's extra.
+    rated = config_from_dict({**data, "env": {**data["env"], "lidar_rate": True}})
+    policy = build_policy(rated.agents, rated.env)
+    assert policy.agents["navigation"].extra_dim == 8 + 12 + 12
+    env = TrackingEnv(rated.env.map, rated.env)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(np.array([0.5, 0.3], np.float32))
+    out = policy.act(obs, None, True)
+    np.testing.assert_array_equal(out.extra["navigation"][-24:-12], obs["lidar"])
+    np.testing.assert_array_equal(out.extra["navigation"][-12:], obs["lidar_rate"])
+    with pytest.raises(ValueError, match="no 'lidar_rate'"):
+        policy.act({k: v for k, v in obs.items() if k != "lidar_rate"}, None, True)
+    env.close()

@@ -152,6 +152,11 @@ class Policy(nn.Module):
                     raise ValueError(f"the {role} agent reads the LIDAR scan (agents.lidar_input): the observation "
                                      "has no 'lidar' (env.lidar_observation=true)")
                 extra = np.concatenate([extra, np.stack([np.asarray(o["lidar"], np.float32) for o in obs])], axis=1)
+            if agent.lidar_rate:  # env.lidar_rate: the scan's change since the last step, after the scan
+                if any("lidar_rate" not in o for o in obs):
+                    raise ValueError(f"the {role} agent reads the LIDAR scan's rate (agents.lidar_input with env.lidar_rate):"
+                                     " the observation has no 'lidar_rate'")
+                extra = np.concatenate([extra, np.stack([np.asarray(o["lidar_rate"], np.float32) for o in obs])], axis=1)
             hc = entering[role]
             step = prestepped.get(role)
             if step is None:

@@ -121,10 +121,12 @@ class RoleAgent(nn.Module):
         # agents.mover_input (a diagnostic): navigation's extra also carries the privileged nearest-mover state.
         self.mover_input = agents_cfg.mover_input and role == "navigation"
         self.reads_estimates = extra_dim(role, self.method) > 0  # CSAOT navigation: the first layer's estimates
-        # agents.lidar_input: navigation's extra also carries the LIDAR scan (obs["lidar"]), after the above.
+        # agents.lidar_input: navigation's extra also carries the LIDAR scan (obs["lidar"]), after the above,
+        # and with env.lidar_rate its change since the last step (obs["lidar_rate"]) after that.
         self.lidar_input = agents_cfg.lidar_input and role == "navigation"
+        self.lidar_rate = self.lidar_input and env_cfg.lidar_rate
         self.extra_dim = (extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
-                          + (env_cfg.lidar_rays if self.lidar_input else 0))
+                          + (env_cfg.lidar_rays if self.lidar_input else 0) + (env_cfg.lidar_rays if self.lidar_rate else 0))
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
         margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond

@@ -16,10 +16,15 @@ NAV_BOUND = 0.5
 
 
 def observation_space(frame_size: tuple[int, int] = (84, 84), max_speed: float = 8.0,
-                      lidar_rays: int | None = None) -> spaces.Dict:
-    """``lidar_rays``: also the LIDAR scan (``EnvConfig.lidar_observation``), each ray's range / lidar range."""
+                      lidar_rays: int | None = None, lidar_rate: bool = False) -> spaces.Dict:
+    """``lidar_rays``: also the LIDAR scan (``EnvConfig.lidar_observation``), each ray's range / lidar range;
+    ``lidar_rate``: also its change since the last step (``EnvConfig.lidar_rate``)."""
     h, w = frame_size
     extra = {} if lidar_rays is None else {"lidar": spaces.Box(0.0, 1.0, shape=(lidar_rays,), dtype=np.float32)}
+    if lidar_rate:
+        if lidar_rays is None:
+            raise ValueError("lidar_rate needs lidar_rays (the rate is the scan's change)")
+        extra["lidar_rate"] = spaces.Box(-1.0, 1.0, shape=(lidar_rays,), dtype=np.float32)
     return spaces.Dict(
         {
             "frame": spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8),

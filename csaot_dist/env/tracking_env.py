@@ -54,7 +54,8 @@ class TrackingEnv(gym.Env):
 
     Observation: ``spaces.observation_space(frame_size, max_speed)``: the camera frame, the speed,
     and the acceleration and steering commands in force (zeros after reset); with
-    ``EnvConfig.lidar_observation`` also ``lidar``, the scan (each ray's range / ``lidar_range``).
+    ``EnvConfig.lidar_observation`` also ``lidar``, the scan (each ray's range / ``lidar_range``), and with
+    ``EnvConfig.lidar_rate`` ``lidar_rate``, the scan's change since the last step.
 
     Reward: the paper's global reward, see ``rewards.global_terms``; ``RewardConfig.collision``
     (−50) on a colliding step; ``RewardConfig.lost_end`` (−40) added on the step that ends the episode
@@ -101,11 +102,13 @@ class TrackingEnv(gym.Env):
         # One frame per decision step, so recordings play in simulated time.
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.control_period}
         self.observation_space = spaces.observation_space(
-            self.config.frame_size, self.config.max_speed, self.config.lidar_rays if self.config.lidar_observation else None)
+            self.config.frame_size, self.config.max_speed, self.config.lidar_rays if self.config.lidar_observation else None,
+            self.config.lidar_rate)
         self.action_space = spaces.action_space("navigation", self.config.lidar_range)
         self.world = World(self.map_spec, self.config)
         self.renderer = self.world.renderer  # the one in use: "tiny" or "egl"
         self._sensed: Sensed | None = None
+        self._last_scan: np.ndarray | None = None  # the scan one step back (EnvConfig.lidar_rate)
         self._accel = self._steer = 0.0
         self._length, self._return, self._lost_steps = 0, 0.0, 0
 
@@ -130,6 +133,7 @@ class TrackingEnv(gym.Env):
         self._accel = self._steer = 0.0
         self._length, self._return, self._lost_steps = 0, 0.0, 0
         self._sensed = self.world.reset(self.np_random)
+        self._last_scan = self._sensed.lidar
         info = self._info({})
         info["episode_params"] = copy.deepcopy(self.world.episode_params)
         return self._observation(), info
@@ -139,6 +143,7 @@ class TrackingEnv(gym.Env):
         accel, steer = self.check_action(action)
         speed_before, prev_accel = sensed.tracker_speed, self._accel
         self._accel, self._steer = accel, steer
+        self._last_scan = sensed.lidar
         self._sensed = sensed = self.world.step(accel, -steer)  # world steering is + = left
         rcfg = self.config.reward
         self._lost_steps = 0 if sensed.bbox is not None else self._lost_steps + 1
@@ -189,6 +194,8 @@ class TrackingEnv(gym.Env):
         }
         if self.config.lidar_observation:
             obs["lidar"] = s.lidar.copy()
+            if self.config.lidar_rate:
+                obs["lidar_rate"] = (s.lidar - self._last_scan).astype(np.float32)
         return obs
 
     def _info(self, terms: dict[str, float]) -> dict[str, Any]:
