@@ -147,16 +147,14 @@ class Policy(nn.Module):
                                      "diagnostic): act needs privileged=privileged_vector(info, ...)")
                 movers = np.stack([np.asarray(p, np.float32)[MOVER_STATE] for p in privileged])
                 extra = np.concatenate([extra, movers], axis=1)
-            if agent.lidar_input:  # agents.lidar_input: the tracker's LIDAR scan
-                if any("lidar" not in o for o in obs):
-                    raise ValueError(f"the {role} agent reads the LIDAR scan (agents.lidar_input): the observation "
-                                     "has no 'lidar' (env.lidar_observation=true)")
-                extra = np.concatenate([extra, np.stack([np.asarray(o["lidar"], np.float32) for o in obs])], axis=1)
-            if agent.lidar_rate:  # env.lidar_rate: the scan's change since the last step, after the scan
-                if any("lidar_rate" not in o for o in obs):
-                    raise ValueError(f"the {role} agent reads the LIDAR scan's rate (agents.lidar_input with env.lidar_rate):"
-                                     " the observation has no 'lidar_rate'")
-                extra = np.concatenate([extra, np.stack([np.asarray(o["lidar_rate"], np.float32) for o in obs])], axis=1)
+            # agents.lidar_input: the tracker's LIDAR scan; env.lidar_rate: its change since the last step, after it
+            for key, reads, needs in (("lidar", agent.lidar_input, "the LIDAR scan (agents.lidar_input)"),
+                                      ("lidar_rate", agent.lidar_rate, "the LIDAR scan's rate (env.lidar_rate)")):
+                if reads:
+                    if any(key not in o for o in obs):
+                        raise ValueError(f"the {role} agent reads {needs}: the observation has no '{key}' "
+                                         f"(env.lidar_observation=true{', env.lidar_rate=true' if key == 'lidar_rate' else ''})")
+                    extra = np.concatenate([extra, np.stack([np.asarray(o[key], np.float32) for o in obs])], axis=1)
             hc = entering[role]
             step = prestepped.get(role)
             if step is None:

@@ -126,7 +126,7 @@ class RoleAgent(nn.Module):
         self.lidar_input = agents_cfg.lidar_input and role == "navigation"
         self.lidar_rate = self.lidar_input and env_cfg.lidar_rate
         self.extra_dim = (extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
-                          + (env_cfg.lidar_rays if self.lidar_input else 0) + (env_cfg.lidar_rays if self.lidar_rate else 0))
+                          + env_cfg.lidar_rays * (int(self.lidar_input) + int(self.lidar_rate)))
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
         margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond
