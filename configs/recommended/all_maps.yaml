@@ -1,10 +1,12 @@
 # The generalist (candidate, issue 12): csaot-gt (CSAOT with ground-truth training signals; NOT the paper's
 # method). One policy trained on the four paper maps and 200 generated maps (runtime.procedural_train:
 # seeds 100000-100199, difficulty 0.3-0.9, half the episodes on a generated map; each env draws its next
-# episode's map), with everything configs/recommended/SharpLoop.yaml uses: the frozen pre-trained
-# encoder, supervised first layer, privileged critic, start-state curriculum, the CornerFollower teacher
-# (20/20 randomised test episodes on every paper map) with a constant imitation term, DAgger's beta
-# 0.5 -> 0 over 120k env steps, and navigation's Beta widened to reach full lock. 40 minutes.
+# episode's map), with everything configs/recommended/SharpLoop.yaml uses (the frozen encoder64_scene,
+# supervised first layer, privileged critic, start-state curriculum, the CornerFollower teacher with a
+# constant imitation term, DAgger's beta 0.5 -> 0 over 120k env steps, navigation's Beta widened to reach
+# full lock) and what Complex's best runs add (encounter starts where a map has crossing movers, the LIDAR
+# scan read by navigation, the teacher's clearance 1.2: still 20/20 randomised test episodes on every
+# paper map, scripts/teacher_labels.py --clearance 1.2). 40 minutes.
 # Test on unseen generated maps, each checked solvable by FollowTarget (seeds 7000+ are never training maps):
 #   python scripts/study.py configs/recommended/all_maps.yaml --seeds 0 \
 #     --maps SingleTurn SimpleLoop SharpLoop Complex --procedural 5:7000:0.5 --procedural 5:7100:0.8 --out ...
@@ -12,15 +14,17 @@ env:
   map: SingleTurn
   frame_size: [64, 64]
   randomize: {target_speed: 0.2, start_along: 2.0, start_across: 0.5, obstacle_phase: true}
-  route_start: {probability: 0.5, max_fraction: 0.9, gap: 6.0}
+  route_start: {probability: 0.5, max_fraction: 0.9, gap: 6.0, encounter: 0.5}
+  lidar_observation: true
 agents:
   method: csaot-gt
   first_layer: supervised
   critic: {separate: true, privileged: true}
-  encoder: {kind: pretrained, weights_path: ../weights/encoder64.safetensors, freeze: true, feature_dim: 128}
+  encoder: {kind: pretrained, weights_path: ../weights/encoder64_scene.safetensors, freeze: true, feature_dim: 128}
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
-            drive_decay_steps: 120000}
+            drive_decay_steps: 120000, clearance: 1.2}
   navigation_margin: 0.1
+  lidar_input: true
   mlp_hidden: 64
   lstm_hidden: 64
 ppo:
