@@ -249,6 +249,10 @@ class TeacherConfig(_Section):
         0.0, ge=0, description="The corner teacher's cost per unit of steering change from what the car holds: "
         "smoother labels (without it its steering flips between near-equal choices from step to step; kind: "
         "corner only). 0: off.")
+    accel_smooth: float = Field(
+        0.0, ge=0, description="The same for the acceleration: the corner teacher's cost per unit of change from the "
+        "acceleration the car holds (without it the gap is kept bang-bang, full throttle and full brake alternating; "
+        "Complex: 3 halves the label's change a step and still tracks the 20 test episodes; kind: corner only). 0: off.")
     clearance: float | None = Field(
         None, gt=0, description="The corner teacher's clearance in metres from any obstacle's disc along its rollouts "
         "(None: the planner's 0.6). Larger: its evasions start earlier and pass wider, leaving an imitating student "
@@ -272,6 +276,8 @@ class TeacherConfig(_Section):
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
         if self.smooth > 0 and self.kind != "corner":
             raise ValueError(f"agents.teacher.smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
+        if self.accel_smooth > 0 and self.kind != "corner":
+            raise ValueError(f"agents.teacher.accel_smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.clearance is not None and self.kind != "corner":
             raise ValueError(f"agents.teacher.clearance needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:

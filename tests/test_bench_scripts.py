@@ -289,6 +289,9 @@ def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys
     assert [r[0].strip() for r in rows] == ["0", "1000"] and all(r[1].strip() == "SingleTurn" for r in rows)
     plain, held = (float(r[5]) for r in rows)
     assert held < plain  # a very large weight holds the steering the car has
+    teacher_labels.main(["--weights", "0", "--accel-smooth", "1000", "--maps", "SingleTurn", "--episodes", "1"])
+    (row,) = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert float(row[7]) < float(rows[0][7])  # and the acceleration the car has, with --accel-smooth
 
 
 def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(capsys) -> None:

@@ -81,3 +81,5 @@ def test_teacher_smoothing_is_for_the_corner_teacher():
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "smooth": 1.0}}})
     cfg = config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "kind": "corner", "smooth": 1.0}}})
     assert cfg.agents.teacher.smooth == 1.0
+    with pytest.raises(ConfigError, match="agents.teacher.accel_smooth > 0 needs agents.teacher.kind=corner"):
+        config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "accel_smooth": 3.0}}})

@@ -232,3 +232,19 @@ def test_smooth_weight_holds_the_steering_the_car_has():
             assert action[1] == pytest.approx(held, abs=1e-6), (held, action)
     finally:
         env.close()
+
+
+def test_accel_smooth_weight_holds_the_acceleration_the_car_has():
+    """accel_smooth_weight costs each unit of change from obs["acceleration"]: very large, the first
+    acceleration is the held one's grid cell; 0, the plan is the one without the term."""
+    env = TrackingEnv(map="SingleTurn", frame_size=(32, 32))
+    try:
+        obs, info = env.reset(seed=0)
+        plain = CornerFollower.for_map(env.map_spec, 1.0, 6.0).act(obs, info)
+        assert np.array_equal(CornerFollower.for_map(env.map_spec, 1.0, 6.0, accel_smooth_weight=0.0).act(obs, info), plain)
+        for held in (-0.5, -0.25, 0.25, 0.5):
+            ctl = CornerFollower.for_map(env.map_spec, 1.0, 6.0, accel_smooth_weight=1e4)
+            action = ctl.act({**obs, "acceleration": np.array([held], np.float32)}, info)
+            assert action[0] == pytest.approx(held, abs=1e-6), (held, action)
+    finally:
+        env.close()

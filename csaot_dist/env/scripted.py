@@ -207,7 +207,7 @@ class CornerFollower:
     seeds 0-2) at about 1.5 times the cost. One ``act`` costs 3-5 ms (825 rollouts of 3 steps).
 
     Reads ``info["tracker_pose"]``, ``info["target_pose"]``, ``info["episode_length"]``, ``obs["speed"]``
-    (and ``obs["steering"]`` with ``smooth_weight``) and, on the reset's info, ``info["episode_params"]``
+    (and ``obs["steering"]`` with ``smooth_weight``, ``obs["acceleration"]`` with ``accel_smooth_weight``) and, on the reset's info, ``info["episode_params"]``
     (the target's cruise speed, the obstacles' phases; without them it estimates the speed from the
     target's motion and assumes phase 0, so on Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
     frame is square) and ``max_speed`` must match the env's config.
@@ -228,7 +228,7 @@ class CornerFollower:
                  clearance: float = 0.6, road_width: float = 3.0, gap_weight: float = 1.0,
                  visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
                  steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5,
-                 movers: str = "known", smooth_weight: float = 0.0) -> None:
+                 movers: str = "known", smooth_weight: float = 0.0, accel_smooth_weight: float = 0.0) -> None:
         if movers not in MOVER_KNOWLEDGE:
             raise ValueError(f"movers must be one of {', '.join(MOVER_KNOWLEDGE)}, got {movers!r}")
         self.route, self.period, self.distance = route, control_period, distance
@@ -246,6 +246,10 @@ class CornerFollower:
         # first steering flips between near-equal grid cells (Complex: a mean |change| of 0.164 a step against
         # a mean |steer| of 0.145; scripts/teacher_labels.py), labels that a student cannot fit from what it observes.
         self.smooth_weight = float(smooth_weight)
+        # The same for the acceleration (from obs["acceleration"], the command in force): without it the gap is
+        # kept bang-bang (Complex: a third of the labels at full throttle or full brake, the sign flipping on
+        # 23 % of steps), a label whose mean, which an imitating student fits, is a timid 0.
+        self.accel_smooth_weight = float(accel_smooth_weight)
         self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
         # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).
         self._discs = [(o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"]
@@ -455,6 +459,8 @@ class CornerFollower:
         if self.smooth_weight > 0:
             held_left = -float(obs["steering"][0])  # obs: the paper's convention, + = right
             cost += self.smooth_weight * np.abs(self._steer_left[:, 0] - held_left)
+        if self.accel_smooth_weight > 0:
+            cost += self.accel_smooth_weight * np.abs(self._accel[:, 0] - float(obs["acceleration"][0]))
         best = int(np.argmin(cost))
         return np.array([self._accel[best, 0], -self._steer_left[best, 0]], dtype=np.float32)
 

@@ -200,7 +200,7 @@ class Sampler:
                 if source not in self._corner_grids:
                     self._corner_grids[source] = CornerFollower.for_map(
                         spec, env.control_period, teacher.distance, camera_fov=env.camera_fov, max_speed=env.max_speed,
-                        movers=teacher.movers, smooth_weight=teacher.smooth,
+                        movers=teacher.movers, smooth_weight=teacher.smooth, accel_smooth_weight=teacher.accel_smooth,
                         **({} if teacher.clearance is None else {"clearance": teacher.clearance}))
                 made = copy.copy(self._corner_grids[source])
                 made.reset()
