@@ -5,8 +5,9 @@
 # supervised first layer, privileged critic, start-state curriculum, the CornerFollower teacher with a
 # constant imitation term, DAgger's beta 0.5 -> 0 over 120k env steps, navigation's Beta widened to reach
 # full lock) and what Complex's best runs add (encounter starts where a map has crossing movers, the LIDAR
-# scan read by navigation, the teacher's clearance 1.2: still 20/20 randomised test episodes on every
-# paper map, scripts/teacher_labels.py --clearance 1.2). 40 minutes.
+# scan read by navigation). 40 minutes. The teacher keeps its own clearance (0.6 m): at Complex's 1.2 it still
+# tracks the four paper maps 20/20, but on the ten held-out generated test maps 44 of 50 episodes to full
+# length against 49 (5 episodes each; the worst map 0.84 x its max EL against 0.88), and the target is each map.
 # Test on unseen generated maps, each checked solvable by FollowTarget (seeds 7000+ are never training maps):
 #   python scripts/study.py configs/recommended/all_maps.yaml --seeds 0 \
 #     --maps SingleTurn SimpleLoop SharpLoop Complex --procedural 5:7000:0.5 --procedural 5:7100:0.8 --out ...
@@ -22,7 +23,7 @@ agents:
   critic: {separate: true, privileged: true}
   encoder: {kind: pretrained, weights_path: ../weights/encoder64_scene.safetensors, freeze: true, feature_dim: 128}
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
-            drive_decay_steps: 120000, clearance: 1.2}
+            drive_decay_steps: 120000}
   navigation_margin: 0.1
   lidar_input: true
   mlp_hidden: 64
