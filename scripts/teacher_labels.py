@@ -36,23 +36,22 @@ def measure(map_name: str, weight: float, movers: str, episodes: int, clearance:
     env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
     teacher = CornerFollower.for_map(spec, cfg.env.control_period, cfg.agents.teacher.distance,
                                      camera_fov=cfg.env.camera_fov, max_speed=cfg.env.max_speed, movers=movers,
-                                     smooth_weight=weight, accel_smooth_weight=accel_smooth, **({} if clearance is None else {"clearance": clearance}))
+                                     smooth_weight=weight, accel_smooth_weight=accel_smooth,
+                                     **({} if clearance is None else {"clearance": clearance}))
     lengths, full, steer, change, accel_change = [], 0, [], [], []
     try:
         for i in range(episodes):
             obs, info = env.reset(episode_seed(0, i))
             teacher.reset()
-            previous, previous_accel, n = None, None, 0
+            previous, n = None, 0  # the last action: (acceleration, steering)
             while True:
                 action = teacher.act(obs, info)
                 n += 1
                 steer.append(abs(float(action[1])))
                 if previous is not None:
-                    change.append(abs(float(action[1]) - previous))
-                previous = float(action[1])
-                if previous_accel is not None:
-                    accel_change.append(abs(float(action[0]) - previous_accel))
-                previous_accel = float(action[0])
+                    accel_change.append(abs(float(action[0]) - float(previous[0])))
+                    change.append(abs(float(action[1]) - float(previous[1])))
+                previous = action
                 obs, _, term, trunc, info = env.step({"navigation": action})
                 if term or trunc:
                     break

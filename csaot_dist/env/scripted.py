@@ -207,7 +207,8 @@ class CornerFollower:
     seeds 0-2) at about 1.5 times the cost. One ``act`` costs 3-5 ms (825 rollouts of 3 steps).
 
     Reads ``info["tracker_pose"]``, ``info["target_pose"]``, ``info["episode_length"]``, ``obs["speed"]``
-    (and ``obs["steering"]`` with ``smooth_weight``, ``obs["acceleration"]`` with ``accel_smooth_weight``) and, on the reset's info, ``info["episode_params"]``
+    (and ``obs["steering"]`` with ``smooth_weight``, ``obs["acceleration"]`` with ``accel_smooth_weight``) and,
+    on the reset's info, ``info["episode_params"]``
     (the target's cruise speed, the obstacles' phases; without them it estimates the speed from the
     target's motion and assumes phase 0, so on Complex it then meets crossing obstacles it did not expect). ``camera_fov`` (degrees, vertical; the
     frame is square) and ``max_speed`` must match the env's config.
