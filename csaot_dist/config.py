@@ -257,6 +257,12 @@ class TeacherConfig(_Section):
         None, gt=0, description="The corner teacher's clearance in metres from any obstacle's disc along its rollouts "
         "(None: the planner's 0.6). Larger: its evasions start earlier and pass wider, leaving an imitating student "
         "more room for error (Complex: 1.2 still tracks the 20 test episodes; kind: corner only).")
+    label_every: int = Field(
+        1, ge=1, description="Label one step in N of the episodes that the student drives (the corner teacher's "
+        "planning is ~3.4 ms a step, about as much CPU as the env: 2 gives the run more env steps in the same time; "
+        "the teacher still follows every step, so each label is the one it gives when labelling all). The "
+        "imitation term is a mean over the labelled steps; the episodes the teacher drives are labelled on every "
+        "step (kind: corner only). 1: every step.")
     loss: Literal["mse", "l1", "nll"] = Field(
         "mse", description="The imitation term per step: mse, Σ((mean − teacher) / bound)², the squared error of the "
         "Beta's mean (its fit is the teacher's mean action given what the student observes); l1, Σ|mean − teacher| / "
@@ -278,6 +284,9 @@ class TeacherConfig(_Section):
             raise ValueError(f"agents.teacher.smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.accel_smooth > 0 and self.kind != "corner":
             raise ValueError(f"agents.teacher.accel_smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
+        if self.label_every > 1 and self.kind != "corner":
+            raise ValueError(f"agents.teacher.label_every > 1 needs agents.teacher.kind=corner (the teacher that can "
+                             f"follow a step without labelling it), got kind {self.kind!r}")
         if self.clearance is not None and self.kind != "corner":
             raise ValueError(f"agents.teacher.clearance needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:

@@ -28,7 +28,8 @@ import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "6"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16
+SCHEMA_VERSION = "7"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16;
+# 7: teacher_labelled
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 Payload = tuple[dict[str, np.ndarray], dict[str, str]]  # (arrays, meta): what the transport codec encodes
 
@@ -36,7 +37,7 @@ Payload = tuple[dict[str, np.ndarray], dict[str, str]]  # (arrays, meta): what t
 # The arrays that every role's fragment of one env window holds alike: the observations, their ground
 # truth, the episode boundaries and the teacher's labels (what differs: the role's actions, values, rewards).
 SHARED = ("frame", "features", "vec", "truth", "privileged", "done", "terminated", "start", "episode_id", "teacher",
-          "teacher_drove")
+          "teacher_drove", "teacher_labelled")
 
 
 class FragmentError(ValueError):
@@ -73,6 +74,9 @@ class Fragment:
     # [T, F] float32: a frozen encoder's backbone features of each step's frame, shared by every role of the
     # worker (``runtime.ship_features``): 0.5 KB a step instead of 12 KB of pixels. F = 0: the frames travel.
     features: np.ndarray
+    # [T] bool: ``teacher`` holds a label for this step (False without a teacher, and on the steps that
+    # ``agents.teacher.label_every`` leaves unlabelled: their ``teacher`` is zeros and imitation skips them).
+    teacher_labelled: np.ndarray
 
     @property
     def length(self) -> int:
@@ -124,7 +128,7 @@ class Fragment:
             "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
             "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
             "truth": (np.float32, 2), "privileged": (np.float32, 2), "teacher": (np.float32, 2),
-            "teacher_drove": (np.bool_, 1), "features": (np.float32, 2),
+            "teacher_drove": (np.bool_, 1), "features": (np.float32, 2), "teacher_labelled": (np.bool_, 1),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)

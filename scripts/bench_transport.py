@@ -40,7 +40,7 @@ def fragment(seq: int) -> Fragment:
         vec=f32(T, 3), extra=f32(T, 8), action=f32(T, 2), logprob=f32(T), logprob_pi=f32(T), value=f32(T), reward=f32(T),
         done=np.zeros(T, bool), terminated=np.zeros(T, bool), start=np.zeros(T, bool), h0=f32(128), c0=f32(128),
         bootstrap_value=f32(1), policy_version=np.zeros(T, np.int64), episode_id=np.zeros(T, np.int64),
-        truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), features=f32(T, 0),
+        truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), teacher_labelled=np.zeros(T, np.bool_), features=f32(T, 0),
     )
 
 

@@ -28,7 +28,7 @@ def make_fragment(T: int = 4, hw: tuple[int, int] = (8, 8), seed: int = 0, role:
         vec=f32(T, 3), extra=f32(T, 6), action=f32(T, 2), logprob=f32(T), logprob_pi=f32(T), value=f32(T), reward=f32(T),
         done=np.arange(T) == T - 1, terminated=np.zeros(T, bool), start=np.arange(T) == 0,
         h0=f32(16), c0=f32(16), bootstrap_value=f32(1), policy_version=np.full(T, 3, np.int64),
-        episode_id=np.zeros(T, np.int64), truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), features=f32(T, 0),
+        episode_id=np.zeros(T, np.int64), truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), teacher_labelled=np.zeros(T, np.bool_), features=f32(T, 0),
     )
 
 

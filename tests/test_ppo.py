@@ -124,7 +124,8 @@ class Collector:
             policy_version=np.full(self.T, version, np.int64), episode_id=np.asarray(cols["episode_id"], np.int64),
             truth=np.zeros((self.T, TRUTH_DIM), np.float32), privileged=np.zeros((self.T, PRIVILEGED_DIM), np.float32),
             teacher=np.zeros((self.T, TEACHER_DIM), np.float32),
-            teacher_drove=np.zeros(self.T, np.bool_), features=np.zeros((self.T, 0), np.float32),
+            teacher_drove=np.zeros(self.T, np.bool_), teacher_labelled=np.zeros(self.T, np.bool_),
+            features=np.zeros((self.T, 0), np.float32),
         )
 
 

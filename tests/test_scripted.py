@@ -153,6 +153,35 @@ def test_corner_follower_without_the_reset_info_estimates_the_target_speed():
     env.close()
 
 
+@pytest.mark.parametrize("reset_info", [True, False])
+def test_observe_on_the_skipped_steps_keeps_every_label_that_of_a_teacher_labelling_all(reset_info):
+    """agents.teacher.label_every: a teacher that only follows (``observe``) every other step gives, on the
+    steps it labels, the very action of one that labels every step, with the reset's info (the cruise speed
+    drawn) and without it (the cruise speed estimated from the target's motion, which a teacher that merely
+    skipped the steps would estimate over two steps as if over one)."""
+    env = TrackingEnv("Complex", frame_size=(32, 32), randomize=EVAL_RANDOM)
+    every = CornerFollower.for_map(env.map_spec, env.config.control_period, movers="seen")
+    half = CornerFollower.for_map(env.map_spec, env.config.control_period, movers="seen")
+    skipped = CornerFollower.for_map(env.map_spec, env.config.control_period, movers="seen")  # no observe
+    obs, info = env.reset(seed=episode_seed(0, 1))
+    if not reset_info:
+        info = {k: v for k, v in info.items() if k != "episode_params"}
+    differs = 0
+    for t in range(30):
+        action = every.act(obs, info)
+        if t % 2 == 0:
+            assert np.array_equal(half.act(obs, info), action), t
+            differs += int(not np.array_equal(skipped.act(obs, info), action))
+        else:
+            half.observe(obs, info)
+        obs, _, terminated, truncated, info = env.step(action)
+        assert not (terminated or truncated)
+    assert half._seen == every._seen and half._cruise == every._cruise
+    if not reset_info:  # the test can fail: without observe the estimate and the labels drift
+        assert skipped._cruise != every._cruise and differs > 0
+    env.close()
+
+
 def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     """The front and rear discs are read only where the centre disc is near an obstacle (a Lipschitz
     bound of the static field, the triangle inequality for a moving one): the violations equal reading

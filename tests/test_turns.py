@@ -50,7 +50,8 @@ def test_the_teacher_is_refused_in_paper_faithful_methods() -> None:
 
 
 def _labelled(cfg, n: int, label: tuple[float, float]) -> list[Fragment]:
-    return [Fragment(**{**f.__dict__, "teacher": np.tile(np.asarray(label, np.float32), (f.length, 1))})
+    return [Fragment(**{**f.__dict__, "teacher": np.tile(np.asarray(label, np.float32), (f.length, 1)),
+                        "teacher_labelled": np.ones(f.length, np.bool_)})
             for f in _fragments(cfg, "navigation", n)]
 
 
@@ -202,6 +203,57 @@ def test_ppo_skips_the_steps_the_teacher_drove() -> None:
     assert m["teacher_drove"] == 1.0 and m["teacher_loss"] > 0 and m["value_loss"] > 0
     m2 = PPOLearner("navigation", cfg).update(frags)
     assert m2["policy_loss"] != 0.0 and m2["entropy"] != 0.0 and m2["teacher_drove"] == 0.0
+
+
+def test_label_every_labels_one_step_in_n_and_every_step_the_teacher_drives() -> None:
+    """agents.teacher.label_every=2: the same trajectories as labelling every step (the student drives, the
+    labels steer nothing), the same label on the steps labelled (each episode's 1st, 3rd, ...), zeros and
+    the flag off on the others; in the teacher's own episodes every step is labelled."""
+    from csaot_dist.runtime.sampler import Sampler
+
+    every = Sampler(_drive_config(0.0, kind="corner"), "w0", seed=5)
+    half = Sampler(_drive_config(0.0, kind="corner", label_every=2), "w0", seed=5)
+    for _ in range(2):  # SingleTurn's 15-step episodes: windows of 24 cross episode starts
+        a, b = every.sample(), half.sample()
+        for fa, fb in zip(a.fragments, b.fragments, strict=True):
+            np.testing.assert_array_equal(fa.action, fb.action)
+            assert fa.teacher_labelled.all()
+            step = np.zeros(fa.length, int)  # each step's index within its episode
+            for t in range(1, fa.length):
+                step[t] = 0 if fa.start[t] else step[t - 1] + 1
+            if fa.start[0]:
+                np.testing.assert_array_equal(fb.teacher_labelled, step % 2 == 0)
+            else:  # a window that began mid-episode: alternating from wherever it began
+                assert not np.any(fb.teacher_labelled[1:] & fb.teacher_labelled[:-1] & ~fb.start[1:])
+            np.testing.assert_array_equal(fb.teacher[fb.teacher_labelled], fa.teacher[fb.teacher_labelled])
+            assert not fb.teacher[~fb.teacher_labelled].any() and (~fb.teacher_labelled).any()
+    every.close()
+    half.close()
+    driven = Sampler(_drive_config(1.0, kind="corner", label_every=2), "w0", seed=5)
+    assert all(f.teacher_labelled.all() for f in driven.sample().fragments)
+    driven.close()
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.label_every > 1 needs agents\.teacher\.kind=corner"):
+        _drive_config(0.0, label_every=2)
+
+
+def test_imitation_reads_only_the_labelled_steps() -> None:
+    """A step without a label (teacher_labelled False) adds nothing to the imitation term: whatever its
+    ``teacher`` holds, the update is the same; with no step labelled the term is 0."""
+    cfg = _single_gt({"enabled": True, "coef": 1.0, "decay_steps": None}, target_kl=None)
+    frags = _labelled(cfg, 4, (0.3, -0.35))
+    odd = [Fragment(**{**f.__dict__, "teacher_labelled": np.arange(f.length) % 2 == 0}) for f in frags]
+    other = [Fragment(**{**f.__dict__, "teacher": np.where(f.teacher_labelled[:, None], f.teacher, -0.4).astype(np.float32)})
+             for f in odd]
+    torch.manual_seed(0)
+    m1 = PPOLearner("navigation", cfg).update(odd)
+    torch.manual_seed(0)
+    m2 = PPOLearner("navigation", cfg).update(other)
+    assert m1["teacher_loss"] > 0 and m1["teacher_labelled"] == pytest.approx(0.5, abs=0.05)
+    assert m1["teacher_loss"] == m2["teacher_loss"] and m1["policy_loss"] == m2["policy_loss"]
+    torch.manual_seed(0)
+    m3 = PPOLearner("navigation", cfg).update([Fragment(**{**f.__dict__, "teacher_labelled": np.zeros(f.length, np.bool_)})
+                                               for f in frags])
+    assert m3["teacher_loss"] == 0.0 and m3["teacher_labelled"] == 0.0
 
 
 def test_box_beta_kl_matches_torch() -> None:

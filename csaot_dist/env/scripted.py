@@ -390,11 +390,13 @@ class CornerFollower:
         return out
 
     # ------------------------------------------------------------------------------------- act
-    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
-        """The navigation action (acceleration, steering; paper convention, + = right) for this step."""
+    def observe(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
+        """Follow this step's state without planning an action (``act`` does both): the target's progress
+        along its route, its cruise speed, the movers seen. A caller that labels only some steps
+        (``agents.teacher.label_every``) calls this on the others, so that every label is the one ``act``
+        on every step would have given."""
         r, T = self.route, self.period
-        x, y, yaw = (float(v) for v in info["tracker_pose"])
-        tx, ty, tyaw = (float(v) for v in info["target_pose"])
+        tx, ty = (float(v) for v in info["target_pose"][:2])
         speed = float(obs["speed"][0])
         params = info.get("episode_params")
         if params is not None:  # the reset's info: what this episode drew
@@ -424,6 +426,12 @@ class CornerFollower:
                 self._cruise = speed
         self._last_target = (tx, ty)
 
+    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        """The navigation action (acceleration, steering; paper convention, + = right) for this step."""
+        self.observe(obs, info)
+        x, y, yaw = (float(v) for v in info["tracker_pose"])
+        tx, ty, tyaw = (float(v) for v in info["target_pose"])
+        speed, T = float(obs["speed"][0]), self.period
         H, K = self.horizon, self.SUBSTEPS
         S = H * K
         target = self._predict_target(tx, ty, tyaw, S)  # (S, 2)

@@ -21,7 +21,8 @@ import torch
 if TYPE_CHECKING:
     from csaot_dist.ppo.learner import Batch
 
-FIELDS = ("frame", "features", "vec", "extra", "action", "start", "mask", "h0", "c0", "teacher", "privileged")
+FIELDS = ("frame", "features", "vec", "extra", "action", "start", "mask", "h0", "c0", "teacher", "teacher_labelled",
+          "privileged")
 PER_FRAGMENT = ("h0", "c0")  # the others are per step: [n, T, ...]
 
 

@@ -95,6 +95,7 @@ class Batch:
     privileged: torch.Tensor  # [B, T, P]
     teacher: torch.Tensor  # [B, T, 2] the teacher's navigation actions
     teacher_drove: torch.Tensor  # [B, T] bool: the teacher's action was executed (no sample of π)
+    teacher_labelled: torch.Tensor  # [B, T] bool: ``teacher`` holds a label (agents.teacher.label_every)
     features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
 
 
@@ -372,13 +373,15 @@ class PPOLearner:
         teacher = {}
         if self.teacher_on:
             # Imitation of the teacher's labels on the student's own states (agents.teacher).
-            imitation, agreement, weights = self._imitation(out, batch.teacher[idx], value_mask,
-                                                            batch.privileged[idx])
+            # Only on the labelled steps (agents.teacher.label_every leaves the others without a label).
+            labelled = value_mask * batch.teacher_labelled[idx].to(value_mask.dtype)
+            imitation, agreement, weights = self._imitation(out, batch.teacher[idx], labelled, batch.privileged[idx])
             coef = self.teacher_coef
             loss = loss + coef * imitation
             with torch.no_grad():
                 teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef, "teacher_steer_agreement": agreement,
-                           "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item()}
+                           "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
+                           "teacher_labelled": _masked_mean(labelled, value_mask).item()}
                 if weights is not None:
                     teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
         aux = {}
@@ -426,7 +429,7 @@ class PPOLearner:
         losses, agreements = [], []
         for _ in range(t.aggregate_minibatches):
             mb = dagger.sample(t.aggregate_fragments, self._rng)
-            mask = mb["mask"].float()
+            mask = mb["mask"].float() * mb["teacher_labelled"].float()
             out = agent.evaluate(mb["frame"], mb["vec"], mb["extra"], mb["action"], mb["start"], mb["h0"], mb["c0"],
                                  generator=self._gen, privileged=mb["privileged"] if agent.privileged_dim else None,
                                  backbone_features=mb.get("features"))
@@ -522,6 +525,7 @@ class PPOLearner:
             privileged=stack([f.privileged for f in fragments]),
             teacher=stack([f.teacher for f in fragments]),
             teacher_drove=stack([f.teacher_drove for f in fragments], fill=False),
+            teacher_labelled=stack([f.teacher_labelled for f in fragments], fill=False),
             features=features,
         )
 

@@ -69,6 +69,8 @@ class _Slot:
         self.teacher: Any = None  # agents.teacher (sampler.Teacher): labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
+        self.teacher_labelled = False  # teacher_action is a label of obs (agents.teacher.label_every)
+        self.observed = 0  # observations of this episode so far (agents.teacher.label_every's clock)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
         self.episode_id = 0
@@ -181,7 +183,16 @@ class Sampler:
         slot.obs, slot.info = obs, info
         slot.privileged = privileged_vector(info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
         if slot.teacher is not None:
-            slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
+            # agents.teacher.label_every: the teacher follows every step and labels one in N; every step of an
+            # episode that it drives (its actions are the ones executed).
+            if slot.teacher_drives or slot.observed % self.cfg.agents.teacher.label_every == 0:
+                slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
+                slot.teacher_labelled = True
+            else:
+                slot.teacher.observe(obs, info)
+                slot.teacher_action = np.zeros(TEACHER_DIM, np.float32)
+                slot.teacher_labelled = False
+        slot.observed += 1
 
     def _teacher(self, slot: _Slot) -> Teacher | None:
         """agents.teacher for the map of ``slot``'s env (route and corner teachers know the map), one per
@@ -241,6 +252,7 @@ class Sampler:
         if slot.teacher is not None:
             slot.teacher.reset()
         slot.teacher_drives = self._teacher_drives(slot)
+        slot.observed = 0
         try:
             self._observe(slot, *slot.adapter.reset(seed))
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
@@ -295,6 +307,7 @@ class Sampler:
             "episode_id": np.asarray(ob["episode_id"], np.int64),
             "teacher": np.asarray(ob["teacher"], np.float32).reshape(-1, TEACHER_DIM),
             "teacher_drove": np.asarray(ob["teacher_drove"], np.bool_),
+            "teacher_labelled": np.asarray(ob["teacher_labelled"], np.bool_),
         }
         frags = []
         for r in self.roles:
@@ -371,7 +384,8 @@ class Sampler:
         ob["features" if self.ship_features else "frame"].append(out.features if self.ship_features else slot.obs["frame"])
         for k, v in (("vec", obs_vector(slot.obs)), ("truth", truth_vector(slot.info)), ("privileged", slot.privileged),
                      ("done", done), ("terminated", term), ("start", slot.start), ("episode_id", slot.episode_id),
-                     ("teacher", slot.teacher_action), ("teacher_drove", slot.teacher_drives)):
+                     ("teacher", slot.teacher_action), ("teacher_drove", slot.teacher_drives),
+                     ("teacher_labelled", slot.teacher_labelled)):
             ob[k].append(v)
         for r in self.roles:
             b = slot.buf[r]
