@@ -102,7 +102,7 @@ def run_figures(metrics: dict[str, float]) -> dict[str, float]:
     """From a finished run's final metrics: where the workers' time went, the learners' busy cores,
     the worst role's median policy lag, and the share of fragments the learners dropped."""
     out: dict[str, float] = {}
-    for k in ("inference_frac", "env_frac", "transport_frac"):
+    for k in ("inference_frac", "env_frac", "teacher_frac", "transport_frac"):
         if f"perf/worker_{k}" in metrics:
             out[k] = metrics[f"perf/worker_{k}"]
     upd = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/update_s")}

@@ -152,9 +152,9 @@ def main() -> None:
     print(f"\n{args.workers} workers/processes, map {args.map}, frame {frame[0]}x{frame[1]}, "
           f"{args.seconds:.0f} s measured after {args.warmup:.0f} s warm-up, {os.cpu_count()} cores\n")
     vs_rllib = " ratio to RLlib |" if rllib is not None else ""
-    print(f"| system | env steps/s | ratio to raw env |{vs_rllib} worker time: inference | env | transport | "
+    print(f"| system | env steps/s | ratio to raw env |{vs_rllib} worker time: inference | env | teacher | transport | "
           "learner CPU (cores busy) | policy lag (median) | fragments dropped |")
-    print("| --- " * (9 + (rllib is not None)) + "|")
+    print("| --- " * (10 + (rllib is not None)) + "|")
     for name, rate, res in rows:
         def pct(k: str, res: dict = res) -> str:
             return f"{res[k] * 100:.0f} %" if k in res else "-"
@@ -164,7 +164,7 @@ def main() -> None:
         ratio_rllib = f" {rate / rllib:.2f} |" if rllib is not None else ""
         drop = f"{res['dropped_frac'] * 100:.1f} %" if "dropped_frac" in res else "-"
         print(f"| {name} | {rate:.1f} | {rate / raw:.2f} |{ratio_rllib} {pct('inference_frac')} | {pct('env_frac')} | "
-              f"{pct('transport_frac')} | {busy} | {lag} | {drop} |")
+              f"{pct('teacher_frac')} | {pct('transport_frac')} | {busy} | {lag} | {drop} |")
 
 
 if __name__ == "__main__":

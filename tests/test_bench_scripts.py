@@ -123,14 +123,15 @@ def test_scaling_resource_requests_fit_every_node():
 
 def test_run_figures_from_a_runs_final_metrics():
     """Hand-computed: busy cores = sum of update_s x updates/s; dropped share over all roles and reasons."""
-    metrics = {"perf/worker_inference_frac": 0.3, "perf/worker_env_frac": 0.6, "perf/worker_transport_frac": 0.02,
+    metrics = {"perf/worker_inference_frac": 0.3, "perf/worker_env_frac": 0.5, "perf/worker_transport_frac": 0.02,
+               "perf/worker_teacher_frac": 0.1,
                "learner/navigation/update_s": 0.5, "learner/navigation/updates_per_s": 1.2,
                "learner/obstacle/update_s": 0.1, "learner/obstacle/updates_per_s": 2.0,
                "learner/navigation/accepted": 90.0, "learner/obstacle/accepted": 100.0,
                "learner/navigation/dropped_stale": 6.0, "learner/obstacle/dropped_queue_full": 4.0,
                "learner/navigation/policy_lag_median": 1.0, "learner/obstacle/policy_lag_median": 2.0}
     out = bs.run_figures(metrics)
-    assert out == pytest.approx({"inference_frac": 0.3, "env_frac": 0.6, "transport_frac": 0.02,
+    assert out == pytest.approx({"inference_frac": 0.3, "env_frac": 0.5, "teacher_frac": 0.1, "transport_frac": 0.02,
                                  "learner_busy": 0.5 * 1.2 + 0.1 * 2.0, "dropped_frac": 10 / 200,
                                  "policy_lag_median": 2.0})
     assert bs.run_figures({}) == {}  # a run that logged nothing gives no figures, not zeros

@@ -227,6 +227,7 @@ def test_label_every_labels_one_step_in_n_and_every_step_the_teacher_drives() ->
                 assert not np.any(fb.teacher_labelled[1:] & fb.teacher_labelled[:-1] & ~fb.start[1:])
             np.testing.assert_array_equal(fb.teacher[fb.teacher_labelled], fa.teacher[fb.teacher_labelled])
             assert not fb.teacher[~fb.teacher_labelled].any() and (~fb.teacher_labelled).any()
+    assert 0 < half.timings["teacher_s"] < every.timings["teacher_s"]  # what the option is for (the bench measures it)
     every.close()
     half.close()
     driven = Sampler(_drive_config(1.0, kind="corner", label_every=2), "w0", seed=5)

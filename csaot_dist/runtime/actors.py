@@ -136,6 +136,7 @@ class RolloutWorker:
                     perf = {
                         "inference_frac": sampler.timings["inference_s"] / wall,
                         "env_frac": sampler.timings["env_s"] / wall,
+                        "teacher_frac": sampler.timings["teacher_s"] / wall,
                         "transport_frac": transport_s / wall,
                         "transport_bytes_per_s": sent / wall,
                         "transport_bytes_per_step": sent / max(1, sampler.steps_done),

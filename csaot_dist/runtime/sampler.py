@@ -123,7 +123,7 @@ class Sampler:
             self.slots.append(slot)
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
-        self.timings = {"inference_s": 0.0, "env_s": 0.0, "weights_s": 0.0}
+        self.timings = {"inference_s": 0.0, "env_s": 0.0, "teacher_s": 0.0, "weights_s": 0.0}
         self.steps_done = 0
 
     # ------------------------------------------------------------------------------- weights
@@ -183,6 +183,7 @@ class Sampler:
         slot.obs, slot.info = obs, info
         slot.privileged = privileged_vector(info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
         if slot.teacher is not None:
+            t = time.perf_counter()
             # agents.teacher.label_every: the teacher follows every step and labels one in N; every step of an
             # episode that it drives (its actions are the ones executed).
             if slot.teacher_drives or slot.observed % self.cfg.agents.teacher.label_every == 0:
@@ -192,6 +193,7 @@ class Sampler:
                 slot.teacher.observe(obs, info)
                 slot.teacher_action = np.zeros(TEACHER_DIM, np.float32)
                 slot.teacher_labelled = False
+            self.timings["teacher_s"] += time.perf_counter() - t
         slot.observed += 1
 
     def _teacher(self, slot: _Slot) -> Teacher | None:
