@@ -12,7 +12,9 @@
 3. CSAOT: the full system (N Ray rollout workers, four PPO learners, zenoh, MLflow), once per
    ``--envs-per-worker`` value (default 1 and 4: each worker steps that many envs with one batched
    forward pass per step);
-4. SingleAgent: the same runtime with one learner, likewise.
+4. SingleAgent: the same runtime with one learner, likewise;
+5. ``--configs``: YAMLs as they ship (only map, workers and budget set), and each again with every
+   ``--variants`` setting, so that an option's cost is measured beside the config without it.
 Throughput of 2 to 4 is the slope of env steps over the steady part of the run (the first
 ``--warmup`` seconds of sampling are left out, so Ray start-up and the first weights do not count).
 Prints a Markdown table with the ratios to the raw env (and to RLlib multi-agent, when its row is there), and
@@ -72,13 +74,15 @@ def raw_env(n: int, map_name: str, frame: tuple[int, int], seconds: float) -> fl
 
 def system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
            store: str, ckpt: str, envs_per_worker: int = 1, startup: float = 30.0,
-           config: str | None = None) -> dict[str, float]:
+           config: str | None = None, overrides: list[str] | None = None) -> dict[str, float]:
     """One training run of our system; measured as every system point of bench_scaling.py is.
-    ``config``: a YAML of its own (its method, networks, teacher) instead of the smoke config."""
+    ``config``: a YAML of its own (its method, networks, teacher) instead of the smoke config;
+    ``overrides``: KEY=VALUE settings on top of it."""
     from bench_scaling import run_system
 
     res = run_system(method, n, map_name, frame, seconds, warmup, startup, store, ckpt, config=config,
-                     preset=config is None, extra=[f"runtime.envs_per_worker={envs_per_worker}"])
+                     preset=config is None,
+                     extra=[f"runtime.envs_per_worker={envs_per_worker}", *(overrides or [])])
     return {"steps_per_s": res["system_steps_per_s"], **res}
 
 
@@ -120,10 +124,18 @@ def main() -> None:
     ap.add_argument("--configs", nargs="*", default=[], metavar="YAML",
                     help="also run these configs (e.g. configs/recommended/SingleTurn.yaml: the one that reaches the "
                          "learning targets), one row per config and --envs-per-worker value; their map is --map")
+    ap.add_argument("--variants", nargs="*", default=[], metavar="'KEY=VALUE ...'",
+                    help="each --configs row again with these settings, one row per variant (a variant: one or more "
+                         "KEY=VALUE separated by spaces, e.g. 'agents.teacher.label_every=2'), side by side in one run")
     ap.add_argument("--references", nargs="*", default=list(REFERENCES), choices=[*REFERENCES, "none"],
                     help="reference trainers to run after the raw env (none, or nothing: skip them)")
     args = ap.parse_args()
     refs = [r for r in args.references if r != "none"]
+    from csaot_dist.config import load_config
+
+    for config in args.configs:  # a bad path or key fails now, not after the rows before it have run
+        for variant in [[], *(v.split() for v in args.variants)]:
+            load_config(config, variant)
     frame = tuple(args.frame)
     tmp = tempfile.mkdtemp(prefix="csaot-bench-")
     store = f"sqlite:///{tmp}/mlflow.db"
@@ -142,13 +154,14 @@ def main() -> None:
             label = "CSAOT (4 learners)" if method == "csaot" else "SingleAgent (1 learner)"
             rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     for config in args.configs:
-        from csaot_dist.config import load_config
-
-        method = load_config(config).agents.method
-        for e in args.envs_per_worker:
-            res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e,
-                         config=str(Path(config).resolve()))
-            rows.append((f"`{config}` ({method}), {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
+        for variant in [[], *(v.split() for v in args.variants)]:
+            method = load_config(config, variant).agents.method  # a bad key fails here, before any run
+            for e in args.envs_per_worker:
+                res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e,
+                             config=str(Path(config).resolve()), overrides=variant)
+                shown = f" with `{' '.join(variant)}`" if variant else ""
+                rows.append((f"`{config}`{shown} ({method}), {e} env{'s' if e > 1 else ''}/worker",
+                             res["steps_per_s"], res))
     print(f"\n{args.workers} workers/processes, map {args.map}, frame {frame[0]}x{frame[1]}, "
           f"{args.seconds:.0f} s measured after {args.warmup:.0f} s warm-up, {os.cpu_count()} cores\n")
     vs_rllib = " ratio to RLlib |" if rllib is not None else ""

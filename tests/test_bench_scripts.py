@@ -304,3 +304,29 @@ def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(caps
     row = next(line for line in out.splitlines() if line.startswith("| 2 |"))
     per_role, fused, ratio = (float(v) for v in row.strip("|").split("|")[1:])
     assert per_role > 0 and fused > 0 and ratio == pytest.approx(fused / per_role, abs=0.02)
+
+
+def test_bench_train_runs_each_config_again_with_each_variant(monkeypatch, capsys):
+    """--variants: one more row per config and variant, the variant's settings passed to the run and named
+    in the row; a bad key is refused before any row has run."""
+    import bench_train as bt
+
+    from csaot_dist.config import ConfigError
+
+    calls = []
+    monkeypatch.setattr(bt, "raw_env", lambda *a: 500.0)
+    monkeypatch.setattr(bt, "system", lambda *a, overrides=None, **k: calls.append(overrides) or {"steps_per_s": 100.0 + len(calls)})
+    monkeypatch.setattr(sys, "argv", ["bench_train.py", "--methods", "--references", "none", "--envs-per-worker", "4",
+                                      "--configs", "configs/recommended/Complex.yaml",
+                                      "--variants", "agents.teacher.label_every=2 runtime.fragment_length=16"])
+    monkeypatch.chdir(REPO)
+    bt.main()
+    assert calls == [[], ["agents.teacher.label_every=2", "runtime.fragment_length=16"]]
+    out = capsys.readouterr().out
+    assert "| `configs/recommended/Complex.yaml` (csaot-gt), 4 envs/worker | 101.0 | 0.20 |" in out
+    assert "with `agents.teacher.label_every=2 runtime.fragment_length=16`" in out
+    monkeypatch.setattr(bt, "raw_env", lambda *a: pytest.fail("ran a row before refusing the bad variant"))
+    monkeypatch.setattr(sys, "argv", ["bench_train.py", "--methods", "--references", "none",
+                                      "--configs", "configs/recommended/Complex.yaml", "--variants", "agents.teacher.label_evry=2"])
+    with pytest.raises(ConfigError, match="label_evry"):
+        bt.main()
