@@ -21,6 +21,6 @@ ppo: {learning_rate: 0.0003, entropy_coef: 0.03, epochs: 4, minibatches: 4, batc
 runtime:
   envs_per_worker: 4
   fragment_length: 32
-  budget: {env_steps: 400000, wall_time_s: 1800}
+  budget: {wall_time_s: 1800}  # the 30-minute target: the clock decides (no step cap)
 tracking:
   experiment: study-csaot-ae-SharpLoop
