@@ -648,10 +648,33 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     source = "defaults"
     if path is not None:
         source = str(path)
-        data = _paths_relative_to(read_yaml_mapping(path), Path(path).parent)
+        data = _read_config_file(Path(path), ())
     if overrides:
         data = apply_overrides(data, overrides)
     return config_from_dict(data, source)
+
+
+def _read_config_file(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    """A config file's mapping with its ``extends:`` base merged under it: a study config states only how it
+    differs from the config it builds on (a path relative to its own folder; sections merge key by key,
+    any other value, lists included, replaces the base's). Each file's relative paths are its own."""
+    data = _paths_relative_to(read_yaml_mapping(path), path.parent)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: extends must be the path of the YAML config it builds on, got {base!r}")
+    base_path = (path.parent / base).resolve()
+    if base_path in chain or base_path == path.resolve():
+        raise ConfigError(f"{path}: extends {base} closes a loop ({' -> '.join(str(p) for p in (*chain, base_path))})")
+    return _merged(_read_config_file(base_path, (*chain, path.resolve())), data)
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
 
 
 def _paths_relative_to(data: dict[str, Any], folder: Path) -> dict[str, Any]:

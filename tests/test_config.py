@@ -57,6 +57,40 @@ def test_missing_file_and_non_mapping(tmp_path):
         load_config(p)
 
 
+def test_extends_merges_the_base_under_the_file(tmp_path):
+    """extends: sections merge key by key, other values (lists too) replace the base's, each file's relative
+    weights_path is its own, --set applies last; a loop or a bad value is a named error."""
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "base.yaml").write_text(
+        "env: {map: Complex, frame_size: [64, 64], randomize: {target_speed: 0.2, start_along: 2.0}}\n"
+        "agents: {method: csaot-gt, encoder: {kind: pretrained, weights_path: ../weights/b.safetensors, freeze: true}}\n"
+        "ppo: {learning_rate: 0.001, epochs: 3}\n")
+    child = tmp_path / "child.yaml"
+    child.write_text("extends: base/base.yaml\nenv: {frame_size: [32, 32], randomize: {target_speed: 0.3}}\n"
+                     "ppo: {epochs: 5}\n")
+    cfg = load_config(child, ["ppo.learning_rate=0.002"])
+    assert cfg.env.map == "Complex" and cfg.env.frame_size == (32, 32)
+    assert cfg.env.randomize.target_speed == 0.3 and cfg.env.randomize.start_along == 2.0
+    assert cfg.ppo.epochs == 5 and cfg.ppo.learning_rate == 0.002
+    assert cfg.agents.encoder.weights_path == str((tmp_path / "weights" / "b.safetensors").resolve())
+    grand = tmp_path / "base" / "grand.yaml"  # two levels, the middle one's own path relative to its folder
+    grand.write_text("extends: ../child.yaml\nagents: {encoder: {weights_path: ../weights/g.safetensors}}\n")
+    assert load_config(grand).agents.encoder.weights_path == str((tmp_path / "weights" / "g.safetensors").resolve())
+    assert load_config(grand).env.frame_size == (32, 32)
+    loop = tmp_path / "loop.yaml"
+    loop.write_text("extends: loop2.yaml\n")
+    (tmp_path / "loop2.yaml").write_text("extends: loop.yaml\n")
+    with pytest.raises(ConfigError, match="closes a loop"):
+        load_config(loop)
+    (tmp_path / "bad.yaml").write_text("extends: [a.yaml]\n")
+    with pytest.raises(ConfigError, match="extends must be the path"):
+        load_config(tmp_path / "bad.yaml")
+    (tmp_path / "gone.yaml").write_text("extends: nowhere.yaml\n")
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "gone.yaml")
+
+
 @pytest.mark.parametrize("name", ["smoke", "csaot_single_turn", "single_complex", "paper/csaot", "paper/single"])
 def test_shipped_configs_load(name):
     path = Path(__file__).resolve().parent.parent / "configs" / f"{name}.yaml"
