@@ -101,6 +101,18 @@ def learning_curve(client, run, map_name: str, budget: int, bins: int = 20) -> n
     return curve
 
 
+def curve_span(budget: int | None, runs: list) -> int:
+    """The env steps a config's learning curves cover: its env-step budget, or, where the clock alone decides
+    (no ``runtime.budget.env_steps``), the fewest that any of its seeds' runs reached (``perf/env_steps``),
+    so that every seed's curve spans the whole range."""
+    if budget:
+        return int(budget)
+    reached = [int(r.data.metrics.get("perf/env_steps", 0)) for r in runs]
+    if not reached or min(reached) <= 0:
+        raise SystemExit("a run without an env-step budget logged no perf/env_steps: give --auc-budget")
+    return min(reached)
+
+
 def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: str = "") -> list[str]:
     eps = [e for s in per_seed for e in s if e.map == map_name]
     if len(per_seed) == 1:  # a baseline (no training seeds): the interval is over its episodes
@@ -169,12 +181,12 @@ def main() -> None:
     cells: dict[str, list[dict]] = {}
     maps_of: dict[str, list[str]] = {}
     train_map_of: dict[str, str] = {}
-    budgets: dict[str, int] = {}
+    budgets: dict[str, int | None] = {}
     for config in args.configs:
         cfg = load_config(config, args.sets)
         label = f"{cfg.agents.method} [{config.stem}]"
         maps = [*(args.maps or ([] if extra_maps else [cfg.env.map])), *extra_maps]
-        maps_of[label], budgets[label] = maps, int(cfg.runtime.budget.env_steps or 0)
+        maps_of[label], budgets[label] = maps, cfg.runtime.budget.env_steps
         train_map_of[label] = load_map(cfg.env.map).name
         cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]
 
@@ -218,7 +230,7 @@ def main() -> None:
     auc_rows = []
     for label, cs in cells.items():
         m = train_map_of[label]
-        span = args.auc_budget or budgets[label]
+        span = args.auc_budget or curve_span(budgets[label], [c["run"] for c in cs])
         curves = np.array([learning_curve(client, c["run"], m, span) for c in cs])
         x = np.linspace(0, span, curves.shape[1] + 1)[1:]
         mean = curves.mean(0)

@@ -44,6 +44,14 @@ def test_learning_curve_bins_by_env_steps_and_carries_empty_bins() -> None:
     np.testing.assert_allclose(curve, [5.0, 5.0, 5.0, 12.0])  # bins 2 and 3 had no episode end
 
 
+def test_curve_span_is_the_budget_or_the_fewest_steps_a_seed_reached() -> None:
+    runs = [SimpleNamespace(data=SimpleNamespace(metrics={"perf/env_steps": n})) for n in (452_096, 431_000)]
+    assert study.curve_span(400_000, runs) == 400_000
+    assert study.curve_span(None, runs) == 431_000  # the clock decided: the range every seed covers
+    with pytest.raises(SystemExit, match="--auc-budget"):
+        study.curve_span(None, [SimpleNamespace(data=SimpleNamespace(metrics={}))])
+
+
 def test_row_refuses_no_seeds() -> None:
     with pytest.raises(ValueError):
         study._row("m", [], "SingleTurn")
