@@ -57,8 +57,9 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     ray = ray_session
     from csaot_dist.runtime.driver import train
 
-    # One env per worker: the kills are timed against a budget sampled at that pace.
-    cfg = load_config(SMOKE, ["runtime.envs_per_worker=1", "runtime.budget.env_steps=1600", "runtime.checkpoint_every=2",
+    # One env per worker: the kills are timed against a budget sampled at that pace. The budget leaves room
+    # after the last kill (at ~1,000-1,500 steps on a busy machine) for its restart to be noticed before the end.
+    cfg = load_config(SMOKE, ["runtime.envs_per_worker=1", "runtime.budget.env_steps=2400", "runtime.checkpoint_every=2",
                               "tracking.experiment=faults", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"])
     out: dict = {}
     t = threading.Thread(target=lambda: out.setdefault("result", train(cfg, show_progress=False)), daemon=True)
@@ -81,7 +82,7 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     t.join(timeout=400)
     assert not t.is_alive(), "training did not finish after the failures"
     result = out["result"]
-    assert result.status == "FINISHED" and result.env_steps >= 1600
+    assert result.status == "FINISHED" and result.env_steps >= 2400
     assert result.restarts >= 4  # 3 worker deaths + 1 learner death, each noticed and restarted
     kinds = [k for k, _ in result.recoveries]
     assert kinds.count("worker") >= 3 and kinds.count("learner") >= 1, result.recoveries
