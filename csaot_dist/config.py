@@ -664,10 +664,10 @@ def _read_config_file(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
         return data
     if not isinstance(base, str) or not base:
         raise ConfigError(f"{path}: extends must be the path of the YAML config it builds on, got {base!r}")
-    base_path = (path.parent / base).resolve()
-    if base_path in chain or base_path == path.resolve():
+    base_path, chain = (path.parent / base).resolve(), (*chain, path.resolve())
+    if base_path in chain:
         raise ConfigError(f"{path}: extends {base} closes a loop ({' -> '.join(str(p) for p in (*chain, base_path))})")
-    return _merged(_read_config_file(base_path, (*chain, path.resolve())), data)
+    return _merged(_read_config_file(base_path, chain), data)
 
 
 def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

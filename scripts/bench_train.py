@@ -133,9 +133,9 @@ def main() -> None:
     refs = [r for r in args.references if r != "none"]
     from csaot_dist.config import load_config
 
-    for config in args.configs:  # a bad path or key fails now, not after the rows before it have run
-        for variant in [[], *(v.split() for v in args.variants)]:
-            load_config(config, variant)
+    variants = [[], *(v.split() for v in args.variants)]
+    # Each config's method per variant; a bad path or key fails now, not after the rows before it have run.
+    methods = {(config, i): load_config(config, v).agents.method for config in args.configs for i, v in enumerate(variants)}
     frame = tuple(args.frame)
     tmp = tempfile.mkdtemp(prefix="csaot-bench-")
     store = f"sqlite:///{tmp}/mlflow.db"
@@ -154,8 +154,8 @@ def main() -> None:
             label = "CSAOT (4 learners)" if method == "csaot" else "SingleAgent (1 learner)"
             rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     for config in args.configs:
-        for variant in [[], *(v.split() for v in args.variants)]:
-            method = load_config(config, variant).agents.method  # a bad key fails here, before any run
+        for i, variant in enumerate(variants):
+            method = methods[config, i]
             for e in args.envs_per_worker:
                 res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e,
                              config=str(Path(config).resolve()), overrides=variant)

@@ -58,7 +58,7 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     from csaot_dist.runtime.driver import train
 
     # One env per worker: the kills are timed against a budget sampled at that pace. The budget leaves room
-    # after the last kill (at ~1,000-1,500 steps on a busy machine) for its restart to be noticed before the end.
+    # after the last kill for its restart to be noticed before the end (with 1,600 one suite run ended first).
     cfg = load_config(SMOKE, ["runtime.envs_per_worker=1", "runtime.budget.env_steps=2400", "runtime.checkpoint_every=2",
                               "tracking.experiment=faults", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"])
     out: dict = {}

@@ -80,8 +80,8 @@ class Monitor:
         out.append(("perf/env_steps", float(self.env_steps), now))
         out.append(("perf/episodes", float(self.episodes), now))
         if self.worker_perf:
-            for k in ("inference_frac", "env_frac", "teacher_frac", "transport_frac", "transport_bytes_per_s", "transport_bytes_per_step",
-                      "weights_received", "env_errors"):
+            for k in ("inference_frac", "env_frac", "teacher_frac", "transport_frac", "transport_bytes_per_s",
+                      "transport_bytes_per_step", "weights_received", "env_errors"):
                 vals = [p[k] for p in self.worker_perf.values() if k in p]
                 if vals:  # shares and per-step figures are a mean over workers, rates and counts a sum
                     mean = "frac" in k or k.endswith("per_step")
