@@ -290,44 +290,55 @@ def ui(
         raise typer.Exit(0)
 
 
-def _run_script(name: str, args: list[str]) -> None:
-    import runpy
+def _run_main(module: str, args: list[str]) -> None:
+    """Run ``module.main(args)`` (an argparse main of its own: its ``--help`` lists the options)."""
+    import importlib
 
-    script = Path(__file__).resolve().parent.parent / "scripts" / name
-    if not script.is_file():
-        _fail(f"benchmark script {script} not found (benchmarks run from a source checkout)")
-    sys.argv = [str(script), *args]
-    runpy.run_path(str(script), run_name="__main__")
+    code = importlib.import_module(module).main(args)
+    if isinstance(code, int) and code:
+        raise typer.Exit(code)
 
 
+_PASSTHROUGH = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
 _BENCHES = {
-    "env": ("bench_env.py", "Env steps/s split into physics, rendering and LIDAR."),
-    "agents": ("bench_agents.py", "Per-step inference time of the role agents."),
-    "learner": ("bench_learner.py", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
-    "transport": ("bench_transport.py", "zenoh fragment throughput and latency."),
-    "wire": ("bench_wire.py", "Bytes on the wire per env step: whole fragments, shared observations, compressed frames."),
-    "fanin": ("bench_fanin.py", "Many simulated workers' messages on loopback against one learner's receive path."),
-    "train": ("bench_train.py", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
-    "recovery": ("bench_recovery.py", "Failure injection: recovery time and throughput around each failure."),
-    "scaling": ("bench_scaling.py", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
-    "teacher": ("bench_teacher.py", "The corner teacher's act() on recorded states, optionally against a git revision."),
-    "memory": ("bench_memory.py", "Leak check: resident memory of a finished run's workers and learners over time."),
-    "profile": ("profile_system.py", "cProfile of a rollout worker and a learner, time by bucket."),
-    "ablations": ("ablations.py", "CSAOT with MoP, gate, task rewards or LSTM changed: train and test, 3 seeds."),
+    "env": ("env", "Env steps/s split into physics, rendering and LIDAR."),
+    "agents": ("agents", "Per-step inference time of the role agents."),
+    "learner": ("learner", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
+    "transport": ("transport", "zenoh fragment throughput and latency."),
+    "wire": ("wire", "Bytes on the wire per env step: whole fragments, shared observations, compressed frames."),
+    "fanin": ("fanin", "Many simulated workers' messages on loopback against one learner's receive path."),
+    "train": ("train", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
+    "recovery": ("recovery", "Failure injection: recovery time and throughput around each failure."),
+    "scaling": ("scaling", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
+    "teacher": ("teacher", "The corner teacher's act() on recorded states, optionally against a git revision."),
+    "memory": ("memory", "Leak check: resident memory of a finished run's workers and learners over time."),
+    "profile": ("profile_system", "cProfile of a rollout worker and a learner, time by bucket."),
 }
 
 
-def _register_bench(name: str, script: str, doc: str) -> None:
+def _register_bench(name: str, module: str, doc: str) -> None:
     def command(ctx: typer.Context) -> None:
-        _run_script(script, ctx.args)
+        _run_main(f"csaot_dist.bench.{module}", ctx.args)
 
-    command.__doc__ = f"{doc} (scripts/{script}; --help lists its options)"
-    bench_app.command(name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
-                                              "help_option_names": []})(command)
+    command.__doc__ = f"{doc} (csaot_dist/bench/{module}.py; --help lists its options)"
+    bench_app.command(name, context_settings=_PASSTHROUGH)(command)
 
 
-for _name, (_script, _doc) in _BENCHES.items():
-    _register_bench(_name, _script, _doc)
+for _name, (_module, _doc) in _BENCHES.items():
+    _register_bench(_name, _module, _doc)
+
+
+@app.command(context_settings=_PASSTHROUGH)
+def ablations(ctx: typer.Context) -> None:
+    """The method with one part changed or removed at a time: train and test, 3 seeds (--help lists the options)."""
+    _run_main("csaot_dist.evaluate.ablations", ctx.args)
+
+
+@bench_app.command("ablations", hidden=True, context_settings=_PASSTHROUGH)
+def bench_ablations(ctx: typer.Context) -> None:
+    """Old name of ``csaot ablations`` (a learning study, not a benchmark)."""
+    err.print("[yellow]`csaot bench ablations` is now `csaot ablations`; the old name will go[/]", highlight=False)
+    _run_main("csaot_dist.evaluate.ablations", ctx.args)
 
 
 if __name__ == "__main__":

@@ -1,23 +1,17 @@
-"""scripts/ablations.py: every variant is a valid one-map CSAOT job that changes exactly its part."""
+"""csaot_dist/evaluate/ablations.py (`csaot ablations`): every variant is a valid one-map CSAOT job that changes exactly its part."""
 
 from __future__ import annotations
-
-import importlib.util
-from pathlib import Path
 
 import pytest
 
 from csaot_dist.evaluate.generalize import cell_config
 
-SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "ablations.py"
-
 
 @pytest.fixture(scope="module")
 def ablations():
-    spec = importlib.util.spec_from_file_location("ablations", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from csaot_dist.evaluate import ablations
+
+    return ablations
 
 
 def test_each_variant_changes_only_its_part(ablations):

@@ -1,5 +1,6 @@
-"""scripts/profile_system.py and scripts/bench_scaling.py: the bucketing of profiles, a short real
-worker and learner profile, and the scaling script's arithmetic, CSV, figure and rate measurement."""
+"""The benchmarks in csaot_dist/bench (``csaot bench``): the bucketing of profiles, a short real worker and
+learner profile, the scaling bench's arithmetic, CSV, figure and rate measurement, and a short run of each
+other bench; scripts/teacher_labels.py (a probe that stays a script)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,10 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "scripts"))
 
-import bench_scaling as bs  # noqa: E402
-import profile_system as ps  # noqa: E402
+from csaot_dist.bench import common as bs
+from csaot_dist.bench import profile_system as ps
+from csaot_dist.bench import scaling
 
 SITE = "/venv/lib/python3.11/site-packages"
 CSAOT = "/repo/csaot_dist"
@@ -138,13 +139,13 @@ def test_run_figures_from_a_runs_final_metrics():
 
 
 def test_scaling_efficiency_and_bend():
-    eff = bs.efficiencies({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
+    eff = scaling.efficiencies({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
     assert eff == pytest.approx({1: 1.0, 2: 1.0, 3: 0.7, 4: 0.5})
-    at, gains = bs.bend({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
+    at, gains = scaling.bend({1: 100.0, 2: 200.0, 3: 210.0, 4: 200.0})
     assert at == 2
     assert [(a, b) for a, b, _ in gains] == [(1, 2), (2, 3), (3, 4)]
     assert gains[0][2] == pytest.approx(1.0) and gains[1][2] == pytest.approx(0.1)
-    assert bs.bend({1: 100.0, 2: 190.0, 4: 370.0})[0] is None  # linear enough: no bend
+    assert scaling.bend({1: 100.0, 2: 190.0, 4: 370.0})[0] is None  # linear enough: no bend
 
 
 def test_scaling_table_csv_and_figure(tmp_path):
@@ -153,21 +154,21 @@ def test_scaling_table_csv_and_figure(tmp_path):
                            "env_frac": 0.4, "transport_frac": 0.01, "learner_busy": 0.9},
                        2: {"system_steps_per_s": 150.0, "window_s": 20.0, "nodes_used": 1}}}
     cluster = {"csaot": {2: {"system_steps_per_s": 140.0, "window_s": 20.0, "nodes_used": 2}}}
-    rows = bs.make_rows(raw, local, cluster, nodes=2)
+    rows = scaling.make_rows(raw, local, cluster, nodes=2)
     by = {(r["setup"], r["workers"]): r for r in rows}
     assert by[("local Ray", 2)]["ratio"] == pytest.approx(150 / 800)
     assert by[("local Ray", 2)]["efficiency"] == pytest.approx(0.75)
     assert by[("2-node cluster", 2)]["efficiency"] == pytest.approx(0.70)  # against the local 1-worker point
-    table = bs.markdown(rows)
+    table = scaling.markdown(rows)
     assert "| 2-node cluster | csaot | 2 | 800.0 | 140.0 | 0.17 | 0.70 |" in table
     assert table.splitlines()[-1].endswith("| 2 | 20 |")  # nodes used, measuring window
     assert "50 % / 40 % / 1 %" in table
     out = tmp_path / "fig" / "scaling.png"
-    bs.write_csv(rows, out.with_suffix(".csv"))
+    scaling.write_csv(rows, out.with_suffix(".csv"))
     got = list(csv.DictReader(out.with_suffix(".csv").open()))
-    assert len(got) == 5 and got[0].keys() == set(bs.CSV_FIELDS)
+    assert len(got) == 5 and got[0].keys() == set(scaling.CSV_FIELDS)
     assert float(got[-1]["system_steps_per_s"]) == 140.0 and got[-1]["nodes_used"] == "2"
-    bs.plot(raw, local, cluster, 2, out, "test")
+    scaling.plot(raw, local, cluster, 2, out, "test")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -199,23 +200,19 @@ def test_cli_lists_the_new_benchmarks():
 
 
 def test_bench_learner_times_both_replays_and_finds_them_equal(capsys) -> None:
-    import bench_learner
+    from csaot_dist.bench import learner as bench_learner
 
-    sys_argv = sys.argv
-    sys.argv = ["bench_learner.py", "--config", str(REPO / "configs" / "smoke.yaml"), "--repeats", "1", "--samples", "1",
-                "--set", "env.frame_size=[36,36]", "--set", "runtime.envs_per_worker=1", "--set", "runtime.fragment_length=16"]
-    try:
-        bench_learner.main()
-    finally:
-        sys.argv = sys_argv
+    bench_learner.main(["--repeats", "1", "--samples", "1", "--set", "env.frame_size=[36,36]",  # the smoke config
+                        "--set", "runtime.envs_per_worker=1", "--set", "runtime.fragment_length=16"])
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "ms" not in line]
     assert {r.split("|")[1].strip() for r in rows} == {"detection", "movement", "obstacle", "navigation"}
     assert all(float(r.split("|")[5]) < 1e-5 for r in rows)  # the same update either way
 
 
 def test_bench_memory_reports_growth_after_the_first_minute_and_flags_a_leak(mlflow_store, capsys):
-    import bench_memory
     from mlflow import MlflowClient
+
+    from csaot_dist.bench import memory as bench_memory
 
     client = MlflowClient(mlflow_store)
     exp = client.create_experiment("mem")
@@ -244,7 +241,7 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
     """Against HEAD the working tree's CornerFollower (the same file in a clean checkout) gives the same actions."""
     import subprocess
 
-    import bench_teacher
+    from csaot_dist.bench import teacher as bench_teacher
 
     if subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", "HEAD:csaot_dist/env/scripted.py"]).returncode:
         pytest.skip("not a git checkout with history")
@@ -257,7 +254,7 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
 
 
 def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:
-    import bench_wire
+    from csaot_dist.bench import wire as bench_wire
 
     bench_wire.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--maps", "SingleTurn", "--windows", "2",
                      "--set", "runtime.envs_per_worker=2", "--set", "runtime.fragment_length=8"])
@@ -271,7 +268,7 @@ def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:
 def test_bench_fanin_delivers_every_simulated_workers_window_to_the_learner(capsys) -> None:
     """Three simulated workers on two publisher processes, through a loopback hub, into a learner's
     receive path: every window's navigation fragment joined with its observations, nothing lost."""
-    import bench_fanin
+    from csaot_dist.bench import fanin as bench_fanin
 
     (row,) = bench_fanin.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--workers", "3", "--seconds", "2",
                                "--steps-per-s", "64", "--set", "runtime.envs_per_worker=1",
@@ -283,6 +280,7 @@ def test_bench_fanin_delivers_every_simulated_workers_window_to_the_learner(caps
 
 
 def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys):
+    sys.path.insert(0, str(REPO / "scripts"))
     import teacher_labels
 
     teacher_labels.main(["--weights", "0", "1000", "--maps", "SingleTurn", "--episodes", "1"])
@@ -296,7 +294,7 @@ def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys
 
 
 def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(capsys) -> None:
-    import bench_agents
+    from csaot_dist.bench import agents as bench_agents
 
     bench_agents.fused_against_per_role(str(REPO / "configs" / "recommended" / "Complex.yaml"), [2], 4, 2)
     out = capsys.readouterr().out
@@ -309,24 +307,20 @@ def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(caps
 def test_bench_train_runs_each_config_again_with_each_variant(monkeypatch, capsys):
     """--variants: one more row per config and variant, the variant's settings passed to the run and named
     in the row; a bad key is refused before any row has run."""
-    import bench_train as bt
-
+    from csaot_dist.bench import train as bt
     from csaot_dist.config import ConfigError
 
     calls = []
     monkeypatch.setattr(bt, "raw_env", lambda *a: 500.0)
     monkeypatch.setattr(bt, "system", lambda *a, overrides=None, **k: calls.append(overrides) or {"steps_per_s": 100.0 + len(calls)})
-    monkeypatch.setattr(sys, "argv", ["bench_train.py", "--methods", "--references", "none", "--envs-per-worker", "4",
-                                      "--configs", "configs/recommended/Complex.yaml",
-                                      "--variants", "agents.teacher.label_every=2 runtime.fragment_length=16"])
     monkeypatch.chdir(REPO)
-    bt.main()
+    bt.main(["--methods", "--references", "none", "--envs-per-worker", "4", "--configs", "configs/recommended/Complex.yaml",
+             "--variants", "agents.teacher.label_every=2 runtime.fragment_length=16"])
     assert calls == [[], ["agents.teacher.label_every=2", "runtime.fragment_length=16"]]
     out = capsys.readouterr().out
     assert "| `configs/recommended/Complex.yaml` (csaot-gt), 4 envs/worker | 101.0 | 0.20 |" in out
     assert "with `agents.teacher.label_every=2 runtime.fragment_length=16`" in out
     monkeypatch.setattr(bt, "raw_env", lambda *a: pytest.fail("ran a row before refusing the bad variant"))
-    monkeypatch.setattr(sys, "argv", ["bench_train.py", "--methods", "--references", "none",
-                                      "--configs", "configs/recommended/Complex.yaml", "--variants", "agents.teacher.label_evry=2"])
     with pytest.raises(ConfigError, match="label_evry"):
-        bt.main()
+        bt.main(["--methods", "--references", "none", "--configs", "configs/recommended/Complex.yaml",
+                 "--variants", "agents.teacher.label_evry=2"])

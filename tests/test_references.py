@@ -1,19 +1,16 @@
-"""The throughput bench's reference trainers (scripts/ref_cleanrl.py, scripts/ref_rllib.py, issue 7)."""
+"""The throughput bench's reference trainers (csaot_dist/bench/references: cleanrl.py, rllib.py)."""
 
 from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
-
-from _ref_common import FrameOnly, make_env
-from ref_cleanrl import cleanrl_ppo, gae
-
+from csaot_dist.bench.references import rllib as ref_rllib
+from csaot_dist.bench.references.cleanrl import cleanrl_ppo, gae
+from csaot_dist.bench.references.common import FrameOnly, make_env
 from csaot_dist.ppo.gae import gae as our_gae
 
 
@@ -82,7 +79,6 @@ def test_cleanrl_ppo_short_run_measures_a_rate():
 
 @pytest.mark.slow
 def test_rllib_ppo_smoke(ray_session):
-    import ref_rllib
 
     why = ref_rllib.available()  # RLlib is the optional `bench` extra
     if why:
@@ -95,9 +91,6 @@ def test_rllib_ppo_smoke(ray_session):
 @pytest.mark.slow
 def test_rllib_multi_agent_ppo_smoke(ray_session):
     """Four policies, one per role, on the PettingZoo face: the equal-work reference of `csaot bench train`."""
-    import _ref_common
-    import ref_rllib
-
     why = ref_rllib.available()
     if why:
         pytest.skip(why)
@@ -116,9 +109,8 @@ def test_rllib_multi_agent_ppo_smoke(ray_session):
 
 
 def test_bench_skips_the_rllib_row_when_rllib_is_not_importable(monkeypatch, capsys):
-    import runpy
+    from csaot_dist.bench import train
 
-    bench = runpy.run_path(str(Path(__file__).resolve().parent.parent / "scripts" / "bench_train.py"))
     monkeypatch.setitem(sys.modules, "ray.rllib", None)  # import ray.rllib now raises ImportError
-    assert bench["reference"]("rllib", 1, "SingleTurn", (64, 64), 1.0, 1.0) is None
+    assert train.reference("rllib", 1, "SingleTurn", (64, 64), 1.0, 1.0) is None
     assert "skipping the RLlib reference: RLlib is not importable" in capsys.readouterr().out

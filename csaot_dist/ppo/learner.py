@@ -165,7 +165,7 @@ class PPOLearner:
         self.agent: RoleAgent = build_role_agent(role, cfg.agents, cfg.env, seed).to(self.device)
         self._params = [p for p in self.agent.parameters() if p.requires_grad]
         # fused: one kernel over the many small tensors, 0.36x foreach's step on CPU (the same update to float
-        # rounding; scripts/bench_learner.py).
+        # rounding; ``csaot bench learner``).
         self.optimizer = torch.optim.Adam(self._params, lr=cfg.ppo.learning_rate, eps=1e-5, fused=True)
         self.adversary: Adversary | None = None  # AGAC (ppo.agac_coef), navigation only, learner-only
         if cfg.ppo.agac_coef > 0 and role == "navigation" and not self.agent.supervised:

@@ -8,7 +8,7 @@ bootstrap (computed by the same forward pass that chooses the next action).
 
 The slots step in lockstep: one batched forward pass (``Policy.act_batch``) chooses the actions of
 every slot that needs one, then each env steps. At these model sizes per-call overhead dominates: a
-pass over 4 rows costs about 1.3 times a pass over 1 (``scripts/bench_agents.py``), so the
+pass over 4 rows costs about 1.3 times a pass over 1 (``csaot bench agents``), so the
 ``runtime.envs_per_worker`` envs share one pass per step.
 """
 

@@ -3,7 +3,7 @@
 Topology: hub and members. The driver opens the *hub*, a zenoh **router** listening on
 ``transport.listen`` (loopback, a free port by default); workers and learners open *members*,
 zenoh **clients** that connect to ``hub.endpoints``. All traffic goes through the hub's router.
-Why not a peer mesh: on this 2-core machine (docs/benchmarks.md, scripts/bench_transport.py) raw
+Why not a peer mesh: on this 2-core machine (docs/benchmarks.md, ``csaot bench transport``) raw
 ~700 KB payloads move at 1.6-2.9 GB/s member→router→member and 1.6-3.4 GB/s in a peer mesh — the
 same within run-to-run noise, and ~10x what the bus reaches once Python encodes and decodes (~350
 MB/s, ~500 fragments/s, itself far above what rollout workers produce). So the simpler topology

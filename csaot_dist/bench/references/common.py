@@ -1,4 +1,4 @@
-"""What the reference trainers (ref_rllib.py, ref_cleanrl.py) share: the frame-only env they train on.
+"""What the reference trainers (rllib.py, cleanrl.py) share: the frame-only env they train on.
 
 ``FrameOnly`` wraps ``TrackingEnv`` so that its observation is the camera frame alone, as a float32
 ``Box(0, 1, (H, W, 3))`` (the uint8 frame / 255). The Dict's speed, acceleration and steering entries
@@ -53,7 +53,8 @@ def rllib_env_creator(env_config: dict) -> gym.Env:
     return make_env(env_config["map"], tuple(env_config["frame"]))
 
 
-def standalone_args(doc: str, count_help: str, multi_agent: bool = False) -> argparse.Namespace:
+def standalone_args(doc: str, count_help: str, multi_agent: bool = False,
+                    argv: list[str] | None = None) -> argparse.Namespace:
     """The standalone command line both references take: ``--n`` processes, seconds, warm-up, map, frame."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", "--envs", "--workers", dest="n", type=int, default=1, help=count_help)
@@ -63,7 +64,7 @@ def standalone_args(doc: str, count_help: str, multi_agent: bool = False) -> arg
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
     if multi_agent:
         ap.add_argument("--multi-agent", action="store_true", help="four policies, one per CSAOT role (PettingZoo face)")
-    return ap.parse_args()
+    return ap.parse_args(argv)
 
 
 def rllib_multi_agent_env_creator(env_config: dict):

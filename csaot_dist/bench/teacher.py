@@ -1,0 +1,117 @@
+"""The corner teacher's cost: ``CornerFollower.act`` on recorded states, optionally side by side with the
+same class at another git revision (its file loaded beside this one), with the actions compared.
+
+    csaot bench teacher [--against REV] [--episodes 3] [--repeats 4]
+
+States come from seeded ``FollowTarget`` episodes (distance 7 m) on SharpLoop and Complex under the
+evaluation randomisation, so they include corners and crossing obstacles; each repeat replays every
+episode through a fresh ``reset`` of each teacher, alternating which goes first. A csaot-gt worker with
+``agents.teacher.kind: corner`` calls ``act`` once per env step (the label of every state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Any folder of the checkout will do for git; the revision's path is from the repository root.
+HERE = Path(__file__).resolve().parent
+MAPS = ("SharpLoop", "Complex")
+
+
+def record(episodes: int) -> list[tuple[str, list]]:
+    import gymnasium as gym
+
+    import csaot_dist  # noqa: F401  (registers the env)
+    from csaot_dist.config import EpisodeRandomization
+    from csaot_dist.env.scripted import FollowTarget
+    from csaot_dist.evaluate.evaluate import episode_seed
+
+    rand = EpisodeRandomization.evaluation()  # csaot eval's test setting
+    cases = []
+    for m in MAPS:
+        env = gym.make("csaot/Tracking-v0", map=m, frame_size=(64, 64), randomize=rand.model_dump())
+        driver = FollowTarget(distance=7.0)
+        for i in range(episodes):
+            obs, info = env.reset(seed=episode_seed(0, i))
+            driver.reset()
+            case = [(obs, info)]
+            for _ in range(200):
+                obs, _, term, trunc, info = env.step(driver.act(obs, info))
+                if term or trunc:
+                    break
+                case.append((obs, info))
+            cases.append((m, case))
+        env.close()
+    return cases
+
+
+def load_at(rev: str):
+    """csaot_dist/env/scripted.py as of git revision ``rev``, imported as a module of its own."""
+    src = subprocess.run(["git", "-C", str(HERE), "show", f"{rev}:csaot_dist/env/scripted.py"], capture_output=True,
+                         text=True, check=True).stdout
+    path = Path(tempfile.mkdtemp(prefix="csaot-teacher-")) / "scripted_at_rev.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("csaot_dist.env.scripted_at_rev", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="csaot bench teacher", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--against", help="git revision whose CornerFollower runs beside this one")
+    ap.add_argument("--episodes", type=int, default=3, help="FollowTarget episodes per map")
+    ap.add_argument("--repeats", type=int, default=4)
+    args = ap.parse_args(argv)
+    import torch
+
+    from csaot_dist.env import scripted
+    from csaot_dist.env.maps import load_map
+
+    torch.set_num_threads(1)
+    cases = record(args.episodes)
+    mods = {"now": scripted}
+    if args.against:
+        mods[args.against] = load_at(args.against)
+    teachers = {(k, m): mod.CornerFollower.for_map(load_map(m), 1.0, 6.0) for k, mod in mods.items() for m in MAPS}
+    seconds = dict.fromkeys(mods, 0.0)
+    actions: dict[str, list] = {k: [] for k in mods}
+    n = 0
+    for rep in range(args.repeats):
+        order = list(mods) if rep % 2 == 0 else list(reversed(mods))
+        for m, case in cases:
+            for k in order:
+                teacher = teachers[(k, m)]
+                teacher.reset()
+                for obs, info in case:
+                    # CPU time of this (single-threaded) process, not wall time: on a busy machine a
+                    # preemption inside one act would otherwise count against whichever teacher it hit.
+                    t = time.process_time()
+                    a = teacher.act(obs, info)
+                    seconds[k] += time.process_time() - t
+                    if rep == 0:
+                        actions[k].append(a)
+        n += sum(len(c) for _, c in cases)
+    print(f"{n // args.repeats} states ({args.episodes} FollowTarget episodes on each of {', '.join(MAPS)}), "
+          f"{args.repeats} repeats")
+    print("| CornerFollower | CPU ms per act | ratio |")
+    print("|---|---:|---:|")
+    base = seconds[args.against] if args.against else seconds["now"]
+    for k in mods:
+        print(f"| {k} | {1e3 * seconds[k] / n:.3f} | {seconds[k] / base:.2f} |")
+    if args.against:
+        a, b = np.array(actions["now"]), np.array(actions[args.against])
+        differ = int((np.abs(a - b) > 1e-6).any(axis=1).sum())
+        print(f"\nactions differ on {differ} of {len(a)} states (largest difference {np.abs(a - b).max():.2e})")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
