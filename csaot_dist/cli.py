@@ -29,8 +29,13 @@ def _user_error(e: Exception) -> bool:
     are looked up only if loaded: one that never was cannot have raised, so a bad config fails fast."""
     if isinstance(e, ConfigError):
         return True
-    kinds = [getattr(sys.modules.get(mod), name, None) for mod, name in
-             (("csaot_dist.evaluate.evaluate", "EvalError"), ("csaot_dist.tracking.mlflow_tracker", "TrackingError"))]
+    kinds = [
+        getattr(sys.modules.get(mod), name, None)
+        for mod, name in (
+            ("csaot_dist.evaluate.evaluate", "EvalError"),
+            ("csaot_dist.tracking.mlflow_tracker", "TrackingError"),
+        )
+    ]
     return any(k is not None and isinstance(e, k) for k in kinds)
 
 
@@ -86,11 +91,14 @@ def train(
 
 @app.command()
 def pretrain(
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Pretrain YAML, e.g. configs/pretrain.yaml "
-                                          "(default: built-in defaults)."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", "-c", help="Pretrain YAML, e.g. configs/pretrain.yaml (default: built-in defaults)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a key: --set frames=8000 (repeatable)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Weights file to write (overrides the config's out)."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
 ) -> None:
     """Pre-train the frame encoder on simulator frames: on their ground truth (agents.encoder.kind: pretrained,
@@ -109,8 +117,11 @@ def pretrain(
         result = run_pretrain(cfg, show_progress=progress)
     m = result.metrics
     label_free = cfg.objective == "reconstruction"
-    use = ("--set agents.encoder.kind=autoencoder" if label_free
-           else "--set agents.method=csaot-gt --set agents.encoder.kind=pretrained")
+    use = (
+        "--set agents.encoder.kind=autoencoder"
+        if label_free
+        else "--set agents.method=csaot-gt --set agents.encoder.kind=pretrained"
+    )
     Console().print(
         f"[bold green]done[/] wrote [cyan]{result.path}[/] ({result.path.stat().st_size / 1e6:.2f} MB) from "
         f"{result.data_size} frames of {result.episodes} episodes in {sum(result.seconds.values()):.0f} s; held out"
@@ -127,21 +138,38 @@ def pretrain(
 @app.command("eval")
 def eval_(
     run: str = typer.Option(..., "--run", help="MLflow run id of a training run."),
-    maps: list[str] = typer.Option([], "--maps", help="Maps to test on: names or map YAML paths, repeatable or "
-                                   "comma-separated (default: the four paper maps)."),
+    maps: list[str] = typer.Option(
+        [],
+        "--maps",
+        help="Maps to test on: names or map YAML paths, repeatable or comma-separated (default: the four paper maps).",
+    ),
     episodes: int = typer.Option(20, "--episodes", "-n", help="Deterministic episodes per map."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the episodes' env resets (same seed, same numbers; an "
-                             "evaluation seed space no training reset uses)."),
-    randomize: bool = typer.Option(True, "--randomize/--no-randomize", help="Randomised test episodes (target "
-                                   "speed ±20 %, start ±2 m along / ±0.5 m across, obstacle phases); "
-                                   "--no-randomize: the maps exactly as written."),
-    blind: bool = typer.Option(False, "--blind", help="Also run the blind control (all-zero frames) as a second "
-                               "nested eval run tagged blind=true."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Directory with {role}.pt checkpoints "
-                                              "(default: the run's checkpoints/ artifacts)."),
+    seed: int = typer.Option(
+        0,
+        "--seed",
+        help="Seed of the episodes' env resets (same seed, same numbers; an "
+        "evaluation seed space no training reset uses).",
+    ),
+    randomize: bool = typer.Option(
+        True,
+        "--randomize/--no-randomize",
+        help="Randomised test episodes (target "
+        "speed ±20 %, start ±2 m along / ±0.5 m across, obstacle phases); "
+        "--no-randomize: the maps exactly as written.",
+    ),
+    blind: bool = typer.Option(
+        False,
+        "--blind",
+        help="Also run the blind control (all-zero frames) as a second nested eval run tagged blind=true.",
+    ),
+    checkpoint: Optional[Path] = typer.Option(
+        None, "--checkpoint", help="Directory with {role}.pt checkpoints (default: the run's checkpoints/ artifacts)."
+    ),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write one episode (first map) as .gif or .mp4."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Evaluate a trained run on maps; results go to a nested MLflow run under it."""
@@ -150,36 +178,75 @@ def eval_(
 
     names = [m.strip() for item in maps for m in item.split(",") if m.strip()] or None
     with _user_errors():
-        result = evaluate_run(run, maps=names, episodes=episodes, seed=seed, checkpoint=checkpoint, uri=uri,
-                              record=record, address=address, show_progress=progress, randomize=randomize)
+        result = evaluate_run(
+            run,
+            maps=names,
+            episodes=episodes,
+            seed=seed,
+            checkpoint=checkpoint,
+            uri=uri,
+            record=record,
+            address=address,
+            show_progress=progress,
+            randomize=randomize,
+        )
         blind_result = None
         if blind:
-            blind_result = evaluate_run(run, maps=names, episodes=episodes, seed=seed, checkpoint=checkpoint, uri=uri,
-                                        address=address, show_progress=progress, randomize=randomize, blind=True)
+            blind_result = evaluate_run(
+                run,
+                maps=names,
+                episodes=episodes,
+                seed=seed,
+                checkpoint=checkpoint,
+                uri=uri,
+                address=address,
+                show_progress=progress,
+                randomize=randomize,
+                blind=True,
+            )
     out = Console()
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)
-    out.print(f"[bold green]done[/] eval run [cyan]{result.run_id}[/] (nested under {run})"
-              + (f"; recording {result.recording}" if result.recording else ""), highlight=False)
+    out.print(
+        f"[bold green]done[/] eval run [cyan]{result.run_id}[/] (nested under {run})"
+        + (f"; recording {result.recording}" if result.recording else ""),
+        highlight=False,
+    )
     if blind_result is not None:
-        out.print(summary_markdown(list(blind_result.summaries.values()), "blind control (all-zero frames)"),
-                  highlight=False, markup=False)
-        out.print(f"[bold green]done[/] blind eval run [cyan]{blind_result.run_id}[/] (nested under {run})",
-                  highlight=False)
+        out.print(
+            summary_markdown(list(blind_result.summaries.values()), "blind control (all-zero frames)"),
+            highlight=False,
+            markup=False,
+        )
+        out.print(
+            f"[bold green]done[/] blind eval run [cyan]{blind_result.run_id}[/] (nested under {run})", highlight=False
+        )
 
 
 @app.command()
 def baselines(
-    maps: list[str] = typer.Option([], "--maps", help="Maps: names or map YAML paths, repeatable or comma-separated "
-                                   "(default: the four paper maps)."),
+    maps: list[str] = typer.Option(
+        [],
+        "--maps",
+        help="Maps: names or map YAML paths, repeatable or comma-separated (default: the four paper maps).",
+    ),
     episodes: int = typer.Option(20, "--episodes", "-n", help="Episodes per map and baseline."),
     seed: int = typer.Option(0, "--seed", help="Seed of the episodes (the same seeds `csaot eval --seed` uses)."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="Experiment YAML whose env section to use "
-                                          "(default: built-in defaults)."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", "-c", help="Experiment YAML whose env section to use (default: built-in defaults)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: --set env.frame_size=[64,64]."),
-    only: list[str] = typer.Option([], "--only", help="Some baselines: zero-action, random, follow-target, route-follower, corner-follower (the default set); the opt-in bounds corner-follower-seen, -visible, -no-movers."),
-    randomize: bool = typer.Option(True, "--randomize/--no-randomize", help="Randomised test episodes (as csaot eval)."),
+    only: list[str] = typer.Option(
+        [],
+        "--only",
+        help="Some baselines: zero-action, random, follow-target, route-follower, corner-follower (the default set); the opt-in bounds corner-follower-seen, -visible, -no-movers.",
+    ),
+    randomize: bool = typer.Option(
+        True, "--randomize/--no-randomize", help="Randomised test episodes (as csaot eval)."
+    ),
     experiment: str = typer.Option("baselines", "--experiment", help="MLflow experiment."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Zero-action, random and the privileged scripted drivers (follow-target, route-follower, corner-follower) on the eval episodes; one MLflow
@@ -191,8 +258,17 @@ def baselines(
     which = [b.strip() for item in only for b in item.split(",") if b.strip()] or None
     with _user_errors():
         cfg = load_config(config, set_)
-        results = evaluate_baselines(maps=names, episodes=episodes, seed=seed, config=cfg, randomize=randomize,
-                                     baselines=which, uri=uri, experiment=experiment, show_progress=progress)
+        results = evaluate_baselines(
+            maps=names,
+            episodes=episodes,
+            seed=seed,
+            config=cfg,
+            randomize=randomize,
+            baselines=which,
+            uri=uri,
+            experiment=experiment,
+            show_progress=progress,
+        )
     table = results_table({b: r.episodes for b, r in results.items()})
     out = Console()
     out.print(table.to_markdown(), highlight=False, markup=False, soft_wrap=True)  # unwrapped: a valid table
@@ -203,14 +279,19 @@ def baselines(
 @app.command()
 def generalize(
     config: Path = typer.Option(Path("configs/generalization.yaml"), "--config", "-c", help="Generalization YAML."),
-    budget: float = typer.Option(1.0, "--budget", help="Multiplier of the per-cell training budget (e.g. 0.01 for a quick pass)."),
+    budget: float = typer.Option(
+        1.0, "--budget", help="Multiplier of the per-cell training budget (e.g. 0.01 for a quick pass)."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a key of the generalization YAML: --set seeds=[0]."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
 ) -> None:
     """Train each method on each map (× seeds), test on all maps; tables and heat maps go to one MLflow run."""
-    from csaot_dist.evaluate import generalize as run_generalize, load_generalization_config
+    from csaot_dist.evaluate import generalize as run_generalize
+    from csaot_dist.evaluate import load_generalization_config
 
     with _user_errors():
         g = load_generalization_config(config, set_)
@@ -219,19 +300,28 @@ def generalize(
     for key in ("el_csaot", "el_single", "el_diff"):
         if key in result.tables:
             out.print(result.tables[key].to_markdown(), highlight=False, markup=False)
-    out.print(f"[bold green]done[/] generalization run [cyan]{result.run_id}[/] ({len(result.cells)} cells); "
-              "tables, heat maps and the CR tables are its artifacts (csaot ui)", highlight=False)
+    out.print(
+        f"[bold green]done[/] generalization run [cyan]{result.run_id}[/] ({len(result.cells)} cells); "
+        "tables, heat maps and the CR tables are its artifacts (csaot ui)",
+        highlight=False,
+    )
 
 
 @app.command()
 def tune(
     config: Path = typer.Option(..., "--config", "-c", help="Tune YAML, e.g. configs/tune/SingleTurn.yaml."),
-    set_: list[str] = typer.Option([], "--set", help="Override a key of the tune YAML: --set num_samples=4, "
-                                   "--set base=configs/single_single_turn.yaml (repeatable)."),
+    set_: list[str] = typer.Option(
+        [],
+        "--set",
+        help="Override a key of the tune YAML: --set num_samples=4, "
+        "--set base=configs/single_single_turn.yaml (repeatable).",
+    ),
     num_samples: Optional[int] = typer.Option(None, "--num-samples", "-n", min=1, help="Trials (sets num_samples)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Also write the best config (best.yaml) here."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Ray Tune search (ASHA) over a config's hyperparameters on validation episodes (never reported);
@@ -242,8 +332,9 @@ def tune(
     from csaot_dist.tune import TuneError, load_tune_config, run_tune
     from csaot_dist.tune.search import trials_table
 
-    overrides = list(set_) + ([f"num_samples={num_samples}"] if num_samples else []) + \
-        ([f"tracking.uri={uri}"] if uri else [])
+    overrides = (
+        list(set_) + ([f"num_samples={num_samples}"] if num_samples else []) + ([f"tracking.uri={uri}"] if uri else [])
+    )
     with _user_errors():
         tc = load_tune_config(config, overrides)
         try:
@@ -265,13 +356,17 @@ def tune(
         f"{escape(result.set_args())}[/]"
         + (f"\n  or: [bold]csaot train --config {escape(str(result.out))}[/]" if result.out else "")
         + "\n(best.yaml and the trials table are artifacts of the tune run)",
-        highlight=False, soft_wrap=True)
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 @app.command()
 def ui(
     port: int = typer.Option(5000, help="Port on 127.0.0.1."),
-    uri: Optional[str] = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
 ) -> None:
     """Start the MLflow UI on 127.0.0.1 for the configured store."""
     import subprocess
@@ -280,14 +375,26 @@ def ui(
 
     store = resolve_uri(uri)
     # One server worker and no job runner: a personal UI needs 2 processes, not 16, and starts in half the time.
-    cmd = [sys.executable, "-m", "mlflow", "ui", "--host", "127.0.0.1", "--port", str(port), "--backend-store-uri", store,
-           "--workers", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mlflow",
+        "ui",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--backend-store-uri",
+        store,
+        "--workers",
+        "1",
+    ]
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     Console().print(f"MLflow UI for {store} at http://127.0.0.1:{port}  (Ctrl-C stops it)", highlight=False)
     try:
         raise typer.Exit(subprocess.call(cmd, env=env))
     except KeyboardInterrupt:
-        raise typer.Exit(0)
+        raise typer.Exit(0) from None
 
 
 def _run_main(module: str, args: list[str]) -> None:

@@ -36,8 +36,20 @@ Payload = tuple[dict[str, np.ndarray], dict[str, str]]  # (arrays, meta): what t
 
 # The arrays that every role's fragment of one env window holds alike: the observations, their ground
 # truth, the episode boundaries and the teacher's labels (what differs: the role's actions, values, rewards).
-SHARED = ("frame", "features", "vec", "truth", "privileged", "done", "terminated", "start", "episode_id", "teacher",
-          "teacher_drove", "teacher_labelled")
+SHARED = (
+    "frame",
+    "features",
+    "vec",
+    "truth",
+    "privileged",
+    "done",
+    "terminated",
+    "start",
+    "episode_id",
+    "teacher",
+    "teacher_drove",
+    "teacher_labelled",
+)
 
 
 class FragmentError(ValueError):
@@ -97,9 +109,11 @@ class Fragment:
         return arrays, meta
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> "Fragment":
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> Fragment:
         if meta.get("schema") != SCHEMA_VERSION or meta.get("kind") != "fragment":
-            raise FragmentError(f"not a fragment of schema {SCHEMA_VERSION}: {meta.get('kind')!r}/{meta.get('schema')!r}")
+            raise FragmentError(
+                f"not a fragment of schema {SCHEMA_VERSION}: {meta.get('kind')!r}/{meta.get('schema')!r}"
+            )
         if "obs_ref" in meta:
             raise FragmentError("a fragment sent without its observations (obs_ref): join it with them first")
         names = [f.name for f in fields(cls) if f.name not in cls._META]
@@ -111,24 +125,51 @@ class Fragment:
             seq = int(meta["seq"])
         except (KeyError, ValueError) as e:
             raise FragmentError(f"fragment meta seq invalid: {meta.get('seq')!r}") from e
-        frag = cls(role=str(meta.get("role", "")), worker_id=str(meta.get("worker_id", "")), seq=seq,
-                   **{n: arrays[n] for n in names})
+        frag = cls(
+            role=str(meta.get("role", "")),
+            worker_id=str(meta.get("worker_id", "")),
+            seq=seq,
+            **{n: arrays[n] for n in names},
+        )
         frag.validate()
         return frag
 
-    def validate(self, *, role: str | None = None, frame_shape: tuple[int, int, int] | None = None,
-                 action_dim: int | None = None, extra_dim: int | None = None, state_dim: int | None = None) -> None:
+    def validate(
+        self,
+        *,
+        role: str | None = None,
+        frame_shape: tuple[int, int, int] | None = None,
+        action_dim: int | None = None,
+        extra_dim: int | None = None,
+        state_dim: int | None = None,
+    ) -> None:
         """Raise FragmentError unless every array has the dtype and shape the learner expects."""
         T = self.action.shape[0] if self.action.ndim == 2 else -1
         if T < 1:
             raise FragmentError(f"action must be [T, A] with T >= 1, got shape {self.action.shape}")
         expect = {
-            "frame": (np.uint8, 4), "vec": (np.float32, 2), "extra": (np.float32, 2), "action": (np.float32, 2),
-            "logprob": (np.float32, 1), "logprob_pi": (np.float32, 1), "value": (np.float32, 1), "reward": (np.float32, 1), "done": (np.bool_, 1),
-            "terminated": (np.bool_, 1), "start": (np.bool_, 1), "h0": (np.float32, 1), "c0": (np.float32, 1),
-            "bootstrap_value": (np.float32, 1), "policy_version": (np.int64, 1), "episode_id": (np.int64, 1),
-            "truth": (np.float32, 2), "privileged": (np.float32, 2), "teacher": (np.float32, 2),
-            "teacher_drove": (np.bool_, 1), "features": (np.float32, 2), "teacher_labelled": (np.bool_, 1),
+            "frame": (np.uint8, 4),
+            "vec": (np.float32, 2),
+            "extra": (np.float32, 2),
+            "action": (np.float32, 2),
+            "logprob": (np.float32, 1),
+            "logprob_pi": (np.float32, 1),
+            "value": (np.float32, 1),
+            "reward": (np.float32, 1),
+            "done": (np.bool_, 1),
+            "terminated": (np.bool_, 1),
+            "start": (np.bool_, 1),
+            "h0": (np.float32, 1),
+            "c0": (np.float32, 1),
+            "bootstrap_value": (np.float32, 1),
+            "policy_version": (np.int64, 1),
+            "episode_id": (np.int64, 1),
+            "truth": (np.float32, 2),
+            "privileged": (np.float32, 2),
+            "teacher": (np.float32, 2),
+            "teacher_drove": (np.bool_, 1),
+            "features": (np.float32, 2),
+            "teacher_labelled": (np.bool_, 1),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)
@@ -156,8 +197,14 @@ class Fragment:
         if role is not None and self.role != role:
             raise FragmentError(f"fragment for role {self.role!r} sent to role {role!r}")
         if self.features.shape[1] > 0 and self.frame.shape[1:3] != (0, 0):
-            raise FragmentError(f"features and frames both carry data ({self.features.shape}, {self.frame.shape}): one or the other")
-        if frame_shape is not None and self.features.shape[1] == 0 and tuple(self.frame.shape[1:]) != tuple(frame_shape):
+            raise FragmentError(
+                f"features and frames both carry data ({self.features.shape}, {self.frame.shape}): one or the other"
+            )
+        if (
+            frame_shape is not None
+            and self.features.shape[1] == 0
+            and tuple(self.frame.shape[1:]) != tuple(frame_shape)
+        ):
             raise FragmentError(f"frame: expected [T, {frame_shape}], got {self.frame.shape}")
         if action_dim is not None and self.action.shape[1] != action_dim:
             raise FragmentError(f"action: expected dim {action_dim}, got {self.action.shape[1]}")
@@ -190,7 +237,9 @@ def _inflate_frames(data: np.ndarray, shape_text: str) -> np.ndarray:
         raise FragmentError(f"frame_zlib shape invalid: {shape_text[:100]!r}") from e
     n = math.prod(shape)
     if len(shape) != 4 or min(shape) < 0 or n > MAX_FRAMES_BYTES:
-        raise FragmentError(f"frame_zlib shape invalid: {shape_text[:100]!r} (4 dims, at most {MAX_FRAMES_BYTES} bytes)")
+        raise FragmentError(
+            f"frame_zlib shape invalid: {shape_text[:100]!r} (4 dims, at most {MAX_FRAMES_BYTES} bytes)"
+        )
     if not isinstance(data, np.ndarray) or data.dtype != np.uint8 or data.ndim != 1:
         raise FragmentError("frame_zlib: the frames must be a 1-d uint8 array of zlib bytes")
     inflater = zlib.decompressobj()
@@ -199,8 +248,9 @@ def _inflate_frames(data: np.ndarray, shape_text: str) -> np.ndarray:
     except zlib.error as e:
         raise FragmentError(f"frame_zlib: not zlib data: {e}") from e
     if len(raw) != n or not inflater.eof:
-        raise FragmentError(f"frame_zlib: inflates to {'more than ' if len(raw) > n else ''}{len(raw)} bytes, "
-                            f"shape {shape} needs {n}")
+        raise FragmentError(
+            f"frame_zlib: inflates to {'more than ' if len(raw) > n else ''}{len(raw)} bytes, shape {shape} needs {n}"
+        )
     return np.frombuffer(raw, np.uint8).reshape(shape)
 
 
@@ -215,18 +265,26 @@ def window_key(meta: dict[str, str]) -> tuple[str, int]:
     try:
         return str(meta["worker_id"]), int(meta["obs_ref"])
     except (KeyError, ValueError) as e:
-        raise FragmentError(f"window reference invalid: worker {meta.get('worker_id')!r}, obs_ref {meta.get('obs_ref')!r}") from e
+        raise FragmentError(
+            f"window reference invalid: worker {meta.get('worker_id')!r}, obs_ref {meta.get('obs_ref')!r}"
+        ) from e
 
 
 def join(own: Payload, observations: Payload) -> Fragment:
     """The whole fragment from a stripped one and its window's observations (validated, as ``from_arrays``)."""
     (arrays, meta), (obs, obs_meta) = own, observations
     if obs_meta.get("kind") != "observations" or obs_meta.get("schema") != SCHEMA_VERSION:
-        raise FragmentError(f"not observations of schema {SCHEMA_VERSION}: {obs_meta.get('kind')!r}/{obs_meta.get('schema')!r}")
+        raise FragmentError(
+            f"not observations of schema {SCHEMA_VERSION}: {obs_meta.get('kind')!r}/{obs_meta.get('schema')!r}"
+        )
     if window_key(meta) != window_key(obs_meta):
-        raise FragmentError(f"observations of window {window_key(obs_meta)} offered to a fragment of {window_key(meta)}")
+        raise FragmentError(
+            f"observations of window {window_key(obs_meta)} offered to a fragment of {window_key(meta)}"
+        )
     if set(obs) != set(SHARED) or set(arrays) & set(SHARED):
-        raise FragmentError(f"observations must carry exactly {list(SHARED)} (got {sorted(obs)}), the fragment none of them")
+        raise FragmentError(
+            f"observations must carry exactly {list(SHARED)} (got {sorted(obs)}), the fragment none of them"
+        )
     if "frame_zlib" in obs_meta:
         obs = {**obs, "frame": _inflate_frames(obs["frame"], obs_meta["frame_zlib"])}
     return Fragment.from_arrays({**arrays, **obs}, {k: v for k, v in meta.items() if k != "obs_ref"})

@@ -15,7 +15,6 @@ recorded actions on the default (kinematic) physics: what a faster renderer must
 the same (the frames are the policies' input, and the pre-trained encoders were fitted to them).
 """
 
-
 from __future__ import annotations
 
 import argparse
@@ -31,21 +30,39 @@ from csaot_dist.env.scripted import FollowTarget
 MAPS = ["SingleTurn", "SimpleLoop", "SharpLoop", "Complex", "procedural:4242:0.8"]
 # (name, env options, driver): the randomised test episodes, the curriculum's route starts, and both drivers.
 CASES = [
-    ("follow", {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
-     "follow"),
-    ("route", {"randomize": {"target_speed": 0.2, "obstacle_phase": True},
-               "route_start": {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0}}, "follow"),
-    ("random", {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
-     "random"),
+    (
+        "follow",
+        {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
+        "follow",
+    ),
+    (
+        "route",
+        {
+            "randomize": {"target_speed": 0.2, "obstacle_phase": True},
+            "route_start": {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0},
+        },
+        "follow",
+    ),
+    (
+        "random",
+        {"randomize": {"target_speed": 0.2, "start_along": 2.0, "start_across": 0.5, "obstacle_phase": True}},
+        "random",
+    ),
 ]
 EPISODES = 2  # per (map, case)
 
 
 def observed(obs: dict, info: dict) -> dict:
     """What the reference records of one step (and the test compares)."""
-    return {"tracker": info["tracker_pose"], "target": info["target_pose"], "speed": obs["speed"][0],
-            "collision": info["collision"], "visible": info["target_visible"], "bbox": info["target_bbox"],
-            "lidar": info["obstacle_distance"]}
+    return {
+        "tracker": info["tracker_pose"],
+        "target": info["target_pose"],
+        "speed": obs["speed"][0],
+        "collision": info["collision"],
+        "visible": info["target_visible"],
+        "bbox": info["target_bbox"],
+        "lidar": info["obstacle_distance"],
+    }
 
 
 def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np.ndarray]:
@@ -54,8 +71,9 @@ def episode(map_ref: str, options: dict, driver: str, seed: int) -> dict[str, np
     obs, info = env.reset(seed=seed)
     follow = FollowTarget()
     follow.reset()
-    rows: dict[str, list] = {k: [] for k in ("action", "tracker", "target", "speed", "collision", "visible",
-                                             "bbox", "lidar")}
+    rows: dict[str, list] = {
+        k: [] for k in ("action", "tracker", "target", "speed", "collision", "visible", "bbox", "lidar")
+    }
     done = False
     while not done:
         if driver == "follow":

@@ -27,8 +27,15 @@ import numpy as np
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run, solvable_procedural
-from csaot_dist.evaluate.tables import (EpisodeResult, bootstrap_ci, episodes_from_csv, iqm_ci, markdown_table,
-                                        probability_of_improvement, seed_means_ci)
+from csaot_dist.evaluate.tables import (
+    EpisodeResult,
+    bootstrap_ci,
+    episodes_from_csv,
+    iqm_ci,
+    markdown_table,
+    probability_of_improvement,
+    seed_means_ci,
+)
 from csaot_dist.runtime.driver import train
 
 log = logging.getLogger("study")
@@ -47,20 +54,25 @@ def _children(client, run) -> list:
 def _eval_episodes(client, eval_run) -> list[EpisodeResult]:
     import mlflow
 
-    path = mlflow.artifacts.download_artifacts(run_id=eval_run.info.run_id, artifact_path="eval/episodes.csv",
-                                               tracking_uri=client.tracking_uri)
+    path = mlflow.artifacts.download_artifacts(
+        run_id=eval_run.info.run_id, artifact_path="eval/episodes.csv", tracking_uri=client.tracking_uri
+    )
     return episodes_from_csv(Path(path).read_text())
 
 
 def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], episodes: int, label: str) -> dict:
     """Train (unless finished before) and evaluate (unless done before) one seed of one config."""
-    cfg = load_config(config, [*sets, f"runtime.seed={seed}", f"tracking.uri={uri}",
-                               f"tracking.run_name={label}-seed{seed}"])
+    cfg = load_config(
+        config, [*sets, f"runtime.seed={seed}", f"tracking.uri={uri}", f"tracking.run_name={label}-seed{seed}"]
+    )
     client = _client(uri)
     key = f"{label}/seed{seed}"
     exp = client.get_experiment_by_name(cfg.tracking.experiment)
-    runs = [] if exp is None else client.search_runs(
-        [exp.experiment_id], f"tags.`study.cell` = '{key}' and attributes.status = 'FINISHED'")
+    runs = (
+        []
+        if exp is None
+        else client.search_runs([exp.experiment_id], f"tags.`study.cell` = '{key}' and attributes.status = 'FINISHED'")
+    )
     if runs:
         run = runs[0]
         log.info("%s: reusing finished training run %s", key, run.info.run_id)
@@ -72,10 +84,15 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
         run = client.get_run(result.run_id)
     out = {"run": run, "label": label, "seed": seed}
     for blind in (False, True):
-        done = [c for c in _children(client, run) if c.data.tags.get("csaot.kind") == "eval"
-                and c.data.tags.get("blind") == str(blind).lower() and c.info.status == "FINISHED"
-                and c.data.params.get("eval.episodes") == str(episodes)
-                and c.data.tags.get("eval.maps") == ",".join(maps)]
+        done = [
+            c
+            for c in _children(client, run)
+            if c.data.tags.get("csaot.kind") == "eval"
+            and c.data.tags.get("blind") == str(blind).lower()
+            and c.info.status == "FINISHED"
+            and c.data.params.get("eval.episodes") == str(episodes)
+            and c.data.tags.get("eval.maps") == ",".join(maps)
+        ]
         if done:
             out["blind" if blind else "eval"] = _eval_episodes(client, done[0])
         else:
@@ -125,15 +142,26 @@ def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: 
     cr = np.array([e.cumulative_reward for e in eps])
     ious = [e.iou for e in eps if e.iou is not None and np.isfinite(e.iou)]
     q, qlo, qhi = iqm_ci([[e.length for e in s if e.map == map_name] for s in per_seed])
-    return [label, map_name, str(len(per_seed)), str(len(eps)), f"{mean:.1f} [{lo:.1f}, {hi:.1f}] / {eps[0].max_length}",
-            f"{q:.1f}" if len(per_seed) == 1 else f"{q:.1f} [{qlo:.1f}, {qhi:.1f}]",
-            f"{full:.0%}", f"{coll:.0%}", f"{cr.mean():.1f} ± {cr.std():.1f}",
-            f"{np.mean(ious):.2f}" if ious else "–", extra]
+    return [
+        label,
+        map_name,
+        str(len(per_seed)),
+        str(len(eps)),
+        f"{mean:.1f} [{lo:.1f}, {hi:.1f}] / {eps[0].max_length}",
+        f"{q:.1f}" if len(per_seed) == 1 else f"{q:.1f} [{qlo:.1f}, {qhi:.1f}]",
+        f"{full:.0%}",
+        f"{coll:.0%}",
+        f"{cr.mean():.1f} ± {cr.std():.1f}",
+        f"{np.mean(ious):.2f}" if ious else "–",
+        extra,
+    ]
 
 
-def _improvement(a: str, b: str, per_seed_a: list[list[EpisodeResult]], per_seed_b: list[list[EpisodeResult]],
-                 map_name: str) -> list[str]:
+def _improvement(
+    a: str, b: str, per_seed_a: list[list[EpisodeResult]], per_seed_b: list[list[EpisodeResult]], map_name: str
+) -> list[str]:
     """[a, b, map, P(a > b) [95 % CI]] over the two methods' per-seed mean EL on ``map_name``."""
+
     def means(per_seed):
         return [float(np.mean([e.length for e in s if e.map == map_name])) for s in per_seed]
 
@@ -157,15 +185,24 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--set", dest="sets", action="append", default=[], help="override for every config")
     ap.add_argument("--maps", nargs="+", default=None, help="test maps (default: each config's env.map)")
-    ap.add_argument("--procedural", action="append", default=[], metavar="COUNT:SEED:DIFFICULTY",
-                    help="add COUNT unseen generated test maps from SEED on, each checked solvable by FollowTarget "
-                         "(evaluate.solvable_procedural); repeatable, e.g. --procedural 5:7000:0.5 --procedural 5:7100:0.8")
+    ap.add_argument(
+        "--procedural",
+        action="append",
+        default=[],
+        metavar="COUNT:SEED:DIFFICULTY",
+        help="add COUNT unseen generated test maps from SEED on, each checked solvable by FollowTarget "
+        "(evaluate.solvable_procedural); repeatable, e.g. --procedural 5:7000:0.5 --procedural 5:7100:0.8",
+    )
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--uri", default="sqlite:///mlflow.db")
     ap.add_argument("--out", type=Path, required=True, help="folder for results.md, results.csv, curves.png")
-    ap.add_argument("--auc-budget", type=int, default=None,
-                    help="env steps the learning curves and their AUC cover (default: each config's budget); "
-                         "compare methods at a budget where neither saturates")
+    ap.add_argument(
+        "--auc-budget",
+        type=int,
+        default=None,
+        help="env steps the learning curves and their AUC cover (default: each config's budget); "
+        "compare methods at a budget where neither saturates",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -191,11 +228,27 @@ def main() -> None:
         cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]
 
     all_maps = list(dict.fromkeys(m for ms in maps_of.values() for m in ms))
-    base = evaluate_baselines(maps=all_maps, episodes=args.episodes, uri=args.uri, show_progress=False,
-                              config=load_config(args.configs[0], args.sets))
+    base = evaluate_baselines(
+        maps=all_maps,
+        episodes=args.episodes,
+        uri=args.uri,
+        show_progress=False,
+        config=load_config(args.configs[0], args.sets),
+    )
 
-    header = ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "EL IQM [95 % CI]", "full-length",
-              "collision", "CR", "detection IoU", "train time / seed"]
+    header = [
+        "method [config]",
+        "map",
+        "seeds",
+        "episodes",
+        "EL mean [95 % CI]",
+        "EL IQM [95 % CI]",
+        "full-length",
+        "collision",
+        "CR",
+        "detection IoU",
+        "train time / seed",
+    ]
     name_of = {m: load_map(m).name for m in all_maps}  # episodes carry the map's own name
     rows, worst = [], []
     for label, cs in cells.items():
@@ -208,17 +261,32 @@ def main() -> None:
         for m in all_maps:
             rows.append(_row(name, [res.episodes], name_of[m], "–"))
         worst.append(_worst(name, [res.episodes], list(name_of.values())))
-    md = markdown_table(header, rows, f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds} "
-                        "(CI over training seeds; over episodes for the baselines)")
+    md = markdown_table(
+        header,
+        rows,
+        f"{args.episodes} randomised test episodes per seed and map, seeds {args.seeds} "
+        "(CI over training seeds; over episodes for the baselines)",
+    )
     labels = list(cells)
-    pairs = [_improvement(a, b, [c["eval"] for c in cells[a]], [c["eval"] for c in cells[b]], name_of[m])
-             for i, a in enumerate(labels) for b in labels[i + 1:] for m in maps_of[a] if m in maps_of[b]]
+    pairs = [
+        _improvement(a, b, [c["eval"] for c in cells[a]], [c["eval"] for c in cells[b]], name_of[m])
+        for i, a in enumerate(labels)
+        for b in labels[i + 1 :]
+        for m in maps_of[a]
+        if m in maps_of[b]
+    ]
     if pairs:
-        md += "\n" + markdown_table(["method A", "method B", "map", "P(A > B) [95 % CI]"], pairs,
-                                    "Probability of improvement (a seed of A against a seed of B, mean test EL)")
+        md += "\n" + markdown_table(
+            ["method A", "method B", "map", "P(A > B) [95 % CI]"],
+            pairs,
+            "Probability of improvement (a seed of A against a seed of B, mean test EL)",
+        )
     if len(all_maps) > 1:
-        md += "\n" + markdown_table(["method [config]", "worst map", "its EL / max EL", "maps at >= 0.8 of max EL"], worst,
-                                    "The worst test map (mean EL over seeds and episodes, as a share of the map's max EL)")
+        md += "\n" + markdown_table(
+            ["method [config]", "worst map", "its EL / max EL", "maps at >= 0.8 of max EL"],
+            worst,
+            "The worst test map (mean EL over seeds and episodes, as a share of the map's max EL)",
+        )
 
     # Learning curves and their area.
     import matplotlib
@@ -244,8 +312,11 @@ def main() -> None:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(args.out / "curves.png", dpi=110)
-    md += "\n" + markdown_table(["method [config]", "map", "env steps", "AUC of training EL [95 % CI over seeds]"], auc_rows,
-                                "Area under the learning curve (mean training EL over the budget)")
+    md += "\n" + markdown_table(
+        ["method [config]", "map", "env steps", "AUC of training EL [95 % CI over seeds]"],
+        auc_rows,
+        "Area under the learning curve (mean training EL over the budget)",
+    )
     (args.out / "results.md").write_text(md)
     print(md)
 

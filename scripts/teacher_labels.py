@@ -23,8 +23,9 @@ REPO = Path(__file__).resolve().parent.parent
 MAPS = ("SimpleLoop", "SharpLoop", "Complex", "SingleTurn")
 
 
-def measure(map_name: str, weight: float, movers: str, episodes: int, clearance: float | None = None,
-            accel_smooth: float = 0.0) -> dict[str, float]:
+def measure(
+    map_name: str, weight: float, movers: str, episodes: int, clearance: float | None = None, accel_smooth: float = 0.0
+) -> dict[str, float]:
     from csaot_dist.config import load_config
     from csaot_dist.env.maps import load_map
     from csaot_dist.env.scripted import CornerFollower
@@ -34,10 +35,17 @@ def measure(map_name: str, weight: float, movers: str, episodes: int, clearance:
     cfg = load_config(REPO / "configs" / "recommended" / f"{map_name}.yaml")
     spec = load_map(map_name)
     env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
-    teacher = CornerFollower.for_map(spec, cfg.env.control_period, cfg.agents.teacher.distance,
-                                     camera_fov=cfg.env.camera_fov, max_speed=cfg.env.max_speed, movers=movers,
-                                     smooth_weight=weight, accel_smooth_weight=accel_smooth,
-                                     **({} if clearance is None else {"clearance": clearance}))
+    teacher = CornerFollower.for_map(
+        spec,
+        cfg.env.control_period,
+        cfg.agents.teacher.distance,
+        camera_fov=cfg.env.camera_fov,
+        max_speed=cfg.env.max_speed,
+        movers=movers,
+        smooth_weight=weight,
+        accel_smooth_weight=accel_smooth,
+        **({} if clearance is None else {"clearance": clearance}),
+    )
     lengths, full, steer, change, accel_change = [], 0, [], [], []
     try:
         for i in range(episodes):
@@ -60,9 +68,16 @@ def measure(map_name: str, weight: float, movers: str, episodes: int, clearance:
     finally:
         env.close()
     change_a = np.asarray(change)
-    return {"el": float(np.mean(lengths)), "max": spec.max_episode_length, "full": full, "episodes": episodes,
-            "steer": float(np.mean(steer)), "change": float(change_a.mean()),
-            "big": float((change_a >= 0.2 - 1e-6).mean()), "accel_change": float(np.mean(accel_change))}
+    return {
+        "el": float(np.mean(lengths)),
+        "max": spec.max_episode_length,
+        "full": full,
+        "episodes": episodes,
+        "steer": float(np.mean(steer)),
+        "change": float(change_a.mean()),
+        "big": float((change_a >= 0.2 - 1e-6).mean()),
+        "accel_change": float(np.mean(accel_change)),
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -71,19 +86,32 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--movers", default="known", choices=("known", "seen", "visible", "none"))
     ap.add_argument("--maps", nargs="+", default=list(MAPS))
     ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--clearance", type=float, default=None, help="the teacher's clearance from obstacles, m "
-                    "(agents.teacher.clearance; default: CornerFollower's own)")
-    ap.add_argument("--accel-smooth", type=float, default=0.0, help="the teacher's cost per unit of acceleration "
-                    "change (agents.teacher.accel_smooth; default 0)")
+    ap.add_argument(
+        "--clearance",
+        type=float,
+        default=None,
+        help="the teacher's clearance from obstacles, m (agents.teacher.clearance; default: CornerFollower's own)",
+    )
+    ap.add_argument(
+        "--accel-smooth",
+        type=float,
+        default=0.0,
+        help="the teacher's cost per unit of acceleration change (agents.teacher.accel_smooth; default 0)",
+    )
     args = ap.parse_args(argv)
-    print("| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 "
-          "| acceleration's mean abs change |")
+    print(
+        "| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 "
+        "| acceleration's mean abs change |"
+    )
     print("|---:|---|---:|---:|---:|---:|---:|---:|")
     for w in args.weights:
         for m in args.maps:
             r = measure(m, w, args.movers, args.episodes, args.clearance, args.accel_smooth)
-            print(f"| {w:g} | {m} | {r['el']:.1f} / {r['max']} | {r['full']}/{r['episodes']} | {r['steer']:.3f} | "
-                  f"{r['change']:.3f} | {100 * r['big']:.0f} % | {r['accel_change']:.3f} |", flush=True)
+            print(
+                f"| {w:g} | {m} | {r['el']:.1f} / {r['max']} | {r['full']}/{r['episodes']} | {r['steer']:.3f} | "
+                f"{r['change']:.3f} | {100 * r['big']:.0f} % | {r['accel_change']:.3f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -15,12 +15,18 @@ def ablations():
 
 
 def test_each_variant_changes_only_its_part(ablations):
-    expected = {"full": {}, "no-mop": {"use_mop": False}, "noisy-gate": {"gate": "noisy"},
-                "no-task": {"task_rewards": False}, "no-lstm": {"use_lstm": False}}
+    expected = {
+        "full": {},
+        "no-mop": {"use_mop": False},
+        "noisy-gate": {"gate": "noisy"},
+        "no-task": {"task_rewards": False},
+        "no-lstm": {"use_lstm": False},
+    }
     assert set(ablations.VARIANTS) == set(expected)
     for variant, changes in expected.items():
-        g = ablations.generalization_config(variant, "SimpleLoop", [0, 4], 1234, 3, "smoke.yaml",
-                                            ["runtime.envs_per_worker=2"])
+        g = ablations.generalization_config(
+            variant, "SimpleLoop", [0, 4], 1234, 3, "smoke.yaml", ["runtime.envs_per_worker=2"]
+        )
         assert g.methods == ["csaot"] and g.train_maps == g.test_maps == ["SimpleLoop"] and g.seeds == [0, 4]
         assert g.procedural.count == 0 and g.eval.episodes == 3
         cfg = cell_config(g, "csaot", "SimpleLoop", 4, 1.0, None)
@@ -36,17 +42,27 @@ def test_each_variant_changes_only_its_part(ablations):
 def test_each_gt_variant_removes_only_its_switch(ablations):
     def switches(cfg):
         a = cfg.agents
-        return {"curriculum": cfg.env.route_start.probability > 0, "teacher": a.teacher.enabled,
-                "privileged": a.critic.privileged, "pretrained": a.encoder.kind == "pretrained",
-                "supervised": a.first_layer == "supervised"}
+        return {
+            "curriculum": cfg.env.route_start.probability > 0,
+            "teacher": a.teacher.enabled,
+            "privileged": a.critic.privileged,
+            "pretrained": a.encoder.kind == "pretrained",
+            "supervised": a.first_layer == "supervised",
+        }
 
-    removed = {"full": None, "no-curriculum": "curriculum", "no-teacher": "teacher",
-               "no-privileged-critic": "privileged", "no-pretrained-encoder": "pretrained",
-               "no-supervised": "supervised"}
+    removed = {
+        "full": None,
+        "no-curriculum": "curriculum",
+        "no-teacher": "teacher",
+        "no-privileged-critic": "privileged",
+        "no-pretrained-encoder": "pretrained",
+        "no-supervised": "supervised",
+    }
     assert set(ablations.GT_VARIANTS) == set(removed)
     for variant, switch in removed.items():
-        g = ablations.generalization_config(variant, "SimpleLoop", [0], 1234, 3, "recommended/SimpleLoop.yaml", [],
-                                            method="csaot-gt")
+        g = ablations.generalization_config(
+            variant, "SimpleLoop", [0], 1234, 3, "recommended/SimpleLoop.yaml", [], method="csaot-gt"
+        )
         assert g.methods == ["csaot-gt"] and g.experiment == "ablations-csaot-gt-SimpleLoop"
         cfg = cell_config(g, "csaot-gt", "SimpleLoop", 0, 1.0, None)
         assert cfg.agents.method == "csaot-gt"

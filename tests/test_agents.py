@@ -11,18 +11,28 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from csaot_dist.agents import Policy, build_policy, extra_dim, navigation_extra, obs_vector
-from csaot_dist.agents.role_agent import box_visible
 from csaot_dist.agents.distributions import BoxBeta, behaviour_log_prob, sample_behaviour
 from csaot_dist.agents.resnet import ResNet50
+from csaot_dist.agents.role_agent import box_visible
 from csaot_dist.config import AgentsConfig, EnvConfig, config_from_dict
 from csaot_dist.env.spaces import ROLES, action_space, observation_space
 from csaot_dist.ppo import PPOLearner
 
 
 def small(method: str = "csaot", **agents: object) -> tuple[AgentsConfig, EnvConfig]:
-    cfg = config_from_dict({"env": {"frame_size": [40, 48]},
-                            "agents": {"method": method, "encoder": {"feature_dim": 32}, "mlp_hidden": 32,
-                                       "lstm_hidden": 24, "mop": {"hidden": 16}, **agents}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [40, 48]},
+            "agents": {
+                "method": method,
+                "encoder": {"feature_dim": 32},
+                "mlp_hidden": 32,
+                "lstm_hidden": 24,
+                "mop": {"hidden": 16},
+                **agents,
+            },
+        }
+    )
     return cfg.agents, cfg.env
 
 
@@ -146,9 +156,14 @@ def test_recurrent_replay_reproduces_rollout_logprobs_and_values(gate: str) -> N
         t = lambda a, dtype=torch.float32: torch.as_tensor(np.stack(a), dtype=dtype).unsqueeze(0)  # noqa: E731
         with torch.no_grad():
             ev = agent.evaluate(
-                t([o["frame"] for o in obs[first:]], torch.uint8), t([obs_vector(o) for o in obs[first:]]),
-                t([s.extra[role] for s in steps]), t([s.actions[role] for s in steps]),
-                t(starts[first:], torch.bool), torch.from_numpy(h0)[None], torch.from_numpy(c0)[None])
+                t([o["frame"] for o in obs[first:]], torch.uint8),
+                t([obs_vector(o) for o in obs[first:]]),
+                t([s.extra[role] for s in steps]),
+                t([s.actions[role] for s in steps]),
+                t(starts[first:], torch.bool),
+                torch.from_numpy(h0)[None],
+                torch.from_numpy(c0)[None],
+            )
         np.testing.assert_allclose(ev.logprob[0].numpy(), [s.logprob[role] for s in steps], atol=1e-5, rtol=0)
         np.testing.assert_allclose(ev.value[0].numpy(), [s.value[role] for s in steps], atol=1e-5, rtol=0)
         np.testing.assert_array_equal(ev.experts[0].numpy(), np.stack([s.expert_indices[role] for s in steps]))
@@ -169,8 +184,10 @@ def test_segment_replay_equals_stepping_the_cell_in_values_and_gradients() -> No
     start[0, 0], start[2, 31], start[3] = True, True, False  # a start at 0, one at the end, a row with none
     h032, c032 = torch.randn(B, agents.lstm_hidden, generator=gen), torch.randn(B, agents.lstm_hidden, generator=gen)
 
-    for dtype, atol, grad_tol in ((torch.float64, 1e-9, {"atol": 1e-9, "rtol": 0}),
-                                  (torch.float32, 1e-5, {"atol": 1e-5, "rtol": 1e-5})):
+    for dtype, atol, grad_tol in (
+        (torch.float64, 1e-9, {"atol": 1e-9, "rtol": 0}),
+        (torch.float32, 1e-5, {"atol": 1e-5, "rtol": 1e-5}),
+    ):
         torch.manual_seed(0)
         agent = RoleAgent("navigation", agents, env).to(dtype)
         x, h0, c0 = x32.to(dtype), h032.to(dtype), c032.to(dtype)
@@ -223,8 +240,9 @@ def test_epsilon_greedy_behaviour_density_is_exact(epsilon: float) -> None:
     beta_pdf = torch.distributions.Beta(6.0, 2.0).log_prob(torch.from_numpy(grid / 20)).exp().numpy() / 20
     np.testing.assert_allclose(np.exp(log_mu), (1 - epsilon) * beta_pdf + epsilon / 20, rtol=1e-4, atol=1e-7)
     rng = np.random.default_rng(0)
-    samples = np.array([sample_behaviour(np.array([6.0]), np.array([2.0]), low, high, epsilon, rng)[0]
-                        for _ in range(20000)])
+    samples = np.array(
+        [sample_behaviour(np.array([6.0]), np.array([2.0]), low, high, epsilon, rng)[0] for _ in range(20000)]
+    )
     assert np.all((samples >= 0) & (samples <= 20))
     expected_mean = (1 - epsilon) * 20 * 6 / 8 + epsilon * 10
     assert abs(samples.mean() - expected_mean) < 0.15
@@ -281,8 +299,12 @@ def test_load_role_weights_is_strict_with_a_clear_error() -> None:
 
 
 def test_learner_weights_load_into_the_worker_policy() -> None:
-    cfg = config_from_dict({"env": {"frame_size": [40, 48]}, "agents": {"encoder": {"feature_dim": 32}, "mlp_hidden": 32,
-                                                                        "lstm_hidden": 24, "mop": {"hidden": 16}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [40, 48]},
+            "agents": {"encoder": {"feature_dim": 32}, "mlp_hidden": 32, "lstm_hidden": 24, "mop": {"hidden": 16}},
+        }
+    )
     policy = build_policy(cfg.agents, cfg.env, seed=5)
     policy.load_role_weights("navigation", PPOLearner("navigation", cfg, seed=5).weights())
 

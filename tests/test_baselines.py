@@ -47,8 +47,12 @@ def test_blind_policy_hands_the_policy_all_zero_frames():
     spy = _Spy()
     blind = BlindPolicy(spy)
     assert blind.roles == spy.roles
-    obs = {"frame": np.full((16, 16, 3), 200, np.uint8), "speed": np.array([3.0], np.float32),
-           "acceleration": np.zeros(1, np.float32), "steering": np.zeros(1, np.float32)}
+    obs = {
+        "frame": np.full((16, 16, 3), 200, np.uint8),
+        "speed": np.array([3.0], np.float32),
+        "acceleration": np.zeros(1, np.float32),
+        "steering": np.zeros(1, np.float32),
+    }
     blind.act(obs, None, True)
     got = spy.seen[-1]
     assert got["frame"].shape == (16, 16, 3) and got["frame"].dtype == np.uint8 and not got["frame"].any()
@@ -87,8 +91,21 @@ def test_baselines_act_in_the_navigation_box_and_follow_target_reads_info():
 
 
 def test_cli_baselines_log_a_run_per_baseline(mlflow_store):
-    out = CliRunner().invoke(app, ["baselines", "--maps", "SingleTurn", "-n", "2", "--set", "env.frame_size=[16,16]",
-                                   "--uri", mlflow_store, "--no-progress"])
+    out = CliRunner().invoke(
+        app,
+        [
+            "baselines",
+            "--maps",
+            "SingleTurn",
+            "-n",
+            "2",
+            "--set",
+            "env.frame_size=[16,16]",
+            "--uri",
+            mlflow_store,
+            "--no-progress",
+        ],
+    )
     assert out.exit_code == 0, out.output
     assert "| zero-action |" in out.output and "| follow-target | 15.0 [15.0, 15.0] / 15 | 100% |" in out.output
     assert "| route-follower | 15.0 [15.0, 15.0] / 15 | 100% |" in out.output
@@ -137,9 +154,11 @@ def test_results_table_rows_are_methods_and_columns_maps():
     def eps(m, lengths, max_len):
         return [EpisodeResult(m, i, n, -float(n), max_len, False) for i, n in enumerate(lengths)]
 
-    rows = {"csaot": eps("SingleTurn", [15, 15, 15, 15], 15) + eps("Complex", [80, 10], 80),
-            method_label("csaot", blind=True): eps("SingleTurn", [15, 15, 15, 3], 15),
-            "zero-action": eps("SingleTurn", [3, 3], 15)}
+    rows = {
+        "csaot": eps("SingleTurn", [15, 15, 15, 15], 15) + eps("Complex", [80, 10], 80),
+        method_label("csaot", blind=True): eps("SingleTurn", [15, 15, 15, 3], 15),
+        "zero-action": eps("SingleTurn", [3, 3], 15),
+    }
     assert full_length_rate(rows["csaot (blind)"]) == 0.75
     t = results_table(rows, ["SingleTurn", "Complex"])
     assert list(t.rows) == ["csaot", "csaot (blind)", "zero-action"]
@@ -148,7 +167,9 @@ def test_results_table_rows_are_methods_and_columns_maps():
     assert "Complex" not in t.rows["zero-action"]
     md = t.to_markdown().splitlines()
     assert md[2].startswith("| Method | SingleTurn EL [95 % CI] | SingleTurn full-length | SingleTurn CR | Complex EL")
-    assert md[4] == "| csaot | 15.0 [15.0, 15.0] / 15 | 100% | -15.0 ± 0.0 | 45.0 [10.0, 80.0] / 80 | 50% | -45.0 ± 35.0 |"
+    assert (
+        md[4] == "| csaot | 15.0 [15.0, 15.0] / 15 | 100% | -15.0 ± 0.0 | 45.0 [10.0, 80.0] / 80 | 50% | -45.0 ± 35.0 |"
+    )
     assert md[6].startswith("| zero-action | 3.0 [3.0, 3.0] / 15 | 0% | -3.0 ± 0.0 | – | – | – |")
     rows_csv = list(csv.DictReader(io.StringIO(t.to_csv())))
     assert len(rows_csv) == 4 and rows_csv[0]["method"] == "csaot" and rows_csv[0]["el_ci_low"] == "15.0000"

@@ -10,46 +10,49 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-
 from csaot_dist.bench import common as bs
 from csaot_dist.bench import profile_system as ps
 from csaot_dist.bench import scaling
+
+REPO = Path(__file__).resolve().parent.parent
 
 SITE = "/venv/lib/python3.11/site-packages"
 CSAOT = "/repo/csaot_dist"
 
 
-@pytest.mark.parametrize("func, bucket", [
-    (("~", 0, "<built-in method pybullet.stepSimulation>"), ps.PHYSICS),
-    (("~", 0, "<built-in method pybullet.resetBaseVelocity>"), ps.PHYSICS),
-    (("~", 0, "<built-in method pybullet.getCameraImage>"), ps.RENDERING),
-    (("~", 0, "<built-in method pybullet.computeViewMatrix>"), ps.RENDERING),
-    (("~", 0, "<built-in method pybullet.rayTestBatch>"), ps.LIDAR),
-    ((f"{CSAOT}/env/camera.py", 40, "capture"), ps.RENDERING),
-    ((f"{CSAOT}/env/lidar.py", 20, "scan"), ps.LIDAR),
-    ((f"{CSAOT}/env/vehicles.py", 103, "drive"), ps.PHYSICS),
-    ((f"{CSAOT}/runtime/method_env.py", 37, "step"), ps.PHYSICS),
-    ((f"{CSAOT}/agents/policy.py", 61, "act"), ps.POLICY),
-    ((f"{CSAOT}/agents/role_agent.py", 214, "load_role_weights"), ps.ENCODING),
-    ((f"{CSAOT}/runtime/sampler.py", 150, "_emit"), ps.ENCODING),
-    ((f"{CSAOT}/runtime/sampler.py", 132, "_act"), ps.POLICY),
-    ((f"{CSAOT}/runtime/sampler.py", 193, "sample"), ps.OTHER),
-    ((f"{CSAOT}/transport/codec.py", 68, "encode"), ps.ENCODING),
-    ((f"{CSAOT}/fragment.py", 54, "to_arrays"), ps.ENCODING),
-    ((f"{SITE}/safetensors/numpy.py", 10, "save"), ps.ENCODING),
-    ((f"{CSAOT}/ppo/learner.py", 85, "update"), ps.PPO),
-    ((f"{CSAOT}/ppo/gae.py", 5, "gae"), ps.PPO),
-    ((f"{SITE}/torch/optim/adam.py", 347, "_single_tensor_adam"), ps.PPO),
-    ((f"{SITE}/torch/autograd/__init__.py", 255, "backward"), ps.PPO),
-    (("~", 0, "<method 'run_backward' of 'torch._C._EngineBase' objects>"), ps.PPO),
-    ((f"{SITE}/torch/nn/utils/clip_grad.py", 30, "clip_grad_norm_"), ps.PPO),
-    # No bucket of their own: they inherit from their callers.
-    (("~", 0, "<built-in method torch.conv2d>"), None),
-    (("~", 0, "<built-in method numpy.frombuffer>"), None),
-    ((f"{SITE}/torch/nn/modules/module.py", 1782, "_call_impl"), None),
-    ((f"{SITE}/torch/autograd/grad_mode.py", 80, "__enter__"), None),
-])
+@pytest.mark.parametrize(
+    "func, bucket",
+    [
+        (("~", 0, "<built-in method pybullet.stepSimulation>"), ps.PHYSICS),
+        (("~", 0, "<built-in method pybullet.resetBaseVelocity>"), ps.PHYSICS),
+        (("~", 0, "<built-in method pybullet.getCameraImage>"), ps.RENDERING),
+        (("~", 0, "<built-in method pybullet.computeViewMatrix>"), ps.RENDERING),
+        (("~", 0, "<built-in method pybullet.rayTestBatch>"), ps.LIDAR),
+        ((f"{CSAOT}/env/camera.py", 40, "capture"), ps.RENDERING),
+        ((f"{CSAOT}/env/lidar.py", 20, "scan"), ps.LIDAR),
+        ((f"{CSAOT}/env/vehicles.py", 103, "drive"), ps.PHYSICS),
+        ((f"{CSAOT}/runtime/method_env.py", 37, "step"), ps.PHYSICS),
+        ((f"{CSAOT}/agents/policy.py", 61, "act"), ps.POLICY),
+        ((f"{CSAOT}/agents/role_agent.py", 214, "load_role_weights"), ps.ENCODING),
+        ((f"{CSAOT}/runtime/sampler.py", 150, "_emit"), ps.ENCODING),
+        ((f"{CSAOT}/runtime/sampler.py", 132, "_act"), ps.POLICY),
+        ((f"{CSAOT}/runtime/sampler.py", 193, "sample"), ps.OTHER),
+        ((f"{CSAOT}/transport/codec.py", 68, "encode"), ps.ENCODING),
+        ((f"{CSAOT}/fragment.py", 54, "to_arrays"), ps.ENCODING),
+        ((f"{SITE}/safetensors/numpy.py", 10, "save"), ps.ENCODING),
+        ((f"{CSAOT}/ppo/learner.py", 85, "update"), ps.PPO),
+        ((f"{CSAOT}/ppo/gae.py", 5, "gae"), ps.PPO),
+        ((f"{SITE}/torch/optim/adam.py", 347, "_single_tensor_adam"), ps.PPO),
+        ((f"{SITE}/torch/autograd/__init__.py", 255, "backward"), ps.PPO),
+        (("~", 0, "<method 'run_backward' of 'torch._C._EngineBase' objects>"), ps.PPO),
+        ((f"{SITE}/torch/nn/utils/clip_grad.py", 30, "clip_grad_norm_"), ps.PPO),
+        # No bucket of their own: they inherit from their callers.
+        (("~", 0, "<built-in method torch.conv2d>"), None),
+        (("~", 0, "<built-in method numpy.frombuffer>"), None),
+        ((f"{SITE}/torch/nn/modules/module.py", 1782, "_call_impl"), None),
+        ((f"{SITE}/torch/autograd/grad_mode.py", 80, "__enter__"), None),
+    ],
+)
 def test_classify_known_functions(func, bucket):
     assert ps.classify(func) == bucket
 
@@ -114,7 +117,13 @@ def test_real_worker_and_learner_profiles_have_their_own_buckets(tmp_path, monke
 
 def test_scaling_resource_requests_fit_every_node():
     assert bs.resource_requests(1, 4, 2.0) == (0.5, bs.LEARNER_CPUS)
-    for workers, learners, cpus, nodes in [(4, 4, 2.0, 1), (8, 4, 2.0, 1), (2, 4, 1.0, 2), (4, 4, 1.0, 2), (3, 1, 1.0, 2)]:
+    for workers, learners, cpus, nodes in [
+        (4, 4, 2.0, 1),
+        (8, 4, 2.0, 1),
+        (2, 4, 1.0, 2),
+        (4, 4, 1.0, 2),
+        (3, 1, 1.0, 2),
+    ]:
         w, lc = bs.resource_requests(workers, learners, cpus, nodes)
         per_node = -(-workers // nodes)
         assert 0 < w <= 0.5 and per_node * w + learners * lc <= cpus + 1e-9
@@ -124,17 +133,34 @@ def test_scaling_resource_requests_fit_every_node():
 
 def test_run_figures_from_a_runs_final_metrics():
     """Hand-computed: busy cores = sum of update_s x updates/s; dropped share over all roles and reasons."""
-    metrics = {"perf/worker_inference_frac": 0.3, "perf/worker_env_frac": 0.5, "perf/worker_transport_frac": 0.02,
-               "perf/worker_teacher_frac": 0.1,
-               "learner/navigation/update_s": 0.5, "learner/navigation/updates_per_s": 1.2,
-               "learner/obstacle/update_s": 0.1, "learner/obstacle/updates_per_s": 2.0,
-               "learner/navigation/accepted": 90.0, "learner/obstacle/accepted": 100.0,
-               "learner/navigation/dropped_stale": 6.0, "learner/obstacle/dropped_queue_full": 4.0,
-               "learner/navigation/policy_lag_median": 1.0, "learner/obstacle/policy_lag_median": 2.0}
+    metrics = {
+        "perf/worker_inference_frac": 0.3,
+        "perf/worker_env_frac": 0.5,
+        "perf/worker_transport_frac": 0.02,
+        "perf/worker_teacher_frac": 0.1,
+        "learner/navigation/update_s": 0.5,
+        "learner/navigation/updates_per_s": 1.2,
+        "learner/obstacle/update_s": 0.1,
+        "learner/obstacle/updates_per_s": 2.0,
+        "learner/navigation/accepted": 90.0,
+        "learner/obstacle/accepted": 100.0,
+        "learner/navigation/dropped_stale": 6.0,
+        "learner/obstacle/dropped_queue_full": 4.0,
+        "learner/navigation/policy_lag_median": 1.0,
+        "learner/obstacle/policy_lag_median": 2.0,
+    }
     out = bs.run_figures(metrics)
-    assert out == pytest.approx({"inference_frac": 0.3, "env_frac": 0.5, "teacher_frac": 0.1, "transport_frac": 0.02,
-                                 "learner_busy": 0.5 * 1.2 + 0.1 * 2.0, "dropped_frac": 10 / 200,
-                                 "policy_lag_median": 2.0})
+    assert out == pytest.approx(
+        {
+            "inference_frac": 0.3,
+            "env_frac": 0.5,
+            "teacher_frac": 0.1,
+            "transport_frac": 0.02,
+            "learner_busy": 0.5 * 1.2 + 0.1 * 2.0,
+            "dropped_frac": 10 / 200,
+            "policy_lag_median": 2.0,
+        }
+    )
     assert bs.run_figures({}) == {}  # a run that logged nothing gives no figures, not zeros
 
 
@@ -150,9 +176,20 @@ def test_scaling_efficiency_and_bend():
 
 def test_scaling_table_csv_and_figure(tmp_path):
     raw = {1: 400.0, 2: 800.0}
-    local = {"csaot": {1: {"system_steps_per_s": 100.0, "window_s": 20.0, "nodes_used": 1, "inference_frac": 0.5,
-                           "env_frac": 0.4, "transport_frac": 0.01, "learner_busy": 0.9},
-                       2: {"system_steps_per_s": 150.0, "window_s": 20.0, "nodes_used": 1}}}
+    local = {
+        "csaot": {
+            1: {
+                "system_steps_per_s": 100.0,
+                "window_s": 20.0,
+                "nodes_used": 1,
+                "inference_frac": 0.5,
+                "env_frac": 0.4,
+                "transport_frac": 0.01,
+                "learner_busy": 0.9,
+            },
+            2: {"system_steps_per_s": 150.0, "window_s": 20.0, "nodes_used": 1},
+        }
+    }
     cluster = {"csaot": {2: {"system_steps_per_s": 140.0, "window_s": 20.0, "nodes_used": 2}}}
     rows = scaling.make_rows(raw, local, cluster, nodes=2)
     by = {(r["setup"], r["workers"]): r for r in rows}
@@ -202,8 +239,20 @@ def test_cli_lists_the_new_benchmarks():
 def test_bench_learner_times_both_replays_and_finds_them_equal(capsys) -> None:
     from csaot_dist.bench import learner as bench_learner
 
-    bench_learner.main(["--repeats", "1", "--samples", "1", "--set", "env.frame_size=[36,36]",  # the smoke config
-                        "--set", "runtime.envs_per_worker=1", "--set", "runtime.fragment_length=16"])
+    bench_learner.main(
+        [
+            "--repeats",
+            "1",
+            "--samples",
+            "1",
+            "--set",
+            "env.frame_size=[36,36]",  # the smoke config
+            "--set",
+            "runtime.envs_per_worker=1",
+            "--set",
+            "runtime.fragment_length=16",
+        ]
+    )
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "ms" not in line]
     assert {r.split("|")[1].strip() for r in rows} == {"detection", "movement", "obstacle", "navigation"}
     assert all(float(r.split("|")[5]) < 1e-5 for r in rows)  # the same update either way
@@ -220,7 +269,9 @@ def test_bench_memory_reports_growth_after_the_first_minute_and_flags_a_leak(mlf
     def run(worker_end: float) -> str:
         r = client.create_run(exp)
         t0 = r.info.start_time
-        for minute, (worker, learner) in enumerate([(900.0, 500.0), (600.0, 530.0), (601.0, 531.0), (worker_end, 532.0)]):
+        for minute, (worker, learner) in enumerate(
+            [(900.0, 500.0), (600.0, 530.0), (601.0, 531.0), (worker_end, 532.0)]
+        ):
             ts = t0 + minute * 60_000 + 1  # the first sample (start-up) is before the first minute
             client.log_metric(r.info.run_id, "perf/worker_rss_mb_max", worker, timestamp=ts)
             client.log_metric(r.info.run_id, "learner/navigation/rss_mb", learner, timestamp=ts)
@@ -248,7 +299,9 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
     bench_teacher.main(["--episodes", "1", "--repeats", "1", "--against", "HEAD"])
     out = capsys.readouterr().out
     assert "| now |" in out and "| HEAD |" in out
-    dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env/scripted.py"]).returncode
+    dirty = subprocess.run(
+        ["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env/scripted.py"]
+    ).returncode
     if not dirty:
         assert "actions differ on 0 of" in out
 
@@ -256,8 +309,20 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
 def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:
     from csaot_dist.bench import wire as bench_wire
 
-    bench_wire.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--maps", "SingleTurn", "--windows", "2",
-                     "--set", "runtime.envs_per_worker=2", "--set", "runtime.fragment_length=8"])
+    bench_wire.main(
+        [
+            "--config",
+            str(REPO / "configs" / "smoke.yaml"),
+            "--maps",
+            "SingleTurn",
+            "--windows",
+            "2",
+            "--set",
+            "runtime.envs_per_worker=2",
+            "--set",
+            "runtime.fragment_length=8",
+        ]
+    )
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| SingleTurn"))
     cells = [c.strip() for c in row.split("|")[1:-1]]
     whole, shared, zipped = (float(c.replace(",", "")) for c in cells[2:5])
@@ -270,9 +335,22 @@ def test_bench_fanin_delivers_every_simulated_workers_window_to_the_learner(caps
     receive path: every window's navigation fragment joined with its observations, nothing lost."""
     from csaot_dist.bench import fanin as bench_fanin
 
-    (row,) = bench_fanin.main(["--config", str(REPO / "configs" / "smoke.yaml"), "--workers", "3", "--seconds", "2",
-                               "--steps-per-s", "64", "--set", "runtime.envs_per_worker=1",
-                               "--set", "runtime.fragment_length=8"])
+    (row,) = bench_fanin.main(
+        [
+            "--config",
+            str(REPO / "configs" / "smoke.yaml"),
+            "--workers",
+            "3",
+            "--seconds",
+            "2",
+            "--steps-per-s",
+            "64",
+            "--set",
+            "runtime.envs_per_worker=1",
+            "--set",
+            "runtime.fragment_length=8",
+        ]
+    )
     assert row["offered_windows"] >= 3 * 2  # 8 windows/s each, 2 s: the schedule ran
     assert row["accepted"] == row["expected_fragments"] == row["offered_windows"] and row["lost"] == 0
     assert row["rejected"] == 0 and not any(row["dropped"].values()) and row["unjoined_waiting"] == 0
@@ -312,15 +390,37 @@ def test_bench_train_runs_each_config_again_with_each_variant(monkeypatch, capsy
 
     calls = []
     monkeypatch.setattr(bt, "raw_env", lambda *a: 500.0)
-    monkeypatch.setattr(bt, "system", lambda *a, overrides=None, **k: calls.append(overrides) or {"steps_per_s": 100.0 + len(calls)})
+    monkeypatch.setattr(
+        bt, "system", lambda *a, overrides=None, **k: calls.append(overrides) or {"steps_per_s": 100.0 + len(calls)}
+    )
     monkeypatch.chdir(REPO)
-    bt.main(["--methods", "--references", "none", "--envs-per-worker", "4", "--configs", "configs/recommended/Complex.yaml",
-             "--variants", "agents.teacher.label_every=2 runtime.fragment_length=16"])
+    bt.main(
+        [
+            "--methods",
+            "--references",
+            "none",
+            "--envs-per-worker",
+            "4",
+            "--configs",
+            "configs/recommended/Complex.yaml",
+            "--variants",
+            "agents.teacher.label_every=2 runtime.fragment_length=16",
+        ]
+    )
     assert calls == [[], ["agents.teacher.label_every=2", "runtime.fragment_length=16"]]
     out = capsys.readouterr().out
     assert "| `configs/recommended/Complex.yaml` (csaot-gt), 4 envs/worker | 101.0 | 0.20 |" in out
     assert "with `agents.teacher.label_every=2 runtime.fragment_length=16`" in out
     monkeypatch.setattr(bt, "raw_env", lambda *a: pytest.fail("ran a row before refusing the bad variant"))
     with pytest.raises(ConfigError, match="label_evry"):
-        bt.main(["--methods", "--references", "none", "--configs", "configs/recommended/Complex.yaml",
-                 "--variants", "agents.teacher.label_evry=2"])
+        bt.main(
+            [
+                "--methods",
+                "--references",
+                "none",
+                "--configs",
+                "configs/recommended/Complex.yaml",
+                "--variants",
+                "agents.teacher.label_evry=2",
+            ]
+        )

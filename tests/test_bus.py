@@ -18,15 +18,24 @@ import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_codec import make_fragment  # noqa: E402  (tests/ is on sys.path under pytest)
 
 from csaot_dist.config import TransportConfig
 from csaot_dist.fragment import SCHEMA_VERSION
 from csaot_dist.transport import (
-    Bus, HandlerError, Message, TransportError, encode, fragment_message, parse_fragment, parse_weights,
-    stats_message, traj_key, weights_key, weights_message,
+    Bus,
+    HandlerError,
+    Message,
+    TransportError,
+    encode,
+    fragment_message,
+    parse_fragment,
+    parse_weights,
+    stats_message,
+    traj_key,
+    weights_key,
+    weights_message,
 )
-
-from test_codec import make_fragment  # noqa: E402  (tests/ is on sys.path under pytest)
 
 CFG = TransportConfig(max_payload_bytes=16 * 1024 * 1024)
 
@@ -136,8 +145,10 @@ def test_member_in_another_process(hub: Bus) -> None:
 
 def test_queryable_serves_late_joiner(hub: Bus, member: Bus) -> None:
     current = {"v": 3}
-    member.queryable(weights_key("detection"),
-                     lambda: weights_message("detection", current["v"], 0.9, {"w": np.full(2, float(current["v"]))}))
+    member.queryable(
+        weights_key("detection"),
+        lambda: weights_message("detection", current["v"], 0.9, {"w": np.full(2, float(current["v"]))}),
+    )
     with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as late:
         assert wait_until(lambda: late.get(weights_key("detection"), 1.0) is not None)
         current["v"] = 7
@@ -180,7 +191,10 @@ def test_liveliness_appears_and_disappears(hub: Bus) -> None:
 
 
 _bad_payloads = [
-    b"", b"not safetensors at all", b"\x00" * 7, (1 << 60).to_bytes(8, "little") + b"{}",
+    b"",
+    b"not safetensors at all",
+    b"\x00" * 7,
+    (1 << 60).to_bytes(8, "little") + b"{}",
     encode({"x": np.zeros(3, np.float32)}, {"schema": "0", "kind": "fragment"}),  # foreign schema
     encode(*weights_message("navigation", 1, 0.1, {"w": np.ones(2)})),  # wrong kind for a traj key
 ]
@@ -196,8 +210,9 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
     flipped[12] ^= 0xFF  # inside the JSON header
     bad = [*_bad_payloads, truncated, bytes(flipped), oversized]
     with raw_session(hub) as raw:
-        pub = raw.declare_publisher(f"csaot/{hub.run_id}/traj/navigation",
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = raw.declare_publisher(
+            f"csaot/{hub.run_id}/traj/navigation", congestion_control=zenoh.CongestionControl.BLOCK
+        )
         assert wait_until(lambda: pub.matching_status)
         for payload in bad:
             pub.put(valid)
@@ -210,8 +225,9 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
     # Another wire schema is told apart from damage: its sender runs another version of the package.
     from csaot_dist.transport.codec import SchemaMismatch
 
-    assert [str(e) for _, e in rejects if isinstance(e, SchemaMismatch)] == ["unsupported schema '0' (this build "
-                                                                          f"speaks {SCHEMA_VERSION!r})"]
+    assert [str(e) for _, e in rejects if isinstance(e, SchemaMismatch)] == [
+        f"unsupported schema '0' (this build speaks {SCHEMA_VERSION!r})"
+    ]
     assert all(parse_fragment(m).seq == 0 for m in got)
     hub.check()  # rejections are not handler errors
 
@@ -254,8 +270,10 @@ def test_handler_errors_are_surfaced_not_swallowed(hub: Bus, member: Bus) -> Non
 def test_two_runs_do_not_mix(hub: Bus) -> None:
     got_a: list[Message] = []
     got_b: list[Message] = []
-    with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as a, \
-            Bus("other-run", CFG, role="member", connect=hub.endpoints) as b:
+    with (
+        Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as a,
+        Bus("other-run", CFG, role="member", connect=hub.endpoints) as b,
+    ):
         a.subscribe("stats/**", got_a.append)
         b.subscribe("stats/**", got_b.append)
         pa, pb = a.publisher("stats/w"), b.publisher("stats/w")
@@ -310,8 +328,10 @@ def test_listen_endpoint_in_use_is_a_clear_error(run_id: str) -> None:
         with pytest.raises(TransportError) as info:
             Bus(run_id, CFG, role="hub", listen=[ep])
         assert time.monotonic() - t0 < 2
-    assert str(info.value) == (f"cannot listen on {ep}: address already in use (another process holds it; "
-                               "choose another port in transport.listen, or port 0 for a free one)")
+    assert str(info.value) == (
+        f"cannot listen on {ep}: address already in use (another process holds it; "
+        "choose another port in transport.listen, or port 0 for a free one)"
+    )
 
 
 def test_member_without_reachable_hub(run_id: str) -> None:
@@ -329,8 +349,10 @@ def test_user_zenoh_config_passes_through(tmp_path, run_id: str) -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     path = tmp_path / "zenoh.json5"
-    path.write_text(f'{{ listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},  // the file wins where it speaks\n'
-                    '  transport: { link: { rx: { max_message_size: 123456 } } } }')
+    path.write_text(
+        f'{{ listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},  // the file wins where it speaks\n'
+        "  transport: { link: { rx: { max_message_size: 123456 } } } }"
+    )
     cfg = TransportConfig(zenoh_config=str(path))
     with Bus(run_id, cfg, role="hub") as hub:
         assert hub.endpoints == [f"tcp/127.0.0.1:{port}"]

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import free_port
+
 from csaot_dist.config import TransportConfig, load_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -44,7 +44,9 @@ def test_kuberay_manifest_runs_csaot_train_with_the_zenoh_service():
     argv = shlex.split(job["spec"]["entrypoint"])
     assert argv[:2] == ["csaot", "train"] and argv[argv.index("--address") + 1] == "auto"
     # The entrypoint's config and overrides validate, and members connect to the router's Service.
-    cfg = load_config(REPO / argv[argv.index("--config") + 1], [argv[i + 1] for i, a in enumerate(argv) if a == "--set"])
+    cfg = load_config(
+        REPO / argv[argv.index("--config") + 1], [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    )
     service = by_kind["Service"]
     assert cfg.transport.connect == [f"tcp/{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"]
 
@@ -156,11 +158,16 @@ def test_two_node_cluster_trains_on_both_nodes_survives_losing_one_and_evaluates
     script = tmp_path / "cluster_job.py"
     script.write_text(_CLUSTER_JOB)
     # The timeout only guards against a hang: the job's own budget is in env steps.
-    proc = subprocess.run([sys.executable, str(script), str(REPO / "configs" / "smoke.yaml")], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=1200)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(REPO / "configs" / "smoke.yaml")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-6000:]
-    out = json.loads(lines[-1][len("RESULT "):])
+    out = json.loads(lines[-1][len("RESULT ") :])
     assert len(out["nodes"]) == 2
     assert sorted(set(out["placed"].values())) == out["nodes"], "rollout workers were not spread over both nodes"
     # zenoh across the nodes: the second node's worker published fragments and applied published weights.

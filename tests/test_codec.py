@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import SCHEMA_VERSION, TEACHER_DIM, Fragment
 from csaot_dist.transport.codec import (
-    CodecError, decode, encode, fragment_message, parse_fragment, parse_stats, parse_weights, stats_message,
+    CodecError,
+    decode,
+    encode,
+    fragment_message,
+    parse_fragment,
+    parse_stats,
+    parse_weights,
+    stats_message,
     weights_message,
 )
 
@@ -24,11 +31,31 @@ def make_fragment(T: int = 4, hw: tuple[int, int] = (8, 8), seed: int = 0, role:
     rng = np.random.default_rng(seed)
     f32 = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
     return Fragment(
-        role=role, worker_id="w0", seq=seed, frame=rng.integers(0, 256, (T, *hw, 3), dtype=np.uint8),
-        vec=f32(T, 3), extra=f32(T, 6), action=f32(T, 2), logprob=f32(T), logprob_pi=f32(T), value=f32(T), reward=f32(T),
-        done=np.arange(T) == T - 1, terminated=np.zeros(T, bool), start=np.arange(T) == 0,
-        h0=f32(16), c0=f32(16), bootstrap_value=f32(1), policy_version=np.full(T, 3, np.int64),
-        episode_id=np.zeros(T, np.int64), truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), teacher_labelled=np.zeros(T, np.bool_), features=f32(T, 0),
+        role=role,
+        worker_id="w0",
+        seq=seed,
+        frame=rng.integers(0, 256, (T, *hw, 3), dtype=np.uint8),
+        vec=f32(T, 3),
+        extra=f32(T, 6),
+        action=f32(T, 2),
+        logprob=f32(T),
+        logprob_pi=f32(T),
+        value=f32(T),
+        reward=f32(T),
+        done=np.arange(T) == T - 1,
+        terminated=np.zeros(T, bool),
+        start=np.arange(T) == 0,
+        h0=f32(16),
+        c0=f32(16),
+        bootstrap_value=f32(1),
+        policy_version=np.full(T, 3, np.int64),
+        episode_id=np.zeros(T, np.int64),
+        truth=f32(T, TRUTH_DIM),
+        privileged=f32(T, PRIVILEGED_DIM),
+        teacher=f32(T, TEACHER_DIM),
+        teacher_drove=np.zeros(T, np.bool_),
+        teacher_labelled=np.zeros(T, np.bool_),
+        features=f32(T, 0),
     )
 
 
@@ -38,10 +65,14 @@ def valid_payload() -> bytes:
 
 def test_round_trip_dtypes_and_shapes() -> None:
     arrays = {
-        "f32": np.arange(12, dtype=np.float32).reshape(3, 4), "f64": np.array([1.5, -2.0]),
-        "f16": np.ones((2, 2, 2), np.float16), "u8": np.arange(256, dtype=np.uint8),
-        "i64": np.array([-(2 ** 62), 2 ** 62], np.int64), "i32": np.array(-7, np.int32),  # 0-d
-        "b": np.array([True, False, True]), "empty": np.zeros((5, 0), np.float32),
+        "f32": np.arange(12, dtype=np.float32).reshape(3, 4),
+        "f64": np.array([1.5, -2.0]),
+        "f16": np.ones((2, 2, 2), np.float16),
+        "u8": np.arange(256, dtype=np.uint8),
+        "i64": np.array([-(2**62), 2**62], np.int64),
+        "i32": np.array(-7, np.int32),  # 0-d
+        "b": np.array([True, False, True]),
+        "empty": np.zeros((5, 0), np.float32),
         "strided": np.arange(20, dtype=np.float32).reshape(4, 5)[:, ::2],  # non-contiguous input
     }
     meta = {"schema": SCHEMA_VERSION, "kind": "test", "note": "ünïcode ok"}
@@ -64,11 +95,16 @@ def test_fragment_round_trip() -> None:
 
 
 def test_weights_and_stats_round_trip() -> None:
-    w = parse_weights(decode(encode(*weights_message("detection", 7, 0.25, {"l.w": np.ones((2, 3))})),
-                             max_bytes=LIMIT))
+    w = parse_weights(decode(encode(*weights_message("detection", 7, 0.25, {"l.w": np.ones((2, 3))})), max_bytes=LIMIT))
     assert (w.role, w.version, w.epsilon) == ("detection", 7, 0.25) and w.tensors["l.w"].dtype == np.float32
-    s = parse_stats(decode(encode(*stats_message("worker/1", {"el": 15, "cr": -3.5, "map": "SingleTurn"},
-                                                 {"lengths": np.array([15, 12])})), max_bytes=LIMIT))
+    s = parse_stats(
+        decode(
+            encode(
+                *stats_message("worker/1", {"el": 15, "cr": -3.5, "map": "SingleTurn"}, {"lengths": np.array([15, 12])})
+            ),
+            max_bytes=LIMIT,
+        )
+    )
     assert s.source == "worker/1" and s.values == {"el": 15, "cr": -3.5, "map": "SingleTurn"}
     assert list(s.arrays["lengths"]) == [15, 12]
 
@@ -94,29 +130,32 @@ def _tamper(header_edit) -> bytes:
     """A valid payload whose JSON header was edited (length prefix recomputed)."""
     p = valid_payload()
     n = int.from_bytes(p[:8], "little")
-    header = json.loads(p[8:8 + n])
+    header = json.loads(p[8 : 8 + n])
     header_edit(header)
     h = json.dumps(header).encode()
-    return len(h).to_bytes(8, "little") + h + p[8 + n:]
+    return len(h).to_bytes(8, "little") + h + p[8 + n :]
 
 
-@pytest.mark.parametrize("payload, match", [
-    (b"", "truncated"),
-    (b"\xff" * 8 + b"{}", "truncated: header claims"),
-    (_framed(b"[]"), "JSON object"),
-    (_framed(b"{\xff}"), "not valid JSON"),
-    (_framed(b"{}"), "no metadata"),
-    (encode({}, {"schema": "99", "kind": "fragment"}), "unsupported schema '99'"),
-    (_tamper(lambda h: h["__metadata__"].pop("kind")), "lacks \\['kind'\\]"),
-    (_tamper(lambda h: h["action"].update(dtype="BF16")), "dtype 'BF16' not allowed"),
-    (_tamper(lambda h: h["action"].update(dtype="O")), "dtype 'O' not allowed"),
-    (_tamper(lambda h: h["action"].update(data_offsets=[0, 10 ** 12])), "outside"),
-    (_tamper(lambda h: h["action"].update(shape=[-1])), "non-negative"),
-    (_tamper(lambda h: h["action"].update(shape=[4, 3])), "do not hold"),
-    (_tamper(lambda h: h["__metadata__"].update(seq=5)), "must be strings"),
-    (_framed(b"[" * 100_000), "not valid JSON"),  # RecursionError inside json
-    (_framed(b'{"__metadata__":{},"__metadata__":1}'), "duplicate keys"),
-])
+@pytest.mark.parametrize(
+    "payload, match",
+    [
+        (b"", "truncated"),
+        (b"\xff" * 8 + b"{}", "truncated: header claims"),
+        (_framed(b"[]"), "JSON object"),
+        (_framed(b"{\xff}"), "not valid JSON"),
+        (_framed(b"{}"), "no metadata"),
+        (encode({}, {"schema": "99", "kind": "fragment"}), "unsupported schema '99'"),
+        (_tamper(lambda h: h["__metadata__"].pop("kind")), "lacks \\['kind'\\]"),
+        (_tamper(lambda h: h["action"].update(dtype="BF16")), "dtype 'BF16' not allowed"),
+        (_tamper(lambda h: h["action"].update(dtype="O")), "dtype 'O' not allowed"),
+        (_tamper(lambda h: h["action"].update(data_offsets=[0, 10**12])), "outside"),
+        (_tamper(lambda h: h["action"].update(shape=[-1])), "non-negative"),
+        (_tamper(lambda h: h["action"].update(shape=[4, 3])), "do not hold"),
+        (_tamper(lambda h: h["__metadata__"].update(seq=5)), "must be strings"),
+        (_framed(b"[" * 100_000), "not valid JSON"),  # RecursionError inside json
+        (_framed(b'{"__metadata__":{},"__metadata__":1}'), "duplicate keys"),
+    ],
+)
 def test_malformed_rejected_with_clear_message(payload: bytes, match: str) -> None:
     with pytest.raises(CodecError, match=match):
         decode(payload, max_bytes=LIMIT)
@@ -183,8 +222,11 @@ def test_random_bytes_behind_plausible_length(body: bytes) -> None:
     _decode_all_ways(len(body).to_bytes(8, "little") + body + b"\x00" * 16)
 
 
-_VALID = [valid_payload(), encode(*weights_message("r", 2, 0.1, {"a": np.ones((2, 2)), "b": np.zeros(3)})),
-          encode(*stats_message("w/1", {"el": 3}, {"x": np.arange(3)}))]
+_VALID = [
+    valid_payload(),
+    encode(*weights_message("r", 2, 0.1, {"a": np.ones((2, 2)), "b": np.zeros(3)})),
+    encode(*stats_message("w/1", {"el": 3}, {"x": np.arange(3)})),
+]
 
 
 @FAST
@@ -235,12 +277,18 @@ def encode_unchecked(arrays: dict[str, np.ndarray], meta: dict[str, str]) -> byt
     return safetensors.numpy.save(arrays, metadata=meta)
 
 
-_json = st.recursive(st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=6),
-                     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3),
-                     max_leaves=12)
-_entry = st.fixed_dictionaries({"dtype": st.sampled_from(["F32", "U8", "BOOL", "I64", "BF16", "O", 3]),
-                                "shape": st.lists(st.integers(-2, 2**40), max_size=3) | _json,
-                                "data_offsets": st.lists(st.integers(-2, 2**40), max_size=3) | _json})
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=6),
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3),
+    max_leaves=12,
+)
+_entry = st.fixed_dictionaries(
+    {
+        "dtype": st.sampled_from(["F32", "U8", "BOOL", "I64", "BF16", "O", 3]),
+        "shape": st.lists(st.integers(-2, 2**40), max_size=3) | _json,
+        "data_offsets": st.lists(st.integers(-2, 2**40), max_size=3) | _json,
+    }
+)
 
 
 @FAST

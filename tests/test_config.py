@@ -65,10 +65,12 @@ def test_extends_merges_the_base_under_the_file(tmp_path):
     (tmp_path / "base" / "base.yaml").write_text(
         "env: {map: Complex, frame_size: [64, 64], randomize: {target_speed: 0.2, start_along: 2.0}}\n"
         "agents: {method: csaot-gt, encoder: {kind: pretrained, weights_path: ../weights/b.safetensors, freeze: true}}\n"
-        "ppo: {learning_rate: 0.001, epochs: 3}\n")
+        "ppo: {learning_rate: 0.001, epochs: 3}\n"
+    )
     child = tmp_path / "child.yaml"
-    child.write_text("extends: base/base.yaml\nenv: {frame_size: [32, 32], randomize: {target_speed: 0.3}}\n"
-                     "ppo: {epochs: 5}\n")
+    child.write_text(
+        "extends: base/base.yaml\nenv: {frame_size: [32, 32], randomize: {target_speed: 0.3}}\nppo: {epochs: 5}\n"
+    )
     cfg = load_config(child, ["ppo.learning_rate=0.002"])
     assert cfg.env.map == "Complex" and cfg.env.frame_size == (32, 32)
     assert cfg.env.randomize.target_speed == 0.3 and cfg.env.randomize.start_along == 2.0
@@ -102,8 +104,11 @@ def test_shipped_configs_load(name):
 _CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
-@pytest.mark.parametrize("path", sorted([*(_CONFIGS / "recommended").glob("*.yaml"), *(_CONFIGS / "studies").glob("*.yaml")]),
-                         ids=lambda p: f"{p.parent.name}/{p.stem}")
+@pytest.mark.parametrize(
+    "path",
+    sorted([*(_CONFIGS / "recommended").glob("*.yaml"), *(_CONFIGS / "studies").glob("*.yaml")]),
+    ids=lambda p: f"{p.parent.name}/{p.stem}",
+)
 def test_every_recommended_and_study_config_loads(path):
     cfg = load_config(path)
     if cfg.agents.encoder.weights_path is not None:  # a shipped encoder, resolved against the YAML's folder
@@ -113,7 +118,9 @@ def test_every_recommended_and_study_config_loads(path):
 def test_teacher_smoothing_is_for_the_corner_teacher():
     with pytest.raises(ConfigError, match="agents.teacher.smooth > 0 needs agents.teacher.kind=corner"):
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "smooth": 1.0}}})
-    cfg = config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "kind": "corner", "smooth": 1.0}}})
+    cfg = config_from_dict(
+        {"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "kind": "corner", "smooth": 1.0}}}
+    )
     assert cfg.agents.teacher.smooth == 1.0
     with pytest.raises(ConfigError, match="agents.teacher.accel_smooth > 0 needs agents.teacher.kind=corner"):
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "accel_smooth": 3.0}}})

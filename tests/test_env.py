@@ -113,8 +113,7 @@ def test_standing_still_loses_the_target_and_the_patience_ends_the_episode():
 
 def test_the_cr_threshold_still_ends_an_episode():
     # Without a lost patience, a stand-still tracker pays -3 (R_move) - 1 (R_nav) - 20 (R_lost) a step.
-    env = TrackingEnv(with_tracker(load_map("SingleTurn"), speed=0.0),
-                      reward={"lost": -20.0, "lost_patience": 0})
+    env = TrackingEnv(with_tracker(load_map("SingleTurn"), speed=0.0), reward={"lost": -20.0, "lost_patience": 0})
     env.reset(seed=0)
     while True:
         _, _, terminated, truncated, info = env.step([0.0, 0.0])
@@ -173,7 +172,7 @@ def test_same_seed_same_actions_same_trajectory():
         obs, info = env.reset(seed=seed)
         out = [obs["frame"].copy(), info["tracker_pose"]]
         for _ in range(6):
-            obs, reward, *_ , info = env.step(rng.uniform(-0.5, 0.5, 2))
+            obs, reward, *_, info = env.step(rng.uniform(-0.5, 0.5, 2))
             out += [obs["frame"].copy(), obs["speed"], reward, info["tracker_pose"], info["target_pose"]]
         return out
 
@@ -255,10 +254,16 @@ def test_randomize_off_is_todays_reset_exactly():
     assert env.np_random.bit_generator.state == rng.bit_generator.state
     x, y, yaw = env.map_spec.tracker.start
     np.testing.assert_allclose(info["tracker_pose"], [x + dx, y + dy, yaw + dyaw], atol=1e-5)
-    assert info["episode_params"] == {"start_jitter": [dx, dy, dyaw], "target_speed_scale": 1.0,
-                                      "target_speed": env.map_spec.target.speed, "start_along": 0.0,
-                                      "start_across": 0.0, "obstacle_phase": [0.0] * 3, "route_start": None,
-                                      "encounter": None}
+    assert info["episode_params"] == {
+        "start_jitter": [dx, dy, dyaw],
+        "target_speed_scale": 1.0,
+        "target_speed": env.map_spec.target.speed,
+        "start_along": 0.0,
+        "start_across": 0.0,
+        "obstacle_phase": [0.0] * 3,
+        "route_start": None,
+        "encounter": None,
+    }
     assert env.world.driver.cruise == env.map_spec.target.speed
     for o, spec in zip(env.world.dynamic, env.map_spec.dynamic_obstacles, strict=True):
         pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=env.world.client)
@@ -282,8 +287,10 @@ def test_randomize_draws_are_seeded_bounded_and_applied():
         x, y, yaw = spec.tracker.start
         dx, dy, _ = ep["start_jitter"]
         c, s = np.cos(yaw), np.sin(yaw)
-        want = (x + dx + ep["start_along"] * c - ep["start_across"] * s,
-                y + dy + ep["start_along"] * s + ep["start_across"] * c)
+        want = (
+            x + dx + ep["start_along"] * c - ep["start_across"] * s,
+            y + dy + ep["start_along"] * s + ep["start_across"] * c,
+        )
         np.testing.assert_allclose(info["tracker_pose"][:2], want, atol=1e-4)
         assert info["target_distance"] >= MIN_START_GAP - 1e-6 and not info["collision"]
         for o, d in zip(env.world.dynamic, ep["obstacle_phase"], strict=True):
@@ -310,8 +317,9 @@ def test_randomize_options_are_independent_and_the_start_gap_is_clamped():
     a.close()
     b.close()
     # A shift along the heading that would put the tracker on the target stops MIN_START_GAP behind it.
-    env = TrackingEnv("SingleTurn", frame_size=(8, 8), start_jitter=0.0,
-                      randomize=EpisodeRandomization(start_along=5.0))
+    env = TrackingEnv(
+        "SingleTurn", frame_size=(8, 8), start_jitter=0.0, randomize=EpisodeRandomization(start_along=5.0)
+    )
     alongs = []
     for seed in range(20):
         _, info = env.reset(seed=seed)
@@ -334,8 +342,12 @@ def test_route_start_places_a_chase_along_the_route_seeded():
     it facing it (the target in the first frame), never inside anything; the same seed, the same start."""
     from csaot_dist.config import RouteStart
 
-    env = TrackingEnv("SimpleLoop", frame_size=(32, 32), start_jitter=0.0,
-                      route_start=RouteStart(probability=1.0, max_fraction=0.9, gap=6.0))
+    env = TrackingEnv(
+        "SimpleLoop",
+        frame_size=(32, 32),
+        start_jitter=0.0,
+        route_start=RouteStart(probability=1.0, max_fraction=0.9, gap=6.0),
+    )
     route = env.world.driver.route
     starts = []
     for seed in range(10):
@@ -361,8 +373,12 @@ def test_route_start_places_a_chase_along_the_route_seeded():
 def test_route_start_share_and_open_route_start():
     from csaot_dist.config import RouteStart
 
-    env = TrackingEnv("SingleTurn", frame_size=(16, 16), start_jitter=0.0,
-                      route_start=RouteStart(probability=0.5, max_fraction=0.5, gap=8.0))
+    env = TrackingEnv(
+        "SingleTurn",
+        frame_size=(16, 16),
+        start_jitter=0.0,
+        route_start=RouteStart(probability=0.5, max_fraction=0.5, gap=8.0),
+    )
     draws = [env.reset(seed=seed)[1]["episode_params"]["route_start"] for seed in range(40)]
     mid = [d for d in draws if d is not None]
     assert 10 <= len(mid) <= 30  # about half the episodes start along the route
@@ -373,8 +389,9 @@ def test_route_start_share_and_open_route_start():
         if s is not None and s < 8.0:
             x0, y0 = env.world.driver.route.points[0]
             h = env.world.driver.route.heading_at(0.0)
-            np.testing.assert_allclose(info["tracker_pose"][:2], [x0 + (s - 8.0) * np.cos(h), y0 + (s - 8.0) * np.sin(h)],
-                                       atol=1e-4)
+            np.testing.assert_allclose(
+                info["tracker_pose"][:2], [x0 + (s - 8.0) * np.cos(h), y0 + (s - 8.0) * np.sin(h)], atol=1e-4
+            )
             break
     else:
         pytest.fail("no route start within the gap of the start in 40 seeds")
@@ -387,7 +404,10 @@ def test_crossings_by_hand():
     route = Polyline([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], loop=False)  # 10 m east, then 10 m north
     beat = Polyline([[4.0, -2.0], [4.0, 2.0]], loop=True)  # 4 m north across it at x = 4, and back
     # Out at 2 m along the beat (northbound), back at 4 + 2 = 6 m (southbound); both at 4 m along the route.
-    assert crossings(route, beat) == [(pytest.approx(4.0), pytest.approx(2.0)), (pytest.approx(4.0), pytest.approx(6.0))]
+    assert crossings(route, beat) == [
+        (pytest.approx(4.0), pytest.approx(2.0)),
+        (pytest.approx(4.0), pytest.approx(6.0)),
+    ]
     diagonal = Polyline([[12.0, 5.0], [8.0, 9.0]], loop=False)  # crosses the northbound leg at (10, 7)
     assert crossings(route, diagonal) == [(pytest.approx(17.0), pytest.approx(2.0 * 2**0.5))]
     assert crossings(route, Polyline([[0.0, 1.0], [9.0, 1.0]], loop=False)) == []  # parallel, apart
@@ -413,8 +433,9 @@ def test_encounter_starts_meet_a_crossing_obstacle():
         i, beat = e["obstacle"], w.dynamic[e["obstacle"]].route
         # After ``lead`` seconds the mover is ``offset`` metres along its beat from one of its crossings.
         there = beat.wrap(e["phase"] + w.dynamic[i].speed * e["lead"] - e["offset"])
-        assert any(c[:2] == (i, e["crossing"]) and np.allclose(beat.point_at(there), beat.point_at(c[2]))
-                   for c in w._crossings)
+        assert any(
+            c[:2] == (i, e["crossing"]) and np.allclose(beat.point_at(there), beat.point_at(c[2])) for c in w._crossings
+        )
         assert p_["route_start"] == pytest.approx(e["crossing"] - p_["target_speed"] * e["lead"] + rs.gap)
         assert p_["obstacle_phase"][i] == e["phase"] and w.dynamic[i].distance == e["phase"]
         _, again = env.reset(seed=seed)
@@ -435,8 +456,12 @@ def test_encounter_starts_leave_maps_without_crossings_and_other_configs_unchang
 
     for name in ("SimpleLoop", "Complex"):
         plain = TrackingEnv(name, frame_size=(16, 16), randomize=EVAL_RANDOM, route_start=RouteStart(probability=0.5))
-        meet = TrackingEnv(name, frame_size=(16, 16), randomize=EVAL_RANDOM,
-                           route_start=RouteStart(probability=0.5, encounter=0.0 if name == "Complex" else 1.0))
+        meet = TrackingEnv(
+            name,
+            frame_size=(16, 16),
+            randomize=EVAL_RANDOM,
+            route_start=RouteStart(probability=0.5, encounter=0.0 if name == "Complex" else 1.0),
+        )
         for seed in range(6):
             a, b = plain.reset(seed=seed)[1]["episode_params"], meet.reset(seed=seed)[1]["episode_params"]
             assert a == b and a["encounter"] is None, (name, seed)
@@ -498,8 +523,12 @@ def test_info_says_which_moving_obstacles_the_frame_shows():
         x, y, yaw = info["tracker_pose"]
         mover = w.dynamic[0]
         for k, o in enumerate(w.dynamic):  # every mover far behind the tracker; then mover 0 8 m ahead, 3 m left
-            p.resetBasePositionAndOrientation(o.body, [x - 60 * np.cos(yaw) + 5 * k, y - 60 * np.sin(yaw), o.z], [0, 0, 0, 1],
-                                              physicsClientId=w.client)
+            p.resetBasePositionAndOrientation(
+                o.body,
+                [x - 60 * np.cos(yaw) + 5 * k, y - 60 * np.sin(yaw), o.z],
+                [0, 0, 0, 1],
+                physicsClientId=w.client,
+            )
         hidden = w._sense(False)
         assert not any(hidden.dynamic_in_view) and hidden.dynamic_bbox is None
         ahead = [x + 8 * np.cos(yaw) - 3 * np.sin(yaw), y + 8 * np.sin(yaw) + 3 * np.cos(yaw), mover.z]
@@ -527,7 +556,7 @@ def test_lidar_observation_is_the_scan_the_obstacle_distance_comes_from():
     assert scan[0] * 20.0 == pytest.approx(info["target_distance"] - 1.8, abs=0.05)
     assert scan[6] == 1.0 and scan[12] == 1.0
     for _ in range(3):
-        obs, *_ , info = env.step(np.zeros(2, np.float32))
+        obs, *_, info = env.step(np.zeros(2, np.float32))
         assert obs["lidar"].min() * 20.0 == pytest.approx(info["obstacle_distance"], abs=1e-4)
     env.close()
 
@@ -537,8 +566,12 @@ def test_lidar_rate_is_the_scans_change_since_the_last_step():
     scan itself unchanged by it (an encounter start, so that a mover crosses the rays); needs the observed scan."""
     from csaot_dist.config import RouteStart
 
-    kw = dict(frame_size=(16, 16), start_jitter=0.0, lidar_observation=True,
-              route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(3.0, 3.0)))
+    kw = dict(
+        frame_size=(16, 16),
+        start_jitter=0.0,
+        lidar_observation=True,
+        route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(3.0, 3.0)),
+    )
     env, plain = TrackingEnv("Complex", lidar_rate=True, **kw), TrackingEnv("Complex", **kw)
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=3)
@@ -570,8 +603,12 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     from csaot_dist.config import RouteStart
     from csaot_dist.env.scripted import CornerFollower
 
-    env = TrackingEnv("Complex", frame_size=(16, 16), start_jitter=0.0,
-                      route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0)))
+    env = TrackingEnv(
+        "Complex",
+        frame_size=(16, 16),
+        start_jitter=0.0,
+        route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0)),
+    )
     closest: dict[float, list[float]] = {0.6: [], 1.2: []}
     for seed in range(6):
         for clearance, out in closest.items():

@@ -22,7 +22,9 @@ EPISODES = sorted({k.rsplit("|", 1)[0] for k in REC.files})
 def _recorder():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("rec", Path(__file__).parents[1] / "scripts" / "record_env_reference.py")
+    spec = importlib.util.spec_from_file_location(
+        "rec", Path(__file__).parents[1] / "scripts" / "record_env_reference.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -33,10 +35,13 @@ RECORDER = _recorder()
 
 def _replay(key: str, physics: str) -> dict[str, np.ndarray]:
     map_ref, case, seed = key.split("|")
-    env = gym.make("csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), physics=physics, **RECORDER.case_options(case))
+    env = gym.make(
+        "csaot/Tracking-v0", map=map_ref, frame_size=(64, 64), physics=physics, **RECORDER.case_options(case)
+    )
     env.reset(seed=int(seed))
-    out: dict[str, list] = {k: [] for k in ("tracker", "target", "speed", "collision", "visible", "bbox", "lidar",
-                                            "done", "frame_sha")}
+    out: dict[str, list] = {
+        k: [] for k in ("tracker", "target", "speed", "collision", "visible", "bbox", "lidar", "done", "frame_sha")
+    }
     for a in REC[f"{key}|action"]:
         obs, _, term, trunc, info = env.step(a)
         for k, v in RECORDER.observed(obs, info).items():

@@ -30,8 +30,10 @@ def trained(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)  # MLflow's default artifact root (./mlruns) lands here
         mp.setenv("MLFLOW_TRACKING_URI", uri)
-        cfg = load_config(REPO / "configs" / "smoke.yaml", [
-            "runtime.mode=serial", "runtime.budget.env_steps=300", f"runtime.checkpoint_dir={root / 'ckpt'}"])
+        cfg = load_config(
+            REPO / "configs" / "smoke.yaml",
+            ["runtime.mode=serial", "runtime.budget.env_steps=300", f"runtime.checkpoint_dir={root / 'ckpt'}"],
+        )
         result = train(cfg, show_progress=False)
         yield uri, result
 
@@ -51,10 +53,15 @@ def test_eval_logs_nested_run_with_metrics_tables_and_figure(trained, ray_sessio
     m = run.data.metrics
     for name in MAPS:
         s = ev.summaries[name]
-        for key, value in (("episode_length_mean", s.el_mean), ("episode_length_std", s.el_std),
-                           ("cumulative_reward_mean", s.cr_mean), ("cumulative_reward_std", s.cr_std),
-                           ("success_rate", s.success_rate), ("collision_rate", s.collision_rate),
-                           ("detection_iou_mean", s.iou_mean)):
+        for key, value in (
+            ("episode_length_mean", s.el_mean),
+            ("episode_length_std", s.el_std),
+            ("cumulative_reward_mean", s.cr_mean),
+            ("cumulative_reward_std", s.cr_std),
+            ("success_rate", s.success_rate),
+            ("collision_rate", s.collision_rate),
+            ("detection_iou_mean", s.iou_mean),
+        ):
             assert m[f"eval/{name}/{key}"] == pytest.approx(value), key
         lengths = [e.length for e in ev.episodes if e.map == name]
         assert len(lengths) == 2 and all(1 <= n <= s.max_length for n in lengths)
@@ -62,7 +69,9 @@ def test_eval_logs_nested_run_with_metrics_tables_and_figure(trained, ray_sessio
 
     rows = list(csv.DictReader(io.StringIO(_text(client, ev.run_id, "eval/summary.csv", tmp_path))))
     assert [r["map"] for r in rows] == MAPS
-    assert {"el_mean", "el_std", "cr_mean", "cr_std", "success_rate", "collision_rate", "detection_iou_mean"} <= set(rows[0])
+    assert {"el_mean", "el_std", "cr_mean", "cr_std", "success_rate", "collision_rate", "detection_iou_mean"} <= set(
+        rows[0]
+    )
     assert float(rows[0]["el_mean"]) == pytest.approx(ev.summaries["SingleTurn"].el_mean, abs=1e-4)
     md = _text(client, ev.run_id, "eval/summary.md", tmp_path).strip().splitlines()
     table = [line for line in md if line.startswith("|")]
@@ -83,8 +92,9 @@ def test_eval_logs_nested_run_with_metrics_tables_and_figure(trained, ray_sessio
 def test_eval_from_a_checkpoint_directory(trained, ray_session):
     uri, result = trained
     ckpt_dir = Path(result.checkpoints["navigation"]).parent
-    ev = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, checkpoint=ckpt_dir,
-                      show_progress=False)
+    ev = evaluate_run(
+        result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, checkpoint=ckpt_dir, show_progress=False
+    )
     assert MlflowClient(uri).get_run(ev.run_id).data.params["eval.checkpoint"] == str(ckpt_dir)
     assert ev.summaries["SingleTurn"].episodes == 1
 
@@ -115,8 +125,10 @@ def test_cli_eval_fails_with_exit_code_and_message(trained):
 def test_episodes_csv_round_trip():
     from csaot_dist.evaluate.tables import EpisodeResult, episodes_csv, episodes_from_csv
 
-    eps = [EpisodeResult("SingleTurn", 3, 15, -12.5, 15, False, 0.4375),
-           EpisodeResult("Complex", 4, 7, -48.25, 80, True, None)]
+    eps = [
+        EpisodeResult("SingleTurn", 3, 15, -12.5, 15, False, 0.4375),
+        EpisodeResult("Complex", 4, 7, -48.25, 80, True, None),
+    ]
     assert episodes_from_csv(episodes_csv(eps)) == eps
 
 
@@ -131,8 +143,15 @@ def test_eval_seeds_never_collide_with_training_reset_seeds():
     from csaot_dist.evaluate.evaluate import EVAL_SEED_BASE
 
     resets = 7919 * np.arange(10_000, dtype=np.int64)
-    train = np.concatenate([seed + 1000 * (w + 1) + 104729 * slot + resets + rebuild
-                            for seed in range(10) for w in range(8) for slot in range(4) for rebuild in (0, 1)])
+    train = np.concatenate(
+        [
+            seed + 1000 * (w + 1) + 104729 * slot + resets + rebuild
+            for seed in range(10)
+            for w in range(8)
+            for slot in range(4)
+            for rebuild in (0, 1)
+        ]
+    )
     evals = np.array([episode_seed(s, i) for s in range(10) for i in range(1000)], dtype=np.uint64)
     assert len(set(evals.tolist())) == evals.size  # distinct per (seed, index)
     assert evals.min() >= EVAL_SEED_BASE > train.max()  # disjoint by construction ...
@@ -148,11 +167,13 @@ def test_eval_randomizes_by_default_and_blind_is_its_own_tagged_run(trained, ray
     assert run.data.tags["blind"] == "false" and run.data.tags["eval.randomized"] == "true"
     assert run.data.params["eval.randomize.target_speed"] == "0.2"
     assert run.data.params["eval.randomize.obstacle_phase"] == "True"
-    plain = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False,
-                         randomize=False)
+    plain = evaluate_run(
+        result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False, randomize=False
+    )
     assert client.get_run(plain.run_id).data.params["eval.randomize.start_along"] == "0.0"
-    blind = evaluate_run(result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False,
-                         blind=True)
+    blind = evaluate_run(
+        result.run_id, maps=["SingleTurn"], episodes=1, seed=5, uri=uri, show_progress=False, blind=True
+    )
     b = client.get_run(blind.run_id)
     assert b.data.tags["blind"] == "true" and b.data.tags["mlflow.parentRunId"] == result.run_id
     assert b.data.params["eval.blind"] == "True" and b.info.run_name.startswith("eval-blind-")

@@ -13,9 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
-from mlflow import MlflowClient
-
 from conftest import csaot_actors_alive, metric_steps
+from mlflow import MlflowClient
 
 from csaot_dist.config import load_config
 
@@ -59,8 +58,16 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
 
     # One env per worker: the kills are timed against a budget sampled at that pace. The budget leaves room
     # after the last kill for its restart to be noticed before the end (with 1,600 one suite run ended first).
-    cfg = load_config(SMOKE, ["runtime.envs_per_worker=1", "runtime.budget.env_steps=2400", "runtime.checkpoint_every=2",
-                              "tracking.experiment=faults", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"])
+    cfg = load_config(
+        SMOKE,
+        [
+            "runtime.envs_per_worker=1",
+            "runtime.budget.env_steps=2400",
+            "runtime.checkpoint_every=2",
+            "tracking.experiment=faults",
+            f"runtime.checkpoint_dir={tmp_path / 'ckpt'}",
+        ],
+    )
     out: dict = {}
     t = threading.Thread(target=lambda: out.setdefault("result", train(cfg, show_progress=False)), daemon=True)
     t.start()
@@ -68,7 +75,9 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     run_id = _find_run(client, "faults").info.run_id
 
     def actor(suffix: str):
-        (name,) = [a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)]
+        (name,) = [
+            a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)
+        ]
         return ray.get_actor(name)
 
     _wait_metric(client, run_id, "perf/env_steps", 200)
@@ -112,9 +121,24 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     base = [sys.executable, "-m", "csaot_dist.cli", "train", "--address", address, "--no-progress"]
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_store}
     first = subprocess.Popen(
-        base + ["--config", str(SMOKE), "--set", "runtime.budget.env_steps=1000", "--set", "runtime.checkpoint_every=1",
-                "--set", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}"],
-        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        base
+        + [
+            "--config",
+            str(SMOKE),
+            "--set",
+            "runtime.budget.env_steps=1000",
+            "--set",
+            "runtime.checkpoint_every=1",
+            "--set",
+            f"runtime.checkpoint_dir={tmp_path / 'ckpt'}",
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         client = MlflowClient(mlflow_store)
         run_id = _find_run(client, "smoke").info.run_id
@@ -131,8 +155,9 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     import torch
 
     v_ckpt = torch.load(ckpt, weights_only=True)["version"]
-    second = subprocess.run(base + ["--resume", run_id], cwd=tmp_path, env=env, capture_output=True, text=True,
-                            timeout=400)
+    second = subprocess.run(
+        base + ["--resume", run_id], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400
+    )
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-6000:]
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED"

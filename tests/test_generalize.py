@@ -36,17 +36,29 @@ def test_gt_methods_keep_the_base_configs_encoder_and_get_their_own_difference_t
     base = REPO / "configs" / "recommended" / "SingleTurn.yaml"
     g = load_generalization_config(SHIPPED, [f"base_config={base}", "methods=[csaot-gt, single-gt]"])
     gt = cell_config(g, "csaot-gt", "SimpleLoop", 0, 1.0, None).agents
-    assert (gt.method, gt.first_layer, gt.critic.privileged, gt.encoder.kind) == ("csaot-gt", "supervised", True,
-                                                                                  "pretrained")
+    assert (gt.method, gt.first_layer, gt.critic.privileged, gt.encoder.kind) == (
+        "csaot-gt",
+        "supervised",
+        True,
+        "pretrained",
+    )
     single = cell_config(g, "single-gt", "SimpleLoop", 0, 1.0, None).agents
     assert (single.method, single.first_layer, single.critic.privileged, single.use_mop) == (
-        "single-gt", "ppo", True, False)
+        "single-gt",
+        "ppo",
+        True,
+        False,
+    )
 
     def ep(length: int) -> EpisodeResult:
-        return EpisodeResult(map="SingleTurn", seed=0, length=length, cumulative_reward=-1.0, max_length=15,
-                             collision=False)
+        return EpisodeResult(
+            map="SingleTurn", seed=0, length=length, cumulative_reward=-1.0, max_length=15, collision=False
+        )
 
-    cells = [Cell("csaot-gt", "SingleTurn", 0, "a", "b", [ep(15)]), Cell("single-gt", "SingleTurn", 0, "c", "d", [ep(11)])]
+    cells = [
+        Cell("csaot-gt", "SingleTurn", 0, "a", "b", [ep(15)]),
+        Cell("single-gt", "SingleTurn", 0, "c", "d", [ep(11)]),
+    ]
     tables = build_tables(cells, ["csaot-gt", "single-gt"], ["SingleTurn"], ["SingleTurn"])
     assert "el_diff" not in tables and "CSAOT-gt − SingleAgent-gt" in tables["el_diff_gt"].title
     assert tables["el_diff_gt"].mean[0, 0] == pytest.approx(4.0)
@@ -72,10 +84,20 @@ def test_budget_scaling_and_config_errors(tmp_path):
 
 
 def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp_path):
-    g = load_generalization_config(SHIPPED, [
-        "base_config=smoke.yaml", "train_maps=[SingleTurn, SimpleLoop]", "test_maps=[SingleTurn]", "seeds=[0]", "eval.episodes=1",
-        "procedural.count=1", "procedural.difficulty=0.2", "budget.env_steps=20000",
-        f"overrides=[runtime.mode=serial, 'runtime.checkpoint_dir={tmp_path / 'ckpt'}']"])
+    g = load_generalization_config(
+        SHIPPED,
+        [
+            "base_config=smoke.yaml",
+            "train_maps=[SingleTurn, SimpleLoop]",
+            "test_maps=[SingleTurn]",
+            "seeds=[0]",
+            "eval.episodes=1",
+            "procedural.count=1",
+            "procedural.difficulty=0.2",
+            "budget.env_steps=20000",
+            f"overrides=[runtime.mode=serial, 'runtime.checkpoint_dir={tmp_path / 'ckpt'}']",
+        ],
+    )
     result = generalize(g, budget_scale=0.01, show_progress=False)  # 200 env steps per cell
 
     client = MlflowClient(mlflow_store)
@@ -86,8 +108,13 @@ def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp
     for key in ("el_csaot", "el_single", "cr_csaot", "cr_single", "el_diff", "cr_diff"):
         t = result.tables[key]
         assert t.rows == ["SingleTurn", "SimpleLoop"] and t.cols == test_maps and t.filled(), key
-        rows = list(csv.DictReader(io.StringIO(
-            Path(client.download_artifacts(result.run_id, f"tables/{key}.csv", str(tmp_path))).read_text())))
+        rows = list(
+            csv.DictReader(
+                io.StringIO(
+                    Path(client.download_artifacts(result.run_id, f"tables/{key}.csv", str(tmp_path))).read_text()
+                )
+            )
+        )
         assert [r["train map"] for r in rows] == t.rows
         assert all(r[f"{c}_mean"] and r[f"{c}_std"] for r in rows for c in test_maps)
         md = Path(client.download_artifacts(result.run_id, f"tables/{key}.md", str(tmp_path))).read_text()
@@ -104,17 +131,27 @@ def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp
         assert train_run.data.params["runtime.budget.env_steps"] == "200"
         assert client.get_run(cell.eval_run_id).data.tags["mlflow.parentRunId"] == cell.train_run_id
     assert [a.path for a in client.list_artifacts(result.run_id, "maps")] == ["maps/Procedural0.yaml"]
-    cells = list(csv.DictReader(io.StringIO(
-        Path(client.download_artifacts(result.run_id, "tables/cells.csv", str(tmp_path))).read_text())))
+    cells = list(
+        csv.DictReader(
+            io.StringIO(Path(client.download_artifacts(result.run_id, "tables/cells.csv", str(tmp_path))).read_text())
+        )
+    )
     assert len(cells) == 4 * len(test_maps)
     # The paper-format table: one row per (train = test map) × method, with the paper's numbers beside.
     paper = Path(client.download_artifacts(result.run_id, "tables/paper_format.md", str(tmp_path))).read_text()
     rows = [line for line in paper.splitlines() if line.startswith("| SingleTurn")]
     assert len(rows) == 2 and "15 ± 0" in rows[0] and "-25.46 ± 3.04" in rows[0]
-    curves = list(csv.DictReader(io.StringIO(
-        Path(client.download_artifacts(result.run_id, "tables/learning_curves.csv", str(tmp_path))).read_text())))
+    curves = list(
+        csv.DictReader(
+            io.StringIO(
+                Path(client.download_artifacts(result.run_id, "tables/learning_curves.csv", str(tmp_path))).read_text()
+            )
+        )
+    )
     assert {(r["method"], r["train_map"]) for r in curves} >= {("CSAOT", "SingleTurn"), ("SingleAgent", "SimpleLoop")}
-    assert Path(client.download_artifacts(result.run_id, "figures/learning_curves.png", str(tmp_path))).stat().st_size > 0
+    assert (
+        Path(client.download_artifacts(result.run_id, "figures/learning_curves.png", str(tmp_path))).stat().st_size > 0
+    )
 
 
 def test_binned_mean_and_seed_curves():
@@ -124,8 +161,9 @@ def test_binned_mean_and_seed_curves():
     got = binned_mean([(0, 1.0), (5, 3.0), (10, 5.0), (30, 7.0), (31, 100.0)], edges)
     np.testing.assert_allclose(got, [2.0, 5.0, 7.0])  # 31 is outside; 30 falls in the closed last bin
     assert np.isnan(binned_mean([(1, 1.0)], edges)[1])
-    fig = seed_curves({("CSAOT", "SingleTurn"): [[(0, 5.0), (100, 9.0)], [(0, 7.0), (100, 11.0)]]},
-                      {"SingleTurn": 15}, bins=2)
+    fig = seed_curves(
+        {("CSAOT", "SingleTurn"): [[(0, 5.0), (100, 9.0)], [(0, 7.0), (100, 11.0)]]}, {"SingleTurn": 15}, bins=2
+    )
     line = fig.axes[0].lines[0]
     np.testing.assert_allclose(line.get_ydata(), [6.0, 10.0])  # mean over the two seeds per bin
 
@@ -140,7 +178,11 @@ def test_method_overrides_mean_what_the_cells_mean():
         scripted = load_config(REPO / "configs" / "smoke.yaml", method_overrides(method)).agents
         fields = ("method", "use_mop", "task_rewards", "first_layer", "critic")
         assert [getattr(scripted, f) for f in fields] == [getattr(cell, f) for f in fields]
-    assert method_overrides("csaot-gt") == ["agents.method=csaot-gt", "agents.first_layer=supervised",
-                                            "agents.critic.separate=true", "agents.critic.privileged=true"]
+    assert method_overrides("csaot-gt") == [
+        "agents.method=csaot-gt",
+        "agents.first_layer=supervised",
+        "agents.critic.separate=true",
+        "agents.critic.privileged=true",
+    ]
     with pytest.raises(ConfigError, match="unknown method 'pilot'"):
         method_overrides("pilot")

@@ -33,9 +33,17 @@ class LiveLearner:
         from csaot_dist.runtime.sampler import Sampler
         from csaot_dist.transport import Bus
 
-        self.cfg = load_config(SMOKE, ["agents.method=single", "agents.use_mop=false", "ppo.batch_fragments=2",
-                                       f"runtime.checkpoint_dir={tmp}", "runtime.fragment_length=8",
-                                       f"transport.listen=[tcp/127.0.0.1:{port}]"])
+        self.cfg = load_config(
+            SMOKE,
+            [
+                "agents.method=single",
+                "agents.use_mop=false",
+                "ppo.batch_fragments=2",
+                f"runtime.checkpoint_dir={tmp}",
+                "runtime.fragment_length=8",
+                f"transport.listen=[tcp/127.0.0.1:{port}]",
+            ],
+        )
         self.run_id = uuid.uuid4().hex
         self.hub = Bus(self.run_id, self.cfg.transport, role="hub")
         self.learner = RoleLearner(self.cfg.model_dump(mode="json"), "navigation", self.run_id, self.hub.endpoints, 0)
@@ -139,8 +147,13 @@ def test_fuzzed_messages_are_rejected_and_training_continues(live):
 
 # ----------------------------------------------------------------------------------- bad inputs
 def _train(args: list[str], cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "csaot_dist.cli", "train", "--no-progress", *args],
-                          cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "csaot_dist.cli", "train", "--no-progress", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def _nothing_spawned(proc: subprocess.CompletedProcess, cwd: Path) -> None:
@@ -150,12 +163,15 @@ def _nothing_spawned(proc: subprocess.CompletedProcess, cwd: Path) -> None:
     assert not (cwd / "checkpoints").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--set", "ppo.lerning_rate=0.1"], "ppo.lerning_rate: Extra inputs are not permitted"),
-    (["--set", "runtime.fragment_length=many"], "runtime.fragment_length: Input should be a valid integer"),
-    (["--set", "env.map=no/such/map.yaml"], "no/such/map.yaml"),
-    (["--set", "env.map=SingleTrun"], "SingleTurn"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--set", "ppo.lerning_rate=0.1"], "ppo.lerning_rate: Extra inputs are not permitted"),
+        (["--set", "runtime.fragment_length=many"], "runtime.fragment_length: Input should be a valid integer"),
+        (["--set", "env.map=no/such/map.yaml"], "no/such/map.yaml"),
+        (["--set", "env.map=SingleTrun"], "SingleTurn"),
+    ],
+)
 def test_bad_config_fails_before_spawning(tmp_path, args, message):
     proc = _train(["--config", str(SMOKE), *args], tmp_path)
     assert message in proc.stderr, proc.stderr[-2000:]
@@ -187,15 +203,32 @@ def test_unreachable_tracking_uri_fails_before_spawning(tmp_path):
 @pytest.mark.timeout(1500)  # the server's start and the run are waited for, however slow the machine
 def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
     """The tracking server dies mid-run: training finishes, metrics land in the local fallback file."""
+    from conftest import free_port, wait_for_http
     from mlflow import MlflowClient
 
-    from conftest import free_port, wait_for_http
-
     port = free_port()
-    server = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-                               "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
-                               "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1"],
-                              cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--backend-store-uri",
+            f"sqlite:///{tmp_path / 'server.db'}",
+            "--artifacts-destination",
+            str(tmp_path / "server-artifacts"),
+            "--workers",
+            "1",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     uri = f"http://127.0.0.1:{port}"
     try:
         client = MlflowClient(uri)
@@ -205,9 +238,28 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
         work = tmp_path / "work"
         work.mkdir()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "csaot_dist.cli", "train", "--no-progress", "--config", str(SMOKE), "--mode", "serial",
-             "--set", f"tracking.uri={uri}", "--set", "runtime.budget.env_steps=1200", "--set", "tracking.experiment=lost"],
-            cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            [
+                sys.executable,
+                "-m",
+                "csaot_dist.cli",
+                "train",
+                "--no-progress",
+                "--config",
+                str(SMOKE),
+                "--mode",
+                "serial",
+                "--set",
+                f"tracking.uri={uri}",
+                "--set",
+                "runtime.budget.env_steps=1200",
+                "--set",
+                "tracking.experiment=lost",
+            ],
+            cwd=work,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         deadline = time.monotonic() + 600
         run_id = None
         while run_id is None or "perf/env_steps" not in client.get_run(run_id).data.metrics:

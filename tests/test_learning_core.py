@@ -30,8 +30,9 @@ def test_ratio_is_centred_at_the_old_policy_under_epsilon_greedy() -> None:
     """At the acting parameters the PPO ratio is exactly 1 (nothing clipped) however large ε is; the
     ε mixture enters as a truncated importance weight min(1, π_old/μ) on the advantage."""
     cfg = small_config(epsilon_greedy=0.9, epochs=1, minibatches=1, target_kl=None, learning_rate=1e-12)
-    learner = PPOLearner("navigation", config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(),
-                                                                                          "method": "single"}}))
+    learner = PPOLearner(
+        "navigation", config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "method": "single"}})
+    )
     cfg = learner.cfg
     frags = _fragments(cfg, "navigation", 4)
     # The fragments were collected by another policy: relabel them as collected by the learner's own
@@ -44,8 +45,9 @@ def test_ratio_is_centred_at_the_old_policy_under_epsilon_greedy() -> None:
         with torch.no_grad():
             out = replay(agent, f)
         log_pi = out.logprob[0].numpy().astype(np.float32)
-        mu = np.array([behaviour_log_prob(float(lp), 0.9, agent.action_low, agent.action_high) for lp in log_pi],
-                      np.float32)
+        mu = np.array(
+            [behaviour_log_prob(float(lp), 0.9, agent.action_low, agent.action_high) for lp in log_pi], np.float32
+        )
         relabelled.append(_with(f, logprob_pi=log_pi, logprob=mu))
     m = learner.update(relabelled)
     assert m["clip_fraction"] == 0.0
@@ -83,8 +85,9 @@ def test_first_layer_uses_its_own_discount() -> None:
 @pytest.mark.parametrize("separate", [True, False])
 def test_value_loss_reaches_the_actor_trunk_only_with_a_shared_critic(separate: bool) -> None:
     cfg = small_config()
-    cfg = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(),
-                                                           "critic": {"separate": separate}}})
+    cfg = config_from_dict(
+        {**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "critic": {"separate": separate}}}
+    )
     learner = PPOLearner("movement", cfg)
     agent = learner.agent
     f = _fragments(cfg, "movement", 1)[0]
@@ -122,23 +125,40 @@ def test_returns_are_normalised_for_the_critic() -> None:
 # ----------------------------------------------------------------------- supervised first layer
 def _gt_config(**agents: object):
     base = small_config()
-    return config_from_dict({**base.model_dump(), "agents": {**base.agents.model_dump(), "method": "csaot-gt",
-                                                              "first_layer": "supervised", **agents}})
+    return config_from_dict(
+        {
+            **base.model_dump(),
+            "agents": {**base.agents.model_dump(), "method": "csaot-gt", "first_layer": "supervised", **agents},
+        }
+    )
 
 
 def _labelled(cfg, role: str, n: int, truth_row: np.ndarray) -> list[Fragment]:
     """Fragments of the 2-D test task relabelled for ``role`` (its action shape) with a constant truth."""
     dim = {"detection": 4, "movement": 2, "obstacle": 1}[role]
-    return [_with(f, role=role, action=np.full((f.length, dim), 0.5, np.float32),
-                  truth=np.tile(truth_row, (f.length, 1)).astype(np.float32))
-            for f in _fragments(cfg, "movement", n)]
+    return [
+        _with(
+            f,
+            role=role,
+            action=np.full((f.length, dim), 0.5, np.float32),
+            truth=np.tile(truth_row, (f.length, 1)).astype(np.float32),
+        )
+        for f in _fragments(cfg, "movement", n)
+    ]
 
 
-@pytest.mark.parametrize("role,row,check", [
-    ("obstacle", [0, 0, 0, 0, 0, 7.5], lambda mean, vis: abs(mean[0] - 7.5) < 1.0),
-    ("movement", [0.1, 0.2, 0.5, 0.6, 1, 9], lambda mean, vis: abs(mean[0] - 0.3) + abs(mean[1] - 0.4) < 0.1),
-    ("detection", [0.1, 0.2, 0.5, 0.6, 1, 9], lambda mean, vis: np.abs(mean - [0.1, 0.2, 0.5, 0.6]).sum() < 0.2 and vis > 0.8),
-])
+@pytest.mark.parametrize(
+    "role,row,check",
+    [
+        ("obstacle", [0, 0, 0, 0, 0, 7.5], lambda mean, vis: abs(mean[0] - 7.5) < 1.0),
+        ("movement", [0.1, 0.2, 0.5, 0.6, 1, 9], lambda mean, vis: abs(mean[0] - 0.3) + abs(mean[1] - 0.4) < 0.1),
+        (
+            "detection",
+            [0.1, 0.2, 0.5, 0.6, 1, 9],
+            lambda mean, vis: np.abs(mean - [0.1, 0.2, 0.5, 0.6]).sum() < 0.2 and vis > 0.8,
+        ),
+    ],
+)
 def test_supervised_first_layer_regresses_the_frames_truth(role: str, row: list[float], check) -> None:
     cfg = _gt_config()
     learner = PPOLearner(role, cfg)
@@ -160,12 +180,18 @@ def _adam_steps(learner: PPOLearner) -> int:
 
 def test_supervised_epochs_apply_to_the_supervised_first_layer_only() -> None:
     base = _gt_config()
-    cfg = config_from_dict({**base.model_dump(), "ppo": {**base.ppo.model_dump(), "epochs": 3, "minibatches": 2,
-                                                          "supervised_epochs": 1, "target_kl": None}})
+    cfg = config_from_dict(
+        {
+            **base.model_dump(),
+            "ppo": {**base.ppo.model_dump(), "epochs": 3, "minibatches": 2, "supervised_epochs": 1, "target_kl": None},
+        }
+    )
     sup = PPOLearner("obstacle", cfg)
     sup.update(_labelled(cfg, "obstacle", 4, np.array([0, 0, 0, 0, 0, 7.5], np.float32)))
     assert _adam_steps(sup) == 1 * 2  # one pass of two minibatches
-    single = config_from_dict({**cfg.model_dump(), "agents": {**small_config().agents.model_dump(), "method": "single"}})
+    single = config_from_dict(
+        {**cfg.model_dump(), "agents": {**small_config().agents.model_dump(), "method": "single"}}
+    )
     nav = PPOLearner("navigation", single)
     nav.update(_fragments(single, "navigation", 4))
     assert _adam_steps(nav) == 3 * 2  # PPO keeps ppo.epochs
@@ -186,8 +212,14 @@ def test_supervised_agents_act_with_their_estimate() -> None:
 
 
 # --------------------------------------------------------------------------- methods and switches
-@pytest.mark.parametrize("key,value", [("first_layer", "supervised"), ("critic", {"privileged": True}),
-                                       ("encoder", {"kind": "pretrained", "weights_path": "x.safetensors"})])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("first_layer", "supervised"),
+        ("critic", {"privileged": True}),
+        ("encoder", {"kind": "pretrained", "weights_path": "x.safetensors"}),
+    ],
+)
 def test_paper_faithful_methods_refuse_ground_truth_switches(key: str, value: object) -> None:
     with pytest.raises(ConfigError, match=r"agents\..*need method csaot-gt"):
         config_from_dict({"agents": {"method": "csaot", key: value}})
@@ -204,8 +236,12 @@ def test_privileged_critic_needs_a_separate_critic_and_single_has_no_first_layer
 
 def test_privileged_critic_reads_the_simulator_state() -> None:
     base = small_config()
-    cfg = config_from_dict({**base.model_dump(), "agents": {**base.agents.model_dump(), "method": "single-gt",
-                                                             "critic": {"privileged": True}}})
+    cfg = config_from_dict(
+        {
+            **base.model_dump(),
+            "agents": {**base.agents.model_dump(), "method": "single-gt", "critic": {"privileged": True}},
+        }
+    )
     nav = PPOLearner("navigation", cfg).agent
     f = _fragments(cfg, "navigation", 1)[0]
     with torch.no_grad():
@@ -222,21 +258,29 @@ def test_privileged_critic_reads_the_simulator_state() -> None:
     with torch.no_grad():
         torch.testing.assert_close(replay(nav, f, privileged=movers_only).value, v0, rtol=0, atol=0)
     # ... and all of it with critic.movers.
-    cfg_m = config_from_dict({**cfg.model_dump(), "agents": {**cfg.agents.model_dump(),
-                                                             "critic": {"privileged": True, "movers": True}}})
+    cfg_m = config_from_dict(
+        {**cfg.model_dump(), "agents": {**cfg.agents.model_dump(), "critic": {"privileged": True, "movers": True}}}
+    )
     nav_m = PPOLearner("navigation", cfg_m).agent
     assert nav_m.privileged_dim == PRIVILEGED_DIM
     with torch.no_grad():
-        assert not torch.allclose(replay(nav_m, f, privileged=movers_only).value,
-                                  replay(nav_m, f, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value)
+        assert not torch.allclose(
+            replay(nav_m, f, privileged=movers_only).value,
+            replay(nav_m, f, privileged=torch.zeros(1, f.length, PRIVILEGED_DIM)).value,
+        )
     with pytest.raises(ConfigError, match="critic.movers needs"):
         config_from_dict({"agents": {"method": "csaot-gt", "critic": {"movers": True}}})
 
 
 def test_truth_and_privileged_vectors_by_hand() -> None:
-    info = {"target_bbox": np.array([0.2, 0.3, 0.4, 0.7], np.float32), "target_visible": True,
-            "obstacle_distance": 5.0, "tracker_pose": np.array([1.0, 2.0, np.pi / 2], np.float32),
-            "target_pose": np.array([1.0, 12.0, np.pi / 2], np.float32), "episode_length": 3}
+    info = {
+        "target_bbox": np.array([0.2, 0.3, 0.4, 0.7], np.float32),
+        "target_visible": True,
+        "obstacle_distance": 5.0,
+        "tracker_pose": np.array([1.0, 2.0, np.pi / 2], np.float32),
+        "target_pose": np.array([1.0, 12.0, np.pi / 2], np.float32),
+        "episode_length": 3,
+    }
     np.testing.assert_allclose(truth_vector(info), [0.2, 0.3, 0.4, 0.7, 1.0, 5.0], rtol=1e-6)
     p = privileged_vector(info, lidar_range=20.0, max_episode_length=15)
     # 10 m straight ahead of a tracker facing +y: x_ahead = 0.5 (of 20 m), y_left = 0, same heading.
@@ -251,17 +295,27 @@ def test_truth_and_privileged_vectors_by_hand() -> None:
     np.testing.assert_allclose(q[:11], p[:11])
     np.testing.assert_allclose(q[11:], [0.0, 0.2, 0.2, 0.0, 1.0], atol=1e-6)
     np.testing.assert_allclose(p[11:], 0.0)  # no movers: zeros and no presence
-    assert np.all(privileged_vector({**info, "dynamic_obstacles_state": np.zeros((0, 4), np.float32)},
-                                    20.0, 15)[11:] == 0)
+    assert np.all(
+        privileged_vector({**info, "dynamic_obstacles_state": np.zeros((0, 4), np.float32)}, 20.0, 15)[11:] == 0
+    )
 
 
 # ---------------------------------------------------------------------------------- checkpoints
 def test_a_stored_schema_1_checkpoint_is_refused_by_name() -> None:
     """``tests/data/checkpoint_schema1_navigation.pt`` was written by the code before issue 11
     (commit d0309ea, a tiny csaot config); it cannot be migrated and is refused with its schema."""
-    cfg = config_from_dict({"env": {"frame_size": [36, 36]},
-                            "agents": {"method": "csaot", "encoder": {"feature_dim": 8}, "mlp_hidden": 8,
-                                       "lstm_hidden": 8, "mop": {"hidden": 8}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36]},
+            "agents": {
+                "method": "csaot",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+            },
+        }
+    )
     with pytest.raises(CheckpointError, match="schema 1.*reads schema 2.*cannot be migrated"):
         PPOLearner.load(DATA / "checkpoint_schema1_navigation.pt", cfg)
 
@@ -276,9 +330,19 @@ def test_a_checkpoint_of_another_method_is_refused(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- update size (defect 5)
 def _kl_of_one_update(**ppo: object) -> float:
     """KL(π_old‖π_new) (k3 estimator) on the batch of one update, on data that is on-policy for it."""
-    cfg = config_from_dict({"env": {"frame_size": [36, 36]},
-                            "agents": {"method": "single", "encoder": {"feature_dim": 16}, "mlp_hidden": 32,
-                                       "lstm_hidden": 32, "mop": {"hidden": 32}}, "ppo": ppo})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36]},
+            "agents": {
+                "method": "single",
+                "encoder": {"feature_dim": 16},
+                "mlp_hidden": 32,
+                "lstm_hidden": 32,
+                "mop": {"hidden": 32},
+            },
+            "ppo": ppo,
+        }
+    )
     learner = PPOLearner("navigation", cfg, seed=0)
     agent = learner.agent
 

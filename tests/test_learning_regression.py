@@ -12,8 +12,14 @@ import pytest
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.baselines import make_baseline
-from csaot_dist.evaluate.evaluate import (baseline_config, build_eval_policy, episode_seed, load_weights,
-                                          run_episode, with_randomization)
+from csaot_dist.evaluate.evaluate import (
+    baseline_config,
+    build_eval_policy,
+    episode_seed,
+    load_weights,
+    run_episode,
+    with_randomization,
+)
 from csaot_dist.runtime.driver import train
 from csaot_dist.runtime.method_env import MethodEnv
 
@@ -32,19 +38,28 @@ def _mean_el(policy, env: MethodEnv, seeds: list[int]) -> float:
 
 def regression_run(uri: str, tmp_path: Path, overrides: list[str] = ()) -> tuple[float, float, str]:
     """(trained EL, zero-action EL, run id) of the short seeded run on the same test episodes."""
-    cfg = load_config(RECOMMENDED, [*overrides,
-        "runtime.mode=serial", f"runtime.budget.env_steps={BUDGET}", "runtime.budget.wall_time_s=null",
-        f"runtime.checkpoint_dir={tmp_path / 'ckpt'}", f"tracking.uri={uri}", "runtime.seed=0",
-        "tracking.experiment=learning-regression",
-    ])
+    cfg = load_config(
+        RECOMMENDED,
+        [
+            *overrides,
+            "runtime.mode=serial",
+            f"runtime.budget.env_steps={BUDGET}",
+            "runtime.budget.wall_time_s=null",
+            f"runtime.checkpoint_dir={tmp_path / 'ckpt'}",
+            f"tracking.uri={uri}",
+            "runtime.seed=0",
+            "tracking.experiment=learning-regression",
+        ],
+    )
     result = train(cfg, show_progress=False)
     assert result.status == "FINISHED" and result.env_steps >= BUDGET
 
     spec = load_map("SingleTurn")
     seeds = [episode_seed(0, i) for i in range(EPISODES)]  # the evaluation seed space, never trained on
     test_cfg = with_randomization(cfg, True)
-    policy = build_eval_policy(test_cfg, load_weights(test_cfg, result.run_id, uri,
-                                                      {r: str(p) for r, p in result.checkpoints.items()}))
+    policy = build_eval_policy(
+        test_cfg, load_weights(test_cfg, result.run_id, uri, {r: str(p) for r, p in result.checkpoints.items()})
+    )
     env = MethodEnv(test_cfg, spec)
     base_cfg = with_randomization(baseline_config(cfg), True)
     base_env = MethodEnv(base_cfg, spec)

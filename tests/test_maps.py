@@ -5,7 +5,16 @@ from pathlib import Path
 import pytest
 import yaml
 
-from csaot_dist.env.maps import MAP_DIR, PAPER_MAPS, MapError, MapSpec, load_map, path_clearance, shipped_maps, write_map
+from csaot_dist.env.maps import (
+    MAP_DIR,
+    PAPER_MAPS,
+    MapError,
+    MapSpec,
+    load_map,
+    path_clearance,
+    shipped_maps,
+    write_map,
+)
 from csaot_dist.env.procedural import generate_map, generate_maps
 
 REPO_MAPS = Path(__file__).resolve().parents[1] / "configs" / "maps"
@@ -34,9 +43,10 @@ def test_paper_map_shapes():
     assert turns.max() > 2.0  # very sharp: 120-degree corners
 
 
-def test_repo_copies_are_identical_to_package_data():
-    for name in PAPER_MAPS:
-        assert (REPO_MAPS / f"{name}.yaml").read_text() == (MAP_DIR / f"{name}.yaml").read_text(), name
+def test_the_repo_maps_are_the_package_data_itself():
+    """One copy: configs/maps is a link to the package's folder, not a second set of files to keep equal."""
+    assert REPO_MAPS.resolve() == MAP_DIR.resolve()
+    assert sorted(p.name for p in REPO_MAPS.glob("*.yaml")) == sorted(f"{name}.yaml" for name in PAPER_MAPS)
 
 
 def test_load_by_path_and_roundtrip(tmp_path):
@@ -113,7 +123,9 @@ def test_procedural_difficulty_adds_turns_and_obstacles():
     assert max(len(m.static_obstacles) + len(m.dynamic_obstacles) for m in easy) == 0
     assert min(len(m.static_obstacles) for m in hard) >= 4
     assert min(len(m.dynamic_obstacles) for m in hard) >= 1
-    assert max(m.target_path().turn_angles().max() for m in hard) > max(m.target_path().turn_angles().max() for m in easy)
+    assert max(m.target_path().turn_angles().max() for m in hard) > max(
+        m.target_path().turn_angles().max() for m in easy
+    )
 
 
 def test_procedural_rejects_bad_difficulty_and_writes_yaml(tmp_path):

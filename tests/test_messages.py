@@ -14,8 +14,15 @@ def _wire(pair):
 
 
 def test_episode_round_trip():
-    ep = EpisodeStat(map="SingleTurn", length=15, cumulative_reward=-12.5, terminated=False, collision=False,
-                     worker_id="w0-abc", role_returns={"detection": 3.0, "navigation": -12.5})
+    ep = EpisodeStat(
+        map="SingleTurn",
+        length=15,
+        cumulative_reward=-12.5,
+        terminated=False,
+        collision=False,
+        worker_id="w0-abc",
+        role_returns={"detection": 3.0, "navigation": -12.5},
+    )
     assert msg.decode_episode(_wire(msg.encode_episode(ep))) == ep
 
 

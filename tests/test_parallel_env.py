@@ -51,7 +51,7 @@ def test_task_rewards_score_the_frame_the_prediction_was_made_from():
     pb = prev["target_bbox"]
     pcx, pcy = (pb[0] + pb[2]) / 2, (pb[1] + pb[3]) / 2
     actions2 = {**actions, "movement": np.array([0.5, 0.5], np.float32), "obstacle": np.array([25.0], np.float32)}
-    _, rewards2, *_ , infos2 = env.step(actions2)
+    _, rewards2, *_, infos2 = env.step(actions2)
     assert rewards2["movement"] == pytest.approx(-(abs(0.5 - pcx) + abs(0.5 - pcy)) * lam.movement, abs=1e-6)
     assert rewards2["obstacle"] == pytest.approx(-abs(20.0 - prev["obstacle_distance"]) * lam.obstacle, abs=1e-5)
     assert infos2["navigation"]["actions"]["obstacle"][0] == 20.0  # clipped to the LIDAR range
@@ -64,7 +64,9 @@ def test_task_rewards_score_the_frame_the_prediction_was_made_from():
 
 def test_not_visible_task_rewards_are_the_worst_bounded_values():
     spec = load_map("SingleTurn")
-    spec = spec.model_copy(update={"tracker": spec.tracker.model_copy(update={"start": (-6.0, 0.0, np.pi), "speed": 0.0})})
+    spec = spec.model_copy(
+        update={"tracker": spec.tracker.model_copy(update={"start": (-6.0, 0.0, np.pi), "speed": 0.0})}
+    )
     env = parallel_env(map=spec, start_jitter=0.0)  # facing away from the target
     obs, infos = env.reset(seed=0)
     assert not infos["navigation"]["target_visible"]

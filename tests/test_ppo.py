@@ -19,12 +19,22 @@ FRAME = (36, 36)
 
 
 def small_config(**ppo: object) -> Config:
-    return config_from_dict({
-        "env": {"frame_size": list(FRAME)},
-        "agents": {"encoder": {"feature_dim": 16}, "mlp_hidden": 32, "lstm_hidden": 32, "mop": {"hidden": 32}},
-        "ppo": {"learning_rate": 3e-3, "epochs": 4, "minibatches": 4, "batch_fragments": 8, "gamma": 0.5,
-                "gae_lambda": 0.9, "entropy_coef": 0.0, **ppo},
-    })
+    return config_from_dict(
+        {
+            "env": {"frame_size": list(FRAME)},
+            "agents": {"encoder": {"feature_dim": 16}, "mlp_hidden": 32, "lstm_hidden": 32, "mop": {"hidden": 32}},
+            "ppo": {
+                "learning_rate": 3e-3,
+                "epochs": 4,
+                "minibatches": 4,
+                "batch_fragments": 8,
+                "gamma": 0.5,
+                "gae_lambda": 0.9,
+                "entropy_coef": 0.0,
+                **ppo,
+            },
+        }
+    )
 
 
 # ------------------------------------------------------------------------------------------- GAE
@@ -68,8 +78,12 @@ class FollowTask:
         self.t = 0
 
     def obs(self) -> dict[str, np.ndarray]:
-        return {"frame": np.zeros((*FRAME, 3), np.uint8), "speed": np.zeros(1, np.float32),
-                "acceleration": np.array([0.5 * self.o[0]], np.float32), "steering": np.array([0.5 * self.o[1]], np.float32)}
+        return {
+            "frame": np.zeros((*FRAME, 3), np.uint8),
+            "speed": np.zeros(1, np.float32),
+            "acceleration": np.array([0.5 * self.o[0]], np.float32),
+            "steering": np.array([0.5 * self.o[1]], np.float32),
+        }
 
     def reset(self) -> dict[str, np.ndarray]:
         self.o, self.t = self.rng.uniform(-1, 1, 2), 0
@@ -93,8 +107,22 @@ class Collector:
         self.obs, self.state, self.start, self.episode, self.seq = self.task.reset(), None, True, 0, 0
 
     def fragment(self, version: int) -> Fragment:
-        cols: dict[str, list] = {k: [] for k in ("frame", "vec", "extra", "action", "logprob", "logprob_pi", "value",
-                                                 "reward", "done", "start", "episode_id")}
+        cols: dict[str, list] = {
+            k: []
+            for k in (
+                "frame",
+                "vec",
+                "extra",
+                "action",
+                "logprob",
+                "logprob_pi",
+                "value",
+                "reward",
+                "done",
+                "start",
+                "episode_id",
+            )
+        }
         h0 = c0 = None
         for _ in range(self.T):
             out = self.policy.act(self.obs, self.state, self.start, rng=self.rng)
@@ -102,29 +130,57 @@ class Collector:
                 h0, c0 = out.state_in[self.role]
             action = out.actions[self.role]
             next_obs, reward, done = self.task.step(action)
-            for k, v in (("frame", self.obs["frame"]), ("vec", obs_vector(self.obs)), ("extra", out.extra[self.role]),
-                         ("action", action), ("logprob", out.logprob[self.role]), ("logprob_pi", out.logprob_pi[self.role]),
-                         ("value", out.value[self.role]),
-                         ("reward", reward), ("done", done), ("start", self.start), ("episode_id", self.episode)):
+            for k, v in (
+                ("frame", self.obs["frame"]),
+                ("vec", obs_vector(self.obs)),
+                ("extra", out.extra[self.role]),
+                ("action", action),
+                ("logprob", out.logprob[self.role]),
+                ("logprob_pi", out.logprob_pi[self.role]),
+                ("value", out.value[self.role]),
+                ("reward", reward),
+                ("done", done),
+                ("start", self.start),
+                ("episode_id", self.episode),
+            ):
                 cols[k].append(v)
             self.state, self.start = out.state, done
             if done:
                 next_obs, self.episode = self.task.reset(), self.episode + 1
             self.obs = next_obs
         # The bootstrap value is the value of the next observation under the carried state.
-        boot = 0.0 if self.start else self.policy.act(self.obs, self.state, False, rng=np.random.default_rng(0)).value[self.role]
+        boot = (
+            0.0
+            if self.start
+            else self.policy.act(self.obs, self.state, False, rng=np.random.default_rng(0)).value[self.role]
+        )
         self.seq += 1
         f32 = lambda k: np.asarray(cols[k], np.float32)  # noqa: E731
         return Fragment(
-            role=self.role, worker_id="test", seq=self.seq, frame=np.stack(cols["frame"]), vec=np.stack(cols["vec"]),
-            extra=np.stack(cols["extra"]).astype(np.float32), action=np.stack(cols["action"]), logprob=f32("logprob"),
+            role=self.role,
+            worker_id="test",
+            seq=self.seq,
+            frame=np.stack(cols["frame"]),
+            vec=np.stack(cols["vec"]),
+            extra=np.stack(cols["extra"]).astype(np.float32),
+            action=np.stack(cols["action"]),
+            logprob=f32("logprob"),
             logprob_pi=f32("logprob_pi"),
-            value=f32("value"), reward=f32("reward"), done=np.array(cols["done"]), terminated=np.zeros(self.T, bool),
-            start=np.array(cols["start"]), h0=h0, c0=c0, bootstrap_value=np.array([boot], np.float32),
-            policy_version=np.full(self.T, version, np.int64), episode_id=np.asarray(cols["episode_id"], np.int64),
-            truth=np.zeros((self.T, TRUTH_DIM), np.float32), privileged=np.zeros((self.T, PRIVILEGED_DIM), np.float32),
+            value=f32("value"),
+            reward=f32("reward"),
+            done=np.array(cols["done"]),
+            terminated=np.zeros(self.T, bool),
+            start=np.array(cols["start"]),
+            h0=h0,
+            c0=c0,
+            bootstrap_value=np.array([boot], np.float32),
+            policy_version=np.full(self.T, version, np.int64),
+            episode_id=np.asarray(cols["episode_id"], np.int64),
+            truth=np.zeros((self.T, TRUTH_DIM), np.float32),
+            privileged=np.zeros((self.T, PRIVILEGED_DIM), np.float32),
             teacher=np.zeros((self.T, TEACHER_DIM), np.float32),
-            teacher_drove=np.zeros(self.T, np.bool_), teacher_labelled=np.zeros(self.T, np.bool_),
+            teacher_drove=np.zeros(self.T, np.bool_),
+            teacher_labelled=np.zeros(self.T, np.bool_),
             features=np.zeros((self.T, 0), np.float32),
         )
 
@@ -165,10 +221,13 @@ def train(cfg: Config, role: str, max_updates: int, threshold: float) -> tuple[f
 THRESHOLD = -0.4  # optimum −0.2; the untrained (deterministic) policy scores about −0.8
 
 
-@pytest.mark.parametrize("role,overrides", [
-    ("movement", {}),  # CSAOT first-layer agent: MoP head (softmax top-2 of 4)
-    ("navigation", {"method": "single"}),  # SingleAgent: plain MLP head
-])
+@pytest.mark.parametrize(
+    "role,overrides",
+    [
+        ("movement", {}),  # CSAOT first-layer agent: MoP head (softmax top-2 of 4)
+        ("navigation", {"method": "single"}),  # SingleAgent: plain MLP head
+    ],
+)
 def test_ppo_learns_target_following(role: str, overrides: dict) -> None:
     cfg = small_config()
     cfg.agents = cfg.agents.model_copy(update=overrides)
@@ -186,8 +245,12 @@ def _fragments(cfg: Config, role: str, n: int, version: int = 0, seed: int = 0) 
 
 def replay(agent, f: Fragment, **kw):
     """``agent`` replaying one fragment as a batch of one, from the fragment's stored LSTM state."""
-    return agent.evaluate(*(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
-                          torch.from_numpy(f.h0)[None], torch.from_numpy(f.c0)[None], **kw)
+    return agent.evaluate(
+        *(torch.from_numpy(x)[None] for x in (f.frame, f.vec, f.extra, f.action, f.start)),
+        torch.from_numpy(f.h0)[None],
+        torch.from_numpy(f.c0)[None],
+        **kw,
+    )
 
 
 def test_update_reports_metrics_and_decays_epsilon() -> None:
@@ -195,11 +258,29 @@ def test_update_reports_metrics_and_decays_epsilon() -> None:
     cfg.agents = cfg.agents.model_copy(update={"mop": cfg.agents.mop.model_copy(update={"gate": "noisy"})})
     learner = PPOLearner("movement", cfg, seed=0)
     frags = _fragments(cfg, "movement", 3)
-    frags[1] = Fragment(**{**frags[1].__dict__, **{k: v[:7] for k, v in frags[1].__dict__.items()
-                                                   if isinstance(v, np.ndarray) and k not in ("h0", "c0", "bootstrap_value")}})
+    frags[1] = Fragment(
+        **{
+            **frags[1].__dict__,
+            **{
+                k: v[:7]
+                for k, v in frags[1].__dict__.items()
+                if isinstance(v, np.ndarray) and k not in ("h0", "c0", "bootstrap_value")
+            },
+        }
+    )
     m = learner.update(frags)  # fragments of unequal length are padded and masked
-    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "explained_variance", "grad_norm",
-                "load_balance_loss", "mean_policy_lag", "epsilon"):
+    for key in (
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "approx_kl",
+        "clip_fraction",
+        "explained_variance",
+        "grad_norm",
+        "load_balance_loss",
+        "mean_policy_lag",
+        "epsilon",
+    ):
         assert key in m and np.isfinite(m[key]), key
     shares = [m[f"expert_utilisation/{i}"] for i in range(4)]
     assert abs(sum(shares) - 1.0) < 1e-6

@@ -13,7 +13,12 @@ from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from csaot_dist.agents import build_policy
-from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, PretrainedEncoder, load_pretrained_encoder, pretrained_metadata
+from csaot_dist.agents.encoders import (
+    PRETRAINED_SCHEMA,
+    PretrainedEncoder,
+    load_pretrained_encoder,
+    pretrained_metadata,
+)
 from csaot_dist.config import ConfigError, config_from_dict, load_config
 from csaot_dist.env.spaces import ROLES
 from csaot_dist.pretrain import DATA_SEED_OFFSET, PretrainConfig, load_pretrain_config
@@ -22,8 +27,16 @@ from csaot_dist.pretrain.train import fit, save_weights
 
 REPO = Path(__file__).resolve().parent.parent
 SIZE = (48, 48)
-TINY = {"frame_size": list(SIZE), "maps": ["SingleTurn", "Complex"], "n_procedural": 1, "frames": 160,
-        "workers": 1, "epochs": 1, "batch_size": 32, "feature_dim": 16}
+TINY = {
+    "frame_size": list(SIZE),
+    "maps": ["SingleTurn", "Complex"],
+    "n_procedural": 1,
+    "frames": 160,
+    "workers": 1,
+    "epochs": 1,
+    "batch_size": 32,
+    "feature_dim": 16,
+}
 
 
 @pytest.fixture(scope="module")
@@ -37,15 +50,31 @@ def weights(tiny, tmp_path_factory) -> Path:
     cfg, data = tiny
     model, held = fit(cfg, data)
     path = tmp_path_factory.mktemp("w") / "enc.safetensors"
-    return save_weights(model, path, {"schema": PRETRAINED_SCHEMA, "frame_size": json.dumps(list(SIZE)),
-                                      "feature_dim": "16", "holdout_metrics": json.dumps(held)})
+    return save_weights(
+        model,
+        path,
+        {
+            "schema": PRETRAINED_SCHEMA,
+            "frame_size": json.dumps(list(SIZE)),
+            "feature_dim": "16",
+            "holdout_metrics": json.dumps(held),
+        },
+    )
 
 
 def agents_cfg(path: Path, frame_size=SIZE, **encoder: object):
-    cfg = config_from_dict({"env": {"frame_size": list(frame_size)},
-                            "agents": {"method": "csaot-gt", "mlp_hidden": 16, "lstm_hidden": 8, "mop": {"hidden": 8},
-                                       "encoder": {"kind": "pretrained", "weights_path": str(path), "feature_dim": 12,
-                                                   **encoder}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": list(frame_size)},
+            "agents": {
+                "method": "csaot-gt",
+                "mlp_hidden": 16,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "encoder": {"kind": "pretrained", "weights_path": str(path), "feature_dim": 12, **encoder},
+            },
+        }
+    )
     return cfg.agents, cfg.env
 
 
@@ -61,7 +90,7 @@ def test_data_labels_are_consistent(tiny) -> None:
     assert np.all((box[vis, 2] > box[vis, 0]) & (box[vis, 3] > box[vis, 1]))  # positive area
     assert np.all((box >= 0) & (box <= 1))
     assert np.allclose(data.labels[vis, CENTRE], (box[vis, :2] + box[vis, 2:]) / 2)
-    assert np.all(data.labels[~vis, :VISIBLE + 1] == 0)  # box, centre and visible are zeros
+    assert np.all(data.labels[~vis, : VISIBLE + 1] == 0)  # box, centre and visible are zeros
     assert np.all((data.labels[:, DISTANCE] >= 0) & (data.labels[:, DISTANCE] <= 1))  # 0 on a crash
     movers = data.labels[:, MOVER_VISIBLE] > 0.5  # Complex's moving obstacles show in some frames
     mbox = data.labels[:, MOVER_BOX]
@@ -74,7 +103,9 @@ def test_data_labels_are_consistent(tiny) -> None:
     first = data.episode == 0  # episode 0 starts on SingleTurn's first straight, facing along it
     assert data.episode_maps[0] == "SingleTurn" and road[first][0, 1] > 0.95
     assert (road[:, 1] < 0.7).any()  # and some frames see a bend ahead
-    assert data.seeds == [cfg.seed + i for i in range(len(data.seeds))] and set(data.episode) == set(range(len(data.seeds)))
+    assert data.seeds == [cfg.seed + i for i in range(len(data.seeds))] and set(data.episode) == set(
+        range(len(data.seeds))
+    )
     assert set(data.episode_maps) >= {"SingleTurn", "Complex"} and list(data.map_seeds.values()) == [cfg.seed]
 
 
@@ -116,8 +147,16 @@ def test_weights_file_loads_as_a_frozen_shared_encoder(weights: Path) -> None:
     after = agent.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("encoder.backbone."))
     assert not torch.equal(before["encoder.fc.weight"], after["encoder.fc.weight"])  # the projection trains
-    out = policy.act({"frame": frames[0].numpy(), "speed": np.zeros(1, np.float32),
-                      "acceleration": np.zeros(1, np.float32), "steering": np.zeros(1, np.float32)}, None, True)
+    out = policy.act(
+        {
+            "frame": frames[0].numpy(),
+            "speed": np.zeros(1, np.float32),
+            "acceleration": np.zeros(1, np.float32),
+            "steering": np.zeros(1, np.float32),
+        },
+        None,
+        True,
+    )
     assert set(out.actions) == set(ROLES)
 
 
@@ -146,8 +185,13 @@ def test_mismatched_frame_size_and_foreign_files_are_refused_by_name(weights: Pa
         build_policy(agents, env)
     from csaot_dist.runtime.driver import preflight  # `csaot train` refuses it before starting anything
 
-    cfg = config_from_dict({"env": {"frame_size": [64, 64]}, "runtime": {"mode": "serial"},
-                            "agents": {"method": "csaot-gt", "encoder": {"kind": "pretrained", "weights_path": str(weights)}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [64, 64]},
+            "runtime": {"mode": "serial"},
+            "agents": {"method": "csaot-gt", "encoder": {"kind": "pretrained", "weights_path": str(weights)}},
+        }
+    )
     with pytest.raises(ConfigError, match=r"enc\.safetensors was pre-trained at frame_size \[48, 48\]"):
         preflight(cfg)
     foreign = tmp_path / "foreign.safetensors"
@@ -172,14 +216,18 @@ def test_pretrained_kind_needs_weights_and_a_gt_method() -> None:
 def test_relative_weights_path_resolves_from_the_yaml_folder(tmp_path: Path, monkeypatch) -> None:
     (tmp_path / "configs" / "weights").mkdir(parents=True)
     yml = tmp_path / "configs" / "run.yaml"
-    yml.write_text("agents:\n  method: csaot-gt\n  encoder: {kind: pretrained, weights_path: weights/enc.safetensors}\n")
+    yml.write_text(
+        "agents:\n  method: csaot-gt\n  encoder: {kind: pretrained, weights_path: weights/enc.safetensors}\n"
+    )
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     cfg = load_config(yml)
     assert cfg.agents.encoder.weights_path == str((tmp_path / "configs" / "weights" / "enc.safetensors").resolve())
     # a --set path is the user's, relative to the working directory; an absolute one stays as it is
-    assert load_config(yml, ["agents.encoder.weights_path=w.safetensors"]).agents.encoder.weights_path == "w.safetensors"
+    assert (
+        load_config(yml, ["agents.encoder.weights_path=w.safetensors"]).agents.encoder.weights_path == "w.safetensors"
+    )
     yml.write_text(f"agents:\n  method: csaot-gt\n  encoder: {{kind: pretrained, weights_path: {tmp_path}/a.st}}\n")
     assert load_config(yml).agents.encoder.weights_path == f"{tmp_path}/a.st"
 
@@ -206,8 +254,19 @@ def test_cli_pretrain_smoke_and_bad_input(tmp_path: Path, mlflow_store: str) -> 
     from csaot_dist.cli import app
 
     out = tmp_path / "w" / "enc.safetensors"
-    sets = [a for k, v in {"frames": 100, "maps": "[SingleTurn]", "n_procedural": 1, "epochs": 1, "workers": 1,
-                           "frame_size": "[48,48]", "feature_dim": 16}.items() for a in ("--set", f"{k}={v}")]
+    sets = [
+        a
+        for k, v in {
+            "frames": 100,
+            "maps": "[SingleTurn]",
+            "n_procedural": 1,
+            "epochs": 1,
+            "workers": 1,
+            "frame_size": "[48,48]",
+            "feature_dim": 16,
+        }.items()
+        for a in ("--set", f"{k}={v}")
+    ]
     runner = CliRunner()
     result = runner.invoke(app, ["pretrain", *sets, "--out", str(out), "--uri", mlflow_store, "--no-progress"])
     assert result.exit_code == 0, result.output
@@ -221,8 +280,12 @@ def test_cli_pretrain_smoke_and_bad_input(tmp_path: Path, mlflow_store: str) -> 
     assert [a.path for a in client.list_artifacts(run.info.run_id, "weights")] == ["weights/enc.safetensors"]
     assert client.get_experiment(run.info.experiment_id).name == "pretrain"
 
-    for args, name in ((["--set", "epochs=0"], "epochs"), (["--set", "maps=[Nowhere]"], "maps"),
-                       (["--set", "bogus=1"], "bogus"), (["--config", str(tmp_path / "none.yaml")], "none.yaml")):
+    for args, name in (
+        (["--set", "epochs=0"], "epochs"),
+        (["--set", "maps=[Nowhere]"], "maps"),
+        (["--set", "bogus=1"], "bogus"),
+        (["--config", str(tmp_path / "none.yaml")], "none.yaml"),
+    ):
         bad = runner.invoke(app, ["pretrain", *args, "--out", str(tmp_path / "x.safetensors"), "--no-progress"])
         assert bad.exit_code == 2 and name in bad.output, bad.output
 
@@ -261,24 +324,43 @@ def test_linear_probe_recovers_a_linear_label() -> None:
     assert np.mean((pred["visible"][:, 0] > 0) == vis) > 0.8
 
 
-def test_autoencoder_kind_serves_the_paper_method_and_refuses_a_supervised_file(tiny, weights: Path,
-                                                                                tmp_path: Path) -> None:
+def test_autoencoder_kind_serves_the_paper_method_and_refuses_a_supervised_file(
+    tiny, weights: Path, tmp_path: Path
+) -> None:
     from csaot_dist.pretrain.train import fit_reconstruction
 
     cfg, data = tiny
     model, held = fit_reconstruction(cfg.model_copy(update={"objective": "reconstruction"}), data)
-    path = save_weights(model, tmp_path / "ae.safetensors",
-                        {"schema": PRETRAINED_SCHEMA, "objective": "reconstruction", "frame_size": json.dumps(list(SIZE)),
-                         "feature_dim": "16"})
-    paper = config_from_dict({"env": {"frame_size": list(SIZE)},
-                              "agents": {"method": "csaot", "mlp_hidden": 16, "lstm_hidden": 8, "mop": {"hidden": 8},
-                                         "encoder": {"kind": "autoencoder", "weights_path": str(path), "feature_dim": 12}}})
+    path = save_weights(
+        model,
+        tmp_path / "ae.safetensors",
+        {
+            "schema": PRETRAINED_SCHEMA,
+            "objective": "reconstruction",
+            "frame_size": json.dumps(list(SIZE)),
+            "feature_dim": "16",
+        },
+    )
+    paper = config_from_dict(
+        {
+            "env": {"frame_size": list(SIZE)},
+            "agents": {
+                "method": "csaot",
+                "mlp_hidden": 16,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "encoder": {"kind": "autoencoder", "weights_path": str(path), "feature_dim": 12},
+            },
+        }
+    )
     assert paper.agents.paper_faithful
     policy = build_policy(paper.agents, paper.env)
     encoders = [policy.agents[r].encoder for r in ROLES]
     assert all(isinstance(e, PretrainedEncoder) and e.shared_backbone for e in encoders)
     torch.testing.assert_close(encoders[0].backbone.fc.weight, model.encoder.fc.weight)
-    with pytest.raises(ValueError, match=r"enc\.safetensors was pre-trained on simulator labels \(objective 'supervised'\)"):
+    with pytest.raises(
+        ValueError, match=r"enc\.safetensors was pre-trained on simulator labels \(objective 'supervised'\)"
+    ):
         load_pretrained_encoder(weights, SIZE, label_free=True)
     with pytest.raises(ConfigError, match="weights_path"):
         load_config(None, ["agents.encoder.kind=autoencoder"])
@@ -293,13 +375,18 @@ def test_mover_and_road_heads_learn_from_their_labels_and_are_left_out_of_the_en
     model, held = fit(cfg, data, log=lambda row, step: rows.append(row))
     assert {"mover_box", "mover_visible"} <= set(model.heads)
     assert "mover_visible_accuracy" in held and rows[-1]["pretrain/mover_visible"] < rows[0]["pretrain/mover_visible"]
-    path = save_weights(model, tmp_path / "m.safetensors", {"schema": PRETRAINED_SCHEMA, "frame_size": json.dumps(list(SIZE)),
-                                                             "feature_dim": "16"})
+    path = save_weights(
+        model,
+        tmp_path / "m.safetensors",
+        {"schema": PRETRAINED_SCHEMA, "frame_size": json.dumps(list(SIZE)), "feature_dim": "16"},
+    )
     assert load_pretrained_encoder(path, SIZE).fc.out_features == 16
     plain, _ = fit(cfg.model_copy(update={"mover_weight": 0.0, "epochs": 1}), data)
     assert "mover_box" not in plain.heads and "road" not in plain.heads
     rows.clear()
-    road, held = fit(cfg.model_copy(update={"mover_weight": 0.0, "road_weight": 1.0}), data, log=lambda row, step: rows.append(row))
+    road, held = fit(
+        cfg.model_copy(update={"mover_weight": 0.0, "road_weight": 1.0}), data, log=lambda row, step: rows.append(row)
+    )
     assert "road" in road.heads and "road_r2" in held and rows[-1]["pretrain/road"] < rows[0]["pretrain/road"]
 
 
@@ -320,9 +407,14 @@ def test_held_out_metrics_by_hand() -> None:
     y = np.zeros((2, len(LABELS)), np.float32)
     y[0, BOX], y[0, VISIBLE], y[:, DISTANCE] = [0.0, 0.0, 0.5, 0.5], 1.0, [0.2, 0.4]
     y[1, MOVER_BOX], y[1, MOVER_VISIBLE] = [0.5, 0.5, 1.0, 1.0], 1.0
-    pred = {"box": np.array([[0.0, 0.0, 0.5, 0.25], [0, 0, 1, 1]]), "visible": np.array([[1.0], [-1.0]]),
-            "centre": np.zeros((2, 2)), "distance": np.array([[0.2], [0.5]]),
-            "mover_visible": np.array([[-1.0], [1.0]]), "mover_box": np.array([[0, 0, 1, 1], [0.5, 0.5, 1.0, 0.75]])}
+    pred = {
+        "box": np.array([[0.0, 0.0, 0.5, 0.25], [0, 0, 1, 1]]),
+        "visible": np.array([[1.0], [-1.0]]),
+        "centre": np.zeros((2, 2)),
+        "distance": np.array([[0.2], [0.5]]),
+        "mover_visible": np.array([[-1.0], [1.0]]),
+        "mover_box": np.array([[0, 0, 1, 1], [0.5, 0.5, 1.0, 0.75]]),
+    }
     m = metrics(pred, y, lidar_range=10.0, mean_box=np.array([0.0, 0.0, 0.25, 0.5]))
     assert m["iou"] == pytest.approx(0.5) and m["baseline_iou"] == pytest.approx(0.5)
     assert m["mover_iou"] == pytest.approx(0.5) and m["mover_balanced_accuracy"] == 1.0

@@ -15,12 +15,20 @@ from csaot_dist.runtime.stats import EpisodeStat
 
 
 def _cfg(**runtime):
-    return config_from_dict({
-        "env": {"frame_size": [36, 36], "map": "SingleTurn"},
-        "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8,
-                   "mop": {"hidden": 8}, "teacher": {"enabled": True, "kind": "route"}},
-        "runtime": {"envs_per_worker": 1, "fragment_length": 32, **runtime},
-    })
+    return config_from_dict(
+        {
+            "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+            "agents": {
+                "method": "single-gt",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "teacher": {"enabled": True, "kind": "route"},
+            },
+            "runtime": {"envs_per_worker": 1, "fragment_length": 32, **runtime},
+        }
+    )
 
 
 def test_a_procedural_reference_is_the_generated_map_and_a_bad_one_says_how_to_write_it():
@@ -110,11 +118,17 @@ def test_up_to_one_map_per_env_each_env_keeps_its_map():
 def test_generated_training_maps_share_one_set_of_metrics():
     m = Monitor()
     for name, length in (("Procedural-900-0.20", 10), ("Procedural-901-0.40", 20), ("SingleTurn", 15)):
-        m.on_episode(EpisodeStat(map=name, length=length, cumulative_reward=-1.0, terminated=False,
-                                 collision=False, worker_id="w0"))
+        m.on_episode(
+            EpisodeStat(
+                map=name, length=length, cumulative_reward=-1.0, terminated=False, collision=False, worker_id="w0"
+            )
+        )
     keys = [k for k, _, _ in m.drain_metrics() if k.startswith("train/")]
-    assert sorted(set(keys)) == sorted(f"train/{n}/{k}" for n in ("procedural", "SingleTurn")
-                                       for k in ("episode_length", "cumulative_reward", "collision"))
+    assert sorted(set(keys)) == sorted(
+        f"train/{n}/{k}"
+        for n in ("procedural", "SingleTurn")
+        for k in ("episode_length", "cumulative_reward", "collision")
+    )
     assert [el for _, el, _ in m.history["procedural"]] == [10.0, 20.0]
 
 
@@ -132,18 +146,32 @@ def test_generalize_refuses_training_maps_that_are_its_unseen_test_maps():
     from csaot_dist.evaluate.generalize import cell_config
 
     shipped = Path(__file__).resolve().parent.parent / "configs" / "generalization.yaml"
-    g = load_generalization_config(shipped, ["procedural.seed=1000", "procedural.count=4",
-                                             "overrides=[runtime.procedural_train.count=10, runtime.procedural_train.seed=995]"])
+    g = load_generalization_config(
+        shipped,
+        [
+            "procedural.seed=1000",
+            "procedural.count=4",
+            "overrides=[runtime.procedural_train.count=10, runtime.procedural_train.seed=995]",
+        ],
+    )
     with pytest.raises(ConfigError, match="overlap the unseen test maps' seeds procedural.seed=1000..1003"):
         cell_config(g, "csaot", "SingleTurn", 0, 1.0, None)
-    ok = load_generalization_config(shipped, ["overrides=[runtime.procedural_train.count=10, runtime.procedural_train.seed=5000]"])
+    ok = load_generalization_config(
+        shipped, ["overrides=[runtime.procedural_train.count=10, runtime.procedural_train.seed=5000]"]
+    )
     assert cell_config(ok, "csaot", "SingleTurn", 0, 1.0, None).runtime.procedural_train.count == 10
 
 
 def test_solvable_procedural_keeps_only_maps_follow_target_tracks_as_written():
     from csaot_dist.config import load_config
-    from csaot_dist.evaluate.evaluate import EvalError, baseline_config, baseline_episodes, episode_seed, \
-        solvable_procedural, with_randomization
+    from csaot_dist.evaluate.evaluate import (
+        EvalError,
+        baseline_config,
+        baseline_episodes,
+        episode_seed,
+        solvable_procedural,
+        with_randomization,
+    )
 
     cfg = load_config(None, ["env.frame_size=[36,36]"])
     refs = solvable_procedural(2, 4000, 0.3, config=cfg)
@@ -184,7 +212,9 @@ def test_corner_teachers_are_built_once_per_map_and_env_and_label_every_step():
     try:
         a, b = two.slots  # two envs on one map: their own teachers over the same obstacle grids
         assert a.map_source == b.map_source == "Complex"
-        assert a.teacher is not b.teacher and a.teacher._road is b.teacher._road and a.teacher._static is b.teacher._static
+        assert (
+            a.teacher is not b.teacher and a.teacher._road is b.teacher._road and a.teacher._static is b.teacher._static
+        )
     finally:
         two.close()
 

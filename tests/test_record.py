@@ -14,15 +14,17 @@ from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate import EvalError
 from csaot_dist.evaluate.evaluate import run_episode
-from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.evaluate.record import CAMERA_HEIGHT, check_writer, record_episode
+from csaot_dist.runtime.method_env import MethodEnv
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("method", ["csaot", "single"])
 def test_gif_has_one_frame_per_step_at_the_composed_size(method, tmp_path):
-    overrides = [] if method == "csaot" else ["agents.method=single", "agents.use_mop=false", "agents.task_rewards=false"]
+    overrides = (
+        [] if method == "csaot" else ["agents.method=single", "agents.use_mop=false", "agents.task_rewards=false"]
+    )
     cfg = load_config(REPO / "configs" / "smoke.yaml", overrides)
     policy = build_policy(cfg.agents, cfg.env, seed=1)
     spec = load_map("SingleTurn")

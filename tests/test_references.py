@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from csaot_dist.bench.references import common as ref_common
 from csaot_dist.bench.references import rllib as ref_rllib
 from csaot_dist.bench.references.cleanrl import cleanrl_ppo, gae
 from csaot_dist.bench.references.common import FrameOnly, make_env
@@ -94,10 +95,14 @@ def test_rllib_multi_agent_ppo_smoke(ray_session):
     why = ref_rllib.available()
     if why:
         pytest.skip(why)
-    env = _ref_common.rllib_multi_agent_env_creator({"map": "SingleTurn", "frame": [48, 48]})
+    env = ref_common.rllib_multi_agent_env_creator({"map": "SingleTurn", "frame": [48, 48]})
     try:
         obs, _ = env.reset(seed=0)
-        assert set(obs) == {"detection", "movement", "obstacle", "navigation"} and obs["navigation"].shape == (48, 48, 3)
+        assert set(obs) == {"detection", "movement", "obstacle", "navigation"} and obs["navigation"].shape == (
+            48,
+            48,
+            3,
+        )
         assert env.action_spaces["detection"].shape == (4,) and env.action_spaces["obstacle"].shape == (1,)
         _, rewards, term, trunc, _ = env.step({a: env.action_spaces[a].sample() for a in env.agents})
         assert set(rewards) == set(obs) and "__all__" in term and "__all__" in trunc

@@ -13,8 +13,7 @@ def box_of_area(a: float, cx: float = 0.5, cy: float = 0.5) -> tuple[float, floa
 
 
 @pytest.mark.parametrize(
-    ("area", "expected"),
-    [(0.25, 1.0), (0.5, 0.0), (0.125, 0.5), (0.375, 0.5), (1.0, -2.0), (0.0, 0.0)],
+    ("area", "expected"), [(0.25, 1.0), (0.5, 0.0), (0.125, 0.5), (0.375, 0.5), (1.0, -2.0), (0.0, 0.0)]
 )
 def test_track_reward_peaks_at_a_quarter_of_the_frame(area, expected):
     assert R.track_reward(box_of_area(area), 1.0) == pytest.approx(expected)

@@ -17,9 +17,12 @@ SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.yaml"
 
 
 def test_act_batch_rows_equal_single_acts() -> None:
-    cfg = config_from_dict({"env": {"frame_size": [40, 48]},
-                            "agents": {"encoder": {"feature_dim": 32}, "mlp_hidden": 32, "lstm_hidden": 24,
-                                       "mop": {"hidden": 16}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [40, 48]},
+            "agents": {"encoder": {"feature_dim": 32}, "mlp_hidden": 32, "lstm_hidden": 24, "mop": {"hidden": 16}},
+        }
+    )
     policy = build_policy(cfg.agents, cfg.env, seed=2)
     space = observation_space((40, 48), cfg.env.max_speed)
     space.seed(3)
@@ -69,8 +72,9 @@ def test_several_envs_per_worker_give_fragments_that_replay_exactly() -> None:
         agent = sampler.policy.agents[f.role]
         t = lambda a, dtype=torch.float32: torch.as_tensor(a, dtype=dtype).unsqueeze(0)  # noqa: E731
         with torch.no_grad():
-            ev = agent.evaluate(t(f.frame, torch.uint8), t(f.vec), t(f.extra), t(f.action), t(f.start, torch.bool),
-                                t(f.h0), t(f.c0))
+            ev = agent.evaluate(
+                t(f.frame, torch.uint8), t(f.vec), t(f.extra), t(f.action), t(f.start, torch.bool), t(f.h0), t(f.c0)
+            )
         np.testing.assert_allclose(ev.logprob[0].numpy(), f.logprob, atol=2e-4)
         np.testing.assert_allclose(ev.value[0].numpy(), f.value, atol=2e-4)
 
@@ -81,10 +85,17 @@ WEIGHTS = Path(__file__).resolve().parent.parent / "configs" / "weights"
 
 def _fused_policy(seed: int = 2, **agents):
     """A small policy on a shipped frozen encoder: the pre-trained one for csaot-gt, the label-free one for csaot."""
-    kind, path = (("autoencoder", WEIGHTS / "autoencoder64.safetensors") if agents.get("method") == "csaot"
-                  else ("pretrained", WEIGHTS / "encoder64.safetensors"))
-    base = {"encoder": {"kind": kind, "weights_path": str(path), "freeze": True, "feature_dim": 32},
-            "mlp_hidden": 32, "lstm_hidden": 24, "mop": {"hidden": 16}}
+    kind, path = (
+        ("autoencoder", WEIGHTS / "autoencoder64.safetensors")
+        if agents.get("method") == "csaot"
+        else ("pretrained", WEIGHTS / "encoder64.safetensors")
+    )
+    base = {
+        "encoder": {"kind": kind, "weights_path": str(path), "freeze": True, "feature_dim": 32},
+        "mlp_hidden": 32,
+        "lstm_hidden": 24,
+        "mop": {"hidden": 16},
+    }
     cfg = config_from_dict({"env": {"frame_size": [64, 64]}, "agents": {**base, **agents}})
     return cfg, build_policy(cfg.agents, cfg.env, seed=seed)
 
@@ -113,12 +124,16 @@ def _assert_same_steps(a, b) -> None:
                 np.testing.assert_array_equal(x.expert_indices[r], y.expert_indices[r])
 
 
-@pytest.mark.parametrize("agents", [
-    {"method": "csaot-gt", "first_layer": "supervised", "critic": {"separate": True, "privileged": True}},
-    {"method": "csaot", "critic": {"separate": True}},  # PPO first layer: its critics are fused too
-    {"method": "csaot", "critic": {"separate": False}},  # the paper's linear value head on the trunk
-    {"method": "csaot-gt", "critic": {"separate": True, "privileged": True}},  # PPO first layer, privileged critics
-], ids=["supervised-privileged", "ppo-separate-critic", "ppo-linear-value", "ppo-privileged-critic"])
+@pytest.mark.parametrize(
+    "agents",
+    [
+        {"method": "csaot-gt", "first_layer": "supervised", "critic": {"separate": True, "privileged": True}},
+        {"method": "csaot", "critic": {"separate": True}},  # PPO first layer: its critics are fused too
+        {"method": "csaot", "critic": {"separate": False}},  # the paper's linear value head on the trunk
+        {"method": "csaot-gt", "critic": {"separate": True, "privileged": True}},  # PPO first layer, privileged critics
+    ],
+    ids=["supervised-privileged", "ppo-separate-critic", "ppo-linear-value", "ppo-privileged-critic"],
+)
 def test_the_fused_first_layer_acts_as_the_roles_one_by_one(agents) -> None:
     """Policy.act_batch steps detection, movement and obstacle as one batched pass per layer (agents/fused.py)
     where their shapes allow; the actions, log-probs, values, states and chosen experts are the per-role pass's,

@@ -9,8 +9,14 @@ import pytest
 
 from csaot_dist.config import EpisodeRandomization
 from csaot_dist.env.maps import load_map
-from csaot_dist.env.scripted import (CornerFollower, _box_distance, _drive, _Field, _segment_hits_box,
-                                     _segment_point_distance)
+from csaot_dist.env.scripted import (
+    CornerFollower,
+    _box_distance,
+    _drive,
+    _Field,
+    _segment_hits_box,
+    _segment_point_distance,
+)
 from csaot_dist.env.tracking_env import TrackingEnv
 from csaot_dist.evaluate.evaluate import episode_seed
 
@@ -125,15 +131,21 @@ def _episode(env: TrackingEnv, ctl: CornerFollower, seed: int) -> dict:
 # Evaluation-job episodes (episode_seed(0, i)) where FollowTarget or RouteFollower fail: SimpleLoop 4
 # (FollowTarget meets the target on a lobe), SharpLoop 0 and 4 (FollowTarget loses it / meets it; the
 # RouteFollower loses it in every episode), Complex 1 and 9 (both hit a crossing obstacle).
-@pytest.mark.parametrize(("map_name", "episodes"), [("SingleTurn", (0, 1)), ("SimpleLoop", (0, 4)),
-                                                    ("SharpLoop", (0, 4)), ("Complex", (1, 9))])
+@pytest.mark.parametrize(
+    ("map_name", "episodes"),
+    [("SingleTurn", (0, 1)), ("SimpleLoop", (0, 4)), ("SharpLoop", (0, 4)), ("Complex", (1, 9))],
+)
 def test_corner_follower_tracks_randomised_test_episodes_to_full_length(map_name, episodes):
     env = TrackingEnv(map_name, frame_size=(32, 32), randomize=EVAL_RANDOM)
     ctl = CornerFollower.for_map(env.map_spec, env.config.control_period)
     for i in episodes:
         info = _episode(env, ctl, episode_seed(0, i))
         assert info["episode_length"] == env.map_spec.max_episode_length and not info["collision"], (
-            map_name, i, info["episode_length"], info["collision"])
+            map_name,
+            i,
+            info["episode_length"],
+            info["collision"],
+        )
     env.close()
 
 
@@ -270,7 +282,9 @@ def test_accel_smooth_weight_holds_the_acceleration_the_car_has():
     try:
         obs, info = env.reset(seed=0)
         plain = CornerFollower.for_map(env.map_spec, 1.0, 6.0).act(obs, info)
-        assert np.array_equal(CornerFollower.for_map(env.map_spec, 1.0, 6.0, accel_smooth_weight=0.0).act(obs, info), plain)
+        assert np.array_equal(
+            CornerFollower.for_map(env.map_spec, 1.0, 6.0, accel_smooth_weight=0.0).act(obs, info), plain
+        )
         for held in (-0.5, -0.25, 0.25, 0.5):
             ctl = CornerFollower.for_map(env.map_spec, 1.0, 6.0, accel_smooth_weight=1e4)
             action = ctl.act({**obs, "acceleration": np.array([held], np.float32)}, info)

@@ -24,16 +24,26 @@ WEIGHTS = Path(__file__).parents[1] / "configs" / "weights" / "encoder64.safeten
 
 
 def _config(frozen: bool, runtime: dict | None = None, **sections: dict):
-    encoder = ({"kind": "pretrained", "weights_path": str(WEIGHTS), "freeze": True, "feature_dim": 16} if frozen
-               else {"kind": "cnn", "feature_dim": 16})
-    return config_from_dict({
-        "env": {"frame_size": [64, 64], "map": "SingleTurn"},
-        "agents": {"method": "csaot-gt" if frozen else "csaot", "encoder": encoder,
-                   "first_layer": "supervised" if frozen else "ppo",
-                   "mlp_hidden": 16, "lstm_hidden": 16, "mop": {"hidden": 8}},
-        "runtime": {"envs_per_worker": 2, "fragment_length": 8, **(runtime or {})},
-        **sections,
-    })
+    encoder = (
+        {"kind": "pretrained", "weights_path": str(WEIGHTS), "freeze": True, "feature_dim": 16}
+        if frozen
+        else {"kind": "cnn", "feature_dim": 16}
+    )
+    return config_from_dict(
+        {
+            "env": {"frame_size": [64, 64], "map": "SingleTurn"},
+            "agents": {
+                "method": "csaot-gt" if frozen else "csaot",
+                "encoder": encoder,
+                "first_layer": "supervised" if frozen else "ppo",
+                "mlp_hidden": 16,
+                "lstm_hidden": 16,
+                "mop": {"hidden": 8},
+            },
+            "runtime": {"envs_per_worker": 2, "fragment_length": 8, **(runtime or {})},
+            **sections,
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +107,7 @@ def test_messages_of_a_window_in_sending_order(windows) -> None:
 def test_bytes_per_env_step_fall_below_a_quarter(windows) -> None:
     """Four roles, 64x64 frames: the frames travel once instead of four times, and compressed (the
     rendered scenes shrink ~40x); features travel once instead of four times."""
+
     def size(batch, share: bool) -> int:
         return sum(len(encode(a, m)) for ref, w in enumerate(batch) for _, a, m in msg.window_messages(w, ref, share))
 
@@ -194,8 +205,15 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
     run_id = uuid.uuid4().hex
     listen = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
     intervals = {"obstacle": 0.0, "movement": 3600.0}
-    cfgs = {role: _config(False, {"checkpoint_dir": str(tmp_path / role), "weights_interval_s": iv},
-                          ppo={"batch_fragments": 2}, transport=listen) for role, iv in intervals.items()}
+    cfgs = {
+        role: _config(
+            False,
+            {"checkpoint_dir": str(tmp_path / role), "weights_interval_s": iv},
+            ppo={"batch_fragments": 2},
+            transport=listen,
+        )
+        for role, iv in intervals.items()
+    }
     hub = Bus(run_id, cfgs["obstacle"].transport, role="hub")
     heard: dict[str, list[int]] = {role: [] for role in intervals}
     learners, threads, results = {}, [], {role: {} for role in intervals}

@@ -23,13 +23,21 @@ def _config(ship: bool, kind: str = "pretrained", method: str = "csaot-gt"):
     encoder = {"kind": kind, "feature_dim": 16}
     if kind == "pretrained":
         encoder.update(weights_path=str(WEIGHTS), freeze=True)
-    return config_from_dict({
-        "env": {"frame_size": [64, 64], "map": "SingleTurn"},
-        "agents": {"method": method, "first_layer": "supervised" if method == "csaot-gt" else "ppo",
-                   "encoder": encoder, "mlp_hidden": 16, "lstm_hidden": 16, "mop": {"hidden": 8}},
-        "ppo": {"epochs": 2, "minibatches": 2, "target_kl": None},
-        "runtime": {"envs_per_worker": 2, "fragment_length": 12, "ship_features": ship},
-    })
+    return config_from_dict(
+        {
+            "env": {"frame_size": [64, 64], "map": "SingleTurn"},
+            "agents": {
+                "method": method,
+                "first_layer": "supervised" if method == "csaot-gt" else "ppo",
+                "encoder": encoder,
+                "mlp_hidden": 16,
+                "lstm_hidden": 16,
+                "mop": {"hidden": 8},
+            },
+            "ppo": {"epochs": 2, "minibatches": 2, "target_kl": None},
+            "runtime": {"envs_per_worker": 2, "fragment_length": 12, "ship_features": ship},
+        }
+    )
 
 
 @pytest.fixture(scope="module")

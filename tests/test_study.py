@@ -18,8 +18,15 @@ from csaot_dist.evaluate.tables import EpisodeResult  # noqa: E402
 
 
 def _ep(length: int, max_length: int = 15) -> EpisodeResult:
-    return EpisodeResult(map="SingleTurn", seed=0, length=length, cumulative_reward=-1.0, max_length=max_length,
-                         collision=False, iou=None)
+    return EpisodeResult(
+        map="SingleTurn",
+        seed=0,
+        length=length,
+        cumulative_reward=-1.0,
+        max_length=max_length,
+        collision=False,
+        iou=None,
+    )
 
 
 def test_row_interval_is_over_seeds_for_trained_rows_and_over_episodes_for_baselines() -> None:
@@ -59,10 +66,14 @@ def test_row_refuses_no_seeds() -> None:
 
 def test_worst_map_is_the_lowest_share_of_its_max_el() -> None:
     def ep(name: str, length: int, max_length: int) -> EpisodeResult:
-        return EpisodeResult(map=name, seed=0, length=length, cumulative_reward=-1.0, max_length=max_length,
-                             collision=False, iou=None)
+        return EpisodeResult(
+            map=name, seed=0, length=length, cumulative_reward=-1.0, max_length=max_length, collision=False, iou=None
+        )
 
-    per_seed = [[ep("A", 15, 15), ep("B", 30, 50), ep("C", 45, 50)], [ep("A", 13, 15), ep("B", 40, 50), ep("C", 40, 50)]]
+    per_seed = [
+        [ep("A", 15, 15), ep("B", 30, 50), ep("C", 45, 50)],
+        [ep("A", 13, 15), ep("B", 40, 50), ep("C", 40, 50)],
+    ]
     assert study._worst("m", per_seed, ["A", "B", "C"]) == ["m", "B", "0.70", "2 of 3"]
 
 

@@ -19,21 +19,31 @@ SHIPPED = REPO / "configs" / "tune" / "SingleTurn.yaml"
 # A trial small enough for this 2-core machine: 36x36 frames, tiny networks, 32 env steps per sample.
 TINY_BASE = {
     "env": {"map": "SingleTurn", "frame_size": [36, 36]},
-    "agents": {"method": "single", "use_mop": False, "task_rewards": False, "encoder": {"feature_dim": 16},
-               "mlp_hidden": 32, "lstm_hidden": 32, "mop": {"hidden": 32}},
+    "agents": {
+        "method": "single",
+        "use_mop": False,
+        "task_rewards": False,
+        "encoder": {"feature_dim": 16},
+        "mlp_hidden": 32,
+        "lstm_hidden": 32,
+        "mop": {"hidden": 32},
+    },
     "ppo": {"batch_fragments": 2, "minibatches": 1, "epochs": 1},
-    "runtime": {"envs_per_worker": 2, "fragment_length": 16, "stats_interval_s": 1.0,
-                "budget": {"env_steps": 100_000}},
+    "runtime": {"envs_per_worker": 2, "fragment_length": 16, "stats_interval_s": 1.0, "budget": {"env_steps": 100_000}},
     "tracking": {"experiment": "tiny-base"},
 }
 
 
 def _tune_data(**changes) -> dict:
-    data = {"base": str(SHIPPED.parent / "../csaot_single_turn.yaml"),
-            "space": {"ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 3e-3},
-                      "ppo.epochs": {"kind": "choice", "values": [2, 4]}},
-            "scheduler": {"kind": "asha", "max_env_steps": 1000, "grace_period_steps": 200},
-            "report_every_steps": 100}
+    data = {
+        "base": str(SHIPPED.parent / "../csaot_single_turn.yaml"),
+        "space": {
+            "ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 3e-3},
+            "ppo.epochs": {"kind": "choice", "values": [2, 4]},
+        },
+        "scheduler": {"kind": "asha", "max_env_steps": 1000, "grace_period_steps": 200},
+        "report_every_steps": 100,
+    }
     data.update(changes)
     return data
 
@@ -62,33 +72,58 @@ def test_shipped_tune_config_loads_from_any_directory(tmp_path, monkeypatch):
     assert single.space == tc.space and single.scheduler == tc.scheduler
 
 
-@pytest.mark.parametrize("data, names", [
-    (_tune_data(num_sample=3), ["num_sample: Extra inputs are not permitted"]),
-    (_tune_data(space={"ppo.learning_rate": {"kind": "loguniform", "low": 0, "high": 1}}),
-     ["space.ppo.learning_rate.loguniform.low", "greater than 0"]),
-    (_tune_data(space={"ppo.learning_rate": {"kind": "loguniform", "low": 1e-2, "high": 1e-3}}),
-     ["space.ppo.learning_rate.loguniform", "low (0.01) must be < high (0.001)"]),
-    (_tune_data(space={"ppo.learning_rate": {"kind": "gaussian", "mean": 1}}), ["space.ppo.learning_rate", "gaussian"]),
-    (_tune_data(space={"ppo.epochs": {"kind": "choice", "values": [2], "weights": [1]}}),
-     ["space.ppo.epochs.choice.weights: Extra inputs are not permitted"]),
-    (_tune_data(space={"runtime.budget.env_steps": {"kind": "choice", "values": [10]}}),
-     ["space", "runtime.budget.env_steps: runtime.budget is set by the tune job"]),
-    (_tune_data(space={}), ["space"]),
-    (_tune_data(scheduler={"kind": "asha", "max_env_steps": 100, "grace_period_steps": 200}),
-     ["scheduler", "grace_period_steps (200) must be <= max_env_steps (100)"]),
-    (_tune_data(scheduler={"kind": "pbt", "max_env_steps": 100, "grace_period_steps": 50}), ["scheduler.kind"]),
-    (_tune_data(report_every_steps=300), ["report_every_steps (300) must be <= scheduler.grace_period_steps (200)"]),
-    (_tune_data(validation={"episodes": 0}), ["validation.episodes"]),
-    (_tune_data(metric="val_loss"), ["metric"]),
-    # Checked against the base config: a key it does not have, or a value it refuses, by name.
-    (_tune_data(space={"ppo.lerning_rate": {"kind": "uniform", "low": 0.1, "high": 0.2}}),
-     ["space.ppo.lerning_rate", "ppo.lerning_rate: Extra inputs are not permitted"]),
-    (_tune_data(space={"ppo.epochs": {"kind": "choice", "values": [0, 2]}}),
-     ["space.ppo.epochs: value 0", "ppo.epochs: Input should be greater than or equal to 1"]),
-    (_tune_data(space={"ppo.learning_rate.x": {"kind": "uniform", "low": 0.1, "high": 0.2}}),
-     ["space.ppo.learning_rate.x", "learning_rate is a value, not a section"]),
-    (_tune_data(base="no/such/base.yaml"), ["config file not found", "no/such/base.yaml"]),
-])
+@pytest.mark.parametrize(
+    "data, names",
+    [
+        (_tune_data(num_sample=3), ["num_sample: Extra inputs are not permitted"]),
+        (
+            _tune_data(space={"ppo.learning_rate": {"kind": "loguniform", "low": 0, "high": 1}}),
+            ["space.ppo.learning_rate.loguniform.low", "greater than 0"],
+        ),
+        (
+            _tune_data(space={"ppo.learning_rate": {"kind": "loguniform", "low": 1e-2, "high": 1e-3}}),
+            ["space.ppo.learning_rate.loguniform", "low (0.01) must be < high (0.001)"],
+        ),
+        (
+            _tune_data(space={"ppo.learning_rate": {"kind": "gaussian", "mean": 1}}),
+            ["space.ppo.learning_rate", "gaussian"],
+        ),
+        (
+            _tune_data(space={"ppo.epochs": {"kind": "choice", "values": [2], "weights": [1]}}),
+            ["space.ppo.epochs.choice.weights: Extra inputs are not permitted"],
+        ),
+        (
+            _tune_data(space={"runtime.budget.env_steps": {"kind": "choice", "values": [10]}}),
+            ["space", "runtime.budget.env_steps: runtime.budget is set by the tune job"],
+        ),
+        (_tune_data(space={}), ["space"]),
+        (
+            _tune_data(scheduler={"kind": "asha", "max_env_steps": 100, "grace_period_steps": 200}),
+            ["scheduler", "grace_period_steps (200) must be <= max_env_steps (100)"],
+        ),
+        (_tune_data(scheduler={"kind": "pbt", "max_env_steps": 100, "grace_period_steps": 50}), ["scheduler.kind"]),
+        (
+            _tune_data(report_every_steps=300),
+            ["report_every_steps (300) must be <= scheduler.grace_period_steps (200)"],
+        ),
+        (_tune_data(validation={"episodes": 0}), ["validation.episodes"]),
+        (_tune_data(metric="val_loss"), ["metric"]),
+        # Checked against the base config: a key it does not have, or a value it refuses, by name.
+        (
+            _tune_data(space={"ppo.lerning_rate": {"kind": "uniform", "low": 0.1, "high": 0.2}}),
+            ["space.ppo.lerning_rate", "ppo.lerning_rate: Extra inputs are not permitted"],
+        ),
+        (
+            _tune_data(space={"ppo.epochs": {"kind": "choice", "values": [0, 2]}}),
+            ["space.ppo.epochs: value 0", "ppo.epochs: Input should be greater than or equal to 1"],
+        ),
+        (
+            _tune_data(space={"ppo.learning_rate.x": {"kind": "uniform", "low": 0.1, "high": 0.2}}),
+            ["space.ppo.learning_rate.x", "learning_rate is a value, not a section"],
+        ),
+        (_tune_data(base="no/such/base.yaml"), ["config file not found", "no/such/base.yaml"]),
+    ],
+)
 def test_tune_config_errors_name_the_bad_key(data, names):
     message = _error(data)
     for name in names:
@@ -124,13 +159,17 @@ def test_search_space_maps_onto_ray_tune_distributions():
 
     from csaot_dist.tune.search import ray_space
 
-    tc = tune_config_from_dict(_tune_data(space={
-        "ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 1e-2},
-        "ppo.clip": {"kind": "uniform", "low": 0.1, "high": 0.3},
-        "ppo.epochs": {"kind": "choice", "values": [2, 4, 8]},
-        "ppo.minibatches": {"kind": "randint", "low": 1, "high": 3},
-        "env.frame_size": {"kind": "choice", "values": [[36, 36], [64, 64]]},
-    }))
+    tc = tune_config_from_dict(
+        _tune_data(
+            space={
+                "ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 1e-2},
+                "ppo.clip": {"kind": "uniform", "low": 0.1, "high": 0.3},
+                "ppo.epochs": {"kind": "choice", "values": [2, 4, 8]},
+                "ppo.minibatches": {"kind": "randint", "low": 1, "high": 3},
+                "env.frame_size": {"kind": "choice", "values": [[36, 36], [64, 64]]},
+            }
+        )
+    )
     space = ray_space(tc)
     assert isinstance(space["ppo.learning_rate"], Float) and isinstance(space["ppo.clip"], Float)
     assert isinstance(space["ppo.epochs"], Categorical) and isinstance(space["ppo.minibatches"], Integer)
@@ -150,8 +189,12 @@ def test_sampled_values_become_set_overrides_that_load_back():
     from csaot_dist.tune.config import plain
     from csaot_dist.tune.search import overrides_list
 
-    values = {"ppo.learning_rate": plain(np.float64(1.23456789e-5)), "ppo.epochs": plain(np.int64(4)),
-              "env.frame_size": plain((36, 36)), "agents.use_lstm": False}
+    values = {
+        "ppo.learning_rate": plain(np.float64(1.23456789e-5)),
+        "ppo.epochs": plain(np.int64(4)),
+        "env.frame_size": plain((36, 36)),
+        "agents.use_lstm": False,
+    }
     assert values["ppo.learning_rate"] == pytest.approx(1.23457e-5) and type(values["ppo.epochs"]) is int
     sets = overrides_list(values)
     assert sets[0] == "ppo.learning_rate=1.23457e-05" or sets[0].startswith("ppo.learning_rate=1.23457")
@@ -169,8 +212,15 @@ def test_validation_seeds_never_meet_training_resets_or_test_episodes():
     from csaot_dist.evaluate.evaluate import EVAL_SEED_BASE, episode_seed
 
     resets = 7919 * np.arange(10_000, dtype=np.int64)
-    train = np.concatenate([seed + 1000 * (w + 1) + 104729 * slot + resets + rebuild
-                            for seed in range(10) for w in range(-1, 8) for slot in range(4) for rebuild in (0, 1)])
+    train = np.concatenate(
+        [
+            seed + 1000 * (w + 1) + 104729 * slot + resets + rebuild
+            for seed in range(10)
+            for w in range(-1, 8)
+            for slot in range(4)
+            for rebuild in (0, 1)
+        ]
+    )
     val = np.array([validation_seed(s, i) for s in range(10) for i in range(1000)], dtype=np.uint64)
     test = np.array([episode_seed(s, i) for s in range(10) for i in range(1000)], dtype=np.uint64)
     assert len(set(val.tolist())) == val.size  # distinct per (seed, index)
@@ -196,8 +246,12 @@ def test_validation_episodes_are_randomised_like_test_episodes_and_start_at_the_
         first, again = v.run(weights), v.run(weights)
         assert [e.seed for e in first.episodes] == v.seeds
         assert repr(first.episodes) == repr(again.episodes)  # deterministic: the same weights, the same numbers
-        assert 1 <= first.val_el <= 15 and set(first.metrics()) >= {"val_el", "val_cr", "val_success",
-                                                                      "val_el/SingleTurn"}
+        assert 1 <= first.val_el <= 15 and set(first.metrics()) >= {
+            "val_el",
+            "val_cr",
+            "val_success",
+            "val_el/SingleTurn",
+        }
     finally:
         v.close()
 
@@ -208,10 +262,22 @@ def test_serial_train_hook_sees_the_weights_and_can_stop_the_run(mlflow_store, t
 
     from csaot_dist.runtime.driver import StopTraining, train
 
-    data = {**TINY_BASE, "agents": {"method": "csaot", "encoder": {"feature_dim": 16}, "mlp_hidden": 32,
-                                    "lstm_hidden": 32, "mop": {"hidden": 32}},
-            "runtime": {**TINY_BASE["runtime"], "mode": "serial", "budget": {"env_steps": 160},
-                        "checkpoint_dir": str(tmp_path / "ckpt")}}
+    data = {
+        **TINY_BASE,
+        "agents": {
+            "method": "csaot",
+            "encoder": {"feature_dim": 16},
+            "mlp_hidden": 32,
+            "lstm_hidden": 32,
+            "mop": {"hidden": 32},
+        },
+        "runtime": {
+            **TINY_BASE["runtime"],
+            "mode": "serial",
+            "budget": {"env_steps": 160},
+            "checkpoint_dir": str(tmp_path / "ckpt"),
+        },
+    }
     cfg = config_from_dict(data)
     points = []
 
@@ -237,8 +303,7 @@ def test_serial_train_hook_sees_the_weights_and_can_stop_the_run(mlflow_store, t
     assert run.info.status == "FINISHED" and run.data.tags["csaot.kind"] == "probe"  # tags replace defaults
 
     with pytest.raises(ConfigError, match="runtime.mode"):
-        train(config_from_dict({**data, "runtime": {**data["runtime"], "mode": "ray"}}), hook=hook,
-              hook_every_steps=64)
+        train(config_from_dict({**data, "runtime": {**data["runtime"], "mode": "ray"}}), hook=hook, hook_every_steps=64)
 
 
 # ------------------------------------------------------------------------------------------ end to end
@@ -252,17 +317,28 @@ def test_tune_end_to_end_nested_validation_runs_and_best_yaml(ray_session, mlflo
     from csaot_dist.cli import app
 
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(TINY_BASE))
-    (tmp_path / "tune.yaml").write_text(yaml.safe_dump({
-        "base": "base.yaml",
-        "space": {"ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 3e-3},
-                  "ppo.epochs": {"kind": "choice", "values": [1, 2]}},
-        "scheduler": {"kind": "asha", "max_env_steps": 256, "grace_period_steps": 128, "reduction_factor": 2},
-        "num_samples": 2, "report_every_steps": 128, "validation": {"episodes": 2},
-        "storage_path": str(tmp_path / "tune_results"), "tracking": {"experiment": "tune-test"},
-    }))
+    (tmp_path / "tune.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "base": "base.yaml",
+                "space": {
+                    "ppo.learning_rate": {"kind": "loguniform", "low": 1e-4, "high": 3e-3},
+                    "ppo.epochs": {"kind": "choice", "values": [1, 2]},
+                },
+                "scheduler": {"kind": "asha", "max_env_steps": 256, "grace_period_steps": 128, "reduction_factor": 2},
+                "num_samples": 2,
+                "report_every_steps": 128,
+                "validation": {"episodes": 2},
+                "storage_path": str(tmp_path / "tune_results"),
+                "tracking": {"experiment": "tune-test"},
+            }
+        )
+    )
     out = tmp_path / "best.yaml"
-    res = CliRunner().invoke(app, ["tune", "--config", str(tmp_path / "tune.yaml"), "--out", str(out),
-                                   "--uri", mlflow_store, "--no-progress"])
+    res = CliRunner().invoke(
+        app,
+        ["tune", "--config", str(tmp_path / "tune.yaml"), "--out", str(out), "--uri", mlflow_store, "--no-progress"],
+    )
     assert res.exit_code == 0, res.output + repr(res.exception)
     assert "--set ppo.learning_rate=" in res.output and "--set ppo.epochs=" in res.output
 
@@ -287,7 +363,8 @@ def test_tune_end_to_end_nested_validation_runs_and_best_yaml(ray_session, mlflo
         assert all(1 <= m.value <= 15 for m in history)
         assert (max(steps) >= 256) == (tags["tune.outcome"] == "completed")
         assert float(t.data.params["ppo.learning_rate"]) == pytest.approx(
-            float(tags["tune.overrides"].split("ppo.learning_rate=")[1].split()[0]))
+            float(tags["tune.overrides"].split("ppo.learning_rate=")[1].split()[0])
+        )
     # ASHA: the first trial at a rung always goes on, so at least one trial ran the whole budget.
     assert any(t.data.tags["tune.outcome"] == "completed" for t in trials)
 

@@ -50,9 +50,16 @@ def test_the_teacher_is_refused_in_paper_faithful_methods() -> None:
 
 
 def _labelled(cfg, n: int, label: tuple[float, float]) -> list[Fragment]:
-    return [Fragment(**{**f.__dict__, "teacher": np.tile(np.asarray(label, np.float32), (f.length, 1)),
-                        "teacher_labelled": np.ones(f.length, np.bool_)})
-            for f in _fragments(cfg, "navigation", n)]
+    return [
+        Fragment(
+            **{
+                **f.__dict__,
+                "teacher": np.tile(np.asarray(label, np.float32), (f.length, 1)),
+                "teacher_labelled": np.ones(f.length, np.bool_),
+            }
+        )
+        for f in _fragments(cfg, "navigation", n)
+    ]
 
 
 def _evaluate(learner: PPOLearner, f: Fragment):
@@ -105,12 +112,20 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
             calls.append((float(obs["speed"][0]), a))
             return a
 
-    cfg = config_from_dict({
-        "env": {"frame_size": [36, 36], "map": "SingleTurn"},
-        "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8,
-                   "mop": {"hidden": 8}, "teacher": {"enabled": True, "distance": 6.0}},
-        "runtime": {"envs_per_worker": 1, "fragment_length": 24},
-    })
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+            "agents": {
+                "method": "single-gt",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "teacher": {"enabled": True, "distance": 6.0},
+            },
+            "runtime": {"envs_per_worker": 1, "fragment_length": 24},
+        }
+    )
     orig = sampler_mod.FollowTarget
     sampler_mod.FollowTarget = Recording
     try:
@@ -140,12 +155,20 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
 
 # ------------------------------------------------------------------------------------------ AGAC
 def _drive_config(drive: float, **teacher: object):
-    return config_from_dict({
-        "env": {"frame_size": [36, 36], "map": "SingleTurn"},
-        "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8,
-                   "mop": {"hidden": 8}, "teacher": {"enabled": True, "distance": 6.0, "drive": drive, **teacher}},
-        "runtime": {"envs_per_worker": 2, "fragment_length": 24},
-    })
+    return config_from_dict(
+        {
+            "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+            "agents": {
+                "method": "single-gt",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "teacher": {"enabled": True, "distance": 6.0, "drive": drive, **teacher},
+            },
+            "runtime": {"envs_per_worker": 2, "fragment_length": 24},
+        }
+    )
 
 
 def test_driving_teacher_needs_a_teacher() -> None:
@@ -243,8 +266,10 @@ def test_imitation_reads_only_the_labelled_steps() -> None:
     cfg = _single_gt({"enabled": True, "coef": 1.0, "decay_steps": None}, target_kl=None)
     frags = _labelled(cfg, 4, (0.3, -0.35))
     odd = [Fragment(**{**f.__dict__, "teacher_labelled": np.arange(f.length) % 2 == 0}) for f in frags]
-    other = [Fragment(**{**f.__dict__, "teacher": np.where(f.teacher_labelled[:, None], f.teacher, -0.4).astype(np.float32)})
-             for f in odd]
+    other = [
+        Fragment(**{**f.__dict__, "teacher": np.where(f.teacher_labelled[:, None], f.teacher, -0.4).astype(np.float32)})
+        for f in odd
+    ]
     torch.manual_seed(0)
     m1 = PPOLearner("navigation", cfg).update(odd)
     torch.manual_seed(0)
@@ -252,8 +277,9 @@ def test_imitation_reads_only_the_labelled_steps() -> None:
     assert m1["teacher_loss"] > 0 and m1["teacher_labelled"] == pytest.approx(0.5, abs=0.05)
     assert m1["teacher_loss"] == m2["teacher_loss"] and m1["policy_loss"] == m2["policy_loss"]
     torch.manual_seed(0)
-    m3 = PPOLearner("navigation", cfg).update([Fragment(**{**f.__dict__, "teacher_labelled": np.zeros(f.length, np.bool_)})
-                                               for f in frags])
+    m3 = PPOLearner("navigation", cfg).update(
+        [Fragment(**{**f.__dict__, "teacher_labelled": np.zeros(f.length, np.bool_)}) for f in frags]
+    )
     assert m3["teacher_loss"] == 0.0 and m3["teacher_labelled"] == 0.0
 
 
@@ -275,9 +301,18 @@ def _on_policy(learner: PPOLearner, frags: list[Fragment]) -> list[Fragment]:
     out = []
     for f in frags:
         lp = _evaluate(learner, f).logprob[0].numpy().astype(np.float32)
-        out.append(Fragment(**{**f.__dict__, "logprob_pi": lp, "logprob": lp,
-                               "reward": np.zeros_like(f.reward), "value": np.zeros_like(f.value),
-                               "bootstrap_value": np.zeros_like(f.bootstrap_value)}))
+        out.append(
+            Fragment(
+                **{
+                    **f.__dict__,
+                    "logprob_pi": lp,
+                    "logprob": lp,
+                    "reward": np.zeros_like(f.reward),
+                    "value": np.zeros_like(f.value),
+                    "bootstrap_value": np.zeros_like(f.bootstrap_value),
+                }
+            )
+        )
     return out
 
 
@@ -293,7 +328,9 @@ def test_agac_bonus_enters_the_advantage_with_its_weight() -> None:
     assert m["agac_coef"] == 0.7 and m["agac_bonus"] != 0.0
     assert m["policy_loss"] == pytest.approx(-0.7 * m["agac_bonus"], rel=1e-3, abs=1e-8)
     # Off: no adversary, no bonus.
-    plain = PPOLearner("navigation", config_from_dict({**cfg.model_dump(), "ppo": {**cfg.ppo.model_dump(), "agac_coef": 0}}))
+    plain = PPOLearner(
+        "navigation", config_from_dict({**cfg.model_dump(), "ppo": {**cfg.ppo.model_dump(), "agac_coef": 0}})
+    )
     assert plain.adversary is None and "agac_bonus" not in plain.update(_on_policy(plain, frags))
 
 
@@ -357,9 +394,19 @@ def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
     from csaot_dist.agents import build_policy
     from csaot_dist.env.tracking_env import TrackingEnv
 
-    cfg = config_from_dict({"env": {"frame_size": [36, 36]},
-                            "agents": {"method": "single", "navigation_margin": 0.1, "encoder": {"feature_dim": 8},
-                                       "mlp_hidden": 8, "lstm_hidden": 8, "mop": {"hidden": 8}}})
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36]},
+            "agents": {
+                "method": "single",
+                "navigation_margin": 0.1,
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+            },
+        }
+    )
     nav = build_policy(cfg.agents, cfg.env).agents["navigation"]
     np.testing.assert_allclose(nav.action_low, [-0.6, -0.6])
     np.testing.assert_allclose(nav.action_high, [0.6, 0.6])
@@ -373,9 +420,19 @@ def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
     # Only navigation widens: the first layer's boxes are what its task rewards score.
     from csaot_dist.env.spaces import action_space
 
-    csaot = config_from_dict({"env": {"frame_size": [36, 36]},
-                              "agents": {"method": "csaot", "navigation_margin": 0.1, "encoder": {"feature_dim": 8},
-                                         "mlp_hidden": 8, "lstm_hidden": 8, "mop": {"hidden": 8}}})
+    csaot = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36]},
+            "agents": {
+                "method": "csaot",
+                "navigation_margin": 0.1,
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+            },
+        }
+    )
     agents = build_policy(csaot.agents, csaot.env).agents
     for role in ("detection", "movement", "obstacle"):
         np.testing.assert_array_equal(agents[role].action_high, action_space(role, csaot.env.lidar_range).high)
@@ -417,7 +474,9 @@ def test_mover_weight_makes_imitation_a_weighted_mean() -> None:
     assert m["teacher_loss"] == pytest.approx(num / den, rel=1e-5)
     near_share = np.mean(np.concatenate([f.privileged[:, 15] for f in frags]))
     assert m["teacher_near_mover"] == pytest.approx(near_share)
-    plain = PPOLearner("navigation", _single_gt({**teacher, "mover_weight": 0.0}, target_kl=None, epochs=1, minibatches=1))
+    plain = PPOLearner(
+        "navigation", _single_gt({**teacher, "mover_weight": 0.0}, target_kl=None, epochs=1, minibatches=1)
+    )
     assert "teacher_near_mover" not in plain.update(frags)
 
 
@@ -456,8 +515,12 @@ def test_the_imitation_set_is_a_ring_of_whole_fragments() -> None:
     for i, f in enumerate(frags):
         f.h0[:] = i  # a marker per fragment
         f.teacher[:] = i / 10
-    short = Fragment(**{k: (v[:5] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == frags[4].length else v)
-                        for k, v in frags[4].__dict__.items()})
+    short = Fragment(
+        **{
+            k: (v[:5] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == frags[4].length else v)
+            for k, v in frags[4].__dict__.items()
+        }
+    )
     s = ImitationSet(3, learner.device)
     s.add(learner._batch(frags[:2]))
     assert s.size == 2
@@ -488,16 +551,19 @@ def test_dagger_aggregate_keeps_imitating_earlier_states() -> None:
     early = (0.3, -0.35)
 
     def gap_after(aggregate: int) -> tuple[float, dict]:
-        cfg = _single_gt({**teacher, "aggregate": aggregate, "aggregate_minibatches": 4, "aggregate_fragments": 4},
-                         target_kl=None)
+        cfg = _single_gt(
+            {**teacher, "aggregate": aggregate, "aggregate_minibatches": 4, "aggregate_fragments": 4}, target_kl=None
+        )
         learner = PPOLearner("navigation", cfg)
         first = _labelled(cfg, 4, early)
         for f in first:
             f.vec[:] = 1.0  # states that the later ones are told apart from
         learner.update(first)
         for _ in range(12):  # other states, labelled otherwise
-            later = [Fragment(**{**f.__dict__, "teacher": -f.teacher, "vec": -np.ones_like(f.vec)})
-                     for f in _labelled(cfg, 4, early)]
+            later = [
+                Fragment(**{**f.__dict__, "teacher": -f.teacher, "vec": -np.ones_like(f.vec)})
+                for f in _labelled(cfg, 4, early)
+            ]
             m = learner.update(later)
         return float(np.abs(_mean_action(learner, first[0]) - early).mean()), m
 
@@ -521,8 +587,13 @@ def test_mover_input_diagnostic_reads_the_privileged_mover_state_at_acting_and_e
     with pytest.raises(ConfigError, match=r"agents\.mover_input=true need method csaot-gt"):
         config_from_dict({"agents": {"method": "csaot", "mover_input": True}})
     base = small_config()
-    cfg = config_from_dict({**base.model_dump(), "env": {**base.env.model_dump(), "map": "Complex"},
-                            "agents": {**base.agents.model_dump(), "method": method, "mover_input": True}})
+    cfg = config_from_dict(
+        {
+            **base.model_dump(),
+            "env": {**base.env.model_dump(), "map": "Complex"},
+            "agents": {**base.agents.model_dump(), "method": method, "mover_input": True},
+        }
+    )
     policy = build_policy(cfg.agents, cfg.env)
     assert policy.reads_privileged and policy.agents["navigation"].extra_dim == (13 if method == "csaot-gt" else 5)
     env = MethodEnv(cfg, "Complex")
@@ -551,8 +622,13 @@ def test_imitation_loss_kinds_by_hand(loss) -> None:
     recomputed from the agent's own Beta (mean, or the log-density written out with lgamma)."""
     from math import lgamma
 
-    cfg = _single_gt({"enabled": True, "coef": 1.0, "decay_steps": None, "loss": loss}, {"navigation_margin": 0.1},
-                     target_kl=None, epochs=1, minibatches=1)
+    cfg = _single_gt(
+        {"enabled": True, "coef": 1.0, "decay_steps": None, "loss": loss},
+        {"navigation_margin": 0.1},
+        target_kl=None,
+        epochs=1,
+        minibatches=1,
+    )
     learner = PPOLearner("navigation", cfg)
     frags = _labelled(cfg, 2, (0.0, 0.0))
     rng = np.random.default_rng(1)
@@ -592,8 +668,11 @@ def test_lidar_input_reaches_navigation_only_and_trains() -> None:
     from csaot_dist.runtime.sampler import Sampler
 
     base = small_config()
-    data = {**base.model_dump(), "env": {**base.env.model_dump(), "lidar_observation": True, "lidar_rays": 12},
-            "agents": {**base.agents.model_dump(), "method": "csaot-gt", "lidar_input": True}}
+    data = {
+        **base.model_dump(),
+        "env": {**base.env.model_dump(), "lidar_observation": True, "lidar_rays": 12},
+        "agents": {**base.agents.model_dump(), "method": "csaot-gt", "lidar_input": True},
+    }
     cfg = config_from_dict(data)
     policy = build_policy(cfg.agents, cfg.env)
     assert policy.agents["navigation"].extra_dim == 8 + 12
@@ -613,7 +692,9 @@ def test_lidar_input_reaches_navigation_only_and_trains() -> None:
     learner = PPOLearner("navigation", cfg)
     before = [p.detach().clone() for p in learner.agent.parameters()]
     m = learner.update(frags * cfg.ppo.batch_fragments)
-    assert np.isfinite(m["policy_loss"]) and any(not torch.equal(a, b) for a, b in zip(before, learner.agent.parameters()))
+    assert np.isfinite(m["policy_loss"]) and any(
+        not torch.equal(a, b) for a, b in zip(before, learner.agent.parameters())
+    )
 
     with pytest.raises(ConfigError, match=r"agents\.lidar_input=true needs method csaot-gt"):
         config_from_dict({**data, "agents": {**data["agents"], "method": "csaot"}})

@@ -9,7 +9,6 @@ import sys
 import time
 
 import psutil
-
 from conftest import free_port, wait_for_http
 
 # Hang guards, not timings: the test waits for the server to answer (or die); 90 s was too short once on
@@ -27,7 +26,11 @@ def _group_alive(pgid: int) -> bool:
 
 
 def _listeners(port: int) -> set[str]:
-    return {c.laddr.ip for c in psutil.net_connections(kind="tcp") if c.status == psutil.CONN_LISTEN and c.laddr.port == port}
+    return {
+        c.laddr.ip
+        for c in psutil.net_connections(kind="tcp")
+        if c.status == psutil.CONN_LISTEN and c.laddr.port == port
+    }
 
 
 def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
@@ -35,12 +38,19 @@ def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
     # Its own session: the UI's server workers share one process group we can stop as a whole.
     # Its output goes to a file: a pipe nobody reads while waiting could fill up and stall the server.
     log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (closed in finally)
-    proc = subprocess.Popen([sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
-                            cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
+        cwd=tmp_path,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     pgid = proc.pid
     try:
         status, body = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
-        assert proc.poll() is None, f"csaot ui exited with {proc.returncode}: {(tmp_path / 'ui.log').read_text()[-2000:]}"
+        assert proc.poll() is None, (
+            f"csaot ui exited with {proc.returncode}: {(tmp_path / 'ui.log').read_text()[-2000:]}"
+        )
         assert status == 200, f"no HTTP answer on 127.0.0.1:{port} within {START_TIMEOUT_S}s"
         assert "mlflow" in body.lower()
         assert _listeners(port) == {"127.0.0.1"}  # loopback only, never all interfaces

@@ -17,7 +17,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> str:
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, (
+        f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    )
     return proc.stdout
 
 
@@ -30,11 +32,26 @@ def test_csaot_bench_runs_from_an_installed_wheel_in_an_empty_directory(tmp_path
     shutil.copytree(REPO / "csaot_dist", src / "csaot_dist", ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, src / name)
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(src)], tmp_path)
+    _run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(src)],
+        tmp_path,
+    )
     (wheel,) = dist.glob("csaot_dist-*.whl")
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp_path)
-    _run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q", "--no-deps", str(wheel)],
-         tmp_path)
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(venv / "bin" / "python"),
+            "install",
+            "-q",
+            "--no-deps",
+            str(wheel),
+        ],
+        tmp_path,
+    )
     # The dependencies (torch, ray, ...) come from this environment's site-packages, added as a plain path: its
     # .pth files (among them the editable install of the checkout) are not processed, so csaot_dist is the wheel's.
     site = Path(sysconfig.get_paths()["purelib"])
@@ -45,11 +62,16 @@ def test_csaot_bench_runs_from_an_installed_wheel_in_an_empty_directory(tmp_path
 
     where = _run([python, "-c", "import csaot_dist; print(csaot_dist.__file__)"], empty, env)
     assert Path(where.strip()).is_relative_to(venv), where
-    smoke = "from csaot_dist.bench.common import smoke_config; from csaot_dist.config import load_config; " \
-            "print(load_config(smoke_config()).tracking.experiment)"
+    smoke = (
+        "from csaot_dist.bench.common import smoke_config; from csaot_dist.config import load_config; "
+        "print(load_config(smoke_config()).tracking.experiment)"
+    )
     assert _run([python, "-c", smoke], empty, env).strip() == "smoke"  # the default config of the system benches ships
-    out = _run([csaot, "bench", "env", "--steps", "20", "--procs", "1", "--frame", "32", "32", "--physics", "kinematic"],
-               empty, env)
+    out = _run(
+        [csaot, "bench", "env", "--steps", "20", "--procs", "1", "--frame", "32", "32", "--physics", "kinematic"],
+        empty,
+        env,
+    )
     assert "map SingleTurn, frame 32x32" in out and "steps/s" in out
     assert "--envs-per-worker" in _run([csaot, "bench", "train", "--help"], empty, env)
     assert "--seeds" in _run([csaot, "ablations", "--help"], empty, env)

@@ -37,8 +37,14 @@ class BoxBeta:
     ``alpha`` and ``beta`` are ``[..., A]``; ``low`` and ``high`` are ``[A]`` tensors.
     """
 
-    def __init__(self, alpha: torch.Tensor, beta: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
-                 log_scale: torch.Tensor | None = None):
+    def __init__(
+        self,
+        alpha: torch.Tensor,
+        beta: torch.Tensor,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        log_scale: torch.Tensor | None = None,
+    ):
         self.alpha, self.beta, self.low, self.high = alpha, beta, low, high
         # Σ_j log(high_j − low_j): the affine map's log-Jacobian (callers may pass it precomputed).
         self.log_scale = torch.log(high - low).sum() if log_scale is None else log_scale
@@ -58,16 +64,25 @@ class BoxBeta:
         """Exact differential entropy in env units -> [...]."""
         a, b = self.alpha, self.beta
         log_beta_fn = torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b)
-        per_dim = (log_beta_fn - (a - 1.0) * torch.digamma(a) - (b - 1.0) * torch.digamma(b)
-                   + (a + b - 2.0) * torch.digamma(a + b))
+        per_dim = (
+            log_beta_fn
+            - (a - 1.0) * torch.digamma(a)
+            - (b - 1.0) * torch.digamma(b)
+            + (a + b - 2.0) * torch.digamma(a + b)
+        )
         return per_dim.sum(-1) + self.log_scale
 
-    def kl(self, other: "BoxBeta") -> torch.Tensor:
+    def kl(self, other: BoxBeta) -> torch.Tensor:
         """KL(self ‖ other) over the same box, summed over dimensions -> [...] (the affine map cancels)."""
         a1, b1, a2, b2 = self.alpha, self.beta, other.alpha, other.beta
         lbeta = lambda a, b: torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b)  # noqa: E731
-        per_dim = (lbeta(a2, b2) - lbeta(a1, b1) + (a1 - a2) * torch.digamma(a1) + (b1 - b2) * torch.digamma(b1)
-                   + (a2 - a1 + b2 - b1) * torch.digamma(a1 + b1))
+        per_dim = (
+            lbeta(a2, b2)
+            - lbeta(a1, b1)
+            + (a1 - a2) * torch.digamma(a1)
+            + (b1 - b2) * torch.digamma(b1)
+            + (a2 - a1 + b2 - b1) * torch.digamma(a1 + b1)
+        )
         return per_dim.sum(-1)
 
 
@@ -75,21 +90,24 @@ def _lgamma(v: np.ndarray) -> np.ndarray:
     return np.array([math.lgamma(t) for t in v.ravel().tolist()], np.float64).reshape(v.shape)
 
 
-def log_prob_rows(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray,
-                  action: np.ndarray) -> np.ndarray:
+def log_prob_rows(
+    alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, action: np.ndarray
+) -> np.ndarray:
     """``BoxBeta.log_prob`` for every row of [B, A] numpy arrays -> float64 [B], in plain numpy: at act
     time one pass per role costs a fraction of a dozen tiny torch ops. The learner recomputes it with
     ``BoxBeta`` (equal to float rounding)."""
     a, b = alpha.astype(np.float64), beta.astype(np.float64)
     lo, hi = low.astype(np.float64), high.astype(np.float64)
     x = np.clip((action.astype(np.float64) - lo) / (hi - lo), _EDGE, 1.0 - _EDGE)
-    per_dim = ((a - 1.0) * np.log(x) + (b - 1.0) * np.log1p(-x) - (_lgamma(a) + _lgamma(b) - _lgamma(a + b))
-               - np.log(hi - lo))
+    per_dim = (
+        (a - 1.0) * np.log(x) + (b - 1.0) * np.log1p(-x) - (_lgamma(a) + _lgamma(b) - _lgamma(a + b)) - np.log(hi - lo)
+    )
     return per_dim.sum(-1)
 
 
-def sample_rows(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, epsilon: float,
-                rng: np.random.Generator) -> np.ndarray:
+def sample_rows(
+    alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, epsilon: float, rng: np.random.Generator
+) -> np.ndarray:
     """``sample_behaviour`` for every row of [B, A] arrays, drawing from ``rng`` in the same order (so
     the same actions): with ε = 0 one vectorised Beta draw (row-major, as the rows one after another)."""
     if epsilon > 0.0:
@@ -114,8 +132,9 @@ def behaviour_log_prob(policy_log_prob: float, epsilon: float, low: np.ndarray, 
     return float(np.logaddexp(math.log1p(-epsilon) + policy_log_prob, math.log(epsilon) + uniform_log_prob(low, high)))
 
 
-def sample_behaviour(alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, epsilon: float,
-                     rng: np.random.Generator) -> np.ndarray:
+def sample_behaviour(
+    alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray, epsilon: float, rng: np.random.Generator
+) -> np.ndarray:
     """Draw one env-unit action from μ = (1 − ε)·Beta-policy + ε·Uniform(Box), as float32 in the Box."""
     if epsilon > 0.0 and rng.random() < epsilon:
         x = rng.random(alpha.shape)

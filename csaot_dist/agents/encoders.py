@@ -45,13 +45,18 @@ class ConvEncoder(nn.Module):
     def __init__(self, frame_size: tuple[int, int], feature_dim: int):
         super().__init__()
         if min(frame_size) < MIN_FRAME:
-            raise ValueError(f"env.frame_size {tuple(frame_size)}: the cnn encoder needs at least {MIN_FRAME}x{MIN_FRAME} px")
+            raise ValueError(
+                f"env.frame_size {tuple(frame_size)}: the cnn encoder needs at least {MIN_FRAME}x{MIN_FRAME} px"
+            )
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         c1, c2, c3 = _CHANNELS
         self.conv = nn.Sequential(
-            nn.Conv2d(3, c1, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
+            nn.Conv2d(3, c1, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(c1, c2, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c2, c3, 3, stride=1),
+            nn.ReLU(),
             nn.Flatten(),
         )
         with torch.no_grad():
@@ -82,7 +87,7 @@ class ResNetEncoder(nn.Module):
         nn.init.orthogonal_(self.fc.weight, gain=2**0.5)
         nn.init.zeros_(self.fc.bias)
 
-    def train(self, mode: bool = True) -> "ResNetEncoder":
+    def train(self, mode: bool = True) -> ResNetEncoder:
         super().train(mode)
         self.backbone.eval()  # frozen: BatchNorm keeps the loaded statistics
         return self
@@ -136,8 +141,9 @@ def pretrained_metadata(path: str | Path) -> dict[str, str]:
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"encoder.weights_path {p} does not exist (make one with `csaot pretrain`; "
-                                "weights are never downloaded)")
+        raise FileNotFoundError(
+            f"encoder.weights_path {p} does not exist (make one with `csaot pretrain`; weights are never downloaded)"
+        )
     try:
         with safe_open(str(p), framework="pt") as f:
             return dict(f.metadata() or {})
@@ -151,8 +157,9 @@ def pretrain_objective(meta: dict[str, str]) -> str:
     return meta.get("objective", "supervised")
 
 
-def load_pretrained_encoder(path: str | Path, frame_size: tuple[int, int] | None = None,
-                            label_free: bool = False) -> ConvEncoder:
+def load_pretrained_encoder(
+    path: str | Path, frame_size: tuple[int, int] | None = None, label_free: bool = False
+) -> ConvEncoder:
     """The pre-trained ``ConvEncoder`` of a `csaot pretrain` file (eval mode, gradients on).
 
     Refuses, naming the file and the field, a file of another schema, when ``frame_size`` is given
@@ -163,32 +170,42 @@ def load_pretrained_encoder(path: str | Path, frame_size: tuple[int, int] | None
     p = Path(path)
     meta = pretrained_metadata(p)
     if meta.get("schema") != PRETRAINED_SCHEMA:
-        raise ValueError(f"encoder.weights_path {p}: metadata schema {meta.get('schema')!r} is not "
-                         f"{PRETRAINED_SCHEMA!r} (not a `csaot pretrain` weights file, or another version of it)")
+        raise ValueError(
+            f"encoder.weights_path {p}: metadata schema {meta.get('schema')!r} is not "
+            f"{PRETRAINED_SCHEMA!r} (not a `csaot pretrain` weights file, or another version of it)"
+        )
     if label_free and pretrain_objective(meta) != "reconstruction":
-        raise ValueError(f"encoder.weights_path {p} was pre-trained on simulator labels (objective "
-                         f"{pretrain_objective(meta)!r}), which encoder.kind=autoencoder refuses: make a label-free one "
-                         "with `csaot pretrain --set objective=reconstruction`, or use encoder.kind=pretrained with a "
-                         "-gt method")
+        raise ValueError(
+            f"encoder.weights_path {p} was pre-trained on simulator labels (objective "
+            f"{pretrain_objective(meta)!r}), which encoder.kind=autoencoder refuses: make a label-free one "
+            "with `csaot pretrain --set objective=reconstruction`, or use encoder.kind=pretrained with a "
+            "-gt method"
+        )
     try:
         size = tuple(int(v) for v in json.loads(meta["frame_size"]))
         feature_dim = int(meta["feature_dim"])
     except (KeyError, ValueError, TypeError) as e:
-        raise ValueError(f"encoder.weights_path {p}: metadata frame_size/feature_dim missing or malformed ({e!r})") from None
+        raise ValueError(
+            f"encoder.weights_path {p}: metadata frame_size/feature_dim missing or malformed ({e!r})"
+        ) from None
     if len(size) != 2:
         raise ValueError(f"encoder.weights_path {p}: metadata frame_size {meta['frame_size']!r} is not [height, width]")
     if frame_size is not None and size != tuple(frame_size):
-        raise ValueError(f"encoder.weights_path {p} was pre-trained at frame_size {list(size)}, but env.frame_size is "
-                         f"{list(frame_size)}; run `csaot pretrain --set frame_size=[{frame_size[0]},{frame_size[1]}]` "
-                         "or set env.frame_size to match")
+        raise ValueError(
+            f"encoder.weights_path {p} was pre-trained at frame_size {list(size)}, but env.frame_size is "
+            f"{list(frame_size)}; run `csaot pretrain --set frame_size=[{frame_size[0]},{frame_size[1]}]` "
+            "or set env.frame_size to match"
+        )
     state = {k.removeprefix("encoder."): v for k, v in load_file(str(p)).items() if k.startswith("encoder.")}
     with torch.random.fork_rng(devices=[]):  # its random init is overwritten; leave the caller's RNG alone
         encoder = ConvEncoder(size, feature_dim)  # type: ignore[arg-type]
     try:
         encoder.load_state_dict(state, strict=True)
     except RuntimeError as e:
-        raise ValueError(f"encoder.weights_path {p}: its encoder.* tensors do not fit a ConvEncoder "
-                         f"({list(size)}, feature_dim {feature_dim}): {e}") from None
+        raise ValueError(
+            f"encoder.weights_path {p}: its encoder.* tensors do not fit a ConvEncoder "
+            f"({list(size)}, feature_dim {feature_dim}): {e}"
+        ) from None
     return encoder.eval()
 
 
@@ -214,11 +231,15 @@ def build_encoder(cfg: EncoderConfig, frame_size: tuple[int, int], backbone: Bac
     assert backbone is not None
     if cfg.kind in ("pretrained", "autoencoder"):
         if not isinstance(backbone, ConvEncoder):
-            raise TypeError(f"encoder.kind={cfg.kind} needs a pre-trained ConvEncoder backbone, got {type(backbone).__name__}")
+            raise TypeError(
+                f"encoder.kind={cfg.kind} needs a pre-trained ConvEncoder backbone, got {type(backbone).__name__}"
+            )
         if backbone.frame_size != tuple(frame_size):
-            raise ValueError(f"encoder.weights_path {cfg.weights_path} was pre-trained at frame_size "
-                             f"{list(backbone.frame_size)}, but env.frame_size is {list(frame_size)}; run `csaot pretrain "
-                             f"--set frame_size=[{frame_size[0]},{frame_size[1]}]` or set env.frame_size to match")
+            raise ValueError(
+                f"encoder.weights_path {cfg.weights_path} was pre-trained at frame_size "
+                f"{list(backbone.frame_size)}, but env.frame_size is {list(frame_size)}; run `csaot pretrain "
+                f"--set frame_size=[{frame_size[0]},{frame_size[1]}]` or set env.frame_size to match"
+            )
         # Frozen: one backbone shared by the worker's agents. Fine-tuned: every role its own copy.
         return PretrainedEncoder(backbone if cfg.freeze else copy.deepcopy(backbone), cfg.feature_dim, cfg.freeze)
     assert isinstance(backbone, ResNet50)

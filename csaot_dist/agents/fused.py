@@ -33,13 +33,30 @@ def _plain(module: nn.Module | None) -> bool:
 def _signature(agent: RoleAgent) -> tuple | None:
     """What must agree between agents stepped together (None: this agent cannot be fused at all)."""
     enc, mop = agent.encoder, agent.mop
-    if (agent.training or not enc.shared_backbone or agent.lstm is None or mop is None or mop.noisy
-            or agent.extra_dim or not _plain(agent.mlp) or (agent.separate_critic and not _plain(agent.value_head))):
+    if (
+        agent.training
+        or not enc.shared_backbone
+        or agent.lstm is None
+        or mop is None
+        or mop.noisy
+        or agent.extra_dim
+        or not _plain(agent.mlp)
+        or (agent.separate_critic and not _plain(agent.value_head))
+    ):
         return None
     value = "none" if agent.value_head is None else ("separate" if agent.separate_critic else "linear")
-    return (id(enc.backbone), tuple(enc.fc.weight.shape), tuple(tuple(m.weight.shape) for m in _linears(agent.mlp)),
-            tuple(agent.lstm.weight_ih.shape), tuple(mop.w1.shape), mop.k, value, agent.privileged_dim,
-            tuple(tuple(m.weight.shape) for m in _linears(agent.value_head)), agent.vec_scale.tolist())
+    return (
+        id(enc.backbone),
+        tuple(enc.fc.weight.shape),
+        tuple(tuple(m.weight.shape) for m in _linears(agent.mlp)),
+        tuple(agent.lstm.weight_ih.shape),
+        tuple(mop.w1.shape),
+        mop.k,
+        value,
+        agent.privileged_dim,
+        tuple(tuple(m.weight.shape) for m in _linears(agent.value_head)),
+        agent.vec_scale.tolist(),
+    )
 
 
 def fusable(agents: Sequence[RoleAgent]) -> bool:
@@ -83,16 +100,27 @@ class FusedRoles:
                 "w1": torch.stack([m.w1.reshape(n * hid, ind) for m in mops]).transpose(1, 2).contiguous(),
                 "b1": torch.stack([m.b1.reshape(n * hid) for m in mops]).unsqueeze(1),
                 # Second layers padded to the widest role's output (its extra rows zero): [R, n, h, width].
-                "w2": torch.stack([F.pad(m.w2, (0, 0, 0, width - m.w2.shape[1])) for m in mops]).transpose(2, 3).contiguous(),
+                "w2": torch.stack([F.pad(m.w2, (0, 0, 0, width - m.w2.shape[1])) for m in mops])
+                .transpose(2, 3)
+                .contiguous(),
                 "b2": torch.stack([F.pad(m.b2, (0, width - m.b2.shape[1])) for m in mops]).unsqueeze(2),
-                "value": (None if agents[0].value_head is None
-                          else _stacked_mlp([a.value_head for a in agents]) if agents[0].separate_critic
-                          else _stacked([a.value_head for a in agents])),
+                "value": (
+                    None
+                    if agents[0].value_head is None
+                    else _stacked_mlp([a.value_head for a in agents])
+                    if agents[0].separate_critic
+                    else _stacked([a.value_head for a in agents])
+                ),
             }
 
     @torch.inference_mode()
-    def step(self, features: torch.Tensor, vec: torch.Tensor, states: Sequence[LSTMState],
-             privileged: torch.Tensor | None = None) -> list[StepOutput]:
+    def step(
+        self,
+        features: torch.Tensor,
+        vec: torch.Tensor,
+        states: Sequence[LSTMState],
+        privileged: torch.Tensor | None = None,
+    ) -> list[StepOutput]:
         """``agent.step(frame, vec, <no extra>, state, False, features, privileged)`` for each agent at once:
         features [B, F] of the shared backbone, vec [B, 3], each agent's state ([B, L], [B, L])."""
         agents, w = self.agents, self._weights()
@@ -141,16 +169,20 @@ class FusedRoles:
 
 def _stacked(layers: Sequence[nn.Linear]) -> tuple[torch.Tensor, torch.Tensor]:
     """Each role's linear layer as (bias [R, 1, out], weight transposed [R, in, out]) for ``_affine``."""
-    return (torch.stack([layer.bias for layer in layers]).unsqueeze(1),
-            torch.stack([layer.weight for layer in layers]).transpose(1, 2).contiguous())
+    return (
+        torch.stack([layer.bias for layer in layers]).unsqueeze(1),
+        torch.stack([layer.weight for layer in layers]).transpose(1, 2).contiguous(),
+    )
 
 
 def _stacked_mlp(modules: Sequence[nn.Module]) -> list[tuple[torch.Tensor, torch.Tensor] | str]:
     """An nn.Sequential of Linear and Tanh layers (``_plain``; ``fusable`` admits no other), the same for
     every role: stacked linears and "tanh"."""
     per_role = [list(m.children()) for m in modules]
-    return [_stacked([layers[i] for layers in per_role]) if isinstance(layer, nn.Linear) else "tanh"
-            for i, layer in enumerate(per_role[0])]
+    return [
+        _stacked([layers[i] for layers in per_role]) if isinstance(layer, nn.Linear) else "tanh"
+        for i, layer in enumerate(per_role[0])
+    ]
 
 
 def _affine(x: torch.Tensor, stacked: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:

@@ -18,8 +18,8 @@ the paper) is returned. In eval mode the noisy gate is deterministic (no noise).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import nn
@@ -44,8 +44,14 @@ def _cv_squared(x: torch.Tensor) -> torch.Tensor:
 
 
 class MixtureOfPolicies(nn.Module):
-    def __init__(self, in_dim: int, out_dim: int, cfg: MoPConfig,
-                 activation: Callable[[torch.Tensor], torch.Tensor] | None = None, out_init_std: float = 0.01):
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        cfg: MoPConfig,
+        activation: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        out_init_std: float = 0.01,
+    ):
         super().__init__()
         n, h = cfg.n_experts, cfg.hidden
         self.n_experts, self.k, self.noisy = n, cfg.k, cfg.gate == "noisy"
@@ -68,8 +74,9 @@ class MixtureOfPolicies(nn.Module):
             nn.init.orthogonal_(self.w2.data[i], gain=out_init_std)
 
     # ------------------------------------------------------------------------------------ gating
-    def route(self, x: torch.Tensor, generator: torch.Generator | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def route(
+        self, x: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Top-K routing: (expert indices [B, K], renormalised weights [B, K], load-balancing loss)."""
         clean = self.gate(x)
         if not (self.noisy and self.training):
@@ -115,13 +122,17 @@ class MixtureOfPolicies(nn.Module):
         out = torch.baddbmm(self.b2.unsqueeze(1), hid.transpose(0, 1), self.w2.transpose(1, 2))  # [n, B, out]
         return self.activation(out.transpose(0, 1))
 
-    def forward(self, x: torch.Tensor, dense: bool | None = None, generator: torch.Generator | None = None) -> MoPOutput:
+    def forward(
+        self, x: torch.Tensor, dense: bool | None = None, generator: torch.Generator | None = None
+    ) -> MoPOutput:
         """``dense=None`` picks sparse at batch size 1 and dense otherwise."""
         idx, weights, lb_loss = self.route(x, generator)
         if dense is None:
             dense = x.shape[0] > 1
         if dense:
-            full = torch.zeros(x.shape[0], self.n_experts, device=x.device, dtype=weights.dtype).scatter(1, idx, weights)
+            full = torch.zeros(x.shape[0], self.n_experts, device=x.device, dtype=weights.dtype).scatter(
+                1, idx, weights
+            )
             params = torch.bmm(full.unsqueeze(1), self._dense(x)).squeeze(1)
         else:
             params = self._sparse(x, idx, weights)

@@ -44,8 +44,9 @@ class ActOutput:
     features: np.ndarray | None = None  # float32 [F]: the shared frozen backbone's features (``shared_features``)
 
 
-def build_role_agent(role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0,
-                     backbone: Backbone | None = None) -> RoleAgent:
+def build_role_agent(
+    role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0, backbone: Backbone | None = None
+) -> RoleAgent:
     """A role agent whose initial weights depend only on (seed, role); the global RNG is left alone."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed * len(ROLES) + ROLES.index(role))
@@ -78,11 +79,20 @@ class Policy(nn.Module):
         return self._fused[1], self._fused[2]
 
     def initial_state(self) -> State:
-        return {r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()}
+        return {
+            r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()
+        }
 
-    def act(self, obs: dict[str, np.ndarray], state: State | None, start: bool, deterministic: bool = False,
-            epsilon: dict[str, float] | None = None, rng: np.random.Generator | None = None,
-            privileged: np.ndarray | None = None) -> ActOutput:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        state: State | None,
+        start: bool,
+        deterministic: bool = False,
+        epsilon: dict[str, float] | None = None,
+        rng: np.random.Generator | None = None,
+        privileged: np.ndarray | None = None,
+    ) -> ActOutput:
         """Act on one env observation. ``start``: first step of an episode (the LSTM state is reset).
 
         ``deterministic`` returns each Beta's mean and ignores ε (its log-prob is then log π).
@@ -90,14 +100,21 @@ class Policy(nn.Module):
         [PRIVILEGED_DIM]) reaches a privileged critic only, never an actor, except with the diagnostic
         ``agents.mover_input`` (``reads_privileged``).
         """
-        return self.act_batch([obs], [state], [start], deterministic, epsilon, rng,
-                              None if privileged is None else [privileged])[0]
+        return self.act_batch(
+            [obs], [state], [start], deterministic, epsilon, rng, None if privileged is None else [privileged]
+        )[0]
 
     @torch.inference_mode()
-    def act_batch(self, obs: list[dict[str, np.ndarray]], states: list[State | None], starts: list[bool],
-                  deterministic: bool = False, epsilon: dict[str, float] | None = None,
-                  rng: np.random.Generator | None = None,
-                  privileged: list[np.ndarray] | None = None) -> list[ActOutput]:
+    def act_batch(
+        self,
+        obs: list[dict[str, np.ndarray]],
+        states: list[State | None],
+        starts: list[bool],
+        deterministic: bool = False,
+        epsilon: dict[str, float] | None = None,
+        rng: np.random.Generator | None = None,
+        privileged: list[np.ndarray] | None = None,
+    ) -> list[ActOutput]:
         """``act`` for several envs in one forward pass per agent (one row per env, in order).
 
         Per-call overhead, not FLOPs, dominates inference at these sizes, so a worker with several
@@ -105,8 +122,10 @@ class Policy(nn.Module):
         float rounding; actions are sampled row by row from ``rng``, so with one env the draws match.
         """
         if not (len(obs) == len(states) == len(starts)) or not obs:
-            raise ValueError(f"act_batch needs equally many observations, states and starts (>= 1), got "
-                             f"{len(obs)}, {len(states)}, {len(starts)}")
+            raise ValueError(
+                f"act_batch needs equally many observations, states and starts (>= 1), got "
+                f"{len(obs)}, {len(states)}, {len(starts)}"
+            )
         for i, (st, s0) in enumerate(zip(states, starts, strict=True)):
             if st is None and not s0:
                 raise ValueError(f"act needs the previous state unless start=True (row {i})")
@@ -122,13 +141,17 @@ class Policy(nn.Module):
         estimates: list[dict[str, np.ndarray]] = [{} for _ in range(B)]
         visible = [1.0] * B
         # each role's (h, c) per row entering this step
-        entering = {role: [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
-                    for role in self.roles}
+        entering = {
+            role: [zeros[role] if s0 else st[role] for st, s0 in zip(states, starts, strict=True)]  # type: ignore[index]
+            for role in self.roles
+        }
 
         def stacked(role: str) -> tuple[torch.Tensor, torch.Tensor]:
             hc = entering[role]
-            return (torch.from_numpy(np.stack([x[0] for x in hc])).to(device),
-                    torch.from_numpy(np.stack([x[1] for x in hc])).to(device))
+            return (
+                torch.from_numpy(np.stack([x[0] for x in hc])).to(device),
+                torch.from_numpy(np.stack([x[1] for x in hc])).to(device),
+            )
 
         prestepped: dict[str, StepOutput] = {}  # role -> its step in the fused first-layer pass
         fused, fusion = self._first_layer_fusion() if self.fuse_first_layer else ((), None)
@@ -139,21 +162,33 @@ class Policy(nn.Module):
             prestepped = dict(zip(fused, fusion.step(features, vec, [stacked(r) for r in fused], priv), strict=True))
         for role in self.roles:
             agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
-            extra = np.stack([navigation_extra(estimates[i], visible[i], self.lidar_range) if agent.reads_estimates
-                              else np.zeros(0, np.float32) for i in range(B)])
+            extra = np.stack(
+                [
+                    navigation_extra(estimates[i], visible[i], self.lidar_range)
+                    if agent.reads_estimates
+                    else np.zeros(0, np.float32)
+                    for i in range(B)
+                ]
+            )
             if agent.mover_input:  # agents.mover_input, a diagnostic: the privileged nearest-mover state
                 if privileged is None:
-                    raise ValueError(f"the {role} agent reads the privileged mover state (agents.mover_input, a "
-                                     "diagnostic): act needs privileged=privileged_vector(info, ...)")
+                    raise ValueError(
+                        f"the {role} agent reads the privileged mover state (agents.mover_input, a "
+                        "diagnostic): act needs privileged=privileged_vector(info, ...)"
+                    )
                 movers = np.stack([np.asarray(p, np.float32)[MOVER_STATE] for p in privileged])
                 extra = np.concatenate([extra, movers], axis=1)
             # agents.lidar_input: the tracker's LIDAR scan; env.lidar_rate: its change since the last step, after it
-            for key, reads, needs in (("lidar", agent.lidar_input, "the LIDAR scan (agents.lidar_input)"),
-                                      ("lidar_rate", agent.lidar_rate, "the LIDAR scan's rate (env.lidar_rate)")):
+            for key, reads, needs in (
+                ("lidar", agent.lidar_input, "the LIDAR scan (agents.lidar_input)"),
+                ("lidar_rate", agent.lidar_rate, "the LIDAR scan's rate (env.lidar_rate)"),
+            ):
                 if reads:
                     if any(key not in o for o in obs):
-                        raise ValueError(f"the {role} agent reads {needs}: the observation has no '{key}' "
-                                         f"(env.lidar_observation=true{', env.lidar_rate=true' if key == 'lidar_rate' else ''})")
+                        raise ValueError(
+                            f"the {role} agent reads {needs}: the observation has no '{key}' "
+                            f"(env.lidar_observation=true{', env.lidar_rate=true' if key == 'lidar_rate' else ''})"
+                        )
                     extra = np.concatenate([extra, np.stack([np.asarray(o[key], np.float32) for o in obs])], axis=1)
             hc = entering[role]
             step = prestepped.get(role)
@@ -164,8 +199,15 @@ class Policy(nn.Module):
                     if key not in shared:
                         shared[key] = agent.encoder.backbone_features(frame)
                     features = shared[key]
-                step = agent.step(frame, vec, torch.from_numpy(extra).to(device), stacked(role), False, features,
-                                  priv if agent.privileged_dim else None)
+                step = agent.step(
+                    frame,
+                    vec,
+                    torch.from_numpy(extra).to(device),
+                    stacked(role),
+                    False,
+                    features,
+                    priv if agent.privileged_dim else None,
+                )
             alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
             value = step.value.cpu().numpy()
             h_out, c_out = step.state[0].cpu().numpy(), step.state[1].cpu().numpy()
@@ -200,8 +242,7 @@ class Policy(nn.Module):
     def shared_features(self) -> bool:
         """Whether every role reads one frozen backbone, whose features of a frame then stand for the frame."""
         encoders = [a.encoder for a in self.agents.values()]  # type: ignore[attr-defined]
-        return (all(e.shared_backbone for e in encoders)
-                and len({id(e.backbone) for e in encoders}) == 1)
+        return all(e.shared_backbone for e in encoders) and len({id(e.backbone) for e in encoders}) == 1
 
     def role_weights(self, role: str) -> dict[str, torch.Tensor]:
         return self._agent(role).role_weights()

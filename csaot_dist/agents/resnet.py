@@ -33,7 +33,8 @@ class Bottleneck(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.downsample = (
             nn.Sequential(nn.Conv2d(inplanes, out, 1, stride=stride, bias=False), nn.BatchNorm2d(out))
-            if stride != 1 or inplanes != out else None
+            if stride != 1 or inplanes != out
+            else None
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -35,8 +35,7 @@ from csaot_dist.agents.encoders import build_encoder
 from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
-
-from csaot_dist.env.truth import MOVER_DIM, MOVER_STATE, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
+from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
 
 NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
@@ -60,7 +59,9 @@ def extra_dim(role: str, method: str) -> int:
 
 def obs_vector(obs: dict[str, np.ndarray]) -> np.ndarray:
     """The non-image observation as float32 [3] (speed, acceleration, steering), as fragments store it."""
-    return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(1) for k in ("speed", "acceleration", "steering")])
+    return np.concatenate(
+        [np.asarray(obs[k], dtype=np.float32).reshape(1) for k in ("speed", "acceleration", "steering")]
+    )
 
 
 def navigation_extra(estimates: dict[str, np.ndarray], visible: float, lidar_range: float) -> np.ndarray:
@@ -69,12 +70,14 @@ def navigation_extra(estimates: dict[str, np.ndarray], visible: float, lidar_ran
     missing = [r for r in FIRST_LAYER if r not in estimates]
     if missing:
         raise KeyError(f"navigation needs the first-layer estimates of this step; missing {missing}")
-    return np.concatenate([
-        np.asarray(estimates["detection"], np.float32).reshape(4),
-        np.asarray(estimates["movement"], np.float32).reshape(2),
-        np.asarray(estimates["obstacle"], np.float32).reshape(1) / np.float32(lidar_range),
-        np.asarray([visible], np.float32),
-    ]).astype(np.float32)
+    return np.concatenate(
+        [
+            np.asarray(estimates["detection"], np.float32).reshape(4),
+            np.asarray(estimates["movement"], np.float32).reshape(2),
+            np.asarray(estimates["obstacle"], np.float32).reshape(1) / np.float32(lidar_range),
+            np.asarray([visible], np.float32),
+        ]
+    ).astype(np.float32)
 
 
 def box_visible(box: np.ndarray) -> float:
@@ -125,8 +128,11 @@ class RoleAgent(nn.Module):
         # and with env.lidar_rate its change since the last step (obs["lidar_rate"]) after that.
         self.lidar_input = agents_cfg.lidar_input and role == "navigation"
         self.lidar_rate = self.lidar_input and env_cfg.lidar_rate
-        self.extra_dim = (extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
-                          + env_cfg.lidar_rays * (int(self.lidar_input) + int(self.lidar_rate)))
+        self.extra_dim = (
+            extra_dim(role, self.method)
+            + (MOVER_DIM if self.mover_input else 0)
+            + env_cfg.lidar_rays * (int(self.lidar_input) + int(self.lidar_rate))
+        )
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
         margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond
@@ -144,8 +150,10 @@ class RoleAgent(nn.Module):
         self.encoder = build_encoder(agents_cfg.encoder, tuple(env_cfg.frame_size), backbone)
         h = agents_cfg.mlp_hidden
         self.mlp = nn.Sequential(
-            _linear(agents_cfg.encoder.feature_dim + 3 + self.extra_dim, h, 2**0.5), nn.Tanh(),
-            _linear(h, h, 2**0.5), nn.Tanh(),
+            _linear(agents_cfg.encoder.feature_dim + 3 + self.extra_dim, h, 2**0.5),
+            nn.Tanh(),
+            _linear(h, h, 2**0.5),
+            nn.Tanh(),
         )
         self.state_dim = agents_cfg.lstm_hidden
         # An LSTMCell, stepped in a loop in both paths: at batch size 1 it costs a fraction of nn.LSTM.
@@ -166,8 +174,9 @@ class RoleAgent(nn.Module):
             self.head: nn.Module | None = None
         else:
             self.mop = None
-            self.head = nn.Sequential(_linear(core, agents_cfg.mop.hidden, 2**0.5), nn.Tanh(),
-                                      _linear(agents_cfg.mop.hidden, out, 0.01))
+            self.head = nn.Sequential(
+                _linear(core, agents_cfg.mop.hidden, 2**0.5), nn.Tanh(), _linear(agents_cfg.mop.hidden, out, 0.01)
+            )
         self.visibility_head = _linear(core, 1, 0.01) if (self.supervised and role == "detection") else None
         # agents.mover_aux: the memory's output predicts the nearest mover's privileged state (training only).
         self.mover_head = _linear(core, MOVER_DIM, 1.0) if (agents_cfg.mover_aux > 0 and role == "navigation") else None
@@ -182,9 +191,13 @@ class RoleAgent(nn.Module):
             self.value_head = None
         elif self.separate_critic:
             width = agents_cfg.encoder.feature_dim + 3 + self.extra_dim + core + self.privileged_dim
-            self.value_head = nn.Sequential(_linear(width, crit.hidden, 2**0.5), nn.Tanh(),
-                                            _linear(crit.hidden, crit.hidden, 2**0.5), nn.Tanh(),
-                                            _linear(crit.hidden, 1, 1.0))
+            self.value_head = nn.Sequential(
+                _linear(width, crit.hidden, 2**0.5),
+                nn.Tanh(),
+                _linear(crit.hidden, crit.hidden, 2**0.5),
+                nn.Tanh(),
+                _linear(crit.hidden, 1, 1.0),
+            )
         else:
             self.value_head = _linear(core, 1, 1.0)
 
@@ -201,8 +214,13 @@ class RoleAgent(nn.Module):
         reused for every role and epoch when the backbone is shared and frozen)."""
         return self.encoder.backbone_features(frames)
 
-    def _embed(self, frames: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor,
-               backbone_features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _embed(
+        self,
+        frames: torch.Tensor,
+        vec: torch.Tensor,
+        extra: torch.Tensor,
+        backbone_features: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """[N, H, W, 3] uint8, [N, 3], [N, E] -> (MLP output [N, mlp_hidden], its input [N, D])."""
         feats = self.encoder.backbone_features(frames) if backbone_features is None else backbone_features
         x = torch.cat([self.encoder.project(feats), vec * self.vec_scale, extra], dim=-1)
@@ -218,7 +236,9 @@ class RoleAgent(nn.Module):
         h, c = self.lstm(x, state)
         return h, (h, c)
 
-    fused_replay = True  # False: step the cell through t (the reference the fused path is tested and benchmarked against)
+    fused_replay = (
+        True  # False: step the cell through t (the reference the fused path is tested and benchmarked against)
+    )
 
     def _replay_stepped(self, x: torch.Tensor, start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
         state, zs = (h0, c0), []
@@ -267,11 +287,12 @@ class RoleAgent(nn.Module):
         if self.privileged_dim:
             if privileged is None:  # acting without the simulator's state (evaluation): values unused
                 privileged = z.new_zeros(z.shape[0], self.privileged_dim)
-            parts.append(privileged[..., :self.privileged_dim])
+            parts.append(privileged[..., : self.privileged_dim])
         return self.value_head(torch.cat(parts, dim=-1)).squeeze(-1)
 
-    def _heads(self, z: torch.Tensor, generator: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+    def _heads(
+        self, z: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
         """[N, core] -> α [N, A], β [N, A], experts [N, K] | None, load-balancing loss, visibility [N] | None."""
         if self.mop is not None:
             mix = self.mop(z, generator=generator)
@@ -284,8 +305,16 @@ class RoleAgent(nn.Module):
         return alpha, beta, experts, lb, vis
 
     # ------------------------------------------------------------------------------- entry points
-    def step(self, frame: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, state: LSTMState, start: bool,
-             backbone_features: torch.Tensor | None = None, privileged: torch.Tensor | None = None) -> StepOutput:
+    def step(
+        self,
+        frame: torch.Tensor,
+        vec: torch.Tensor,
+        extra: torch.Tensor,
+        state: LSTMState,
+        start: bool,
+        backbone_features: torch.Tensor | None = None,
+        privileged: torch.Tensor | None = None,
+    ) -> StepOutput:
         """One observation per env: frame [B, H, W, 3] uint8, vec [B, 3], extra [B, E], state [B, L] each;
         ``start`` zeroes the state of the whole batch (``Policy.act_batch`` zeroes rows itself);
         ``privileged`` [B, P] feeds a privileged critic only."""
@@ -294,10 +323,19 @@ class RoleAgent(nn.Module):
         alpha, beta, experts, _, vis = self._heads(z)
         return StepOutput(alpha, beta, self._value(z, inputs, privileged), state, experts, vis)
 
-    def evaluate(self, frames: torch.Tensor, vec: torch.Tensor, extra: torch.Tensor, actions: torch.Tensor,
-                 start: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
-                 generator: torch.Generator | None = None, privileged: torch.Tensor | None = None,
-                 backbone_features: torch.Tensor | None = None) -> EvalOutput:
+    def evaluate(
+        self,
+        frames: torch.Tensor,
+        vec: torch.Tensor,
+        extra: torch.Tensor,
+        actions: torch.Tensor,
+        start: torch.Tensor,
+        h0: torch.Tensor,
+        c0: torch.Tensor,
+        generator: torch.Generator | None = None,
+        privileged: torch.Tensor | None = None,
+        backbone_features: torch.Tensor | None = None,
+    ) -> EvalOutput:
         """Whole sequences: frames [B, T, H, W, 3], vec [B, T, 3], extra [B, T, E], actions [B, T, A],
         start [B, T] bool, h0/c0 [B, L] (the state before step 0, as the rollout stored it),
         privileged [B, T, P] (privileged critic), backbone_features [B, T, F] (precomputed, frozen)."""
@@ -317,8 +355,10 @@ class RoleAgent(nn.Module):
             experts=None if experts is None else experts.view(B, T, -1),
             mean=(self.low + (self.high - self.low) * alpha / (alpha + beta)).view(B, T, -1),
             visibility=None if vis is None else vis.view(B, T),
-            alpha=alpha.view(B, T, -1), beta=beta.view(B, T, -1),
-            core=z.view(B, T, -1), inputs=inputs.view(B, T, -1),
+            alpha=alpha.view(B, T, -1),
+            beta=beta.view(B, T, -1),
+            core=z.view(B, T, -1),
+            inputs=inputs.view(B, T, -1),
         )
 
     # ------------------------------------------------------------------------------------ weights
@@ -328,19 +368,25 @@ class RoleAgent(nn.Module):
 
     def role_weights(self) -> dict[str, torch.Tensor]:
         """The trainable state: CPU, contiguous copies (safe to serialise with safetensors)."""
-        return {k: v.detach().to("cpu", copy=True).contiguous() for k, v in self.state_dict().items() if self._shipped(k)}
+        return {
+            k: v.detach().to("cpu", copy=True).contiguous() for k, v in self.state_dict().items() if self._shipped(k)
+        }
 
     def load_role_weights(self, tensors: dict[str, torch.Tensor]) -> None:
         """Load ``role_weights`` output strictly: same keys, shapes and dtypes, or a ValueError naming them."""
         expected = {k: v for k, v in self.state_dict().items() if self._shipped(k)}
         missing = sorted(set(expected) - set(tensors))
         unexpected = sorted(set(tensors) - set(expected))
-        wrong = [f"{k}: got {tuple(tensors[k].shape)} {tensors[k].dtype}, expected {tuple(v.shape)} {v.dtype}"
-                 for k, v in expected.items()
-                 if k in tensors and (tensors[k].shape != v.shape or tensors[k].dtype != v.dtype)]
+        wrong = [
+            f"{k}: got {tuple(tensors[k].shape)} {tensors[k].dtype}, expected {tuple(v.shape)} {v.dtype}"
+            for k, v in expected.items()
+            if k in tensors and (tensors[k].shape != v.shape or tensors[k].dtype != v.dtype)
+        ]
         if missing or unexpected or wrong:
-            raise ValueError(f"weights do not fit the {self.role} agent: missing {missing}, unexpected {unexpected}, "
-                             f"mismatched {wrong}")
+            raise ValueError(
+                f"weights do not fit the {self.role} agent: missing {missing}, unexpected {unexpected}, "
+                f"mismatched {wrong}"
+            )
         with torch.no_grad():
             for k, v in expected.items():
                 v.copy_(tensors[k])

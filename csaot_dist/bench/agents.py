@@ -51,7 +51,9 @@ def make_policy(frame: tuple[int, int], use_mop: bool, dense: bool) -> Policy:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench agents", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench agents", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--frame", type=int, nargs=2, default=(84, 84), metavar=("H", "W"))
@@ -65,16 +67,22 @@ def main(argv: list[str] | None = None) -> None:
     obs = space.sample()
     rng = np.random.default_rng(0)
 
-    print(f"torch {torch.__version__}, 1 thread, frame {frame[0]}x{frame[1]}, batch size 1, "
-          f"{args.repeats} runs x {args.steps} steps\n")
+    print(
+        f"torch {torch.__version__}, 1 thread, frame {frame[0]}x{frame[1]}, batch size 1, "
+        f"{args.repeats} runs x {args.steps} steps\n"
+    )
     print("| policy head (4 role agents) | act ms/step, median | min |")
     print("|---|---|---|")
-    for name, use_mop, dense in (("MoP, sparse (default)", True, False), ("MoP, dense", True, True),
-                                 ("plain MLP (use_mop=False)", False, False)):
+    for name, use_mop, dense in (
+        ("MoP, sparse (default)", True, False),
+        ("MoP, dense", True, True),
+        ("plain MLP (use_mop=False)", False, False),
+    ):
         policy = make_policy(frame, use_mop, dense)
         state = policy.act(obs, None, True, rng=rng).state
-        med, best = time_per_call(lambda: policy.act(obs, state, False, epsilon={"navigation": 0.5}, rng=rng),
-                                  args.steps, args.repeats)
+        med, best = time_per_call(
+            lambda: policy.act(obs, state, False, epsilon={"navigation": 0.5}, rng=rng), args.steps, args.repeats
+        )
         print(f"| {name} | {med:.2f} | {best:.2f} |")
 
     policy = make_policy(frame, True, False)
@@ -83,14 +91,19 @@ def main(argv: list[str] | None = None) -> None:
         med, best = time_per_call(lambda: [a.encoder(frames) for a in policy.agents.values()], args.steps, args.repeats)
     print(f"| of which the four CNN encoders | {med:.2f} | {best:.2f} |")
 
-    print("\n| envs per worker (one act_batch per step) | ms per call, median | ms per env step | speed-up per env step |")
+    print(
+        "\n| envs per worker (one act_batch per step) | ms per call, median | ms per env step | speed-up per env step |"
+    )
     print("|---|---|---|---|")
     base = None
     for b in args.batches:
         many = [space.sample() for _ in range(b)]
         states = [o.state for o in policy.act_batch(many, [None] * b, [True] * b, rng=rng)]
-        med, _ = time_per_call(lambda: policy.act_batch(many, states, [False] * b, epsilon={"navigation": 0.5},
-                                                         rng=rng), max(args.steps // b, 20), args.repeats)
+        med, _ = time_per_call(
+            lambda: policy.act_batch(many, states, [False] * b, epsilon={"navigation": 0.5}, rng=rng),
+            max(args.steps // b, 20),
+            args.repeats,
+        )
         base = base or med
         print(f"| {b} | {med:.2f} | {med / b:.2f} | {base / (med / b):.1f} x |")
     if args.config:
@@ -104,12 +117,17 @@ def fused_against_per_role(config: str, batches: list[int], steps: int, repeats:
     cfg = load_config(config)
     policy = build_policy(cfg.agents, cfg.env)
     fused = policy._first_layer_fusion()[0]
-    space = observation_space(tuple(cfg.env.frame_size), cfg.env.max_speed, lidar_rays=cfg.env.lidar_rays
-                              if cfg.env.lidar_observation else None)
+    space = observation_space(
+        tuple(cfg.env.frame_size),
+        cfg.env.max_speed,
+        lidar_rays=cfg.env.lidar_rays if cfg.env.lidar_observation else None,
+    )
     space.seed(1)
     rng = np.random.default_rng(1)
-    print(f"\n{config}: first-layer roles fused: {', '.join(fused) or 'none (shapes differ)'}; CPU ms per env step, "
-          f"{repeats} alternating repeats of {steps} env steps")
+    print(
+        f"\n{config}: first-layer roles fused: {', '.join(fused) or 'none (shapes differ)'}; CPU ms per env step, "
+        f"{repeats} alternating repeats of {steps} env steps"
+    )
     print("| envs per worker | one pass per role | fused first layer | ratio |")
     print("|---:|---:|---:|---:|")
     for b in batches:
@@ -118,7 +136,7 @@ def fused_against_per_role(config: str, batches: list[int], steps: int, repeats:
         cpu = {True: 0.0, False: 0.0}
         calls = max(steps // b, 20)
         for rep in range(repeats):
-            for fuse in ((False, True) if rep % 2 == 0 else (True, False)):
+            for fuse in (False, True) if rep % 2 == 0 else (True, False):
                 policy.fuse_first_layer = fuse
                 for _ in range(10):  # warm-up
                     policy.act_batch(many, states, [False] * b, rng=rng)

@@ -20,7 +20,7 @@ def smoke_config() -> Path:
     return Path(str(resources.files("csaot_dist") / "config_files" / "smoke.yaml"))
 
 
-def _raw_env_worker(args: tuple[str, tuple[int, int], float, int, "mp.Queue"]) -> None:
+def _raw_env_worker(args: tuple[str, tuple[int, int], float, int, mp.Queue]) -> None:
     map_name, frame, seconds, seed, out = args
     import numpy as np
 
@@ -91,7 +91,9 @@ def run_figures(metrics: dict[str, float]) -> dict[str, float]:
         if f"perf/worker_{k}" in metrics:
             out[k] = metrics[f"perf/worker_{k}"]
     upd = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/update_s")}
-    ups = {k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/updates_per_s")}
+    ups = {
+        k.rsplit("/", 1)[0]: v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/updates_per_s")
+    }
     if upd and ups:
         out["learner_busy"] = sum(upd[r] * ups[r] for r in upd if r in ups)
     # Only samples the learners use count (issue 13): the share of fragments dropped, any reason.
@@ -105,10 +107,24 @@ def run_figures(metrics: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-               startup: float, store: str, ckpt: str, *, address: str | None = None, node_cpus: float | None = None,
-               nodes: int = 1, config: str | None = None, extra: list[str] | None = None,
-               preset: bool = True) -> dict[str, Any]:
+def run_system(
+    method: str,
+    n: int,
+    map_name: str,
+    frame: tuple[int, int],
+    seconds: float,
+    warmup: float,
+    startup: float,
+    store: str,
+    ckpt: str,
+    *,
+    address: str | None = None,
+    node_cpus: float | None = None,
+    nodes: int = 1,
+    config: str | None = None,
+    extra: list[str] | None = None,
+    preset: bool = True,
+) -> dict[str, Any]:
     """One training run of the full system with ``n`` workers; its steady steps/s and where the time went."""
     from mlflow import MlflowClient
 
@@ -119,17 +135,29 @@ def run_system(method: str, n: int, map_name: str, frame: tuple[int, int], secon
     from csaot_dist.evaluate.generalize import method_overrides
 
     # preset=False: the config (e.g. a recommended one) brings its own method; no preset over it.
-    overrides = [*(method_overrides(method) if preset else []), f"env.map={map_name}", f"env.frame_size=[{frame[0]}, {frame[1]}]",
-                 f"runtime.num_workers={n}", "runtime.budget.env_steps=100000000",
-                 f"runtime.budget.wall_time_s={startup + warmup + seconds}", f"runtime.worker_cpus={worker_cpus}",
-                 f"runtime.learner_cpus={learner_cpus}", f"tracking.uri={store}",
-                 f"tracking.experiment=bench-scaling-{method}", f"runtime.checkpoint_dir={ckpt}",
-                 "tracking.log_checkpoints=false"]
+    overrides = [
+        *(method_overrides(method) if preset else []),
+        f"env.map={map_name}",
+        f"env.frame_size=[{frame[0]}, {frame[1]}]",
+        f"runtime.num_workers={n}",
+        "runtime.budget.env_steps=100000000",
+        f"runtime.budget.wall_time_s={startup + warmup + seconds}",
+        f"runtime.worker_cpus={worker_cpus}",
+        f"runtime.learner_cpus={learner_cpus}",
+        f"tracking.uri={store}",
+        f"tracking.experiment=bench-scaling-{method}",
+        f"runtime.checkpoint_dir={ckpt}",
+        "tracking.log_checkpoints=false",
+    ]
     cfg = load_config(config or smoke_config(), [*overrides, *(extra or [])])
     result = train(cfg, address=address, show_progress=False)
     rate, window = steady_rate(store, result.run_id, warmup)
     metrics = MlflowClient(store).get_run(result.run_id).data.metrics
-    out: dict[str, Any] = {"system_steps_per_s": rate, "window_s": window, "run_id": result.run_id,
-                           "nodes_used": len({s.get("node") for s in result.worker_summaries if s.get("node")})}
+    out: dict[str, Any] = {
+        "system_steps_per_s": rate,
+        "window_s": window,
+        "run_id": result.run_id,
+        "nodes_used": len({s.get("node") for s in result.worker_summaries if s.get("node")}),
+    }
     out.update(run_figures(metrics))
     return out

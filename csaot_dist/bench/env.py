@@ -18,8 +18,9 @@ import time
 import numpy as np
 
 
-def run(map_name: str, steps: int, frame: tuple[int, int], renderer: str, seed: int = 0,
-        physics: str = "kinematic") -> dict[str, float]:
+def run(
+    map_name: str, steps: int, frame: tuple[int, int], renderer: str, seed: int = 0, physics: str = "kinematic"
+) -> dict[str, float]:
     from csaot_dist.env.tracking_env import TrackingEnv
 
     env = TrackingEnv(map_name, frame_size=frame, renderer=renderer, physics=physics)
@@ -72,15 +73,22 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             many = pool.map(_worker, [(a.map, a.steps, frame, a.renderer, s, physics) for s in range(a.procs)])
             wall = time.perf_counter() - t0
-        results[physics] = {"one": one, "procs": a.procs, "per_proc": many, "pool_wall_s": wall,
-                            "aggregate_steps_per_s": sum(r["steps_per_s"] for r in many)}
+        results[physics] = {
+            "one": one,
+            "procs": a.procs,
+            "per_proc": many,
+            "pool_wall_s": wall,
+            "aggregate_steps_per_s": sum(r["steps_per_s"] for r in many),
+        }
     if a.json:
         print(json.dumps(results, indent=1))
         return
     for physics, r in results.items():
         one, many = r["one"], r["per_proc"]
-        print(f"map {a.map}, frame {frame[0]}x{frame[1]}, renderer {a.renderer}, physics {physics}, "
-              f"{one['substeps_per_step']} substeps/step ({100 * one['engine_share']:.0f} % through the engine)")
+        print(
+            f"map {a.map}, frame {frame[0]}x{frame[1]}, renderer {a.renderer}, physics {physics}, "
+            f"{one['substeps_per_step']} substeps/step ({100 * one['engine_share']:.0f} % through the engine)"
+        )
         print(
             f"1 env:   {one['steps_per_s']:.0f} steps/s = physics {one['physics_ms']:.2f} ms + render {one['render_ms']:.2f} ms"
             f" + LIDAR {one['lidar_ms']:.2f} ms + rest {one['other_ms']:.2f} ms per step; camera alone {one['camera_fps']:.0f} frames/s"
@@ -92,8 +100,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     if len(results) == 2:
         k, s_ = results["kinematic"], results["stepped"]
-        print(f"kinematic / stepped: 1 env {k['one']['steps_per_s'] / s_['one']['steps_per_s']:.2f}x, "
-              f"{a.procs} procs {k['aggregate_steps_per_s'] / s_['aggregate_steps_per_s']:.2f}x")
+        print(
+            f"kinematic / stepped: 1 env {k['one']['steps_per_s'] / s_['one']['steps_per_s']:.2f}x, "
+            f"{a.procs} procs {k['aggregate_steps_per_s'] / s_['aggregate_steps_per_s']:.2f}x"
+        )
 
 
 if __name__ == "__main__":

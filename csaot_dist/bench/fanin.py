@@ -48,8 +48,18 @@ def sample_window(cfg) -> list:
         sampler.close()
 
 
-def _publisher(cfg_dict: dict, run_id: str, endpoints: list[str], window: list, first: int, count: int,
-               rate: float, seconds: float, share: bool, out: "mp.Queue") -> None:
+def _publisher(
+    cfg_dict: dict,
+    run_id: str,
+    endpoints: list[str],
+    window: list,
+    first: int,
+    count: int,
+    rate: float,
+    seconds: float,
+    share: bool,
+    out: mp.Queue,
+) -> None:
     """``count`` simulated workers, each sending one window every 1/rate s for ``seconds``."""
     import numpy as np
 
@@ -87,8 +97,9 @@ def _publisher(cfg_dict: dict, run_id: str, endpoints: list[str], window: list, 
         bus.close()
 
 
-def _learner(cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready: Any, stop: Any,
-             progress: Any, out: "mp.Queue") -> None:
+def _learner(
+    cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready: Any, stop: Any, progress: Any, out: mp.Queue
+) -> None:
     """``RoleLearner``'s receive path, its queue emptied by a thread instead of PPO updates;
     ``progress``: fragments accepted or dropped so far, for the caller to wait on."""
     from csaot_dist.config import config_from_dict
@@ -119,14 +130,21 @@ def _learner(cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready
     done.set()
     thread.join(timeout=5)
     stats = bus.stats
-    out.put({"accepted": core.accepted, "dropped": dict(core.dropped),
-             "rejected": sum(stats.rejected.values()) + sum(stats.handler_errors.values()),
-             "messages": stats.messages_received, "bytes": stats.bytes_received,
-             "cpu_s": cpu, "waiting": sum(len(v) for v in core.windows._waiting.values())})
+    out.put(
+        {
+            "accepted": core.accepted,
+            "dropped": dict(core.dropped),
+            "rejected": sum(stats.rejected.values()) + sum(stats.handler_errors.values()),
+            "messages": stats.messages_received,
+            "bytes": stats.bytes_received,
+            "cpu_s": cpu,
+            "waiting": sum(len(v) for v in core.windows._waiting.values()),
+        }
+    )
     bus.close()
 
 
-def _result(q: "mp.Queue", procs: list, timeout: float) -> dict:
+def _result(q: mp.Queue, procs: list, timeout: float) -> dict:
     """The next result from ``q``, failing at once (with the exit code) if the processes all ended without one."""
     deadline = time.monotonic() + timeout
     while True:
@@ -135,13 +153,23 @@ def _result(q: "mp.Queue", procs: list, timeout: float) -> dict:
         except queue.Empty:
             if not any(p.is_alive() for p in procs):
                 codes = [p.exitcode for p in procs]
-                raise RuntimeError(f"a bench process exited (codes {codes}) without its result; see its traceback above")
+                raise RuntimeError(
+                    f"a bench process exited (codes {codes}) without its result; see its traceback above"
+                ) from None
             if time.monotonic() > deadline:
                 raise RuntimeError(f"no result within {timeout:.0f} s") from None
 
 
-def run_point(cfg, window: list, workers: int, steps_per_s: float, seconds: float, publishers: int,
-              role: str = "navigation", settle_s: float = 30.0) -> dict[str, float]:
+def run_point(
+    cfg,
+    window: list,
+    workers: int,
+    steps_per_s: float,
+    seconds: float,
+    publishers: int,
+    role: str = "navigation",
+    settle_s: float = 30.0,
+) -> dict[str, float]:
     """One point: ``workers`` simulated workers for ``seconds``; waits (up to ``settle_s``) until the
     learner has everything that was sent before it reads the counters."""
     from csaot_dist.transport import Bus
@@ -153,8 +181,9 @@ def run_point(cfg, window: list, workers: int, steps_per_s: float, seconds: floa
     q_learner, q_pub = ctx.Queue(), ctx.Queue()
     ready, stop = ctx.Event(), ctx.Event()
     progress = ctx.Value("q", 0)
-    learner = ctx.Process(target=_learner, args=(cfg_dict, role, run_id, hub.endpoints, ready, stop, progress,
-                                                 q_learner))
+    learner = ctx.Process(
+        target=_learner, args=(cfg_dict, role, run_id, hub.endpoints, ready, stop, progress, q_learner)
+    )
     learner.start()
     try:
         deadline = time.monotonic() + 120
@@ -170,8 +199,12 @@ def run_point(cfg, window: list, workers: int, steps_per_s: float, seconds: floa
         hub_cpu0, t0 = time.process_time(), time.monotonic()
         for count in per:
             if count:
-                procs.append(ctx.Process(target=_publisher, args=(cfg_dict, run_id, hub.endpoints, window, first,
-                                                                  count, rate, seconds, share, q_pub)))
+                procs.append(
+                    ctx.Process(
+                        target=_publisher,
+                        args=(cfg_dict, run_id, hub.endpoints, window, first, count, rate, seconds, share, q_pub),
+                    )
+                )
                 procs[-1].start()
                 first += count
         sent = [_result(q_pub, procs, seconds + 300) for _ in procs]
@@ -202,18 +235,29 @@ def run_point(cfg, window: list, workers: int, steps_per_s: float, seconds: floa
     n_bytes = sum(s["bytes"] for s in sent)
     wall = time.monotonic() - t0
     return {
-        "workers": workers, "offered_msgs_per_s": n_msgs / offered_s, "offered_bytes_per_s": n_bytes / offered_s,
-        "offered_windows": windows, "expected_fragments": expected, "accepted": got["accepted"],
-        "learner_msgs_per_s": got["messages"] / offered_s, "learner_bytes_per_s": got["bytes"] / offered_s,
-        "learner_cores": got["cpu_s"] / wall, "hub_cores": hub_cpu / wall,
+        "workers": workers,
+        "offered_msgs_per_s": n_msgs / offered_s,
+        "offered_bytes_per_s": n_bytes / offered_s,
+        "offered_windows": windows,
+        "expected_fragments": expected,
+        "accepted": got["accepted"],
+        "learner_msgs_per_s": got["messages"] / offered_s,
+        "learner_bytes_per_s": got["bytes"] / offered_s,
+        "learner_cores": got["cpu_s"] / wall,
+        "hub_cores": hub_cpu / wall,
         "learner_us_per_msg": 1e6 * got["cpu_s"] / max(1, got["messages"]),
-        "lost": expected - got["accepted"], "dropped": got["dropped"], "rejected": got["rejected"],
-        "unjoined_waiting": got["waiting"], "publisher_late_s": max(s["late_s"] for s in sent),
+        "lost": expected - got["accepted"],
+        "dropped": got["dropped"],
+        "rejected": got["rejected"],
+        "unjoined_waiting": got["waiting"],
+        "publisher_late_s": max(s["late_s"] for s in sent),
     }
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    ap = argparse.ArgumentParser(prog="csaot bench fanin", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench fanin", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--workers", type=int, nargs="+", default=[10, 100, 300])
     ap.add_argument("--config", default="configs/recommended/SharpLoop.yaml")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
@@ -228,21 +272,26 @@ def main(argv: list[str] | None = None) -> list[dict]:
     tmp = tempfile.mkdtemp(prefix="csaot-fanin-")
     cfg = load_config(args.config, [*args.sets, f"runtime.checkpoint_dir={tmp}"])
     window = sample_window(cfg)
-    rows = [run_point(cfg, window, n, args.steps_per_s, args.seconds, args.publishers, args.role)
-            for n in args.workers]
-    print(f"\n{Path(args.config).name}, {args.steps_per_s:.0f} env steps/s per simulated worker, "
-          f"{cfg.runtime.fragment_length}-step windows, {args.publishers} publisher processes, "
-          f"learner role {args.role}, {args.seconds:.0f} s per point, {os.cpu_count()} cores\n")
-    print("| simulated workers | into the hub (msg/s, MB/s) | into the learner (msg/s, MB/s) | learner CPU "
-          "(cores; µs/msg) | hub CPU (cores) | fragments lost (of sent) | publishers late by |")
+    rows = [run_point(cfg, window, n, args.steps_per_s, args.seconds, args.publishers, args.role) for n in args.workers]
+    print(
+        f"\n{Path(args.config).name}, {args.steps_per_s:.0f} env steps/s per simulated worker, "
+        f"{cfg.runtime.fragment_length}-step windows, {args.publishers} publisher processes, "
+        f"learner role {args.role}, {args.seconds:.0f} s per point, {os.cpu_count()} cores\n"
+    )
+    print(
+        "| simulated workers | into the hub (msg/s, MB/s) | into the learner (msg/s, MB/s) | learner CPU "
+        "(cores; µs/msg) | hub CPU (cores) | fragments lost (of sent) | publishers late by |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         drops = ", ".join(f"{k} {v}" for k, v in r["dropped"].items() if v)
-        print(f"| {r['workers']} | {r['offered_msgs_per_s']:,.0f}, {r['offered_bytes_per_s'] / 1e6:.2f} | "
-              f"{r['learner_msgs_per_s']:,.0f}, {r['learner_bytes_per_s'] / 1e6:.2f} | "
-              f"{r['learner_cores']:.2f}; {r['learner_us_per_msg']:.0f} | {r['hub_cores']:.2f} | "
-              f"{r['lost']} of {r['expected_fragments']}{f' ({drops})' if drops else ''} | "
-              f"{r['publisher_late_s']:.2f} s |")
+        print(
+            f"| {r['workers']} | {r['offered_msgs_per_s']:,.0f}, {r['offered_bytes_per_s'] / 1e6:.2f} | "
+            f"{r['learner_msgs_per_s']:,.0f}, {r['learner_bytes_per_s'] / 1e6:.2f} | "
+            f"{r['learner_cores']:.2f}; {r['learner_us_per_msg']:.0f} | {r['hub_cores']:.2f} | "
+            f"{r['lost']} of {r['expected_fragments']}{f' ({drops})' if drops else ''} | "
+            f"{r['publisher_late_s']:.2f} s |"
+        )
     return rows
 
 

@@ -23,7 +23,9 @@ from csaot_dist.bench.common import smoke_config
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench learner", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench learner", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--config", type=Path, default=smoke_config(), help="experiment YAML (default: the smoke config)")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
     ap.add_argument("--repeats", type=int, default=5)
@@ -42,9 +44,13 @@ def main(argv: list[str] | None = None) -> None:
         frags = [f for _ in range(args.samples) for f in sampler.sample().fragments]
     finally:
         sampler.close()
-    print(f"config {args.config.name} ({cfg.agents.method}), {len(frags)} fragments of {cfg.runtime.fragment_length} "
-          f"steps, ppo {cfg.ppo.epochs} epochs x {cfg.ppo.minibatches} minibatches")
-    print("| role | update, stepped LSTM + foreach Adam (ms) | update, fused LSTM + fused Adam (ms) | ratio | max parameter difference |")
+    print(
+        f"config {args.config.name} ({cfg.agents.method}), {len(frags)} fragments of {cfg.runtime.fragment_length} "
+        f"steps, ppo {cfg.ppo.epochs} epochs x {cfg.ppo.minibatches} minibatches"
+    )
+    print(
+        "| role | update, stepped LSTM + foreach Adam (ms) | update, fused LSTM + fused Adam (ms) | ratio | max parameter difference |"
+    )
     print("|---|---:|---:|---:|---:|")
     for role in sorted({f.role for f in frags}):
         batch = [f for f in frags if f.role == role]
@@ -56,7 +62,9 @@ def main(argv: list[str] | None = None) -> None:
                 learner = copy.deepcopy(base)
                 RoleAgent.fused_replay = fused
                 if not fused:  # the reference's optimizer: the same Adam, one foreach pass instead of the fused kernel
-                    learner.optimizer = torch.optim.Adam(learner._params, lr=cfg.ppo.learning_rate, eps=1e-5, foreach=True)
+                    learner.optimizer = torch.optim.Adam(
+                        learner._params, lr=cfg.ppo.learning_rate, eps=1e-5, foreach=True
+                    )
                 t0 = time.perf_counter()
                 learner.update(batch)
                 times[fused].append(time.perf_counter() - t0)

@@ -20,8 +20,11 @@ def growth_table(client, run_id: str, settle_s: float = 60.0) -> list[tuple[str,
     run = client.get_run(run_id)
     t0 = run.info.start_time
     rows = []
-    for key in sorted(k for k in run.data.metrics if k == "perf/worker_rss_mb_max" or
-                      (k.startswith("learner/") and k.endswith("/rss_mb"))):
+    for key in sorted(
+        k
+        for k in run.data.metrics
+        if k == "perf/worker_rss_mb_max" or (k.startswith("learner/") and k.endswith("/rss_mb"))
+    ):
         hist = sorted((m.timestamp, m.value) for m in client.get_metric_history(run_id, key))
         settled = [(t, v) for t, v in hist if t - t0 >= settle_s * 1000]
         if len(settled) < 2:
@@ -32,7 +35,9 @@ def growth_table(client, run_id: str, settle_s: float = 60.0) -> list[tuple[str,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="csaot bench memory", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench memory", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--uri", required=True, help="the run's tracking store")
     ap.add_argument("--run", required=True, help="MLflow run id of a `csaot train` run")
     ap.add_argument("--limit", type=float, default=5.0, help="largest allowed growth after the first minute, per cent")
@@ -47,8 +52,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no such run {args.run!r} in {args.uri}: {e.message}", file=sys.stderr)
         return 2
     if not rows:
-        print(f"run {args.run} has no resident-memory series a minute after its start (too short, or no workers ran)",
-              file=sys.stderr)
+        print(
+            f"run {args.run} has no resident-memory series a minute after its start (too short, or no workers ran)",
+            file=sys.stderr,
+        )
         return 2
     print("| process (metric) | MiB at 1 min | MiB at the end | growth | minutes |")
     print("|---|---:|---:|---:|---:|")

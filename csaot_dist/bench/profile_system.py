@@ -45,8 +45,9 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from csaot_dist.bench.common import smoke_config
 
@@ -63,8 +64,20 @@ Func = tuple[str, int, str]  # pstats' key: (filename, line, function name)
 
 _RENDER_CALLS = ("getCameraImage", "computeViewMatrix", "computeProjectionMatrix")
 _LIDAR_CALLS = ("rayTest",)  # rayTest, rayTestBatch
-_ENV_FILES = ("world.py", "vehicles.py", "obstacles.py", "paths.py", "scripted.py", "tracking_env.py", "rewards.py",
-              "parallel.py", "maps.py", "scenery.py", "spaces.py", "procedural.py")
+_ENV_FILES = (
+    "world.py",
+    "vehicles.py",
+    "obstacles.py",
+    "paths.py",
+    "scripted.py",
+    "tracking_env.py",
+    "rewards.py",
+    "parallel.py",
+    "maps.py",
+    "scenery.py",
+    "spaces.py",
+    "procedural.py",
+)
 
 
 def _norm(path: str) -> str:
@@ -101,7 +114,11 @@ def classify(func: Func) -> str | None:
         return None
     if "/safetensors/" in path:
         return ENCODING
-    if ("/torch/autograd/" in path and not path.endswith(("grad_mode.py", "profiler.py"))) or "/torch/optim/" in path or path.endswith("torch/nn/utils/clip_grad.py"):
+    if (
+        ("/torch/autograd/" in path and not path.endswith(("grad_mode.py", "profiler.py")))
+        or "/torch/optim/" in path
+        or path.endswith("torch/nn/utils/clip_grad.py")
+    ):
         return PPO
     if "run_backward" in name or "_EngineBase" in name:
         return PPO
@@ -249,8 +266,10 @@ def profile_learner(cfg: Any, payloads: dict[str, list[bytes]], seconds: float) 
 
     def one_update(role: str) -> None:
         lrn = learners[role]
-        frags = [parse_fragment(decode(p, max_bytes=cfg.transport.max_payload_bytes, kind="fragment"))
-                 for p in batch_for(role)]
+        frags = [
+            parse_fragment(decode(p, max_bytes=cfg.transport.max_payload_bytes, kind="fragment"))
+            for p in batch_for(role)
+        ]
         lrn.update(frags)
         msg.encode_weights(role, lrn.version, lrn.epsilon, lrn.weights())
 
@@ -289,13 +308,17 @@ def top_table(st: pstats.Stats, key: str, n: int = 15) -> str:
     total = sum(v[2] for v in raw.values()) or 1.0
     rows = sorted(raw.items(), key=lambda kv: kv[1][idx], reverse=True)[:n]
     dist = bucket_shares_of(raw)
-    lines = [f"| function | calls | tottime s | cumtime s | % of profile ({'cum' if idx == 3 else 'own'}) | bucket |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"| function | calls | tottime s | cumtime s | % of profile ({'cum' if idx == 3 else 'own'}) | bucket |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for func, (cc, nc, tt, ct, _) in rows:
         calls = f"{nc}" if nc == cc else f"{nc}/{cc}"
         d = dist(func)
         bucket = max(d, key=d.get)
-        lines.append(f"| `{_short(func)[:90]}` | {calls} | {tt:.3f} | {ct:.3f} | {100 * (ct if idx == 3 else tt) / total:.1f} | {bucket} |")
+        lines.append(
+            f"| `{_short(func)[:90]}` | {calls} | {tt:.3f} | {ct:.3f} | {100 * (ct if idx == 3 else tt) / total:.1f} | {bucket} |"
+        )
     return "\n".join(lines)
 
 
@@ -325,15 +348,25 @@ def run_py_spy(config: str, method: str, overrides: list[str], seconds: float, o
     tmp = tempfile.mkdtemp(prefix="csaot-pyspy-")
     from csaot_dist.evaluate.generalize import method_overrides
 
-    sets = [*method_overrides(method), "runtime.budget.env_steps=100000000", f"runtime.budget.wall_time_s={seconds}",
-            f"tracking.uri=sqlite:///{tmp}/mlflow.db", "tracking.experiment=profile", f"runtime.checkpoint_dir={tmp}/ckpt",
-            "tracking.log_checkpoints=false", *overrides]
+    sets = [
+        *method_overrides(method),
+        "runtime.budget.env_steps=100000000",
+        f"runtime.budget.wall_time_s={seconds}",
+        f"tracking.uri=sqlite:///{tmp}/mlflow.db",
+        "tracking.experiment=profile",
+        f"runtime.checkpoint_dir={tmp}/ckpt",
+        "tracking.log_checkpoints=false",
+        *overrides,
+    ]
     train = [sys.executable, "-m", "csaot_dist.cli", "train", "--config", config, "--no-progress"]
     for s in sets:
         train += ["--set", s]
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = [exe, "record", "--subprocesses", "--rate", "50", "--format", "flamegraph", "-o", str(out), "--", *train]
-    print(f"\npy-spy: recording a {seconds:.0f} s Ray training run: {' '.join(cmd[:8])} ... -- csaot train ...", flush=True)
+    print(
+        f"\npy-spy: recording a {seconds:.0f} s Ray training run: {' '.join(cmd[:8])} ... -- csaot train ...",
+        flush=True,
+    )
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 240)
     except subprocess.TimeoutExpired:
@@ -344,8 +377,10 @@ def run_py_spy(config: str, method: str, overrides: list[str], seconds: float, o
     if proc.returncode != 0 or not out.is_file():
         hint = ""
         if any(w in text.lower() for w in ("permission", "ptrace", "operation not permitted", "sys_ptrace")):
-            hint = (" — py-spy needs ptrace: run as root, give the container CAP_SYS_PTRACE, or set "
-                    "kernel.yama.ptrace_scope to 0 or 1")
+            hint = (
+                " — py-spy needs ptrace: run as root, give the container CAP_SYS_PTRACE, or set "
+                "kernel.yama.ptrace_scope to 0 or 1"
+            )
         tail = " | ".join(line for line in text.strip().splitlines()[-4:])
         return f"py-spy: failed (exit {proc.returncode}){hint}; last output: {tail[-600:]}"
     return f"py-spy: flame graph of the Ray run written to {out} ({out.stat().st_size // 1024} KiB)"
@@ -353,7 +388,9 @@ def run_py_spy(config: str, method: str, overrides: list[str], seconds: float, o
 
 # ------------------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench profile", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench profile", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--config", default=str(smoke_config()), help="experiment YAML (default: the smoke config)")
     ap.add_argument("--method", choices=["csaot", "single"], default="csaot")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override key=value")
@@ -362,25 +399,39 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--save", type=Path, default=None, help="also write worker.prof / learner.prof here (snakeviz)")
     ap.add_argument("--py-spy", dest="py_spy", action="store_true", help="also record a flame graph of a Ray run")
     ap.add_argument("--py-spy-out", type=Path, default=Path("docs/figures/profile_flame.svg"))
-    ap.add_argument("--py-spy-seconds", type=float, default=60.0,
-                    help="wall-time budget of the recorded run, Ray and actor start-up included (~15-30 s)")
+    ap.add_argument(
+        "--py-spy-seconds",
+        type=float,
+        default=60.0,
+        help="wall-time budget of the recorded run, Ray and actor start-up included (~15-30 s)",
+    )
     args = ap.parse_args(argv)
 
     cfg = load_cfg(args.config, args.method, args.overrides)
-    print(f"# Profile: {args.method} on {cfg.env.map}, frame {cfg.env.frame_size[0]}x{cfg.env.frame_size[1]}, "
-          f"fragment {cfg.runtime.fragment_length} steps, batch {cfg.ppo.batch_fragments} fragments x "
-          f"{cfg.ppo.epochs} epochs x {cfg.ppo.minibatches} minibatches, torch threads {cfg.runtime.torch_threads}, "
-          f"{os.cpu_count()} cores, {args.seconds:.0f} s per part (cProfile on)")
+    print(
+        f"# Profile: {args.method} on {cfg.env.map}, frame {cfg.env.frame_size[0]}x{cfg.env.frame_size[1]}, "
+        f"fragment {cfg.runtime.fragment_length} steps, batch {cfg.ppo.batch_fragments} fragments x "
+        f"{cfg.ppo.epochs} epochs x {cfg.ppo.minibatches} minibatches, torch threads {cfg.runtime.torch_threads}, "
+        f"{os.cpu_count()} cores, {args.seconds:.0f} s per part (cProfile on)"
+    )
 
     wst, winfo = profile_worker(cfg, args.seconds)
-    wtimes = report("Rollout worker (Sampler: env + inference + fragment encoding)", wst,
-                    f"{winfo['steps']} env steps, {winfo['fragments']} fragments in {winfo['wall_s']:.1f} s: "
-                    f"{winfo['steps'] / winfo['wall_s']:.1f} env steps/s under the profiler", args.top)
+    wtimes = report(
+        "Rollout worker (Sampler: env + inference + fragment encoding)",
+        wst,
+        f"{winfo['steps']} env steps, {winfo['fragments']} fragments in {winfo['wall_s']:.1f} s: "
+        f"{winfo['steps'] / winfo['wall_s']:.1f} env steps/s under the profiler",
+        args.top,
+    )
     lst, linfo = profile_learner(cfg, winfo["payloads"], args.seconds)
-    ltimes = report("Learner (decode + PPOLearner.update + weights encoding)", lst,
-                    f"{linfo['updates']} updates over roles {', '.join(linfo['roles'])} in {linfo['wall_s']:.1f} s: "
-                    f"{linfo['wall_s'] / max(1, linfo['updates']):.3f} s per update "
-                    f"({cfg.ppo.batch_fragments * cfg.runtime.fragment_length} steps each) under the profiler", args.top)
+    ltimes = report(
+        "Learner (decode + PPOLearner.update + weights encoding)",
+        lst,
+        f"{linfo['updates']} updates over roles {', '.join(linfo['roles'])} in {linfo['wall_s']:.1f} s: "
+        f"{linfo['wall_s'] / max(1, linfo['updates']):.3f} s per update "
+        f"({cfg.ppo.batch_fragments * cfg.runtime.fragment_length} steps each) under the profiler",
+        args.top,
+    )
     if args.save:
         args.save.mkdir(parents=True, exist_ok=True)
         wst.dump_stats(str(args.save / "worker.prof"))

@@ -21,7 +21,9 @@ from csaot_dist.bench.common import smoke_config
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench recovery", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench recovery", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--seconds", type=float, default=150.0)
     ap.add_argument("--warmup", type=float, default=40.0)
     args = ap.parse_args(argv)
@@ -34,10 +36,18 @@ def main(argv: list[str] | None = None) -> None:
 
     tmp = tempfile.mkdtemp(prefix="csaot-recovery-")
     store = f"sqlite:///{tmp}/mlflow.db"
-    cfg = load_config(smoke_config(), [
-        "runtime.budget.env_steps=100000000", f"runtime.budget.wall_time_s={args.seconds}", "runtime.checkpoint_every=2",
-        f"tracking.uri={store}", "tracking.experiment=recovery", f"runtime.checkpoint_dir={tmp}/ckpt",
-        "tracking.log_checkpoints=false"])
+    cfg = load_config(
+        smoke_config(),
+        [
+            "runtime.budget.env_steps=100000000",
+            f"runtime.budget.wall_time_s={args.seconds}",
+            "runtime.checkpoint_every=2",
+            f"tracking.uri={store}",
+            "tracking.experiment=recovery",
+            f"runtime.checkpoint_dir={tmp}/ckpt",
+            "tracking.log_checkpoints=false",
+        ],
+    )
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     out: dict = {}
     t = threading.Thread(target=lambda: out.setdefault("r", train(cfg, show_progress=False)), daemon=True)
@@ -49,12 +59,18 @@ def main(argv: list[str] | None = None) -> None:
     run_id = client.search_runs([exp.experiment_id])[0].info.run_id
 
     def actor(suffix: str):
-        (name,) = [a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)]
+        (name,) = [
+            a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)
+        ]
         return ray.get_actor(name)
 
     gap = (args.seconds - args.warmup - 20) / 4
-    plan = [("worker 0", "-worker-0"), ("worker 1", "-worker-1"), ("learner navigation", "-learner-navigation"),
-            ("worker 0 again", "-worker-0")]
+    plan = [
+        ("worker 0", "-worker-0"),
+        ("worker 1", "-worker-1"),
+        ("learner navigation", "-learner-navigation"),
+        ("worker 0 again", "-worker-0"),
+    ]
     kills: list[tuple[str, float]] = []
     for i, (label, suffix) in enumerate(plan):
         while time.monotonic() - t0 < args.warmup + i * gap:
@@ -71,8 +87,10 @@ def main(argv: list[str] | None = None) -> None:
             return float("nan")
         return (pts[-1].value - pts[0].value) / ((pts[-1].timestamp - pts[0].timestamp) / 1000)
 
-    rec = {"worker": [dt for k, dt in result.recoveries if k == "worker"],
-           "learner": [dt for k, dt in result.recoveries if k == "learner"]}
+    rec = {
+        "worker": [dt for k, dt in result.recoveries if k == "worker"],
+        "learner": [dt for k, dt in result.recoveries if k == "learner"],
+    }
     print(f"\n{args.seconds:.0f} s run, {result.env_steps} env steps, {result.restarts} restarts\n")
     print("| failure injected | recovery (s) | env steps/s, 20 s before | 20 s after |")
     print("| --- | --- | --- | --- |")
@@ -83,11 +101,16 @@ def main(argv: list[str] | None = None) -> None:
         counters[kind] += 1
         print(f"| {label} | {dt:.1f} | {rate(at - 20, at):.1f} | {rate(at, at + 20):.1f} |")
     metrics = client.get_run(run_id).data.metrics
-    dropped = {k[len("learner/"):]: v for k, v in metrics.items() if k.startswith("learner/") and "/dropped_" in k and v}
+    dropped = {
+        k[len("learner/") :]: v for k, v in metrics.items() if k.startswith("learner/") and "/dropped_" in k and v
+    }
     print(f"\nlearner drops at the end: {dropped}")
     print(f"learner versions: {result.learner_versions}")
     for role in result.learner_versions:
-        vs = [m.value for m in sorted(client.get_metric_history(run_id, f"learner/{role}/version"), key=lambda m: m.timestamp)]
+        vs = [
+            m.value
+            for m in sorted(client.get_metric_history(run_id, f"learner/{role}/version"), key=lambda m: m.timestamp)
+        ]
         print(f"{role}: versions monotonic = {vs == sorted(vs)}")
     ray.shutdown()
 

@@ -59,9 +59,24 @@ from typing import Any
 
 from csaot_dist.bench.common import raw_env, run_system
 
-CSV_FIELDS = ["setup", "nodes", "method", "workers", "raw_steps_per_s", "system_steps_per_s", "ratio", "efficiency",
-              "raw_efficiency", "window_s", "nodes_used", "inference_frac", "env_frac", "transport_frac",
-              "learner_busy", "policy_lag_median"]
+CSV_FIELDS = [
+    "setup",
+    "nodes",
+    "method",
+    "workers",
+    "raw_steps_per_s",
+    "system_steps_per_s",
+    "ratio",
+    "efficiency",
+    "raw_efficiency",
+    "window_s",
+    "nodes_used",
+    "inference_frac",
+    "env_frac",
+    "transport_frac",
+    "learner_busy",
+    "policy_lag_median",
+]
 
 
 # ------------------------------------------------------------------------------------ cluster child
@@ -76,10 +91,23 @@ def cluster_child(spec: dict[str, Any]) -> dict[str, Any]:
         for _ in range(nodes - 1):
             cluster.add_node(num_cpus=cpus)
         cluster.wait_for_nodes()
-        out = run_system(spec["method"], int(spec["workers"]), spec["map"], tuple(spec["frame"]), spec["seconds"],
-                         spec["warmup"], spec["startup"], spec["store"], spec["ckpt"], address=cluster.address,
-                         node_cpus=cpus, nodes=nodes, config=spec.get("config"), extra=spec.get("extra"),
-                         preset=spec.get("preset", True))
+        out = run_system(
+            spec["method"],
+            int(spec["workers"]),
+            spec["map"],
+            tuple(spec["frame"]),
+            spec["seconds"],
+            spec["warmup"],
+            spec["startup"],
+            spec["store"],
+            spec["ckpt"],
+            address=cluster.address,
+            node_cpus=cpus,
+            nodes=nodes,
+            config=spec.get("config"),
+            extra=spec.get("extra"),
+            preset=spec.get("preset", True),
+        )
         return out
     finally:
         if ray.is_initialized():
@@ -89,11 +117,16 @@ def cluster_child(spec: dict[str, Any]) -> dict[str, Any]:
 
 def run_cluster(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
     """Run ``cluster_child`` in a subprocess (a Cluster must not share this process's Ray state)."""
-    proc = subprocess.run([sys.executable, "-m", "csaot_dist.bench.scaling", "--cluster-child", json.dumps(spec)],
-                          capture_output=True, text=True, timeout=timeout, cwd=os.getcwd())
+    proc = subprocess.run(
+        [sys.executable, "-m", "csaot_dist.bench.scaling", "--cluster-child", json.dumps(spec)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=os.getcwd(),
+    )
     for line in reversed(proc.stdout.splitlines()):
         if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT "):])
+            return json.loads(line[len("RESULT ") :])
     tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
     raise RuntimeError(f"cluster run failed (exit {proc.returncode}):\n{tail}")
 
@@ -116,32 +149,54 @@ def bend(points: dict[int, float], threshold: float = 0.5) -> tuple[int | None, 
     if len(ns) < 2:
         return None, []
     per = points[ns[0]] / ns[0]
-    gains = [(a, b, (points[b] - points[a]) / ((b - a) * per) if per > 0 else float("nan"))
-             for a, b in zip(ns, ns[1:])]
+    gains = [(a, b, (points[b] - points[a]) / ((b - a) * per) if per > 0 else float("nan")) for a, b in zip(ns, ns[1:])]
     at = next((a for a, _, g in gains if g < threshold), None)
     return at, gains
 
 
-def make_rows(raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict[str, dict[int, dict]],
-              nodes: int) -> list[dict[str, Any]]:
+def make_rows(
+    raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict[str, dict[int, dict]], nodes: int
+) -> list[dict[str, Any]]:
     raw_eff = efficiencies(raw)
     rows = []
     for n in sorted(raw):
-        rows.append({"setup": "raw env", "nodes": 1, "method": "random", "workers": n, "raw_steps_per_s": raw[n],
-                     "system_steps_per_s": None, "ratio": 1.0, "efficiency": raw_eff[n], "raw_efficiency": raw_eff[n]})
+        rows.append(
+            {
+                "setup": "raw env",
+                "nodes": 1,
+                "method": "random",
+                "workers": n,
+                "raw_steps_per_s": raw[n],
+                "system_steps_per_s": None,
+                "ratio": 1.0,
+                "efficiency": raw_eff[n],
+                "raw_efficiency": raw_eff[n],
+            }
+        )
     for setup, table, nn in (("local Ray", local, 1), (f"{nodes}-node cluster", cluster, nodes)):
         for method, pts in table.items():
             base = local.get(method, {})  # cluster efficiency is against the local curve's first point
-            ref = {**({min(base): base[min(base)]["system_steps_per_s"]} if base else {}),
-                   **{n: p["system_steps_per_s"] for n, p in pts.items()}}
+            ref = {
+                **({min(base): base[min(base)]["system_steps_per_s"]} if base else {}),
+                **{n: p["system_steps_per_s"] for n, p in pts.items()},
+            }
             eff = efficiencies(ref)
             for n, p in sorted(pts.items()):
                 r = p["system_steps_per_s"]
-                rows.append({"setup": setup, "nodes": nn, "method": method, "workers": n,
-                             "raw_steps_per_s": raw.get(n), "system_steps_per_s": r,
-                             "ratio": r / raw[n] if raw.get(n) else None, "efficiency": eff.get(n),
-                             "raw_efficiency": raw_eff.get(n),
-                             **{k: p.get(k) for k in CSV_FIELDS if k in p and k != "system_steps_per_s"}})
+                rows.append(
+                    {
+                        "setup": setup,
+                        "nodes": nn,
+                        "method": method,
+                        "workers": n,
+                        "raw_steps_per_s": raw.get(n),
+                        "system_steps_per_s": r,
+                        "ratio": r / raw[n] if raw.get(n) else None,
+                        "efficiency": eff.get(n),
+                        "raw_efficiency": raw_eff.get(n),
+                        **{k: p.get(k) for k in CSV_FIELDS if k in p and k != "system_steps_per_s"},
+                    }
+                )
     return rows
 
 
@@ -152,20 +207,26 @@ def _fmt(v: Any, spec: str = ".1f") -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| setup | method | workers | raw steps/s | system steps/s | ratio | per-worker efficiency | "
-             "worker time: inference / env / transport | learner CPU (cores busy) | nodes used | window s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| setup | method | workers | raw steps/s | system steps/s | ratio | per-worker efficiency | "
+        "worker time: inference / env / transport | learner CPU (cores busy) | nodes used | window s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         split = "-"
         if r.get("inference_frac") is not None:
-            split = " / ".join(f"{100 * r[k]:.0f} %" if r.get(k) is not None else "-"
-                               for k in ("inference_frac", "env_frac", "transport_frac"))
+            split = " / ".join(
+                f"{100 * r[k]:.0f} %" if r.get(k) is not None else "-"
+                for k in ("inference_frac", "env_frac", "transport_frac")
+            )
         system = r["system_steps_per_s"]
-        lines.append(f"| {r['setup']} | {r['method']} | {r['workers']} | {_fmt(r['raw_steps_per_s'])} | "
-                     f"{_fmt(system) if system is not None else '-'} | {_fmt(r['ratio'], '.2f')} | "
-                     f"{_fmt(r['efficiency'], '.2f')} | {split} | {_fmt(r.get('learner_busy'), '.2f')} | "
-                     f"{_fmt(r.get('nodes_used'), 'd') if r['setup'] != 'raw env' else '-'} | "
-                     f"{_fmt(r.get('window_s'), '.0f')} |")
+        lines.append(
+            f"| {r['setup']} | {r['method']} | {r['workers']} | {_fmt(r['raw_steps_per_s'])} | "
+            f"{_fmt(system) if system is not None else '-'} | {_fmt(r['ratio'], '.2f')} | "
+            f"{_fmt(r['efficiency'], '.2f')} | {split} | {_fmt(r.get('learner_busy'), '.2f')} | "
+            f"{_fmt(r.get('nodes_used'), 'd') if r['setup'] != 'raw env' else '-'} | "
+            f"{_fmt(r.get('window_s'), '.0f')} |"
+        )
     return "\n".join(lines)
 
 
@@ -175,12 +236,22 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else (round(r[k], 4) if isinstance(r[k], float) else r[k]))
-                        for k in CSV_FIELDS})
+            w.writerow(
+                {
+                    k: ("" if r.get(k) is None else (round(r[k], 4) if isinstance(r[k], float) else r[k]))
+                    for k in CSV_FIELDS
+                }
+            )
 
 
-def plot(raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict[str, dict[int, dict]], nodes: int,
-         path: Path, title: str) -> None:
+def plot(
+    raw: dict[int, float],
+    local: dict[str, dict[int, dict]],
+    cluster: dict[str, dict[int, dict]],
+    nodes: int,
+    path: Path,
+    title: str,
+) -> None:
     from csaot_dist.tracking.figures import plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -192,12 +263,25 @@ def plot(raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict
     names = {"csaot": "CSAOT (4 learners)", "single": "SingleAgent (1 learner)"}
     for method, pts in local.items():
         ms = sorted(pts)
-        ax.plot(ms, [pts[n]["system_steps_per_s"] for n in ms], "s-", color=colors.get(method),
-                label=f"{names.get(method, method)}, local Ray")
+        ax.plot(
+            ms,
+            [pts[n]["system_steps_per_s"] for n in ms],
+            "s-",
+            color=colors.get(method),
+            label=f"{names.get(method, method)}, local Ray",
+        )
     for method, pts in cluster.items():
         ms = sorted(pts)
-        ax.plot(ms, [pts[n]["system_steps_per_s"] for n in ms], "*", markersize=15, color=colors.get(method),
-                markeredgecolor="black", linestyle="none", label=f"{names.get(method, method)}, {nodes}-node cluster")
+        ax.plot(
+            ms,
+            [pts[n]["system_steps_per_s"] for n in ms],
+            "*",
+            markersize=15,
+            color=colors.get(method),
+            markeredgecolor="black",
+            linestyle="none",
+            label=f"{names.get(method, method)}, {nodes}-node cluster",
+        )
     cores = os.cpu_count() or 1
     ax.axvline(cores, color="tab:red", linestyle="--", alpha=0.5, label=f"{cores} cores")
     ax.set_xlabel("rollout workers (raw env: processes)")
@@ -216,27 +300,57 @@ def plot(raw: dict[int, float], local: dict[str, dict[int, dict]], cluster: dict
 # -------------------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> None:
     cores = os.cpu_count() or 1
-    ap = argparse.ArgumentParser(prog="csaot bench scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workers", type=int, nargs="+", default=list(range(1, 2 * cores + 1)),
-                    help="worker counts (default 1 .. 2 x cores)")
+    ap = argparse.ArgumentParser(
+        prog="csaot bench scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--workers",
+        type=int,
+        nargs="+",
+        default=list(range(1, 2 * cores + 1)),
+        help="worker counts (default 1 .. 2 x cores)",
+    )
     ap.add_argument("--seconds", type=float, default=40.0, help="measured seconds per system run (and raw env run)")
     ap.add_argument("--warmup", type=float, default=15.0, help="seconds of sampling left out before measuring")
-    ap.add_argument("--startup", type=float, default=30.0,
-                    help="allowance for Ray/actor start-up inside each run's wall-time budget")
+    ap.add_argument(
+        "--startup",
+        type=float,
+        default=30.0,
+        help="allowance for Ray/actor start-up inside each run's wall-time budget",
+    )
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
-    ap.add_argument("--methods", nargs="+", default=["csaot"], choices=["csaot", "single", "config"],
-                    help="method presets over the config; config: the --config YAML's own method, no preset over it "
-                         "(e.g. --config configs/recommended/SingleTurn.yaml --methods config)")
+    ap.add_argument(
+        "--methods",
+        nargs="+",
+        default=["csaot"],
+        choices=["csaot", "single", "config"],
+        help="method presets over the config; config: the --config YAML's own method, no preset over it "
+        "(e.g. --config configs/recommended/SingleTurn.yaml --methods config)",
+    )
     ap.add_argument("--config", default=None, help="base experiment YAML (default the smoke config)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[],
-                    help="config override for every system run, e.g. --set runtime.envs_per_worker=4")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        help="config override for every system run, e.g. --set runtime.envs_per_worker=4",
+    )
     ap.add_argument("--nodes", type=int, default=2, help="simulated Ray nodes for the cluster points (< 2: none)")
     ap.add_argument("--node-cpus", type=float, default=1.0, help="logical CPUs per simulated node")
-    ap.add_argument("--cluster-workers", type=int, nargs="+", default=None,
-                    help="worker counts on the cluster (default: the largest of --workers)")
-    ap.add_argument("--out", type=Path, default=Path("docs/figures/scaling.png"),
-                    help="figure path; the CSV goes beside it with a .csv suffix")
+    ap.add_argument(
+        "--cluster-workers",
+        type=int,
+        nargs="+",
+        default=None,
+        help="worker counts on the cluster (default: the largest of --workers)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("docs/figures/scaling.png"),
+        help="figure path; the CSV goes beside it with a .csv suffix",
+    )
     ap.add_argument("--cluster-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
@@ -270,8 +384,20 @@ def main(argv: list[str] | None = None) -> None:
         for n in workers:
             print(f"{method}, {n} worker(s), local Ray ...", flush=True)
             try:
-                res = run_system(runs[method][0], n, args.map, frame, args.seconds, args.warmup, args.startup, store,
-                                 f"{tmp}/ckpt", config=args.config, extra=args.overrides, preset=runs[method][1])
+                res = run_system(
+                    runs[method][0],
+                    n,
+                    args.map,
+                    frame,
+                    args.seconds,
+                    args.warmup,
+                    args.startup,
+                    store,
+                    f"{tmp}/ckpt",
+                    config=args.config,
+                    extra=args.overrides,
+                    preset=runs[method][1],
+                )
             except Exception as e:  # one failed point must not lose the others
                 failures.append(f"{method}, {n} workers, local: {type(e).__name__}: {e}")
                 print(f"  failed: {e}", flush=True)
@@ -283,11 +409,22 @@ def main(argv: list[str] | None = None) -> None:
     for method in args.methods:
         for n in cluster_workers:
             print(f"{method}, {n} worker(s), {args.nodes}-node cluster ({args.node_cpus:g} CPUs each) ...", flush=True)
-            spec = {"method": runs[method][0], "preset": runs[method][1], "workers": n, "map": args.map,
-                    "frame": list(frame), "seconds": args.seconds,
-                    "warmup": args.warmup, "startup": args.startup, "store": store, "ckpt": f"{tmp}/ckpt",
-                    "nodes": args.nodes, "node_cpus": args.node_cpus, "config": args.config,
-                    "extra": args.overrides}
+            spec = {
+                "method": runs[method][0],
+                "preset": runs[method][1],
+                "workers": n,
+                "map": args.map,
+                "frame": list(frame),
+                "seconds": args.seconds,
+                "warmup": args.warmup,
+                "startup": args.startup,
+                "store": store,
+                "ckpt": f"{tmp}/ckpt",
+                "nodes": args.nodes,
+                "node_cpus": args.node_cpus,
+                "config": args.config,
+                "extra": args.overrides,
+            }
             try:
                 res = run_cluster(spec, timeout=args.startup + args.warmup + args.seconds + 300)
             except Exception as e:
@@ -295,32 +432,51 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"  failed: {e}", flush=True)
                 continue
             cluster.setdefault(method, {})[n] = res
-            print(f"  {res['system_steps_per_s']:.1f} steps/s over {res['window_s']:.0f} s, workers on "
-                  f"{res['nodes_used']} node(s)", flush=True)
+            print(
+                f"  {res['system_steps_per_s']:.1f} steps/s over {res['window_s']:.0f} s, workers on "
+                f"{res['nodes_used']} node(s)",
+                flush=True,
+            )
 
     rows = make_rows(raw, local, cluster, args.nodes)
-    print(f"\nmap {args.map}, frame {frame[0]}x{frame[1]}, {args.seconds:.0f} s measured after {args.warmup:.0f} s "
-          f"warm-up, {cores} cores" + (f"; cluster: {args.nodes} simulated nodes x {args.node_cpus:g} CPUs on this "
-                                       "machine" if cluster_workers else "") + "\n")
+    print(
+        f"\nmap {args.map}, frame {frame[0]}x{frame[1]}, {args.seconds:.0f} s measured after {args.warmup:.0f} s "
+        f"warm-up, {cores} cores"
+        + (
+            f"; cluster: {args.nodes} simulated nodes x {args.node_cpus:g} CPUs on this machine"
+            if cluster_workers
+            else ""
+        )
+        + "\n"
+    )
     print(markdown(rows))
     print()
-    curves = {"raw env": raw, **{f"{m}, local Ray": {n: p["system_steps_per_s"] for n, p in pts.items()}
-                                 for m, pts in local.items()}}
+    curves = {
+        "raw env": raw,
+        **{f"{m}, local Ray": {n: p["system_steps_per_s"] for n, p in pts.items()} for m, pts in local.items()},
+    }
     for name, pts in curves.items():
         at, gains = bend(pts)
         steps = ", ".join(f"{a}->{b}: {g:+.2f}" for a, b, g in gains) if gains else "-"
-        where = f"bends at {at} worker{'' if at == 1 else 's'}" if at is not None else "does not bend in the measured range"
+        where = (
+            f"bends at {at} worker{'' if at == 1 else 's'}" if at is not None else "does not bend in the measured range"
+        )
         print(f"- {name}: {where} (marginal gain per added worker, as a fraction of the first worker's rate: {steps})")
 
-    short = [f"{r['setup']} {r['method']} x{r['workers']} ({r['window_s']:.0f} s)" for r in rows
-             if r.get("window_s") is not None and r["window_s"] < 0.6 * args.seconds]
+    short = [
+        f"{r['setup']} {r['method']} x{r['workers']} ({r['window_s']:.0f} s)"
+        for r in rows
+        if r.get("window_s") is not None and r["window_s"] < 0.6 * args.seconds
+    ]
     if short:
         print(f"- short measuring windows (start-up ate into the budget; raise --startup): {', '.join(short)}")
 
     csv_path = args.out.with_suffix(".csv")
     write_csv(rows, csv_path)
-    title = (f"{args.map} {frame[0]}x{frame[1]}, {cores} cores, {args.seconds:.0f} s after {args.warmup:.0f} s warm-up"
-             + (f"; cluster = {args.nodes} simulated nodes" if cluster else ""))
+    title = (
+        f"{args.map} {frame[0]}x{frame[1]}, {cores} cores, {args.seconds:.0f} s after {args.warmup:.0f} s warm-up"
+        + (f"; cluster = {args.nodes} simulated nodes" if cluster else "")
+    )
     plot(raw, local, cluster, args.nodes, args.out, title)
     print(f"\nwrote {args.out} and {csv_path}")
     if failures:

@@ -55,8 +55,12 @@ def record(episodes: int) -> list[tuple[str, list]]:
 
 def load_at(rev: str):
     """csaot_dist/env/scripted.py as of git revision ``rev``, imported as a module of its own."""
-    src = subprocess.run(["git", "-C", str(HERE), "show", f"{rev}:csaot_dist/env/scripted.py"], capture_output=True,
-                         text=True, check=True).stdout
+    src = subprocess.run(
+        ["git", "-C", str(HERE), "show", f"{rev}:csaot_dist/env/scripted.py"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     path = Path(tempfile.mkdtemp(prefix="csaot-teacher-")) / "scripted_at_rev.py"
     path.write_text(src)
     spec = importlib.util.spec_from_file_location("csaot_dist.env.scripted_at_rev", path)
@@ -66,7 +70,9 @@ def load_at(rev: str):
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench teacher", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench teacher", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--against", help="git revision whose CornerFollower runs beside this one")
     ap.add_argument("--episodes", type=int, default=3, help="FollowTarget episodes per map")
     ap.add_argument("--repeats", type=int, default=4)
@@ -100,8 +106,10 @@ def main(argv: list[str] | None = None) -> None:
                     if rep == 0:
                         actions[k].append(a)
         n += sum(len(c) for _, c in cases)
-    print(f"{n // args.repeats} states ({args.episodes} FollowTarget episodes on each of {', '.join(MAPS)}), "
-          f"{args.repeats} repeats")
+    print(
+        f"{n // args.repeats} states ({args.episodes} FollowTarget episodes on each of {', '.join(MAPS)}), "
+        f"{args.repeats} repeats"
+    )
     print("| CornerFollower | CPU ms per act | ratio |")
     print("|---|---:|---:|")
     base = seconds[args.against] if args.against else seconds["now"]

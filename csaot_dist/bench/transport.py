@@ -26,14 +26,7 @@ import zenoh
 from csaot_dist.config import TransportConfig
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import TEACHER_DIM, Fragment
-from csaot_dist.transport import (
-    Bus,
-    Message,
-    encode,
-    fragment_message,
-    parse_fragment,
-    stats_message,
-)
+from csaot_dist.transport import Bus, Message, encode, fragment_message, parse_fragment, stats_message
 
 CFG = TransportConfig()
 T, H, W = 32, 84, 84
@@ -43,11 +36,31 @@ def fragment(seq: int) -> Fragment:
     rng = np.random.default_rng(seq)
     f32 = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
     return Fragment(
-        role="navigation", worker_id="bench", seq=seq, frame=rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
-        vec=f32(T, 3), extra=f32(T, 8), action=f32(T, 2), logprob=f32(T), logprob_pi=f32(T), value=f32(T), reward=f32(T),
-        done=np.zeros(T, bool), terminated=np.zeros(T, bool), start=np.zeros(T, bool), h0=f32(128), c0=f32(128),
-        bootstrap_value=f32(1), policy_version=np.zeros(T, np.int64), episode_id=np.zeros(T, np.int64),
-        truth=f32(T, TRUTH_DIM), privileged=f32(T, PRIVILEGED_DIM), teacher=f32(T, TEACHER_DIM), teacher_drove=np.zeros(T, np.bool_), teacher_labelled=np.zeros(T, np.bool_), features=f32(T, 0),
+        role="navigation",
+        worker_id="bench",
+        seq=seq,
+        frame=rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
+        vec=f32(T, 3),
+        extra=f32(T, 8),
+        action=f32(T, 2),
+        logprob=f32(T),
+        logprob_pi=f32(T),
+        value=f32(T),
+        reward=f32(T),
+        done=np.zeros(T, bool),
+        terminated=np.zeros(T, bool),
+        start=np.zeros(T, bool),
+        h0=f32(128),
+        c0=f32(128),
+        bootstrap_value=f32(1),
+        policy_version=np.zeros(T, np.int64),
+        episode_id=np.zeros(T, np.int64),
+        truth=f32(T, TRUTH_DIM),
+        privileged=f32(T, PRIVILEGED_DIM),
+        teacher=f32(T, TEACHER_DIM),
+        teacher_drove=np.zeros(T, np.bool_),
+        teacher_labelled=np.zeros(T, np.bool_),
+        features=f32(T, 0),
     )
 
 
@@ -148,8 +161,11 @@ def bench_bus(n: int, pings: int) -> dict[str, dict[str, float]]:
         if not rtts:
             raise RuntimeError("no latency results came back")
         r = np.sort(rtts[0]) * 1e3
-        results["round trip ms"] = {"p50": float(np.median(r)), "p90": float(r[int(0.9 * len(r))]),
-                                    "p99": float(r[min(len(r) - 1, int(0.99 * len(r)))])}
+        results["round trip ms"] = {
+            "p50": float(np.median(r)),
+            "p90": float(r[int(0.9 * len(r))]),
+            "p99": float(r[min(len(r) - 1, int(0.99 * len(r)))]),
+        }
     return results
 
 
@@ -166,6 +182,7 @@ def _zconf(mode: str, listen: list[str], connect: list[str]) -> zenoh.Config:
 
 def _free_endpoint() -> str:
     import socket
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
@@ -222,7 +239,9 @@ def bench_raw(n: int, payload: bytes) -> dict[str, dict[str, float]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot bench transport", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot bench transport", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--messages", type=int, default=400, help="fragments per throughput measurement")
     ap.add_argument("--pings", type=int, default=200, help="round trips for the latency measurement")
     args = ap.parse_args(argv)

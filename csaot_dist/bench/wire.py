@@ -58,11 +58,15 @@ def measure(cfg_path: str, map_name: str, n_windows: int, overrides: list[str]) 
         joined = join((f.arrays, f.meta), (o.arrays, o.meta))
         join_s += time.perf_counter() - t
         np.testing.assert_array_equal(joined.frame, window[-1].frame)  # the learner gets what the worker had
-    return {"map": map_name, "roles": len(windows[0]), "steps": steps,
-            "bytes_per_step": {k: v / steps for k, v in sizes.items()},
-            "encode_ms_per_window": {k: 1e3 * v / len(windows) for k, v in enc_s.items()},
-            "join_ms_per_fragment": 1e3 * join_s / len(windows),
-            "frames": bool(windows[0][0].frame.size)}
+    return {
+        "map": map_name,
+        "roles": len(windows[0]),
+        "steps": steps,
+        "bytes_per_step": {k: v / steps for k, v in sizes.items()},
+        "encode_ms_per_window": {k: 1e3 * v / len(windows) for k, v in enc_s.items()},
+        "join_ms_per_fragment": 1e3 * join_s / len(windows),
+        "frames": bool(windows[0][0].frame.size),
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -73,15 +77,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     print(f"config {args.config} {' '.join(args.overrides)}")
-    print("| map | observations | whole (B/step) | shared | shared+zlib | ratio shared+zlib / whole "
-          "| worker encode ms/window (whole / shared+zlib) | learner decode+join ms/fragment |")
+    print(
+        "| map | observations | whole (B/step) | shared | shared+zlib | ratio shared+zlib / whole "
+        "| worker encode ms/window (whole / shared+zlib) | learner decode+join ms/fragment |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for m in args.maps:
         r = measure(args.config, m, args.windows, args.overrides)
         b, e = r["bytes_per_step"], r["encode_ms_per_window"]
-        print(f"| {m} | {'frames' if r['frames'] else 'features'}, {r['roles']} roles | {b['whole']:,.0f} | "
-              f"{b['shared']:,.0f} | {b['shared+zlib']:,.0f} | {b['shared+zlib'] / b['whole']:.3f} | "
-              f"{e['whole']:.2f} / {e['shared+zlib']:.2f} | {r['join_ms_per_fragment']:.2f} |")
+        print(
+            f"| {m} | {'frames' if r['frames'] else 'features'}, {r['roles']} roles | {b['whole']:,.0f} | "
+            f"{b['shared']:,.0f} | {b['shared+zlib']:,.0f} | {b['shared+zlib'] / b['whole']:.3f} | "
+            f"{e['whole']:.2f} / {e['shared+zlib']:.2f} | {r['join_ms_per_fragment']:.2f} |"
+        )
 
 
 if __name__ == "__main__":

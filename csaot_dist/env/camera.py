@@ -35,7 +35,9 @@ def choose_renderer(client: int, renderer: str) -> tuple[int, int | None]:
     if plugin is not None:
         return p.ER_BULLET_HARDWARE_OPENGL, plugin
     if renderer == "egl":
-        raise RuntimeError("renderer='egl': the PyBullet EGL plugin (eglRenderer) did not load; use renderer='tiny' or 'auto'")
+        raise RuntimeError(
+            "renderer='egl': the PyBullet EGL plugin (eglRenderer) did not load; use renderer='tiny' or 'auto'"
+        )
     log.warning("renderer='auto': EGL plugin did not load, using TinyRenderer")
     return p.ER_TINY_RENDERER, None
 

@@ -3,8 +3,8 @@
 A map spec (DESIGN.md "Map spec") names the target's route, the tracker's start, and the static and
 dynamic obstacles. Coordinates are metres in the world frame (x east, y north, yaw counter-clockwise
 from +x, radians). The four paper maps ship as package data in ``csaot_dist/env/map_files/`` (so they
-load from an installed wheel too); ``configs/maps/`` in the repository holds identical copies for
-people to read and edit (a test keeps them identical).
+load from an installed wheel too); ``configs/maps`` in the repository is a link to that folder, one copy
+for people to read and edit.
 
 ``load_map`` takes a shipped name (case-sensitive), a path to any YAML spec, or a ``MapSpec``.
 Every error names the field: ``invalid map spec foo.yaml: target.path: List should have at least 2
@@ -23,7 +23,6 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from csaot_dist.config import format_validation_error
-
 from csaot_dist.env.paths import Polyline
 
 MAP_DIR = Path(__file__).with_name("map_files")
@@ -64,7 +63,7 @@ class TargetSpec(_Spec):
     loop: bool = Field(False, description="True: back to the first waypoint and round again; False: stop at the end.")
 
     @model_validator(mode="after")
-    def _drivable(self) -> "TargetSpec":
+    def _drivable(self) -> TargetSpec:
         _check_path(self.path, self.loop, "path")
         return self
 
@@ -81,7 +80,7 @@ class StaticObstacleSpec(_Spec):
     yaw: float = Field(0.0, description="Rotation about the vertical axis, radians (boxes).")
 
     @model_validator(mode="after")
-    def _size(self) -> "StaticObstacleSpec":
+    def _size(self) -> StaticObstacleSpec:
         _check_size(self.shape, self.size)
         return self
 
@@ -96,7 +95,7 @@ class DynamicObstacleSpec(_Spec):
     loop: bool = True
 
     @model_validator(mode="after")
-    def _valid(self) -> "DynamicObstacleSpec":
+    def _valid(self) -> DynamicObstacleSpec:
         _check_size(self.shape, self.size)
         _check_path(self.path, self.loop, "path")
         return self
@@ -106,7 +105,9 @@ class MapSpec(_Spec):
     name: str = Field(min_length=1)
     description: str = ""
     max_episode_length: int = Field(ge=1, description="Decision steps before the episode is truncated.")
-    min_cumulative_reward: float = Field(lt=0, description="The episode terminates once the cumulative reward is <= this.")
+    min_cumulative_reward: float = Field(
+        lt=0, description="The episode terminates once the cumulative reward is <= this."
+    )
     target: TargetSpec
     tracker: TrackerSpec
     static_obstacles: list[StaticObstacleSpec] = Field(default_factory=list)
@@ -170,7 +171,7 @@ PROCEDURAL_REF = "procedural:"  # "procedural:SEED" or "procedural:SEED:DIFFICUL
 def _procedural(ref: str) -> MapSpec:
     from csaot_dist.env.procedural import generate_map  # it imports this module
 
-    parts = ref[len(PROCEDURAL_REF):].split(":")
+    parts = ref[len(PROCEDURAL_REF) :].split(":")
     try:
         if len(parts) > 2:
             raise ValueError
@@ -179,8 +180,10 @@ def _procedural(ref: str) -> MapSpec:
             raise ValueError
         return generate_map(seed, difficulty)
     except ValueError:
-        raise MapError(f"procedural map reference {ref!r}: write procedural:SEED or procedural:SEED:DIFFICULTY "
-                       "(a seed >= 0, a difficulty in [0, 1]), e.g. procedural:5000:0.8") from None
+        raise MapError(
+            f"procedural map reference {ref!r}: write procedural:SEED or procedural:SEED:DIFFICULTY "
+            "(a seed >= 0, a difficulty in [0, 1]), e.g. procedural:5000:0.8"
+        ) from None
 
 
 def load_map(map: str | Path | MapSpec) -> MapSpec:
@@ -203,8 +206,10 @@ def load_map(map: str | Path | MapSpec) -> MapSpec:
     close = difflib.get_close_matches(text, names, n=1, cutoff=0.5)
     close = close or [n for n in names if n.lower() == text.lower()]
     hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise MapError(f"unknown map {text!r}{hint}. Shipped maps: {', '.join(names)}; or give a path to a map-spec YAML "
-                   "or a generated map as procedural:SEED[:DIFFICULTY]")
+    raise MapError(
+        f"unknown map {text!r}{hint}. Shipped maps: {', '.join(names)}; or give a path to a map-spec YAML "
+        "or a generated map as procedural:SEED[:DIFFICULTY]"
+    )
 
 
 def write_map(spec: MapSpec, path: str | Path) -> Path:

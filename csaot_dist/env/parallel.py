@@ -101,9 +101,11 @@ class TrackingParallelEnv(ParallelEnv):
 
     @staticmethod
     def _truth_of(info: dict[str, Any]) -> dict[str, Any]:
-        return {"target_bbox": np.array(info["target_bbox"], np.float32, copy=True),
-                "target_visible": bool(info["target_visible"]),
-                "obstacle_distance": float(info["obstacle_distance"])}
+        return {
+            "target_bbox": np.array(info["target_bbox"], np.float32, copy=True),
+            "target_visible": bool(info["target_visible"]),
+            "obstacle_distance": float(info["obstacle_distance"]),
+        }
 
     def _check(self, role: str, action: Any) -> np.ndarray:
         """A first-layer action as float32 of its space's shape, finite, clipped to the bounds."""

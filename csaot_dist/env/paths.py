@@ -32,8 +32,10 @@ class Polyline:
         self._cum: list[float] = self.cum.tolist()
         self.n_segments = len(self._pts) - 1
         # Per segment (x0, y0, dx, dy, dx²+dy², length): what every projection and lookup reads.
-        self._seg = [(x0, y0, x1 - x0, y1 - y0, (x1 - x0) ** 2 + (y1 - y0) ** 2, self._cum[i + 1] - self._cum[i])
-                     for i, ((x0, y0), (x1, y1)) in enumerate(zip(self._pts, self._pts[1:]))]
+        self._seg = [
+            (x0, y0, x1 - x0, y1 - y0, (x1 - x0) ** 2 + (y1 - y0) ** 2, self._cum[i + 1] - self._cum[i])
+            for i, ((x0, y0), (x1, y1)) in enumerate(zip(self._pts, self._pts[1:]))
+        ]
 
     def wrap(self, s: float) -> float:
         """Arc length folded into the path: modulo the length on loops, clamped on open paths."""

@@ -36,7 +36,9 @@ CONTROL_PERIOD = 1.0  # the EnvConfig default the episode length is sized for
 NAME_PREFIX = "Procedural-"  # generate_map's default names: Procedural-SEED-DIFFICULTY
 
 
-def route(moves: Iterable[Move], start: tuple[float, float] = (0.0, 0.0), heading: float = 0.0, step: float = 2.0) -> list[tuple[float, float]]:
+def route(
+    moves: Iterable[Move], start: tuple[float, float] = (0.0, 0.0), heading: float = 0.0, step: float = 2.0
+) -> list[tuple[float, float]]:
     """Waypoints of a route of straights ("S", length) and arcs ("T", angle, radius), every ``step`` m on arcs."""
     x, y = start
     pts = [(x, y)]
@@ -125,7 +127,9 @@ def generate_map(seed: int, difficulty: float = 0.5, name: str | None = None) ->
         max_episode_length=max(10, math.ceil(length / (SPEED * CONTROL_PERIOD))),
         min_cumulative_reward=-150,
         target=TargetSpec(path=path, speed=SPEED, loop=False),
-        tracker=TrackerSpec(start=(round(float(start[0]), 2), round(float(start[1]), 2), round(heading, 4)), speed=SPEED),
+        tracker=TrackerSpec(
+            start=(round(float(start[0]), 2), round(float(start[1]), 2), round(heading, 4)), speed=SPEED
+        ),
     )
     placed: list[tuple[np.ndarray, float]] = [(start, 6.0)]  # (centre, radius) kept apart
     for _ in range(round(difficulty * 8)):
@@ -153,11 +157,20 @@ def generate_map(seed: int, difficulty: float = 0.5, name: str | None = None) ->
         for _attempt in range(30):
             centre_line, normal = _normal(dense, float(rng.uniform(20, max(21.0, length - 10))))
             a, b = centre_line - 7 * normal, centre_line + 7 * normal
-            if all(min(np.linalg.norm(a - c), np.linalg.norm(b - c), np.linalg.norm(centre_line - c)) > r + 2.0 for c, r in placed):
+            if all(
+                min(np.linalg.norm(a - c), np.linalg.norm(b - c), np.linalg.norm(centre_line - c)) > r + 2.0
+                for c, r in placed
+            ):
                 dynamic.append(
                     DynamicObstacleSpec(
-                        shape="box", size=[0.8, 0.8, 1.8], speed=round(float(rng.uniform(0.8, 1.6)), 2), loop=True,
-                        path=[(round(float(a[0]), 2), round(float(a[1]), 2)), (round(float(b[0]), 2), round(float(b[1]), 2))],
+                        shape="box",
+                        size=[0.8, 0.8, 1.8],
+                        speed=round(float(rng.uniform(0.8, 1.6)), 2),
+                        loop=True,
+                        path=[
+                            (round(float(a[0]), 2), round(float(a[1]), 2)),
+                            (round(float(b[0]), 2), round(float(b[1]), 2)),
+                        ],
                     )  # fmt: skip
                 )
                 placed.append((centre_line, 7.0))
@@ -179,4 +192,6 @@ def procedural_pool(count: int, seed: int, difficulty: tuple[float, float]) -> l
 
 def generate_maps(out_dir: str | Path, seeds: Iterable[int], difficulty: float) -> list[Path]:
     """Write one generated map per seed as ``{name}.yaml`` under ``out_dir``."""
-    return [write_map(spec, Path(out_dir) / f"{spec.name}.yaml") for spec in (generate_map(s, difficulty) for s in seeds)]
+    return [
+        write_map(spec, Path(out_dir) / f"{spec.name}.yaml") for spec in (generate_map(s, difficulty) for s in seeds)
+    ]

@@ -102,12 +102,7 @@ def lost_end_reward(lost_steps: int, patience: int, penalty: float) -> float | N
 
 
 def global_terms(
-    box: Box | None,
-    speed: float,
-    accel: float,
-    prev_accel: float,
-    steer: float,
-    cfg: RewardConfig,
+    box: Box | None, speed: float, accel: float, prev_accel: float, steer: float, cfg: RewardConfig
 ) -> dict[str, float]:
     """Every term of the global reward for one step without a collision.
 

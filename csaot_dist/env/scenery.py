@@ -37,7 +37,9 @@ def create_road(client: int, route: Polyline, width: float = ROAD_WIDTH) -> int:
     incoming = np.concatenate([seg_yaw[:1], seg_yaw])  # the first waypoint's square follows the first segment
     outgoing = np.concatenate([seg_yaw, seg_yaw[-1:]])
     bisector = incoming + np.angle(np.exp(1j * (outgoing - incoming))) / 2
-    half = [[np.hypot(*v) / 2, width / 2, ROAD_THICKNESS] for v in d] + [[width / 2, width / 2, ROAD_THICKNESS]] * len(pts)
+    half = [[np.hypot(*v) / 2, width / 2, ROAD_THICKNESS] for v in d] + [[width / 2, width / 2, ROAD_THICKNESS]] * len(
+        pts
+    )
     centres = [*((pts[:-1] + pts[1:]) / 2), *pts]
     vis = p.createVisualShapeArray(
         shapeTypes=[p.GEOM_BOX] * len(half),

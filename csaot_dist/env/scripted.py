@@ -79,7 +79,12 @@ class FollowTarget:
         return np.array([accel, -steer_left], dtype=np.float32)
 
     def _best_steer(
-        self, road: np.ndarray, target: tuple[float, float], pose: tuple[float, float, float], speed: float, accel: float
+        self,
+        road: np.ndarray,
+        target: tuple[float, float],
+        pose: tuple[float, float, float],
+        speed: float,
+        accel: float,
     ) -> tuple[float, tuple[float, float]]:
         """(wheel angle, + = left; the tracker's position after the step) of the best candidate."""
         best, best_cost, best_end = 0.0, math.inf, (pose[0], pose[1])
@@ -90,6 +95,7 @@ class FollowTarget:
             if cost < best_cost:
                 best, best_cost, best_end = float(steer_left), cost, (ex, ey)
         return best, best_end
+
 
 class RouteFollower:
     """Privileged follower that drives the target's own route, ``distance`` metres of arc behind it.
@@ -107,8 +113,16 @@ class RouteFollower:
     STEER_CANDIDATES = np.linspace(-NAV_BOUND, NAV_BOUND, 41)
     HEADING_LOOKAHEAD = 3.0  # metres of route ahead of the aim point that the heading term looks at
 
-    def __init__(self, route: Polyline, control_period: float = 1.0, distance: float = 6.0, gain: float = 0.5,
-                 heading_weight: float = 1.0, bearing_weight: float = 2.0, fov: float = 0.45) -> None:
+    def __init__(
+        self,
+        route: Polyline,
+        control_period: float = 1.0,
+        distance: float = 6.0,
+        gain: float = 0.5,
+        heading_weight: float = 1.0,
+        bearing_weight: float = 2.0,
+        fov: float = 0.45,
+    ) -> None:
         self.route, self.period, self.distance, self.gain = route, control_period, distance, gain
         self.heading_weight, self.bearing_weight, self.fov = heading_weight, bearing_weight, fov
         self.reset()
@@ -160,7 +174,9 @@ class RouteFollower:
         return np.array([accel, -best], dtype=np.float32)
 
 
-def _drive(x: float, y: float, yaw: float, v: float, a: float, steer_left: float, T: float, n: int = 8) -> tuple[float, float, float]:
+def _drive(
+    x: float, y: float, yaw: float, v: float, a: float, steer_left: float, T: float, n: int = 8
+) -> tuple[float, float, float]:
     """The tracker's pose after ``T`` s of the env's bicycle model (see ``vehicles``)."""
     dt = T / n
     k = math.tan(steer_left) / WHEELBASE
@@ -223,13 +239,32 @@ class CornerFollower:
     CAR_RADIUS = 1.05  # ...of this radius
     TARGET_SUBSTEPS = 10  # the target controller's simulation steps per second of prediction
 
-    def __init__(self, route: Polyline, control_period: float = 1.0, distance: float = 6.0, *,
-                 static_obstacles: Any = (), dynamic_obstacles: Any = (), camera_fov: float = 70.0,
-                 max_speed: float = 8.0, horizon: int = 3, fov_margin: float = 0.1, min_gap: float = 4.5,
-                 clearance: float = 0.6, road_width: float = 3.0, gap_weight: float = 1.0,
-                 visibility_weight: float = 20.0, bearing_weight: float = 0.5, road_weight: float = 1.0,
-                 steer_weight: float = 0.05, hold_later: bool = True, later_steer: int = 5,
-                 movers: str = "known", smooth_weight: float = 0.0, accel_smooth_weight: float = 0.0) -> None:
+    def __init__(
+        self,
+        route: Polyline,
+        control_period: float = 1.0,
+        distance: float = 6.0,
+        *,
+        static_obstacles: Any = (),
+        dynamic_obstacles: Any = (),
+        camera_fov: float = 70.0,
+        max_speed: float = 8.0,
+        horizon: int = 3,
+        fov_margin: float = 0.1,
+        min_gap: float = 4.5,
+        clearance: float = 0.6,
+        road_width: float = 3.0,
+        gap_weight: float = 1.0,
+        visibility_weight: float = 20.0,
+        bearing_weight: float = 0.5,
+        road_weight: float = 1.0,
+        steer_weight: float = 0.05,
+        hold_later: bool = True,
+        later_steer: int = 5,
+        movers: str = "known",
+        smooth_weight: float = 0.0,
+        accel_smooth_weight: float = 0.0,
+    ) -> None:
         if movers not in MOVER_KNOWLEDGE:
             raise ValueError(f"movers must be one of {', '.join(MOVER_KNOWLEDGE)}, got {movers!r}")
         self.route, self.period, self.distance = route, control_period, distance
@@ -254,21 +289,35 @@ class CornerFollower:
         self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
         # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).
         self._discs = [(o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"]
-        self._boxes = [(o.position[0], o.position[1], o.yaw, o.size[0] / 2, o.size[1] / 2)
-                       for o in static_obstacles if o.shape == "box"]
+        self._boxes = [
+            (o.position[0], o.position[1], o.yaw, o.size[0] / 2, o.size[1] / 2)
+            for o in static_obstacles
+            if o.shape == "box"
+        ]
         # Dynamic obstacles as discs moving along their beats: (path, speed, radius).
-        self._movers = [(Polyline(o.path, o.loop), o.speed,
-                         o.size[0] if o.shape == "cylinder" else math.hypot(o.size[0], o.size[1]) / 2)
-                        for o in dynamic_obstacles]
+        self._movers = [
+            (
+                Polyline(o.path, o.loop),
+                o.speed,
+                o.size[0] if o.shape == "cylinder" else math.hypot(o.size[0], o.size[1]) / 2,
+            )
+            for o in dynamic_obstacles
+        ]
         self._build_sequences()
         self._build_fields()
         self.reset()
 
     @classmethod
-    def for_map(cls, spec: Any, control_period: float = 1.0, distance: float = 6.0, **options: Any) -> "CornerFollower":
+    def for_map(cls, spec: Any, control_period: float = 1.0, distance: float = 6.0, **options: Any) -> CornerFollower:
         """The follower for a ``MapSpec``: its route, static and dynamic obstacles."""
-        return cls(spec.target_path(), control_period, distance, static_obstacles=spec.static_obstacles,
-                   dynamic_obstacles=spec.dynamic_obstacles, **options)
+        return cls(
+            spec.target_path(),
+            control_period,
+            distance,
+            static_obstacles=spec.static_obstacles,
+            dynamic_obstacles=spec.dynamic_obstacles,
+            **options,
+        )
 
     def _build_sequences(self) -> None:
         first = np.array([(a, s) for a in self.FIRST_ACCEL for s in self.FIRST_STEER])
@@ -403,14 +452,20 @@ class CornerFollower:
             self._cruise = float(params.get("target_speed", 0.0)) or None
             self._cruise_known = self._cruise is not None
             phases = params.get("obstacle_phase")
-            self._phases = [float(p) for p in phases] if phases is not None and len(phases) == len(self._movers) else None
+            self._phases = (
+                [float(p) for p in phases] if phases is not None and len(phases) == len(self._movers) else None
+            )
         if self.movers in ("seen", "visible") and self._movers:
             if "dynamic_obstacles_in_view" not in info:
-                raise KeyError(f"CornerFollower(movers={self.movers!r}) reads info['dynamic_obstacles_in_view'] (TrackingEnv's info)")
+                raise KeyError(
+                    f"CornerFollower(movers={self.movers!r}) reads info['dynamic_obstacles_in_view'] (TrackingEnv's info)"
+                )
             shown = [bool(b) for b in info["dynamic_obstacles_in_view"]]
             if len(shown) != len(self._movers):
-                raise ValueError(f"info['dynamic_obstacles_in_view'] has {len(shown)} flags; the map has {len(self._movers)} "
-                                 "moving obstacles")
+                raise ValueError(
+                    f"info['dynamic_obstacles_in_view'] has {len(shown)} flags; the map has {len(self._movers)} "
+                    "moving obstacles"
+                )
             self._seen = shown if self.movers == "visible" else [a or b for a, b in zip(self._seen, shown, strict=True)]
         if self._seg_target is None:
             self._seg_target = r.nearest_segment(tx, ty)
@@ -474,8 +529,9 @@ class CornerFollower:
         return np.array([self._accel[best, 0], -self._steer_left[best, 0]], dtype=np.float32)
 
     # ------------------------------------------------------------------------------ geometry
-    def _obstacle_violation(self, X: np.ndarray, Y: np.ndarray, YAW: np.ndarray,
-                            movers: list[tuple[np.ndarray, float]]) -> np.ndarray:
+    def _obstacle_violation(
+        self, X: np.ndarray, Y: np.ndarray, YAW: np.ndarray, movers: list[tuple[np.ndarray, float]]
+    ) -> np.ndarray:
         """Per rollout: the summed metres by which the body comes within ``clearance`` of an obstacle."""
         N = X.shape[0]
         total = np.zeros(N)
@@ -506,8 +562,10 @@ class CornerFollower:
         if self._static is not None and float(self._static(np.array(x0), np.array(y0))) < reach:
             centre = self._static(X, Y)
             total += np.maximum(limit - centre, 0.0).sum(axis=1)
-            off_centre(centre < limit + math.sqrt(2.0) * far + 1e-3,
-                       lambda cx, cy, _samples: np.maximum(limit - self._static(cx, cy), 0.0))
+            off_centre(
+                centre < limit + math.sqrt(2.0) * far + 1e-3,
+                lambda cx, cy, _samples: np.maximum(limit - self._static(cx, cy), 0.0),
+            )
         for pos, rad in movers:
             if float(np.min(_norm(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
                 continue
@@ -587,8 +645,9 @@ def _box_distance(px: Any, py: Any, ox: float, oy: float, oyaw: float, hl: float
     return _norm(np.maximum(np.abs(u) - hl, 0.0), np.maximum(np.abs(v) - hw, 0.0))
 
 
-def _segment_hits_box(ax: Any, ay: Any, bx: Any, by: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float
-                      ) -> np.ndarray:
+def _segment_hits_box(
+    ax: Any, ay: Any, bx: Any, by: Any, ox: float, oy: float, oyaw: float, hl: float, hw: float
+) -> np.ndarray:
     """Whether segments a-b cross an oriented rectangle (slab test in the rectangle's frame)."""
     c, s = math.cos(oyaw), math.sin(oyaw)
     au, av = (ax - ox) * c + (ay - oy) * s, -(ax - ox) * s + (ay - oy) * c

@@ -15,8 +15,12 @@ FIRST_LAYER: tuple[str, ...] = ("detection", "movement", "obstacle")
 NAV_BOUND = 0.5
 
 
-def observation_space(frame_size: tuple[int, int] = (84, 84), max_speed: float = 8.0,
-                      lidar_rays: int | None = None, lidar_rate: bool = False) -> spaces.Dict:
+def observation_space(
+    frame_size: tuple[int, int] = (84, 84),
+    max_speed: float = 8.0,
+    lidar_rays: int | None = None,
+    lidar_rate: bool = False,
+) -> spaces.Dict:
     """``lidar_rays``: also the LIDAR scan (``EnvConfig.lidar_observation``), each ray's range / lidar range;
     ``lidar_rate``: also its change since the last step (``EnvConfig.lidar_rate``)."""
     h, w = frame_size

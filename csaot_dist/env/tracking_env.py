@@ -102,8 +102,11 @@ class TrackingEnv(gym.Env):
         # One frame per decision step, so recordings play in simulated time.
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.config.control_period}
         self.observation_space = spaces.observation_space(
-            self.config.frame_size, self.config.max_speed, self.config.lidar_rays if self.config.lidar_observation else None,
-            self.config.lidar_rate)
+            self.config.frame_size,
+            self.config.max_speed,
+            self.config.lidar_rays if self.config.lidar_observation else None,
+            self.config.lidar_rate,
+        )
         self.action_space = spaces.action_space("navigation", self.config.lidar_range)
         self.world = World(self.map_spec, self.config)
         self.renderer = self.world.renderer  # the one in use: "tiny" or "egl"
@@ -158,8 +161,7 @@ class TrackingEnv(gym.Env):
         reward = float(sum(terms.values()))
         self._length += 1
         self._return += reward
-        terminated = (sensed.collision or lost_end is not None
-                      or self._return <= self.map_spec.min_cumulative_reward)
+        terminated = sensed.collision or lost_end is not None or self._return <= self.map_spec.min_cumulative_reward
         truncated = not terminated and self._length >= self.map_spec.max_episode_length
         return self._observation(), reward, terminated, truncated, self._info(terms)
 
@@ -205,8 +207,9 @@ class TrackingEnv(gym.Env):
             "target_visible": s.bbox is not None,
             "obstacle_distance": s.obstacle_distance,
             "dynamic_obstacles_in_view": np.array(s.dynamic_in_view, dtype=bool),
-            "dynamic_obstacles_bbox": (s.dynamic_bbox.copy() if s.dynamic_bbox is not None
-                                       else np.zeros(4, dtype=np.float32)),
+            "dynamic_obstacles_bbox": (
+                s.dynamic_bbox.copy() if s.dynamic_bbox is not None else np.zeros(4, dtype=np.float32)
+            ),
             "dynamic_obstacles_state": np.array(s.dynamic_state, dtype=np.float32).reshape(-1, 4),
             "collision": s.collision,
             "target_distance": s.target_distance,
@@ -218,4 +221,3 @@ class TrackingEnv(gym.Env):
             "reward_terms": dict(terms),
             "map": self.map_spec.name,
         }
-

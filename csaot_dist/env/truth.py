@@ -26,8 +26,9 @@ def truth_vector(info: dict[str, Any]) -> np.ndarray:
     """float32 [6]: the frame's true box, visibility (0/1) and LIDAR nearest distance (m)."""
     box = np.asarray(info["target_bbox"], np.float32).reshape(4)
     visible = bool(info["target_visible"])
-    return np.array([*(box if visible else np.zeros(4, np.float32)), float(visible), float(info["obstacle_distance"])],
-                    np.float32)
+    return np.array(
+        [*(box if visible else np.zeros(4, np.float32)), float(visible), float(info["obstacle_distance"])], np.float32
+    )
 
 
 def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_length: int) -> np.ndarray:
@@ -49,9 +50,24 @@ def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_leng
         k = int(np.argmin(np.hypot(movers[:, 0] - x, movers[:, 1] - y)))
         mx, my, heading, speed = movers[k]
         vx, vy = speed * math.cos(heading), speed * math.sin(heading)
-        mover = [(c * (mx - x) + s * (my - y)) / REL_SCALE, (-s * (mx - x) + c * (my - y)) / REL_SCALE,
-                 (c * vx + s * vy) / SPEED_SCALE, (-s * vx + c * vy) / SPEED_SCALE, 1.0]
-    return np.array([
-        (c * dx + s * dy) / REL_SCALE, (-s * dx + c * dy) / REL_SCALE, math.sin(rel), math.cos(rel),
-        t[4], *t[:4], t[5] / lidar_range, float(info["episode_length"]) / max(1, max_episode_length), *mover,
-    ], np.float32)
+        mover = [
+            (c * (mx - x) + s * (my - y)) / REL_SCALE,
+            (-s * (mx - x) + c * (my - y)) / REL_SCALE,
+            (c * vx + s * vy) / SPEED_SCALE,
+            (-s * vx + c * vy) / SPEED_SCALE,
+            1.0,
+        ]
+    return np.array(
+        [
+            (c * dx + s * dy) / REL_SCALE,
+            (-s * dx + c * dy) / REL_SCALE,
+            math.sin(rel),
+            math.cos(rel),
+            t[4],
+            *t[:4],
+            t[5] / lidar_range,
+            float(info["episode_length"]) / max(1, max_episode_length),
+            *mover,
+        ],
+        np.float32,
+    )

@@ -100,7 +100,9 @@ class World:
         self.target = Car(c, TARGET_RGBA)
         self.driver = PathDriver(self.target, route, spec.target.speed)
         # (obstacle index, arc length on the route, arc length on its beat) per crossing, for encounter starts.
-        self._crossings = [(i, s_r, s_o) for i, o in enumerate(self.dynamic) for s_r, s_o in paths.crossings(route, o.route)]
+        self._crossings = [
+            (i, s_r, s_o) for i, o in enumerate(self.dynamic) for s_r, s_o in paths.crossings(route, o.route)
+        ]
         # The scripted target must never be derailed by scenery; only the tracker can hit it.
         for body in static + [o.body for o in self.dynamic]:
             p.setCollisionFilterPair(self.target.body, body, -1, -1, 0, physicsClientId=c)
@@ -151,9 +153,14 @@ class World:
             along, across = self._place(None, cruise, dx, dy, dyaw, u)
             collision = self._tracker_in_contact()
         self.episode_params = {
-            "start_jitter": [float(dx), float(dy), float(dyaw)], "target_speed_scale": scale,
-            "target_speed": self.driver.cruise, "start_along": along, "start_across": across,
-            "obstacle_phase": phases, "route_start": route_s, "encounter": encounter,
+            "start_jitter": [float(dx), float(dy), float(dyaw)],
+            "target_speed_scale": scale,
+            "target_speed": self.driver.cruise,
+            "start_along": along,
+            "start_across": across,
+            "obstacle_phase": phases,
+            "route_start": route_s,
+            "encounter": encounter,
         }
         return self._sense(collision=collision)
 
@@ -174,8 +181,9 @@ class World:
         route_s = min(max(s_route - cruise * lead + rs.gap, 0.0), self.driver.route.length)
         return route_s, {"obstacle": i, "crossing": s_route, "lead": lead, "offset": offset, "phase": phase}
 
-    def _place(self, route_s: float | None, cruise: float, dx: float, dy: float, dyaw: float, u: np.ndarray
-               ) -> tuple[float, float]:
+    def _place(
+        self, route_s: float | None, cruise: float, dx: float, dy: float, dyaw: float, u: np.ndarray
+    ) -> tuple[float, float]:
         """Put the target at arc length ``route_s`` of its route (None: the map's start), cruising at
         ``cruise`` m/s, and the tracker behind it (the map's start, or ``route_start.gap`` back along the
         route facing the target), then jitter and randomise the tracker's start; returns the (along,
@@ -280,10 +288,12 @@ class World:
                 (static, to_target, dynamic), (x0, y0, yaw0, gx0, gy0, gyaw0) = clear
                 tx, ty = x - x0, y - y0
                 turn = r2 * abs(sin(0.5 * (yaw - yaw0)))
-                ok = (static - hypot(tx, ty) - turn >= near
-                      and to_target - hypot(tx - gx + gx0, ty - gy + gy0) - turn
-                      - r2 * abs(sin(0.5 * (gyaw - gyaw0))) >= near
-                      and (not dyn or self._dynamic_apart(dynamic, dist, tx, ty, turn)))
+                ok = (
+                    static - hypot(tx, ty) - turn >= near
+                    and to_target - hypot(tx - gx + gx0, ty - gy + gy0) - turn - r2 * abs(sin(0.5 * (gyaw - gyaw0)))
+                    >= near
+                    and (not dyn or self._dynamic_apart(dynamic, dist, tx, ty, turn))
+                )
                 if ok:
                     break
             if not ok:
@@ -299,8 +309,11 @@ class World:
                 o.distance = d
             speed, gv, gsteer = v, gv_k, gsteer_k
             x, y, yaw = x + v * cos(yaw) * dt, y + v * sin(yaw) * dt, yaw + v * k_t * dt
-            gx, gy, gyaw = (gx + gv * cos(gyaw) * dt, gy + gv * sin(gyaw) * dt,
-                            gyaw + gv * tan(gsteer) / WHEELBASE * dt)
+            gx, gy, gyaw = (
+                gx + gv * cos(gyaw) * dt,
+                gy + gv * sin(gyaw) * dt,
+                gyaw + gv * tan(gsteer) / WHEELBASE * dt,
+            )
         # Leave the engine as the stepped loop would: bodies at their poses, cars at their last commands.
         tracker.place(x, y, yaw)
         target.place(gx, gy, gyaw)
@@ -352,8 +365,19 @@ class World:
         distance = self.lidar.scan(tr.x, tr.y, tr.yaw)
         self.timings["render_s"] += t1 - t0
         self.timings["lidar_s"] += time.perf_counter() - t1
-        return Sensed(frame, bbox, distance, collision, tr, self.target.pose(), self.tracker.speed, in_view,
-                      dynamic_bbox, tuple((*o.pose(), o.speed) for o in self.dynamic), self.lidar.ranges.copy())
+        return Sensed(
+            frame,
+            bbox,
+            distance,
+            collision,
+            tr,
+            self.target.pose(),
+            self.tracker.speed,
+            in_view,
+            dynamic_bbox,
+            tuple((*o.pose(), o.speed) for o in self.dynamic),
+            self.lidar.ranges.copy(),
+        )
 
     def render_chase(self) -> np.ndarray:
         """A third-person view from behind and above the tracker."""

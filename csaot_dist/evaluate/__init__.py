@@ -2,8 +2,25 @@
 ``csaot generalize`` (train on one map, test on all, CSAOT against SingleAgent) and episode recordings."""
 
 from csaot_dist.evaluate.evaluate import EvalError, EvalResult, evaluate_baselines, evaluate_run, run_episode
-from csaot_dist.evaluate.generalize import GeneralizationConfig, GeneralizeResult, generalize, load_generalization_config
+from csaot_dist.evaluate.generalize import (
+    GeneralizationConfig,
+    GeneralizeResult,
+    generalize,
+    load_generalization_config,
+)
 from csaot_dist.evaluate.tables import EpisodeResult, MapSummary, Table
 
-__all__ = ["EpisodeResult", "EvalError", "EvalResult", "GeneralizationConfig", "GeneralizeResult", "MapSummary",
-           "Table", "evaluate_baselines", "evaluate_run", "generalize", "load_generalization_config", "run_episode"]
+__all__ = [
+    "EpisodeResult",
+    "EvalError",
+    "EvalResult",
+    "GeneralizationConfig",
+    "GeneralizeResult",
+    "MapSummary",
+    "Table",
+    "evaluate_baselines",
+    "evaluate_run",
+    "generalize",
+    "load_generalization_config",
+    "run_episode",
+]

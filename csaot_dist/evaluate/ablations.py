@@ -51,8 +51,16 @@ GT_VARIANTS: dict[str, list[str]] = {
 METHOD_VARIANTS = {"csaot": VARIANTS, "csaot-gt": GT_VARIANTS}
 
 
-def generalization_config(variant: str, map_name: str, seeds: list[int], env_steps: int, episodes: int,
-                          base: str, extra: list[str], method: str = "csaot"):
+def generalization_config(
+    variant: str,
+    map_name: str,
+    seeds: list[int],
+    env_steps: int,
+    episodes: int,
+    base: str,
+    extra: list[str],
+    method: str = "csaot",
+):
     """The one-map, one-method generalization job that trains and tests ``variant`` of ``method``."""
     from csaot_dist.evaluate import load_generalization_config
 
@@ -61,11 +69,22 @@ def generalization_config(variant: str, map_name: str, seeds: list[int], env_ste
         raise SystemExit(f"unknown {method} variant {variant!r}; variants are {', '.join(variants)}")
     overrides = [*extra, *variants[variant]]
     suffix = "" if method == "csaot" else f"-{method}"
-    return load_generalization_config(Path("configs/generalization.yaml"), [
-        f"experiment=ablations{suffix}-{map_name}", f"run_name={variant}", f"base_config={base}", f"methods=[{method}]",
-        f"train_maps=[{map_name}]", f"test_maps=[{map_name}]", f"seeds=[{', '.join(map(str, seeds))}]",
-        f"budget={{env_steps: {env_steps}}}", f"eval={{episodes: {episodes}, seed: 0}}", "procedural.count=0",
-        f"overrides=[{', '.join(repr(o) for o in overrides)}]"])
+    return load_generalization_config(
+        Path("configs/generalization.yaml"),
+        [
+            f"experiment=ablations{suffix}-{map_name}",
+            f"run_name={variant}",
+            f"base_config={base}",
+            f"methods=[{method}]",
+            f"train_maps=[{map_name}]",
+            f"test_maps=[{map_name}]",
+            f"seeds=[{', '.join(map(str, seeds))}]",
+            f"budget={{env_steps: {env_steps}}}",
+            f"eval={{episodes: {episodes}, seed: 0}}",
+            "procedural.count=0",
+            f"overrides=[{', '.join(repr(o) for o in overrides)}]",
+        ],
+    )
 
 
 def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "csaot"):
@@ -78,8 +97,9 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "c
     from csaot_dist.evaluate.tables import episodes_from_csv
 
     client = MlflowClient(uri)
-    runs = client.search_runs([client.get_run(parent_run_id).info.experiment_id],
-                              f"tags.mlflow.parentRunId = '{parent_run_id}'")
+    runs = client.search_runs(
+        [client.get_run(parent_run_id).info.experiment_id], f"tags.mlflow.parentRunId = '{parent_run_id}'"
+    )
     cells = []
     for r in runs:
         if r.data.params.get("agents.method") != method or r.data.params.get("env.map") != map_name:
@@ -90,8 +110,9 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "c
         with tempfile.TemporaryDirectory() as tmp:
             text = Path(client.download_artifacts(evals[0].info.run_id, "eval/episodes.csv", tmp)).read_text()
         episodes = [e for e in episodes_from_csv(text) if e.map == map_name]
-        cells.append(Cell(method, map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id,
-                          episodes))
+        cells.append(
+            Cell(method, map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id, episodes)
+        )
     if not cells:
         raise SystemExit(f"no {method} cells on {map_name} with an eval run under generalization run {parent_run_id}")
     return cells
@@ -101,20 +122,36 @@ def row(variant: str, cells) -> list[str]:
     from csaot_dist.evaluate.tables import pm, summarize
 
     s = summarize(cells[0].train_map, [e for c in cells for e in c.episodes])
-    return [variant, str(len(cells)), f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}", pm(s.cr_mean, s.cr_std),
-            f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}"]
+    return [
+        variant,
+        str(len(cells)),
+        f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
+        pm(s.cr_mean, s.cr_std),
+        f"{s.success_rate:.0%}",
+        f"{s.collision_rate:.0%}",
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="csaot ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="csaot ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--env-steps", type=int, default=15000, help="training budget per cell")
     ap.add_argument("--episodes", type=int, default=5, help="deterministic test episodes per cell")
-    ap.add_argument("--method", default="csaot", choices=list(METHOD_VARIANTS),
-                    help="csaot: the paper's parts; csaot-gt: each ground-truth switch removed in turn")
-    ap.add_argument("--variants", nargs="+", default=None,
-                    help=f"csaot: {', '.join(VARIANTS)}; csaot-gt: {', '.join(GT_VARIANTS)} (default: all of the method's)")
+    ap.add_argument(
+        "--method",
+        default="csaot",
+        choices=list(METHOD_VARIANTS),
+        help="csaot: the paper's parts; csaot-gt: each ground-truth switch removed in turn",
+    )
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=None,
+        help=f"csaot: {', '.join(VARIANTS)}; csaot-gt: {', '.join(GT_VARIANTS)} (default: all of the method's)",
+    )
     ap.add_argument("--base", default="smoke.yaml", help="experiment YAML in configs/ every cell starts from")
     ap.add_argument("--set", dest="extra", action="append", default=[], help="override for every cell")
     ap.add_argument("--reuse", action="append", default=[], metavar="VARIANT=PARENT_RUN_ID")
@@ -138,20 +175,28 @@ def main(argv: list[str] | None = None) -> None:
         if variant in reuse:
             cells = cells_from_run(uri, reuse[variant], args.map, args.method)
         else:
-            g = generalization_config(variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra,
-                                      args.method)
+            g = generalization_config(
+                variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra, args.method
+            )
             cells = generalize(g, uri=uri, show_progress=False).cells
         results[variant] = cells
         for (_, name), per_seed in training_curves(cells, uri).items():
             curves[(variant, name)] = per_seed
         print(f"{variant}: {row(variant, cells)}", file=sys.stderr, flush=True)
 
-    print(markdown_table(["variant", "seeds", "EL", "CR", "full-length", "collision"],
-                         [row(v, c) for v, c in results.items()],
-                         f"Ablations of {args.method} on {args.map}, {args.env_steps} env steps per seed"))
+    print(
+        markdown_table(
+            ["variant", "seeds", "EL", "CR", "full-length", "collision"],
+            [row(v, c) for v, c in results.items()],
+            f"Ablations of {args.method} on {args.map}, {args.env_steps} env steps per seed",
+        )
+    )
     args.figure.parent.mkdir(parents=True, exist_ok=True)
-    fig = seed_curves(curves, {args.map: load_map(args.map).max_episode_length},
-                      title=f"Ablations on {args.map}: training EL (mean ± std over seeds)")
+    fig = seed_curves(
+        curves,
+        {args.map: load_map(args.map).max_episode_length},
+        title=f"Ablations on {args.map}: training EL (mean ± std over seeds)",
+    )
     fig.savefig(args.figure, dpi=120)
     plt.close(fig)
     print(f"learning curves: {args.figure}")

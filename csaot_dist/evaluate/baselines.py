@@ -58,8 +58,14 @@ class ZeroAction:
 
     roles = (NAV,)
 
-    def act(self, obs: dict[str, np.ndarray], state: Any, start: bool, deterministic: bool = True,
-            info: dict[str, Any] | None = None) -> ActOutput:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        state: Any,
+        start: bool,
+        deterministic: bool = True,
+        info: dict[str, Any] | None = None,
+    ) -> ActOutput:
         return ActOutput(actions={NAV: np.zeros(2, np.float32)}, state={})
 
 
@@ -72,8 +78,14 @@ class RandomAction:
     def __init__(self, seed: int = 0) -> None:
         self.rng = np.random.default_rng(np.random.SeedSequence([RANDOM_SALT, seed]))
 
-    def act(self, obs: dict[str, np.ndarray], state: Any, start: bool, deterministic: bool = True,
-            info: dict[str, Any] | None = None) -> ActOutput:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        state: Any,
+        start: bool,
+        deterministic: bool = True,
+        info: dict[str, Any] | None = None,
+    ) -> ActOutput:
         return ActOutput(actions={NAV: self.rng.uniform(-NAV_BOUND, NAV_BOUND, 2).astype(np.float32)}, state={})
 
 
@@ -86,8 +98,14 @@ class ScriptedPolicy:
     def __init__(self, driver: Any, name: str) -> None:
         self.driver, self.name = driver, name
 
-    def act(self, obs: dict[str, np.ndarray], state: Any, start: bool, deterministic: bool = True,
-            info: dict[str, Any] | None = None) -> ActOutput:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        state: Any,
+        start: bool,
+        deterministic: bool = True,
+        info: dict[str, Any] | None = None,
+    ) -> ActOutput:
         if info is None:
             raise ValueError(f"{self.name} reads the ground truth: call act(..., info=info)")
         if start:
@@ -110,8 +128,15 @@ class BlindPolicy:
         self.roles = tuple(policy.roles)
         self._info = accepts_info(policy)
 
-    def act(self, obs: dict[str, np.ndarray], state: Any, start: bool, deterministic: bool = True,
-            info: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+    def act(
+        self,
+        obs: dict[str, np.ndarray],
+        state: Any,
+        start: bool,
+        deterministic: bool = True,
+        info: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Any:
         blind = {**obs, "frame": np.zeros_like(obs["frame"])}
         if self._info:
             kwargs["info"] = info
@@ -128,16 +153,24 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     "zero-action": lambda spec, period, seed: ZeroAction(),
     "random": lambda spec, period, seed: RandomAction(seed),
     "follow-target": lambda spec, period, seed: FollowTargetPolicy(period, FOLLOW_DISTANCE.get(spec.name, 6.0)),
-    "route-follower": lambda spec, period, seed: ScriptedPolicy(RouteFollower(spec.target_path(), period),
-                                                                "route-follower"),
-    "corner-follower": lambda spec, period, seed: ScriptedPolicy(CornerFollower.for_map(spec, period), "corner-follower"),
+    "route-follower": lambda spec, period, seed: ScriptedPolicy(
+        RouteFollower(spec.target_path(), period), "route-follower"
+    ),
+    "corner-follower": lambda spec, period, seed: ScriptedPolicy(
+        CornerFollower.for_map(spec, period), "corner-follower"
+    ),
 }
 # Bounds, opt-in (``csaot baselines --only ...``): what the planner knows of the moving obstacles.
-BASELINES.update({
-    f"corner-follower-{suffix}": (lambda spec, period, seed, movers=movers, name=f"corner-follower-{suffix}":
-                                  ScriptedPolicy(CornerFollower.for_map(spec, period, movers=movers), name))
-    for suffix, movers in (("seen", "seen"), ("visible", "visible"), ("no-movers", "none"))
-})
+BASELINES.update(
+    {
+        f"corner-follower-{suffix}": (
+            lambda spec, period, seed, movers=movers, name=f"corner-follower-{suffix}": ScriptedPolicy(
+                CornerFollower.for_map(spec, period, movers=movers), name
+            )
+        )
+        for suffix, movers in (("seen", "seen"), ("visible", "visible"), ("no-movers", "none"))
+    }
+)
 
 
 DEFAULT_BASELINES = ("zero-action", "random", "follow-target", "route-follower", "corner-follower")

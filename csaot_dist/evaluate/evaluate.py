@@ -77,8 +77,9 @@ class StepView:
     cumulative_reward: float  # up to, not including, this step
 
 
-def run_episode(policy: Any, env: MethodEnv, seed: int,
-                observer: Callable[[StepView], None] | None = None) -> EpisodeResult:
+def run_episode(
+    policy: Any, env: MethodEnv, seed: int, observer: Callable[[StepView], None] | None = None
+) -> EpisodeResult:
     """One deterministic episode; ``observer`` sees each step after the agents chose and before the env
     steps, so ``env.render()`` inside it shows the same moment as the camera frame."""
     from csaot_dist.evaluate.baselines import accepts_info
@@ -110,8 +111,15 @@ def run_episode(policy: Any, env: MethodEnv, seed: int,
     mean_iou = None
     if "detection" in policy.roles:
         mean_iou = float(np.mean(ious)) if ious else float("nan")
-    return EpisodeResult(map=env.spec.name, seed=seed, length=length, cumulative_reward=cr,
-                         max_length=env.spec.max_episode_length, collision=collision, iou=mean_iou)
+    return EpisodeResult(
+        map=env.spec.name,
+        seed=seed,
+        length=length,
+        cumulative_reward=cr,
+        max_length=env.spec.max_episode_length,
+        collision=collision,
+        iou=mean_iou,
+    )
 
 
 def build_eval_policy(cfg: Config, weights: Weights) -> Any:
@@ -127,15 +135,22 @@ def build_eval_policy(cfg: Config, weights: Weights) -> Any:
     return policy
 
 
-def map_episodes(cfg_data: dict[str, Any], weights: dict[str, dict[str, np.ndarray]], spec_data: dict[str, Any],
-                 seeds: Sequence[int], blind: bool = False) -> Iterator[EpisodeResult]:
+def map_episodes(
+    cfg_data: dict[str, Any],
+    weights: dict[str, dict[str, np.ndarray]],
+    spec_data: dict[str, Any],
+    seeds: Sequence[int],
+    blind: bool = False,
+) -> Iterator[EpisodeResult]:
     """The body of one map's Ray task: yields one ``EpisodeResult`` per seed (``blind``: all-zero frames)."""
     from csaot_dist.evaluate.baselines import BlindPolicy
 
     cfg = config_from_dict(cfg_data, "eval task")
     torch.set_num_threads(cfg.runtime.torch_threads)
     # Arrays from the object store are read-only; the policy gets its own copies.
-    policy = build_eval_policy(cfg, {r: {k: torch.from_numpy(v.copy()) for k, v in t.items()} for r, t in weights.items()})
+    policy = build_eval_policy(
+        cfg, {r: {k: torch.from_numpy(v.copy()) for k, v in t.items()} for r, t in weights.items()}
+    )
     if blind:
         policy = BlindPolicy(policy)
     env = MethodEnv(cfg, MapSpec.model_validate(spec_data))
@@ -178,12 +193,19 @@ def load_weights(cfg: Config, run_id: str, uri: str | None, checkpoint: str | Pa
             paths: dict[str, Path] = {}
             for role in roles:
                 try:
-                    paths[role] = Path(download_artifacts(run_id=run_id, artifact_path=f"checkpoints/{role}.pt",
-                                                          dst_path=tmp, tracking_uri=resolve_uri(uri)))
+                    paths[role] = Path(
+                        download_artifacts(
+                            run_id=run_id,
+                            artifact_path=f"checkpoints/{role}.pt",
+                            dst_path=tmp,
+                            tracking_uri=resolve_uri(uri),
+                        )
+                    )
                 except (MlflowException, OSError) as e:
-                    raise EvalError(f"run {run_id} has no checkpoint artifact checkpoints/{role}.pt ({e}); was it "
-                                    "trained with tracking.log_checkpoints=false or stopped early? pass --checkpoint DIR"
-                                    ) from None
+                    raise EvalError(
+                        f"run {run_id} has no checkpoint artifact checkpoints/{role}.pt ({e}); was it "
+                        "trained with tracking.log_checkpoints=false or stopped early? pass --checkpoint DIR"
+                    ) from None
             return _load_checkpoints(cfg, paths)
     if isinstance(checkpoint, dict):
         return _load_checkpoints(cfg, {r: Path(checkpoint[r]) for r in roles if r in checkpoint})
@@ -236,9 +258,17 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
     return True
 
 
-def run_map_tasks(cfg: Config, weights: Weights, specs: Sequence[MapSpec], episodes: int, seed: int, *,
-                  show_progress: bool = True, task_cpus: float = TASK_CPUS,
-                  blind: bool = False) -> dict[str, list[EpisodeResult]]:
+def run_map_tasks(
+    cfg: Config,
+    weights: Weights,
+    specs: Sequence[MapSpec],
+    episodes: int,
+    seed: int,
+    *,
+    show_progress: bool = True,
+    task_cpus: float = TASK_CPUS,
+    blind: bool = False,
+) -> dict[str, list[EpisodeResult]]:
     """Episodes of every map, one Ray task per map (Ray must be initialised)."""
     import ray
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -250,8 +280,13 @@ def run_map_tasks(cfg: Config, weights: Weights, specs: Sequence[MapSpec], episo
     gens = {task.remote(cfg_ref, weights_ref, s.model_dump(mode="json"), seeds, blind): s.name for s in specs}
     results: dict[str, list[EpisodeResult]] = {s.name: [] for s in specs}
     label = "eval blind" if blind else "eval"
-    with Progress(TextColumn(label + " {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  disable=not show_progress) as bar:
+    with Progress(
+        TextColumn(label + " {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        disable=not show_progress,
+    ) as bar:
         bars = {name: bar.add_task(name, total=episodes) for name in results}
         pending = list(gens)
         while pending:
@@ -296,12 +331,23 @@ def with_randomization(cfg: Config, randomize: bool | EpisodeRandomization) -> C
 
 
 def _eval_params(episodes: int, seed: int, randomize: EpisodeRandomization, blind: bool) -> dict[str, Any]:
-    return {"eval.episodes": episodes, "eval.seed": seed, "eval.seed_space": f"episode_seed salt {EVAL_SALT:#x}",
-            "eval.blind": blind, **{f"eval.randomize.{k}": v for k, v in randomize.model_dump().items()}}
+    return {
+        "eval.episodes": episodes,
+        "eval.seed": seed,
+        "eval.seed_space": f"episode_seed salt {EVAL_SALT:#x}",
+        "eval.blind": blind,
+        **{f"eval.randomize.{k}": v for k, v in randomize.model_dump().items()},
+    }
 
 
-def log_eval_artifacts(tracker: Tracker, summaries: dict[str, MapSummary], episodes: list[EpisodeResult],
-                       title: str, step: int, result: EvalResult) -> None:
+def log_eval_artifacts(
+    tracker: Tracker,
+    summaries: dict[str, MapSummary],
+    episodes: list[EpisodeResult],
+    title: str,
+    step: int,
+    result: EvalResult,
+) -> None:
     """Metrics ``eval/{map}/...``, the summary table (CSV + Markdown), per-episode CSV and the figure."""
     from csaot_dist.evaluate.plots import eval_bars
     from csaot_dist.tracking.figures import plt
@@ -309,9 +355,11 @@ def log_eval_artifacts(tracker: Tracker, summaries: dict[str, MapSummary], episo
     for s in summaries.values():
         tracker.log_metrics(s.metrics("eval"), step=step)
     tracker.flush()
-    for text, name in ((summary_csv(list(summaries.values())), "eval/summary.csv"),
-                       (summary_markdown(list(summaries.values()), title), "eval/summary.md"),
-                       (episodes_csv(episodes), "eval/episodes.csv")):
+    for text, name in (
+        (summary_csv(list(summaries.values())), "eval/summary.csv"),
+        (summary_markdown(list(summaries.values()), title), "eval/summary.md"),
+        (episodes_csv(episodes), "eval/episodes.csv"),
+    ):
         tracker.log_text(text, name)
         result.artifacts.append(name)
     fig = eval_bars(list(summaries.values()), title)
@@ -320,11 +368,21 @@ def log_eval_artifacts(tracker: Tracker, summaries: dict[str, MapSummary], episo
     result.artifacts.append("figures/eval.png")
 
 
-def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, episodes: int = 20, seed: int = 0,
-                 checkpoint: str | Path | dict[str, str] | None = None, uri: str | None = None,
-                 record: str | Path | None = None, address: str | None = None, show_progress: bool = True,
-                 tags: dict[str, str] | None = None, randomize: bool | EpisodeRandomization = True,
-                 blind: bool = False) -> EvalResult:
+def evaluate_run(
+    run_id: str,
+    *,
+    maps: Sequence[str | MapSpec] | None = None,
+    episodes: int = 20,
+    seed: int = 0,
+    checkpoint: str | Path | dict[str, str] | None = None,
+    uri: str | None = None,
+    record: str | Path | None = None,
+    address: str | None = None,
+    show_progress: bool = True,
+    tags: dict[str, str] | None = None,
+    randomize: bool | EpisodeRandomization = True,
+    blind: bool = False,
+) -> EvalResult:
     """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
 
     ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
@@ -362,28 +420,47 @@ def evaluate_run(run_id: str, *, maps: Sequence[str | MapSpec] | None = None, ep
     experiment = client.get_experiment(parent.info.experiment_id).name
     method = parent.data.tags.get("method", cfg.agents.method)
     name = f"eval-{'blind-' if blind else ''}{parent.info.run_name or run_id[:8]}"
-    tracker = Tracker(uri, experiment, run_name=name, parent_run_id=run_id,
-                      tags={"csaot.kind": "eval", "method": method, "train_map": parent.data.tags.get("train_map", ""),
-                            "paper_faithful": parent.data.tags.get("paper_faithful", ""),
-                            "eval.maps": ",".join(summaries), "blind": str(blind).lower(),
-                            "eval.randomized": str(rand.enabled).lower(), **(tags or {})})
+    tracker = Tracker(
+        uri,
+        experiment,
+        run_name=name,
+        parent_run_id=run_id,
+        tags={
+            "csaot.kind": "eval",
+            "method": method,
+            "train_map": parent.data.tags.get("train_map", ""),
+            "paper_faithful": parent.data.tags.get("paper_faithful", ""),
+            "eval.maps": ",".join(summaries),
+            "blind": str(blind).lower(),
+            "eval.randomized": str(rand.enabled).lower(),
+            **(tags or {}),
+        },
+    )
     result = EvalResult(tracker.run_id, run_id, summaries, all_eps)
     status = "FAILED"
     try:
-        tracker.log_params({"eval.maps": ",".join(summaries), **_eval_params(episodes, seed, rand, blind),
-                            "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
-                            "eval.training_run": run_id})
+        tracker.log_params(
+            {
+                "eval.maps": ",".join(summaries),
+                **_eval_params(episodes, seed, rand, blind),
+                "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
+                "eval.training_run": run_id,
+            }
+        )
         step = int(parent.data.metrics.get("perf/env_steps", 0))
-        title = (f"{method}{' (blind)' if blind else ''} ({parent.data.tags.get('train_map', '?')}) evaluated, "
-                 f"{episodes} {'randomised ' if rand.enabled else ''}episodes per map")
+        title = (
+            f"{method}{' (blind)' if blind else ''} ({parent.data.tags.get('train_map', '?')}) evaluated, "
+            f"{episodes} {'randomised ' if rand.enabled else ''}episodes per map"
+        )
         log_eval_artifacts(tracker, summaries, all_eps, title, step, result)
         if record is not None:
             from csaot_dist.evaluate.baselines import BlindPolicy
             from csaot_dist.evaluate.record import record_episode
 
             policy = build_eval_policy(cfg, weights)
-            info = record_episode(BlindPolicy(policy) if blind else policy, cfg, specs[0], episode_seed(seed, 0),
-                                  record)
+            info = record_episode(
+                BlindPolicy(policy) if blind else policy, cfg, specs[0], episode_seed(seed, 0), record
+            )
             tracker.log_artifact(info.path, "recordings")
             result.recording = info.path
             result.artifacts.append(f"recordings/{info.path.name}")
@@ -401,8 +478,9 @@ def baseline_config(base: Config | None = None) -> Config:
     return config_from_dict(data, "baseline config")
 
 
-def baseline_episodes(name: str, cfg: Config, spec: MapSpec, seeds: Sequence[int], seed: int
-                      ) -> Iterator[EpisodeResult]:
+def baseline_episodes(
+    name: str, cfg: Config, spec: MapSpec, seeds: Sequence[int], seed: int
+) -> Iterator[EpisodeResult]:
     """Episodes of baseline ``name`` on one map, one per reset seed (a fresh policy per map)."""
     from csaot_dist.evaluate.baselines import make_baseline
 
@@ -415,8 +493,15 @@ def baseline_episodes(name: str, cfg: Config, spec: MapSpec, seeds: Sequence[int
         env.close()
 
 
-def solvable_procedural(count: int, seed: int, difficulty: float, *, config: Config | None = None,
-                        baseline: str = "follow-target", max_tries: int = 1000) -> list[str]:
+def solvable_procedural(
+    count: int,
+    seed: int,
+    difficulty: float,
+    *,
+    config: Config | None = None,
+    baseline: str = "follow-target",
+    max_tries: int = 1000,
+) -> list[str]:
     """References (``procedural:SEED:DIFFICULTY``) to the first ``count`` generated maps from ``seed`` on
     that ``baseline`` (the privileged ``FollowTarget``) tracks to full length as written (no collision,
     never lost): unseen test maps that are known to be solvable. A seed that fails is skipped."""
@@ -433,15 +518,25 @@ def solvable_procedural(count: int, seed: int, difficulty: float, *, config: Con
         if ep.length >= spec.max_episode_length and not ep.collision:
             found.append(ref)
     if len(found) < count:
-        raise EvalError(f"only {len(found)} of seeds {seed}..{seed + max_tries - 1} at difficulty {difficulty} are "
-                        f"solvable by {baseline}; asked for {count}")
+        raise EvalError(
+            f"only {len(found)} of seeds {seed}..{seed + max_tries - 1} at difficulty {difficulty} are "
+            f"solvable by {baseline}; asked for {count}"
+        )
     return found
 
 
-def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes: int = 20, seed: int = 0,
-                       config: Config | None = None, randomize: bool | EpisodeRandomization = True,
-                       baselines: Sequence[str] | None = None, uri: str | None = None, experiment: str = "baselines",
-                       show_progress: bool = True) -> dict[str, EvalResult]:
+def evaluate_baselines(
+    *,
+    maps: Sequence[str | MapSpec] | None = None,
+    episodes: int = 20,
+    seed: int = 0,
+    config: Config | None = None,
+    randomize: bool | EpisodeRandomization = True,
+    baselines: Sequence[str] | None = None,
+    uri: str | None = None,
+    experiment: str = "baselines",
+    show_progress: bool = True,
+) -> dict[str, EvalResult]:
     """Zero-action, random and the scripted drivers (``baselines.DEFAULT_BASELINES``, or the ``baselines``
     named, any of ``baselines.BASELINES``) on ``maps``, the same episodes
     (seeds, randomisation) ``evaluate_run`` uses. MLflow: a parent run (``csaot.kind=baselines``) with
@@ -466,8 +561,13 @@ def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes:
     uri = uri if uri is not None else cfg.tracking.uri
 
     per_method: dict[str, dict[str, list[EpisodeResult]]] = {}
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  disable=not show_progress) as bar:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        disable=not show_progress,
+    ) as bar:
         for b in names:
             task = bar.add_task(b, total=episodes * len(specs))
             per_method[b] = {}
@@ -477,22 +577,44 @@ def evaluate_baselines(*, maps: Sequence[str | MapSpec] | None = None, episodes:
                     per_method[b][spec.name].append(ep)
                     bar.advance(task)
 
-    parent = Tracker(uri, experiment, run_name="baselines",
-                     tags={"csaot.kind": "baselines", "paper_faithful": "n/a", "eval.maps": ",".join(s.name for s in specs),
-                           "eval.randomized": str(rand.enabled).lower()})
+    parent = Tracker(
+        uri,
+        experiment,
+        run_name="baselines",
+        tags={
+            "csaot.kind": "baselines",
+            "paper_faithful": "n/a",
+            "eval.maps": ",".join(s.name for s in specs),
+            "eval.randomized": str(rand.enabled).lower(),
+        },
+    )
     results: dict[str, EvalResult] = {}
     status = "FAILED"
     try:
-        params = {"eval.maps": ",".join(s.name for s in specs), **_eval_params(episodes, seed, rand, False),
-                  **{k: v for k, v in cfg.flat().items() if k.startswith("env.")}}
+        params = {
+            "eval.maps": ",".join(s.name for s in specs),
+            **_eval_params(episodes, seed, rand, False),
+            **{k: v for k, v in cfg.flat().items() if k.startswith("env.")},
+        }
         parent.log_params(params)
         for b in names:
             eps = per_method[b]
             summaries = {name: summarize(name, e) for name, e in eps.items()}
             all_eps = [e for name in eps for e in eps[name]]
-            child = Tracker(uri, experiment, run_name=f"eval-{b}", parent_run_id=parent.run_id,
-                            tags={"csaot.kind": "eval", "method": b, "paper_faithful": "n/a", "blind": "false",
-                                  "eval.maps": ",".join(summaries), "eval.randomized": str(rand.enabled).lower()})
+            child = Tracker(
+                uri,
+                experiment,
+                run_name=f"eval-{b}",
+                parent_run_id=parent.run_id,
+                tags={
+                    "csaot.kind": "eval",
+                    "method": b,
+                    "paper_faithful": "n/a",
+                    "blind": "false",
+                    "eval.maps": ",".join(summaries),
+                    "eval.randomized": str(rand.enabled).lower(),
+                },
+            )
             result = EvalResult(child.run_id, parent.run_id, summaries, all_eps)
             child_status = "FAILED"
             try:

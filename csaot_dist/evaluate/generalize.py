@@ -25,8 +25,16 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 
-from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, apply_overrides, config_from_dict, flatten,
-                               load_config, set_dotted)
+from csaot_dist.config import (
+    Config,
+    ConfigError,
+    EpisodeRandomization,
+    apply_overrides,
+    config_from_dict,
+    flatten,
+    load_config,
+    set_dotted,
+)
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
@@ -46,8 +54,15 @@ METHOD_PRESET: dict[str, dict[str, Any]] = {
     "csaot": {"agents": {"method": "csaot"}},
     "single": {"agents": {"method": "single", "use_mop": False, "task_rewards": False}},
     "csaot-gt": {"agents": {"method": "csaot-gt", "first_layer": "supervised", "critic": _GT_CRITIC}},
-    "single-gt": {"agents": {"method": "single-gt", "use_mop": False, "task_rewards": False, "first_layer": "ppo",
-                             "critic": _GT_CRITIC}},
+    "single-gt": {
+        "agents": {
+            "method": "single-gt",
+            "use_mop": False,
+            "task_rewards": False,
+            "first_layer": "ppo",
+            "critic": _GT_CRITIC,
+        }
+    },
 }
 
 
@@ -55,16 +70,22 @@ def method_overrides(method: str) -> list[str]:
     """``METHOD_PRESET[method]`` as ``--set`` overrides (for scripts that build configs from a YAML)."""
     if method not in METHOD_PRESET:
         raise ConfigError(f"unknown method {method!r}; methods are {', '.join(METHOD_PRESET)}")
-    return [f"{key}={str(v).lower() if isinstance(v, bool) else v}" for key, v in flatten(METHOD_PRESET[method]).items()]
+    return [
+        f"{key}={str(v).lower() if isinstance(v, bool) else v}" for key, v in flatten(METHOD_PRESET[method]).items()
+    ]
 
 
 # The paper's Table 3 (its Table 2 repeats the CSAOT rows): (EL mean, std), (CR mean, std), train = test
 # map. The paper's header swaps the AR and EL labels; the values are EL (≤ max EL) and CR (≥ −150).
 PAPER_RESULTS: dict[tuple[str, str], tuple[tuple[float, float], tuple[float, float]]] = {
-    ("csaot", "Complex"): ((25, 4), (-150, 0)), ("single", "Complex"): ((18, 5), (-150, 0)),
-    ("csaot", "SharpLoop"): ((30, 3), (-150, 0)), ("single", "SharpLoop"): ((26, 2), (-150, 0)),
-    ("csaot", "SimpleLoop"): ((23, 1), (-150, 0)), ("single", "SimpleLoop"): ((21, 2), (-150, 0)),
-    ("csaot", "SingleTurn"): ((15, 0), (-25.46, 3.04)), ("single", "SingleTurn"): ((15, 0), (-31.37, 2.78)),
+    ("csaot", "Complex"): ((25, 4), (-150, 0)),
+    ("single", "Complex"): ((18, 5), (-150, 0)),
+    ("csaot", "SharpLoop"): ((30, 3), (-150, 0)),
+    ("single", "SharpLoop"): ((26, 2), (-150, 0)),
+    ("csaot", "SimpleLoop"): ((23, 1), (-150, 0)),
+    ("single", "SimpleLoop"): ((21, 2), (-150, 0)),
+    ("csaot", "SingleTurn"): ((15, 0), (-25.46, 3.04)),
+    ("single", "SingleTurn"): ((15, 0), (-31.37, 2.78)),
 }
 
 
@@ -151,6 +172,7 @@ def scaled_budget(budget: CellBudget, scale: float) -> dict[str, Any]:
     """``runtime.budget`` of a cell: each limit times ``scale`` (counts rounded up, at least 1)."""
     if not scale > 0 or not math.isfinite(scale):
         raise ConfigError(f"--budget must be a positive number (a multiplier of the per-cell budget), got {scale}")
+
     def count(n: int) -> int:
         return max(1, math.ceil(round(n * scale, 6)))  # round: 0.07 * 100 is 7.000000000000001
 
@@ -166,8 +188,9 @@ def scaled_budget(budget: CellBudget, scale: float) -> dict[str, Any]:
     return out
 
 
-def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int, budget_scale: float,
-                uri: str | None) -> Config:
+def cell_config(
+    g: GeneralizationConfig, method: str, train_map: str, seed: int, budget_scale: float, uri: str | None
+) -> Config:
     """The full experiment config of one cell: base → method preset → overrides → cell values (the
     overrides come after the preset, so that an ablation can take one of a method's switches away)."""
     if g.base_config is None:
@@ -184,16 +207,19 @@ def cell_config(g: GeneralizationConfig, method: str, train_map: str, seed: int,
     rt.update({"train_maps": [train_map], "seed": seed, "budget": scaled_budget(g.budget, budget_scale)})
     tr = data.setdefault("tracking", {})
     # Checkpoint artifacts make every cell re-evaluable later with `csaot eval --run`.
-    tr.update({"experiment": g.experiment, "run_name": f"{method}-{Path(train_map).stem}-seed{seed}",
-               "log_checkpoints": True})
+    tr.update(
+        {"experiment": g.experiment, "run_name": f"{method}-{Path(train_map).stem}-seed{seed}", "log_checkpoints": True}
+    )
     if uri is not None:
         tr["uri"] = uri
     cfg = config_from_dict(data, f"generalization cell {method}/{train_map}/seed {seed}")
     train_seeds = set(cfg.runtime.procedural_train.seeds())
     test_seeds = set(range(g.procedural.seed, g.procedural.seed + g.procedural.count))
     if train_seeds & test_seeds:  # an "unseen" test map must never be a training map
-        raise ConfigError(f"runtime.procedural_train seeds {min(train_seeds)}..{max(train_seeds)} overlap the unseen "
-                          f"test maps' seeds procedural.seed={g.procedural.seed}..{max(test_seeds)}; move one of them")
+        raise ConfigError(
+            f"runtime.procedural_train seeds {min(train_seeds)}..{max(train_seeds)} overlap the unseen "
+            f"test maps' seeds procedural.seed={g.procedural.seed}..{max(test_seeds)}; move one of them"
+        )
     return cfg
 
 
@@ -223,26 +249,34 @@ class GeneralizeResult:
     artifacts: list[str] = field(default_factory=list)
 
 
-def build_tables(cells: Sequence[Cell], methods: Sequence[str], train_maps: Sequence[str],
-                 test_maps: Sequence[str]) -> dict[str, Table]:
+def build_tables(
+    cells: Sequence[Cell], methods: Sequence[str], train_maps: Sequence[str], test_maps: Sequence[str]
+) -> dict[str, Table]:
     """EL and CR tables per method (train × test, pooled over seeds and episodes) and, with both
     methods, CSAOT − SingleAgent."""
     tables: dict[str, Table] = {}
     for key, label, get in (("el", "EL", lambda e: e.length), ("cr", "CR", lambda e: e.cumulative_reward)):
         for m in methods:
-            t = Table.empty(f"{label} of {METHOD_LABEL[m]} (mean ± std over seeds and episodes)", "train map",
-                            train_maps, test_maps)
+            t = Table.empty(
+                f"{label} of {METHOD_LABEL[m]} (mean ± std over seeds and episodes)", "train map", train_maps, test_maps
+            )
             for train in train_maps:
                 for test in test_maps:
-                    vals = [get(e) for c in cells if c.method == m and c.train_map == train
-                            for e in c.episodes if e.map == test]
+                    vals = [
+                        get(e)
+                        for c in cells
+                        if c.method == m and c.train_map == train
+                        for e in c.episodes
+                        if e.map == test
+                    ]
                     if vals:
                         t.set(train, test, float(np.mean(vals)), float(np.std(vals)))
             tables[f"{key}_{m}"] = t
         for a, b, suffix in METHOD_PAIRS:
             if a in methods and b in methods:
                 tables[f"{key}_diff{suffix}"] = tables[f"{key}_{a}"].minus(
-                    tables[f"{key}_{b}"], f"{label}: {METHOD_LABEL[a]} − {METHOD_LABEL[b]}")
+                    tables[f"{key}_{b}"], f"{label}: {METHOD_LABEL[a]} − {METHOD_LABEL[b]}"
+                )
     return tables
 
 
@@ -259,12 +293,24 @@ def paper_table(cells: Sequence[Cell], methods: Sequence[str], train_maps: Seque
             s = summarize(name, eps)
             paper = PAPER_RESULTS.get((m, name))
             seeds = len({c.seed for c in cells if c.method == m and c.train_map == name})
-            rows.append([name, METHOD_LABEL[m], f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
-                         pm(s.cr_mean, s.cr_std), f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}", str(seeds),
-                         "–" if paper is None else pm(*paper[0], 0), "–" if paper is None else pm(*paper[1])])
-    return markdown_table(["Map", "Method", "EL (ours)", "CR (ours)", "full-length", "collision", "seeds",
-                           "EL (paper)", "CR (paper)"], rows,
-                          "Trained and tested on the same map (the paper's Tables 2–3 format)")
+            rows.append(
+                [
+                    name,
+                    METHOD_LABEL[m],
+                    f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
+                    pm(s.cr_mean, s.cr_std),
+                    f"{s.success_rate:.0%}",
+                    f"{s.collision_rate:.0%}",
+                    str(seeds),
+                    "–" if paper is None else pm(*paper[0], 0),
+                    "–" if paper is None else pm(*paper[1]),
+                ]
+            )
+    return markdown_table(
+        ["Map", "Method", "EL (ours)", "CR (ours)", "full-length", "collision", "seeds", "EL (paper)", "CR (paper)"],
+        rows,
+        "Trained and tested on the same map (the paper's Tables 2–3 format)",
+    )
 
 
 def training_curves(cells: Sequence[Cell], uri: str) -> dict[tuple[str, str], list[list[tuple[float, float]]]]:
@@ -276,13 +322,18 @@ def training_curves(cells: Sequence[Cell], uri: str) -> dict[tuple[str, str], li
     for c in cells:
         hist = client.get_metric_history(c.train_run_id, f"train/{c.train_map}/episode_length")
         curves.setdefault((METHOD_LABEL[c.method], c.train_map), []).append(
-            sorted((float(h.step), float(h.value)) for h in hist))
+            sorted((float(h.step), float(h.value)) for h in hist)
+        )
     return curves
 
 
 def _curves_csv(curves: dict[tuple[str, str], list[list[tuple[float, float]]]]) -> str:
-    rows = [(m, name, k, int(step), f"{el:.4f}") for (m, name), per_seed in curves.items()
-            for k, seed in enumerate(per_seed) for step, el in seed]
+    rows = [
+        (m, name, k, int(step), f"{el:.4f}")
+        for (m, name), per_seed in curves.items()
+        for k, seed in enumerate(per_seed)
+        for step, el in seed
+    ]
     return csv_text(("method", "train_map", "seed_index", "env_steps", "episode_length"), rows)
 
 
@@ -293,15 +344,51 @@ def _cells_csv(cells: Sequence[Cell]) -> str:
             eps = [e for e in c.episodes if e.map == test]
             el = np.array([e.length for e in eps], float)
             cr = np.array([e.cumulative_reward for e in eps], float)
-            rows.append((c.method, c.train_map, c.seed, test, len(eps), f"{el.mean():.4f}", f"{el.std():.4f}",
-                         f"{cr.mean():.4f}", f"{cr.std():.4f}", f"{np.mean([e.success for e in eps]):.4f}",
-                         f"{np.mean([e.collision for e in eps]):.4f}", c.train_run_id, c.eval_run_id))
-    return csv_text(("method", "train_map", "seed", "test_map", "episodes", "el_mean", "el_std", "cr_mean", "cr_std",
-                 "success_rate", "collision_rate", "train_run_id", "eval_run_id"), rows)
+            rows.append(
+                (
+                    c.method,
+                    c.train_map,
+                    c.seed,
+                    test,
+                    len(eps),
+                    f"{el.mean():.4f}",
+                    f"{el.std():.4f}",
+                    f"{cr.mean():.4f}",
+                    f"{cr.std():.4f}",
+                    f"{np.mean([e.success for e in eps]):.4f}",
+                    f"{np.mean([e.collision for e in eps]):.4f}",
+                    c.train_run_id,
+                    c.eval_run_id,
+                )
+            )
+    return csv_text(
+        (
+            "method",
+            "train_map",
+            "seed",
+            "test_map",
+            "episodes",
+            "el_mean",
+            "el_std",
+            "cr_mean",
+            "cr_std",
+            "success_rate",
+            "collision_rate",
+            "train_run_id",
+            "eval_run_id",
+        ),
+        rows,
+    )
 
 
-def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: str | None = None,
-               uri: str | None = None, show_progress: bool = True) -> GeneralizeResult:
+def generalize(
+    g: GeneralizationConfig,
+    *,
+    budget_scale: float = 1.0,
+    address: str | None = None,
+    uri: str | None = None,
+    show_progress: bool = True,
+) -> GeneralizeResult:
     import ray
 
     from csaot_dist.evaluate.plots import heatmap, seed_curves
@@ -309,8 +396,12 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
     from csaot_dist.tracking.figures import plt
 
     # Everything that can fail on input fails before the first cell trains.
-    configs = {(m, tm, s): cell_config(g, m, tm, s, budget_scale, uri)
-               for m in g.methods for tm in g.train_maps for s in g.seeds}
+    configs = {
+        (m, tm, s): cell_config(g, m, tm, s, budget_scale, uri)
+        for m in g.methods
+        for tm in g.train_maps
+        for s in g.seeds
+    }
     train_names = [s.name for s in resolve_maps(g.train_maps)]
     generated = procedural_specs(g.procedural)
     test_specs = resolve_maps([*g.test_maps, *generated])
@@ -318,8 +409,12 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
 
     # One store for the parent, every cell and every evaluation (a base config may name it).
     uri = uri or next(iter(configs.values())).tracking.uri
-    parent = Tracker(uri, g.experiment, run_name=g.run_name,
-                     tags={"csaot.kind": "generalize", "methods": ",".join(METHOD_LABEL[m] for m in g.methods)})
+    parent = Tracker(
+        uri,
+        g.experiment,
+        run_name=g.run_name,
+        tags={"csaot.kind": "generalize", "methods": ",".join(METHOD_LABEL[m] for m in g.methods)},
+    )
     result = GeneralizeResult(parent.run_id, [])
     status = "FAILED"
     started_ray = False
@@ -332,12 +427,20 @@ def generalize(g: GeneralizationConfig, *, budget_scale: float = 1.0, address: s
         for i, ((method, train_map, seed), cfg) in enumerate(configs.items()):
             log.info("generalize cell %d/%d: %s on %s, seed %d", i + 1, len(configs), method, train_map, seed)
             trained = train(cfg, show_progress=show_progress, parent_run_id=parent.run_id)
-            ev = evaluate_run(trained.run_id, maps=test_specs, episodes=g.eval.episodes, seed=g.eval.seed,
-                              checkpoint=trained.checkpoints, uri=uri, show_progress=show_progress,
-                              randomize=g.eval.randomize,
-                              tags={"generalize.parent": parent.run_id})
-            result.cells.append(Cell(method, train_names[g.train_maps.index(train_map)], seed, trained.run_id,
-                                     ev.run_id, ev.episodes))
+            ev = evaluate_run(
+                trained.run_id,
+                maps=test_specs,
+                episodes=g.eval.episodes,
+                seed=g.eval.seed,
+                checkpoint=trained.checkpoints,
+                uri=uri,
+                show_progress=show_progress,
+                randomize=g.eval.randomize,
+                tags={"generalize.parent": parent.run_id},
+            )
+            result.cells.append(
+                Cell(method, train_names[g.train_maps.index(train_map)], seed, trained.run_id, ev.run_id, ev.episodes)
+            )
             parent.log_metrics({"generalize/cells_done": i + 1}, step=i + 1)
             parent.flush()
 

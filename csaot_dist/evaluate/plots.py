@@ -49,8 +49,15 @@ def heatmap(table: Table, center: bool = False) -> plt.Figure:
     for i in range(len(table.rows)):
         for j in range(len(table.cols)):
             if np.isfinite(table.mean[i, j]):
-                ax.text(j, i, f"{table.mean[i, j]:.1f}\n±{table.std[i, j]:.1f}", ha="center", va="center", fontsize=8,
-                        bbox={"boxstyle": "round", "fc": "white", "alpha": 0.7, "lw": 0})
+                ax.text(
+                    j,
+                    i,
+                    f"{table.mean[i, j]:.1f}\n±{table.std[i, j]:.1f}",
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    bbox={"boxstyle": "round", "fc": "white", "alpha": 0.7, "lw": 0},
+                )
     return fig
 
 
@@ -70,12 +77,18 @@ def binned_mean(points: Sequence[tuple[float, float]], edges: np.ndarray) -> np.
     return out
 
 
-def seed_curves(curves: dict[tuple[str, str], list[list[tuple[float, float]]]], max_el: dict[str, int],
-                bins: int = 12, title: str = "EL during training (mean ± std over seeds)") -> plt.Figure:
+def seed_curves(
+    curves: dict[tuple[str, str], list[list[tuple[float, float]]]],
+    max_el: dict[str, int],
+    bins: int = 12,
+    title: str = "EL during training (mean ± std over seeds)",
+) -> plt.Figure:
     """One panel per training map: each method's EL against env steps, binned per seed, then the mean
     and std over seeds; ``curves[(method, map)]`` = one [(env_steps, EL), ...] list per seed."""
     maps = list(dict.fromkeys(m for _, m in curves))
-    fig, axes = plt.subplots(1, len(maps), figsize=(max(6.5, 4 * len(maps)), 3.6), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(maps), figsize=(max(6.5, 4 * len(maps)), 3.6), constrained_layout=True, squeeze=False
+    )
     for ax, name in zip(axes[0], maps, strict=True):
         for (method, m), per_seed in curves.items():
             if m != name or not any(per_seed):
@@ -87,7 +100,7 @@ def seed_curves(curves: dict[tuple[str, str], list[list[tuple[float, float]]]], 
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, std = np.nanmean(grid, axis=0), np.nanstd(grid, axis=0)
             mid = (edges[:-1] + edges[1:]) / 2
-            line, = ax.plot(mid, mean, label=f"{method} ({len(per_seed)} seeds)")
+            (line,) = ax.plot(mid, mean, label=f"{method} ({len(per_seed)} seeds)")
             ax.fill_between(mid, mean - std, mean + std, alpha=0.2, color=line.get_color())
         if name in max_el:
             ax.axhline(max_el[name], color="black", lw=0.8, ls="--", label="max EL")

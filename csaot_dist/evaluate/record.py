@@ -22,8 +22,8 @@ from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec
 from csaot_dist.env.rewards import iou
 from csaot_dist.evaluate.evaluate import EvalError, StepView, run_episode
-from csaot_dist.runtime.method_env import MethodEnv
 from csaot_dist.evaluate.tables import EpisodeResult
+from csaot_dist.runtime.method_env import MethodEnv
 
 CAMERA_HEIGHT = 256  # px of the upscaled camera view; small frames (64–84 px) are unreadable otherwise
 STRIP_HEIGHT = 64
@@ -45,8 +45,10 @@ def check_writer(path: str | Path) -> None:
     if suffix not in (".gif", ".mp4"):
         raise EvalError(f"--record {path}: the file must end in .gif or .mp4")
     if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise EvalError(f"--record {path}: writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
-                        "or record a .gif, which needs nothing extra")
+        raise EvalError(
+            f"--record {path}: writing .mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+            "or record a .gif, which needs nothing extra"
+        )
 
 
 def _font() -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
@@ -78,9 +80,12 @@ def compose_frame(view: StepView, chase: np.ndarray, lidar_range: float) -> np.n
     draw.text((4, 2), "camera", fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
 
     chase_img = Image.fromarray(np.asarray(chase, np.uint8)[..., :3])
-    chase_img = chase_img.resize((max(1, round(chase_img.width * ch / chase_img.height)), ch), Image.Resampling.BILINEAR)
-    ImageDraw.Draw(chase_img).text((4, 2), "chase view", fill=(255, 255, 255), font=font, stroke_width=2,
-                                   stroke_fill=(0, 0, 0))
+    chase_img = chase_img.resize(
+        (max(1, round(chase_img.width * ch / chase_img.height)), ch), Image.Resampling.BILINEAR
+    )
+    ImageDraw.Draw(chase_img).text(
+        (4, 2), "chase view", fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0)
+    )
 
     # Even sizes (multiples of 16) keep mp4 encoders from rescaling the frame.
     width = -(-(cw + chase_img.width) // 16) * 16
@@ -92,8 +97,10 @@ def compose_frame(view: StepView, chase: np.ndarray, lidar_range: float) -> np.n
     lines = [f"step {view.t}   CR {view.cumulative_reward:+.1f}   acceleration {acc:+.3f}   steering {steer:+.3f}"]
     truth_d = float(info["obstacle_distance"])
     if "obstacle" in acts:
-        lines.append(f"obstacle distance: predicted {float(acts['obstacle'][0]):.1f} m, true {truth_d:.1f} m "
-                     f"(range {lidar_range:.0f} m)")
+        lines.append(
+            f"obstacle distance: predicted {float(acts['obstacle'][0]):.1f} m, true {truth_d:.1f} m "
+            f"(range {lidar_range:.0f} m)"
+        )
     else:
         lines.append(f"obstacle distance (true) {truth_d:.1f} m")
     legend = "true bbox (green)"
@@ -117,16 +124,18 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
         iio.imwrite(path, np.stack(frames), plugin="FFMPEG", fps=fps)
 
 
-def record_episode(policy: Any, cfg: Config, spec: MapSpec, seed: int, out: str | Path,
-                   fps: float = 4.0) -> RecordingInfo:
+def record_episode(
+    policy: Any, cfg: Config, spec: MapSpec, seed: int, out: str | Path, fps: float = 4.0
+) -> RecordingInfo:
     """Run one deterministic episode on ``spec`` with rendering and write it to ``out`` (.gif/.mp4)."""
     check_writer(out)
     path = Path(out)
     env = MethodEnv(cfg, spec, render_mode="rgb_array")
     frames: list[np.ndarray] = []
     try:
-        episode = run_episode(policy, env, seed,
-                              observer=lambda v: frames.append(compose_frame(v, env.render(), cfg.env.lidar_range)))
+        episode = run_episode(
+            policy, env, seed, observer=lambda v: frames.append(compose_frame(v, env.render(), cfg.env.lidar_range))
+        )
     finally:
         env.close()
     write_video(path, frames, fps)

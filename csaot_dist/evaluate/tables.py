@@ -58,10 +58,14 @@ class MapSummary:
         """MLflow metrics under ``{prefix}/{map}/...`` (DESIGN.md names for EL and CR)."""
         p = f"{prefix}/{self.map}"
         out = {
-            f"{p}/episode_length_mean": self.el_mean, f"{p}/episode_length_std": self.el_std,
-            f"{p}/cumulative_reward_mean": self.cr_mean, f"{p}/cumulative_reward_std": self.cr_std,
-            f"{p}/success_rate": self.success_rate, f"{p}/collision_rate": self.collision_rate,
-            f"{p}/episode_length_ci_low": self.el_ci[0], f"{p}/episode_length_ci_high": self.el_ci[1],
+            f"{p}/episode_length_mean": self.el_mean,
+            f"{p}/episode_length_std": self.el_std,
+            f"{p}/cumulative_reward_mean": self.cr_mean,
+            f"{p}/cumulative_reward_std": self.cr_std,
+            f"{p}/success_rate": self.success_rate,
+            f"{p}/collision_rate": self.collision_rate,
+            f"{p}/episode_length_ci_low": self.el_ci[0],
+            f"{p}/episode_length_ci_high": self.el_ci[1],
         }
         if self.iou_mean is not None:
             out[f"{p}/detection_iou_mean"] = self.iou_mean
@@ -79,17 +83,24 @@ def summarize(map_name: str, episodes: Sequence[EpisodeResult]) -> MapSummary:
         finite = [v for v in ious if not math.isnan(v)]
         iou_mean = float(np.mean(finite)) if finite else 0.0  # never visible: nothing was detected
     return MapSummary(
-        map=map_name, episodes=len(episodes), max_length=max(e.max_length for e in episodes),
-        el_mean=float(el.mean()), el_std=float(el.std()), cr_mean=float(cr.mean()), cr_std=float(cr.std()),
+        map=map_name,
+        episodes=len(episodes),
+        max_length=max(e.max_length for e in episodes),
+        el_mean=float(el.mean()),
+        el_std=float(el.std()),
+        cr_mean=float(cr.mean()),
+        cr_std=float(cr.std()),
         success_rate=float(np.mean([e.success for e in episodes])),
-        collision_rate=float(np.mean([e.collision for e in episodes])), iou_mean=iou_mean,
+        collision_rate=float(np.mean([e.collision for e in episodes])),
+        iou_mean=iou_mean,
         el_ci=bootstrap_ci(el),
     )
 
 
 # ------------------------------------------------------------------------------------- intervals
-def bootstrap_ci(values: Sequence[float] | np.ndarray, confidence: float = 0.95, n_boot: int = 10_000,
-                 seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    values: Sequence[float] | np.ndarray, confidence: float = 0.95, n_boot: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
     """Percentile bootstrap CI of the mean of ``values``: resample ``len(values)`` values with
     replacement ``n_boot`` times (a generator seeded with ``seed``, so the interval is reproducible),
     and return the (1 − confidence)/2 and (1 + confidence)/2 quantiles of the resamples' means.
@@ -106,13 +117,17 @@ def bootstrap_ci(values: Sequence[float] | np.ndarray, confidence: float = 0.95,
     chunk = max(1, 2_000_000 // x.size)  # bounded memory for long lists
     for i in range(0, n_boot, chunk):
         k = min(chunk, n_boot - i)
-        means[i:i + k] = x[rng.integers(0, x.size, size=(k, x.size))].mean(axis=1)
+        means[i : i + k] = x[rng.integers(0, x.size, size=(k, x.size))].mean(axis=1)
     lo, hi = np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2])
     return float(lo), float(hi)
 
 
-def seed_means_ci(per_seed: Mapping[object, Sequence[float]] | Sequence[Sequence[float]], confidence: float = 0.95,
-                  n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+def seed_means_ci(
+    per_seed: Mapping[object, Sequence[float]] | Sequence[Sequence[float]],
+    confidence: float = 0.95,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
     """(mean, lo, hi) over per-seed means: each seed's values are averaged first, then the seeds'
     means are bootstrapped (the CI says how much another set of training seeds could move the mean)."""
     groups = list(per_seed.values()) if isinstance(per_seed, Mapping) else list(per_seed)
@@ -138,8 +153,9 @@ def iqm(values: Sequence[float] | np.ndarray) -> float:
     return float((w * x).sum() / w.sum())
 
 
-def iqm_ci(per_seed: Sequence[Sequence[float]], confidence: float = 0.95, n_boot: int = 2_000,
-           seed: int = 0) -> tuple[float, float, float]:
+def iqm_ci(
+    per_seed: Sequence[Sequence[float]], confidence: float = 0.95, n_boot: int = 2_000, seed: int = 0
+) -> tuple[float, float, float]:
     """(IQM, lo, hi) of the pooled values of all seeds, with a percentile bootstrap that resamples seeds
     (each resample pools the episodes of the seeds it drew), as rliable's stratified bootstrap does over runs."""
     groups = [np.asarray(g, np.float64) for g in per_seed]
@@ -154,8 +170,9 @@ def iqm_ci(per_seed: Sequence[Sequence[float]], confidence: float = 0.95, n_boot
     return point, float(lo), float(hi)
 
 
-def probability_of_improvement(x: Sequence[float], y: Sequence[float], confidence: float = 0.95, n_boot: int = 2_000,
-                               seed: int = 0) -> tuple[float, float, float]:
+def probability_of_improvement(
+    x: Sequence[float], y: Sequence[float], confidence: float = 0.95, n_boot: int = 2_000, seed: int = 0
+) -> tuple[float, float, float]:
     """(P(X > Y), lo, hi): the chance that a run of method X scores above a run of method Y (ties count
     half; the Mann–Whitney U statistic over all pairs, as in rliable), with a percentile bootstrap over
     each method's runs (e.g. seeds' mean EL)."""
@@ -215,21 +232,55 @@ class ResultsTable:
                 if c is None:
                     row += ["–", "–", "–"]
                 else:
-                    row += [f"{c.el_mean:.1f} [{c.el_lo:.1f}, {c.el_hi:.1f}] / {c.max_length}",
-                            f"{c.full_length:.0%}", pm(c.cr_mean, c.cr_std, 1)]
+                    row += [
+                        f"{c.el_mean:.1f} [{c.el_lo:.1f}, {c.el_hi:.1f}] / {c.max_length}",
+                        f"{c.full_length:.0%}",
+                        pm(c.cr_mean, c.cr_std, 1),
+                    ]
             out.append(row)
         return markdown_table(header, out, self.title)
 
     def to_csv(self) -> str:
-        rows = [(label, m, c.episodes, c.max_length, f"{c.el_mean:.4f}", f"{c.el_lo:.4f}", f"{c.el_hi:.4f}",
-                 f"{c.full_length:.4f}", f"{c.cr_mean:.4f}", f"{c.cr_std:.4f}")
-                for label, cells in self.rows.items() for m in self.maps if (c := cells.get(m)) is not None]
-        return csv_text(("method", "map", "episodes", "max_el", "el_mean", "el_ci_low", "el_ci_high",
-                         "full_length_rate", "cr_mean", "cr_std"), rows)
+        rows = [
+            (
+                label,
+                m,
+                c.episodes,
+                c.max_length,
+                f"{c.el_mean:.4f}",
+                f"{c.el_lo:.4f}",
+                f"{c.el_hi:.4f}",
+                f"{c.full_length:.4f}",
+                f"{c.cr_mean:.4f}",
+                f"{c.cr_std:.4f}",
+            )
+            for label, cells in self.rows.items()
+            for m in self.maps
+            if (c := cells.get(m)) is not None
+        ]
+        return csv_text(
+            (
+                "method",
+                "map",
+                "episodes",
+                "max_el",
+                "el_mean",
+                "el_ci_low",
+                "el_ci_high",
+                "full_length_rate",
+                "cr_mean",
+                "cr_std",
+            ),
+            rows,
+        )
 
 
-def results_table(rows: Mapping[str, Sequence[EpisodeResult]], maps: Sequence[str] | None = None,
-                  seed: int = 0, title: str | None = None) -> ResultsTable:
+def results_table(
+    rows: Mapping[str, Sequence[EpisodeResult]],
+    maps: Sequence[str] | None = None,
+    seed: int = 0,
+    title: str | None = None,
+) -> ResultsTable:
     """The results table of ``rows`` (label -> its evaluation episodes, any maps; pooled per map).
     ``maps``: the columns, in order (default: every map in the episodes, first seen first)."""
     if maps is None:
@@ -244,8 +295,16 @@ def results_table(rows: Mapping[str, Sequence[EpisodeResult]], maps: Sequence[st
             el = np.array([e.length for e in here], float)
             cr = np.array([e.cumulative_reward for e in here], float)
             lo, hi = bootstrap_ci(el, seed=seed)
-            table[label][m] = ResultCell(len(here), max(e.max_length for e in here), float(el.mean()), lo, hi,
-                                         full_length_rate(here), float(cr.mean()), float(cr.std()))
+            table[label][m] = ResultCell(
+                len(here),
+                max(e.max_length for e in here),
+                float(el.mean()),
+                lo,
+                hi,
+                full_length_rate(here),
+                float(cr.mean()),
+                float(cr.std()),
+            )
     out = ResultsTable(list(maps), table)
     if title is not None:
         out.title = title
@@ -272,27 +331,61 @@ def csv_text(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     return buf.getvalue()
 
 
-_SUMMARY_COLS = ("map", "episodes", "max_el", "el_mean", "el_std", "cr_mean", "cr_std", "success_rate",
-                 "collision_rate", "detection_iou_mean", "el_ci_low", "el_ci_high")
+_SUMMARY_COLS = (
+    "map",
+    "episodes",
+    "max_el",
+    "el_mean",
+    "el_std",
+    "cr_mean",
+    "cr_std",
+    "success_rate",
+    "collision_rate",
+    "detection_iou_mean",
+    "el_ci_low",
+    "el_ci_high",
+)
 
 
 def summary_csv(summaries: Sequence[MapSummary]) -> str:
-    return csv_text(_SUMMARY_COLS, [
-        (s.map, s.episodes, s.max_length, f"{s.el_mean:.4f}", f"{s.el_std:.4f}", f"{s.cr_mean:.4f}",
-         f"{s.cr_std:.4f}", f"{s.success_rate:.4f}", f"{s.collision_rate:.4f}",
-         "" if s.iou_mean is None else f"{s.iou_mean:.4f}", f"{s.el_ci[0]:.4f}", f"{s.el_ci[1]:.4f}")
-        for s in summaries])
+    return csv_text(
+        _SUMMARY_COLS,
+        [
+            (
+                s.map,
+                s.episodes,
+                s.max_length,
+                f"{s.el_mean:.4f}",
+                f"{s.el_std:.4f}",
+                f"{s.cr_mean:.4f}",
+                f"{s.cr_std:.4f}",
+                f"{s.success_rate:.4f}",
+                f"{s.collision_rate:.4f}",
+                "" if s.iou_mean is None else f"{s.iou_mean:.4f}",
+                f"{s.el_ci[0]:.4f}",
+                f"{s.el_ci[1]:.4f}",
+            )
+            for s in summaries
+        ],
+    )
 
 
 def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
     with_iou = any(s.iou_mean is not None for s in summaries)
     header = ["Map", "Episodes", "EL", "EL 95 % CI", "CR", "Full-length", "Collision"] + (
-        ["Detection IoU"] if with_iou else [])
+        ["Detection IoU"] if with_iou else []
+    )
     rows = []
     for s in summaries:
-        row = [s.map, str(s.episodes), f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
-               f"[{s.el_ci[0]:.1f}, {s.el_ci[1]:.1f}]", pm(s.cr_mean, s.cr_std),
-               f"{s.success_rate:.0%}", f"{s.collision_rate:.0%}"]
+        row = [
+            s.map,
+            str(s.episodes),
+            f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
+            f"[{s.el_ci[0]:.1f}, {s.el_ci[1]:.1f}]",
+            pm(s.cr_mean, s.cr_std),
+            f"{s.success_rate:.0%}",
+            f"{s.collision_rate:.0%}",
+        ]
         if with_iou:
             row.append("–" if s.iou_mean is None else f"{s.iou_mean:.3f}")
         rows.append(row)
@@ -300,20 +393,39 @@ def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
 
 
 def episodes_csv(episodes: Sequence[EpisodeResult]) -> str:
-    return csv_text(("map", "seed", "episode_length", "max_el", "cumulative_reward", "collision", "success",
-                 "detection_iou"),
-                [(e.map, e.seed, e.length, e.max_length, f"{e.cumulative_reward:.4f}", int(e.collision),
-                  int(e.success), "" if e.iou is None else f"{e.iou:.4f}") for e in episodes])
+    return csv_text(
+        ("map", "seed", "episode_length", "max_el", "cumulative_reward", "collision", "success", "detection_iou"),
+        [
+            (
+                e.map,
+                e.seed,
+                e.length,
+                e.max_length,
+                f"{e.cumulative_reward:.4f}",
+                int(e.collision),
+                int(e.success),
+                "" if e.iou is None else f"{e.iou:.4f}",
+            )
+            for e in episodes
+        ],
+    )
 
 
 def episodes_from_csv(text: str) -> list[EpisodeResult]:
     """The inverse of ``episodes_csv`` (e.g. an eval run's ``eval/episodes.csv`` artifact)."""
     out = []
     for r in csv.DictReader(io.StringIO(text)):
-        out.append(EpisodeResult(map=r["map"], seed=int(r["seed"]), length=int(r["episode_length"]),
-                                 cumulative_reward=float(r["cumulative_reward"]), max_length=int(r["max_el"]),
-                                 collision=bool(int(r["collision"])),
-                                 iou=None if r["detection_iou"] == "" else float(r["detection_iou"])))
+        out.append(
+            EpisodeResult(
+                map=r["map"],
+                seed=int(r["seed"]),
+                length=int(r["episode_length"]),
+                cumulative_reward=float(r["cumulative_reward"]),
+                max_length=int(r["max_el"]),
+                collision=bool(int(r["collision"])),
+                iou=None if r["detection_iou"] == "" else float(r["detection_iou"]),
+            )
+        )
     return out
 
 
@@ -344,18 +456,32 @@ class Table:
         """Cell-wise difference of means; the std of a difference of independent estimates."""
         if (self.rows, self.cols) != (other.rows, other.cols):
             raise ValueError(f"cannot subtract table {other.title!r} from {self.title!r}: different rows/columns")
-        return Table(title, self.row_label, list(self.rows), list(self.cols), self.mean - other.mean,
-                     np.sqrt(self.std ** 2 + other.std ** 2))
+        return Table(
+            title,
+            self.row_label,
+            list(self.rows),
+            list(self.cols),
+            self.mean - other.mean,
+            np.sqrt(self.std**2 + other.std**2),
+        )
 
     def to_csv(self) -> str:
         """Wide CSV: one row per row key, ``{col}_mean`` and ``{col}_std`` columns."""
         header = [self.row_label] + [f"{c}_{k}" for c in self.cols for k in ("mean", "std")]
-        rows = [[r] + [f"{v:.4f}" for j in range(len(self.cols)) for v in (self.mean[i, j], self.std[i, j])]
-                for i, r in enumerate(self.rows)]
+        rows = [
+            [r] + [f"{v:.4f}" for j in range(len(self.cols)) for v in (self.mean[i, j], self.std[i, j])]
+            for i, r in enumerate(self.rows)
+        ]
         return csv_text(header, rows)
 
     def to_markdown(self, digits: int = 2) -> str:
         header = [f"{self.row_label} \\ test"] + self.cols
-        rows = [[r] + ["–" if math.isnan(self.mean[i, j]) else pm(self.mean[i, j], self.std[i, j], digits)
-                       for j in range(len(self.cols))] for i, r in enumerate(self.rows)]
+        rows = [
+            [r]
+            + [
+                "–" if math.isnan(self.mean[i, j]) else pm(self.mean[i, j], self.std[i, j], digits)
+                for j in range(len(self.cols))
+            ]
+            for i, r in enumerate(self.rows)
+        ]
         return markdown_table(header, rows, self.title)

@@ -26,8 +26,13 @@ class Adversary(nn.Module):
 
     def __init__(self, input_dim: int, core_dim: int, action_dim: int, hidden: int) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(input_dim + core_dim, hidden), nn.Tanh(),
-                                 nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 2 * action_dim))
+        self.net = nn.Sequential(
+            nn.Linear(input_dim + core_dim, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, hidden),
+            nn.Tanh(),
+            nn.Linear(hidden, 2 * action_dim),
+        )
         nn.init.orthogonal_(self.net[-1].weight, 0.01)
         nn.init.zeros_(self.net[-1].bias)
 
@@ -37,8 +42,9 @@ class Adversary(nn.Module):
         return alpha, beta
 
 
-def agac_terms(actor: BoxBeta, adversary: BoxBeta, action: torch.Tensor, logprob_old: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+def agac_terms(
+    actor: BoxBeta, adversary: BoxBeta, action: torch.Tensor, logprob_old: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(the advantage bonus per step before ``c``: log π_old(a) − log π_adv(a), no gradient;
     the adversary's loss per step: KL(π_θ ‖ π_adv) with the actor's side detached)."""
     with torch.no_grad():

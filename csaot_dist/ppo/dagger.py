@@ -21,8 +21,20 @@ import torch
 if TYPE_CHECKING:
     from csaot_dist.ppo.learner import Batch
 
-FIELDS = ("frame", "features", "vec", "extra", "action", "start", "mask", "h0", "c0", "teacher", "teacher_labelled",
-          "privileged")
+FIELDS = (
+    "frame",
+    "features",
+    "vec",
+    "extra",
+    "action",
+    "start",
+    "mask",
+    "h0",
+    "c0",
+    "teacher",
+    "teacher_labelled",
+    "privileged",
+)
 PER_FRAGMENT = ("h0", "c0")  # the others are per step: [n, T, ...]
 
 
@@ -37,19 +49,23 @@ class ImitationSet:
         self._next = 0  # the slot the next fragment is written to
         self.size = 0
 
-    def add(self, batch: "Batch") -> None:
+    def add(self, batch: Batch) -> None:
         """Append a batch's fragments (its rows), overwriting the oldest once full."""
         rows = {k: getattr(batch, k) for k in FIELDS if getattr(batch, k) is not None}
         n, T = batch.mask.shape
         if not self._data:
-            self._data = {k: torch.zeros((self.capacity, *v.shape[1:]), dtype=v.dtype, device=self.device)
-                          for k, v in rows.items()}
+            self._data = {
+                k: torch.zeros((self.capacity, *v.shape[1:]), dtype=v.dtype, device=self.device)
+                for k, v in rows.items()
+            }
         length = self._data["mask"].shape[1]
         if set(rows) != set(self._data) or T > length:
-            raise ValueError(f"a batch of {sorted(rows)} over {T} steps does not fit an imitation set of "
-                             f"{sorted(self._data)} over {length} steps")
+            raise ValueError(
+                f"a batch of {sorted(rows)} over {T} steps does not fit an imitation set of "
+                f"{sorted(self._data)} over {length} steps"
+            )
         if n > self.capacity:  # only the newest fit (and a slot written twice in one call has no defined winner)
-            rows, n = {k: v[-self.capacity:] for k, v in rows.items()}, self.capacity
+            rows, n = {k: v[-self.capacity :] for k, v in rows.items()}, self.capacity
         slots = torch.arange(self._next, self._next + n, device=self.device) % self.capacity
         for k, v in rows.items():
             if k not in PER_FRAGMENT and T < length:  # padded as the learner pads: starts set, the rest zeros

@@ -15,8 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def gae(reward: np.ndarray, value: np.ndarray, done: np.ndarray, bootstrap_value: float, gamma: float,
-        lam: float) -> tuple[np.ndarray, np.ndarray]:
+def gae(
+    reward: np.ndarray, value: np.ndarray, done: np.ndarray, bootstrap_value: float, gamma: float, lam: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Advantages and returns (advantage + value), float32 [T], for one fragment."""
     T = len(reward)
     adv = np.zeros(T, np.float32)

@@ -159,7 +159,9 @@ def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class PPOLearner:
     def __init__(self, role: str, cfg: Config, seed: int = 0):
         if role not in roles_for(cfg.agents.method):
-            raise KeyError(f"role {role!r} has no learner in method {cfg.agents.method!r}; roles: {roles_for(cfg.agents.method)}")
+            raise KeyError(
+                f"role {role!r} has no learner in method {cfg.agents.method!r}; roles: {roles_for(cfg.agents.method)}"
+            )
         self.role, self.cfg = role, cfg
         self.device = resolve_device(cfg.ppo.device)
         self.agent: RoleAgent = build_role_agent(role, cfg.agents, cfg.env, seed).to(self.device)
@@ -171,8 +173,9 @@ class PPOLearner:
         if cfg.ppo.agac_coef > 0 and role == "navigation" and not self.agent.supervised:
             a = self.agent
             self.adversary = Adversary(a.input_dim, a.core_dim, a.action_dim, cfg.ppo.agac_hidden).to(self.device)
-            self.adversary_optimizer = torch.optim.Adam(self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5,
-                                                         fused=True)
+            self.adversary_optimizer = torch.optim.Adam(
+                self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5, fused=True
+            )
         self.dagger: ImitationSet | None = None  # agents.teacher.aggregate, navigation only
         if self.teacher_on and cfg.agents.teacher.aggregate > 0:
             self.dagger = ImitationSet(cfg.agents.teacher.aggregate, self.device)
@@ -191,12 +194,19 @@ class PPOLearner:
             raise ValueError("update needs at least one fragment")
         agent, ppo = self.agent, self.cfg.ppo
         for f in fragments:
-            f.validate(role=self.role, frame_shape=(*self.cfg.env.frame_size, 3), action_dim=agent.action_dim,
-                       extra_dim=agent.extra_dim, state_dim=agent.state_dim)
+            f.validate(
+                role=self.role,
+                frame_shape=(*self.cfg.env.frame_size, 3),
+                action_dim=agent.action_dim,
+                extra_dim=agent.extra_dim,
+                state_dim=agent.state_dim,
+            )
             # A learner with a trained encoder refuses features in _batch, with the reason.
             if f.features.shape[1] and self.feature_dim and f.features.shape[1] != self.feature_dim:
-                raise FragmentError(f"features: expected [T, {self.feature_dim}] (this learner's frozen encoder), "
-                                    f"got {f.features.shape}")
+                raise FragmentError(
+                    f"features: expected [T, {self.feature_dim}] (this learner's frozen encoder), "
+                    f"got {f.features.shape}"
+                )
         batch = self._batch(fragments)
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 
@@ -210,10 +220,18 @@ class PPOLearner:
             for mb in np.array_split(self._rng.permutation(len(fragments)), n_mb):
                 idx = torch.as_tensor(mb, device=self.device)
                 mask = batch.mask[idx].float()
-                out = agent.evaluate(batch.frame[idx], batch.vec[idx], batch.extra[idx], batch.action[idx],
-                                     batch.start[idx], batch.h0[idx], batch.c0[idx], generator=self._gen,
-                                     privileged=batch.privileged[idx] if agent.privileged_dim else None,
-                                     backbone_features=None if batch.features is None else batch.features[idx])
+                out = agent.evaluate(
+                    batch.frame[idx],
+                    batch.vec[idx],
+                    batch.extra[idx],
+                    batch.action[idx],
+                    batch.start[idx],
+                    batch.h0[idx],
+                    batch.c0[idx],
+                    generator=self._gen,
+                    privileged=batch.privileged[idx] if agent.privileged_dim else None,
+                    backbone_features=None if batch.features is None else batch.features[idx],
+                )
                 adversary_loss = None
                 if agent.supervised:
                     loss, parts = self._supervised_loss(out, batch.truth[idx], mask)
@@ -262,8 +280,9 @@ class PPOLearner:
             valid = batch.mask
             returns, values = batch.ret[valid], batch.value[valid]
             var = returns.var(unbiased=False).item() if returns.numel() > 1 else 0.0
-            metrics["explained_variance"] = (float("nan") if var == 0
-                                             else 1.0 - (returns - values).var(unbiased=False).item() / var)
+            metrics["explained_variance"] = (
+                float("nan") if var == 0 else 1.0 - (returns - values).var(unbiased=False).item() / var
+            )
             metrics["return_mean"], metrics["return_std"] = self.returns.mean, self.returns.std
             metrics["kl_early_stop"] = stopped_early
         metrics["mean_policy_lag"] = lag
@@ -326,8 +345,9 @@ class PPOLearner:
         n = (self.steps_seen // ppo.epsilon_decay_steps - before) if ppo.epsilon_decay_steps else 1
         self.epsilon = max(ppo.epsilon_min, self.epsilon * ppo.epsilon_decay**n)
 
-    def _ppo_loss(self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor
-                  ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor | None]:
+    def _ppo_loss(
+        self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor | None]:
         """(PPO loss, its metrics, the AGAC adversary's loss or None)."""
         ppo = self.cfg.ppo
         value_mask = mask
@@ -353,7 +373,11 @@ class PPOLearner:
             # the reward scale (the paper adds it before; its rewards are in [0, 1]).
             adv = adv + c * bonus
             adversary_loss = _masked_mean(kl_adv, mask)
-            agac = {"agac_coef": c, "agac_bonus": _masked_mean(bonus, mask).item(), "adversary_kl": adversary_loss.item()}
+            agac = {
+                "agac_coef": c,
+                "agac_bonus": _masked_mean(bonus, mask).item(),
+                "adversary_kl": adversary_loss.item(),
+            }
         rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
         logratio = torch.where(mask > 0, out.logprob - old_pi, torch.zeros_like(old_pi))
         ratio = logratio.exp()
@@ -379,9 +403,13 @@ class PPOLearner:
             coef = self.teacher_coef
             loss = loss + coef * imitation
             with torch.no_grad():
-                teacher = {"teacher_loss": imitation.item(), "teacher_coef": coef, "teacher_steer_agreement": agreement,
-                           "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
-                           "teacher_labelled": _masked_mean(labelled, value_mask).item()}
+                teacher = {
+                    "teacher_loss": imitation.item(),
+                    "teacher_coef": coef,
+                    "teacher_steer_agreement": agreement,
+                    "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
+                    "teacher_labelled": _masked_mean(labelled, value_mask).item(),
+                }
                 if weights is not None:
                     teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
         aux = {}
@@ -393,16 +421,23 @@ class PPOLearner:
             loss = loss + self.cfg.agents.mover_aux * mover_loss
             aux = {"mover_aux_loss": mover_loss.item()}
         with torch.no_grad():
-            parts = {**teacher, **agac, **aux, "entropy_coef": entropy_coef,
-                "policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
+            parts = {
+                **teacher,
+                **agac,
+                **aux,
+                "entropy_coef": entropy_coef,
+                "policy_loss": policy_loss.item(),
+                "value_loss": value_loss.item(),
+                "entropy": entropy.item(),
                 "approx_kl": _masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
                 "clip_fraction": _masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
                 "is_weight": _masked_mean(rho, mask).item(),
             }
         return loss, parts, adversary_loss
 
-    def _imitation(self, out: EvalOutput, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
-                   ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
+    def _imitation(
+        self, out: EvalOutput, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
+    ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
         """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
         ``evaluate`` output as a masked mean (weighted towards the steps near a mover with
         ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of steps whose
@@ -430,9 +465,18 @@ class PPOLearner:
         for _ in range(t.aggregate_minibatches):
             mb = dagger.sample(t.aggregate_fragments, self._rng)
             mask = mb["mask"].float() * mb["teacher_labelled"].float()
-            out = agent.evaluate(mb["frame"], mb["vec"], mb["extra"], mb["action"], mb["start"], mb["h0"], mb["c0"],
-                                 generator=self._gen, privileged=mb["privileged"] if agent.privileged_dim else None,
-                                 backbone_features=mb.get("features"))
+            out = agent.evaluate(
+                mb["frame"],
+                mb["vec"],
+                mb["extra"],
+                mb["action"],
+                mb["start"],
+                mb["h0"],
+                mb["c0"],
+                generator=self._gen,
+                privileged=mb["privileged"] if agent.privileged_dim else None,
+                backbone_features=mb.get("features"),
+            )
             imitation, agreement, _ = self._imitation(out, mb["teacher"], mask, mb["privileged"])
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()
@@ -440,8 +484,11 @@ class PPOLearner:
             self.optimizer.step()
             losses.append(imitation.item())
             agreements.append(agreement)
-        return {"dagger_loss": float(np.mean(losses)), "dagger_steer_agreement": float(np.mean(agreements)),
-                "dagger_size": float(dagger.size)}
+        return {
+            "dagger_loss": float(np.mean(losses)),
+            "dagger_steer_agreement": float(np.mean(agreements)),
+            "dagger_size": float(dagger.size),
+        }
 
     def _supervised_loss(self, out, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Regression of the Beta mean on the true labels of each step's frame (see the module doc)."""
@@ -458,7 +505,9 @@ class PPOLearner:
             with torch.no_grad():
                 parts["box_l1"] = _masked_mean(box_err, seen).item()
                 parts["visibility_bce"] = _masked_mean(bce, mask).item()
-                parts["visibility_accuracy"] = _masked_mean(((out.visibility > 0).float() == visible).float(), mask).item()
+                parts["visibility_accuracy"] = _masked_mean(
+                    ((out.visibility > 0).float() == visible).float(), mask
+                ).item()
                 parts["iou"] = _masked_mean(_box_iou(out.mean, truth[..., :4]), seen).item()
         elif role == "movement":
             centre = (truth[..., :2] + truth[..., 2:4]) / 2
@@ -484,8 +533,12 @@ class PPOLearner:
         # Stored values are normalised by the statistics of their time; map them back to return units.
         m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
         values = [f.value * np.float32(sd) + np.float32(m) for f in fragments]
-        adv, ret = zip(*(gae(f.reward, v, f.done, float(f.bootstrap_value[0]) * sd + m, self.gamma, ppo.gae_lambda)
-                         for f, v in zip(fragments, values, strict=True)))
+        adv, ret = zip(
+            *(
+                gae(f.reward, v, f.done, float(f.bootstrap_value[0]) * sd + m, self.gamma, ppo.gae_lambda)
+                for f, v in zip(fragments, values, strict=True)
+            )
+        )
         if ppo.normalize_returns and not self.agent.supervised:
             self.returns.update(np.concatenate(ret))
 
@@ -496,8 +549,10 @@ class PPOLearner:
         if any(f.features.shape[1] for f in fragments):
             # The worker's frozen encoder already saw the frames (runtime.ship_features): its features stand for them.
             if not self.agent.encoder.shared_backbone:
-                raise FragmentError(f"{self.role}: fragments carry encoder features, but this learner's encoder is "
-                                    "trained and needs the frames (runtime.ship_features applies to frozen encoders)")
+                raise FragmentError(
+                    f"{self.role}: fragments carry encoder features, but this learner's encoder is "
+                    "trained and needs the frames (runtime.ship_features applies to frozen encoders)"
+                )
             if not all(f.features.shape[1] for f in fragments):
                 raise FragmentError(f"{self.role}: a batch mixes fragments with frames and with features")
             features = stack([f.features for f in fragments])
@@ -547,29 +602,42 @@ class PPOLearner:
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": self._rng.bit_generator.state,
             "torch_rng": self._gen.get_state(),
-            **({"adversary": self.adversary.state_dict(), "adversary_optimizer": self.adversary_optimizer.state_dict()}
-               if self.adversary is not None else {}),
+            **(
+                {"adversary": self.adversary.state_dict(), "adversary_optimizer": self.adversary_optimizer.state_dict()}
+                if self.adversary is not None
+                else {}
+            ),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         schema = state.get("schema")
         if schema != CHECKPOINT_SCHEMA:
-            hint = (" (schema 1 is from before issue 11: its networks have no separate critic and read the first "
-                    "layer's sampled actions, so it cannot be migrated; train a new run)") if schema == 1 else ""
-            raise CheckpointError(f"learner checkpoint schema {schema!r}, this version reads schema "
-                                  f"{CHECKPOINT_SCHEMA}{hint}")
+            hint = (
+                (
+                    " (schema 1 is from before issue 11: its networks have no separate critic and read the first "
+                    "layer's sampled actions, so it cannot be migrated; train a new run)"
+                )
+                if schema == 1
+                else ""
+            )
+            raise CheckpointError(
+                f"learner checkpoint schema {schema!r}, this version reads schema {CHECKPOINT_SCHEMA}{hint}"
+            )
         if state["role"] != self.role:
             raise CheckpointError(f"checkpoint is for role {state['role']!r}, this learner is {self.role!r}")
         if state.get("method", self.cfg.agents.method) != self.cfg.agents.method:
-            raise CheckpointError(f"checkpoint is of method {state['method']!r}, the config's is "
-                                  f"{self.cfg.agents.method!r}")
+            raise CheckpointError(
+                f"checkpoint is of method {state['method']!r}, the config's is {self.cfg.agents.method!r}"
+            )
         try:
             self.agent.load_role_weights(state["model"])
         except ValueError as e:
             raise CheckpointError(f"checkpoint does not fit the config's {self.role} agent: {e}") from None
         if (self.adversary is not None) != ("adversary" in state):
-            raise CheckpointError(f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "
-                                  f"config's ppo.agac_coef is {self.cfg.ppo.agac_coef}")
+            raise CheckpointError(
+                f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "
+                f"config's ppo.agac_coef is {self.cfg.ppo.agac_coef}"
+            )
         self.optimizer.load_state_dict(state["optimizer"])
         if self.adversary is not None:
             self.adversary.load_state_dict(state["adversary"])
@@ -597,7 +665,7 @@ class PPOLearner:
             raise
 
     @classmethod
-    def load(cls, path: str | Path, cfg: Config) -> "PPOLearner":
+    def load(cls, path: str | Path, cfg: Config) -> PPOLearner:
         state = torch.load(Path(path), map_location="cpu", weights_only=True)
         learner = cls(state["role"], cfg)
         learner.load_state_dict(state)

@@ -35,9 +35,25 @@ from csaot_dist.pretrain.config import PretrainConfig
 
 log = logging.getLogger(__name__)
 
-LABELS = ("x_l", "y_l", "x_r", "y_r", "centre_x", "centre_y", "visible", "distance",
-          "mover_x_l", "mover_y_l", "mover_x_r", "mover_y_r", "mover_visible",
-          "road_sin_8", "road_cos_8", "road_sin_16", "road_cos_16")
+LABELS = (
+    "x_l",
+    "y_l",
+    "x_r",
+    "y_r",
+    "centre_x",
+    "centre_y",
+    "visible",
+    "distance",
+    "mover_x_l",
+    "mover_y_l",
+    "mover_x_r",
+    "mover_y_r",
+    "mover_visible",
+    "road_sin_8",
+    "road_cos_8",
+    "road_sin_16",
+    "road_cos_16",
+)
 BOX, CENTRE, VISIBLE, DISTANCE = slice(0, 4), slice(4, 6), 6, 7
 MOVER_BOX, MOVER_VISIBLE = slice(8, 12), 12
 ROAD = slice(13, 17)
@@ -168,8 +184,9 @@ def _episode(task: tuple[int, int, int]) -> tuple[int, np.ndarray, np.ndarray, s
     return index, frames, labels, env.map_spec.name
 
 
-def generate(cfg: PretrainConfig, show_progress: bool = False,
-             maps: tuple[list[MapSpec], dict[str, int]] | None = None) -> Dataset:
+def generate(
+    cfg: PretrainConfig, show_progress: bool = False, maps: tuple[list[MapSpec], dict[str, int]] | None = None
+) -> Dataset:
     """The data set of ``cfg`` (``cfg.frames`` frames, or fewer if ``cfg.episodes`` run out first);
     ``maps``: ``map_sources(cfg)`` if already made."""
     sources, map_seeds = maps or map_sources(cfg)
@@ -186,8 +203,14 @@ def generate(cfg: PretrainConfig, show_progress: bool = False,
     if show_progress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        progress = Progress(TextColumn("frames"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[ep]} episodes"),
-                            TimeElapsedColumn(), transient=False)
+        progress = Progress(
+            TextColumn("frames"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[ep]} episodes"),
+            TimeElapsedColumn(),
+            transient=False,
+        )
         bar = progress.add_task("frames", total=cfg.frames, ep=0)
         progress.start()
 
@@ -213,12 +236,23 @@ def generate(cfg: PretrainConfig, show_progress: bool = False,
     finally:
         if progress is not None:
             progress.stop()
-    return Dataset(frames=np.concatenate(frames), labels=np.concatenate(labels), episode=np.concatenate(episode),
-                   seeds=seeds, episode_maps=names, map_seeds=map_seeds)
+    return Dataset(
+        frames=np.concatenate(frames),
+        labels=np.concatenate(labels),
+        episode=np.concatenate(episode),
+        seeds=seeds,
+        episode_maps=names,
+        map_seeds=map_seeds,
+    )
 
 
-def _generate_in_processes(workers: int, sources: list[MapSpec], options: dict[str, Any],
-                           tasks: list[tuple[int, int, int]], take: Callable[[Any], bool]) -> None:
+def _generate_in_processes(
+    workers: int,
+    sources: list[MapSpec],
+    options: dict[str, Any],
+    tasks: list[tuple[int, int, int]],
+    take: Callable[[Any], bool],
+) -> None:
     """Episodes in ``workers`` spawned processes, taken in task order (the same data for any count).
 
     Spawned, not forked: the parent may hold torch, MLflow and progress-bar threads. A child that
@@ -227,8 +261,9 @@ def _generate_in_processes(workers: int, sources: list[MapSpec], options: dict[s
     payload = [s.model_dump(mode="json") for s in sources]
     done = 0
     try:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(payload, options)) as pool:
+        with ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(payload, options)
+        ) as pool:
             # A window of submitted episodes keeps every process busy without running far past the budget.
             window = deque(pool.submit(_episode, t) for t in tasks[: 4 * workers])
             try:
@@ -248,8 +283,9 @@ def _generate_in_processes(workers: int, sources: list[MapSpec], options: dict[s
     _generate_here(sources, options, tasks[done:], take)
 
 
-def _generate_here(sources: list[MapSpec], options: dict[str, Any], tasks: list[tuple[int, int, int]],
-                   take: Callable[[Any], bool]) -> None:
+def _generate_here(
+    sources: list[MapSpec], options: dict[str, Any], tasks: list[tuple[int, int, int]], take: Callable[[Any], bool]
+) -> None:
     _init_worker(sources, options)
     try:
         for task in tasks:

@@ -36,8 +36,18 @@ from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder, _to_float
 from csaot_dist.config import EnvConfig
 from csaot_dist.env.rewards import iou
 from csaot_dist.pretrain.config import PretrainConfig
-from csaot_dist.pretrain.data import (BOX, CENTRE, DISTANCE, MOVER_BOX, MOVER_VISIBLE, ROAD, VISIBLE, Dataset,
-                                      generate, map_sources)
+from csaot_dist.pretrain.data import (
+    BOX,
+    CENTRE,
+    DISTANCE,
+    MOVER_BOX,
+    MOVER_VISIBLE,
+    ROAD,
+    VISIBLE,
+    Dataset,
+    generate,
+    map_sources,
+)
 
 LIDAR_RANGE = float(EnvConfig.model_fields["lidar_range"].default)  # the data's distance label is divided by it
 
@@ -50,8 +60,12 @@ class PretrainModel(nn.Module):
     def __init__(self, frame_size: tuple[int, int], feature_dim: int, movers: bool = False, road: bool = False):
         super().__init__()
         self.encoder = ConvEncoder(frame_size, feature_dim)
-        heads = {"box": nn.Linear(feature_dim, 4), "centre": nn.Linear(feature_dim, 2),
-                 "visible": nn.Linear(feature_dim, 1), "distance": nn.Linear(feature_dim, 1)}
+        heads = {
+            "box": nn.Linear(feature_dim, 4),
+            "centre": nn.Linear(feature_dim, 2),
+            "visible": nn.Linear(feature_dim, 1),
+            "distance": nn.Linear(feature_dim, 1),
+        }
         if movers:
             heads.update(mover_box=nn.Linear(feature_dim, 4), mover_visible=nn.Linear(feature_dim, 1))
         if road:
@@ -71,8 +85,14 @@ class Decoder(nn.Module):
         super().__init__()
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.fc = nn.Linear(feature_dim, 32 * 8 * 8)
-        self.net = nn.Sequential(nn.ReLU(), nn.ConvTranspose2d(32, 32, 4, 2, 1), nn.ReLU(),
-                                 nn.ConvTranspose2d(32, 16, 4, 2, 1), nn.ReLU(), nn.ConvTranspose2d(16, 3, 4, 2, 1))
+        self.net = nn.Sequential(
+            nn.ReLU(),
+            nn.ConvTranspose2d(32, 32, 4, 2, 1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(32, 16, 4, 2, 1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(16, 3, 4, 2, 1),
+        )
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         out = self.net(self.fc(features).view(-1, 32, 8, 8))
@@ -93,8 +113,9 @@ class ReconstructionModel(nn.Module):
         return self.decoder(self.encoder(frames))
 
 
-def reconstruction_loss(model: ReconstructionModel, frames: torch.Tensor, mean_frame: torch.Tensor,
-                        saliency_weight: float) -> torch.Tensor:
+def reconstruction_loss(
+    model: ReconstructionModel, frames: torch.Tensor, mean_frame: torch.Tensor, saliency_weight: float
+) -> torch.Tensor:
     """Squared error per pixel, weighted 1 + w·|x − mean frame| (summed over channels): label-free
     emphasis on whatever differs from the usual background."""
     x = _to_float(frames)
@@ -105,7 +126,7 @@ def reconstruction_loss(model: ReconstructionModel, frames: torch.Tensor, mean_f
 @torch.no_grad()
 def encode(encoder: nn.Module, frames: torch.Tensor, batch: int = 512) -> np.ndarray:
     encoder.eval()
-    return torch.cat([encoder(frames[i:i + batch]) for i in range(0, len(frames), batch)]).numpy()
+    return torch.cat([encoder(frames[i : i + batch]) for i in range(0, len(frames), batch)]).numpy()
 
 
 def _ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> np.ndarray:
@@ -116,16 +137,19 @@ def _ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> np.ndarray:
     return np.linalg.solve(a.T @ a + shrink, a.T @ y)
 
 
-def linear_probe(train_features: np.ndarray, train_y: np.ndarray, held_features: np.ndarray,
-                 held_y: np.ndarray) -> dict[str, np.ndarray]:
+def linear_probe(
+    train_features: np.ndarray, train_y: np.ndarray, held_features: np.ndarray, held_y: np.ndarray
+) -> dict[str, np.ndarray]:
     """Predictions on the held-out frames of ridge regressions fitted on frozen features: box and centre
     on visible training frames, visibility (±1 targets, logit-like output) and distance on all. How
     much of each label a linear read-out finds in the features: labels measure them, never train them."""
     vis = train_y[:, VISIBLE] > 0.5
     ones = np.ones((len(held_features), 1), held_features.dtype)
     h = np.hstack([held_features, ones]).astype(np.float64)
-    out = {"distance": h @ _ridge(train_features, train_y[:, [DISTANCE]]),
-           "visible": h @ _ridge(train_features, train_y[:, [VISIBLE]] * 2.0 - 1.0)}
+    out = {
+        "distance": h @ _ridge(train_features, train_y[:, [DISTANCE]]),
+        "visible": h @ _ridge(train_features, train_y[:, [VISIBLE]] * 2.0 - 1.0),
+    }
     if vis.any():
         out["box"] = h @ _ridge(train_features[vis], train_y[vis][:, BOX])
         out["centre"] = h @ _ridge(train_features[vis], train_y[vis][:, CENTRE])
@@ -167,8 +191,10 @@ def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndar
     """(train, held-out) frame indices; whole episodes are held out (at least one, if there are two)."""
     n_ep = len(data.seeds)
     if n_ep < 2:
-        raise ValueError(f"the data set has {n_ep} episode(s); holding out whole episodes needs at least 2 "
-                         "(raise frames or episodes)")
+        raise ValueError(
+            f"the data set has {n_ep} episode(s); holding out whole episodes needs at least 2 "
+            "(raise frames or episodes)"
+        )
     rng = np.random.default_rng([seed, 1])
     held = rng.choice(n_ep, size=min(max(1, round(holdout * n_ep)), n_ep - 1), replace=False)
     mask = np.isin(data.episode, held)
@@ -178,7 +204,7 @@ def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndar
 @torch.no_grad()
 def predict(model: PretrainModel, frames: torch.Tensor, batch: int = 512) -> dict[str, np.ndarray]:
     model.eval()
-    outs = [model(frames[i:i + batch]) for i in range(0, len(frames), batch)]
+    outs = [model(frames[i : i + batch]) for i in range(0, len(frames), batch)]
     return {k: torch.cat([o[k] for o in outs]).numpy() for k in outs[0]}
 
 
@@ -188,8 +214,9 @@ def _mean_iou(boxes: np.ndarray, targets: np.ndarray) -> float:
     return float(np.mean([iou(b, t) for b, t in zip(boxes, targets, strict=True)]))
 
 
-def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LIDAR_RANGE,
-            mean_box: np.ndarray | None = None) -> dict[str, float]:
+def metrics(
+    pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LIDAR_RANGE, mean_box: np.ndarray | None = None
+) -> dict[str, float]:
     """Held-out metrics: box IoU and centre L1 (Manhattan) on visible frames, visibility accuracy,
     distance MAE in metres; ``baseline_iou`` is the IoU of always predicting ``mean_box``."""
     vis = y[:, VISIBLE] > 0.5
@@ -209,7 +236,9 @@ def metrics(pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LID
             out["mover_iou"] = _mean_iou(mbox[mv], y[mv, MOVER_BOX])
     if "road" in pred:  # how much of the road's bend the head explains (R² of each label, averaged)
         r = y[:, ROAD]
-        out["road_r2"] = float(np.mean(1.0 - ((pred["road"] - r) ** 2).sum(0) / np.maximum(((r - r.mean(0)) ** 2).sum(0), 1e-12)))
+        out["road_r2"] = float(
+            np.mean(1.0 - ((pred["road"] - r) ** 2).sum(0) / np.maximum(((r - r.mean(0)) ** 2).sum(0), 1e-12))
+        )
     if vis.any():
         out["iou"] = _mean_iou(box[vis], y[vis, BOX])
         out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
@@ -243,15 +272,20 @@ def _epoch_bar(cfg: PretrainConfig, show_progress: bool):
         return None, None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    progress = Progress(TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                        TimeElapsedColumn())
+    progress = Progress(
+        TextColumn("epochs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()
+    )
     bar = progress.add_task("epochs", total=cfg.epochs, info="")
     progress.start()
     return progress, bar
 
 
-def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int], None] | None = None,
-        show_progress: bool = False) -> tuple[PretrainModel, dict[str, float]]:
+def fit(
+    cfg: PretrainConfig,
+    data: Dataset,
+    log: Callable[[dict[str, float], int], None] | None = None,
+    show_progress: bool = False,
+) -> tuple[PretrainModel, dict[str, float]]:
     """Train on ``data``; ``log(metrics, step)`` gets the per-epoch losses and held-out metrics."""
     torch.manual_seed(cfg.seed)
     train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
@@ -265,7 +299,9 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
         model.heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
         mover_train = data.labels[train_idx, MOVER_VISIBLE] > 0.5
         if "mover_box" in model.heads and mover_train.any():
-            model.heads["mover_box"].bias.copy_(torch.from_numpy(data.labels[train_idx][mover_train, MOVER_BOX].mean(axis=0)))
+            model.heads["mover_box"].bias.copy_(
+                torch.from_numpy(data.labels[train_idx][mover_train, MOVER_BOX].mean(axis=0))
+            )
     opt, sched = _optimiser(cfg, model, len(train_idx))
     rng = np.random.default_rng([cfg.seed, 2])
     held_frames, held_y = frames[held_idx], data.labels[held_idx]
@@ -277,7 +313,7 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
             order = train_idx[rng.permutation(len(train_idx))]
             sums: dict[str, float] = {}
             for i in range(0, len(order), cfg.batch_size):
-                idx = torch.from_numpy(order[i:i + cfg.batch_size])
+                idx = torch.from_numpy(order[i : i + cfg.batch_size])
                 parts = losses(model(frames[idx]), labels[idx])
                 loss = total_loss(cfg, parts)
                 opt.zero_grad(set_to_none=True)
@@ -292,16 +328,24 @@ def fit(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int
             if log is not None:
                 log(row, epoch)
             if progress is not None:
-                progress.update(bar, completed=epoch, info=f"loss {row['pretrain/loss']:.3f}  held-out IoU "
-                                f"{held.get('iou', float('nan')):.3f}  vis acc {held['visible_accuracy']:.3f}")
+                progress.update(
+                    bar,
+                    completed=epoch,
+                    info=f"loss {row['pretrain/loss']:.3f}  held-out IoU "
+                    f"{held.get('iou', float('nan')):.3f}  vis acc {held['visible_accuracy']:.3f}",
+                )
     finally:
         if progress is not None:
             progress.stop()
     return model, held
 
 
-def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[str, float], int], None] | None = None,
-                       show_progress: bool = False) -> tuple[ReconstructionModel, dict[str, float]]:
+def fit_reconstruction(
+    cfg: PretrainConfig,
+    data: Dataset,
+    log: Callable[[dict[str, float], int], None] | None = None,
+    show_progress: bool = False,
+) -> tuple[ReconstructionModel, dict[str, float]]:
     """Train the autoencoder on ``data``'s frames alone; the held-out metrics are its reconstruction
     loss and, after the last epoch, a linear probe of the labels from its frozen features (``metrics``
     of ``linear_probe``'s predictions: the labels measure the features, they never train them)."""
@@ -310,7 +354,9 @@ def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[s
     frames = torch.from_numpy(data.frames)
     model = ReconstructionModel(tuple(cfg.frame_size), cfg.feature_dim)
     rng = np.random.default_rng([cfg.seed, 2])
-    mean_frame = _to_float(frames[rng.choice(train_idx, min(len(train_idx), 4096), replace=False)]).mean(0, keepdim=True)
+    mean_frame = _to_float(frames[rng.choice(train_idx, min(len(train_idx), 4096), replace=False)]).mean(
+        0, keepdim=True
+    )
     opt, sched = _optimiser(cfg, model, len(train_idx))
     held_frames = frames[held_idx]
     progress, bar = _epoch_bar(cfg, show_progress)
@@ -321,7 +367,7 @@ def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[s
             order = train_idx[rng.permutation(len(train_idx))]
             total_loss = 0.0
             for i in range(0, len(order), cfg.batch_size):
-                idx = torch.from_numpy(order[i:i + cfg.batch_size])
+                idx = torch.from_numpy(order[i : i + cfg.batch_size])
                 loss = reconstruction_loss(model, frames[idx], mean_frame, cfg.saliency_weight)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -330,19 +376,32 @@ def fit_reconstruction(cfg: PretrainConfig, data: Dataset, log: Callable[[dict[s
                 total_loss += float(loss.detach()) * len(idx)
             model.eval()
             with torch.no_grad():
-                held_loss = float(np.mean([float(reconstruction_loss(model, held_frames[i:i + 512], mean_frame,
-                                                                     cfg.saliency_weight))
-                                           for i in range(0, len(held_frames), 512)]))
+                held_loss = float(
+                    np.mean(
+                        [
+                            float(reconstruction_loss(model, held_frames[i : i + 512], mean_frame, cfg.saliency_weight))
+                            for i in range(0, len(held_frames), 512)
+                        ]
+                    )
+                )
             row = {"pretrain/loss": total_loss / len(order), "holdout/reconstruction_loss": held_loss}
             if epoch == cfg.epochs:  # the probe reads every training frame's features: once, at the end
                 vis = data.labels[train_idx, VISIBLE] > 0.5
                 mean_box = data.labels[train_idx][vis, BOX].mean(axis=0) if vis.any() else np.zeros(4, np.float32)
-                pred = linear_probe(encode(model.encoder, frames[train_idx]), data.labels[train_idx],
-                                    encode(model.encoder, held_frames), data.labels[held_idx])
-                held = {"reconstruction_loss": held_loss,
-                        **metrics(pred, data.labels[held_idx], mean_box=mean_box)}
-                row.update({f"holdout/probe_{k}": v for k, v in held.items()
-                            if k not in ("frames", "visible_frames", "reconstruction_loss")})
+                pred = linear_probe(
+                    encode(model.encoder, frames[train_idx]),
+                    data.labels[train_idx],
+                    encode(model.encoder, held_frames),
+                    data.labels[held_idx],
+                )
+                held = {"reconstruction_loss": held_loss, **metrics(pred, data.labels[held_idx], mean_box=mean_box)}
+                row.update(
+                    {
+                        f"holdout/probe_{k}": v
+                        for k, v in held.items()
+                        if k not in ("frames", "visible_frames", "reconstruction_loss")
+                    }
+                )
             if log is not None:
                 log(row, epoch)
             if progress is not None:
@@ -367,12 +426,10 @@ def save_weights(model: nn.Module, path: str | Path, metadata: dict[str, str]) -
 
 def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult:
     """Generate the data, train, write ``cfg.out``, and log it all as one MLflow run."""
-    from csaot_dist.config import flatten
+    from csaot_dist.config import ConfigError, flatten
+    from csaot_dist.env.maps import MapError
     from csaot_dist.tracking import Tracker
     from csaot_dist.tracking.mlflow_tracker import git_commit
-
-    from csaot_dist.config import ConfigError
-    from csaot_dist.env.maps import MapError
 
     try:
         maps = map_sources(cfg)
@@ -380,23 +437,38 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
         raise ConfigError(f"maps: {e}") from None
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads)
-    tracker = Tracker(cfg.uri, cfg.experiment, run_name=f"pretrain-{cfg.frame_size[0]}x{cfg.frame_size[1]}",
-                      tags={"csaot.kind": "pretrain", "pretrain.objective": cfg.objective,
-                            # Label-free features may serve the paper's methods (as its ImageNet ResNet50 does).
-                            "paper_faithful": str(cfg.objective == "reconstruction").lower(),
-                            "git_commit": git_commit() or "unknown"})
+    tracker = Tracker(
+        cfg.uri,
+        cfg.experiment,
+        run_name=f"pretrain-{cfg.frame_size[0]}x{cfg.frame_size[1]}",
+        tags={
+            "csaot.kind": "pretrain",
+            "pretrain.objective": cfg.objective,
+            # Label-free features may serve the paper's methods (as its ImageNet ResNet50 does).
+            "paper_faithful": str(cfg.objective == "reconstruction").lower(),
+            "git_commit": git_commit() or "unknown",
+        },
+    )
     status = "FAILED"
     try:
         tracker.log_params(flatten(cfg.model_dump(mode="json")))
         t0 = time.perf_counter()
         data = generate(cfg, show_progress=show_progress, maps=maps)
         if len(data.seeds) < 2:
-            raise ConfigError(f"the data set has {len(data.seeds)} episode(s); holding out whole episodes needs at least 2 "
-                              "(raise frames or episodes)")
+            raise ConfigError(
+                f"the data set has {len(data.seeds)} episode(s); holding out whole episodes needs at least 2 "
+                "(raise frames or episodes)"
+            )
         t1 = time.perf_counter()
         seeds = {"episodes": [data.seeds[0], data.seeds[-1]], "procedural_maps": data.map_seeds}
-        tracker.log_params({"data.size": len(data), "data.episodes": len(data.seeds), "data.seeds": json.dumps(seeds),
-                            "data.visible_fraction": round(float(data.visible.mean()), 4)})
+        tracker.log_params(
+            {
+                "data.size": len(data),
+                "data.episodes": len(data.seeds),
+                "data.seeds": json.dumps(seeds),
+                "data.visible_fraction": round(float(data.visible.mean()), 4),
+            }
+        )
 
         def log(row: dict[str, float], step: int) -> None:
             tracker.log_metrics(row, step)
@@ -424,13 +496,26 @@ def pretrain(cfg: PretrainConfig, show_progress: bool = False) -> PretrainResult
         }
         path = save_weights(model, cfg.out, metadata)
         seconds = {"data_s": t1 - t0, "train_s": t2 - t1}
-        tracker.log_metrics({**{f"holdout/{k}": v for k, v in held.items()}, "perf/data_s": seconds["data_s"],
-                             "perf/train_s": seconds["train_s"], "perf/frames_per_s": len(data) / max(t1 - t0, 1e-9)},
-                            cfg.epochs)
+        tracker.log_metrics(
+            {
+                **{f"holdout/{k}": v for k, v in held.items()},
+                "perf/data_s": seconds["data_s"],
+                "perf/train_s": seconds["train_s"],
+                "perf/frames_per_s": len(data) / max(t1 - t0, 1e-9),
+            },
+            cfg.epochs,
+        )
         tracker.log_artifact(path, "weights")
         status = "FINISHED"
-        return PretrainResult(path=path, metrics=held, data_size=len(data), episodes=len(data.seeds),
-                              run_id=tracker.run_id, seconds=seconds, metadata=metadata)
+        return PretrainResult(
+            path=path,
+            metrics=held,
+            data_size=len(data),
+            episodes=len(data.seeds),
+            run_id=tracker.run_id,
+            seconds=seconds,
+            metadata=metadata,
+        )
     except KeyboardInterrupt:
         status = "KILLED"
         raise

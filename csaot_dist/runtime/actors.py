@@ -60,8 +60,12 @@ class RolloutWorker:
         """The running incarnation's counters so far (run() returns them at the end): a health probe,
         answered while run() samples (the actor serves several calls at once)."""
         s = self._sampler
-        return {"worker_id": self.worker_id, "fragments_sent": self.fragments_sent,
-                "weights_received": s.weights_received if s else 0, "steps": s.steps_done if s else 0}
+        return {
+            "worker_id": self.worker_id,
+            "fragments_sent": self.fragments_sent,
+            "weights_received": s.weights_received if s else 0,
+            "steps": s.steps_done if s else 0,
+        }
 
     def _reject_weights(self, err: Exception) -> None:
         self.rejected_weights += 1
@@ -111,7 +115,9 @@ class RolloutWorker:
                         if sampler.versions[role] >= 0 or role in sampler.pending_roles():
                             break
                     if time.monotonic() > deadline:
-                        raise TimeoutError(f"worker {self.worker_id}: no weights for role {role!r} after {WEIGHTS_WAIT_S}s")
+                        raise TimeoutError(
+                            f"worker {self.worker_id}: no weights for role {role!r} after {WEIGHTS_WAIT_S}s"
+                        )
             share = cfg.runtime.share_observations and len(sampler.roles) > 1
             steps_seq = windows_sent = 0
             t_start, transport_s, bytes0 = time.perf_counter(), 0.0, bus.bytes_sent
@@ -140,17 +146,23 @@ class RolloutWorker:
                         "transport_frac": transport_s / wall,
                         "transport_bytes_per_s": sent / wall,
                         "transport_bytes_per_step": sent / max(1, sampler.steps_done),
-                        "steps": float(sampler.steps_done), "env_errors": float(sampler.env_errors),
+                        "steps": float(sampler.steps_done),
+                        "env_errors": float(sampler.env_errors),
                         "weights_received": float(sampler.weights_received),
                         "rss_mb": process_rss_mb(),
                         **{f"version/{r}": float(v) for r, v in sampler.versions.items()},
                     }
                     bus.publish(f"stats/worker/{self.worker_id}", *msg.encode_scalars("worker", self.worker_id, perf))
                     last_perf = time.monotonic()
-            return {"worker_id": self.worker_id, "node": self.node(), "steps": sampler.steps_done,
-                    "weights_received": sampler.weights_received,
-                    "versions": dict(sampler.versions), "env_errors": sampler.env_errors,
-                    "fragments_sent": self.fragments_sent}
+            return {
+                "worker_id": self.worker_id,
+                "node": self.node(),
+                "steps": sampler.steps_done,
+                "weights_received": sampler.weights_received,
+                "versions": dict(sampler.versions),
+                "env_errors": sampler.env_errors,
+                "fragments_sent": self.fragments_sent,
+            }
         finally:
             if sampler is not None:
                 self._sampler = None
@@ -198,8 +210,13 @@ class RoleLearner:
         updates before a crash were not yet checkpointed."""
         core, role = self.core, self.role
         if min_version > core.version:
-            log.warning("learner %s restored version %d, lost updates up to %d; continuing at %d",
-                        role, core.version, min_version, min_version + 1)
+            log.warning(
+                "learner %s restored version %d, lost updates up to %d; continuing at %d",
+                role,
+                core.version,
+                min_version,
+                min_version + 1,
+            )
             core.learner.version = min_version + 1
         bus = Bus(self.run_id, self.cfg.transport, role="member", connect=self.endpoints)
         try:
@@ -226,6 +243,7 @@ class RoleLearner:
             bus.queryable(f"weights/{role}", provide)
             weights_pub = bus.publisher(f"weights/{role}")
             weights_pub.put(*current["payload"])
+
             def on_observations(m) -> None:
                 core.add_part(m.arrays, m.meta)  # the bus checked the kind; the join checks the rest
 
@@ -255,7 +273,13 @@ class RoleLearner:
                 metrics["weights_published"] = float(n_published)
                 bus.publish(f"stats/learner/{role}", *msg.encode_scalars("learner", role, metrics))
             path = core.save()
-            return {"role": role, "version": core.version, "checkpoint": str(path), "dropped": dict(core.dropped),
-                    "rejected": self.rejected, "accepted": core.accepted}
+            return {
+                "role": role,
+                "version": core.version,
+                "checkpoint": str(path),
+                "dropped": dict(core.dropped),
+                "rejected": self.rejected,
+                "accepted": core.accepted,
+            }
         finally:
             bus.close()

@@ -33,10 +33,10 @@ from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.tracking import Tracker, TrackingError
-from csaot_dist.transport.bus import TransportError
-from csaot_dist.transport.codec import CodecError, SchemaMismatch
 from csaot_dist.tracking.figures import learning_curves
 from csaot_dist.tracking.mlflow_tracker import git_commit
+from csaot_dist.transport.bus import TransportError
+from csaot_dist.transport.codec import CodecError, SchemaMismatch
 
 log = logging.getLogger(__name__)
 
@@ -110,15 +110,20 @@ def preflight(cfg: Config) -> list[str]:
         from csaot_dist.agents.encoders import load_pretrained_encoder
 
         try:
-            load_pretrained_encoder(cfg.agents.encoder.weights_path or "", tuple(cfg.env.frame_size),
-                                    label_free=cfg.agents.encoder.kind == "autoencoder")
+            load_pretrained_encoder(
+                cfg.agents.encoder.weights_path or "",
+                tuple(cfg.env.frame_size),
+                label_free=cfg.agents.encoder.kind == "autoencoder",
+            )
         except (FileNotFoundError, ValueError) as e:
             raise ConfigError(str(e)) from None
     if cfg.runtime.mode == "ray":
         for ep in cfg.transport.listen:
             if _endpoint_in_use(ep):
-                raise ConfigError(f"transport.listen: {ep} is already in use (another run or program listens "
-                                  "there); pick another port, or port 0 for a free one")
+                raise ConfigError(
+                    f"transport.listen: {ep} is already in use (another run or program listens "
+                    "there); pick another port, or port 0 for a free one"
+                )
         if cfg.transport.zenoh_config and not Path(cfg.transport.zenoh_config).is_file():
             raise ConfigError(f"transport.zenoh_config: file not found: {cfg.transport.zenoh_config}")
     return names
@@ -126,18 +131,36 @@ def preflight(cfg: Config) -> list[str]:
 
 def _budget_done(cfg: Config, mon: Monitor, t0: float) -> bool:
     b = cfg.runtime.budget
-    return ((b.env_steps is not None and mon.env_steps >= b.env_steps)
-            or (b.episodes is not None and mon.episodes >= b.episodes)
-            or (b.wall_time_s is not None and time.monotonic() - t0 >= b.wall_time_s))
+    return (
+        (b.env_steps is not None and mon.env_steps >= b.env_steps)
+        or (b.episodes is not None and mon.episodes >= b.episodes)
+        or (b.wall_time_s is not None and time.monotonic() - t0 >= b.wall_time_s)
+    )
 
 
-def _open_tracker(cfg: Config, resume: str | None, maps: list[str], parent_run_id: str | None,
-                  extra_tags: dict[str, str] | None = None) -> Tracker:
-    tags = {"method": cfg.agents.method, "paper_faithful": str(cfg.agents.paper_faithful).lower(),
-            "train_map": ",".join(maps), "git_commit": git_commit() or "unknown", "csaot.kind": "train",
-            **(extra_tags or {})}
-    tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment, run_id=resume, run_name=cfg.tracking.run_name,
-                      tags=tags, parent_run_id=parent_run_id)
+def _open_tracker(
+    cfg: Config,
+    resume: str | None,
+    maps: list[str],
+    parent_run_id: str | None,
+    extra_tags: dict[str, str] | None = None,
+) -> Tracker:
+    tags = {
+        "method": cfg.agents.method,
+        "paper_faithful": str(cfg.agents.paper_faithful).lower(),
+        "train_map": ",".join(maps),
+        "git_commit": git_commit() or "unknown",
+        "csaot.kind": "train",
+        **(extra_tags or {}),
+    }
+    tracker = Tracker(
+        cfg.tracking.uri,
+        cfg.tracking.experiment,
+        run_id=resume,
+        run_name=cfg.tracking.run_name,
+        tags=tags,
+        parent_run_id=parent_run_id,
+    )
     if resume is None:
         tracker.log_params(cfg.flat())
         tracker.log_text(cfg.to_yaml(), "config.yaml")
@@ -157,7 +180,9 @@ def load_run_config(uri: str | None, run_id: str) -> Config:
         client.get_run(run_id)
         path = download_artifacts(run_id=run_id, artifact_path="config.yaml", tracking_uri=resolve_uri(uri))
     except Exception as e:  # unknown run or missing artifact: say which
-        raise ConfigError(f"--resume {run_id}: cannot read the run's config.yaml from {resolve_uri(uri)}: {e}") from None
+        raise ConfigError(
+            f"--resume {run_id}: cannot read the run's config.yaml from {resolve_uri(uri)}: {e}"
+        ) from None
     return config_from_dict(yaml.safe_load(Path(path).read_text()), f"run {run_id} config.yaml")
 
 
@@ -165,7 +190,9 @@ def _finish_artifacts(cfg: Config, tracker: Tracker, mon: Monitor, checkpoints: 
     _log_tick(tracker, mon)
     import matplotlib.pyplot as plt
 
-    fig = learning_curves(mon.history, title=f"{cfg.agents.method} on {', '.join(mon.history)}") if mon.history else None
+    fig = (
+        learning_curves(mon.history, title=f"{cfg.agents.method} on {', '.join(mon.history)}") if mon.history else None
+    )
     try:
         if cfg.tracking.log_checkpoints:
             for path in checkpoints.values():
@@ -174,8 +201,11 @@ def _finish_artifacts(cfg: Config, tracker: Tracker, mon: Monitor, checkpoints: 
         if fig is not None:
             tracker.log_figure(fig, "figures/learning_curve.png")
     except Exception as e:  # the store went away: the files stay on disk, say where
-        log.warning("could not upload artifacts to MLflow (%s); checkpoints stay in %s", e,
-                    Path(cfg.runtime.checkpoint_dir) / tracker.run_id)
+        log.warning(
+            "could not upload artifacts to MLflow (%s); checkpoints stay in %s",
+            e,
+            Path(cfg.runtime.checkpoint_dir) / tracker.run_id,
+        )
     finally:
         if fig is not None:
             plt.close(fig)
@@ -188,8 +218,15 @@ def _log_tick(tracker: Tracker, mon: Monitor) -> None:
 
 
 # ------------------------------------------------------------------------------------- serial mode
-def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, t0: float,
-                  hook: TrainHook | None = None, hook_every: int = 0) -> TrainResult:
+def _train_serial(
+    cfg: Config,
+    tracker: Tracker,
+    mon: Monitor,
+    progress: Progress,
+    t0: float,
+    hook: TrainHook | None = None,
+    hook_every: int = 0,
+) -> TrainResult:
     """Everything in one process, no Ray and no zenoh: the same sampler and learner rooms, for debugging
     (and for ``csaot tune``'s trials: ``hook`` sees the weights every ``hook_every`` env steps and at the end)."""
     import torch
@@ -207,8 +244,11 @@ def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progres
 
     def call_hook(final: bool) -> None:
         _log_tick(tracker, mon)  # the hook's metrics land after the training metrics they follow
-        hook(TrainPoint(mon.env_steps, mon.episodes, final, {r: lc.learner.weights() for r, lc in learners.items()},
-                        tracker))
+        hook(
+            TrainPoint(
+                mon.env_steps, mon.episodes, final, {r: lc.learner.weights() for r, lc in learners.items()}, tracker
+            )
+        )
 
     try:
         while not _budget_done(cfg, mon, t0):
@@ -241,10 +281,20 @@ def _train_serial(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progres
     finally:
         sampler.close()
         checkpoints = {r: str(lc.save()) for r, lc in learners.items()}
-    return TrainResult(run_id, mon.env_steps, mon.episodes, {r: lc.version for r, lc in learners.items()},
-                       worker_summaries=[{"worker_id": sampler.worker_id, "weights_received": sampler.weights_received,
-                                          "versions": dict(sampler.versions)}],
-                       checkpoints=checkpoints)
+    return TrainResult(
+        run_id,
+        mon.env_steps,
+        mon.episodes,
+        {r: lc.version for r, lc in learners.items()},
+        worker_summaries=[
+            {
+                "worker_id": sampler.worker_id,
+                "weights_received": sampler.weights_received,
+                "versions": dict(sampler.versions),
+            }
+        ],
+        checkpoints=checkpoints,
+    )
 
 
 # ---------------------------------------------------------------------------------------- ray mode
@@ -280,9 +330,11 @@ def _handle_stats(kind: str, m: Any, mon: Monitor, health: _Health) -> None:
     would never be reached (a study that updated the package mid-run replaced its workers for 20 min)."""
     if kind == "schema":
         key, err = m
-        raise TransportError(f"a worker or learner of this run speaks another wire schema ({key}: {err}); every "
-                             "process of a run must run the same csaot_dist version: reinstall it on every node "
-                             "(or do not update it under a running job) and start the run again")
+        raise TransportError(
+            f"a worker or learner of this run speaks another wire schema ({key}: {err}); every "
+            "process of a run must run the same csaot_dist version: reinstall it on every node "
+            "(or do not update it under a running job) and start the run again"
+        )
     try:
         if kind == "episode":
             mon.on_episode(msg.decode_episode(m))
@@ -324,8 +376,9 @@ def _default_workers(cfg: Config, n_learners: int) -> int:
     return max(1, int(math.floor(free / cfg.runtime.worker_cpus + 1e-9)))
 
 
-def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, t0: float,
-               address: str | None) -> TrainResult:
+def _train_ray(
+    cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, t0: float, address: str | None
+) -> TrainResult:
     import ray
 
     from csaot_dist.runtime.actors import RoleLearner, RolloutWorker
@@ -342,8 +395,12 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
         if not ray.is_initialized():
             # No --address means a fresh local instance (not whatever cluster happens to run here).
             try:
-                ray.init(address=address or "local", include_dashboard=False, log_to_driver=True,
-                         logging_level=logging.WARNING)
+                ray.init(
+                    address=address or "local",
+                    include_dashboard=False,
+                    log_to_driver=True,
+                    logging_level=logging.WARNING,
+                )
             except ConnectionError as e:
                 raise ConfigError(f"--address {address}: cannot connect to the Ray cluster: {e}") from None
             started_ray = True
@@ -356,6 +413,7 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
         def sink(kind: str):
             def handler(m) -> None:
                 inbox.put((kind, m))
+
             return handler
 
         def on_reject(key: str, err: Exception) -> None:
@@ -378,18 +436,28 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
         WorkerActor = ray.remote(RolloutWorker)
         for i, role in enumerate(roles):
             learners[role] = LearnerActor.options(
-                num_cpus=cfg.runtime.learner_cpus, num_gpus=cfg.runtime.learner_gpus, max_restarts=-1,
-                max_task_retries=0, max_concurrency=4, name=f"{actor_prefix}-learner-{role}",
+                num_cpus=cfg.runtime.learner_cpus,
+                num_gpus=cfg.runtime.learner_gpus,
+                max_restarts=-1,
+                max_task_retries=0,
+                max_concurrency=4,
+                name=f"{actor_prefix}-learner-{role}",
             ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i)
         learner_runs = {role: a.run.remote() for role, a in learners.items()}
         ray.get([a.wait_ready.remote() for a in learners.values()])
 
         n_workers = cfg.runtime.num_workers or _default_workers(cfg, len(roles))
         for i in range(n_workers):
-            workers.append(WorkerActor.options(
-                num_cpus=cfg.runtime.worker_cpus, max_restarts=-1, max_task_retries=0, max_concurrency=3,
-                scheduling_strategy="SPREAD", name=f"{actor_prefix}-worker-{i}",
-            ).remote(cfg_dict, run_id, endpoints, i))
+            workers.append(
+                WorkerActor.options(
+                    num_cpus=cfg.runtime.worker_cpus,
+                    max_restarts=-1,
+                    max_task_retries=0,
+                    max_concurrency=3,
+                    scheduling_strategy="SPREAD",
+                    name=f"{actor_prefix}-worker-{i}",
+                ).remote(cfg_dict, run_id, endpoints, i)
+            )
         worker_runs = {i: w.run.remote() for i, w in enumerate(workers)}
         health.started_at = {i: time.monotonic() for i in worker_runs}
 
@@ -414,8 +482,11 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
                         log.warning("worker %d returned before the budget; starting it again", i)
                     except ray.exceptions.RayError as e:
                         if new_failure:
-                            log.warning("worker %d failed (%s); Ray restarts it, it resumes with current weights",
-                                        i, type(e).__name__)
+                            log.warning(
+                                "worker %d failed (%s); Ray restarts it, it resumes with current weights",
+                                i,
+                                type(e).__name__,
+                            )
                     if new_failure:
                         result.restarts += 1
                         health.failed(f"worker/{i}", health.incarnation.get(i, ""))
@@ -429,8 +500,9 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
                         ray.get(ref)
                     except ray.exceptions.RayError as e:
                         if new_failure:
-                            log.warning("learner %s failed (%s); restarting it from its checkpoint", role,
-                                        type(e).__name__)
+                            log.warning(
+                                "learner %s failed (%s); restarting it from its checkpoint", role, type(e).__name__
+                            )
                     newest = int(mon.learner.get(role, {}).get("version", 0))
                     if new_failure:
                         result.restarts += 1
@@ -449,8 +521,12 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
                 for role, actor in learners.items():
                     seen_t, seen_steps = health.learner_seen.setdefault(role, (now, mon.env_steps))
                     if now - seen_t > cfg.runtime.liveliness_timeout_s and mon.env_steps - seen_steps > plenty:
-                        log.warning("learner %s silent for %.0fs while %d env steps arrived; replacing it", role,
-                                    now - seen_t, mon.env_steps - seen_steps)
+                        log.warning(
+                            "learner %s silent for %.0fs while %d env steps arrived; replacing it",
+                            role,
+                            now - seen_t,
+                            mon.env_steps - seen_steps,
+                        )
                         ray.kill(actor, no_restart=False)
                         health.learner_seen[role] = (now, mon.env_steps)
                 progress.update(mon, {"workers": len(health.alive["worker"]), "learners": len(health.alive["learner"])})
@@ -504,9 +580,17 @@ def _train_ray(cfg: Config, tracker: Tracker, mon: Monitor, progress: Progress, 
 
 
 # ------------------------------------------------------------------------------------------- entry
-def train(cfg: Config, *, address: str | None = None, resume: str | None = None, show_progress: bool = True,
-          parent_run_id: str | None = None, tags: dict[str, str] | None = None, hook: TrainHook | None = None,
-          hook_every_steps: int | None = None) -> TrainResult:
+def train(
+    cfg: Config,
+    *,
+    address: str | None = None,
+    resume: str | None = None,
+    show_progress: bool = True,
+    parent_run_id: str | None = None,
+    tags: dict[str, str] | None = None,
+    hook: TrainHook | None = None,
+    hook_every_steps: int | None = None,
+) -> TrainResult:
     """Train until the budget; ``parent_run_id`` nests the MLflow run (e.g. under a generalization study),
     ``tags`` are added to (or replace) the run's tags. ``hook`` (serial mode only) is called with a
     ``TrainPoint`` each time the env steps pass a multiple of ``hook_every_steps`` before the budget, and
@@ -537,8 +621,12 @@ def train(cfg: Config, *, address: str | None = None, resume: str | None = None,
         start_eps = int(tracker.last_metric("perf/episodes") or 0) if resume else 0
         mon = Monitor(start_steps, start_eps)
         if resume:
-            log.info("resuming run %s at %d env steps, %d episodes (budgets are totals for the run)",
-                     tracker.run_id, start_steps, start_eps)
+            log.info(
+                "resuming run %s at %d env steps, %d episodes (budgets are totals for the run)",
+                tracker.run_id,
+                start_steps,
+                start_eps,
+            )
         if cfg.runtime.mode == "ray":
             tracker.start_system_metrics()
         t0 = time.monotonic()
@@ -551,13 +639,19 @@ def train(cfg: Config, *, address: str | None = None, resume: str | None = None,
         status = "FINISHED"
     except KeyboardInterrupt:
         status = "KILLED"
-        log.warning("interrupted: stopped all processes; checkpoints are in %s", Path(cfg.runtime.checkpoint_dir) / tracker.run_id)
+        log.warning(
+            "interrupted: stopped all processes; checkpoints are in %s",
+            Path(cfg.runtime.checkpoint_dir) / tracker.run_id,
+        )
         raise
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, old_sigterm)
-        checkpoints = result.checkpoints if result else {
-            r: str(checkpoint_path(cfg, tracker.run_id, r)) for r in roles_for(cfg.agents.method)}
+        checkpoints = (
+            result.checkpoints
+            if result
+            else {r: str(checkpoint_path(cfg, tracker.run_id, r)) for r in roles_for(cfg.agents.method)}
+        )
         try:
             _finish_artifacts(cfg, tracker, mon, checkpoints)
         finally:

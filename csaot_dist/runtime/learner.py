@@ -44,8 +44,10 @@ class WindowJoin:
 
     def __init__(self, capacity: int, on_evict: Callable[[], object]) -> None:
         self.capacity, self.on_evict = capacity, on_evict
-        self._waiting: dict[str, OrderedDict[tuple[str, int], Payload]] = {"fragment": OrderedDict(),
-                                                                             "observations": OrderedDict()}
+        self._waiting: dict[str, OrderedDict[tuple[str, int], Payload]] = {
+            "fragment": OrderedDict(),
+            "observations": OrderedDict(),
+        }
         self._lock = threading.Lock()
 
     def waiting(self) -> int:
@@ -83,8 +85,9 @@ def checkpoint_path(cfg: Config, run_id: str, role: str) -> Path:
 
 
 class LearnerCore:
-    def __init__(self, cfg: Config, role: str, run_id: str, seed: int, *, resume: bool = True,
-                 put_timeout: float = 1.0) -> None:
+    def __init__(
+        self, cfg: Config, role: str, run_id: str, seed: int, *, resume: bool = True, put_timeout: float = 1.0
+    ) -> None:
         self.cfg = cfg
         self.role = role
         self.ckpt = checkpoint_path(cfg, run_id, role)
@@ -138,8 +141,13 @@ class LearnerCore:
         """Offer a fragment; returns None when queued, else the drop reason (also counted)."""
         agent = self.learner.agent
         try:
-            frag.validate(role=self.role, action_dim=agent.action_dim, extra_dim=agent.extra_dim,
-                          state_dim=agent.state_dim, frame_shape=(*self.cfg.env.frame_size, 3))
+            frag.validate(
+                role=self.role,
+                action_dim=agent.action_dim,
+                extra_dim=agent.extra_dim,
+                state_dim=agent.state_dim,
+                frame_shape=(*self.cfg.env.frame_size, 3),
+            )
         except FragmentError as e:
             return self._invalid(e, frag.worker_id)
         key = (frag.worker_id, frag.seq)
@@ -175,7 +183,9 @@ class LearnerCore:
         while len(batch) < self.cfg.ppo.batch_fragments:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
-                frag = self.queue.get(timeout=remaining) if remaining is None or remaining > 0 else self.queue.get_nowait()
+                frag = (
+                    self.queue.get(timeout=remaining) if remaining is None or remaining > 0 else self.queue.get_nowait()
+                )
             except queue.Empty:
                 break
             if self._stale(frag):
@@ -193,12 +203,18 @@ class LearnerCore:
         dt = time.perf_counter() - t
         self.update_time_s += dt
         metrics = dict(metrics)
-        metrics.update({
-            "version": float(self.learner.version), "update_s": dt, "queue": float(self.queue.qsize()),
-            "policy_lag_median": float(np.median(lags)), "policy_lag_max": float(max(lags)),
-            "accepted": float(self.accepted), **{f"dropped_{k}": float(v) for k, v in self.dropped.items()},
-            "rss_mb": process_rss_mb(),
-        })
+        metrics.update(
+            {
+                "version": float(self.learner.version),
+                "update_s": dt,
+                "queue": float(self.queue.qsize()),
+                "policy_lag_median": float(np.median(lags)),
+                "policy_lag_max": float(max(lags)),
+                "accepted": float(self.accepted),
+                **{f"dropped_{k}": float(v) for k, v in self.dropped.items()},
+                "rss_mb": process_rss_mb(),
+            }
+        )
         self.updates_since_ckpt += 1
         if self.updates_since_ckpt >= self.cfg.runtime.checkpoint_every:
             self.save()

@@ -33,7 +33,12 @@ def _parse(msg: Message, kind: str) -> tuple[str, dict]:
 
 def _number(values: dict, name: str, *, integer: bool = False) -> float:
     v = values.get(name)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)) or not math.isfinite(v):
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (int, float))
+        or (integer and not isinstance(v, int))
+        or not math.isfinite(v)
+    ):
         raise CodecError(f"stats value {name!r}: expected a finite {'integer' if integer else 'number'}, got {v!r}")
     return v
 
@@ -45,8 +50,10 @@ def window_messages(window: list[Fragment], ref: int, share: bool, compress: boo
     zlib), then every role's fragment without them on ``traj/{role}``; else every role's whole fragment."""
     if not share:
         return [(traj_key(f.role), *f.to_arrays()) for f in window]
-    return [(obs_key(window[0].worker_id), *observations_payload(window[0], ref, compress=compress)),
-            *((traj_key(f.role), *stripped_payload(f, ref)) for f in window)]
+    return [
+        (obs_key(window[0].worker_id), *observations_payload(window[0], ref, compress=compress)),
+        *((traj_key(f.role), *stripped_payload(f, ref)) for f in window),
+    ]
 
 
 # ------------------------------------------------------------------------------------- weights
@@ -61,9 +68,14 @@ def decode_weights(msg: Message) -> tuple[str, int, float, dict[str, torch.Tenso
 
 # ---------------------------------------------------------------------------------------- stats
 def encode_episode(ep: EpisodeStat):
-    values = {"map": ep.map, "length": int(ep.length), "cumulative_reward": float(ep.cumulative_reward),
-              "terminated": bool(ep.terminated), "collision": bool(ep.collision),
-              **{f"return/{r}": float(v) for r, v in ep.role_returns.items()}}
+    values = {
+        "map": ep.map,
+        "length": int(ep.length),
+        "cumulative_reward": float(ep.cumulative_reward),
+        "terminated": bool(ep.terminated),
+        "collision": bool(ep.collision),
+        **{f"return/{r}": float(v) for r, v in ep.role_returns.items()},
+    }
     return stats_message(f"episode/{ep.worker_id}", values)
 
 
@@ -78,8 +90,15 @@ def decode_episode(msg: Message) -> EpisodeStat:
     if not isinstance(v.get("terminated"), bool) or not isinstance(v.get("collision"), bool):
         raise CodecError("episode terminated/collision must be booleans")
     roles = {k.split("/", 1)[1]: float(_number(v, k)) for k in v if k.startswith("return/")}
-    return EpisodeStat(map=name, length=length, cumulative_reward=float(_number(v, "cumulative_reward")),
-                       terminated=v["terminated"], collision=v["collision"], worker_id=worker, role_returns=roles)
+    return EpisodeStat(
+        map=name,
+        length=length,
+        cumulative_reward=float(_number(v, "cumulative_reward")),
+        terminated=v["terminated"],
+        collision=v["collision"],
+        worker_id=worker,
+        role_returns=roles,
+    )
 
 
 def encode_steps(worker_id: str, seq: int, steps: int):

@@ -44,16 +44,22 @@ class MethodEnv:
         obs, info = self.env.reset(seed=seed)
         return (obs["navigation"], info["navigation"]) if self.csaot else (obs, info)
 
-    def step(self, actions: dict[str, np.ndarray]
-             ) -> tuple[dict[str, np.ndarray] | None, dict[str, float], bool, bool, dict[str, Any]]:
+    def step(
+        self, actions: dict[str, np.ndarray]
+    ) -> tuple[dict[str, np.ndarray] | None, dict[str, float], bool, bool, dict[str, Any]]:
         """Returns (observation, reward per role, terminated, truncated, info)."""
         if self.csaot:
             obs, rew, term, trunc, infos = self.env.step(actions)
             rewards = {r: float(v) for r, v in rew.items()}
             if not self.task_rewards:  # ablation: the first layer learns from the global reward too
                 rewards = {r: rewards["navigation"] for r in rewards}
-            return (obs.get("navigation"), rewards, bool(term["navigation"]), bool(trunc["navigation"]),
-                    infos["navigation"])
+            return (
+                obs.get("navigation"),
+                rewards,
+                bool(term["navigation"]),
+                bool(trunc["navigation"]),
+                infos["navigation"],
+            )
         obs, r, term, trunc, info = self.env.step(actions["navigation"])
         return obs, {"navigation": float(r)}, bool(term), bool(trunc), info
 

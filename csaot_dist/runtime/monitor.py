@@ -80,8 +80,16 @@ class Monitor:
         out.append(("perf/env_steps", float(self.env_steps), now))
         out.append(("perf/episodes", float(self.episodes), now))
         if self.worker_perf:
-            for k in ("inference_frac", "env_frac", "teacher_frac", "transport_frac", "transport_bytes_per_s",
-                      "transport_bytes_per_step", "weights_received", "env_errors"):
+            for k in (
+                "inference_frac",
+                "env_frac",
+                "teacher_frac",
+                "transport_frac",
+                "transport_bytes_per_s",
+                "transport_bytes_per_step",
+                "weights_received",
+                "env_errors",
+            ):
                 vals = [p[k] for p in self.worker_perf.values() if k in p]
                 if vals:  # shares and per-step figures are a mean over workers, rates and counts a sum
                     mean = "frac" in k or k.endswith("per_step")
@@ -97,10 +105,18 @@ class Monitor:
     def last_el_cr(self) -> tuple[float, float] | None:
         if not self.recent:
             return None
-        return (statistics.fmean(e.length for e in self.recent), statistics.fmean(e.cumulative_reward for e in self.recent))
+        return (
+            statistics.fmean(e.length for e in self.recent),
+            statistics.fmean(e.cumulative_reward for e in self.recent),
+        )
 
     def summary(self) -> dict[str, float]:
         el_cr = self.last_el_cr()
-        return {"env_steps": self.env_steps, "episodes": self.episodes, "steps_per_s": self.steps_per_s,
-                "recent_el": el_cr[0] if el_cr else float("nan"), "recent_cr": el_cr[1] if el_cr else float("nan"),
-                "learner_versions": {r: int(m.get("version", 0)) for r, m in self.learner.items()}}
+        return {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "steps_per_s": self.steps_per_s,
+            "recent_el": el_cr[0] if el_cr else float("nan"),
+            "recent_cr": el_cr[1] if el_cr else float("nan"),
+            "learner_versions": {r: int(m.get("version", 0)) for r, m in self.learner.items()},
+        }

@@ -27,8 +27,8 @@ import torch
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec, load_map
-from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
+from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.fragment import SHARED, TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv, train_map_pool
 from csaot_dist.runtime.stats import EpisodeStat
@@ -131,14 +131,17 @@ class Sampler:
         """Raise ValueError unless ``tensors`` have exactly this role's names, shapes and dtypes."""
         if role not in self.versions:
             raise KeyError(f"weights for unknown role {role!r}; this worker runs {self.roles}")
-        mine = self._shapes.setdefault(role, {k: (tuple(t.shape), t.dtype)
-                                              for k, t in self.policy.role_weights(role).items()})
+        mine = self._shapes.setdefault(
+            role, {k: (tuple(t.shape), t.dtype) for k, t in self.policy.role_weights(role).items()}
+        )
         theirs = {k: (tuple(t.shape), t.dtype) for k, t in tensors.items()}
         if theirs != mine:
             missing, extra = sorted(set(mine) - set(theirs)), sorted(set(theirs) - set(mine))
             wrong = sorted(k for k in set(mine) & set(theirs) if mine[k] != theirs[k])
-            raise ValueError(f"weights for {role!r} do not fit: missing {missing[:3]}, unexpected {extra[:3]}, "
-                             f"wrong shape/dtype {wrong[:3]}")
+            raise ValueError(
+                f"weights for {role!r} do not fit: missing {missing[:3]}, unexpected {extra[:3]}, "
+                f"wrong shape/dtype {wrong[:3]}"
+            )
 
     def set_weights(self, role: str, version: int, tensors: dict[str, torch.Tensor], epsilon: float) -> None:
         """Queue weights (from any thread); applied before the next step. Older never replace newer."""
@@ -172,9 +175,15 @@ class Sampler:
         """One batched forward pass: sets ``pending_out`` of each slot in ``slots``."""
         t = time.perf_counter()
         with torch.no_grad():
-            outs = self.policy.act_batch([s.obs for s in slots], [s.state for s in slots], [s.start for s in slots],
-                                         deterministic=False, epsilon=self.epsilon, rng=self.rng,
-                                         privileged=[s.privileged for s in slots])
+            outs = self.policy.act_batch(
+                [s.obs for s in slots],
+                [s.state for s in slots],
+                [s.start for s in slots],
+                deterministic=False,
+                epsilon=self.epsilon,
+                rng=self.rng,
+                privileged=[s.privileged for s in slots],
+            )
         for slot, out in zip(slots, outs, strict=True):
             slot.pending_out = out
         self.timings["inference_s"] += time.perf_counter() - t
@@ -212,9 +221,16 @@ class Sampler:
                 source = str(slot.map_source)
                 if source not in self._corner_grids:
                     self._corner_grids[source] = CornerFollower.for_map(
-                        spec, env.control_period, teacher.distance, camera_fov=env.camera_fov, max_speed=env.max_speed,
-                        movers=teacher.movers, smooth_weight=teacher.smooth, accel_smooth_weight=teacher.accel_smooth,
-                        **({} if teacher.clearance is None else {"clearance": teacher.clearance}))
+                        spec,
+                        env.control_period,
+                        teacher.distance,
+                        camera_fov=env.camera_fov,
+                        max_speed=env.max_speed,
+                        movers=teacher.movers,
+                        smooth_weight=teacher.smooth,
+                        accel_smooth_weight=teacher.accel_smooth,
+                        **({} if teacher.clearance is None else {"clearance": teacher.clearance}),
+                    )
                 made = copy.copy(self._corner_grids[source])
                 made.reset()
             else:
@@ -259,8 +275,9 @@ class Sampler:
             self._observe(slot, *slot.adapter.reset(seed))
         except Exception:  # a broken env: rebuild it once; a second failure is a real error
             self.env_errors += 1
-            log.exception("env reset failed on map %s (error %d); rebuilding the env", slot.adapter.map_name,
-                          self.env_errors)
+            log.exception(
+                "env reset failed on map %s (error %d); rebuilding the env", slot.adapter.map_name, self.env_errors
+            )
             slot.adapter.close()
             slot.adapter = MethodEnv(self.cfg, self._spec(slot.map_source))
             self._observe(slot, *slot.adapter.reset(seed + 1))
@@ -278,14 +295,20 @@ class Sampler:
             return False
         beta = t.drive
         if t.drive_decay_steps:
-            steps = max(self.versions.get("navigation", 0), 0) * self.cfg.ppo.batch_fragments * self.cfg.runtime.fragment_length
+            steps = (
+                max(self.versions.get("navigation", 0), 0)
+                * self.cfg.ppo.batch_fragments
+                * self.cfg.runtime.fragment_length
+            )
             beta *= max(0.0, 1.0 - steps / t.drive_decay_steps)
         return bool(self._drive_rng.random() < beta)
 
     def _new_buffers(self, slot: _Slot) -> None:
         zero = self.policy.initial_state()
-        slot.buf = {r: {k: [] for k in ("extra", "action", "logprob", "logprob_pi", "value", "reward", "policy_version")}
-                    for r in self.roles}
+        slot.buf = {
+            r: {k: [] for k in ("extra", "action", "logprob", "logprob_pi", "value", "reward", "policy_version")}
+            for r in self.roles
+        }
         slot.obs_buf = {k: [] for k in SHARED}
         for r in self.roles:
             h, c = zero[r] if slot.start else slot.state[r]
@@ -297,9 +320,14 @@ class Sampler:
         ob = slot.obs_buf
         n = len(ob["truth"])
         shared = {
-            "frame": (np.zeros((n, 0, 0, 3), np.uint8) if self.ship_features
-                      else np.stack(ob["frame"]).astype(np.uint8, copy=False)),
-            "features": (np.asarray(ob["features"], np.float32) if self.ship_features else np.zeros((n, 0), np.float32)),
+            "frame": (
+                np.zeros((n, 0, 0, 3), np.uint8)
+                if self.ship_features
+                else np.stack(ob["frame"]).astype(np.uint8, copy=False)
+            ),
+            "features": (
+                np.asarray(ob["features"], np.float32) if self.ship_features else np.zeros((n, 0), np.float32)
+            ),
             "vec": np.asarray(ob["vec"], np.float32),
             "truth": np.asarray(ob["truth"], np.float32).reshape(-1, TRUTH_DIM),
             "privileged": np.asarray(ob["privileged"], np.float32).reshape(-1, PRIVILEGED_DIM),
@@ -314,18 +342,24 @@ class Sampler:
         frags = []
         for r in self.roles:
             b = slot.buf[r]
-            frags.append(Fragment(
-                role=r, worker_id=self.worker_id, seq=self.seq[r], **shared,
-                extra=np.asarray(b["extra"], np.float32).reshape(len(b["extra"]), -1),
-                action=np.asarray(b["action"], np.float32),
-                logprob=np.asarray(b["logprob"], np.float32),
-                logprob_pi=np.asarray(b["logprob_pi"], np.float32),
-                value=np.asarray(b["value"], np.float32),
-                reward=np.asarray(b["reward"], np.float32),
-                h0=slot.h0[r], c0=slot.c0[r],
-                bootstrap_value=np.asarray([bootstrap[r]], np.float32),
-                policy_version=np.asarray(b["policy_version"], np.int64),
-            ))
+            frags.append(
+                Fragment(
+                    role=r,
+                    worker_id=self.worker_id,
+                    seq=self.seq[r],
+                    **shared,
+                    extra=np.asarray(b["extra"], np.float32).reshape(len(b["extra"]), -1),
+                    action=np.asarray(b["action"], np.float32),
+                    logprob=np.asarray(b["logprob"], np.float32),
+                    logprob_pi=np.asarray(b["logprob_pi"], np.float32),
+                    value=np.asarray(b["value"], np.float32),
+                    reward=np.asarray(b["reward"], np.float32),
+                    h0=slot.h0[r],
+                    c0=slot.c0[r],
+                    bootstrap_value=np.asarray([bootstrap[r]], np.float32),
+                    policy_version=np.asarray(b["policy_version"], np.int64),
+                )
+            )
             self.seq[r] += 1
         return frags
 
@@ -373,8 +407,11 @@ class Sampler:
             next_obs, rewards, term, trunc, info = slot.adapter.step(actions)
         except Exception:  # a broken env costs its partial fragment, never the worker
             self.env_errors += 1
-            log.exception("env step failed on map %s (error %d); resetting it and dropping the partial "
-                          "fragment", slot.adapter.map_name, self.env_errors)
+            log.exception(
+                "env step failed on map %s (error %d); resetting it and dropping the partial fragment",
+                slot.adapter.map_name,
+                self.env_errors,
+            )
             self.timings["env_s"] += time.perf_counter() - t
             self._reset_slot(slot)
             self._new_buffers(slot)
@@ -383,11 +420,21 @@ class Sampler:
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
         ob = slot.obs_buf
-        ob["features" if self.ship_features else "frame"].append(out.features if self.ship_features else slot.obs["frame"])
-        for k, v in (("vec", obs_vector(slot.obs)), ("truth", truth_vector(slot.info)), ("privileged", slot.privileged),
-                     ("done", done), ("terminated", term), ("start", slot.start), ("episode_id", slot.episode_id),
-                     ("teacher", slot.teacher_action), ("teacher_drove", slot.teacher_drives),
-                     ("teacher_labelled", slot.teacher_labelled)):
+        ob["features" if self.ship_features else "frame"].append(
+            out.features if self.ship_features else slot.obs["frame"]
+        )
+        for k, v in (
+            ("vec", obs_vector(slot.obs)),
+            ("truth", truth_vector(slot.info)),
+            ("privileged", slot.privileged),
+            ("done", done),
+            ("terminated", term),
+            ("start", slot.start),
+            ("episode_id", slot.episode_id),
+            ("teacher", slot.teacher_action),
+            ("teacher_drove", slot.teacher_drives),
+            ("teacher_labelled", slot.teacher_labelled),
+        ):
             ob[k].append(v)
         for r in self.roles:
             b = slot.buf[r]
@@ -404,10 +451,17 @@ class Sampler:
         slot.n += 1
         if done:
             if not slot.teacher_drives:  # the teacher's episodes are no measure of the student (nor counted)
-                episodes.append(EpisodeStat(
-                    map=slot.adapter.map_name, length=slot.ep_len, cumulative_reward=slot.ep_return,
-                    terminated=term, collision=bool(info.get("collision", False)), worker_id=self.worker_id,
-                    role_returns=dict(slot.role_returns)))
+                episodes.append(
+                    EpisodeStat(
+                        map=slot.adapter.map_name,
+                        length=slot.ep_len,
+                        cumulative_reward=slot.ep_return,
+                        terminated=term,
+                        collision=bool(info.get("collision", False)),
+                        worker_id=self.worker_id,
+                        role_returns=dict(slot.role_returns),
+                    )
+                )
             slot.episode_id += 1
             self._reset_slot(slot)
         else:

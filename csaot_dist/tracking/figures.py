@@ -26,7 +26,7 @@ def learning_curves(history: Mapping[str, Sequence[tuple[int, float, float]]], t
             continue
         a = np.asarray(rows, dtype=float)
         w = max(1, len(a) // 20)
-        steps = a[w - 1:, 0] if len(a) >= w else a[:, 0]
+        steps = a[w - 1 :, 0] if len(a) >= w else a[:, 0]
         ax_el.plot(steps, _smooth(a[:, 1], w), label=name)
         ax_cr.plot(steps, _smooth(a[:, 2], w), label=name)
     ax_el.set(xlabel="env steps", ylabel="episode length", title="Episode length (EL)")

@@ -41,8 +41,9 @@ def resolve_uri(uri: str | None) -> str:
 
 def git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).resolve().parent
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None if out.returncode == 0 else None
@@ -51,9 +52,17 @@ def git_commit() -> str | None:
 class Tracker:
     """One MLflow run: params, tags, buffered metrics, artifacts."""
 
-    def __init__(self, uri: str | None, experiment: str, *, run_id: str | None = None,
-                 run_name: str | None = None, tags: dict[str, str] | None = None,
-                 parent_run_id: str | None = None, fallback_dir: str | Path = ".") -> None:
+    def __init__(
+        self,
+        uri: str | None,
+        experiment: str,
+        *,
+        run_id: str | None = None,
+        run_name: str | None = None,
+        tags: dict[str, str] | None = None,
+        parent_run_id: str | None = None,
+        fallback_dir: str | Path = ".",
+    ) -> None:
         self.uri = resolve_uri(uri)
         self.client = MlflowClient(tracking_uri=self.uri)
         try:
@@ -87,7 +96,7 @@ class Tracker:
         existing = self.client.get_run(self.run_id).data.params
         batch = [Param(k, str(v)[:MAX_PARAM_LEN]) for k, v in params.items() if k not in existing]
         for i in range(0, len(batch), 100):  # MLflow caps params per batch at 100
-            self.client.log_batch(self.run_id, params=batch[i:i + 100])
+            self.client.log_batch(self.run_id, params=batch[i : i + 100])
 
     def set_tags(self, tags: dict[str, str]) -> None:
         self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
@@ -95,8 +104,9 @@ class Tracker:
     def start_system_metrics(self, interval_s: float = 10.0) -> None:
         from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 
-        self._sysmon = SystemMetricsMonitor(self.run_id, sampling_interval=interval_s, tracking_uri=self.uri,
-                                            resume_logging=True)
+        self._sysmon = SystemMetricsMonitor(
+            self.run_id, sampling_interval=interval_s, tracking_uri=self.uri, resume_logging=True
+        )
         self._sysmon.start()
 
     # ---------------------------------------------------------------------------------- metrics
@@ -125,7 +135,7 @@ class Tracker:
         sent = 0
         try:
             for i in range(0, len(batch), 1000):  # MLflow caps metrics per batch at 1000
-                chunk = batch[i:i + 1000]
+                chunk = batch[i : i + 1000]
                 try:
                     self.client.log_batch(self.run_id, metrics=chunk)
                 except MlflowException as e:
@@ -139,10 +149,16 @@ class Tracker:
             self._retry = batch[sent:][-MAX_BUFFER:]
             with self.fallback_path.open("a") as f:  # each point once: only those not written before
                 for m in fresh:
-                    f.write(json.dumps({"key": m.key, "value": m.value, "timestamp": m.timestamp, "step": m.step}) + "\n")
+                    f.write(
+                        json.dumps({"key": m.key, "value": m.value, "timestamp": m.timestamp, "step": m.step}) + "\n"
+                    )
             if not self._warned:
-                log.warning("MLflow store %s unreachable (%s); buffering metrics and writing them to %s",
-                            self.uri, e, self.fallback_path)
+                log.warning(
+                    "MLflow store %s unreachable (%s); buffering metrics and writing them to %s",
+                    self.uri,
+                    e,
+                    self.fallback_path,
+                )
                 self._warned = True
             return False
 

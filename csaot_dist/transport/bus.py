@@ -48,8 +48,18 @@ from csaot_dist.config import TransportConfig
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 
 __all__ = [
-    "Bus", "BusStats", "HandlerError", "Publisher", "Subscription", "TransportError",
-    "traj_key", "obs_key", "OBS_ALL", "weights_key", "stats_key", "STATS_ALL",
+    "Bus",
+    "BusStats",
+    "HandlerError",
+    "Publisher",
+    "Subscription",
+    "TransportError",
+    "traj_key",
+    "obs_key",
+    "OBS_ALL",
+    "weights_key",
+    "stats_key",
+    "STATS_ALL",
 ]
 
 log = logging.getLogger(__name__)
@@ -102,8 +112,10 @@ STATS_ALL = "stats/**"
 
 def _check_part(part: str, what: str) -> str:
     if not isinstance(part, str) or not _PART.fullmatch(part):
-        raise ValueError(f"invalid {what} {part!r}: must be non-empty and use only letters, digits and "
-                         "_ . : + = , - (no '*', '$', '/', '#', '?', '@' or spaces)")
+        raise ValueError(
+            f"invalid {what} {part!r}: must be non-empty and use only letters, digits and "
+            "_ . : + = , - (no '*', '$', '/', '#', '?', '@' or spaces)"
+        )
     return part
 
 
@@ -152,8 +164,14 @@ class _Counters:
 
     def snapshot(self) -> BusStats:
         with self.lock:
-            return BusStats(self.bytes_sent, self.bytes_received, self.messages_sent, self.messages_received,
-                            dict(self.rejected), dict(self.handler_errors))
+            return BusStats(
+                self.bytes_sent,
+                self.bytes_received,
+                self.messages_sent,
+                self.messages_received,
+                dict(self.rejected),
+                dict(self.handler_errors),
+            )
 
 
 def _every_power_of_ten(n: int) -> bool:
@@ -177,8 +195,10 @@ class Publisher:
         """Send an already encoded payload (e.g. weights encoded once for publisher and queryable)."""
         limit = self._bus.cfg.max_payload_bytes
         if len(payload) > limit:
-            raise ValueError(f"message of {len(payload)} bytes on {self.key!r} exceeds "
-                             f"transport.max_payload_bytes={limit}; receivers would reject it")
+            raise ValueError(
+                f"message of {len(payload)} bytes on {self.key!r} exceeds "
+                f"transport.max_payload_bytes={limit}; receivers would reject it"
+            )
         self._bus._check_usable()
         self._zpub.put(payload)
         self._bus._counters.sent(len(payload))
@@ -216,8 +236,9 @@ class Subscription:
     def check(self) -> None:
         """Raise HandlerError if the handler has raised since the subscription was declared."""
         if self.errors:
-            raise HandlerError(f"{len(self.errors)} handler error(s) on {self.key!r}; first: {self.errors[0]!r}") \
-                from self.errors[0]
+            raise HandlerError(
+                f"{len(self.errors)} handler error(s) on {self.key!r}; first: {self.errors[0]!r}"
+            ) from self.errors[0]
 
     def close(self) -> None:
         if self._zobj is not None:
@@ -228,8 +249,15 @@ class Subscription:
 class Bus:
     """A zenoh session scoped to one run: publish/subscribe, query, liveliness. See the module doc."""
 
-    def __init__(self, run_id: str, cfg: TransportConfig, *, role: Literal["hub", "member"],
-                 listen: list[str] | None = None, connect: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        run_id: str,
+        cfg: TransportConfig,
+        *,
+        role: Literal["hub", "member"],
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+    ) -> None:
         if role not in ("hub", "member"):
             raise ValueError(f"Bus role must be 'hub' or 'member', got {role!r}")
         self.run_id = _check_part(run_id, "run id")
@@ -282,13 +310,20 @@ class Bus:
             if forced or conf.get_json(key) == default.get_json(key):
                 self._insert(conf, key, value)
             elif set_in_cfg.get(key) in self.cfg.model_fields_set:
-                log.warning("transport.%s=%s is ignored: %s sets %s=%s", set_in_cfg[key], value,
-                            self.cfg.zenoh_config, key, conf.get_json(key))
+                log.warning(
+                    "transport.%s=%s is ignored: %s sets %s=%s",
+                    set_in_cfg[key],
+                    value,
+                    self.cfg.zenoh_config,
+                    key,
+                    conf.get_json(key),
+                )
         if hub:
             self._insert(conf, "listen/endpoints", [_resolve_port0(e) for e in _endpoints(conf, "listen")])
         elif not _endpoints(conf, "connect"):
-            raise TransportError("a bus member needs the hub's endpoints: pass connect=hub.endpoints "
-                                 "or set transport.connect")
+            raise TransportError(
+                "a bus member needs the hub's endpoints: pass connect=hub.endpoints or set transport.connect"
+            )
         return conf
 
     @staticmethod
@@ -309,9 +344,11 @@ class Bus:
             text = str(e)
             if self.role == "hub" and "Address already in use" in text:
                 busy = [ep for ep in self.endpoints if ep.split("?")[0].split("#")[0] in text] or self.endpoints
-                raise TransportError(f"cannot listen on {', '.join(busy)}: address already in use "
-                                     "(another process holds it; choose another port in transport.listen, "
-                                     "or port 0 for a free one)") from e
+                raise TransportError(
+                    f"cannot listen on {', '.join(busy)}: address already in use "
+                    "(another process holds it; choose another port in transport.listen, "
+                    "or port 0 for a free one)"
+                ) from e
             what = f"listen on {self.endpoints}" if self.role == "hub" else f"connect to the hub at {self.endpoints}"
             raise TransportError(f"zenoh cannot {what}: {text}") from e
 
@@ -319,8 +356,10 @@ class Bus:
         if self._closed:
             raise TransportError(f"bus of run {self.run_id!r} is closed")
         if os.getpid() != self._pid:
-            raise TransportError("this Bus was opened in another process (forked?); zenoh sessions do not "
-                                 "survive a fork: open a new Bus in this process")
+            raise TransportError(
+                "this Bus was opened in another process (forked?); zenoh sessions do not "
+                "survive a fork: open a new Bus in this process"
+            )
 
     def _full(self, key: str) -> str:
         return f"{self.prefix}/{key}"
@@ -338,8 +377,9 @@ class Bus:
     def publish(self, key: str, arrays: Mapping[str, np.ndarray], meta: Mapping[str, str]) -> int:
         return self.publisher(key).put(arrays, meta)
 
-    def subscribe(self, key: str, handler: Callable[[Message], None],
-                  on_reject: Callable[[str, Exception], None] | None = None) -> Subscription:
+    def subscribe(
+        self, key: str, handler: Callable[[Message], None], on_reject: Callable[[str, Exception], None] | None = None
+    ) -> Subscription:
         """Call ``handler`` with every valid message on ``key`` (wildcards * and ** allowed).
 
         ``on_reject(full_key, error)`` hears about every rejected payload (after it is counted)."""
@@ -372,8 +412,9 @@ class Bus:
         self._subs.append(sub)
         return sub
 
-    def _rejected(self, sub: Subscription, full_key: str, err: CodecError,
-                  on_reject: Callable[[str, Exception], None] | None) -> None:
+    def _rejected(
+        self, sub: Subscription, full_key: str, err: CodecError, on_reject: Callable[[str, Exception], None] | None
+    ) -> None:
         with self._counters.lock:
             self._counters.rejected[sub.key] += 1
             n = self._counters.rejected[sub.key]
@@ -394,8 +435,7 @@ class Bus:
         log.error("handler for %s raised", full_key, exc_info=err)
 
     # ------------------------------------------------------------------------------- query
-    def queryable(self, key: str,
-                  provider: Callable[[], Encodable | bytes | None]) -> Subscription:
+    def queryable(self, key: str, provider: Callable[[], Encodable | bytes | None]) -> Subscription:
         """Answer ``get(key)`` with ``provider()``: (arrays, meta), pre-encoded bytes, or None (nothing yet)."""
         self._check_usable()
         _check_key(key)
@@ -535,8 +575,10 @@ class Bus:
         self.close()
 
     def __reduce__(self) -> Any:
-        raise TypeError("a Bus holds a zenoh session and cannot be pickled or sent to another process; "
-                        "pass run_id, the TransportConfig and hub.endpoints instead and open a Bus there")
+        raise TypeError(
+            "a Bus holds a zenoh session and cannot be pickled or sent to another process; "
+            "pass run_id, the TransportConfig and hub.endpoints instead and open a Bus there"
+        )
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"

@@ -29,17 +29,37 @@ import safetensors.numpy
 from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError
 
 __all__ = [
-    "SCHEMA_VERSION", "CodecError", "SchemaMismatch", "Message", "Weights", "Stats", "encode", "decode",
-    "weights_message", "parse_weights", "stats_message", "parse_stats", "fragment_message", "parse_fragment",
+    "SCHEMA_VERSION",
+    "CodecError",
+    "SchemaMismatch",
+    "Message",
+    "Weights",
+    "Stats",
+    "encode",
+    "decode",
+    "weights_message",
+    "parse_weights",
+    "stats_message",
+    "parse_stats",
+    "fragment_message",
+    "parse_fragment",
 ]
 
 # safetensors dtype codes that numpy holds natively. bfloat16/float8 have no numpy dtype and numpy
 # object arrays cannot be in safetensors at all, so anything outside this table is rejected.
 _DTYPES: dict[str, np.dtype] = {
-    "BOOL": np.dtype(np.bool_), "U8": np.dtype(np.uint8), "I8": np.dtype(np.int8),
-    "U16": np.dtype(np.uint16), "I16": np.dtype(np.int16), "U32": np.dtype(np.uint32),
-    "I32": np.dtype(np.int32), "U64": np.dtype(np.uint64), "I64": np.dtype(np.int64),
-    "F16": np.dtype(np.float16), "F32": np.dtype(np.float32), "F64": np.dtype(np.float64),
+    "BOOL": np.dtype(np.bool_),
+    "U8": np.dtype(np.uint8),
+    "I8": np.dtype(np.int8),
+    "U16": np.dtype(np.uint16),
+    "I16": np.dtype(np.int16),
+    "U32": np.dtype(np.uint32),
+    "I32": np.dtype(np.int32),
+    "U64": np.dtype(np.uint64),
+    "I64": np.dtype(np.int64),
+    "F16": np.dtype(np.float16),
+    "F32": np.dtype(np.float32),
+    "F64": np.dtype(np.float64),
 }
 _NUMPY_OK = frozenset(_DTYPES.values())
 # The JSON header of our largest message (a few hundred weight tensors) is tens of KB; a cap keeps
@@ -136,7 +156,7 @@ def _check_header(payload: bytes) -> dict[str, str]:
     if hlen > MAX_HEADER_BYTES:
         raise CodecError(f"safetensors header of {hlen} bytes exceeds {MAX_HEADER_BYTES}")
     try:
-        header = json.loads(payload[8:8 + hlen].decode("utf-8"), object_pairs_hook=_reject_duplicates)
+        header = json.loads(payload[8 : 8 + hlen].decode("utf-8"), object_pairs_hook=_reject_duplicates)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise CodecError(f"safetensors header is not valid JSON: {e}") from e
     if not isinstance(header, dict):
@@ -159,8 +179,12 @@ def _check_header(payload: bytes) -> dict[str, str]:
             raise CodecError(f"array {name!r}: dtype {dtype!r} not allowed (allowed: {sorted(_DTYPES)})")
         if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
             raise CodecError(f"array {name!r}: shape must be a list of non-negative ints, got {shape!r}")
-        if not (isinstance(offsets, list) and len(offsets) == 2 and all(type(o) is int for o in offsets)
-                and 0 <= offsets[0] <= offsets[1] <= data_len):
+        if not (
+            isinstance(offsets, list)
+            and len(offsets) == 2
+            and all(type(o) is int for o in offsets)
+            and 0 <= offsets[0] <= offsets[1] <= data_len
+        ):
             raise CodecError(f"array {name!r}: data_offsets {offsets!r} outside the {data_len}-byte data section")
         if offsets[1] - offsets[0] != math.prod(shape) * _DTYPES[dtype].itemsize:
             raise CodecError(f"array {name!r}: {offsets[1] - offsets[0]} bytes do not hold {dtype}{shape}")
@@ -185,8 +209,9 @@ class Weights:
     tensors: dict[str, np.ndarray]
 
 
-def weights_message(role: str, version: int, epsilon: float,
-                    tensors: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+def weights_message(
+    role: str, version: int, epsilon: float, tensors: Mapping[str, np.ndarray]
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Arrays + meta of a role's weights; floating tensors are sent as float32."""
     arrays = {}
     for name, t in tensors.items():
@@ -194,8 +219,13 @@ def weights_message(role: str, version: int, epsilon: float,
         if t.dtype.kind != "f":
             raise TypeError(f"weights tensor {name!r} has dtype {t.dtype}; only floating tensors are sent")
         arrays[name] = t.astype(np.float32, copy=False)
-    meta = {"schema": SCHEMA_VERSION, "kind": "weights", "role": role, "version": str(int(version)),
-            "epsilon": repr(float(epsilon))}
+    meta = {
+        "schema": SCHEMA_VERSION,
+        "kind": "weights",
+        "role": role,
+        "version": str(int(version)),
+        "epsilon": repr(float(epsilon)),
+    }
     return arrays, meta
 
 
@@ -227,8 +257,9 @@ class Stats:
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def stats_message(source: str, values: Mapping[str, Any],
-                  arrays: Mapping[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+def stats_message(
+    source: str, values: Mapping[str, Any], arrays: Mapping[str, np.ndarray] | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     bad = {k: type(v).__name__ for k, v in values.items() if not isinstance(v, _JSON_SCALARS)}
     if bad:
         raise TypeError(f"stats values must be JSON scalars, got {bad}")

@@ -15,8 +15,18 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 
-from csaot_dist.config import (Config, ConfigError, EpisodeRandomization, _Section, apply_overrides, config_from_dict,
-                               load_config, read_yaml_mapping, set_dotted, validate_model)
+from csaot_dist.config import (
+    Config,
+    ConfigError,
+    EpisodeRandomization,
+    _Section,
+    apply_overrides,
+    config_from_dict,
+    load_config,
+    read_yaml_mapping,
+    set_dotted,
+    validate_model,
+)
 
 # Keys a trial's values must not touch: the tune job sets them (one process per trial, one budget for
 # all, the job's MLflow store), and a sampled one would silently break the comparison.
@@ -31,7 +41,7 @@ class _Range(_Section):
     high: float
 
     @model_validator(mode="after")
-    def _ordered(self) -> "_Range":
+    def _ordered(self) -> _Range:
         if not self.low < self.high:
             raise ValueError(f"low ({self.low}) must be < high ({self.high})")
         return self
@@ -64,7 +74,7 @@ class RandInt(_Section):
     high: int = Field(description="Inclusive (unlike tune.randint, whose upper bound is exclusive).")
 
     @model_validator(mode="after")
-    def _ordered(self) -> "RandInt":
+    def _ordered(self) -> RandInt:
         if not self.low <= self.high:
             raise ValueError(f"low ({self.low}) must be <= high ({self.high})")
         return self
@@ -87,29 +97,40 @@ class AshaSettings(_Section):
     reduction_factor: float = Field(3.0, gt=1, description="Keep the top 1/reduction_factor at each rung.")
 
     @model_validator(mode="after")
-    def _grace_within_budget(self) -> "AshaSettings":
+    def _grace_within_budget(self) -> AshaSettings:
         if self.grace_period_steps > self.max_env_steps:
-            raise ValueError(f"grace_period_steps ({self.grace_period_steps}) must be <= max_env_steps "
-                             f"({self.max_env_steps})")
+            raise ValueError(
+                f"grace_period_steps ({self.grace_period_steps}) must be <= max_env_steps ({self.max_env_steps})"
+            )
         return self
 
 
 class ValidationSettings(_Section):
     maps: list[str] | None = Field(
-        None, min_length=1, description="Validation maps: names or map YAML paths (default: the base config's env.map).")
+        None, min_length=1, description="Validation maps: names or map YAML paths (default: the base config's env.map)."
+    )
     episodes: int = Field(5, ge=1, description="Deterministic episodes per validation map at every report.")
     seed: int = Field(
-        0, ge=0, description="Seed of the validation episodes (tune.validation.validation_seed: a seed space no "
-        "training reset and no test episode uses).")
+        0,
+        ge=0,
+        description="Seed of the validation episodes (tune.validation.validation_seed: a seed space no "
+        "training reset and no test episode uses).",
+    )
     randomize: EpisodeRandomization = Field(
         default_factory=EpisodeRandomization.evaluation,
-        description="Per-episode variation, as in test episodes (default: csaot eval's setting).")
+        description="Per-episode variation, as in test episodes (default: csaot eval's setting).",
+    )
 
 
 class TuneTracking(_Section):
-    uri: str | None = Field(None, description="MLflow tracking URI; default MLFLOW_TRACKING_URI or sqlite:///mlflow.db.")
-    experiment: str = Field("tune", description="MLflow experiment of the tune job and its trials (not a results "
-                            "experiment: every run carries tune.split=validation).")
+    uri: str | None = Field(
+        None, description="MLflow tracking URI; default MLFLOW_TRACKING_URI or sqlite:///mlflow.db."
+    )
+    experiment: str = Field(
+        "tune",
+        description="MLflow experiment of the tune job and its trials (not a results "
+        "experiment: every run carries tune.split=validation).",
+    )
     run_name: str | None = Field(None, description="Name of the parent run (default: tune-<base config stem>).")
 
 
@@ -121,13 +142,16 @@ class TuneConfig(_Section):
     num_samples: int = Field(8, ge=1, description="Trials sampled from the space.")
     report_every_steps: int = Field(ge=1, description="Env steps between validation reports of a trial.")
     metric: Literal["val_el", "val_cr", "val_success"] = Field(
-        "val_el", description="Maximised: validation mean episode length (val_el), cumulative reward (val_cr) or "
-        "share of full-length episodes (val_success), over all validation maps and episodes.")
+        "val_el",
+        description="Maximised: validation mean episode length (val_el), cumulative reward (val_cr) or "
+        "share of full-length episodes (val_success), over all validation maps and episodes.",
+    )
     validation: ValidationSettings = Field(default_factory=ValidationSettings)
     seed: int = Field(0, ge=0, description="Seed of the search (the same seed samples the same trials).")
     cpus_per_trial: float = Field(1.0, gt=0, description="Ray CPUs per trial (a trial is one serial-mode process).")
-    max_concurrent_trials: int | None = Field(None, ge=1, description="At most this many trials at once (None: as "
-                                              "many as the CPUs allow).")
+    max_concurrent_trials: int | None = Field(
+        None, ge=1, description="At most this many trials at once (None: as many as the CPUs allow)."
+    )
     num_cpus: int | None = Field(None, ge=1, description="CPUs of the local Ray instance (default: all cores).")
     storage_path: str | None = Field(None, description="Ray Tune's results folder (default: ./tune_results).")
     tracking: TuneTracking = Field(default_factory=TuneTracking)
@@ -141,18 +165,24 @@ class TuneConfig(_Section):
                 raise ValueError(f"{key!r}: a dotted config key like ppo.learning_rate")
             reserved = next((r for r in RESERVED_KEYS if key == r or key.startswith(r + ".")), None)
             if reserved:
-                raise ValueError(f"{key}: {reserved} is set by the tune job (serial trials, scheduler.max_env_steps, "
-                                 "the job's tracking store), not searched")
+                raise ValueError(
+                    f"{key}: {reserved} is set by the tune job (serial trials, scheduler.max_env_steps, "
+                    "the job's tracking store), not searched"
+                )
         return v
 
     @model_validator(mode="after")
-    def _reports_fit_the_budget(self) -> "TuneConfig":
+    def _reports_fit_the_budget(self) -> TuneConfig:
         if self.report_every_steps > self.scheduler.max_env_steps:
-            raise ValueError(f"report_every_steps ({self.report_every_steps}) must be <= scheduler.max_env_steps "
-                             f"({self.scheduler.max_env_steps})")
+            raise ValueError(
+                f"report_every_steps ({self.report_every_steps}) must be <= scheduler.max_env_steps "
+                f"({self.scheduler.max_env_steps})"
+            )
         if self.report_every_steps > self.scheduler.grace_period_steps:
-            raise ValueError(f"report_every_steps ({self.report_every_steps}) must be <= scheduler.grace_period_steps "
-                             f"({self.scheduler.grace_period_steps}): ASHA decides at reports")
+            raise ValueError(
+                f"report_every_steps ({self.report_every_steps}) must be <= scheduler.grace_period_steps "
+                f"({self.scheduler.grace_period_steps}): ASHA decides at reports"
+            )
         return self
 
     # ----------------------------------------------------------------------------- derived
@@ -178,8 +208,9 @@ class TuneConfig(_Section):
                 try:
                     with_values(data, {key: value}, f"space.{key}")
                 except ConfigError as e:
-                    raise ConfigError(f"space.{key}: value {value!r} does not fit the base config {self.base_path}:\n"
-                                      f"{e}") from None
+                    raise ConfigError(
+                        f"space.{key}: value {value!r} does not fit the base config {self.base_path}:\n{e}"
+                    ) from None
 
 
 # -------------------------------------------------------------------------------------- helpers

@@ -82,7 +82,7 @@ class TuneResult:
 def absolute_uri(uri: str) -> str:
     """A local store made absolute: trials run in other processes, each started in its own folder."""
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
-        return f"sqlite:///{Path(uri[len('sqlite:///'):]).expanduser().resolve()}"
+        return f"sqlite:///{Path(uri[len('sqlite:///') :]).expanduser().resolve()}"
     if "://" not in uri and not uri.startswith("file:"):  # a plain path: MLflow's file store
         return str(Path(uri).expanduser().resolve())
     return uri
@@ -119,8 +119,9 @@ def ray_space(tc: TuneConfig) -> dict[str, Any]:
 def trial_config(job: dict[str, Any], values: dict[str, Any], name: str) -> Config:
     """A trial's training config: the base, its values, one process, the job's budget and store."""
     data = with_values(job["base"], values, f"tune trial {name}").model_dump(mode="json")
-    data["runtime"].update(mode="serial", budget={"env_steps": job["max_env_steps"]},
-                           checkpoint_dir=job["checkpoint_dir"])
+    data["runtime"].update(
+        mode="serial", budget={"env_steps": job["max_env_steps"]}, checkpoint_dir=job["checkpoint_dir"]
+    )
     # No checkpoint artifacts: a trial's weights are not a result (retrain with best.yaml), and a
     # trial that the scheduler stops has little time left for uploads.
     data["tracking"].update(uri=job["uri"], experiment=job["experiment"], run_name=name, log_checkpoints=False)
@@ -146,8 +147,13 @@ def tune_trial(values: dict[str, Any], job: dict[str, Any]) -> None:
     trial_id = tune.get_context().get_trial_id()
     cfg = trial_config(job, values, f"trial-{trial_id}")
     val = job["validation"]
-    validator = Validator(cfg, [MapSpec.model_validate(s) for s in val["maps"]], val["episodes"], val["seed"],
-                          EpisodeRandomization.model_validate(val["randomize"]))
+    validator = Validator(
+        cfg,
+        [MapSpec.model_validate(s) for s in val["maps"]],
+        val["episodes"],
+        val["seed"],
+        EpisodeRandomization.model_validate(val["randomize"]),
+    )
     final: dict[str, Any] = {}
 
     def hook(point: TrainPoint) -> None:
@@ -164,11 +170,22 @@ def tune_trial(values: dict[str, Any], job: dict[str, Any]) -> None:
         except SystemExit:  # how Tune ends a trial's thread once its scheduler stops it
             raise StopTraining from None
 
-    tags = {"csaot.kind": "tune-trial", "tune.split": "validation", "tune.job": job["parent_run_id"],
-            "tune.trial_id": trial_id, "tune.overrides": " ".join(overrides_list(values))}
+    tags = {
+        "csaot.kind": "tune-trial",
+        "tune.split": "validation",
+        "tune.job": job["parent_run_id"],
+        "tune.trial_id": trial_id,
+        "tune.overrides": " ".join(overrides_list(values)),
+    }
     try:
-        train(cfg, show_progress=False, parent_run_id=job["parent_run_id"], tags=tags, hook=hook,
-              hook_every_steps=job["report_every_steps"])
+        train(
+            cfg,
+            show_progress=False,
+            parent_run_id=job["parent_run_id"],
+            tags=tags,
+            hook=hook,
+            hook_every_steps=job["report_every_steps"],
+        )
     finally:
         validator.close()
     if final:
@@ -179,8 +196,11 @@ def tune_trial(values: dict[str, Any], job: dict[str, Any]) -> None:
 def _summaries(grid: Any, tc: TuneConfig) -> list[TrialSummary]:
     out = []
     for r in grid:
-        metrics = {k: v for k, v in (r.metrics or {}).items()
-                   if k.startswith("val_") or k in (TIME_ATTR, "episodes", "run_id", "trial_id")}
+        metrics = {
+            k: v
+            for k, v in (r.metrics or {}).items()
+            if k.startswith("val_") or k in (TIME_ATTR, "episodes", "run_id", "trial_id")
+        }
         history: list[tuple[int, float]] = []
         df = r.metrics_dataframe
         if df is not None and tc.metric in df and TIME_ATTR in df:
@@ -195,9 +215,18 @@ def _summaries(grid: Any, tc: TuneConfig) -> list[TrialSummary]:
         else:
             outcome = "stopped"
         trial_id = str(metrics.get("trial_id") or Path(r.path).name)
-        out.append(TrialSummary(trial_id, {k: plain(r.config[k]) for k in tc.space}, metrics.get("run_id"), steps,
-                                {k: float(v) for k, v in metrics.items() if k.startswith("val_")}, history, outcome,
-                                None if r.error is None else f"{type(r.error).__name__}: {r.error}"))
+        out.append(
+            TrialSummary(
+                trial_id,
+                {k: plain(r.config[k]) for k in tc.space},
+                metrics.get("run_id"),
+                steps,
+                {k: float(v) for k, v in metrics.items() if k.startswith("val_")},
+                history,
+                outcome,
+                None if r.error is None else f"{type(r.error).__name__}: {r.error}",
+            )
+        )
     return sorted(out, key=lambda t: t.trial_id)
 
 
@@ -215,8 +244,10 @@ def _close_trial_runs(tracker: Tracker, trials: list[TrialSummary], parent_run_i
     """Tag each trial run with its outcome; a run whose process was ended mid clean-up (the scheduler
     stops a trial by ending its process) is closed here, so no trial run stays RUNNING."""
     client = tracker.client
-    by_trial = {r.data.tags.get("tune.trial_id"): r for r in client.search_runs(
-        [experiment_id], f"tags.`tune.job` = '{parent_run_id}'")}
+    by_trial = {
+        r.data.tags.get("tune.trial_id"): r
+        for r in client.search_runs([experiment_id], f"tags.`tune.job` = '{parent_run_id}'")
+    }
     for t in trials:
         run = by_trial.get(t.trial_id)
         if run is None:
@@ -232,21 +263,32 @@ def trials_table(trials: list[TrialSummary], tc: TuneConfig) -> tuple[list[str],
     header = ["trial", *tc.space, "env steps", tc.metric, "outcome", "MLflow run"]
     rows = []
     for t in trials:
-        rows.append([t.trial_id, *(yaml_scalar(t.values[k]) for k in tc.space), str(t.env_steps),
-                     f"{t.metric(tc.metric):.3f}", t.outcome, t.run_id or "-"])
+        rows.append(
+            [
+                t.trial_id,
+                *(yaml_scalar(t.values[k]) for k in tc.space),
+                str(t.env_steps),
+                f"{t.metric(tc.metric):.3f}",
+                t.outcome,
+                t.run_id or "-",
+            ]
+        )
     return header, rows
 
 
 def best_yaml_text(tc: TuneConfig, best: TrialSummary, cfg: Config, parent_run_id: str) -> str:
-    head = [f"# csaot tune: the best trial ({best.trial_id}, {tc.metric} {best.metric(tc.metric):.3f} on VALIDATION "
-            f"episodes at {best.env_steps} env steps) of tune run {parent_run_id}:",
-            f"# the base config {tc.base_path} with " + " ".join([*tc.overrides, *overrides_list(best.values)]) + ".",
-            "# Validation numbers choose a config and are never reported: train with this file, then report csaot eval."]
+    head = [
+        f"# csaot tune: the best trial ({best.trial_id}, {tc.metric} {best.metric(tc.metric):.3f} on VALIDATION "
+        f"episodes at {best.env_steps} env steps) of tune run {parent_run_id}:",
+        f"# the base config {tc.base_path} with " + " ".join([*tc.overrides, *overrides_list(best.values)]) + ".",
+        "# Validation numbers choose a config and are never reported: train with this file, then report csaot eval.",
+    ]
     return "\n".join(head) + "\n" + cfg.to_yaml()
 
 
-def run_tune(tc: TuneConfig, *, address: str | None = None, out: str | Path | None = None,
-             show_progress: bool = True) -> TuneResult:
+def run_tune(
+    tc: TuneConfig, *, address: str | None = None, out: str | Path | None = None, show_progress: bool = True
+) -> TuneResult:
     """Run the search (see the module doc); returns the trials, the best one and its config."""
     import ray
     from ray import tune
@@ -268,45 +310,87 @@ def run_tune(tc: TuneConfig, *, address: str | None = None, out: str | Path | No
     storage = Path(tc.storage_path or "tune_results").expanduser().resolve()
     out_path = Path(out) if out is not None else None
 
-    parent = Tracker(uri, tc.tracking.experiment, run_name=tc.tracking.run_name or f"tune-{tc.base_path.stem}",
-                     tags={"csaot.kind": "tune", "tune.split": "validation", "method": base.agents.method,
-                           "paper_faithful": str(base.agents.paper_faithful).lower(),
-                           "train_map": ",".join(base.runtime.train_maps or [base.env.map]),
-                           "tune.val_maps": ",".join(s.name for s in val_specs)})
+    parent = Tracker(
+        uri,
+        tc.tracking.experiment,
+        run_name=tc.tracking.run_name or f"tune-{tc.base_path.stem}",
+        tags={
+            "csaot.kind": "tune",
+            "tune.split": "validation",
+            "method": base.agents.method,
+            "paper_faithful": str(base.agents.paper_faithful).lower(),
+            "train_map": ",".join(base.runtime.train_maps or [base.env.map]),
+            "tune.val_maps": ",".join(s.name for s in val_specs),
+        },
+    )
     name = f"tune-{parent.run_id[:8]}"
     status = "FAILED"
     started_ray = False
     try:
-        parent.log_params({**flatten(tc.model_dump(mode="json")), "tune.base_config": str(tc.base_path),
-                           "tune.budget_env_steps": tc.budget_env_steps, "tune.scheduler": tc.scheduler.kind,
-                           "tune.val_maps": ",".join(s.name for s in val_specs),
-                           "tune.val_seed_space": f"validation_seed salt {VAL_SALT:#x}"})
+        parent.log_params(
+            {
+                **flatten(tc.model_dump(mode="json")),
+                "tune.base_config": str(tc.base_path),
+                "tune.budget_env_steps": tc.budget_env_steps,
+                "tune.scheduler": tc.scheduler.kind,
+                "tune.val_maps": ",".join(s.name for s in val_specs),
+                "tune.val_seed_space": f"validation_seed salt {VAL_SALT:#x}",
+            }
+        )
         parent.log_text(yaml.safe_dump(tc.model_dump(mode="json"), sort_keys=False), "tune.yaml")
         parent.log_text(base.to_yaml(), "base_config.yaml")
 
-        job = {"base": base.model_dump(mode="json"), "uri": uri, "experiment": tc.tracking.experiment,
-               "parent_run_id": parent.run_id, "cwd": str(Path.cwd()), "max_env_steps": tc.scheduler.max_env_steps,
-               "report_every_steps": tc.report_every_steps, "checkpoint_dir": str(storage / name / "checkpoints"),
-               "validation": {"maps": [s.model_dump(mode="json") for s in val_specs],
-                              "episodes": tc.validation.episodes, "seed": tc.validation.seed,
-                              "randomize": tc.validation.randomize.model_dump(mode="json")}}
+        job = {
+            "base": base.model_dump(mode="json"),
+            "uri": uri,
+            "experiment": tc.tracking.experiment,
+            "parent_run_id": parent.run_id,
+            "cwd": str(Path.cwd()),
+            "max_env_steps": tc.scheduler.max_env_steps,
+            "report_every_steps": tc.report_every_steps,
+            "checkpoint_dir": str(storage / name / "checkpoints"),
+            "validation": {
+                "maps": [s.model_dump(mode="json") for s in val_specs],
+                "episodes": tc.validation.episodes,
+                "seed": tc.validation.seed,
+                "randomize": tc.validation.randomize.model_dump(mode="json"),
+            },
+        }
         trainable = tune.with_resources(tune.with_parameters(tune_trial, job=job), {"cpu": tc.cpus_per_trial})
-        scheduler = ASHAScheduler(time_attr=TIME_ATTR, max_t=tc.scheduler.max_env_steps,
-                                  grace_period=tc.scheduler.grace_period_steps,
-                                  reduction_factor=tc.scheduler.reduction_factor)
+        scheduler = ASHAScheduler(
+            time_attr=TIME_ATTR,
+            max_t=tc.scheduler.max_env_steps,
+            grace_period=tc.scheduler.grace_period_steps,
+            reduction_factor=tc.scheduler.reduction_factor,
+        )
         search = BasicVariantGenerator(max_concurrent=tc.max_concurrent_trials or 0, random_state=tc.seed)
 
         started_ray = init_ray(address, num_cpus=tc.num_cpus or os.cpu_count() or 1)
-        with Progress(TextColumn("[bold]tune[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
-                      TimeElapsedColumn(), TextColumn("{task.fields[info]}"), disable=not show_progress) as bar:
+        with Progress(
+            TextColumn("[bold]tune[/]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("trials"),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[info]}"),
+            disable=not show_progress,
+        ) as bar:
             task = bar.add_task("tune", total=tc.num_samples, info="starting")
             tuner = tune.Tuner(
-                trainable, param_space=ray_space(tc),
-                tune_config=tune.TuneConfig(metric=tc.metric, mode="max", scheduler=scheduler, search_alg=search,
-                                            num_samples=tc.num_samples,
-                                            trial_dirname_creator=lambda trial: trial.trial_id),
-                run_config=tune.RunConfig(name=name, storage_path=str(storage), verbose=0,
-                                          callbacks=[TrialProgress(bar, task, tc.metric)]))
+                trainable,
+                param_space=ray_space(tc),
+                tune_config=tune.TuneConfig(
+                    metric=tc.metric,
+                    mode="max",
+                    scheduler=scheduler,
+                    search_alg=search,
+                    num_samples=tc.num_samples,
+                    trial_dirname_creator=lambda trial: trial.trial_id,
+                ),
+                run_config=tune.RunConfig(
+                    name=name, storage_path=str(storage), verbose=0, callbacks=[TrialProgress(bar, task, tc.metric)]
+                ),
+            )
             grid = tuner.fit()
 
         trials = _summaries(grid, tc)
@@ -322,19 +406,32 @@ def run_tune(tc: TuneConfig, *, address: str | None = None, out: str | Path | No
         best = best_trial(trials, tc.metric)
         if best is None:
             first = next((t.error for t in trials if t.error), "no trial reported a validation result")
-            raise TuneError(f"no trial of tune run {parent.run_id} reported a validation result; the first error: "
-                            f"{first} (Ray Tune's logs: {storage / name})")
+            raise TuneError(
+                f"no trial of tune run {parent.run_id} reported a validation result; the first error: "
+                f"{first} (Ray Tune's logs: {storage / name})"
+            )
         best_overrides = [*tc.overrides, *overrides_list(best.values)]  # on top of the base config file
         best_cfg = with_values(base.model_dump(mode="json"), best.values, "best trial")
         text = best_yaml_text(tc, best, best_cfg, parent.run_id)
         result = TuneResult(parent.run_id, tc.metric, trials, best, best_overrides, best_cfg, text, storage / name)
         parent.log_metrics({f"tune/best_{tc.metric}": best.metric(tc.metric)}, step=best.env_steps)
-        parent.set_tags({"tune.best_trial": best.trial_id, "tune.best_run_id": best.run_id or "",
-                         "tune.best_overrides": " ".join(best_overrides)})
+        parent.set_tags(
+            {
+                "tune.best_trial": best.trial_id,
+                "tune.best_run_id": best.run_id or "",
+                "tune.best_overrides": " ".join(best_overrides),
+            }
+        )
         parent.log_text(text, "best.yaml")
         parent.log_text(result.set_args() + "\n", "best_overrides.txt")
-        result.artifacts += ["tune.yaml", "base_config.yaml", "tune/trials.csv", "tune/trials.md", "best.yaml",
-                             "best_overrides.txt"]
+        result.artifacts += [
+            "tune.yaml",
+            "base_config.yaml",
+            "tune/trials.csv",
+            "tune/trials.md",
+            "best.yaml",
+            "best_overrides.txt",
+        ]
         if out_path is not None:
             out_path.parent.mkdir(parents=True, exist_ok=True)
             out_path.write_text(text)

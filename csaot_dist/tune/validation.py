@@ -60,8 +60,9 @@ class Validator:
     built once per trial and reused at every report (the same seeds every time: common random numbers,
     so two reports, or two trials, differ by their weights alone)."""
 
-    def __init__(self, cfg: Config, maps: Sequence[MapSpec], episodes: int, seed: int,
-                 randomize: EpisodeRandomization) -> None:
+    def __init__(
+        self, cfg: Config, maps: Sequence[MapSpec], episodes: int, seed: int, randomize: EpisodeRandomization
+    ) -> None:
         from csaot_dist.agents import build_policy
         from csaot_dist.evaluate.evaluate import with_randomization
         from csaot_dist.runtime.method_env import MethodEnv

@@ -78,8 +78,15 @@ class Args:
         return max(1, self.batch_size // self.num_envs)
 
 
-def gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, next_value: np.ndarray,
-        next_done: np.ndarray, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    dones: np.ndarray,
+    next_value: np.ndarray,
+    next_done: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """CleanRL's GAE over a rollout, arrays [T, N] (or [T]); returns (advantages, returns).
 
     CleanRL's convention: ``dones[t]`` is 1 when observation ``t`` is the first of a new episode (the
@@ -115,9 +122,12 @@ def _agent(frame: tuple[int, int], act_dim: int):
         def __init__(self):
             super().__init__()
             conv = nn.Sequential(
-                layer_init(nn.Conv2d(3, 32, 8, stride=4)), nn.ReLU(),
-                layer_init(nn.Conv2d(32, 64, 4, stride=2)), nn.ReLU(),
-                layer_init(nn.Conv2d(64, 64, 3, stride=1)), nn.ReLU(),
+                layer_init(nn.Conv2d(3, 32, 8, stride=4)),
+                nn.ReLU(),
+                layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+                nn.ReLU(),
+                layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+                nn.ReLU(),
                 nn.Flatten(),
             )
             with torch.no_grad():
@@ -158,7 +168,9 @@ def train(args: Args) -> dict[str, float]:
     rng = np.random.default_rng(args.seed)
     envs = gym.vector.AsyncVectorEnv(
         [functools.partial(make_env, args.map, tuple(args.frame)) for _ in range(args.num_envs)],
-        context="spawn", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        context="spawn",
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
     try:
         low = torch.as_tensor(envs.single_action_space.low)
         high = torch.as_tensor(envs.single_action_space.high)
@@ -202,8 +214,15 @@ def train(args: Args) -> dict[str, float]:
             else:  # a full rollout: update
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).reshape(1, -1)
-                adv, ret = gae(rewards.numpy(), values.numpy(), dones.numpy(), next_value.numpy()[0],
-                               next_done.numpy(), args.gamma, args.gae_lambda)
+                adv, ret = gae(
+                    rewards.numpy(),
+                    values.numpy(),
+                    dones.numpy(),
+                    next_value.numpy()[0],
+                    next_done.numpy(),
+                    args.gamma,
+                    args.gae_lambda,
+                )
                 b_obs = obs.reshape((-1, *envs.single_observation_space.shape))
                 b_actions = actions.reshape((-1, *envs.single_action_space.shape))
                 b_logprobs = logprobs.reshape(-1)
@@ -213,7 +232,7 @@ def train(args: Args) -> dict[str, float]:
                 for _ in range(args.update_epochs):
                     idx = rng.permutation(batch)
                     for start in range(0, batch, mb):
-                        i = torch.as_tensor(idx[start:start + mb])
+                        i = torch.as_tensor(idx[start : start + mb])
                         _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[i], b_actions[i])
                         ratio = (newlogprob - b_logprobs[i]).exp()
                         a = b_adv[i]
@@ -230,8 +249,11 @@ def train(args: Args) -> dict[str, float]:
             if args.verbose:
                 el = time.perf_counter() - (t0 or time.perf_counter())
                 mean = f"{np.mean(it_returns):8.2f}" if it_returns else "       -"
-                print(f"iter {iteration:4d}  steps {steps:7d}  {steps / max(el, 1e-9):7.1f} steps/s  "
-                      f"episodes {len(it_returns):3d}  mean return {mean}", flush=True)
+                print(
+                    f"iter {iteration:4d}  steps {steps:7d}  {steps / max(el, 1e-9):7.1f} steps/s  "
+                    f"episodes {len(it_returns):3d}  mean return {mean}",
+                    flush=True,
+                )
     finally:
         envs.close()
         torch.set_num_threads(threads)
@@ -245,11 +267,11 @@ def train(args: Args) -> dict[str, float]:
     return out
 
 
-def cleanrl_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-                verbose: bool = False) -> dict[str, float]:
+def cleanrl_ppo(
+    n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float, verbose: bool = False
+) -> dict[str, float]:
     """The bench row: ``n`` env processes, one learner process; {"steps_per_s": ..., ...}."""
-    return train(Args(map=map_name, frame=tuple(frame), num_envs=n, seconds=seconds, warmup=warmup,
-                      verbose=verbose))
+    return train(Args(map=map_name, frame=tuple(frame), num_envs=n, seconds=seconds, warmup=warmup, verbose=verbose))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -257,9 +279,11 @@ def main(argv: list[str] | None = None) -> None:
 
     a = standalone_args(__doc__, "env processes", argv=argv)
     res = cleanrl_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True)
-    print(f"\nCleanRL-style PPO, {a.n} env process(es): {res['steps_per_s']:.1f} env steps/s "
-          f"over {a.seconds:.0f} s after {a.warmup:.0f} s warm-up; {int(res['episodes'])} episodes, "
-          f"mean return of the last 20: {res.get('episode_return_mean', float('nan')):.2f}")
+    print(
+        f"\nCleanRL-style PPO, {a.n} env process(es): {res['steps_per_s']:.1f} env steps/s "
+        f"over {a.seconds:.0f} s after {a.warmup:.0f} s warm-up; {int(res['episodes'])} episodes, "
+        f"mean return of the last 20: {res.get('episode_return_mean', float('nan')):.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,9 @@ def rllib_env_creator(env_config: dict) -> gym.Env:
     return make_env(env_config["map"], tuple(env_config["frame"]))
 
 
-def standalone_args(doc: str, count_help: str, multi_agent: bool = False,
-                    argv: list[str] | None = None) -> argparse.Namespace:
+def standalone_args(
+    doc: str, count_help: str, multi_agent: bool = False, argv: list[str] | None = None
+) -> argparse.Namespace:
     """The standalone command line both references take: ``--n`` processes, seconds, warm-up, map, frame."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", "--envs", "--workers", dest="n", type=int, default=1, help=count_help)
@@ -63,7 +64,9 @@ def standalone_args(doc: str, count_help: str, multi_agent: bool = False,
     ap.add_argument("--map", default="SingleTurn")
     ap.add_argument("--frame", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
     if multi_agent:
-        ap.add_argument("--multi-agent", action="store_true", help="four policies, one per CSAOT role (PettingZoo face)")
+        ap.add_argument(
+            "--multi-agent", action="store_true", help="four policies, one per CSAOT role (PettingZoo face)"
+        )
     return ap.parse_args(argv)
 
 
@@ -102,8 +105,13 @@ def rllib_multi_agent_env_creator(env_config: dict):
         def step(self, actions: dict):
             obs, rewards, term, trunc, _ = self.par.step(actions)
             done, cut = any(term.values()), any(trunc.values())  # the roles end together
-            return (self._frames(obs), {r: float(v) for r, v in rewards.items()}, {**term, "__all__": done},
-                    {**trunc, "__all__": cut}, {r: {} for r in obs})
+            return (
+                self._frames(obs),
+                {r: float(v) for r, v in rewards.items()},
+                {**term, "__all__": done},
+                {**trunc, "__all__": cut},
+                {r: {} for r in obs},
+            )
 
         def close(self) -> None:
             self.par.close()

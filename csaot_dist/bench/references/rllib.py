@@ -68,16 +68,32 @@ def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int, multi
         PPOConfig()
         .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
         .framework("torch")
-        .environment(env=MULTI_ENV_NAME if multi_agent else ENV_NAME, env_config={"map": map_name, "frame": list(frame)})
-        .env_runners(num_env_runners=n, num_envs_per_env_runner=1,
-                     num_cpus_per_env_runner=1 if n <= cpus else cpus / n,
-                     rollout_fragment_length=FRAGMENT)
+        .environment(
+            env=MULTI_ENV_NAME if multi_agent else ENV_NAME, env_config={"map": map_name, "frame": list(frame)}
+        )
+        .env_runners(
+            num_env_runners=n,
+            num_envs_per_env_runner=1,
+            num_cpus_per_env_runner=1 if n <= cpus else cpus / n,
+            rollout_fragment_length=FRAGMENT,
+        )
         .learners(num_learners=0, num_gpus_per_learner=0)
-        .training(train_batch_size_per_learner=TRAIN_BATCH, minibatch_size=MINIBATCH, num_epochs=EPOCHS,
-                  lr=3e-4, gamma=0.99, lambda_=0.95, clip_param=0.2, entropy_coeff=0.01,
-                  vf_loss_coeff=0.5, vf_clip_param=1e9, grad_clip=0.5)
-        .rl_module(model_config=DefaultModelConfig(conv_filters=CONV_FILTERS, head_fcnet_hiddens=[256],
-                                                   vf_share_layers=True))
+        .training(
+            train_batch_size_per_learner=TRAIN_BATCH,
+            minibatch_size=MINIBATCH,
+            num_epochs=EPOCHS,
+            lr=3e-4,
+            gamma=0.99,
+            lambda_=0.95,
+            clip_param=0.2,
+            entropy_coeff=0.01,
+            vf_loss_coeff=0.5,
+            vf_clip_param=1e9,
+            grad_clip=0.5,
+        )
+        .rl_module(
+            model_config=DefaultModelConfig(conv_filters=CONV_FILTERS, head_fcnet_hiddens=[256], vf_share_layers=True)
+        )
         .debugging(seed=0, log_level="ERROR")
     )
     if multi_agent:
@@ -87,8 +103,16 @@ def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int, multi
     return config
 
 
-def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float,
-              init_ray: bool = True, verbose: bool = False, multi_agent: bool = False) -> dict[str, float]:
+def rllib_ppo(
+    n: int,
+    map_name: str,
+    frame: tuple[int, int],
+    seconds: float,
+    warmup: float,
+    init_ray: bool = True,
+    verbose: bool = False,
+    multi_agent: bool = False,
+) -> dict[str, float]:
     """Train for ``warmup + seconds`` after the first iteration; {"steps_per_s": ..., ...} (env steps:
     one per step of the world, however many agents act in it).
 
@@ -97,11 +121,7 @@ def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, war
     """
     import ray
     import torch
-    from ray.rllib.utils.metrics import (
-        ENV_RUNNER_RESULTS,
-        EPISODE_RETURN_MEAN,
-        NUM_ENV_STEPS_SAMPLED_LIFETIME,
-    )
+    from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EPISODE_RETURN_MEAN, NUM_ENV_STEPS_SAMPLED_LIFETIME
     from ray.tune.registry import register_env
 
     from csaot_dist.bench.references import common
@@ -130,8 +150,11 @@ def rllib_ppo(n: int, map_name: str, frame: tuple[int, int], seconds: float, war
             if len(marks) == 1:
                 deadline = now + warmup + seconds
             if verbose:
-                print(f"iter {len(marks):4d}  steps {marks[-1][1]:7d}  "
-                      f"return {returns[-1] if returns else float('nan'):8.2f}", flush=True)
+                print(
+                    f"iter {len(marks):4d}  steps {marks[-1][1]:7d}  "
+                    f"return {returns[-1] if returns else float('nan'):8.2f}",
+                    flush=True,
+                )
     finally:
         if algo is not None:
             algo.stop()
@@ -154,10 +177,12 @@ def main(argv: list[str] | None = None) -> None:
     a = standalone_args(__doc__, "env runners (one env each)", multi_agent=True, argv=argv)
     why = available()
     if why:
-        sys.exit(f"RLlib is not importable ({why}); pip install -e \".[bench]\"")
+        sys.exit(f'RLlib is not importable ({why}); pip install -e ".[bench]"')
     res = rllib_ppo(a.n, a.map, tuple(a.frame), a.seconds, a.warmup, verbose=True, multi_agent=a.multi_agent)
-    print(f"\nRLlib PPO{' (4 policies, one per role)' if a.multi_agent else ''}, {a.n} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
-          f"after {a.warmup:.0f} s warm-up; episode return mean {res.get('episode_return_mean', float('nan')):.2f}")
+    print(
+        f"\nRLlib PPO{' (4 policies, one per role)' if a.multi_agent else ''}, {a.n} env runner(s): {res['steps_per_s']:.1f} env steps/s over {a.seconds:.0f} s "
+        f"after {a.warmup:.0f} s warm-up; episode return mean {res.get('episode_return_mean', float('nan')):.2f}"
+    )
 
 
 if __name__ == "__main__":
