@@ -1,5 +1,5 @@
 """Record the env's trajectories for seeded episodes and fixed action streams, the reference that
-``tests/test_env_reference.py`` holds every later change of the simulation to (issue 13: within 1 cm
+``tests/test_env_reference.py`` holds every later change of the simulation to (within 1 cm
 and 0.01 rad per step, the same collisions and the same sensed target box).
 
 The episodes cover what a faster physics path must not change: each shipped map and a hard

@@ -1,4 +1,4 @@
-"""The learning-core fixes of issue 11, each with a test that failed before its fix:
+"""The learning-core fixes (docs/results.md, "The six defects of the learning core"), each with a test that failed before its fix:
 the ε-greedy ratio centred at the old parameters, the first layer's bandit discount, a critic that
 does not train the actor, normalised returns, supervised first-layer agents, method switches, and
 checkpoints of another schema refused by name."""
@@ -302,7 +302,7 @@ def test_truth_and_privileged_vectors_by_hand() -> None:
 
 # ---------------------------------------------------------------------------------- checkpoints
 def test_a_stored_schema_1_checkpoint_is_refused_by_name() -> None:
-    """``tests/data/checkpoint_schema1_navigation.pt`` was written by the code before issue 11
+    """``tests/data/checkpoint_schema1_navigation.pt`` was written by the code before those fixes
     (commit d0309ea, a tiny csaot config); it cannot be migrated and is refused with its schema."""
     cfg = config_from_dict(
         {

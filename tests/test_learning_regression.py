@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 RECOMMENDED = REPO / "configs" / "recommended" / "SingleTurn.yaml"
 BUDGET = 12_000  # env steps: about 90 s of serial training on a 2-core machine
 EPISODES = 20
-MARGIN = 3.0  # the bar: EL at least 3 steps above the zero-action policy's on the same episodes
+MARGIN = 3.0  # the bar: EL at least 3 steps above the zero-action policy's on the same episodes
 
 pytestmark = pytest.mark.slow
 

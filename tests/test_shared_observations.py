@@ -1,4 +1,4 @@
-"""Observations once per worker (runtime.share_observations, issue 13): every role's fragment of one env
+"""Observations once per worker (runtime.share_observations): every role's fragment of one env
 window holds the same frames (or features) and ground truth; a worker sends them once on
 traj/obs/{worker} and each role's fragment without them, and each learner joins the two halves back,
 in whichever order they arrive, into the fragment the worker made."""

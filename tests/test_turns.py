@@ -1,4 +1,4 @@
-"""The ways past the bends (issue 12): the entropy schedule, and the teacher–student switch (FollowTarget
+"""The ways past the bends (README, "Getting past the bends"): the entropy schedule, and the teacher–student switch (FollowTarget
 labels the student's states, navigation imitates them with a decaying weight). The start-state
 curriculum (``env.route_start``) is tested with the env (tests/test_env.py)."""
 

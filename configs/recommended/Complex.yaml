@@ -5,7 +5,7 @@
 # the encoder pre-trained with the moving obstacles labelled too (configs/pretrain_movers.yaml; beyond
 # the paper): with the shipped encoder64 the student tracked Complex like a planner blind to the crossing
 # obstacles (67 of 80; docs/results.md, "Complex: the crossing obstacles").
-# With what lifted it to 69.5 [68.3, 71.8] of 80 over 3 seeds (docs/results.md, session 14; the issue's target
+# With what lifted it to 69.5 [68.3, 71.8] of 80 over 3 seeds (docs/results.md; the target
 # is 70; FollowTarget 67.7): a quarter of the training episodes start shortly before a crossing mover
 # (env.route_start.encounter), navigation reads the tracker's LIDAR scan (beyond the paper, not ground truth:
 # the car's own sensor, at test too), the teacher keeps 1.2 m from obstacles (its widest that still tracks the

@@ -4,7 +4,7 @@
 # with the CornerFollower teacher (agents.teacher.kind: corner, a privileged receding-horizon driver that
 # tracks 20/20 randomised SharpLoop test episodes; the student reads only the paper's observations) and
 # DAgger's beta (agents.teacher.drive): half the training episodes are driven by the teacher at first
-# (imitated, never PPO's samples), none from 120k env steps on. Trained for the issue's 30 minutes.
+# (imitated, never PPO's samples), none from 120k env steps on. Trained for the target's 30 minutes.
 # navigation_margin 0.1: navigation's Beta spans +-0.6 (the env clips to +-0.5), so its mean can reach the
 # teacher's full lock and full braking at the 120-degree corners (35.3 -> 38.2 of 45 on seed 0).
 # The encoder pre-trained with the moving obstacles and the road ahead labelled too (configs/pretrain_scene.yaml;

@@ -1,7 +1,7 @@
 # Recommended for SimpleLoop: csaot-gt (CSAOT with ground-truth training signals; NOT the paper's method).
 # As configs/recommended/SingleTurn.yaml (the shipped frozen pre-trained encoder, supervised first layer,
 # privileged critic, randomised training episodes), plus the two switches that get past the loop's
-# bends (issue 12): a teacher (agents.teacher, kind route: the privileged RouteFollower labels every
+# bends: a teacher (agents.teacher, kind route: the privileged RouteFollower labels every
 # state the student visits and navigation's loss keeps a constant imitation term beside PPO; the
 # student reads only the paper's observations) and a start-state curriculum (env.route_start: half
 # the training episodes begin at a seeded point along the route, so the lobes are met from step one;

@@ -1,4 +1,4 @@
-# The generalist (candidate, issue 12): csaot-gt (CSAOT with ground-truth training signals; NOT the paper's
+# The generalist (candidate): csaot-gt (CSAOT with ground-truth training signals; NOT the paper's
 # method). One policy trained on the four paper maps and 200 generated maps (runtime.procedural_train:
 # seeds 100000-100199, difficulty 0.3-0.9, half the episodes on a generated map; each env draws its next
 # episode's map), with everything configs/recommended/SharpLoop.yaml uses (the frozen encoder64_scene,

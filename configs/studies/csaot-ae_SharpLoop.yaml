@@ -5,7 +5,7 @@
 # paper's ImageNet ResNet-50 features, which cannot be downloaded here. Otherwise as
 # configs/studies/csaot-ae_SimpleLoop.yaml (sizes, training randomisation, entropy bonus), with the start-state
 # curriculum (env.route_start: the agents never see where an episode starts; nothing privileged enters
-# training) and the 30-minute budget of the issue's SharpLoop target, for the row beside the paper's Table 2.
+# training) and the 30-minute budget of the SharpLoop target (docs/results.md), for the row beside the paper's Table 2.
 # Results: docs/results.md.
 env:
   map: SharpLoop

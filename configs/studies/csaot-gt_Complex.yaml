@@ -1,9 +1,9 @@
-# Study config (issue 12; measured in docs/results.md, "The turns"): csaot-gt (NOT the paper's method) on
+# Study config (measured in docs/results.md, "The turns"): csaot-gt (NOT the paper's method) on
 # Complex. As configs/recommended/SimpleLoop.yaml (the shipped frozen pre-trained encoder, supervised first
 # layer, privileged critic, randomised training episodes, start-state curriculum, a constant imitation
 # term) with the CornerFollower teacher (agents.teacher.kind: corner: a privileged receding-horizon
 # driver that tracks 20/20 randomised Complex test episodes; the student reads only the paper's
-# observations) and the 30-minute budget of the issue's Complex target.
+# observations) and the 30-minute budget of the Complex target (docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]

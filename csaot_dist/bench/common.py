@@ -96,7 +96,7 @@ def run_figures(metrics: dict[str, float]) -> dict[str, float]:
     }
     if upd and ups:
         out["learner_busy"] = sum(upd[r] * ups[r] for r in upd if r in ups)
-    # Only samples the learners use count (issue 13): the share of fragments dropped, any reason.
+    # Only samples the learners use count: the share of fragments dropped, any reason.
     accepted = sum(v for k, v in metrics.items() if k.startswith("learner/") and k.endswith("/accepted"))
     dropped = sum(v for k, v in metrics.items() if k.startswith("learner/") and "/dropped_" in k)
     if accepted + dropped:

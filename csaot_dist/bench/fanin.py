@@ -1,4 +1,4 @@
-"""Fan-in on loopback: many simulated workers' messages against one learner (issue 13's scale table).
+"""Fan-in on loopback: many simulated workers' messages against one learner (the scale table of docs/benchmarks.md).
 
     csaot bench fanin --workers 10 100 300 [--config configs/recommended/SharpLoop.yaml]
         [--steps-per-s 70] [--seconds 20] [--publishers 2]        # or: csaot bench fanin ...

@@ -1,4 +1,4 @@
-"""One PPO update per role on a fixed batch of real fragments: the learner as issue 13 found it (the LSTM
+"""One PPO update per role on a fixed batch of real fragments: the learner as it first was (the LSTM
 replayed step by step, Adam with ``foreach``) against today's (the replay re-laid into one fused call, fused Adam),
 side by side in one process.
 

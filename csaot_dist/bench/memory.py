@@ -1,5 +1,5 @@
 """Leak check: resident memory of every worker and learner of a finished training run, from its MLflow
-metrics (issue 13: over a 30-minute run neither may grow by more than 5 % after the first minute).
+metrics (the target: over a 30-minute run neither may grow by more than 5 % after the first minute).
 
     csaot bench memory --uri sqlite:///mlflow.db --run RUN_ID [--limit 5]
 

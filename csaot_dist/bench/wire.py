@@ -1,11 +1,11 @@
-"""Bytes on the wire per env step, and what it costs to save them (issue 13).
+"""Bytes on the wire per env step, and what it costs to save them.
 
     csaot bench wire [--config configs/smoke.yaml] [--maps SingleTurn Complex] [--windows 8]
 
 Samples real env windows with a config's sampler (every role's fragment of the same T steps), encodes
 them the three ways a worker could send them and reports, side by side, bytes per env step and the
 ratio to the first way:
-  whole         every role's fragment with its own copy of the observations (before issue 13);
+  whole         every role's fragment with its own copy of the observations (the first design);
   shared        the observations once per window (traj/obs/{worker}), the roles' fragments without them;
   shared+zlib   the same with the frames zlib-compressed (the default, ``runtime.share_observations``).
 It also times a worker's encoding of one window and a learner's decode + join of its fragment. With a

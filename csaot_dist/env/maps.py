@@ -1,6 +1,6 @@
 """Map specs: the YAML schema of a tracking scenario, its validation, and the shipped paper maps.
 
-A map spec (DESIGN.md "Map spec") names the target's route, the tracker's start, and the static and
+A map spec (docs/design.md, "Map spec") names the target's route, the tracker's start, and the static and
 dynamic obstacles. Coordinates are metres in the world frame (x east, y north, yaw counter-clockwise
 from +x, radians). The four paper maps ship as package data in ``csaot_dist/env/map_files/`` (so they
 load from an installed wheel too); ``configs/maps`` in the repository is a link to that folder, one copy

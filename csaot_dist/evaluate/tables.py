@@ -55,7 +55,7 @@ class MapSummary:
     el_ci: tuple[float, float] = (math.nan, math.nan)  # 95 % bootstrap CI of el_mean (bootstrap_ci)
 
     def metrics(self, prefix: str) -> dict[str, float]:
-        """MLflow metrics under ``{prefix}/{map}/...`` (DESIGN.md names for EL and CR)."""
+        """MLflow metrics under ``{prefix}/{map}/...`` (the names in docs/design.md, "Tracking")."""
         p = f"{prefix}/{self.map}"
         out = {
             f"{p}/episode_length_mean": self.el_mean,

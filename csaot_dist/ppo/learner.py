@@ -61,7 +61,7 @@ from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.dagger import ImitationSet
 from csaot_dist.ppo.gae import gae
 
-CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics (issue 11)
+CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics
 
 
 class CheckpointError(ValueError):
@@ -614,7 +614,7 @@ class PPOLearner:
         if schema != CHECKPOINT_SCHEMA:
             hint = (
                 (
-                    " (schema 1 is from before issue 11: its networks have no separate critic and read the first "
+                    " (schema 1 is from before the learning-core fixes: its networks have no separate critic and read the first "
                     "layer's sampled actions, so it cannot be migrated; train a new run)"
                 )
                 if schema == 1

@@ -1,4 +1,4 @@
-"""Transport: the zenoh message bus and the safetensors message codec (DESIGN.md "Transport")."""
+"""Transport: the zenoh message bus and the safetensors message codec (docs/design.md, "Transport")."""
 
 from csaot_dist.transport.bus import (
     OBS_ALL,

@@ -12,7 +12,7 @@ or scouting; there is one endpoint to secure (TLS/ACL through ``transport.zenoh_
 member's liveliness token hangs on one link, so the driver sees a dead process as soon as its TCP
 connection drops. The price: members cannot talk while the hub (driver) is down.
 
-Keys are always ``csaot/{run}/{key}`` (DESIGN.md "Transport"): the run id scopes everything, so two
+Keys are always ``csaot/{run}/{key}`` (docs/design.md, "Transport"): the run id scopes everything, so two
 runs on one network never mix. Every received payload is decoded with the size limit and the kind
 the key implies (``traj/obs/`` → observations, other ``traj/`` → fragment, ``weights/`` → weights; ``stats/``
 takes any kind); a payload that

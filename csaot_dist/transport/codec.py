@@ -1,6 +1,6 @@
 """Message codec: safetensors arrays plus a small string metadata header, validated before use.
 
-Wire format (DESIGN.md "Transport"): one safetensors buffer whose ``__metadata__`` carries at least
+Wire format (docs/design.md, "Transport"): one safetensors buffer whose ``__metadata__`` carries at least
 ``schema`` (the wire schema version) and ``kind`` (``fragment``, ``weights``, ``stats``, ...). Nothing
 is ever pickled. ``decode`` treats its input as hostile: every way a payload can be wrong (too big,
 truncated, not safetensors, a dtype numpy cannot hold, a header that lies about offsets, a missing or

@@ -1,4 +1,4 @@
-"""Reference trainer: CleanRL-style PPO in one file and one learner process (issue 7).
+"""Reference trainer: CleanRL-style PPO in one file and one learner process.
 
     python -m csaot_dist.bench.references.cleanrl --seconds 30           (standalone: prints each iteration)
 

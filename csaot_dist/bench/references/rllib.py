@@ -1,4 +1,4 @@
-"""Reference trainer: Ray RLlib PPO on the new API stack, on the same env and machine (issue 7).
+"""Reference trainer: Ray RLlib PPO on the new API stack, on the same env and machine.
 
     python -m csaot_dist.bench.references.rllib --workers 2 --seconds 30     (standalone; needs pip install -e ".[bench]")
 
