@@ -32,7 +32,7 @@ def record(episodes: int) -> list[tuple[str, list]]:
     import csaot_dist  # noqa: F401  (registers the env)
     from csaot_dist.config import EpisodeRandomization
     from csaot_dist.env.scripted import FollowTarget
-    from csaot_dist.evaluate.evaluate import episode_seed
+    from csaot_dist.evaluate.episodes import episode_seed
 
     rand = EpisodeRandomization.evaluation()  # csaot eval's test setting
     cases = []

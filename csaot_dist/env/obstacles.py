@@ -12,7 +12,7 @@ import math
 
 import pybullet as p
 
-from csaot_dist.env.maps import DynamicObstacleSpec, StaticObstacleSpec
+from csaot_dist.env.map_spec import DynamicObstacleSpec, StaticObstacleSpec
 from csaot_dist.env.paths import Polyline
 
 STATIC_RGBA = (0.55, 0.55, 0.6, 1.0)

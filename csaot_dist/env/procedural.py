@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csaot_dist.env.maps import (
+from csaot_dist.env.map_spec import (
     DynamicObstacleSpec,
     MapSpec,
     StaticObstacleSpec,

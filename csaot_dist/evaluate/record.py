@@ -21,7 +21,7 @@ from PIL import Image, ImageDraw, ImageFont
 from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec
 from csaot_dist.env.rewards import iou
-from csaot_dist.evaluate.evaluate import EvalError, StepView, run_episode
+from csaot_dist.evaluate.episodes import EvalError, StepView, run_episode
 from csaot_dist.evaluate.tables import EpisodeResult
 from csaot_dist.runtime.method_env import MethodEnv
 

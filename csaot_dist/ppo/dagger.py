@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 if TYPE_CHECKING:
-    from csaot_dist.ppo.learner import Batch
+    from csaot_dist.ppo.batch import Batch
 
 FIELDS = (
     "frame",

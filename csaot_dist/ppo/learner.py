@@ -43,7 +43,6 @@ import functools
 import os
 import tempfile
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +57,7 @@ from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
 from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo.agac import Adversary, agac_terms
+from csaot_dist.ppo.batch import Batch, build_batch, stack_padded
 from csaot_dist.ppo.dagger import ImitationSet
 from csaot_dist.ppo.gae import gae
 
@@ -72,31 +72,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-@dataclass
-class Batch:
-    """Fragments padded to the longest one, as tensors [B, T, ...] on the learner's device."""
-
-    frame: torch.Tensor
-    vec: torch.Tensor
-    extra: torch.Tensor
-    action: torch.Tensor
-    logprob: torch.Tensor  # log μ (behaviour, ε included)
-    logprob_pi: torch.Tensor  # log π_old (acting weights)
-    value: torch.Tensor  # in return units
-    advantage: torch.Tensor
-    ret: torch.Tensor
-    start: torch.Tensor
-    mask: torch.Tensor  # True on real steps, False on padding
-    h0: torch.Tensor  # [B, L]
-    c0: torch.Tensor
-    truth: torch.Tensor  # [B, T, 6]
-    privileged: torch.Tensor  # [B, T, P]
-    teacher: torch.Tensor  # [B, T, 2] the teacher's navigation actions
-    teacher_drove: torch.Tensor  # [B, T] bool: the teacher's action was executed (no sample of π)
-    teacher_labelled: torch.Tensor  # [B, T] bool: ``teacher`` holds a label (agents.teacher.label_every)
-    features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
 
 
 class RunningMoments:
@@ -524,12 +499,6 @@ class PPOLearner:
     def _batch(self, fragments: list[Fragment]) -> Batch:
         ppo, T = self.cfg.ppo, max(f.length for f in fragments)
 
-        def pad(a: np.ndarray, fill: Any = 0) -> np.ndarray:
-            if a.shape[0] == T:  # the common case: every fragment is full length
-                return a
-            widths = [(0, T - a.shape[0])] + [(0, 0)] * (a.ndim - 1)
-            return np.pad(a, widths, constant_values=fill)
-
         # Stored values are normalised by the statistics of their time; map them back to return units.
         m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
         values = [f.value * np.float32(sd) + np.float32(m) for f in fragments]
@@ -542,9 +511,7 @@ class PPOLearner:
         if ppo.normalize_returns and not self.agent.supervised:
             self.returns.update(np.concatenate(ret))
 
-        def stack(arrays: list[np.ndarray], fill: Any = 0) -> torch.Tensor:
-            return torch.from_numpy(np.stack([pad(a, fill) for a in arrays])).to(self.device)
-
+        stack = functools.partial(stack_padded, length=T, device=self.device)
         features = None
         if any(f.features.shape[1] for f in fragments):
             # The worker's frozen encoder already saw the frames (runtime.ship_features): its features stand for them.
@@ -562,27 +529,7 @@ class PPOLearner:
             if self.agent.encoder.shared_backbone:  # frozen: once per frame, not once per epoch
                 with torch.no_grad():
                     features = self.agent.features(frame.flatten(0, 1)).view(*frame.shape[:2], -1)
-        return Batch(
-            frame=frame,
-            vec=stack([f.vec for f in fragments]),
-            extra=stack([f.extra for f in fragments]),
-            action=stack([f.action for f in fragments]),
-            logprob=stack([f.logprob for f in fragments]),
-            logprob_pi=stack([f.logprob_pi for f in fragments]),
-            value=stack(values),
-            advantage=stack(list(adv)),
-            ret=stack(list(ret)),
-            start=stack([f.start for f in fragments], fill=True),
-            mask=stack([np.ones(f.length, bool) for f in fragments], fill=False),
-            h0=torch.from_numpy(np.stack([f.h0 for f in fragments])).to(self.device),
-            c0=torch.from_numpy(np.stack([f.c0 for f in fragments])).to(self.device),
-            truth=stack([f.truth for f in fragments]),
-            privileged=stack([f.privileged for f in fragments]),
-            teacher=stack([f.teacher for f in fragments]),
-            teacher_drove=stack([f.teacher_drove for f in fragments], fill=False),
-            teacher_labelled=stack([f.teacher_labelled for f in fragments], fill=False),
-            features=features,
-        )
+        return build_batch(fragments, T, self.device, frame, features, values, list(adv), list(ret))
 
     # ----------------------------------------------------------------------------- weights, state
     def weights(self) -> dict[str, torch.Tensor]:

@@ -296,7 +296,8 @@ def run_tune(
     from ray.tune.search.basic_variant import BasicVariantGenerator
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from csaot_dist.evaluate.evaluate import EvalError, init_ray, resolve_maps
+    from csaot_dist.evaluate.episodes import EvalError
+    from csaot_dist.evaluate.evaluate import init_ray, resolve_maps
     from csaot_dist.tune.progress import TrialProgress
 
     # Everything that can fail on input fails before Ray starts.

@@ -79,7 +79,7 @@ class Validator:
             raise
 
     def run(self, weights: dict[str, dict[str, Any]]) -> ValidationResult:
-        from csaot_dist.evaluate.evaluate import run_episode
+        from csaot_dist.evaluate.episodes import run_episode
 
         for role in self.policy.roles:
             self.policy.load_role_weights(role, weights[role])
