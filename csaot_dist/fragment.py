@@ -131,8 +131,7 @@ class Fragment:
             seq=seq,
             **{n: arrays[n] for n in names},
         )
-        frag.validate()
-        return frag
+        return frag  # its arrays are checked once, at the learner's door (``LearnerCore.add``: ``validate``)
 
     def validate(
         self,

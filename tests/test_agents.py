@@ -60,8 +60,6 @@ def test_act_shapes_and_bounds_on_default_sized_observations(method: str) -> Non
             assert out.extra[role].shape == (extra_dim(role, method),) and out.extra[role].dtype == np.float32
             h, c = out.state[role]
             assert h.shape == c.shape == (cfg.agents.lstm_hidden,) and h.dtype == np.float32
-            k = cfg.agents.mop.k if method == "csaot" else 0
-            assert out.expert_indices[role].shape == (k,)
         state = out.state
     if method == "csaot":
         # Navigation reads this step's first-layer ESTIMATES (their means), not their sampled
@@ -122,7 +120,6 @@ def test_start_resets_the_lstm_state() -> None:
     fresh = policy.act(obs[4], policy.initial_state(), False, deterministic=True)
     for role in ROLES:
         np.testing.assert_array_equal(reset.actions[role], fresh.actions[role])
-        np.testing.assert_array_equal(reset.state_in[role][0], np.zeros(agents.lstm_hidden, np.float32))
         assert not np.array_equal(carried.state[role][0], fresh.state[role][0])
 
 
@@ -151,7 +148,7 @@ def test_recurrent_replay_reproduces_rollout_logprobs_and_values(gate: str) -> N
     steps = outs[first:]
     for role in ROLES:
         agent = policy.agents[role]
-        h0, c0 = steps[0].state_in[role]
+        h0, c0 = outs[first - 1].state[role]  # the state step ``first`` read (it starts no episode)
         assert np.abs(h0).sum() > 0
         t = lambda a, dtype=torch.float32: torch.as_tensor(np.stack(a), dtype=dtype).unsqueeze(0)  # noqa: E731
         with torch.no_grad():
@@ -166,7 +163,6 @@ def test_recurrent_replay_reproduces_rollout_logprobs_and_values(gate: str) -> N
             )
         np.testing.assert_allclose(ev.logprob[0].numpy(), [s.logprob[role] for s in steps], atol=1e-5, rtol=0)
         np.testing.assert_allclose(ev.value[0].numpy(), [s.value[role] for s in steps], atol=1e-5, rtol=0)
-        np.testing.assert_array_equal(ev.experts[0].numpy(), np.stack([s.expert_indices[role] for s in steps]))
 
 
 def test_segment_replay_equals_stepping_the_cell_in_values_and_gradients() -> None:

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
-from csaot_dist.fragment import SCHEMA_VERSION, TEACHER_DIM, Fragment
+from csaot_dist.fragment import SCHEMA_VERSION, TEACHER_DIM, Fragment, FragmentError
 from csaot_dist.transport.codec import (
     CodecError,
     decode,
@@ -179,9 +179,15 @@ def test_wrong_kind_and_bad_bools() -> None:
 
 
 def test_fragment_that_does_not_fit_is_rejected() -> None:
+    """Parsing builds the fragment; its arrays are validated once, at the learner's door (``validate``,
+    which ``LearnerCore.add`` calls and counts as ``invalid``)."""
     arrays, meta = fragment_message(make_fragment())
     arrays["reward"] = arrays["reward"][:2]  # wrong length
-    with pytest.raises(CodecError, match="invalid fragment: reward"):
+    frag = parse_fragment(decode(encode(arrays, meta), max_bytes=LIMIT))
+    with pytest.raises(FragmentError, match="reward: length 2"):
+        frag.validate()
+    arrays.pop("reward")
+    with pytest.raises(CodecError, match="invalid fragment: fragment arrays: missing"):
         parse_fragment(decode(encode(arrays, meta), max_bytes=LIMIT))
 
 

@@ -125,9 +125,9 @@ class Collector:
         }
         h0 = c0 = None
         for _ in range(self.T):
+            if h0 is None:  # the state this first step reads: zeros where it starts an episode
+                h0, c0 = (self.policy.initial_state() if self.start else self.state)[self.role]
             out = self.policy.act(self.obs, self.state, self.start, rng=self.rng)
-            if h0 is None:
-                h0, c0 = out.state_in[self.role]
             action = out.actions[self.role]
             next_obs, reward, done = self.task.step(action)
             for k, v in (

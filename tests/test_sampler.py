@@ -38,7 +38,6 @@ def test_act_batch_rows_equal_single_acts() -> None:
             np.testing.assert_allclose(batch[i].actions[r], one.actions[r], atol=1e-5)
             np.testing.assert_allclose(batch[i].value[r], one.value[r], atol=1e-5)
             np.testing.assert_allclose(batch[i].state[r][0], one.state[r][0], atol=1e-5)
-            np.testing.assert_array_equal(batch[i].state_in[r][0], one.state_in[r][0])
     assert not np.allclose(batch[0].actions["navigation"], batch[2].actions["navigation"])
     with pytest.raises(ValueError, match="previous state"):
         policy.act_batch(obs[:1], [None], [False])
@@ -121,7 +120,6 @@ def _assert_same_steps(a, b) -> None:
                 np.testing.assert_allclose(x.value[r], y.value[r], atol=1e-5)
                 np.testing.assert_allclose(x.state[r][0], y.state[r][0], atol=1e-5)
                 np.testing.assert_allclose(x.state[r][1], y.state[r][1], atol=1e-5)
-                np.testing.assert_array_equal(x.expert_indices[r], y.expert_indices[r])
 
 
 @pytest.mark.parametrize(

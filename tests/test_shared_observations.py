@@ -128,11 +128,13 @@ def test_bad_halves_are_refused_and_lost_partners_counted(windows) -> None:
     wj.offer(*observations_payload(window[0], 0))
     with pytest.raises(FragmentError, match="second observations"):
         wj.offer(*observations_payload(window[0], 0))
-    # Observations that lie about what they carry: joined, refused, both halves gone.
+    # Observations that lie about what they carry: joined (both halves gone), and refused at the
+    # learner's door, where every fragment is validated once (LearnerCore.add).
     obs, meta = observations_payload(window[0], 1, compress=False)
     wj.offer({**obs, "frame": obs["frame"][:3]}, meta)
+    joined = wj.offer(*stripped_payload(frag, 1))
     with pytest.raises(FragmentError, match="length"):
-        wj.offer(*stripped_payload(frag, 1))
+        joined.validate()
     obs, meta = observations_payload(window[0], 2)
     wj.offer({k: v for k, v in obs.items() if k != "truth"}, meta)
     with pytest.raises(FragmentError, match="exactly"):

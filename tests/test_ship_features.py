@@ -89,6 +89,6 @@ def test_a_trained_encoder_refuses_features_and_the_option_leaves_it_frames(both
     learner = PPOLearner("navigation", cnn)
     nav = [f for f in both[True] if f.role == "navigation"]
     with pytest.raises(FragmentError, match="needs the frames"):
-        learner.update(nav)
+        learner.update(nav)  # the batch refuses them, with the reason
     with pytest.raises(FragmentError, match="one or the other"):
         Fragment(**{**nav[0].__dict__, "frame": np.zeros((nav[0].length, 64, 64, 3), np.uint8)}).validate()

@@ -39,8 +39,6 @@ class ActOutput:
     value: dict[str, float] = field(default_factory=dict)
     extra: dict[str, np.ndarray] = field(default_factory=dict)  # float32 [extra_dim(role)]
     state: State = field(default_factory=dict)  # after this step
-    state_in: State = field(default_factory=dict)  # used by this step (zeros if start): a fragment's h0/c0
-    expert_indices: dict[str, np.ndarray] = field(default_factory=dict)  # int64 [K] (empty without MoP)
     features: np.ndarray | None = None  # float32 [F]: the shared frozen backbone's features (``shared_features``)
 
 
@@ -190,7 +188,6 @@ class Policy(nn.Module):
                             f"(env.lidar_observation=true{', env.lidar_rate=true' if key == 'lidar_rate' else ''})"
                         )
                     extra = np.concatenate([extra, np.stack([np.asarray(o[key], np.float32) for o in obs])], axis=1)
-            hc = entering[role]
             step = prestepped.get(role)
             if step is None:
                 features = None
@@ -211,7 +208,6 @@ class Policy(nn.Module):
             alpha, beta = step.alpha.cpu().numpy(), step.beta.cpu().numpy()
             value = step.value.cpu().numpy()
             h_out, c_out = step.state[0].cpu().numpy(), step.state[1].cpu().numpy()
-            experts = None if step.experts is None else step.experts.cpu().numpy().astype(np.int64)
             vis = None if step.visibility is None else torch.sigmoid(step.visibility).cpu().numpy()
             low, high = agent.action_low, agent.action_high
             eps = 0.0 if (deterministic or agent.supervised) else float((epsilon or {}).get(role, 0.0))
@@ -226,9 +222,7 @@ class Policy(nn.Module):
                 out.logprob_pi[role] = float(log_pi)
                 out.value[role] = float(value[i])
                 out.extra[role] = extra[i]
-                out.state_in[role] = (hc[i][0].copy(), hc[i][1].copy())
                 out.state[role] = (h_out[i].copy(), c_out[i].copy())
-                out.expert_indices[role] = np.zeros(0, np.int64) if experts is None else experts[i]
                 estimates[i][role] = mean
                 if role == "detection":
                     visible[i] = float(vis[i]) if vis is not None else box_visible(mean)

@@ -53,7 +53,3 @@ def action_space(role: str, lidar_range: float = 20.0) -> spaces.Box:
     if role == "navigation":
         return spaces.Box(-NAV_BOUND, NAV_BOUND, shape=(2,), dtype=np.float32)
     raise KeyError(f"unknown role {role!r}; roles are {', '.join(ROLES)}")
-
-
-def action_spaces(lidar_range: float = 20.0) -> dict[str, spaces.Box]:
-    return {r: action_space(r, lidar_range) for r in ROLES}

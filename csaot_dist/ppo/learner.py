@@ -164,24 +164,13 @@ class PPOLearner:
 
     # ------------------------------------------------------------------------------------ update
     def update(self, fragments: list[Fragment]) -> dict[str, float]:
-        """One update (epochs × minibatches of whole fragments); returns its metrics."""
+        """One update (epochs × minibatches of whole fragments); returns its metrics. The fragments are
+        this role's and validated (``runtime.learner.LearnerCore.add`` checks every one on its way in)."""
         if not fragments:
             raise ValueError("update needs at least one fragment")
+        if wrong := sorted({f.role for f in fragments} - {self.role}):
+            raise ValueError(f"the {self.role} learner was given fragments of role(s) {', '.join(wrong)}")
         agent, ppo = self.agent, self.cfg.ppo
-        for f in fragments:
-            f.validate(
-                role=self.role,
-                frame_shape=(*self.cfg.env.frame_size, 3),
-                action_dim=agent.action_dim,
-                extra_dim=agent.extra_dim,
-                state_dim=agent.state_dim,
-            )
-            # A learner with a trained encoder refuses features in _batch, with the reason.
-            if f.features.shape[1] and self.feature_dim and f.features.shape[1] != self.feature_dim:
-                raise FragmentError(
-                    f"features: expected [T, {self.feature_dim}] (this learner's frozen encoder), "
-                    f"got {f.features.shape}"
-                )
         batch = self._batch(fragments)
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 

@@ -201,9 +201,6 @@ class RoleLearner:
             raise TimeoutError(f"learner {self.role} did not come up within {timeout}s")
         return self.core.version
 
-    def version(self) -> int:
-        return self.core.version
-
     def run(self, min_version: int = 0) -> dict[str, Any]:
         """Serve and train until stopped. ``min_version``: the newest version this role ever published
         (the driver passes it after a restart), so versions never go backwards even when the last

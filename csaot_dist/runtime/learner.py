@@ -138,8 +138,11 @@ class LearnerCore:
         return None if frag is None else self.add(frag)
 
     def add(self, frag: Fragment) -> str | None:
-        """Offer a fragment; returns None when queued, else the drop reason (also counted)."""
-        agent = self.learner.agent
+        """Offer a fragment; returns None when queued, else the drop reason (also counted). Every
+        fragment a learner trains on comes through here (from the wire, joined, or from serial mode's
+        sampler), and this is where it is validated, once: dtypes, shapes, finite values and the sizes
+        of this role's networks."""
+        agent, feature_dim = self.learner.agent, self.learner.feature_dim
         try:
             frag.validate(
                 role=self.role,
@@ -148,6 +151,11 @@ class LearnerCore:
                 state_dim=agent.state_dim,
                 frame_shape=(*self.cfg.env.frame_size, 3),
             )
+            # A learner with a trained encoder refuses features in its batch, with the reason.
+            if frag.features.shape[1] and feature_dim and frag.features.shape[1] != feature_dim:
+                raise FragmentError(
+                    f"features: expected [T, {feature_dim}] (this learner's frozen encoder), got {frag.features.shape}"
+                )
         except FragmentError as e:
             return self._invalid(e, frag.worker_id)
         key = (frag.worker_id, frag.seq)
