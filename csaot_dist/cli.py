@@ -67,7 +67,7 @@ def train(
     with _user_errors():
         if resume and config is None:  # the run's own resolved config, then the overrides
             from csaot_dist.config import apply_overrides, config_from_dict
-            from csaot_dist.runtime.driver import load_run_config
+            from csaot_dist.tracking import load_run_config
 
             # The store to find the run in: a --set tracking.uri=..., else MLFLOW_TRACKING_URI or the default.
             uri = next((o.split("=", 1)[1] for o in overrides if o.startswith("tracking.uri=")), None)

@@ -424,10 +424,10 @@ def test_killed_process_token_vanishes(hub: Bus) -> None:
 def test_driver_ends_a_run_whose_members_speak_another_schema() -> None:
     """A driver that cannot read its workers' stats would never count their steps and would replace them
     until the wall clock ran out (it happened to a study when the package changed under it): it stops."""
-    from csaot_dist.runtime.driver import _handle_stats
+    from csaot_dist.runtime.supervisor import handle_stats
     from csaot_dist.transport import TransportError
     from csaot_dist.transport.codec import SchemaMismatch
 
     err = SchemaMismatch(f"unsupported schema '3' (this build speaks {SCHEMA_VERSION!r})")
     with pytest.raises(TransportError, match=r"another wire schema .*same csaot_dist version"):
-        _handle_stats("schema", ("csaot/run/stats/steps/w0-1", err), None, None)  # type: ignore[arg-type]
+        handle_stats("schema", ("csaot/run/stats/steps/w0-1", err), None, None)  # type: ignore[arg-type]

@@ -17,6 +17,7 @@ from conftest import csaot_actors_alive, metric_steps
 from mlflow import MlflowClient
 
 from csaot_dist.config import load_config
+from csaot_dist.runtime.supervisor import find_actor
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = REPO / "configs" / "smoke.yaml"
@@ -74,20 +75,14 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     client = MlflowClient(mlflow_store)
     run_id = _find_run(client, "faults").info.run_id
 
-    def actor(suffix: str):
-        (name,) = [
-            a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)
-        ]
-        return ray.get_actor(name)
-
     _wait_metric(client, run_id, "perf/env_steps", 200)
-    for suffix in ("-worker-0", "-worker-1"):
-        ray.kill(actor(suffix), no_restart=False)
+    for slot in (0, 1):
+        ray.kill(find_actor(run_id, "worker", slot), no_restart=False)
     v_before = _wait_metric(client, run_id, "learner/navigation/version", 3)
-    ray.kill(actor("-learner-navigation"), no_restart=False)
+    ray.kill(find_actor(run_id, "learner", "navigation"), no_restart=False)
     steps_at_kill = client.get_run(run_id).data.metrics["perf/env_steps"]
     _wait_metric(client, run_id, "perf/env_steps", steps_at_kill + 128)
-    ray.kill(actor("-worker-0"), no_restart=False)  # the same slot again
+    ray.kill(find_actor(run_id, "worker", 0), no_restart=False)  # the same slot again
     t.join(timeout=400)
     assert not t.is_alive(), "training did not finish after the failures"
     result = out["result"]

@@ -65,6 +65,7 @@ class ConvEncoder(nn.Module):
         for m in self.modules():
             if isinstance(m, (nn.Conv2d, nn.Linear)):
                 nn.init.orthogonal_(m.weight, gain=2**0.5)
+                assert m.bias is not None  # every layer above is built with a bias
                 nn.init.zeros_(m.bias)
 
     def backbone_features(self, frames: torch.Tensor) -> torch.Tensor:

@@ -13,12 +13,33 @@ The result is ``RoleAgent.step``'s to float rounding (``tests/test_sampler.py``)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TypedDict, cast
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.agents.role_agent import LSTMState, RoleAgent, StepOutput
+
+StackedLinear = tuple[torch.Tensor, torch.Tensor]  # (bias [R, 1, out], weight transposed [R, in, out])
+StackedMLP = list[StackedLinear | str]  # stacked linears and "tanh", layer by layer
+
+
+class _Weights(TypedDict):
+    """The stacked weights of ``FusedRoles._stack``."""
+
+    fc: StackedLinear
+    mlp: StackedMLP
+    lstm_b: torch.Tensor
+    lstm_ih: torch.Tensor
+    lstm_hh: torch.Tensor
+    gate: StackedLinear
+    w1: torch.Tensor
+    b1: torch.Tensor
+    w2: torch.Tensor
+    b2: torch.Tensor
+    value: StackedMLP | StackedLinear | None  # the critic: separate (an MLP), linear, or none
 
 
 def _linears(module: nn.Module | None) -> list[nn.Linear]:
@@ -76,19 +97,20 @@ class FusedRoles:
         self.agents = list(agents)
         self._params = [p for a in self.agents for p in a.parameters()]
         self._key: tuple[int, ...] | None = None
-        self._w: dict[str, object] = {}
+        self._w = cast(_Weights, {})  # stacked on the first _weights() call
 
-    def _weights(self) -> dict[str, object]:
+    def _weights(self) -> _Weights:
         key = tuple(p._version for p in self._params)
         if key != self._key:
             self._w, self._key = self._stack(), key
         return self._w
 
-    def _stack(self) -> dict[str, object]:
-        agents, mops = self.agents, [a.mop for a in self.agents]
+    def _stack(self) -> _Weights:
+        # fusable: every agent has a MoP and an LSTM cell, and all agree on their critic's kind
+        agents, mops = self.agents, [cast(MixtureOfPolicies, a.mop) for a in self.agents]
         n, hid, ind = mops[0].w1.shape
         width = max(m.w2.shape[1] for m in mops)
-        cells = [a.lstm for a in agents]
+        cells = [cast(nn.LSTMCell, a.lstm) for a in agents]
         with torch.no_grad():
             return {
                 "fc": _stacked([a.encoder.fc for a in agents]),
@@ -107,9 +129,9 @@ class FusedRoles:
                 "value": (
                     None
                     if agents[0].value_head is None
-                    else _stacked_mlp([a.value_head for a in agents])
+                    else _stacked_mlp([cast(nn.Module, a.value_head) for a in agents])
                     if agents[0].separate_critic
-                    else _stacked([a.value_head for a in agents])
+                    else _stacked([cast(nn.Linear, a.value_head) for a in agents])
                 ),
             }
 
@@ -138,7 +160,7 @@ class FusedRoles:
         z = torch.sigmoid(o) * torch.tanh(c)
 
         # MoP, dense: every expert of every role, mixed by the gate's renormalised top-K weights.
-        mop = agents[0].mop
+        mop = cast(MixtureOfPolicies, agents[0].mop)  # fusable: every agent has a MoP
         logits = _affine(z, w["gate"])  # [R, B, n]
         top, experts = logits.topk(mop.k, dim=-1)
         mix = torch.zeros_like(logits).scatter_(-1, experts, torch.softmax(top, dim=-1))
@@ -150,14 +172,14 @@ class FusedRoles:
         if w["value"] is None:
             values = z.new_zeros(R, B)
         elif not agents[0].separate_critic:
-            values = _affine(z, w["value"]).squeeze(-1)
+            values = _affine(z, cast(StackedLinear, w["value"])).squeeze(-1)
         else:
             parts = [inputs, z]
             if agents[0].privileged_dim:
                 pd = agents[0].privileged_dim
                 priv = z.new_zeros(B, pd) if privileged is None else privileged[..., :pd]
                 parts.append(priv.expand(R, B, -1))
-            values = _mlp(torch.cat(parts, dim=-1), w["value"]).squeeze(-1)
+            values = _mlp(torch.cat(parts, dim=-1), cast(StackedMLP, w["value"])).squeeze(-1)
 
         steps = []
         for r, agent in enumerate(agents):
@@ -167,7 +189,7 @@ class FusedRoles:
         return steps
 
 
-def _stacked(layers: Sequence[nn.Linear]) -> tuple[torch.Tensor, torch.Tensor]:
+def _stacked(layers: Sequence[nn.Linear]) -> StackedLinear:
     """Each role's linear layer as (bias [R, 1, out], weight transposed [R, in, out]) for ``_affine``."""
     return (
         torch.stack([layer.bias for layer in layers]).unsqueeze(1),
@@ -175,22 +197,22 @@ def _stacked(layers: Sequence[nn.Linear]) -> tuple[torch.Tensor, torch.Tensor]:
     )
 
 
-def _stacked_mlp(modules: Sequence[nn.Module]) -> list[tuple[torch.Tensor, torch.Tensor] | str]:
+def _stacked_mlp(modules: Sequence[nn.Module]) -> StackedMLP:
     """An nn.Sequential of Linear and Tanh layers (``_plain``; ``fusable`` admits no other), the same for
     every role: stacked linears and "tanh"."""
     per_role = [list(m.children()) for m in modules]
     return [
-        _stacked([layers[i] for layers in per_role]) if isinstance(layer, nn.Linear) else "tanh"
+        _stacked([cast(nn.Linear, layers[i]) for layers in per_role]) if isinstance(layer, nn.Linear) else "tanh"
         for i, layer in enumerate(per_role[0])
     ]
 
 
-def _affine(x: torch.Tensor, stacked: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+def _affine(x: torch.Tensor, stacked: StackedLinear) -> torch.Tensor:
     """x [R, B, in] through each role's own linear layer -> [R, B, out]."""
     return torch.baddbmm(stacked[0], x, stacked[1])
 
 
-def _mlp(x: torch.Tensor, layers: list) -> torch.Tensor:
+def _mlp(x: torch.Tensor, layers: StackedMLP) -> torch.Tensor:
     for layer in layers:
-        x = torch.tanh(x) if layer == "tanh" else _affine(x, layer)
+        x = torch.tanh(x) if layer == "tanh" else _affine(x, cast(StackedLinear, layer))
     return x

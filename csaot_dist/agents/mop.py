@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import nn
@@ -107,10 +108,11 @@ class MixtureOfPolicies(nn.Module):
 
     def _sparse(self, x: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Run, per input, only its K chosen experts (a Python loop: meant for batch size 1)."""
-        rows = []
+        rows: list[torch.Tensor] = []
         for b, chosen in enumerate(idx.tolist()):
             xb, wb = x[b : b + 1], weights[b : b + 1]
-            rows.append(sum(wb[:, s : s + 1] * self._expert(e, xb) for s, e in enumerate(chosen)))
+            # K >= 1 terms, so the sum is a tensor (never the start value 0)
+            rows.append(cast(torch.Tensor, sum(wb[:, s : s + 1] * self._expert(e, xb) for s, e in enumerate(chosen))))
         return torch.cat(rows)
 
     def _dense(self, x: torch.Tensor) -> torch.Tensor:

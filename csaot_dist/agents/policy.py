@@ -15,6 +15,7 @@ reproducible from its seed. ε-greedy exploration and its exact behaviour log-pr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 import torch
@@ -27,6 +28,11 @@ from csaot_dist.agents.role_agent import RoleAgent, StepOutput, box_visible, nav
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, ROLES
 from csaot_dist.env.truth import MOVER_STATE
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from csaot_dist.agents.encoders import PretrainedEncoder, ResNetEncoder
 
 State = dict[str, tuple[np.ndarray, np.ndarray]]  # role -> (h, c), float32 [lstm_hidden]
 
@@ -72,13 +78,14 @@ class Policy(nn.Module):
         modes = tuple(a.training for a in self.agents.values())
         if self._fused is None or self._fused[0] != modes:
             roles = tuple(r for r in self.roles if r in FIRST_LAYER)
-            agents = [self.agents[r] for r in roles]
+            agents = [cast(RoleAgent, self.agents[r]) for r in roles]
             self._fused = (modes, roles, FusedRoles(agents)) if fusable(agents) else (modes, (), None)
         return self._fused[1], self._fused[2]
 
     def initial_state(self) -> State:
         return {
-            r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32)) for r, a in self.agents.items()
+            r: (np.zeros(a.state_dim, np.float32), np.zeros(a.state_dim, np.float32))
+            for r, a in cast("Mapping[str, RoleAgent]", self.agents).items()
         }
 
     def act(
@@ -154,12 +161,16 @@ class Policy(nn.Module):
         prestepped: dict[str, StepOutput] = {}  # role -> its step in the fused first-layer pass
         fused, fusion = self._first_layer_fusion() if self.fuse_first_layer else ((), None)
         if fusion is not None:
-            first = self.agents[fused[0]]
-            features = first.encoder.backbone_features(frame)
-            shared[id(first.encoder.backbone)] = features
-            prestepped = dict(zip(fused, fusion.step(features, vec, [stacked(r) for r in fused], priv), strict=True))
+            first = cast(RoleAgent, self.agents[fused[0]])
+            # fused agents share one frozen backbone, so their encoder is not a ConvEncoder
+            first_encoder = cast("ResNetEncoder | PretrainedEncoder", first.encoder)
+            fused_features = first_encoder.backbone_features(frame)
+            shared[id(first_encoder.backbone)] = fused_features
+            prestepped = dict(
+                zip(fused, fusion.step(fused_features, vec, [stacked(r) for r in fused], priv), strict=True)
+            )
         for role in self.roles:
-            agent: RoleAgent = self.agents[role]  # type: ignore[assignment]
+            agent = cast(RoleAgent, self.agents[role])
             extra = np.stack(
                 [
                     navigation_extra(estimates[i], visible[i], self.lidar_range)
@@ -190,12 +201,12 @@ class Policy(nn.Module):
                     extra = np.concatenate([extra, np.stack([np.asarray(o[key], np.float32) for o in obs])], axis=1)
             step = prestepped.get(role)
             if step is None:
-                features = None
-                if agent.encoder.shared_backbone:
-                    key = id(agent.encoder.backbone)
-                    if key not in shared:
-                        shared[key] = agent.encoder.backbone_features(frame)
-                    features = shared[key]
+                features: torch.Tensor | None = None
+                if agent.encoder.shared_backbone:  # a ResNetEncoder or PretrainedEncoder (never a ConvEncoder)
+                    backbone_key = id(cast("ResNetEncoder | PretrainedEncoder", agent.encoder).backbone)
+                    if backbone_key not in shared:
+                        shared[backbone_key] = agent.encoder.backbone_features(frame)
+                    features = shared[backbone_key]
                 step = agent.step(
                     frame,
                     vec,
@@ -235,8 +246,12 @@ class Policy(nn.Module):
     @property
     def shared_features(self) -> bool:
         """Whether every role reads one frozen backbone, whose features of a frame then stand for the frame."""
-        encoders = [a.encoder for a in self.agents.values()]  # type: ignore[attr-defined]
-        return all(e.shared_backbone for e in encoders) and len({id(e.backbone) for e in encoders}) == 1
+        encoders = [cast(RoleAgent, a).encoder for a in self.agents.values()]
+        # once every encoder shares its backbone, none is a ConvEncoder (which has no backbone)
+        return (
+            all(e.shared_backbone for e in encoders)
+            and len({id(cast("ResNetEncoder | PretrainedEncoder", e).backbone) for e in encoders}) == 1
+        )
 
     def role_weights(self, role: str) -> dict[str, torch.Tensor]:
         return self._agent(role).role_weights()
@@ -247,13 +262,13 @@ class Policy(nn.Module):
     def _agent(self, role: str) -> RoleAgent:
         if role not in self.agents:
             raise KeyError(f"this policy has roles {self.roles}, not {role!r}")
-        return self.agents[role]  # type: ignore[return-value]
+        return cast(RoleAgent, self.agents[role])
 
 
 def build_policy(agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0) -> Policy:
     """All role agents of ``agents_cfg.method``, seeded; a frozen backbone (ResNet50, pre-trained CNN) is
     loaded once and shared."""
-    backbone = load_backbone(agents_cfg.encoder, tuple(env_cfg.frame_size))
+    backbone = load_backbone(agents_cfg.encoder, cast(tuple[int, int], tuple(env_cfg.frame_size)))
     roles = roles_for(agents_cfg.method)
     agents = {r: build_role_agent(r, agents_cfg, env_cfg, seed, backbone) for r in roles}
     return Policy(agents, env_cfg.lidar_range, seed)

@@ -47,6 +47,14 @@ class Bottleneck(nn.Module):
 class ResNet50(nn.Module):
     """ImageNet-normalised float frames [N, 3, H, W] in [0, 1] -> pooled features [N, 2048]."""
 
+    # Set in __init__ by register_buffer / setattr (annotated here for the type checker only).
+    mean: torch.Tensor
+    std: torch.Tensor
+    layer1: nn.Sequential
+    layer2: nn.Sequential
+    layer3: nn.Sequential
+    layer4: nn.Sequential
+
     def __init__(self) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)

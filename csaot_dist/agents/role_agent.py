@@ -25,13 +25,14 @@ Two entry points share every layer: ``step`` (one observation per env, the worke
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
 from torch import nn
 
 from csaot_dist.agents.distributions import BoxBeta, concentration
-from csaot_dist.agents.encoders import build_encoder
+from csaot_dist.agents.encoders import Backbone, build_encoder
 from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
@@ -118,7 +119,13 @@ class EvalOutput:
 
 
 class RoleAgent(nn.Module):
-    def __init__(self, role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, backbone: nn.Module | None = None):
+    # Buffers registered in __init__ (annotated here for the type checker only).
+    low: torch.Tensor
+    high: torch.Tensor
+    log_scale: torch.Tensor
+    vec_scale: torch.Tensor
+
+    def __init__(self, role: str, agents_cfg: AgentsConfig, env_cfg: EnvConfig, backbone: Backbone | None = None):
         super().__init__()
         self.role, self.method = role, agents_cfg.method
         # agents.mover_input (a diagnostic): navigation's extra also carries the privileged nearest-mover state.
@@ -147,7 +154,7 @@ class RoleAgent(nn.Module):
         #: trained by regression on the frame's ground truth instead of PPO (agents.first_layer=supervised)
         self.supervised = agents_cfg.first_layer == "supervised" and role in FIRST_LAYER
 
-        self.encoder = build_encoder(agents_cfg.encoder, tuple(env_cfg.frame_size), backbone)
+        self.encoder = build_encoder(agents_cfg.encoder, cast(tuple[int, int], tuple(env_cfg.frame_size)), backbone)
         h = agents_cfg.mlp_hidden
         self.mlp = nn.Sequential(
             _linear(agents_cfg.encoder.feature_dim + 3 + self.extra_dim, h, 2**0.5),

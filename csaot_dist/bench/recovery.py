@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from csaot_dist.config import load_config
     from csaot_dist.runtime.driver import train
+    from csaot_dist.runtime.supervisor import find_actor
 
     tmp = tempfile.mkdtemp(prefix="csaot-recovery-")
     store = f"sqlite:///{tmp}/mlflow.db"
@@ -58,24 +59,18 @@ def main(argv: list[str] | None = None) -> None:
         time.sleep(0.5)
     run_id = client.search_runs([exp.experiment_id])[0].info.run_id
 
-    def actor(suffix: str):
-        (name,) = [
-            a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)
-        ]
-        return ray.get_actor(name)
-
     gap = (args.seconds - args.warmup - 20) / 4
     plan = [
-        ("worker 0", "-worker-0"),
-        ("worker 1", "-worker-1"),
-        ("learner navigation", "-learner-navigation"),
-        ("worker 0 again", "-worker-0"),
+        ("worker 0", ("worker", 0)),
+        ("worker 1", ("worker", 1)),
+        ("learner navigation", ("learner", "navigation")),
+        ("worker 0 again", ("worker", 0)),
     ]
     kills: list[tuple[str, float]] = []
-    for i, (label, suffix) in enumerate(plan):
+    for i, (label, (kind, ident)) in enumerate(plan):
         while time.monotonic() - t0 < args.warmup + i * gap:
             time.sleep(0.2)
-        ray.kill(actor(suffix), no_restart=False)
+        ray.kill(find_actor(run_id, kind, ident), no_restart=False)
         kills.append((label, time.time()))
     t.join()
     result = out["r"]

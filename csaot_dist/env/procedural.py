@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -47,7 +48,7 @@ def route(
             x, y = x + move[1] * math.cos(heading), y + move[1] * math.sin(heading)
             pts.append((x, y))
             continue
-        _, angle, radius = move
+        _, angle, radius = cast(tuple[str, float, float], move)  # not "S": an arc ("T", angle, radius)
         side = 1.0 if angle > 0 else -1.0
         cx, cy = x - side * radius * math.sin(heading), y + side * radius * math.cos(heading)
         n = max(2, math.ceil(abs(angle) * radius / step))
@@ -94,7 +95,7 @@ def _random_route(rng: np.random.Generator, difficulty: float) -> list[tuple[flo
         for _attempt in range(20):
             angle = float(rng.uniform(math.radians(30), max_angle)) * float(rng.choice([-1.0, 1.0]))
             radius = float(rng.uniform(min_radius, min_radius + 6.0))
-            piece = [("T", angle, radius), ("S", float(rng.uniform(8, 20)))]
+            piece: list[Move] = [("T", angle, radius), ("S", float(rng.uniform(8, 20)))]
             before = route(moves)
             if _keeps_gap(route(moves + piece), len(before) - 1):
                 moves += piece

@@ -21,9 +21,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from csaot_dist.config import RewardConfig
 
-Box = Sequence[float]
+Box = Sequence[float] | np.ndarray  # a float sequence or a float32 array [4]
 
 FRAME_CENTRE = (0.5, 0.5)
 # Manhattan((0, 0), centre(frame)) in normalised coordinates: the paper's R_nav denominator.

@@ -149,6 +149,7 @@ class RouteFollower:
         if self._seg_target is None:  # an episode's first step (it may start along the route): the nearest
             self._seg_target, self._seg_tracker = r.nearest_segment(tx, ty), r.nearest_segment(x, y)
         self._seg_target, s_target = r.advance(self._seg_target, tx, ty)  # then forward only
+        assert self._seg_tracker is not None  # set together with _seg_target
         self._seg_tracker, s_tracker = r.advance(self._seg_tracker, x, y)
         v_target = speed
         if self._s_target is not None:
@@ -165,7 +166,7 @@ class RouteFollower:
         best, best_cost = 0.0, math.inf
         for steer_left in self.STEER_CANDIDATES:
             ex, ey, eyaw = _drive(x, y, yaw, speed, accel, float(steer_left), T)
-            off_route = 0.0 if ax is None else math.hypot(ax - ex, ay - ey)
+            off_route = 0.0 if ax is None or ay is None else math.hypot(ax - ex, ay - ey)  # both None or neither
             heading = abs(math.remainder(math.atan2(hy - ey, hx - ex) - eyaw, math.tau))
             bearing = abs(math.remainder(math.atan2(py - ey, px - ex) - eyaw, math.tau))
             cost = off_route + self.heading_weight * heading + self.bearing_weight * max(0.0, bearing - self.fov)
@@ -359,7 +360,8 @@ class CornerFollower:
     def _clamped_speeds(self, speed: float) -> np.ndarray:
         """(N, S) speeds at the samples with the env's speed limit applied at each (the rare case in which
         a rollout reaches it; otherwise the running sum is the same)."""
-        out, pv = np.empty(self._accel_dt.shape), np.full(len(self._accel_dt), float(speed))
+        out: np.ndarray = np.empty(self._accel_dt.shape)  # (N, S); numpy's stubs lose the shape's length
+        pv = np.full(len(self._accel_dt), float(speed))
         for j in range(out.shape[1]):
             # np.minimum/np.maximum, not np.clip: the same values at a fifth of the call overhead.
             pv = np.minimum(np.maximum(pv + self._accel_dt[:, j], -self.max_speed), self.max_speed)
@@ -409,6 +411,7 @@ class CornerFollower:
         per_sample = max(1, round(self.TARGET_SUBSTEPS * self.period / self.SUBSTEPS))
         dt = self.period / self.SUBSTEPS / per_sample
         seg = self._seg_target
+        assert seg is not None  # act() calls observe() first, which sets it
         out = np.empty((n, 2))
         x, y, yaw = tx, ty, tyaw
         for i in range(n):

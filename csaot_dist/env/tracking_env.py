@@ -86,6 +86,9 @@ class TrackingEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
+    # Set in __init__ (narrower than gym.Env's Space annotations; for the type checker only).
+    observation_space: gym.spaces.Dict
+    action_space: gym.spaces.Box
 
     def __init__(
         self,
@@ -195,9 +198,12 @@ class TrackingEnv(gym.Env):
             "steering": np.array([self._steer], dtype=np.float32),
         }
         if self.config.lidar_observation:
-            obs["lidar"] = s.lidar.copy()
+            lidar, last_scan = s.lidar, self._last_scan
+            assert lidar is not None  # World always scans (Sensed.lidar is None only when built by hand)
+            obs["lidar"] = lidar.copy()
             if self.config.lidar_rate:
-                obs["lidar_rate"] = (s.lidar - self._last_scan).astype(np.float32)
+                assert last_scan is not None  # the previous step's (or the reset's) scan
+                obs["lidar_rate"] = (lidar - last_scan).astype(np.float32)
         return obs
 
     def _info(self, terms: dict[str, float]) -> dict[str, Any]:

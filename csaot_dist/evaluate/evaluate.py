@@ -277,7 +277,7 @@ def evaluate_run(
     ``blind``: the blind control (all-zero frames), tagged ``blind=true``."""
     import ray
 
-    from csaot_dist.runtime.driver import load_run_config
+    from csaot_dist.tracking import load_run_config
 
     if episodes < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")

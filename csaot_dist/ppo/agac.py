@@ -15,6 +15,8 @@ paper's rewards lie in [0, 1]). Learner-only: the adversary never travels to the
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -33,8 +35,9 @@ class Adversary(nn.Module):
             nn.Tanh(),
             nn.Linear(hidden, 2 * action_dim),
         )
-        nn.init.orthogonal_(self.net[-1].weight, 0.01)
-        nn.init.zeros_(self.net[-1].bias)
+        last = cast(nn.Linear, self.net[-1])
+        nn.init.orthogonal_(last.weight, 0.01)
+        nn.init.zeros_(last.bias)
 
     def forward(self, inputs: torch.Tensor, core: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         params = concentration(self.net(torch.cat([inputs.detach(), core.detach()], dim=-1)))

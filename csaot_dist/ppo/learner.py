@@ -294,9 +294,11 @@ class PPOLearner:
     def _size_learning_rate(self, kl: float) -> None:
         """KL-adaptive rate (``ppo.lr_kl_target``): the next update's step size from this one's measured KL."""
         ppo, lr = self.cfg.ppo, self.learning_rate
-        if kl > 2.0 * ppo.lr_kl_target:
+        target = ppo.lr_kl_target
+        assert target is not None  # called only when ppo.lr_kl_target is set
+        if kl > 2.0 * target:
             lr /= 1.5
-        elif kl < 0.5 * ppo.lr_kl_target:
+        elif kl < 0.5 * target:
             lr *= 1.5
         lo, hi = ppo.lr_bounds
         for group in self.optimizer.param_groups:
@@ -413,6 +415,7 @@ class PPOLearner:
         elif t.loss == "l1":
             err = ((mean - teacher).abs() / NAV_BOUND).sum(-1)
         else:  # nll: the label's log-density under the policy's Beta, in env units
+            assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
             err = -self.agent.distribution(out.alpha, out.beta).log_prob(teacher)
         weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
         imitation = _masked_mean(err, mask if weights is None else mask * weights)

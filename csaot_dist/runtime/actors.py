@@ -21,6 +21,7 @@ from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.stats import process_rss_mb
+from csaot_dist.runtime.supervisor import incarnation_number, new_worker_id
 from csaot_dist.transport import OBS_ALL, Bus, traj_key
 from csaot_dist.transport.codec import CodecError
 
@@ -76,10 +77,10 @@ class RolloutWorker:
         cfg = self.cfg
         # A fresh id for every run() (also after a restart) keeps (worker, seq) unique, so nothing a
         # new incarnation sends is mistaken for a duplicate; it also gets fresh env seeds.
-        self.worker_id = f"w{self.index}-{uuid.uuid4().hex[:8]}"
+        self.worker_id = new_worker_id(self.index)
         seed = cfg.runtime.seed + 1000 * (self.index + 1)
         if self._runs or _reconstructed():
-            seed += int(self.worker_id.split("-")[1], 16) % 1_000_003
+            seed += incarnation_number(self.worker_id) % 1_000_003
         self._runs += 1
         bus = Bus(self.run_id, cfg.transport, role="member", connect=self.endpoints)
         sampler: Sampler | None = None

@@ -9,34 +9,31 @@ artifacts, closes the run and the zenoh session, and kills every actor it starte
 
 from __future__ import annotations
 
-import errno
 import logging
 import math
 import queue
 import signal
-import socket
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from csaot_dist.agents.role_agent import roles_for
-from csaot_dist.config import Config, ConfigError, config_from_dict
+from csaot_dist.config import Config, ConfigError
 from csaot_dist.env.maps import load_map
-from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore, checkpoint_path
 from csaot_dist.runtime.method_env import train_map_pool
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.sampler import Sampler
+from csaot_dist.runtime.supervisor import Health, Member, Supervisor, actor_name, actor_prefix, handle_stats
 from csaot_dist.tracking import Tracker, TrackingError
 from csaot_dist.tracking.figures import learning_curves
 from csaot_dist.tracking.mlflow_tracker import git_commit
-from csaot_dist.transport.bus import TransportError
-from csaot_dist.transport.codec import CodecError, SchemaMismatch
+from csaot_dist.transport.bus import endpoint_in_use
+from csaot_dist.transport.codec import SchemaMismatch
 
 log = logging.getLogger(__name__)
 
@@ -73,26 +70,6 @@ class StopTraining(Exception):
     """Raised by a hook to end a serial run early and cleanly (status FINISHED, final checkpoints)."""
 
 
-def _endpoint_in_use(endpoint: str) -> bool:
-    """True when a tcp endpoint with an explicit port cannot be bound (someone listens there)."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto != "tcp" or not port.isdigit() or int(port) == 0:
-        return False  # port 0 is picked free; other protocols are zenoh's to check
-    host = host.strip("[]")
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        # Like a listener would: a port in TIME_WAIT after a previous run is free to listen on again.
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, int(port)))
-        except OSError as e:
-            if e.errno == errno.EADDRINUSE:
-                return True
-            raise ConfigError(f"transport.listen: cannot listen on {endpoint}: {e.strerror}") from None
-    return False
-
-
 def preflight(cfg: Config) -> list[str]:
     """Fail before spawning anything: maps load, zenoh endpoints are free. Returns the map names."""
     maps = cfg.runtime.train_maps or [cfg.env.map]
@@ -119,7 +96,7 @@ def preflight(cfg: Config) -> list[str]:
             raise ConfigError(str(e)) from None
     if cfg.runtime.mode == "ray":
         for ep in cfg.transport.listen:
-            if _endpoint_in_use(ep):
+            if endpoint_in_use(ep):
                 raise ConfigError(
                     f"transport.listen: {ep} is already in use (another run or program listens "
                     "there); pick another port, or port 0 for a free one"
@@ -165,25 +142,6 @@ def _open_tracker(
         tracker.log_params(cfg.flat())
         tracker.log_text(cfg.to_yaml(), "config.yaml")
     return tracker
-
-
-def load_run_config(uri: str | None, run_id: str) -> Config:
-    """The resolved config a run was started with (its ``config.yaml`` artifact)."""
-    import yaml
-    from mlflow import MlflowClient
-    from mlflow.artifacts import download_artifacts
-
-    from csaot_dist.tracking import resolve_uri
-
-    client = MlflowClient(tracking_uri=resolve_uri(uri))
-    try:
-        client.get_run(run_id)
-        path = download_artifacts(run_id=run_id, artifact_path="config.yaml", tracking_uri=resolve_uri(uri))
-    except Exception as e:  # unknown run or missing artifact: say which
-        raise ConfigError(
-            f"--resume {run_id}: cannot read the run's config.yaml from {resolve_uri(uri)}: {e}"
-        ) from None
-    return config_from_dict(yaml.safe_load(Path(path).read_text()), f"run {run_id} config.yaml")
 
 
 def _finish_artifacts(cfg: Config, tracker: Tracker, mon: Monitor, checkpoints: dict[str, str]) -> None:
@@ -298,76 +256,6 @@ def _train_serial(
 
 
 # ---------------------------------------------------------------------------------------- ray mode
-@dataclass
-class _Health:
-    """What the driver knows of each component: last report, current incarnation, pending recoveries."""
-
-    alive: dict[str, set[str]] = field(default_factory=lambda: {"worker": set(), "learner": set()})
-    started_at: dict[int, float] = field(default_factory=dict)  # worker slot -> (re)start time
-    last_seen: dict[int, float] = field(default_factory=dict)  # worker slot -> last steps report
-    incarnation: dict[int, str] = field(default_factory=dict)  # worker slot -> worker id reporting
-    failed_at: dict[str, tuple[float, str]] = field(default_factory=dict)  # "worker/3" -> (time, old id)
-    learner_seen: dict[str, tuple[float, int]] = field(default_factory=dict)  # role -> (last report, env steps)
-
-    def failed(self, component: str, old_ident: str = "") -> None:
-        self.failed_at.setdefault(component, (time.monotonic(), old_ident))
-
-    def recovered(self, component: str, ident: str, mon: Monitor) -> None:
-        """First report of a replacement: log the time it took (a metric too)."""
-        pending = self.failed_at.get(component)
-        if pending is None or ident == pending[1]:
-            return
-        del self.failed_at[component]
-        dt = time.monotonic() - pending[0]
-        kind = component.split("/", 1)[0]
-        log.warning("%s recovered in %.1fs", component, dt)
-        mon.on_recovery(kind, dt)
-
-
-def _handle_stats(kind: str, m: Any, mon: Monitor, health: _Health) -> None:
-    """Feed one inbox item to the monitor; a malformed stats message is logged and skipped, but one of
-    another wire schema ends the run: the driver could never count that member's steps, so the budget
-    would never be reached (a study that updated the package mid-run replaced its workers for 20 min)."""
-    if kind == "schema":
-        key, err = m
-        raise TransportError(
-            f"a worker or learner of this run speaks another wire schema ({key}: {err}); every "
-            "process of a run must run the same csaot_dist version: reinstall it on every node "
-            "(or do not update it under a running job) and start the run again"
-        )
-    try:
-        if kind == "episode":
-            mon.on_episode(msg.decode_episode(m))
-        elif kind == "steps":
-            worker, seq, steps = msg.decode_steps(m)
-            mon.on_steps(worker, seq, steps)
-            slot = _worker_index(worker)
-            health.last_seen[slot] = time.monotonic()
-            health.incarnation[slot] = worker
-            health.recovered(f"worker/{slot}", worker, mon)
-        elif kind == "learner":
-            role, metrics = msg.decode_scalars(m, "learner")
-            mon.on_learner(role, metrics)
-            health.learner_seen[role] = (time.monotonic(), mon.env_steps)
-            health.recovered(f"learner/{role}", f"v{int(metrics.get('version', -1))}", mon)
-        elif kind == "worker":
-            mon.on_worker(*msg.decode_scalars(m, "worker"))
-        elif kind == "alive":
-            component, ident, is_alive = m
-            if component in health.alive:
-                (health.alive[component].add if is_alive else health.alive[component].discard)(ident)
-    except CodecError as e:
-        log.warning("driver rejected a %s stats message: %s", kind, e)
-
-
-def _worker_index(worker_id: str) -> int:
-    """``w3-1a2b3c4d`` -> 3 (the actor slot; the suffix changes with every restart)."""
-    try:
-        return int(worker_id.split("-", 1)[0][1:])
-    except ValueError:
-        return -1
-
-
 def _default_workers(cfg: Config, n_learners: int) -> int:
     import ray
 
@@ -388,8 +276,7 @@ def _train_ray(
     roles = roles_for(cfg.agents.method)
     started_ray = False
     bus = Bus(run_id, cfg.transport, role="hub")  # endpoint in use -> error here, before spawning
-    learners: dict[str, Any] = {}
-    workers: list[Any] = []
+    sup: Supervisor | None = None
     result = TrainResult(run_id, 0, 0, {})
     try:
         if not ray.is_initialized():
@@ -422,18 +309,22 @@ def _train_ray(
 
         for kind in ("episode", "steps", "learner", "worker"):
             bus.subscribe(f"stats/{kind}/*", sink(kind), on_reject=on_reject)
-        health = _Health()
+        health = Health()
+        sup = Supervisor(health)
 
         def on_alive(component: str, ident: str, is_alive: bool) -> None:
             inbox.put(("alive", (component, ident, is_alive)))
 
         bus.watch_alive(on_alive)
 
-        # Named per driver incarnation: a resumed driver must not collide with actors of a killed one
-        # that Ray is still tearing down.
-        actor_prefix = f"csaot-{run_id[:8]}-{uuid.uuid4().hex[:4]}"
+        prefix = actor_prefix(run_id)
         LearnerActor = ray.remote(RoleLearner)
         WorkerActor = ray.remote(RolloutWorker)
+
+        def newest(role: str) -> int:  # the newest version this role published: a restart never goes below it
+            return int(mon.learner.get(role, {}).get("version", 0))
+
+        learners: dict[str, Any] = {}
         for i, role in enumerate(roles):
             learners[role] = LearnerActor.options(
                 num_cpus=cfg.runtime.learner_cpus,
@@ -441,25 +332,40 @@ def _train_ray(
                 max_restarts=-1,
                 max_task_retries=0,
                 max_concurrency=4,
-                name=f"{actor_prefix}-learner-{role}",
+                name=actor_name(prefix, "learner", role),
             ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i)
-        learner_runs = {role: a.run.remote() for role, a in learners.items()}
+            sup.start(
+                Member(
+                    f"learner/{role}",
+                    learners[role],
+                    incarnation=lambda role=role: f"v{newest(role)}",
+                    run_kwargs=lambda role=role: {"min_version": newest(role)},
+                    on_restart="restarting it from its checkpoint",
+                )
+            )
         ray.get([a.wait_ready.remote() for a in learners.values()])
 
         n_workers = cfg.runtime.num_workers or _default_workers(cfg, len(roles))
         for i in range(n_workers):
-            workers.append(
-                WorkerActor.options(
-                    num_cpus=cfg.runtime.worker_cpus,
-                    max_restarts=-1,
-                    max_task_retries=0,
-                    max_concurrency=3,
-                    scheduling_strategy="SPREAD",
-                    name=f"{actor_prefix}-worker-{i}",
-                ).remote(cfg_dict, run_id, endpoints, i)
+            actor = WorkerActor.options(
+                num_cpus=cfg.runtime.worker_cpus,
+                max_restarts=-1,
+                max_task_retries=0,
+                max_concurrency=3,
+                scheduling_strategy="SPREAD",
+                name=actor_name(prefix, "worker", i),
+            ).remote(cfg_dict, run_id, endpoints, i)
+            sup.start(
+                Member(
+                    f"worker/{i}",
+                    actor,
+                    incarnation=lambda i=i: health.incarnation.get(i, ""),
+                    run_kwargs=dict,
+                    on_restart="Ray restarts it, it resumes with current weights",
+                )
             )
-        worker_runs = {i: w.run.remote() for i, w in enumerate(workers)}
-        health.started_at = {i: time.monotonic() for i in worker_runs}
+        # A learner that reports no update while this much data flowed to it is hung.
+        plenty = 4 * cfg.ppo.batch_fragments * cfg.runtime.fragment_length * n_workers
 
         last_log = time.monotonic()
         interrupted = False
@@ -471,64 +377,9 @@ def _train_ray(
                         kind, m = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
                     except queue.Empty:
                         break
-                    _handle_stats(kind, m, mon, health)
-                # Supervision: a worker whose run() died is restarted by Ray; call run() on it again.
-                done, _ = ray.wait(list(worker_runs.values()), timeout=0, num_returns=len(worker_runs))
-                for ref in done:
-                    i = next(k for k, v in worker_runs.items() if v == ref)
-                    new_failure = f"worker/{i}" not in health.failed_at  # not a retry while Ray restarts it
-                    try:
-                        result.worker_summaries.append(ray.get(ref))
-                        log.warning("worker %d returned before the budget; starting it again", i)
-                    except ray.exceptions.RayError as e:
-                        if new_failure:
-                            log.warning(
-                                "worker %d failed (%s); Ray restarts it, it resumes with current weights",
-                                i,
-                                type(e).__name__,
-                            )
-                    if new_failure:
-                        result.restarts += 1
-                        health.failed(f"worker/{i}", health.incarnation.get(i, ""))
-                    worker_runs[i] = workers[i].run.remote()
-                    health.started_at[i] = time.monotonic()
-                done, _ = ray.wait(list(learner_runs.values()), timeout=0, num_returns=len(learner_runs))
-                for ref in done:
-                    role = next(k for k, v in learner_runs.items() if v == ref)
-                    new_failure = f"learner/{role}" not in health.failed_at
-                    try:
-                        ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        if new_failure:
-                            log.warning(
-                                "learner %s failed (%s); restarting it from its checkpoint", role, type(e).__name__
-                            )
-                    newest = int(mon.learner.get(role, {}).get("version", 0))
-                    if new_failure:
-                        result.restarts += 1
-                        health.failed(f"learner/{role}", f"v{newest}")
-                    learner_runs[role] = learners[role].run.remote(min_version=newest)
-                # A worker that went silent (hung env, lost node) is replaced: Ray restarts the killed actor.
-                now = time.monotonic()
-                for i, w in enumerate(workers):
-                    seen = max(health.last_seen.get(i, health.started_at[i]), health.started_at[i])
-                    if now - seen > cfg.runtime.liveliness_timeout_s:
-                        log.warning("worker %d silent for %.0fs; replacing it", i, now - seen)
-                        ray.kill(w, no_restart=False)
-                        health.started_at[i] = now
-                # A learner that reports no update while plenty of data flows to it is hung: replace it.
-                plenty = 4 * cfg.ppo.batch_fragments * cfg.runtime.fragment_length * len(workers)
-                for role, actor in learners.items():
-                    seen_t, seen_steps = health.learner_seen.setdefault(role, (now, mon.env_steps))
-                    if now - seen_t > cfg.runtime.liveliness_timeout_s and mon.env_steps - seen_steps > plenty:
-                        log.warning(
-                            "learner %s silent for %.0fs while %d env steps arrived; replacing it",
-                            role,
-                            now - seen_t,
-                            mon.env_steps - seen_steps,
-                        )
-                        ray.kill(actor, no_restart=False)
-                        health.learner_seen[role] = (now, mon.env_steps)
+                    handle_stats(kind, m, mon, health)
+                sup.restart_finished()
+                sup.replace_silent(cfg.runtime.liveliness_timeout_s, mon.env_steps, plenty)
                 progress.update(mon, {"workers": len(health.alive["worker"]), "learners": len(health.alive["learner"])})
                 if time.monotonic() - last_log >= cfg.runtime.stats_interval_s:
                     _log_tick(tracker, mon)
@@ -536,20 +387,23 @@ def _train_ray(
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: the same orderly stop, then report it
             interrupted = True
             log.warning("interrupted: stopping workers, then learners (final checkpoints); Ctrl-C again kills them")
+        result.restarts = sup.restarts
+        result.worker_summaries.extend(sup.returned["worker"])
 
         # Stop sampling first, then let learners write their final checkpoints.
-        for w in workers:
-            w.stop.remote()
-        for i, ref in worker_runs.items():
+        for w in sup.of_kind("worker"):
+            w.actor.stop.remote()
+        for w in sup.of_kind("worker"):
             try:
-                result.worker_summaries.append(ray.get(ref, timeout=60))
+                result.worker_summaries.append(ray.get(w.ref, timeout=60))
             except ray.exceptions.RayError as e:
-                log.warning("worker %d did not stop cleanly: %s", i, type(e).__name__)
-        for a in learners.values():
-            a.stop.remote()
-        for role, ref in learner_runs.items():
+                log.warning("%s did not stop cleanly: %s", w.component, type(e).__name__)
+        for lrn in sup.of_kind("learner"):
+            lrn.actor.stop.remote()
+        for lrn in sup.of_kind("learner"):
+            role = lrn.component.split("/", 1)[1]
             try:
-                s = ray.get(ref, timeout=120)
+                s = ray.get(lrn.ref, timeout=120)
                 result.learner_summaries.append(s)
                 result.checkpoints[role] = s["checkpoint"]
                 result.learner_versions[role] = s["version"]
@@ -564,16 +418,13 @@ def _train_ray(
                 kind, m = inbox.get_nowait()
             except queue.Empty:
                 break
-            _handle_stats(kind, m, mon, health)
+            handle_stats(kind, m, mon, health)
         if interrupted:
             raise KeyboardInterrupt
         return result
     finally:
-        for a in [*workers, *learners.values()]:
-            try:
-                ray.kill(a, no_restart=True)
-            except Exception as e:  # already dead is fine; anything else is worth a line
-                log.debug("kill actor: %s", e)
+        if sup is not None:
+            sup.kill_all()
         bus.close()
         if started_ray:
             ray.shutdown()

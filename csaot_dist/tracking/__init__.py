@@ -1,3 +1,3 @@
-from csaot_dist.tracking.mlflow_tracker import DEFAULT_URI, Tracker, TrackingError, resolve_uri
+from csaot_dist.tracking.mlflow_tracker import DEFAULT_URI, Tracker, TrackingError, load_run_config, resolve_uri
 
-__all__ = ["DEFAULT_URI", "Tracker", "TrackingError", "resolve_uri"]
+__all__ = ["DEFAULT_URI", "Tracker", "TrackingError", "load_run_config", "resolve_uri"]

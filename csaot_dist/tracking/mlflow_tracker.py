@@ -19,6 +19,8 @@ from mlflow import MlflowClient
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 
+from csaot_dist.config import Config, ConfigError, config_from_dict
+
 log = logging.getLogger(__name__)
 
 DEFAULT_URI = "sqlite:///mlflow.db"  # MLflow's own default store in the working directory
@@ -194,3 +196,19 @@ class Tracker:
             self.client.set_terminated(self.run_id, status=status)
         except Exception as e:  # the run's data is already safe in the fallback file
             log.warning("could not mark MLflow run %s %s: %s", self.run_id, status, e)
+
+
+def load_run_config(uri: str | None, run_id: str) -> Config:
+    """The resolved config a run was started with (its ``config.yaml`` artifact)."""
+    import yaml
+    from mlflow.artifacts import download_artifacts
+
+    client = MlflowClient(tracking_uri=resolve_uri(uri))
+    try:
+        client.get_run(run_id)
+        path = download_artifacts(run_id=run_id, artifact_path="config.yaml", tracking_uri=resolve_uri(uri))
+    except Exception as e:  # unknown run or missing artifact: say which
+        raise ConfigError(
+            f"--resume {run_id}: cannot read the run's config.yaml from {resolve_uri(uri)}: {e}"
+        ) from None
+    return config_from_dict(yaml.safe_load(Path(path).read_text()), f"run {run_id} config.yaml")

@@ -30,6 +30,7 @@ zenoh's own log (e.g. messages zenoh drops above its own size limit).
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -44,7 +45,7 @@ from typing import Any, Literal
 import numpy as np
 import zenoh
 
-from csaot_dist.config import TransportConfig
+from csaot_dist.config import ConfigError, TransportConfig
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 
 __all__ = [
@@ -583,6 +584,27 @@ class Bus:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"Bus(run={self.run_id!r}, role={self.role!r}, endpoints={self.endpoints}, {state})"
+
+
+def endpoint_in_use(endpoint: str) -> bool:
+    """True when a tcp endpoint with an explicit port cannot be bound (someone listens there): the
+    driver asks before it opens its MLflow run, so a busy port fails before anything is recorded."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto != "tcp" or not port.isdigit() or int(port) == 0:
+        return False  # port 0 is picked free; other protocols are zenoh's to check
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        # Like a listener would: a port in TIME_WAIT after a previous run is free to listen on again.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, int(port)))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                return True
+            raise ConfigError(f"transport.listen: cannot listen on {endpoint}: {e.strerror}") from None
+    return False
 
 
 def _endpoints(conf: zenoh.Config, which: Literal["listen", "connect"]) -> list[str]:

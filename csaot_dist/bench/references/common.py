@@ -9,6 +9,7 @@ and both references should see the same input. Our own agents see all four entri
 from __future__ import annotations
 
 import argparse
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -19,7 +20,8 @@ class FrameOnly(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env):
         super().__init__(env)
-        h, w, c = env.observation_space["frame"].shape
+        obs_spaces = cast(gym.spaces.Dict, env.observation_space)  # TrackingEnv's: a Dict of Boxes
+        h, w, c = cast(gym.spaces.Box, obs_spaces["frame"]).shape
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(h, w, c), dtype=np.float32)
 
     def observation(self, observation: dict) -> np.ndarray:
