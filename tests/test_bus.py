@@ -1,4 +1,5 @@
-"""Bus over real zenoh on 127.0.0.1: every hub listens on a fresh free port (port 0 resolved)."""
+"""Bus over real zenoh on 127.0.0.1: every hub listens on a fresh free port (port 0 resolved). The buses
+are opened as the runtime opens them (``messages.open_bus``: this build's wire schema, each key's kind)."""
 
 from __future__ import annotations
 
@@ -22,13 +23,9 @@ from test_codec import make_fragment  # noqa: E402  (tests/ is on sys.path under
 
 from csaot_dist.config import TransportConfig
 from csaot_dist.fragment import SCHEMA_VERSION
-from csaot_dist.transport import (
-    Bus,
-    HandlerError,
-    Message,
-    TransportError,
-    encode,
+from csaot_dist.runtime.messages import (
     fragment_message,
+    open_bus,
     parse_fragment,
     parse_weights,
     stats_message,
@@ -36,6 +33,7 @@ from csaot_dist.transport import (
     weights_key,
     weights_message,
 )
+from csaot_dist.transport import Bus, Message, TransportError, encode
 
 CFG = TransportConfig(max_payload_bytes=16 * 1024 * 1024)
 
@@ -56,13 +54,13 @@ def run_id() -> str:
 
 @pytest.fixture
 def hub(run_id: str) -> Iterator[Bus]:
-    with Bus(run_id, CFG, role="hub") as b:
+    with open_bus(run_id, CFG, role="hub") as b:
         yield b
 
 
 @pytest.fixture
 def member(hub: Bus) -> Iterator[Bus]:
-    with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as b:
+    with open_bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as b:
         yield b
 
 
@@ -103,7 +101,7 @@ def test_pubsub_5mb_fragment_same_process(hub: Bus, member: Bus) -> None:
 
 def _child_member(run_id: str, endpoints: list[str], q: mp.Queue) -> None:
     """Runs in a spawned process: a late-joining worker that fetches weights, then ships a fragment."""
-    with Bus(run_id, CFG, role="member", connect=endpoints) as bus:
+    with open_bus(run_id, CFG, role="member", connect=endpoints) as bus:
         w = parse_weights(bus.get(weights_key("navigation"), timeout=5))
         frag = make_fragment(T=32, hw=(128, 128), seed=w.version)  # 1.5 MB ...
         frag.frame = np.random.default_rng(w.version).integers(0, 256, (32, 236, 236, 3), dtype=np.uint8)  # 5.3 MB
@@ -149,7 +147,7 @@ def test_queryable_serves_late_joiner(hub: Bus, member: Bus) -> None:
         weights_key("detection"),
         lambda: weights_message("detection", current["v"], 0.9, {"w": np.full(2, float(current["v"]))}),
     )
-    with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as late:
+    with open_bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as late:
         assert wait_until(lambda: late.get(weights_key("detection"), 1.0) is not None)
         current["v"] = 7
         w = parse_weights(late.get(weights_key("detection"), 2.0))
@@ -167,18 +165,15 @@ def test_queryable_nothing_yet_and_failing_provider(hub: Bus, member: Bus) -> No
     t0 = time.monotonic()
     assert hub.get(weights_key("obstacle"), 2.0) is None
     assert time.monotonic() - t0 < 1.0  # the error reply ends the query; no waiting for the timeout
-    with pytest.raises(HandlerError, match="ZeroDivisionError") as info:
-        member.check()
-    assert isinstance(info.value.__cause__, ZeroDivisionError)
-    assert member.stats.handler_errors == {"weights/obstacle": 1}
+    assert member.stats.handler_errors == {"weights/obstacle": 1}  # logged with its traceback, and counted
 
 
 def test_liveliness_appears_and_disappears(hub: Bus) -> None:
     events: list[tuple[str, str, bool]] = []
-    with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as early:
+    with open_bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as early:
         early.declare_alive("learner", "navigation")
         hub.watch_alive(lambda c, i, alive: events.append((c, i, alive)))  # history: sees the early token
-        m = Bus(hub.run_id, CFG, role="member", connect=hub.endpoints)
+        m = open_bus(hub.run_id, CFG, role="member", connect=hub.endpoints)
         m.declare_alive("worker", "3")
         assert wait_until(lambda: {("learner", "navigation"), ("worker", "3")} <= set(e[:2] for e in events))
         assert hub.alive() == {("learner", "navigation"), ("worker", "3")}
@@ -229,7 +224,7 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
         f"unsupported schema '0' (this build speaks {SCHEMA_VERSION!r})"
     ]
     assert all(parse_fragment(m).seq == 0 for m in got)
-    hub.check()  # rejections are not handler errors
+    assert not hub.stats.handler_errors  # rejections are not handler errors
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -248,7 +243,7 @@ def test_fuzzed_messages_into_live_subscriber(hub: Bus, payloads: list[bytes]) -
     sub.close()
 
 
-def test_handler_errors_are_surfaced_not_swallowed(hub: Bus, member: Bus) -> None:
+def test_handler_errors_are_surfaced_not_swallowed(hub: Bus, member: Bus, caplog) -> None:
     seen: list[int] = []
 
     def handler(msg: Message) -> None:
@@ -262,17 +257,16 @@ def test_handler_errors_are_surfaced_not_swallowed(hub: Bus, member: Bus) -> Non
     for _ in range(3):
         pub.put(*stats_message("w", {"el": 1}))
     assert wait_until(lambda: len(seen) == 3)  # the subscription survives its handler's exception
-    with pytest.raises(HandlerError, match="learner bug"):
-        hub.check()
     assert hub.stats.handler_errors == {"stats/worker": 1} and sub.received == 3
+    assert any(r.exc_info and "learner bug" in str(r.exc_info[1]) for r in caplog.records)  # logged, traceback kept
 
 
 def test_two_runs_do_not_mix(hub: Bus) -> None:
     got_a: list[Message] = []
     got_b: list[Message] = []
     with (
-        Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as a,
-        Bus("other-run", CFG, role="member", connect=hub.endpoints) as b,
+        open_bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as a,
+        open_bus("other-run", CFG, role="member", connect=hub.endpoints) as b,
     ):
         a.subscribe("stats/**", got_a.append)
         b.subscribe("stats/**", got_b.append)
@@ -301,10 +295,22 @@ def test_kind_checked_per_key_family(hub: Bus, member: Bus) -> None:
     assert member.messages_sent == 3 and hub.messages_received == 2 and member.bytes_sent == hub.bytes_received
 
 
+def test_a_bare_bus_knows_no_message_types(hub: Bus) -> None:
+    """The transport moves bytes: without the runtime's schema and kinds a bus hands over any well-formed
+    message, whatever its schema or its kind on the key (``open_bus`` is what adds both checks)."""
+    with Bus(hub.run_id, CFG, role="member", connect=hub.endpoints) as bare:
+        got: list[Message] = []
+        bare.subscribe("weights/*", got.append)
+        pub = hub.publisher("weights/navigation")
+        assert pub.wait_for_subscribers(5)
+        pub.put({"x": np.ones(1, np.float32)}, {"schema": "99", "kind": "episode"})
+        assert wait_until(lambda: len(got) == 1) and not bare.rejected
+
+
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "x$y", "a#1", "q?", "@admin", "has space"])
 def test_invalid_run_ids_and_keys(hub: Bus, bad: str) -> None:
     with pytest.raises(ValueError, match="invalid run id"):
-        Bus(bad, CFG, role="hub")
+        open_bus(bad, CFG, role="hub")
     with pytest.raises(ValueError, match="invalid"):
         hub.publisher(f"traj/{bad.replace('/', '//')}")  # "traj/a/b" is a fine key; "traj/a//b" is not
     with pytest.raises(ValueError, match="invalid component"):
@@ -326,7 +332,7 @@ def test_listen_endpoint_in_use_is_a_clear_error(run_id: str) -> None:
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         t0 = time.monotonic()
         with pytest.raises(TransportError) as info:
-            Bus(run_id, CFG, role="hub", listen=[ep])
+            open_bus(run_id, CFG, role="hub", listen=[ep])
         assert time.monotonic() - t0 < 2
     assert str(info.value) == (
         f"cannot listen on {ep}: address already in use (another process holds it; "
@@ -339,9 +345,9 @@ def test_member_without_reachable_hub(run_id: str) -> None:
         s.bind(("127.0.0.1", 0))
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     with pytest.raises(TransportError, match="zenoh cannot connect to the hub at"):
-        Bus(run_id, CFG, role="member", connect=[ep])
+        open_bus(run_id, CFG, role="member", connect=[ep])
     with pytest.raises(TransportError, match="needs the hub's endpoints"):
-        Bus(run_id, CFG, role="member")
+        open_bus(run_id, CFG, role="member")
 
 
 def test_user_zenoh_config_passes_through(tmp_path, run_id: str) -> None:
@@ -354,13 +360,13 @@ def test_user_zenoh_config_passes_through(tmp_path, run_id: str) -> None:
         "  transport: { link: { rx: { max_message_size: 123456 } } } }"
     )
     cfg = TransportConfig(zenoh_config=str(path))
-    with Bus(run_id, cfg, role="hub") as hub:
+    with open_bus(run_id, cfg, role="hub") as hub:
         assert hub.endpoints == [f"tcp/127.0.0.1:{port}"]
         assert hub.config_value("transport/link/rx/max_message_size") == 123456
         assert hub.config_value("scouting/multicast/enabled") is False  # our default where it is silent
     path.write_text("{ not json5")
     with pytest.raises(TransportError, match="cannot be loaded"):
-        Bus(run_id, cfg, role="hub")
+        open_bus(run_id, cfg, role="hub")
 
 
 def test_bus_cannot_be_pickled(hub: Bus) -> None:
@@ -369,7 +375,7 @@ def test_bus_cannot_be_pickled(hub: Bus) -> None:
 
 
 def test_sender_refuses_oversized(hub: Bus) -> None:
-    small = Bus(hub.run_id, TransportConfig(max_payload_bytes=4096), role="member", connect=hub.endpoints)
+    small = open_bus(hub.run_id, TransportConfig(max_payload_bytes=4096), role="member", connect=hub.endpoints)
     with small, pytest.raises(ValueError, match="exceeds transport.max_payload_bytes=4096"):
         small.publish("stats/x", {"a": np.zeros(2048, np.float32)}, {"schema": SCHEMA_VERSION, "kind": "stats"})
 
@@ -378,10 +384,10 @@ def test_close_leaves_nothing_that_blocks_exit() -> None:
     script = textwrap.dedent("""
         import threading, time
         from csaot_dist.config import TransportConfig
-        from csaot_dist.transport import Bus, stats_message
+        from csaot_dist.runtime.messages import open_bus, stats_message
         cfg = TransportConfig()
-        hub = Bus("exit", cfg, role="hub")
-        m = Bus("exit", cfg, role="member", connect=hub.endpoints)
+        hub = open_bus("exit", cfg, role="hub")
+        m = open_bus("exit", cfg, role="member", connect=hub.endpoints)
         hub.subscribe("stats/**", lambda msg: None)
         hub.queryable("weights/x", lambda: None)
         hub.watch_alive(lambda *a: None)
@@ -402,7 +408,7 @@ def test_close_leaves_nothing_that_blocks_exit() -> None:
 
 
 def _child_alive_forever(run_id: str, endpoints: list[str]) -> None:
-    with Bus(run_id, CFG, role="member", connect=endpoints) as bus:
+    with open_bus(run_id, CFG, role="member", connect=endpoints) as bus:
         bus.declare_alive("worker", "doomed")
         time.sleep(60)
 

@@ -56,7 +56,7 @@ def test_standalone_router_config_carries_csaot_traffic():
     wired the way cluster/README.md says: driver router and members both connect to it."""
     import zenoh
 
-    from csaot_dist.transport import Bus, parse_stats, stats_message
+    from csaot_dist.runtime.messages import open_bus, parse_stats, stats_message
 
     conf = zenoh.Config.from_file(str(CLUSTER / "zenoh" / "router.json5"))
     assert json.loads(conf.get_json("mode")) == "router"
@@ -65,8 +65,8 @@ def test_standalone_router_config_carries_csaot_traffic():
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     router = zenoh.open(conf)
     cfg = TransportConfig(connect=[endpoint])
-    driver = Bus("clustertest", cfg, role="hub", listen=[f"tcp/127.0.0.1:{free_port()}"])
-    worker = Bus("clustertest", cfg, role="member")
+    driver = open_bus("clustertest", cfg, role="hub", listen=[f"tcp/127.0.0.1:{free_port()}"])
+    worker = open_bus("clustertest", cfg, role="member")
     try:
         # Both directions: worker → driver (stats) and driver → worker (as the learners' weights go).
         for sender, receiver, key in ((worker, driver, "stats/worker/w0"), (driver, worker, "stats/learner/x")):

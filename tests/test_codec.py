@@ -11,10 +11,7 @@ from hypothesis import strategies as st
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import SCHEMA_VERSION, TEACHER_DIM, Fragment, FragmentError
-from csaot_dist.transport.codec import (
-    CodecError,
-    decode,
-    encode,
+from csaot_dist.runtime.messages import (
     fragment_message,
     parse_fragment,
     parse_stats,
@@ -22,8 +19,27 @@ from csaot_dist.transport.codec import (
     stats_message,
     weights_message,
 )
+from csaot_dist.transport import codec
+from csaot_dist.transport.codec import CodecError, SchemaMismatch, encode
+
+
+def decode(payload, **kw):
+    """The codec as the runtime's buses use it: this build's wire schema only."""
+    return codec.decode(payload, schema=SCHEMA_VERSION, **kw)
+
 
 LIMIT = 1 << 20
+
+
+def test_the_codec_knows_no_schema_unless_told() -> None:
+    """Bare, the codec moves any well-formed message (the transport knows no message types); told the
+    wire schema, it refuses another one as a SchemaMismatch, told apart from damage."""
+    foreign = encode({"x": np.ones(2, np.float32)}, {"schema": "99", "kind": "anything"})
+    assert codec.decode(foreign, max_bytes=LIMIT).meta["kind"] == "anything"
+    with pytest.raises(SchemaMismatch, match="unsupported schema '99'"):
+        codec.decode(foreign, max_bytes=LIMIT, schema=SCHEMA_VERSION)
+
+
 FAST = settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 

@@ -30,8 +30,8 @@ class LiveLearner:
 
     def __init__(self, tmp: Path, port: int) -> None:
         from csaot_dist.runtime.actors import RoleLearner
+        from csaot_dist.runtime.messages import open_bus
         from csaot_dist.runtime.sampler import Sampler
-        from csaot_dist.transport import Bus
 
         self.cfg = load_config(
             SMOKE,
@@ -45,7 +45,7 @@ class LiveLearner:
             ],
         )
         self.run_id = uuid.uuid4().hex
-        self.hub = Bus(self.run_id, self.cfg.transport, role="hub")
+        self.hub = open_bus(self.run_id, self.cfg.transport, role="hub")
         self.learner = RoleLearner(self.cfg.model_dump(mode="json"), "navigation", self.run_id, self.hub.endpoints, 0)
         self.result: dict = {}
         self.thread = threading.Thread(target=lambda: self.result.update(self.learner.run()), daemon=True)

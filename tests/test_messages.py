@@ -43,12 +43,10 @@ def test_stats_kinds_do_not_mix_and_bad_values_are_rejected():
     with pytest.raises(CodecError, match="worker"):
         msg.decode_scalars(m, "worker")
     assert msg.decode_steps(_wire(msg.encode_steps("w1", 4, 32))) == ("w1", 4, 32)
-    from csaot_dist.transport.codec import stats_message
-
     with pytest.raises(CodecError, match="integer"):
-        msg.decode_steps(_wire(stats_message("steps/w1", {"seq": 1, "steps": 1.5})))
+        msg.decode_steps(_wire(msg.stats_message("steps/w1", {"seq": 1, "steps": 1.5})))
     with pytest.raises(CodecError, match="map"):
-        msg.decode_episode(_wire(stats_message("episode/w1", {"length": 3})))
+        msg.decode_episode(_wire(msg.stats_message("episode/w1", {"length": 3})))
 
 
 def test_monitor_counts_steps_once_and_names_metrics():

@@ -202,7 +202,7 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
     from conftest import free_port
 
     from csaot_dist.runtime.actors import RoleLearner
-    from csaot_dist.transport import Bus
+    from csaot_dist.runtime.messages import open_bus
 
     run_id = uuid.uuid4().hex
     listen = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
@@ -216,7 +216,7 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
         )
         for role, iv in intervals.items()
     }
-    hub = Bus(run_id, cfgs["obstacle"].transport, role="hub")
+    hub = open_bus(run_id, cfgs["obstacle"].transport, role="hub")
     heard: dict[str, list[int]] = {role: [] for role in intervals}
     learners, threads, results = {}, [], {role: {} for role in intervals}
     for role in intervals:

@@ -13,8 +13,9 @@ import torch
 from csaot_dist.config import config_from_dict
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo import PPOLearner
+from csaot_dist.runtime.messages import fragment_message
 from csaot_dist.runtime.sampler import Sampler
-from csaot_dist.transport.codec import encode, fragment_message
+from csaot_dist.transport.codec import encode
 
 WEIGHTS = Path(__file__).parents[1] / "configs" / "weights" / "encoder64.safetensors"
 

@@ -8,7 +8,6 @@ thread's process, never in the driver (sessions cannot be pickled or forked).
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 import uuid
@@ -22,8 +21,8 @@ from csaot_dist.runtime.learner import LearnerCore
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.stats import process_rss_mb
 from csaot_dist.runtime.supervisor import incarnation_number, new_worker_id
-from csaot_dist.transport import OBS_ALL, Bus, traj_key
-from csaot_dist.transport.codec import CodecError
+from csaot_dist.throttle import first_of_each_decade
+from csaot_dist.transport.codec import CodecError, encode
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +69,7 @@ class RolloutWorker:
 
     def _reject_weights(self, err: Exception) -> None:
         self.rejected_weights += 1
-        if math.log10(self.rejected_weights).is_integer():  # 1st, 10th, 100th...: visible, never a flood
+        if first_of_each_decade(self.rejected_weights):
             log.warning("worker %s rejected weights message #%d: %s", self.worker_id, self.rejected_weights, err)
 
     def run(self) -> dict[str, Any]:
@@ -82,7 +81,7 @@ class RolloutWorker:
         if self._runs or _reconstructed():
             seed += incarnation_number(self.worker_id) % 1_000_003
         self._runs += 1
-        bus = Bus(self.run_id, cfg.transport, role="member", connect=self.endpoints)
+        bus = msg.open_bus(self.run_id, cfg.transport, role="member", connect=self.endpoints)
         sampler: Sampler | None = None
         try:
             sampler = self._sampler = Sampler(cfg, self.worker_id, seed)
@@ -102,12 +101,12 @@ class RolloutWorker:
                 sampler.set_weights(role, version, tensors, eps)
 
             for role in sampler.roles:
-                bus.subscribe(f"weights/{role}", on_weights)
+                bus.subscribe(msg.weights_key(role), on_weights)
             deadline = time.monotonic() + WEIGHTS_WAIT_S
             for role in sampler.roles:  # late joiners (and restarts) fetch the current weights at once
                 while not self._stop.is_set():
                     try:
-                        reply = bus.get(f"weights/{role}", timeout=2.0)
+                        reply = bus.get(msg.weights_key(role), timeout=2.0)
                     except CodecError as e:  # a malformed reply: count it, ask again
                         self._reject_weights(e)
                         continue
@@ -132,9 +131,11 @@ class RolloutWorker:
                     self.fragments_sent += len(window)
                     windows_sent += 1
                 for ep in batch.episodes:
-                    bus.publish(f"stats/episode/{self.worker_id}", *msg.encode_episode(ep))
+                    bus.publish(msg.stats_key("episode", self.worker_id), *msg.encode_episode(ep))
                 # Steps are reported only with delivered fragments, so a crash never counts a partial one.
-                bus.publish(f"stats/steps/{self.worker_id}", *msg.encode_steps(self.worker_id, steps_seq, batch.steps))
+                bus.publish(
+                    msg.stats_key("steps", self.worker_id), *msg.encode_steps(self.worker_id, steps_seq, batch.steps)
+                )
                 steps_seq += 1
                 transport_s += time.perf_counter() - t
                 if time.monotonic() - last_perf > 2.0:
@@ -153,7 +154,9 @@ class RolloutWorker:
                         "rss_mb": process_rss_mb(),
                         **{f"version/{r}": float(v) for r, v in sampler.versions.items()},
                     }
-                    bus.publish(f"stats/worker/{self.worker_id}", *msg.encode_scalars("worker", self.worker_id, perf))
+                    bus.publish(
+                        msg.stats_key("worker", self.worker_id), *msg.encode_scalars("worker", self.worker_id, perf)
+                    )
                     last_perf = time.monotonic()
             return {
                 "worker_id": self.worker_id,
@@ -216,14 +219,18 @@ class RoleLearner:
                 min_version + 1,
             )
             core.learner.version = min_version + 1
-        bus = Bus(self.run_id, self.cfg.transport, role="member", connect=self.endpoints)
+        bus = msg.open_bus(self.run_id, self.cfg.transport, role="member", connect=self.endpoints)
         try:
             ident = f"{role}-{uuid.uuid4().hex[:8]}"
             bus.declare_alive("learner", ident)
             weights_lock = threading.Lock()
-            current = {"payload": msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights())}
 
-            def provide():
+            def encoded_weights() -> bytes:  # once per update, for the publisher and the queryable alike
+                return encode(*msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights()))
+
+            current = {"payload": encoded_weights()}
+
+            def provide() -> bytes:
                 with weights_lock:
                     return current["payload"]
 
@@ -235,18 +242,18 @@ class RoleLearner:
                     core.add_message(m)
                 except CodecError as e:
                     self.rejected += 1
-                    if math.log10(self.rejected).is_integer():  # 1st, 10th, 100th...: visible, never a flood
+                    if first_of_each_decade(self.rejected):
                         log.warning("learner %s rejected message #%d: %s", role, self.rejected, e)
 
-            bus.queryable(f"weights/{role}", provide)
-            weights_pub = bus.publisher(f"weights/{role}")
-            weights_pub.put(*current["payload"])
+            bus.queryable(msg.weights_key(role), provide)
+            weights_pub = bus.publisher(msg.weights_key(role))
+            weights_pub.put_encoded(current["payload"])
 
             def on_observations(m) -> None:
                 core.add_part(m.arrays, m.meta)  # the bus checked the kind; the join checks the rest
 
-            bus.subscribe(traj_key(role), on_fragment, on_reject=on_reject)
-            bus.subscribe(OBS_ALL, on_observations, on_reject=on_reject)
+            bus.subscribe(msg.traj_key(role), on_fragment, on_reject=on_reject)
+            bus.subscribe(msg.OBS_ALL, on_observations, on_reject=on_reject)
             self._ready.set()
             t0, n_updates = time.perf_counter(), 0
             interval, last_put, unsent = self.cfg.runtime.weights_interval_s, time.monotonic(), False
@@ -255,21 +262,21 @@ class RoleLearner:
                 metrics = core.train(timeout=0.5)
                 if metrics is not None:
                     n_updates += 1
-                    payload = msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights())
+                    payload = encoded_weights()
                     with weights_lock:
                         current["payload"] = payload
                     unsent = True
                 if unsent and time.monotonic() - last_put >= interval:  # runtime.weights_interval_s
                     with weights_lock:
                         payload = current["payload"]
-                    weights_pub.put(*payload)
+                    weights_pub.put_encoded(payload)
                     last_put, unsent, n_published = time.monotonic(), False, n_published + 1
                 if metrics is None:
                     continue
                 metrics["updates_per_s"] = n_updates / (time.perf_counter() - t0)
                 metrics["rejected"] = float(self.rejected)
                 metrics["weights_published"] = float(n_published)
-                bus.publish(f"stats/learner/{role}", *msg.encode_scalars("learner", role, metrics))
+                bus.publish(msg.stats_key("learner", role), *msg.encode_scalars("learner", role, metrics))
             path = core.save()
             return {
                 "role": role,

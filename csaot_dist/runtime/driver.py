@@ -23,6 +23,7 @@ from typing import Any
 from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError
 from csaot_dist.env.maps import load_map
+from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import LearnerCore, checkpoint_path
 from csaot_dist.runtime.method_env import train_map_pool
 from csaot_dist.runtime.monitor import Monitor
@@ -32,8 +33,8 @@ from csaot_dist.runtime.supervisor import Health, Member, Supervisor, actor_name
 from csaot_dist.tracking import Tracker, TrackingError
 from csaot_dist.tracking.figures import learning_curves
 from csaot_dist.tracking.mlflow_tracker import git_commit
-from csaot_dist.transport.bus import endpoint_in_use
 from csaot_dist.transport.codec import SchemaMismatch
+from csaot_dist.transport.zenoh_config import endpoint_in_use
 
 log = logging.getLogger(__name__)
 
@@ -270,12 +271,11 @@ def _train_ray(
     import ray
 
     from csaot_dist.runtime.actors import RoleLearner, RolloutWorker
-    from csaot_dist.transport import Bus
 
     run_id = tracker.run_id
     roles = roles_for(cfg.agents.method)
     started_ray = False
-    bus = Bus(run_id, cfg.transport, role="hub")  # endpoint in use -> error here, before spawning
+    bus = msg.open_bus(run_id, cfg.transport, role="hub")  # endpoint in use -> error here, before spawning
     sup: Supervisor | None = None
     result = TrainResult(run_id, 0, 0, {})
     try:
@@ -307,8 +307,8 @@ def _train_ray(
             if isinstance(err, SchemaMismatch):  # a member of this run on other code: fatal, not noise
                 inbox.put(("schema", (key, err)))
 
-        for kind in ("episode", "steps", "learner", "worker"):
-            bus.subscribe(f"stats/{kind}/*", sink(kind), on_reject=on_reject)
+        for kind in msg.STATS_KINDS:
+            bus.subscribe(msg.stats_key(kind, "*"), sink(kind), on_reject=on_reject)
         health = Health()
         sup = Supervisor(health)
 

@@ -13,7 +13,6 @@ Checkpoints are written atomically (temp file + rename) every ``checkpoint_every
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import threading
 import time
@@ -26,8 +25,10 @@ import numpy as np
 from csaot_dist.config import Config
 from csaot_dist.fragment import Fragment, FragmentError, Payload, join, window_key
 from csaot_dist.ppo import PPOLearner
+from csaot_dist.runtime.messages import parse_fragment
 from csaot_dist.runtime.stats import process_rss_mb
-from csaot_dist.transport.codec import Message, parse_fragment
+from csaot_dist.throttle import first_of_each_decade
+from csaot_dist.transport.codec import Message
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +118,7 @@ class LearnerCore:
 
     def _invalid(self, err: Exception, source: str) -> str:
         reason = self._drop("invalid")
-        if math.log10(self.dropped["invalid"]).is_integer():  # 1st, 10th, 100th...: never a flood
+        if first_of_each_decade(self.dropped["invalid"]):
             log.warning("learner %s rejected fragment #%d from %s: %s", self.role, self.dropped["invalid"], source, err)
         return reason
 

@@ -1,23 +1,196 @@
-"""Runtime messages on top of the transport codec's typed helpers (weights, stats).
+"""Every message of the system and every key it travels on, in one place; the transport below only
+moves bytes (``transport/codec.py``: named arrays + string metadata, validated; ``transport/bus.py``:
+zenoh sessions).
 
-Keys (relative to ``csaot/{run}/``): ``traj/{role}``, ``traj/obs/{worker}``, ``weights/{role}``, ``stats/episode/{worker}``,
-``stats/steps/{worker}``, ``stats/learner/{role}``, ``stats/worker/{worker}``. Stats travel as JSON
-scalars in the safetensors metadata (``kind: stats``); ``source`` says what they are
-(``episode/<worker>``, ``steps/<worker>``, ``learner/<role>``, ``worker/<worker>``). Decoders raise
-``CodecError`` on anything that does not fit, so a receiver counts and skips it.
+Keys, relative to ``csaot/{run}/`` (docs/design.md, "Transport"):
+
+| key | kind | from -> to |
+| --- | --- | --- |
+| ``traj/{role}`` | ``fragment`` (whole, or stripped with ``obs_ref``) | worker -> that role's learner |
+| ``traj/obs/{worker}`` | ``observations`` (one env window's shared arrays) | worker -> every learner |
+| ``weights/{role}`` (+ queryable) | ``weights`` | the role's learner -> workers |
+| ``stats/episode/{worker}``, ``stats/steps/{worker}`` | ``stats`` | worker -> driver |
+| ``stats/learner/{role}``, ``stats/worker/{worker}`` | ``stats`` | learner, worker -> driver |
+| ``alive/{component}/{id}`` | liveliness token (the bus's own) | every member -> driver |
+
+Stats travel as JSON scalars in the safetensors metadata (``kind: stats``); ``source`` says what they
+are (``episode/<worker>``, ``steps/<worker>``, ``learner/<role>``, ``worker/<worker>``). Decoders raise
+``CodecError`` on anything that does not fit, so a receiver counts and skips it. Every message carries
+the wire schema ``SCHEMA_VERSION``; ``open_bus`` opens a bus that refuses any other, and the kind each
+key carries.
 """
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from csaot_dist.fragment import Fragment, observations_payload, stripped_payload
+from csaot_dist.config import TransportConfig
+from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError, observations_payload, stripped_payload
 from csaot_dist.runtime.stats import EpisodeStat
-from csaot_dist.transport import obs_key, traj_key
-from csaot_dist.transport.codec import CodecError, Message, parse_stats, parse_weights, stats_message, weights_message
+from csaot_dist.transport.bus import Bus
+from csaot_dist.transport.codec import CodecError, Message
+
+# -------------------------------------------------------------------------------------------- keys
+OBS_ALL = "traj/obs/*"
+STATS_ALL = "stats/**"
+STATS_KINDS = ("episode", "steps", "learner", "worker")
+# The one message kind each key family carries (the longest matching prefix decides); on stats/** the
+# receiver checks the kind itself (parse_stats), so a stray message there is logged by the driver.
+_KIND_OF_KEY = {"traj": "fragment", "traj/obs": "observations", "weights": "weights"}
+
+
+def traj_key(role: str) -> str:
+    return f"traj/{role}"
+
+
+def obs_key(worker_id: str) -> str:
+    """A worker's observations, sent once per env window for all its roles' fragments (``OBS_ALL``)."""
+    return f"traj/obs/{worker_id}"
+
+
+def weights_key(role: str) -> str:
+    return f"weights/{role}"
+
+
+def stats_key(kind: str, source: str) -> str:
+    """``stats/{kind}/{source}``: ``kind`` one of ``STATS_KINDS``; ``source`` a worker id, a role, or ``*``."""
+    if kind not in STATS_KINDS:
+        raise ValueError(f"unknown stats kind {kind!r}; kinds are {', '.join(STATS_KINDS)}")
+    return f"stats/{kind}/{source}"
+
+
+def kind_of_key(key: str) -> str | None:
+    """The message kind the bus accepts on ``key``, or None where it leaves the check to the receiver."""
+    parts = key.split("/")
+    for n in range(len(parts), 0, -1):
+        if (kind := _KIND_OF_KEY.get("/".join(parts[:n]))) is not None:
+            return kind
+    return None
+
+
+def open_bus(
+    run_id: str,
+    cfg: TransportConfig,
+    *,
+    role: Literal["hub", "member"],
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+) -> Bus:
+    """A bus of this run that accepts only this build's wire schema and, on each key, its kind."""
+    return Bus(run_id, cfg, role=role, listen=listen, connect=connect, schema=SCHEMA_VERSION, kinds=kind_of_key)
+
+
+# ---------------------------------------------------------------------------------------- weights
+@dataclass
+class Weights:
+    role: str
+    version: int
+    epsilon: float
+    tensors: dict[str, np.ndarray]
+
+
+def weights_message(
+    role: str, version: int, epsilon: float, tensors: Mapping[str, np.ndarray]
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Arrays + meta of a role's weights; floating tensors are sent as float32."""
+    arrays = {}
+    for name, t in tensors.items():
+        t = np.asarray(t)
+        if t.dtype.kind != "f":
+            raise TypeError(f"weights tensor {name!r} has dtype {t.dtype}; only floating tensors are sent")
+        arrays[name] = t.astype(np.float32, copy=False)
+    meta = {
+        "schema": SCHEMA_VERSION,
+        "kind": "weights",
+        "role": role,
+        "version": str(int(version)),
+        "epsilon": repr(float(epsilon)),
+    }
+    return arrays, meta
+
+
+def parse_weights(msg: Message) -> Weights:
+    _expect_kind(msg, "weights")
+    try:
+        version, epsilon = int(msg.meta["version"]), float(msg.meta["epsilon"])
+        role = msg.meta["role"]
+    except (KeyError, ValueError) as e:
+        raise CodecError(f"weights meta invalid ({e}): {msg.meta!r}") from e
+    if version < 0 or not (0.0 <= epsilon <= 1.0):
+        raise CodecError(f"weights meta out of range: version={version}, epsilon={epsilon}")
+    for name, t in msg.arrays.items():
+        if t.dtype != np.float32:
+            raise CodecError(f"weights tensor {name!r}: expected float32, got {t.dtype}")
+        if not np.all(np.isfinite(t)):
+            raise CodecError(f"weights tensor {name!r}: contains NaN or inf")
+    return Weights(role=role, version=version, epsilon=epsilon, tensors=msg.arrays)
+
+
+# ------------------------------------------------------------------------------------------ stats
+_JSON_SCALARS = (int, float, str, bool, type(None))
+
+
+@dataclass
+class Stats:
+    source: str  # who sent it, e.g. "worker/3" or "learner/navigation"
+    values: dict[str, int | float | str | bool | None]
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def stats_message(
+    source: str, values: Mapping[str, Any], arrays: Mapping[str, np.ndarray] | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    bad = {k: type(v).__name__ for k, v in values.items() if not isinstance(v, _JSON_SCALARS)}
+    if bad:
+        raise TypeError(f"stats values must be JSON scalars, got {bad}")
+    try:  # NaN/inf are not JSON; better to fail at the sender than to poison the driver's metrics
+        text = json.dumps(dict(values), allow_nan=False, separators=(",", ":"))
+    except ValueError as e:
+        raise ValueError(f"stats values from {source!r} are not JSON-safe: {e}") from e
+    meta = {"schema": SCHEMA_VERSION, "kind": "stats", "source": source, "values": text}
+    return dict(arrays or {}), meta
+
+
+def _no_constants(name: str) -> None:
+    raise CodecError(f"stats values hold {name}, which is not JSON")
+
+
+def parse_stats(msg: Message) -> Stats:
+    _expect_kind(msg, "stats")
+    try:
+        values = json.loads(msg.meta["values"], parse_constant=_no_constants)
+        source = msg.meta["source"]
+    except (KeyError, json.JSONDecodeError, RecursionError) as e:
+        raise CodecError(f"stats meta invalid: {e}") from e
+    if not isinstance(values, dict) or not all(isinstance(v, _JSON_SCALARS) for v in values.values()):
+        raise CodecError("stats values must be a JSON object of scalars")
+    return Stats(source=source, values=values, arrays=msg.arrays)
+
+
+# --------------------------------------------------------------------------------------- fragments
+def fragment_message(frag: Fragment) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    return frag.to_arrays()
+
+
+def parse_fragment(msg: Message) -> Fragment:
+    _expect_kind(msg, "fragment")
+    try:
+        return Fragment.from_arrays(msg.arrays, msg.meta)
+    except FragmentError as e:
+        raise CodecError(f"invalid fragment: {e}") from e
+
+
+def _expect_kind(msg: Message, kind: str) -> None:
+    if msg.meta.get("kind") != kind:
+        raise CodecError(f"expected a {kind!r} message, got {msg.meta.get('kind')!r}")
+
 
 MAX_NAME = 200
 
@@ -49,7 +222,7 @@ def window_messages(window: list[Fragment], ref: int, share: bool, compress: boo
     observations once on ``traj/obs/{worker}`` (``ref`` numbers the window; ``compress``: frames as
     zlib), then every role's fragment without them on ``traj/{role}``; else every role's whole fragment."""
     if not share:
-        return [(traj_key(f.role), *f.to_arrays()) for f in window]
+        return [(traj_key(f.role), *fragment_message(f)) for f in window]
     return [
         (obs_key(window[0].worker_id), *observations_payload(window[0], ref, compress=compress)),
         *((traj_key(f.role), *stripped_payload(f, ref)) for f in window),

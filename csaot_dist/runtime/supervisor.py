@@ -20,8 +20,8 @@ from typing import Any
 
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.monitor import Monitor
-from csaot_dist.transport.bus import TransportError
 from csaot_dist.transport.codec import CodecError
+from csaot_dist.transport.errors import TransportError
 
 log = logging.getLogger(__name__)
 

@@ -1,57 +1,23 @@
-"""Transport: the zenoh message bus and the safetensors message codec (docs/design.md, "Transport")."""
+"""Transport: bytes between processes, knowing no message types (docs/design.md, "Transport").
 
-from csaot_dist.transport.bus import (
-    OBS_ALL,
-    STATS_ALL,
-    Bus,
-    BusStats,
-    HandlerError,
-    Publisher,
-    Subscription,
-    TransportError,
-    obs_key,
-    stats_key,
-    traj_key,
-    weights_key,
-)
-from csaot_dist.transport.codec import (
-    CodecError,
-    Message,
-    Stats,
-    Weights,
-    decode,
-    encode,
-    fragment_message,
-    parse_fragment,
-    parse_stats,
-    parse_weights,
-    stats_message,
-    weights_message,
-)
+``codec``: named arrays + string metadata as one safetensors buffer, decoded as hostile input;
+``bus``: a zenoh session scoped to one run (publish/subscribe, query, liveliness); ``zenoh_config``: its
+config and endpoints. The system's messages and keys are ``csaot_dist.runtime.messages``.
+"""
+
+from csaot_dist.transport.bus import Bus, BusStats, Publisher, Subscription
+from csaot_dist.transport.codec import CodecError, Message, SchemaMismatch, decode, encode
+from csaot_dist.transport.errors import TransportError
 
 __all__ = [
-    "OBS_ALL",
-    "STATS_ALL",
     "Bus",
     "BusStats",
     "CodecError",
-    "HandlerError",
     "Message",
     "Publisher",
-    "Stats",
+    "SchemaMismatch",
     "Subscription",
     "TransportError",
-    "Weights",
     "decode",
     "encode",
-    "fragment_message",
-    "obs_key",
-    "parse_fragment",
-    "parse_stats",
-    "parse_weights",
-    "stats_key",
-    "stats_message",
-    "traj_key",
-    "weights_key",
-    "weights_message",
 ]

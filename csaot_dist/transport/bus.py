@@ -12,13 +12,13 @@ or scouting; there is one endpoint to secure (TLS/ACL through ``transport.zenoh_
 member's liveliness token hangs on one link, so the driver sees a dead process as soon as its TCP
 connection drops. The price: members cannot talk while the hub (driver) is down.
 
-Keys are always ``csaot/{run}/{key}`` (docs/design.md, "Transport"): the run id scopes everything, so two
-runs on one network never mix. Every received payload is decoded with the size limit and the kind
-the key implies (``traj/obs/`` → observations, other ``traj/`` → fragment, ``weights/`` → weights; ``stats/``
-takes any kind); a payload that
-fails is counted in ``bus.rejected[key]``, reported to ``on_reject`` and dropped — it never reaches
-the handler nor crashes the receiver. A handler that raises is logged, counted and kept; ``check()``
-re-raises it in the caller's thread.
+Keys are always ``csaot/{run}/{key}``: the run id scopes everything, so two runs on one network never
+mix. The bus knows no message types: which keys exist and what each carries is the runtime's
+(``runtime/messages.py``, which opens its buses with the wire ``schema`` and ``kinds``, the kind each key
+carries). Every received payload is decoded with the size limit, and with that schema and kind where
+given; a payload that fails is counted in ``bus.rejected[key]``, reported to ``on_reject`` and dropped —
+it never reaches the handler nor crashes the receiver. A handler that raises is logged with its
+traceback and counted (``bus.stats.handler_errors``); the subscription goes on with the next message.
 
 Handlers run on zenoh's receive thread: keep them short (decode-and-enqueue). Publishers use
 congestion control BLOCK, so a slow receiver slows its senders instead of losing data.
@@ -30,12 +30,10 @@ zenoh's own log (e.g. messages zenoh drops above its own size limit).
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
 import re
-import socket
 import threading
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -45,70 +43,18 @@ from typing import Any, Literal
 import numpy as np
 import zenoh
 
-from csaot_dist.config import ConfigError, TransportConfig
+from csaot_dist.config import TransportConfig
+from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
+from csaot_dist.transport.errors import TransportError
+from csaot_dist.transport.zenoh_config import build_config, endpoints
 
-__all__ = [
-    "Bus",
-    "BusStats",
-    "HandlerError",
-    "Publisher",
-    "Subscription",
-    "TransportError",
-    "traj_key",
-    "obs_key",
-    "OBS_ALL",
-    "weights_key",
-    "stats_key",
-    "STATS_ALL",
-]
+__all__ = ["Bus", "BusStats", "Publisher", "Subscription", "TransportError"]
 
 log = logging.getLogger(__name__)
 
 _PART = re.compile(r"[A-Za-z0-9_.:+=,-]+")  # no zenoh specials (* $ # ? /), no '@' (admin/verbatim chunks)
-# The one message kind each key family carries (the longest matching prefix decides); stats/** is a
-# namespace of several kinds.
-_KIND_OF_KEY = {"traj": "fragment", "traj/obs": "observations", "weights": "weights"}
-_BLOCK_WAIT_US = 120_000_000  # 2 min before zenoh gives up on a blocked link (its default: 5 s)
-# zenoh reassembles a message before handing it over; cap that at our limit plus framing headroom so
-# a hostile sender cannot make a receiver buffer zenoh's default of 1 GiB. Payloads between the two
-# limits still arrive and are counted as rejected by the codec.
-_ZENOH_RX_HEADROOM = 1024 * 1024
 Encodable = tuple[Mapping[str, np.ndarray], Mapping[str, str]]  # (arrays, meta), what encode() takes
-_TCP_PROTOS = {"tcp", "tls", "ws"}
-_UDP_PROTOS = {"udp", "quic"}
-_ENDPOINT = re.compile(r"(?P<proto>[A-Za-z0-9-]+)/(?P<host>\[[^\]]*\]|[^:\[\]]*):(?P<port>\d+)(?P<rest>[?#].*)?")
-
-
-class TransportError(RuntimeError):
-    """The bus cannot do what was asked: endpoint in use, hub unreachable, closed bus, bad zenoh config."""
-
-
-class HandlerError(RuntimeError):
-    """A subscription handler (or queryable provider) raised; re-raised by ``check()``."""
-
-
-def traj_key(role: str) -> str:
-    return f"traj/{role}"
-
-
-def obs_key(worker_id: str) -> str:
-    """A worker's observations, sent once per env window for all its roles' fragments (``OBS_ALL``)."""
-    return f"traj/obs/{worker_id}"
-
-
-OBS_ALL = "traj/obs/*"
-
-
-def weights_key(role: str) -> str:
-    return f"weights/{role}"
-
-
-def stats_key(*parts: str) -> str:
-    return "/".join(("stats", *parts))
-
-
-STATS_ALL = "stats/**"
 
 
 def _check_part(part: str, what: str) -> str:
@@ -118,15 +64,6 @@ def _check_part(part: str, what: str) -> str:
             "_ . : + = , - (no '*', '$', '/', '#', '?', '@' or spaces)"
         )
     return part
-
-
-def _kind_of_key(key: str) -> str | None:
-    """The message kind that ``key`` carries (``_KIND_OF_KEY``), or None where several may."""
-    parts = key.split("/")
-    for n in range(len(parts), 0, -1):
-        if (kind := _KIND_OF_KEY.get("/".join(parts[:n]))) is not None:
-            return kind
-    return None
 
 
 def _check_key(key: str, *, pattern: bool = False) -> str:
@@ -175,11 +112,6 @@ class _Counters:
             )
 
 
-def _every_power_of_ten(n: int) -> bool:
-    """Log the 1st, 10th, 100th ... occurrence: a flood of bad messages stays visible but cheap."""
-    return n == 10 ** (len(str(n)) - 1)
-
-
 class Publisher:
     """A declared zenoh publisher on one key (BLOCK congestion control, reliable)."""
 
@@ -225,21 +157,12 @@ class Publisher:
 class Subscription:
     """A subscriber (or queryable) of the bus; counts what it received, rejected and failed on."""
 
-    MAX_KEPT_ERRORS = 16
-
     def __init__(self, key: str) -> None:
         self.key = key
         self.received = 0
         self.rejected = 0
-        self.errors: list[BaseException] = []  # first handler exceptions, for check()
+        self.handler_errors = 0
         self._zobj: Any = None
-
-    def check(self) -> None:
-        """Raise HandlerError if the handler has raised since the subscription was declared."""
-        if self.errors:
-            raise HandlerError(
-                f"{len(self.errors)} handler error(s) on {self.key!r}; first: {self.errors[0]!r}"
-            ) from self.errors[0]
 
     def close(self) -> None:
         if self._zobj is not None:
@@ -258,12 +181,17 @@ class Bus:
         role: Literal["hub", "member"],
         listen: list[str] | None = None,
         connect: list[str] | None = None,
+        schema: str | None = None,
+        kinds: Callable[[str], str | None] | None = None,
     ) -> None:
+        """``schema``: the only wire schema accepted (another raises ``SchemaMismatch``, reported to
+        ``on_reject``); ``kinds(key)``: the one message kind a key carries, None where any may."""
         if role not in ("hub", "member"):
             raise ValueError(f"Bus role must be 'hub' or 'member', got {role!r}")
         self.run_id = _check_part(run_id, "run id")
         self.cfg = cfg
         self.role = role
+        self.schema, self._kinds = schema, kinds
         self.prefix = f"csaot/{run_id}"
         self._pid = os.getpid()
         self._counters = _Counters()
@@ -272,67 +200,10 @@ class Bus:
         self._tokens: list[zenoh.LivelinessToken] = []
         self._closed = False
         zenoh.try_init_log_from_env()  # only acts when RUST_LOG is set
-        self._zconfig = self._build_config(listen, connect)
+        self._zconfig = build_config(cfg, role, listen, connect)
         # hub: where members connect; member: where it connected
-        self.endpoints: list[str] = _endpoints(self._zconfig, "listen" if role == "hub" else "connect")
+        self.endpoints: list[str] = endpoints(self._zconfig, "listen" if role == "hub" else "connect")
         self._session = self._open()
-
-    # ------------------------------------------------------------------------------- config/open
-    def _build_config(self, listen: list[str] | None, connect: list[str] | None) -> zenoh.Config:
-        """Our defaults, applied only where the user's zenoh file (if any) leaves zenoh's default;
-        explicit ``listen=``/``connect=`` arguments always win."""
-        hub = self.role == "hub"
-        want_listen = listen if listen is not None else (self.cfg.listen if hub else [])
-        want_connect = connect if connect is not None else self.cfg.connect
-        rx_limit = self.cfg.max_payload_bytes + _ZENOH_RX_HEADROOM
-        ours: dict[str, tuple[Any, bool]] = {  # key -> (value, forced)
-            "mode": ("router" if hub else "client", False),
-            "listen/endpoints": (want_listen, listen is not None),
-            "connect/endpoints": (want_connect, connect is not None),
-            "scouting/multicast/enabled": (False, False),
-            # zenoh waits this long in open() for scouting replies; with multicast off none come (0.5 s saved)
-            "scouting/delay": (0, False),
-            "transport/link/rx/max_message_size": (rx_limit, False),
-            # With BLOCK, zenoh closes the whole link (losing everything queued) once one put has waited
-            # 5 s for a slow receiver. A learner busy in an update or a flood of hostile messages can
-            # stall its receive thread that long; waiting keeps backpressure lossless.
-            "transport/link/tx/queue/congestion_control/block/wait_before_close": (_BLOCK_WAIT_US, False),
-        }
-        default = zenoh.Config()
-        if self.cfg.zenoh_config:
-            try:
-                conf = zenoh.Config.from_file(self.cfg.zenoh_config)
-            except zenoh.ZError as e:
-                raise TransportError(f"transport.zenoh_config {self.cfg.zenoh_config!r} cannot be loaded: {e}") from e
-        else:
-            conf = zenoh.Config()
-        set_in_cfg = {"listen/endpoints": "listen", "connect/endpoints": "connect"}
-        for key, (value, forced) in ours.items():
-            if forced or conf.get_json(key) == default.get_json(key):
-                self._insert(conf, key, value)
-            elif set_in_cfg.get(key) in self.cfg.model_fields_set:
-                log.warning(
-                    "transport.%s=%s is ignored: %s sets %s=%s",
-                    set_in_cfg[key],
-                    value,
-                    self.cfg.zenoh_config,
-                    key,
-                    conf.get_json(key),
-                )
-        if hub:
-            self._insert(conf, "listen/endpoints", [_resolve_port0(e) for e in _endpoints(conf, "listen")])
-        elif not _endpoints(conf, "connect"):
-            raise TransportError(
-                "a bus member needs the hub's endpoints: pass connect=hub.endpoints or set transport.connect"
-            )
-        return conf
-
-    @staticmethod
-    def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
-        try:
-            conf.insert_json5(key, json.dumps(value))
-        except zenoh.ZError as e:
-            raise TransportError(f"zenoh config {key}={value!r} rejected: {e}") from e
 
     def config_value(self, key: str) -> Any:
         """A value of the zenoh config this bus was opened with (e.g. "listen/endpoints")."""
@@ -365,6 +236,9 @@ class Bus:
     def _full(self, key: str) -> str:
         return f"{self.prefix}/{key}"
 
+    def _kind(self, key: str) -> str | None:
+        return self._kinds(key) if self._kinds is not None else None
+
     # ------------------------------------------------------------------------------- pub / sub
     def publisher(self, key: str) -> Publisher:
         """The (cached) publisher of ``key``, relative to csaot/{run}/, e.g. "traj/navigation"."""
@@ -387,7 +261,7 @@ class Bus:
         self._check_usable()
         _check_key(key, pattern=True)
         sub = Subscription(key)
-        kind = _kind_of_key(key)
+        kind, schema = self._kind(key), self.schema
         counters, limit, strip = self._counters, self.cfg.max_payload_bytes, len(self.prefix) + 1
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -396,7 +270,7 @@ class Bus:
             with counters.lock:
                 counters.bytes_received += len(payload)
             try:
-                msg = decode(payload, max_bytes=limit, kind=kind)
+                msg = decode(payload, max_bytes=limit, kind=kind, schema=schema)
             except CodecError as e:
                 self._rejected(sub, full, e, on_reject)
                 return
@@ -406,7 +280,7 @@ class Bus:
                 sub.received += 1
             try:
                 handler(msg)
-            except Exception as e:  # noqa: BLE001 - kept and re-raised by check(), never lost
+            except Exception as e:  # noqa: BLE001 - logged with its traceback and counted; the next message is heard
                 self._handler_failed(sub, full, e)
 
         sub._zobj = self._session.declare_subscriber(self._full(key), on_sample)
@@ -420,7 +294,7 @@ class Bus:
             self._counters.rejected[sub.key] += 1
             n = self._counters.rejected[sub.key]
             sub.rejected += 1
-        if _every_power_of_ten(n):
+        if first_of_each_decade(n):
             log.warning("rejected message #%d on %s: %s", n, full_key, err)
         if on_reject is not None:
             try:
@@ -431,8 +305,7 @@ class Bus:
     def _handler_failed(self, sub: Subscription, full_key: str, err: Exception) -> None:
         with self._counters.lock:
             self._counters.handler_errors[sub.key] += 1
-            if len(sub.errors) < Subscription.MAX_KEPT_ERRORS:
-                sub.errors.append(err)
+            sub.handler_errors += 1
         log.error("handler for %s raised", full_key, exc_info=err)
 
     # ------------------------------------------------------------------------------- query
@@ -451,7 +324,7 @@ class Bus:
                     if current is None:
                         return  # no reply: the asker's get() returns None
                     payload = current if isinstance(current, bytes) else encode(*current)
-                except Exception as e:  # noqa: BLE001 - kept for check(); the asker gets an error reply
+                except Exception as e:  # noqa: BLE001 - logged and counted; the asker gets an error reply
                     self._handler_failed(sub, str(query.key_expr), e)
                     query.reply_err(f"provider of {key!r} failed: {e!r}".encode())
                     return
@@ -468,7 +341,7 @@ class Bus:
         """Query ``key``; the first valid reply, or None when no queryable answers within ``timeout``."""
         self._check_usable()
         _check_key(key)
-        kind = _kind_of_key(key)
+        kind = self._kind(key)
         for reply in self._session.get(self._full(key), timeout=timeout):
             if reply.ok is None:
                 log.warning("query %s answered with an error: %s", self._full(key), reply.err.payload.to_bytes()[:500])
@@ -477,7 +350,7 @@ class Bus:
             with self._counters.lock:
                 self._counters.bytes_received += len(payload)
             try:
-                msg = decode(payload, max_bytes=self.cfg.max_payload_bytes, kind=kind)
+                msg = decode(payload, max_bytes=self.cfg.max_payload_bytes, kind=kind, schema=self.schema)
             except CodecError as e:
                 with self._counters.lock:
                     self._counters.rejected[key] += 1
@@ -511,7 +384,7 @@ class Bus:
                 return
             try:
                 callback(parts[0], parts[1], sample.kind == zenoh.SampleKind.PUT)
-            except Exception as e:  # noqa: BLE001 - kept for check()
+            except Exception as e:  # noqa: BLE001 - logged and counted
                 self._handler_failed(sub, str(sample.key_expr), e)
 
         sub._zobj = self._session.liveliness().declare_subscriber(self._full("alive/**"), on_sample, history=True)
@@ -555,11 +428,6 @@ class Bus:
     def messages_received(self) -> int:
         return self._counters.messages_received
 
-    def check(self) -> None:
-        """Raise HandlerError if any handler, provider or liveliness callback of this bus has raised."""
-        for sub in self._subs:
-            sub.check()
-
     def close(self) -> None:
         """Undeclare everything and close the session; idempotent."""
         if self._closed:
@@ -584,55 +452,3 @@ class Bus:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"Bus(run={self.run_id!r}, role={self.role!r}, endpoints={self.endpoints}, {state})"
-
-
-def endpoint_in_use(endpoint: str) -> bool:
-    """True when a tcp endpoint with an explicit port cannot be bound (someone listens there): the
-    driver asks before it opens its MLflow run, so a busy port fails before anything is recorded."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto != "tcp" or not port.isdigit() or int(port) == 0:
-        return False  # port 0 is picked free; other protocols are zenoh's to check
-    host = host.strip("[]")
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        # Like a listener would: a port in TIME_WAIT after a previous run is free to listen on again.
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, int(port)))
-        except OSError as e:
-            if e.errno == errno.EADDRINUSE:
-                return True
-            raise ConfigError(f"transport.listen: cannot listen on {endpoint}: {e.strerror}") from None
-    return False
-
-
-def _endpoints(conf: zenoh.Config, which: Literal["listen", "connect"]) -> list[str]:
-    eps = json.loads(conf.get_json(f"{which}/endpoints"))
-    if isinstance(eps, dict):  # zenoh also allows per-mode lists: {router: [...], peer: [...]}
-        eps = eps.get(json.loads(conf.get_json("mode")) or "peer", [])
-    return list(eps)
-
-
-def _resolve_port0(endpoint: str) -> str:
-    """Replace port 0 by a concrete free port, so members know where to connect.
-
-    zenoh binds port 0 itself but reports the port only through its admin space (off by default,
-    and readable by every member when on), so we bind a throwaway socket to learn a free port.
-    """
-    m = _ENDPOINT.fullmatch(endpoint)
-    if not m or m["port"] != "0":
-        return endpoint
-    proto = m["proto"].lower()
-    if proto not in _TCP_PROTOS | _UDP_PROTOS:
-        raise TransportError(f"cannot pick a free port for {endpoint!r}: give a concrete port for {proto}")
-    host = m["host"].strip("[]")
-    kind = socket.SOCK_STREAM if proto in _TCP_PROTOS else socket.SOCK_DGRAM
-    try:
-        family, _, _, _, addr = socket.getaddrinfo(host, 0, type=kind)[0]
-        with socket.socket(family, kind) as s:
-            s.bind(addr)
-            port = s.getsockname()[1]
-    except OSError as e:
-        raise TransportError(f"cannot pick a free port for {endpoint!r}: {e}") from e
-    return f"{m['proto']}/{m['host']}:{port}{m['rest'] or ''}"

@@ -6,12 +6,8 @@ is ever pickled. ``decode`` treats its input as hostile: every way a payload can
 truncated, not safetensors, a dtype numpy cannot hold, a header that lies about offsets, a missing or
 foreign schema) ends in :class:`CodecError` and in nothing else, so a receiver can count and drop it.
 
-The typed helpers build and check the three message kinds of the system:
-
-- ``fragment``: :class:`~csaot_dist.fragment.Fragment` via ``to_arrays``/``from_arrays``;
-- ``weights``: a role's float32 tensors with their policy ``version`` and exploration ``epsilon``;
-- ``stats``: a few JSON scalars (episode length, reward, map, ...) in ``meta["values"]``, plus
-  optional small arrays.
+The codec knows no message types: the system's (fragments, observations, weights, stats) and their
+keys are ``runtime/messages.py``'s, which passes its wire ``schema`` and the ``kind`` a key carries.
 """
 
 from __future__ import annotations
@@ -19,31 +15,14 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import safetensors
 import safetensors.numpy
 
-from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError
-
-__all__ = [
-    "SCHEMA_VERSION",
-    "CodecError",
-    "SchemaMismatch",
-    "Message",
-    "Weights",
-    "Stats",
-    "encode",
-    "decode",
-    "weights_message",
-    "parse_weights",
-    "stats_message",
-    "parse_stats",
-    "fragment_message",
-    "parse_fragment",
-]
+__all__ = ["CodecError", "Message", "SchemaMismatch", "decode", "encode"]
 
 # safetensors dtype codes that numpy holds natively. bfloat16/float8 have no numpy dtype and numpy
 # object arrays cannot be in safetensors at all, so anything outside this table is rejected.
@@ -111,11 +90,13 @@ def encode(arrays: Mapping[str, np.ndarray], meta: Mapping[str, str]) -> bytes:
     return safetensors.numpy.save(out, metadata=dict(meta))
 
 
-def decode(payload: bytes | bytearray | memoryview, *, max_bytes: int, kind: str | None = None) -> Message:
+def decode(
+    payload: bytes | bytearray | memoryview, *, max_bytes: int, kind: str | None = None, schema: str | None = None
+) -> Message:
     """Validate and decode a payload from the network; raises CodecError for anything unusable.
 
     ``kind``, when given, is the only message kind accepted (a weights message on a trajectory key
-    is as wrong as garbage).
+    is as wrong as garbage); ``schema``, the only wire schema (``SchemaMismatch`` otherwise).
     """
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
@@ -124,8 +105,8 @@ def decode(payload: bytes | bytearray | memoryview, *, max_bytes: int, kind: str
     if n > max_bytes:  # before touching the content: an oversized message costs nothing to reject
         raise CodecError(f"payload of {n} bytes exceeds the limit of {max_bytes} bytes")
     meta = _check_header(payload)
-    if meta["schema"] != SCHEMA_VERSION:
-        raise SchemaMismatch(f"unsupported schema {meta['schema']!r} (this build speaks {SCHEMA_VERSION!r})")
+    if schema is not None and meta["schema"] != schema:
+        raise SchemaMismatch(f"unsupported schema {meta['schema']!r} (this build speaks {schema!r})")
     if kind is not None and meta["kind"] != kind:
         raise CodecError(f"expected a {kind!r} message, got {meta['kind']!r}")
     try:
@@ -198,108 +179,3 @@ def _check_header(payload: bytes) -> dict[str, str]:
     if end != data_len:
         raise CodecError(f"safetensors data section is {data_len} bytes, arrays cover {end}")
     return meta
-
-
-# ---------------------------------------------------------------------------------------- weights
-@dataclass
-class Weights:
-    role: str
-    version: int
-    epsilon: float
-    tensors: dict[str, np.ndarray]
-
-
-def weights_message(
-    role: str, version: int, epsilon: float, tensors: Mapping[str, np.ndarray]
-) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Arrays + meta of a role's weights; floating tensors are sent as float32."""
-    arrays = {}
-    for name, t in tensors.items():
-        t = np.asarray(t)
-        if t.dtype.kind != "f":
-            raise TypeError(f"weights tensor {name!r} has dtype {t.dtype}; only floating tensors are sent")
-        arrays[name] = t.astype(np.float32, copy=False)
-    meta = {
-        "schema": SCHEMA_VERSION,
-        "kind": "weights",
-        "role": role,
-        "version": str(int(version)),
-        "epsilon": repr(float(epsilon)),
-    }
-    return arrays, meta
-
-
-def parse_weights(msg: Message) -> Weights:
-    _expect_kind(msg, "weights")
-    try:
-        version, epsilon = int(msg.meta["version"]), float(msg.meta["epsilon"])
-        role = msg.meta["role"]
-    except (KeyError, ValueError) as e:
-        raise CodecError(f"weights meta invalid ({e}): {msg.meta!r}") from e
-    if version < 0 or not (0.0 <= epsilon <= 1.0):
-        raise CodecError(f"weights meta out of range: version={version}, epsilon={epsilon}")
-    for name, t in msg.arrays.items():
-        if t.dtype != np.float32:
-            raise CodecError(f"weights tensor {name!r}: expected float32, got {t.dtype}")
-        if not np.all(np.isfinite(t)):
-            raise CodecError(f"weights tensor {name!r}: contains NaN or inf")
-    return Weights(role=role, version=version, epsilon=epsilon, tensors=msg.arrays)
-
-
-# ------------------------------------------------------------------------------------------ stats
-_JSON_SCALARS = (int, float, str, bool, type(None))
-
-
-@dataclass
-class Stats:
-    source: str  # who sent it, e.g. "worker/3" or "learner/navigation"
-    values: dict[str, int | float | str | bool | None]
-    arrays: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-def stats_message(
-    source: str, values: Mapping[str, Any], arrays: Mapping[str, np.ndarray] | None = None
-) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    bad = {k: type(v).__name__ for k, v in values.items() if not isinstance(v, _JSON_SCALARS)}
-    if bad:
-        raise TypeError(f"stats values must be JSON scalars, got {bad}")
-    try:  # NaN/inf are not JSON; better to fail at the sender than to poison the driver's metrics
-        text = json.dumps(dict(values), allow_nan=False, separators=(",", ":"))
-    except ValueError as e:
-        raise ValueError(f"stats values from {source!r} are not JSON-safe: {e}") from e
-    meta = {"schema": SCHEMA_VERSION, "kind": "stats", "source": source, "values": text}
-    return dict(arrays or {}), meta
-
-
-def _no_constants(name: str) -> None:
-    raise CodecError(f"stats values hold {name}, which is not JSON")
-
-
-def parse_stats(msg: Message) -> Stats:
-    _expect_kind(msg, "stats")
-    try:
-        values = json.loads(msg.meta["values"], parse_constant=_no_constants)
-        source = msg.meta["source"]
-    except (KeyError, json.JSONDecodeError, RecursionError) as e:
-        raise CodecError(f"stats meta invalid: {e}") from e
-    if not isinstance(values, dict) or not all(isinstance(v, _JSON_SCALARS) for v in values.values()):
-        raise CodecError("stats values must be a JSON object of scalars")
-    return Stats(source=source, values=values, arrays=msg.arrays)
-
-
-# --------------------------------------------------------------------------------------- fragment
-def fragment_message(frag: Fragment) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    return frag.to_arrays()
-
-
-def parse_fragment(msg: Message) -> Fragment:
-    _expect_kind(msg, "fragment")
-    try:
-        return Fragment.from_arrays(msg.arrays, msg.meta)
-    except FragmentError as e:
-        raise CodecError(f"invalid fragment: {e}") from e
-
-
-def _expect_kind(msg: Message, kind: str) -> None:
-    if msg.meta.get("kind") != kind:
-        raise CodecError(f"expected a {kind!r} message, got {msg.meta.get('kind')!r}")
