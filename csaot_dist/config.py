@@ -14,6 +14,8 @@ from typing import Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from csaot_dist.methods import METHODS
+
 
 class ConfigError(ValueError):
     """A config that cannot be used; the message names the offending key."""
@@ -382,10 +384,6 @@ class TeacherConfig(_Section):
         return self
 
 
-PAPER_METHODS = ("csaot", "single")
-GT_METHODS = ("csaot-gt", "single-gt")
-
-
 class AgentsConfig(_Section):
     method: Literal["csaot", "single", "csaot-gt", "single-gt"] = Field(
         "csaot",
@@ -443,11 +441,11 @@ class AgentsConfig(_Section):
     @property
     def base_method(self) -> str:
         """``csaot`` or ``single``: the role layout, whatever the training signals."""
-        return self.method.removesuffix("-gt")
+        return METHODS[self.method].layout
 
     @property
     def paper_faithful(self) -> bool:
-        return self.method in PAPER_METHODS
+        return METHODS[self.method].paper_faithful
 
     @model_validator(mode="after")
     def _privileged_only_in_gt(self) -> AgentsConfig:

@@ -124,3 +124,22 @@ def test_teacher_smoothing_is_for_the_corner_teacher():
     assert cfg.agents.teacher.smooth == 1.0
     with pytest.raises(ConfigError, match="agents.teacher.accel_smooth > 0 needs agents.teacher.kind=corner"):
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "accel_smooth": 3.0}}})
+
+
+def test_the_method_table_is_what_the_config_and_the_learners_use():
+    """One table tells the methods apart (methods.METHODS): the config accepts exactly its methods, each
+    preset gives a valid config of that method, and its paper-faithfulness, layout and roles are the ones
+    the config and the learners read."""
+    from typing import get_args
+
+    from csaot_dist.agents.role_agent import roles_for
+    from csaot_dist.config import AgentsConfig
+    from csaot_dist.methods import METHODS, ROLES
+
+    assert set(get_args(AgentsConfig.model_fields["method"].annotation)) == set(METHODS)
+    for name, m in METHODS.items():
+        cfg = config_from_dict(dict(m.preset))
+        assert cfg.agents.method == name and cfg.agents.paper_faithful == m.paper_faithful
+        assert cfg.agents.base_method == m.layout and roles_for(name) == m.roles
+        assert m.baseline is None or METHODS[m.baseline].layout == "single"
+    assert roles_for("csaot") == ROLES and roles_for("single-gt") == ("navigation",)

@@ -35,8 +35,9 @@ from csaot_dist.agents.distributions import BoxBeta, concentration
 from csaot_dist.agents.encoders import Backbone, build_encoder
 from csaot_dist.agents.mop import MixtureOfPolicies
 from csaot_dist.config import AgentsConfig, EnvConfig
-from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, ROLES, action_space
+from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND, action_space
 from csaot_dist.env.truth import MOVER_DIM, PRIVILEGED_BASE_DIM, PRIVILEGED_DIM
+from csaot_dist.methods import METHODS
 
 NAVIGATION_EXTRA_DIM = 8  # detection bbox 4 + movement centre 2 + obstacle distance / lidar_range 1 + visible 1
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
@@ -44,11 +45,14 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [B, L]
 
 def base_method(method: str) -> str:
     """``csaot`` or ``single``: the role layout of a method (``csaot-gt`` has CSAOT's roles)."""
-    return method.removesuffix("-gt")
+    return METHODS[method].layout
 
 
 def roles_for(method: str) -> tuple[str, ...]:
-    return ROLES if base_method(method) == "csaot" else ("navigation",)
+    """The roles of ``method``, one learner each (``methods.METHODS``); KeyError for an unknown one."""
+    if method not in METHODS:
+        raise KeyError(f"no learner roles for unknown method {method!r}; methods are {', '.join(METHODS)}")
+    return METHODS[method].roles
 
 
 def extra_dim(role: str, method: str) -> int:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-ROLES: tuple[str, ...] = ("detection", "movement", "obstacle", "navigation")
-FIRST_LAYER: tuple[str, ...] = ("detection", "movement", "obstacle")
+from csaot_dist.methods import FIRST_LAYER, ROLES  # noqa: F401  (the agents of the PettingZoo face)
+
 NAV_BOUND = 0.5
 
 

@@ -19,7 +19,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import yaml
@@ -38,32 +38,16 @@ from csaot_dist.config import (
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
+from csaot_dist.methods import METHODS
 from csaot_dist.tracking import Tracker
 
 log = logging.getLogger(__name__)
 
 Method = Literal["csaot", "single", "csaot-gt", "single-gt"]
-METHOD_LABEL = {"csaot": "CSAOT", "single": "SingleAgent", "csaot-gt": "CSAOT-gt", "single-gt": "SingleAgent-gt"}
-# The pairs compared by a difference table: each paper-faithful method with its baseline, each -gt with its.
-METHOD_PAIRS = (("csaot", "single", ""), ("csaot-gt", "single-gt", "_gt"))
-_GT_CRITIC = {"separate": True, "privileged": True}
-# What each method means on top of the base config (the same as configs/{csaot,single}_*.yaml). The -gt
-# methods add the switches each can use (docs/results.md): the supervised first layer (csaot-gt only) and
-# the privileged critic; the encoder (a pre-trained one, say) comes from the base config.
-METHOD_PRESET: dict[str, dict[str, Any]] = {
-    "csaot": {"agents": {"method": "csaot"}},
-    "single": {"agents": {"method": "single", "use_mop": False, "task_rewards": False}},
-    "csaot-gt": {"agents": {"method": "csaot-gt", "first_layer": "supervised", "critic": _GT_CRITIC}},
-    "single-gt": {
-        "agents": {
-            "method": "single-gt",
-            "use_mop": False,
-            "task_rewards": False,
-            "first_layer": "ppo",
-            "critic": _GT_CRITIC,
-        }
-    },
-}
+METHOD_LABEL = {n: m.label for n, m in METHODS.items()}
+# The pairs compared by a difference table: each method with its baseline (methods.METHODS).
+METHOD_PAIRS = tuple((n, m.baseline, m.table_suffix) for n, m in METHODS.items() if m.baseline)
+METHOD_PRESET: dict[str, dict[str, Any]] = {n: dict(m.preset) for n, m in METHODS.items()}
 
 
 def method_overrides(method: str) -> list[str]:
@@ -121,7 +105,7 @@ class GeneralizationConfig(_Section):
     run_name: str = "generalization"
     base_config: str | None = Field(None, description="Experiment YAML every cell starts from; relative to this file.")
     overrides: list[str] = Field(default_factory=list, description="--set style key=value applied to every cell.")
-    methods: list[Method] = Field(default_factory=lambda: ["csaot", "single"], min_length=1)
+    methods: list[Method] = Field(default_factory=lambda: cast("list[Method]", ["csaot", "single"]), min_length=1)
     train_maps: list[str] = Field(default_factory=lambda: list(PAPER_MAPS), min_length=1)
     test_maps: list[str] = Field(default_factory=lambda: list(PAPER_MAPS), min_length=1)
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
@@ -313,7 +297,7 @@ def paper_table(cells: Sequence[Cell], methods: Sequence[str], train_maps: Seque
     )
 
 
-def training_curves(cells: Sequence[Cell], uri: str) -> dict[tuple[str, str], list[list[tuple[float, float]]]]:
+def training_curves(cells: Sequence[Cell], uri: str | None) -> dict[tuple[str, str], list[list[tuple[float, float]]]]:
     """Each cell's training EL history on its map: {(method label, map): [per seed [(env_steps, EL)]]}."""
     from mlflow import MlflowClient
 
