@@ -21,12 +21,15 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message names the offending key."""
 
 
-class _Section(BaseModel):
+class Section(BaseModel):
+    """The base of every config section (the generalization, tune and pretrain configs' too): unknown keys
+    are refused by name, assignments validated."""
+
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
 # --------------------------------------------------------------------------------------------- env
-class RewardConfig(_Section):
+class RewardConfig(Section):
     """Scales (λ) of the paper's reward components. Defaults keep every per-step term in [-3, 2]."""
 
     track: float = Field(1.0, description="λ_track: bbox-area reward, peak λ at 25 % of the frame.")
@@ -62,7 +65,7 @@ class RewardConfig(_Section):
         return self
 
 
-class EpisodeRandomization(_Section):
+class EpisodeRandomization(Section):
     """Per-episode variation of a map, drawn from the env's seeded ``np_random`` at reset (the same reset
     seed gives the same episode). All off by default: training and the paper's setting use the map as
     written. Evaluation turns it on (``evaluation()``), so a test episode is not one memorised trajectory."""
@@ -92,7 +95,7 @@ class EpisodeRandomization(_Section):
         return cls(target_speed=0.2, start_along=2.0, start_across=0.5, obstacle_phase=True)
 
 
-class RouteStart(_Section):
+class RouteStart(Section):
     """Start-state curriculum (training): a share of episodes begin at a seeded point along the target's
     route, the tracker a gap behind it on the route, both heading along it at their start speeds (a chase
     configuration), so that a policy meets the bends from its first steps instead of only after it has
@@ -134,7 +137,7 @@ class RouteStart(_Section):
         return self
 
 
-class EnvConfig(_Section):
+class EnvConfig(Section):
     map: str = Field("SingleTurn", description="A shipped map name or a path to a map-spec YAML.")
     frame_size: tuple[int, int] = Field((84, 84), description="Camera frame (height, width) in pixels.")
     renderer: Literal["tiny", "egl", "auto"] = Field(
@@ -183,7 +186,7 @@ class EnvConfig(_Section):
 
 
 # ------------------------------------------------------------------------------------------ agents
-class EncoderConfig(_Section):
+class EncoderConfig(Section):
     kind: Literal["cnn", "resnet50", "pretrained", "autoencoder"] = Field(
         "cnn",
         description="cnn: compact CNN trained end to end; resnet50: frozen, local weights; pretrained: the CNN "
@@ -216,7 +219,7 @@ class EncoderConfig(_Section):
         return self
 
 
-class MoPConfig(_Section):
+class MoPConfig(Section):
     n_experts: int = Field(4, ge=1, description="Number of expert policy heads (paper: 4).")
     k: int = Field(2, ge=1, description="Experts chosen per input (paper: 2).")
     gate: Literal["softmax", "noisy"] = Field(
@@ -232,7 +235,7 @@ class MoPConfig(_Section):
         return self
 
 
-class CriticConfig(_Section):
+class CriticConfig(Section):
     """The value function. ``separate``: its own MLP on the actor's features with the gradient stopped,
     so value regression no longer trains the actor's encoder and trunk (at initialisation the value
     loss's gradient was ~40 against the policy loss's 0.05, and the CNN learned almost only from it)."""
@@ -253,7 +256,7 @@ class CriticConfig(_Section):
     hidden: int = Field(128, ge=1, description="Width of the separate critic's MLP.")
 
 
-class TeacherConfig(_Section):
+class TeacherConfig(Section):
     """Teacher–student (a *-gt switch): a privileged scripted driver (``kind``) labels every state the
     student visits (DAgger's labelling; the student always acts, DAgger's β = 0 after its first round),
     and navigation's PPO loss adds the imitation term ``coef · Σ((mean − teacher) / bound)²`` on its Beta
@@ -384,7 +387,7 @@ class TeacherConfig(_Section):
         return self
 
 
-class AgentsConfig(_Section):
+class AgentsConfig(Section):
     method: Literal["csaot", "single", "csaot-gt", "single-gt"] = Field(
         "csaot",
         description="csaot: the paper's four role agents; single: its SingleAgent baseline; csaot-gt / "
@@ -490,7 +493,7 @@ class AgentsConfig(_Section):
 
 
 # --------------------------------------------------------------------------------------------- ppo
-class PPOConfig(_Section):
+class PPOConfig(Section):
     learning_rate: float = Field(3e-4, gt=0, description="Adam learning rate (paper preset: 0.003).")
     lr_kl_target: float | None = Field(
         None,
@@ -570,7 +573,7 @@ class PPOConfig(_Section):
 
 
 # ----------------------------------------------------------------------------------------- runtime
-class BudgetConfig(_Section):
+class BudgetConfig(Section):
     env_steps: int | None = Field(None, ge=1, description="Stop after this many environment steps in total.")
     episodes: int | None = Field(None, ge=1, description="Stop after this many finished episodes.")
     wall_time_s: float | None = Field(None, gt=0, description="Stop after this many seconds.")
@@ -582,7 +585,7 @@ class BudgetConfig(_Section):
         return self
 
 
-class ProceduralTrain(_Section):
+class ProceduralTrain(Section):
     """Generated training maps beside ``runtime.train_maps`` (a generalist's variety): ``count`` maps of
     seeds ``seed .. seed + count - 1``, difficulties spread over ``difficulty`` (``procedural.procedural_pool``).
     Keep the seeds apart from every test map's (``csaot generalize`` refuses an overlap)."""
@@ -611,7 +614,7 @@ class ProceduralTrain(_Section):
         return range(self.seed, self.seed + self.count)
 
 
-class RuntimeConfig(_Section):
+class RuntimeConfig(Section):
     mode: Literal["ray", "serial"] = Field("ray", description="ray: distributed; serial: one process, for debugging.")
     ship_features: bool = Field(
         True,
@@ -667,7 +670,7 @@ class RuntimeConfig(_Section):
     budget: BudgetConfig = Field(default_factory=lambda: BudgetConfig(env_steps=20_000))
 
 
-class TransportConfig(_Section):
+class TransportConfig(Section):
     listen: list[str] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:0"],
         description="zenoh endpoints the driver listens on; loopback by default (port 0 = pick a free one).",
@@ -689,7 +692,7 @@ class TransportConfig(_Section):
         return v
 
 
-class TrackingConfig(_Section):
+class TrackingConfig(Section):
     uri: str | None = Field(
         None, description="MLflow tracking URI; default MLFLOW_TRACKING_URI or sqlite:///mlflow.db."
     )
@@ -698,7 +701,7 @@ class TrackingConfig(_Section):
     log_checkpoints: bool = Field(True, description="Upload final checkpoints as run artifacts.")
 
 
-class Config(_Section):
+class Config(Section):
     env: EnvConfig = Field(default_factory=EnvConfig)
     agents: AgentsConfig = Field(default_factory=AgentsConfig)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
@@ -732,12 +735,13 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def format_validation_error(err: ValidationError, header: str) -> str:
-    """One line per problem, each naming its dotted key (``ppo.learning_rate: ...``)."""
+def format_validation_error(err: ValidationError, header: str, prefix: str = "") -> str:
+    """One line per problem, each naming its dotted key (``ppo.learning_rate: ...``; ``prefix``, e.g.
+    ``env.``, before keys given relative to a section). Every config error of the package reads so."""
     lines = [header]
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        lines.append(f"  {loc}: {e['msg']}")
+        loc = ".".join(str(p) for p in e["loc"])
+        lines.append(f"  {prefix}{loc}: {e['msg']}" if loc else f"  {prefix.rstrip('.') or '<root>'}: {e['msg']}")
     return "\n".join(lines)
 
 

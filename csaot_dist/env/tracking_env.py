@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from pydantic import ValidationError
 
-from csaot_dist.config import ConfigError, EnvConfig
+from csaot_dist.config import ConfigError, EnvConfig, format_validation_error
 from csaot_dist.env import rewards, spaces
 from csaot_dist.env.maps import MapSpec, load_map
 from csaot_dist.env.world import Sensed, World
@@ -28,8 +28,7 @@ def make_config(config: EnvConfig | None, options: dict[str, Any]) -> EnvConfig:
     try:
         cfg = EnvConfig.model_validate({**base.model_dump(), **options})
     except ValidationError as e:
-        lines = [f"  env.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors()]
-        raise ConfigError("invalid env option(s):\n" + "\n".join(lines)) from None
+        raise ConfigError(format_validation_error(e, "invalid env option(s):", prefix="env.")) from None
     if min(cfg.frame_size) < 1 or min(cfg.render_size) < 1:
         raise ConfigError(f"env.frame_size {cfg.frame_size} and env.render_size {cfg.render_size} must be positive")
     return cfg

@@ -23,15 +23,18 @@ from typing import Any, Literal, cast
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
+from pydantic import Field, PrivateAttr, ValidationError, field_validator
 
 from csaot_dist.config import (
+    BudgetConfig,
     Config,
     ConfigError,
     EpisodeRandomization,
+    Section,
     apply_overrides,
     config_from_dict,
     flatten,
+    format_validation_error,
     load_config,
     set_dotted,
 )
@@ -73,25 +76,17 @@ PAPER_RESULTS: dict[tuple[str, str], tuple[tuple[float, float], tuple[float, flo
 }
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+# Training budget of ONE cell (``runtime.budget`` of its config), before ``--budget`` scaling.
+CellBudget = BudgetConfig
 
 
-class CellBudget(_Section):
-    """Training budget of ONE cell (``runtime.budget`` of its config), before ``--budget`` scaling."""
-
-    env_steps: int | None = Field(None, ge=1)
-    episodes: int | None = Field(None, ge=1)
-    wall_time_s: float | None = Field(None, gt=0)
-
-
-class ProceduralMaps(_Section):
+class ProceduralMaps(Section):
     count: int = Field(4, ge=0, description="Unseen maps generated for testing (0: none).")
     difficulty: float = Field(0.5, ge=0, le=1, description="The generator's difficulty knob.")
     seed: int = Field(0, ge=0, description="Seed of the first map; map k uses seed + k.")
 
 
-class EvalSettings(_Section):
+class EvalSettings(Section):
     episodes: int = Field(10, ge=1, description="Deterministic episodes per cell and test map.")
     seed: int = Field(0, ge=0, description="Seed of the test episodes (evaluate.episode_seed: never a training seed).")
     randomize: EpisodeRandomization = Field(
@@ -100,7 +95,7 @@ class EvalSettings(_Section):
     )
 
 
-class GeneralizationConfig(_Section):
+class GeneralizationConfig(Section):
     experiment: str = "generalization"
     run_name: str = "generalization"
     base_config: str | None = Field(None, description="Experiment YAML every cell starts from; relative to this file.")
@@ -145,9 +140,7 @@ def load_generalization_config(path: str | Path, overrides: Sequence[str] = ()) 
     try:
         g = GeneralizationConfig.model_validate(data)
     except ValidationError as e:
-        lines = [f"invalid generalization config ({p}):"]
-        lines += [f"  {'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']}" for err in e.errors()]
-        raise ConfigError("\n".join(lines)) from None
+        raise ConfigError(format_validation_error(e, f"invalid generalization config ({p}):")) from None
     g._source_dir = p.resolve().parent
     return g
 

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from csaot_dist.config import _Section, apply_overrides, read_yaml_mapping, validate_model
+from csaot_dist.config import Section, apply_overrides, read_yaml_mapping, validate_model
 from csaot_dist.env.maps import PAPER_MAPS
 
 # Episode i of the data set resets its env with seed ``seed + i`` and procedural map k is generated
@@ -17,7 +17,7 @@ from csaot_dist.env.maps import PAPER_MAPS
 DATA_SEED_OFFSET = 10_000_000
 
 
-class PretrainConfig(_Section):
+class PretrainConfig(Section):
     frame_size: tuple[int, int] = Field(
         (64, 64),
         description="Camera frame (height, width); must equal env.frame_size of the runs that use the encoder.",

@@ -19,7 +19,7 @@ from csaot_dist.config import (
     Config,
     ConfigError,
     EpisodeRandomization,
-    _Section,
+    Section,
     apply_overrides,
     config_from_dict,
     load_config,
@@ -34,7 +34,7 @@ RESERVED_KEYS = ("runtime.mode", "runtime.budget", "tracking")
 
 
 # -------------------------------------------------------------------------------- distributions
-class _Range(_Section):
+class _Range(Section):
     """A continuous range [low, high) of a search space."""
 
     low: float
@@ -60,7 +60,7 @@ class Uniform(_Range):
     kind: Literal["uniform"]
 
 
-class Choice(_Section):
+class Choice(Section):
     kind: Literal["choice"]
     values: list[Any] = Field(min_length=1, description="Picked uniformly; any YAML values (numbers, lists, strings).")
 
@@ -68,7 +68,7 @@ class Choice(_Section):
         return list(self.values)
 
 
-class RandInt(_Section):
+class RandInt(Section):
     kind: Literal["randint"]
     low: int
     high: int = Field(description="Inclusive (unlike tune.randint, whose upper bound is exclusive).")
@@ -87,7 +87,7 @@ Distribution = Annotated[Union[LogUniform, Uniform, Choice, RandInt], Field(disc
 
 
 # ------------------------------------------------------------------------------------- sections
-class AshaSettings(_Section):
+class AshaSettings(Section):
     """Asynchronous successive halving (ASHA): every ``grace_period_steps · reduction_factor^k`` env
     steps, a trial below the top 1/reduction_factor of those that reached that rung stops."""
 
@@ -105,7 +105,7 @@ class AshaSettings(_Section):
         return self
 
 
-class ValidationSettings(_Section):
+class ValidationSettings(Section):
     maps: list[str] | None = Field(
         None, min_length=1, description="Validation maps: names or map YAML paths (default: the base config's env.map)."
     )
@@ -122,7 +122,7 @@ class ValidationSettings(_Section):
     )
 
 
-class TuneTracking(_Section):
+class TuneTracking(Section):
     uri: str | None = Field(
         None, description="MLflow tracking URI; default MLFLOW_TRACKING_URI or sqlite:///mlflow.db."
     )
@@ -134,7 +134,7 @@ class TuneTracking(_Section):
     run_name: str | None = Field(None, description="Name of the parent run (default: tune-<base config stem>).")
 
 
-class TuneConfig(_Section):
+class TuneConfig(Section):
     base: str = Field(description="Training config YAML every trial starts from; relative to this file's folder.")
     overrides: list[str] = Field(default_factory=list, description="--set style key=value applied to the base first.")
     space: dict[str, Distribution] = Field(min_length=1, description="Dotted config key -> distribution.")
