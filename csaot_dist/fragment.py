@@ -131,7 +131,7 @@ class Fragment:
             seq=seq,
             **{n: arrays[n] for n in names},
         )
-        return frag  # its arrays are checked once, at the learner's door (``LearnerCore.add``: ``validate``)
+        return frag  # its arrays are checked once, at the learner's door (``RoleTrainer.add``: ``validate``)
 
     def validate(
         self,

@@ -196,7 +196,7 @@ def test_wrong_kind_and_bad_bools() -> None:
 
 def test_fragment_that_does_not_fit_is_rejected() -> None:
     """Parsing builds the fragment; its arrays are validated once, at the learner's door (``validate``,
-    which ``LearnerCore.add`` calls and counts as ``invalid``)."""
+    which ``RoleTrainer.add`` calls and counts as ``invalid``)."""
     arrays, meta = fragment_message(make_fragment())
     arrays["reward"] = arrays["reward"][:2]  # wrong length
     frag = parse_fragment(decode(encode(arrays, meta), max_bytes=LIMIT))

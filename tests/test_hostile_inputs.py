@@ -26,10 +26,10 @@ SMOKE = REPO / "configs" / "smoke.yaml"
 
 # ----------------------------------------------------------------------------- live learner fuzzing
 class LiveLearner:
-    """A real RoleLearner running on a real zenoh hub, with a valid fragment source beside it."""
+    """A real LearnerActor running on a real zenoh hub, with a valid fragment source beside it."""
 
     def __init__(self, tmp: Path, port: int) -> None:
-        from csaot_dist.runtime.actors import RoleLearner
+        from csaot_dist.runtime.actors import LearnerActor
         from csaot_dist.runtime.messages import open_bus
         from csaot_dist.runtime.sampler import Sampler
 
@@ -46,7 +46,7 @@ class LiveLearner:
         )
         self.run_id = uuid.uuid4().hex
         self.hub = open_bus(self.run_id, self.cfg.transport, role="hub")
-        self.learner = RoleLearner(self.cfg.model_dump(mode="json"), "navigation", self.run_id, self.hub.endpoints, 0)
+        self.learner = LearnerActor(self.cfg.model_dump(mode="json"), "navigation", self.run_id, self.hub.endpoints, 0)
         self.result: dict = {}
         self.thread = threading.Thread(target=lambda: self.result.update(self.learner.run()), daemon=True)
         self.thread.start()

@@ -16,7 +16,7 @@ import pytest
 from csaot_dist.config import config_from_dict
 from csaot_dist.fragment import SHARED, Fragment, FragmentError, join, observations_payload, stripped_payload
 from csaot_dist.runtime import messages as msg
-from csaot_dist.runtime.learner import LearnerCore, WindowJoin
+from csaot_dist.runtime.learner import RoleTrainer, WindowJoin
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.transport.codec import decode, encode
 
@@ -129,7 +129,7 @@ def test_bad_halves_are_refused_and_lost_partners_counted(windows) -> None:
     with pytest.raises(FragmentError, match="second observations"):
         wj.offer(*observations_payload(window[0], 0))
     # Observations that lie about what they carry: joined (both halves gone), and refused at the
-    # learner's door, where every fragment is validated once (LearnerCore.add).
+    # learner's door, where every fragment is validated once (RoleTrainer.add).
     obs, meta = observations_payload(window[0], 1, compress=False)
     wj.offer({**obs, "frame": obs["frame"][:3]}, meta)
     joined = wj.offer(*stripped_payload(frag, 1))
@@ -180,7 +180,7 @@ def test_compressed_frames_inflate_to_exactly_their_declared_shape(windows) -> N
 
 def test_a_learner_counts_what_it_could_not_join(windows) -> None:
     cfg = _config(False)
-    core = LearnerCore(cfg, "movement", uuid.uuid4().hex, 0, resume=False)
+    core = RoleTrainer(cfg, "movement", uuid.uuid4().hex, 0, resume=False)
     window = windows[False][0]
     frag = next(f for f in window if f.role == "movement")
     assert core.add_part(*_wire(*stripped_payload(frag, 0))) is None
@@ -201,7 +201,7 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
     an interval; both queryables answer with the newest. One sampler feeds both: the costly part."""
     from conftest import free_port
 
-    from csaot_dist.runtime.actors import RoleLearner
+    from csaot_dist.runtime.actors import LearnerActor
     from csaot_dist.runtime.messages import open_bus
 
     run_id = uuid.uuid4().hex
@@ -221,7 +221,7 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
     learners, threads, results = {}, [], {role: {} for role in intervals}
     for role in intervals:
         hub.subscribe(f"weights/{role}", lambda m, r=role: heard[r].append(msg.decode_weights(m)[1]))
-        learners[role] = RoleLearner(cfgs[role].model_dump(mode="json"), role, run_id, hub.endpoints, 0)
+        learners[role] = LearnerActor(cfgs[role].model_dump(mode="json"), role, run_id, hub.endpoints, 0)
         threads.append(threading.Thread(target=lambda r=role: results[r].update(learners[r].run()), daemon=True))
         threads[-1].start()
     sampler = Sampler(cfgs["obstacle"], "w1-live", seed=4)

@@ -165,7 +165,7 @@ class PPOLearner:
     # ------------------------------------------------------------------------------------ update
     def update(self, fragments: list[Fragment]) -> dict[str, float]:
         """One update (epochs × minibatches of whole fragments); returns its metrics. The fragments are
-        this role's and validated (``runtime.learner.LearnerCore.add`` checks every one on its way in)."""
+        this role's and validated (``runtime.learner.RoleTrainer.add`` checks every one on its way in)."""
         if not fragments:
             raise ValueError("update needs at least one fragment")
         if wrong := sorted({f.role for f in fragments} - {self.role}):

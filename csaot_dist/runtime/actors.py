@@ -17,7 +17,7 @@ import torch
 
 from csaot_dist.config import Config, config_from_dict
 from csaot_dist.runtime import messages as msg
-from csaot_dist.runtime.learner import LearnerCore
+from csaot_dist.runtime.learner import RoleTrainer
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.stats import process_rss_mb
 from csaot_dist.runtime.supervisor import incarnation_number, new_worker_id
@@ -185,14 +185,15 @@ def _reconstructed() -> bool:
         return bool(ray.is_initialized() and ray.get_runtime_context().was_current_actor_reconstructed)
 
 
-class RoleLearner:
-    """Trains one role on the fragments it receives; serves and publishes its weights."""
+class LearnerActor:
+    """The Ray actor of one role's learner: a ``RoleTrainer`` fed from the bus, serving (queryable) and
+    publishing its weights, reporting its metrics."""
 
     def __init__(self, cfg: dict[str, Any], role: str, run_id: str, endpoints: list[str], seed: int) -> None:
         self.cfg = config_from_dict(cfg, "driver")
         _limit_threads(self.cfg)
         self.role, self.run_id, self.endpoints = role, run_id, endpoints
-        self.core = LearnerCore(self.cfg, role, run_id, seed, resume=True)
+        self.core = RoleTrainer(self.cfg, role, run_id, seed, resume=True)
         self._stop = threading.Event()
         self._ready = threading.Event()
         self.rejected = 0

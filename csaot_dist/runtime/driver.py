@@ -24,7 +24,7 @@ from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError
 from csaot_dist.env.maps import load_map
 from csaot_dist.runtime import messages as msg
-from csaot_dist.runtime.learner import LearnerCore, checkpoint_path
+from csaot_dist.runtime.learner import RoleTrainer, checkpoint_path
 from csaot_dist.runtime.method_env import train_map_pool
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
@@ -193,7 +193,7 @@ def _train_serial(
     torch.set_num_threads(cfg.runtime.torch_threads)
     run_id = tracker.run_id
     roles = roles_for(cfg.agents.method)
-    learners = {r: LearnerCore(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0) for i, r in enumerate(roles)}
+    learners = {r: RoleTrainer(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0) for i, r in enumerate(roles)}
     sampler = Sampler(cfg, "serial-0", cfg.runtime.seed + 1000)
     for r, lc in learners.items():
         sampler.set_weights(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
@@ -270,7 +270,7 @@ def _train_ray(
 ) -> TrainResult:
     import ray
 
-    from csaot_dist.runtime.actors import RoleLearner, RolloutWorker
+    from csaot_dist.runtime.actors import LearnerActor, RolloutWorker
 
     run_id = tracker.run_id
     roles = roles_for(cfg.agents.method)
@@ -318,15 +318,15 @@ def _train_ray(
         bus.watch_alive(on_alive)
 
         prefix = actor_prefix(run_id)
-        LearnerActor = ray.remote(RoleLearner)
-        WorkerActor = ray.remote(RolloutWorker)
+        RemoteLearner = ray.remote(LearnerActor)
+        RemoteWorker = ray.remote(RolloutWorker)
 
         def newest(role: str) -> int:  # the newest version this role published: a restart never goes below it
             return int(mon.learner.get(role, {}).get("version", 0))
 
         learners: dict[str, Any] = {}
         for i, role in enumerate(roles):
-            learners[role] = LearnerActor.options(
+            learners[role] = RemoteLearner.options(
                 num_cpus=cfg.runtime.learner_cpus,
                 num_gpus=cfg.runtime.learner_gpus,
                 max_restarts=-1,
@@ -347,7 +347,7 @@ def _train_ray(
 
         n_workers = cfg.runtime.num_workers or _default_workers(cfg, len(roles))
         for i in range(n_workers):
-            actor = WorkerActor.options(
+            actor = RemoteWorker.options(
                 num_cpus=cfg.runtime.worker_cpus,
                 max_restarts=-1,
                 max_task_retries=0,

@@ -85,7 +85,11 @@ def checkpoint_path(cfg: Config, run_id: str, role: str) -> Path:
     return Path(cfg.runtime.checkpoint_dir) / run_id / f"{role}.pt"
 
 
-class LearnerCore:
+class RoleTrainer:
+    """One role's learning, without transport: fragments in (validated once, de-duplicated, too-stale ones
+    dropped, a bounded queue), ``PPOLearner`` updates out, checkpoints. Serial mode runs it in the
+    driver's process; ``actors.LearnerActor`` runs it on the bus. (``ppo.PPOLearner`` is the algorithm.)"""
+
     def __init__(
         self, cfg: Config, role: str, run_id: str, seed: int, *, resume: bool = True, put_timeout: float = 1.0
     ) -> None:
