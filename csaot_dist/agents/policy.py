@@ -14,6 +14,7 @@ reproducible from its seed. ε-greedy exploration and its exact behaviour log-pr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, cast
 
@@ -113,7 +114,7 @@ class Policy(nn.Module):
     def act_batch(
         self,
         obs: list[dict[str, np.ndarray]],
-        states: list[State | None],
+        states: Sequence[State | None],
         starts: list[bool],
         deterministic: bool = False,
         epsilon: dict[str, float] | None = None,

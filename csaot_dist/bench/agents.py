@@ -19,11 +19,12 @@ import argparse
 import functools
 import statistics
 import time
+from typing import cast
 
 import numpy as np
 import torch
 
-from csaot_dist.agents import Policy, build_policy
+from csaot_dist.agents import Policy, RoleAgent, build_policy
 from csaot_dist.config import config_from_dict
 from csaot_dist.env.spaces import observation_space
 
@@ -88,7 +89,9 @@ def main(argv: list[str] | None = None) -> None:
     policy = make_policy(frame, True, False)
     frames = torch.from_numpy(obs["frame"]).unsqueeze(0)
     with torch.inference_mode():
-        med, best = time_per_call(lambda: [a.encoder(frames) for a in policy.agents.values()], args.steps, args.repeats)
+        med, best = time_per_call(
+            lambda: [cast(RoleAgent, a).encoder(frames) for a in policy.agents.values()], args.steps, args.repeats
+        )
     print(f"| of which the four CNN encoders | {med:.2f} | {best:.2f} |")
 
     print(
@@ -118,7 +121,7 @@ def fused_against_per_role(config: str, batches: list[int], steps: int, repeats:
     policy = build_policy(cfg.agents, cfg.env)
     fused = policy._first_layer_fusion()[0]
     space = observation_space(
-        tuple(cfg.env.frame_size),
+        cast(tuple[int, int], tuple(cfg.env.frame_size)),
         cfg.env.max_speed,
         lidar_rays=cfg.env.lidar_rays if cfg.env.lidar_observation else None,
     )

@@ -10,7 +10,7 @@ numbers), exactly as ``RolloutWorker`` sends it (``runtime.messages.window_messa
 observations once on ``traj/obs/{worker}``, each role's stripped fragment on ``traj/{role}``), at the
 rate one worker samples (``--steps-per-s`` env steps a second, ``fragment_length`` steps a window),
 by ``--publishers`` processes, each one zenoh session, through a hub (the driver's role) to one
-learner process. The learner runs the receive path of ``RoleLearner`` (``--role``'s fragments and
+learner process. The learner runs the receive path of ``LearnerActor`` (``--role``'s fragments and
 every worker's observations: decode, check, join, de-duplicate, queue); a thread empties its queue
 without training (the update rate is ``csaot bench learner``'s figure). Per point it reports what was
 offered and what the learner got, in messages and bytes a second, the CPU cores that the hub's and
@@ -34,7 +34,12 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from csaot_dist.transport import Message
 
 
 def sample_window(cfg) -> list:
@@ -64,13 +69,13 @@ def _publisher(
     import numpy as np
 
     from csaot_dist.config import config_from_dict
-    from csaot_dist.runtime.messages import window_messages
-    from csaot_dist.transport import Bus
+    from csaot_dist.runtime.messages import open_bus, window_messages
+    from csaot_dist.runtime.supervisor import new_worker_id
 
     cfg = config_from_dict(cfg_dict)
-    bus = Bus(run_id, cfg.transport, role="member", connect=endpoints)
+    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints)
     rng = np.random.default_rng(first)
-    ids = [f"w{first + i}-{uuid.uuid4().hex[:8]}" for i in range(count)]
+    ids = [new_worker_id(first + i) for i in range(count)]
     t0 = time.monotonic() + 1.0  # all processes connected before the schedule starts
     heap = [(t0 + float(rng.uniform(0, 1 / rate)), i, 0) for i in range(count)]  # random phases
     heapq.heapify(heap)
@@ -100,15 +105,15 @@ def _publisher(
 def _learner(
     cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready: Any, stop: Any, progress: Any, out: mp.Queue
 ) -> None:
-    """``RoleLearner``'s receive path, its queue emptied by a thread instead of PPO updates;
+    """``LearnerActor``'s receive path, its queue emptied by a thread instead of PPO updates;
     ``progress``: fragments accepted or dropped so far, for the caller to wait on."""
     from csaot_dist.config import config_from_dict
-    from csaot_dist.runtime.learner import LearnerCore
-    from csaot_dist.transport import OBS_ALL, Bus, traj_key
+    from csaot_dist.runtime.learner import RoleTrainer
+    from csaot_dist.runtime.messages import OBS_ALL, open_bus, traj_key
 
     cfg = config_from_dict(cfg_dict)
-    core = LearnerCore(cfg, role, run_id, seed=0, resume=False)
-    bus = Bus(run_id, cfg.transport, role="member", connect=endpoints)
+    core = RoleTrainer(cfg, role, run_id, seed=0, resume=False)
+    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints)
     done = threading.Event()
 
     def drain() -> None:
@@ -121,8 +126,10 @@ def _learner(
 
     thread = threading.Thread(target=drain, daemon=True)
     thread.start()
-    bus.subscribe(traj_key(role), core.add_message)  # as RoleLearner: the bus counts what it rejects
-    bus.subscribe(OBS_ALL, lambda m: core.add_part(m.arrays, m.meta))
+    # As LearnerActor: the bus counts what it rejects. It ignores what a handler returns (add_message and
+    # add_part say why they refused a message), hence the casts to the handler type it declares.
+    bus.subscribe(traj_key(role), cast("Callable[[Message], None]", core.add_message))
+    bus.subscribe(OBS_ALL, cast("Callable[[Message], None]", lambda m: core.add_part(m.arrays, m.meta)))
     ready.set()
     cpu0 = time.process_time()
     stop.wait()
@@ -169,15 +176,15 @@ def run_point(
     publishers: int,
     role: str = "navigation",
     settle_s: float = 30.0,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """One point: ``workers`` simulated workers for ``seconds``; waits (up to ``settle_s``) until the
     learner has everything that was sent before it reads the counters."""
-    from csaot_dist.transport import Bus
+    from csaot_dist.runtime.messages import open_bus
 
     ctx = mp.get_context("spawn")
     run_id = uuid.uuid4().hex
     cfg_dict = cfg.model_dump(mode="json")
-    hub = Bus(run_id, cfg.transport, role="hub")  # transport.listen: loopback, a free port by default
+    hub = open_bus(run_id, cfg.transport, role="hub")  # transport.listen: loopback, a free port by default
     q_learner, q_pub = ctx.Queue(), ctx.Queue()
     ready, stop = ctx.Event(), ctx.Event()
     progress = ctx.Value("q", 0)

@@ -248,7 +248,7 @@ def profile_learner(cfg: Any, payloads: dict[str, list[bytes]], seconds: float) 
 
     from csaot_dist.ppo import PPOLearner
     from csaot_dist.runtime import messages as msg
-    from csaot_dist.transport.codec import decode, parse_fragment
+    from csaot_dist.transport.codec import decode
 
     torch.set_num_threads(cfg.runtime.torch_threads)
     n = cfg.ppo.batch_fragments
@@ -267,7 +267,7 @@ def profile_learner(cfg: Any, payloads: dict[str, list[bytes]], seconds: float) 
     def one_update(role: str) -> None:
         lrn = learners[role]
         frags = [
-            parse_fragment(decode(p, max_bytes=cfg.transport.max_payload_bytes, kind="fragment"))
+            msg.parse_fragment(decode(p, max_bytes=cfg.transport.max_payload_bytes, kind="fragment"))
             for p in batch_for(role)
         ]
         lrn.update(frags)

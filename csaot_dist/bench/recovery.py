@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     run_id = client.search_runs([exp.experiment_id])[0].info.run_id
 
     gap = (args.seconds - args.warmup - 20) / 4
-    plan = [
+    plan: list[tuple[str, tuple[str, str | int]]] = [  # (label, (actor kind, worker index or role))
         ("worker 0", ("worker", 0)),
         ("worker 1", ("worker", 1)),
         ("learner navigation", ("learner", "navigation")),

@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from csaot_dist.bench.common import raw_env, run_system
+from csaot_dist.methods import METHODS
 
 CSV_FIELDS = [
     "setup",
@@ -260,7 +261,7 @@ def plot(
     if ns:
         ax.plot(ns, [raw[ns[0]] / ns[0] * n for n in ns], ":", color="tab:gray", alpha=0.6, label="raw env, linear")
     colors = {"csaot": "tab:blue", "single": "tab:orange"}
-    names = {"csaot": "CSAOT (4 learners)", "single": "SingleAgent (1 learner)"}
+    names = {n: f"{m.label} ({len(m.roles)} learner{'s' if len(m.roles) > 1 else ''})" for n, m in METHODS.items()}
     for method, pts in local.items():
         ms = sorted(pts)
         ax.plot(

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -64,6 +63,7 @@ def load_at(rev: str):
     path = Path(tempfile.mkdtemp(prefix="csaot-teacher-")) / "scripted_at_rev.py"
     path.write_text(src)
     spec = importlib.util.spec_from_file_location("csaot_dist.env.scripted_at_rev", path)
+    assert spec is not None and spec.loader is not None  # a .py file always gets a spec with a source loader
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -122,4 +122,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

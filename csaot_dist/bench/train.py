@@ -28,9 +28,11 @@ import functools
 import os
 import tempfile
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 from csaot_dist.bench.common import raw_env, run_system
+from csaot_dist.methods import METHODS
 
 REFERENCES = {
     "rllib": "RLlib PPO (new API stack)",
@@ -77,6 +79,7 @@ def reference(
     name: str, n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float
 ) -> dict[str, float] | None:
     """One reference row, or None (with a printed reason) when it cannot run here."""
+    run: Callable[[int, str, tuple[int, int], float, float], dict[str, float]]
     if name in ("rllib", "rllib-ma"):
         from csaot_dist.bench.references import rllib as ref_rllib
 
@@ -159,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
     tmp = tempfile.mkdtemp(prefix="csaot-bench-")
     store = f"sqlite:///{tmp}/mlflow.db"
     raw = raw_env(args.workers, args.map, frame, args.seconds)
-    rows = [("raw env, random actions", raw, {})]
+    rows: list[tuple[str, float, dict[str, float]]] = [("raw env, random actions", raw, {})]
     rllib = None
     for name in refs:
         res = reference(name, args.workers, args.map, frame, args.seconds, args.warmup)
@@ -170,7 +173,8 @@ def main(argv: list[str] | None = None) -> None:
     for method in args.methods:
         for e in args.envs_per_worker:
             res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e)
-            label = "CSAOT (4 learners)" if method == "csaot" else "SingleAgent (1 learner)"
+            m = METHODS[method]
+            label = f"{m.label} ({len(m.roles)} learner{'s' if len(m.roles) > 1 else ''})"
             rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     for config in args.configs:
         for i, variant in enumerate(variants):

@@ -19,6 +19,7 @@ import multiprocessing as mp
 import threading
 import time
 import uuid
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
@@ -26,7 +27,11 @@ import zenoh
 from csaot_dist.config import TransportConfig
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 from csaot_dist.fragment import TEACHER_DIM, Fragment
-from csaot_dist.transport import Bus, Message, encode, fragment_message, parse_fragment, stats_message
+from csaot_dist.runtime.messages import fragment_message, open_bus, parse_fragment, stats_message
+from csaot_dist.transport import Message, encode
+
+if TYPE_CHECKING:
+    from multiprocessing.synchronize import Event as MPEvent
 
 CFG = TransportConfig()
 T, H, W = 32, 84, 84
@@ -34,7 +39,10 @@ T, H, W = 32, 84, 84
 
 def fragment(seq: int) -> Fragment:
     rng = np.random.default_rng(seq)
-    f32 = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
+
+    def f32(*s: int) -> np.ndarray:
+        return rng.standard_normal(s).astype(np.float32)
+
     return Fragment(
         role="navigation",
         worker_id="bench",
@@ -68,7 +76,10 @@ class Receiver:
     """Collects arrival times of N messages; parses each as a fragment, as a learner would."""
 
     def __init__(self, n: int) -> None:
-        self.n, self.times, self.nbytes, self.done = n, [], 0, threading.Event()
+        self.n = n
+        self.times: list[float] = []
+        self.nbytes = 0
+        self.done = threading.Event()
 
     def __call__(self, msg: Message) -> None:
         parse_fragment(msg)
@@ -83,12 +94,17 @@ class Receiver:
         return {"MB/s": (len(self.times) - 1) * per_msg / span / 1e6, "msgs/s": (len(self.times) - 1) / span}
 
 
-def worker(run: str, endpoints: list[str], n: int, pings: int, ready: mp.Event) -> None:
-    with Bus(run, CFG, role="member", connect=endpoints) as bus:
+def worker(run: str, endpoints: list[str], n: int, pings: int, ready: MPEvent) -> None:
+    with open_bus(run, CFG, role="member", connect=endpoints) as bus:
         pub = bus.publisher("traj/navigation")
         acks: list[float] = []
         got = threading.Event()
-        bus.subscribe("stats/ack", lambda m: (acks.append(time.perf_counter()), got.set()))
+
+        def on_ack(m: Message) -> None:
+            acks.append(time.perf_counter())
+            got.set()
+
+        bus.subscribe("stats/ack", on_ack)
         ready.wait(30)
         pub.wait_for_subscribers(10)
         frags = [fragment(i) for i in range(8)]
@@ -106,8 +122,8 @@ def worker(run: str, endpoints: list[str], n: int, pings: int, ready: mp.Event) 
         bus.publish("stats/rtt", {"rtt": np.array(rtts)}, stats_message("worker", {})[1])
 
 
-def learner(run: str, endpoints: list[str], n: int, pings: int, out: mp.Queue, ready: mp.Event) -> None:
-    with Bus(run, CFG, role="member", connect=endpoints) as bus:
+def learner(run: str, endpoints: list[str], n: int, pings: int, out: mp.Queue, ready: MPEvent) -> None:
+    with open_bus(run, CFG, role="member", connect=endpoints) as bus:
         recv = Receiver(n)
         ack = bus.publisher("stats/ack")
         ack_payload = encode(*stats_message("learner", {"ok": True}))
@@ -135,7 +151,7 @@ def bench_bus(n: int, pings: int) -> dict[str, dict[str, float]]:
     ctx = mp.get_context("spawn")
     run = uuid.uuid4().hex[:8]
     results: dict[str, dict[str, float]] = {}
-    with Bus(run, CFG, role="hub") as hub:
+    with open_bus(run, CFG, role="hub") as hub:
         # worker → hub
         recv = Receiver(n)
         sub = hub.subscribe("traj/navigation", recv)
@@ -188,7 +204,7 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _raw_sub(mode: str, hub_ep: str, n: int, out: mp.Queue, ready: mp.Event) -> None:
+def _raw_sub(mode: str, hub_ep: str, n: int, out: mp.Queue, ready: MPEvent) -> None:
     listen = [_free_endpoint()] if mode == "peer" else []
     with zenoh.open(_zconf(mode, listen, [hub_ep])) as s:
         times: list[float] = []

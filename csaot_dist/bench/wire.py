@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from csaot_dist.config import load_config
-from csaot_dist.fragment import join, observations_payload, stripped_payload
+from csaot_dist.fragment import Fragment, join, observations_payload, stripped_payload
 from csaot_dist.runtime.messages import window_messages
 from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.transport.codec import decode, encode
@@ -35,7 +35,7 @@ WAYS = {"whole": (False, False), "shared": (True, False), "shared+zlib": (True, 
 def measure(cfg_path: str, map_name: str, n_windows: int, overrides: list[str]) -> dict:
     cfg = load_config(cfg_path, [f"env.map={map_name}", *overrides])
     sampler = Sampler(cfg, "wbench-00000000", seed=0)
-    windows = []
+    windows: list[list[Fragment]] = []
     try:
         while len(windows) < n_windows:
             windows.extend(sampler.sample().windows)

@@ -161,16 +161,16 @@ BASELINES: dict[str, Callable[[MapSpec, float, int], Any]] = {
     ),
 }
 # Bounds, opt-in (``csaot baselines --only ...``): what the planner knows of the moving obstacles.
-BASELINES.update(
-    {
-        f"corner-follower-{suffix}": (
-            lambda spec, period, seed, movers=movers, name=f"corner-follower-{suffix}": ScriptedPolicy(
-                CornerFollower.for_map(spec, period, movers=movers), name
-            )
+# (Typed Callable[..., Any]: each lambda binds its movers and name through parameter defaults.)
+_BOUNDS: dict[str, Callable[..., Any]] = {
+    f"corner-follower-{suffix}": (
+        lambda spec, period, seed, movers=movers, name=f"corner-follower-{suffix}": ScriptedPolicy(
+            CornerFollower.for_map(spec, period, movers=movers), name
         )
-        for suffix, movers in (("seen", "seen"), ("visible", "visible"), ("no-movers", "none"))
-    }
-)
+    )
+    for suffix, movers in (("seen", "seen"), ("visible", "visible"), ("no-movers", "none"))
+}
+BASELINES.update(_BOUNDS)
 
 
 DEFAULT_BASELINES = ("zero-action", "random", "follow-target", "route-follower", "corner-follower")

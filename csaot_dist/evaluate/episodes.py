@@ -88,6 +88,7 @@ def run_episode(
         collision = collision or bool(next_info["collision"])
         if term or trunc:
             break
+        assert next_obs is not None  # MethodEnv returns no observation only once the episode has ended
         obs, info, state, start = next_obs, next_info, out.state, False
     mean_iou = None
     if "detection" in policy.roles:

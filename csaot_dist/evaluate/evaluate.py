@@ -27,7 +27,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError, EpisodeRandomization, RouteStart, config_from_dict
@@ -182,7 +182,7 @@ def run_map_tasks(
             for gen in ready:
                 name = gens[gen]
                 try:
-                    ref = next(gen)
+                    ref = next(cast("Iterator[Any]", gen))  # a generator task's ray.ObjectRefGenerator
                 except StopIteration:
                     continue
                 results[name].append(ray.get(ref))  # a failed task raises here, with its traceback

@@ -22,9 +22,10 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -291,17 +292,21 @@ def fit(
     train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
     frames = torch.from_numpy(data.frames)
     labels = torch.from_numpy(data.labels)
-    model = PretrainModel(tuple(cfg.frame_size), cfg.feature_dim, movers=cfg.mover_weight > 0, road=cfg.road_weight > 0)
+    model = PretrainModel(
+        cast(tuple[int, int], tuple(cfg.frame_size)),
+        cfg.feature_dim,
+        movers=cfg.mover_weight > 0,
+        road=cfg.road_weight > 0,
+    )
     vis_train = data.labels[train_idx, VISIBLE] > 0.5
     mean_box = data.labels[train_idx][vis_train, BOX].mean(axis=0) if vis_train.any() else np.zeros(4, np.float32)
+    heads = cast("Mapping[str, nn.Linear]", model.heads)  # every head is an nn.Linear
     with torch.no_grad():  # start the regression heads at the training means
-        model.heads["box"].bias.copy_(torch.from_numpy(mean_box))
-        model.heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
+        heads["box"].bias.copy_(torch.from_numpy(mean_box))
+        heads["centre"].bias.copy_(torch.from_numpy((mean_box[:2] + mean_box[2:]) / 2))
         mover_train = data.labels[train_idx, MOVER_VISIBLE] > 0.5
-        if "mover_box" in model.heads and mover_train.any():
-            model.heads["mover_box"].bias.copy_(
-                torch.from_numpy(data.labels[train_idx][mover_train, MOVER_BOX].mean(axis=0))
-            )
+        if "mover_box" in heads and mover_train.any():
+            heads["mover_box"].bias.copy_(torch.from_numpy(data.labels[train_idx][mover_train, MOVER_BOX].mean(axis=0)))
     opt, sched = _optimiser(cfg, model, len(train_idx))
     rng = np.random.default_rng([cfg.seed, 2])
     held_frames, held_y = frames[held_idx], data.labels[held_idx]
@@ -352,7 +357,7 @@ def fit_reconstruction(
     torch.manual_seed(cfg.seed)
     train_idx, held_idx = split(data, cfg.holdout, cfg.seed)
     frames = torch.from_numpy(data.frames)
-    model = ReconstructionModel(tuple(cfg.frame_size), cfg.feature_dim)
+    model = ReconstructionModel(cast(tuple[int, int], tuple(cfg.frame_size)), cfg.feature_dim)
     rng = np.random.default_rng([cfg.seed, 2])
     mean_frame = _to_float(frames[rng.choice(train_idx, min(len(train_idx), 4096), replace=False)]).mean(
         0, keepdim=True

@@ -13,13 +13,16 @@ import os
 import subprocess
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mlflow import MlflowClient
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 
 from csaot_dist.config import Config, ConfigError, config_from_dict
+
+if TYPE_CHECKING:
+    from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +94,7 @@ class Tracker:
         self._last_ts: dict[str, int] = {}
         self._warned = False
         self.fallback_path = Path(fallback_dir) / f"mlflow-fallback-{self.run_id}.jsonl"
-        self._sysmon = None
+        self._sysmon: SystemMetricsMonitor | None = None
 
     # ----------------------------------------------------------------------------- run metadata
     def log_params(self, params: dict[str, Any]) -> None:

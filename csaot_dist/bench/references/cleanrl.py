@@ -29,6 +29,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -166,19 +167,23 @@ def train(args: Args) -> dict[str, float]:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    frame = cast(tuple[int, int], tuple(args.frame))
     envs = gym.vector.AsyncVectorEnv(
-        [functools.partial(make_env, args.map, tuple(args.frame)) for _ in range(args.num_envs)],
+        [functools.partial(make_env, args.map, frame) for _ in range(args.num_envs)],
         context="spawn",
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     try:
-        low = torch.as_tensor(envs.single_action_space.low)
-        high = torch.as_tensor(envs.single_action_space.high)
-        agent = _agent(tuple(args.frame), envs.single_action_space.shape[0])
+        # FrameOnly's spaces: Boxes (the frame as float, the navigation action)
+        obs_space = cast(gym.spaces.Box, envs.single_observation_space)
+        action_space = cast(gym.spaces.Box, envs.single_action_space)
+        low = torch.as_tensor(action_space.low)
+        high = torch.as_tensor(action_space.high)
+        agent = _agent(frame, action_space.shape[0])
         optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
         T, N = args.num_steps, args.num_envs
-        obs = torch.zeros((T, N, *envs.single_observation_space.shape))
-        actions = torch.zeros((T, N, *envs.single_action_space.shape))
+        obs = torch.zeros((T, N, *obs_space.shape))
+        actions = torch.zeros((T, N, *action_space.shape))
         logprobs, rewards, dones, values = (torch.zeros((T, N)) for _ in range(4))
 
         next_obs = torch.as_tensor(envs.reset(seed=[args.seed + i for i in range(N)])[0])
@@ -201,9 +206,9 @@ def train(args: Args) -> dict[str, float]:
                 rewards[step] = torch.as_tensor(r, dtype=torch.float32)
                 next_obs, next_done = torch.as_tensor(o), torch.as_tensor(done, dtype=torch.float32)
                 ep_return += r
-                for i in np.flatnonzero(done):
-                    it_returns.append(float(ep_return[i]))
-                    ep_return[i] = 0.0
+                for j in np.flatnonzero(done):
+                    it_returns.append(float(ep_return[j]))
+                    ep_return[j] = 0.0
                 steps += N
                 now = time.perf_counter()
                 if t0 is None:
@@ -223,8 +228,8 @@ def train(args: Args) -> dict[str, float]:
                     args.gamma,
                     args.gae_lambda,
                 )
-                b_obs = obs.reshape((-1, *envs.single_observation_space.shape))
-                b_actions = actions.reshape((-1, *envs.single_action_space.shape))
+                b_obs = obs.reshape((-1, *obs_space.shape))
+                b_actions = actions.reshape((-1, *action_space.shape))
                 b_logprobs = logprobs.reshape(-1)
                 b_adv, b_ret = torch.as_tensor(adv).reshape(-1), torch.as_tensor(ret).reshape(-1)
                 batch = T * N
@@ -271,7 +276,16 @@ def cleanrl_ppo(
     n: int, map_name: str, frame: tuple[int, int], seconds: float, warmup: float, verbose: bool = False
 ) -> dict[str, float]:
     """The bench row: ``n`` env processes, one learner process; {"steps_per_s": ..., ...}."""
-    return train(Args(map=map_name, frame=tuple(frame), num_envs=n, seconds=seconds, warmup=warmup, verbose=verbose))
+    return train(
+        Args(
+            map=map_name,
+            frame=cast(tuple[int, int], tuple(frame)),
+            num_envs=n,
+            seconds=seconds,
+            warmup=warmup,
+            verbose=verbose,
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

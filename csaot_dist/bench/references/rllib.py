@@ -74,7 +74,8 @@ def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int, multi
         .env_runners(
             num_env_runners=n,
             num_envs_per_env_runner=1,
-            num_cpus_per_env_runner=1 if n <= cpus else cpus / n,
+            # RLlib annotates this int, but Ray takes a fractional CPU share, which more runners than cores need
+            num_cpus_per_env_runner=1 if n <= cpus else cpus / n,  # type: ignore[arg-type]
             rollout_fragment_length=FRAGMENT,
         )
         .learners(num_learners=0, num_gpus_per_learner=0)
@@ -92,7 +93,12 @@ def build_config(n: int, map_name: str, frame: tuple[int, int], cpus: int, multi
             grad_clip=0.5,
         )
         .rl_module(
-            model_config=DefaultModelConfig(conv_filters=CONV_FILTERS, head_fcnet_hiddens=[256], vf_share_layers=True)
+            # RLlib annotates a list of tuples; its own catalog reads lists alike (and documents them as lists)
+            model_config=DefaultModelConfig(
+                conv_filters=CONV_FILTERS,  # type: ignore[arg-type]
+                head_fcnet_hiddens=[256],
+                vf_share_layers=True,
+            )
         )
         .debugging(seed=0, log_level="ERROR")
     )
