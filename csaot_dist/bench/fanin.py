@@ -34,12 +34,10 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
-
-    from csaot_dist.transport import Message
+    pass
 
 
 def sample_window(cfg) -> list:
@@ -126,10 +124,10 @@ def _learner(
 
     thread = threading.Thread(target=drain, daemon=True)
     thread.start()
-    # As LearnerActor: the bus counts what it rejects. It ignores what a handler returns (add_message and
-    # add_part say why they refused a message), hence the casts to the handler type it declares.
-    bus.subscribe(traj_key(role), cast("Callable[[Message], None]", core.add_message))
-    bus.subscribe(OBS_ALL, cast("Callable[[Message], None]", lambda m: core.add_part(m.arrays, m.meta)))
+    # As LearnerActor: the bus counts what it rejects; what add_message and add_part return (why they
+    # refused a message) the trainer counts itself.
+    bus.subscribe(traj_key(role), core.add_message)
+    bus.subscribe(OBS_ALL, lambda m: core.add_part(m.arrays, m.meta))
     ready.set()
     cpu0 = time.process_time()
     stop.wait()

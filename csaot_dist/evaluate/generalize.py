@@ -42,7 +42,7 @@ from csaot_dist.env.maps import PAPER_MAPS, MapSpec
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.tables import EpisodeResult, Table, csv_text, markdown_table, pm, summarize
 from csaot_dist.methods import METHODS
-from csaot_dist.tracking import Tracker
+from csaot_dist.tracking import Tracker, resolve_uri
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +294,7 @@ def training_curves(cells: Sequence[Cell], uri: str | None) -> dict[tuple[str, s
     """Each cell's training EL history on its map: {(method label, map): [per seed [(env_steps, EL)]]}."""
     from mlflow import MlflowClient
 
-    client = MlflowClient(uri)
+    client = MlflowClient(resolve_uri(uri))  # the store the cells were logged to, as the rest of the job resolves it
     curves: dict[tuple[str, str], list[list[tuple[float, float]]]] = {}
     for c in cells:
         hist = client.get_metric_history(c.train_run_id, f"train/{c.train_map}/episode_length")

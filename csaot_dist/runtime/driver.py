@@ -54,7 +54,7 @@ def preflight(cfg: Config) -> list[str]:
         try:
             load_pretrained_encoder(
                 cfg.agents.encoder.weights_path or "",
-                tuple(cfg.env.frame_size),
+                (cfg.env.frame_size[0], cfg.env.frame_size[1]),
                 label_free=cfg.agents.encoder.kind == "autoencoder",
             )
         except (FileNotFoundError, ValueError) as e:

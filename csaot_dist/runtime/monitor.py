@@ -5,6 +5,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections import defaultdict, deque
+from typing import Any
 
 from csaot_dist.env.procedural import NAME_PREFIX as PROCEDURAL_PREFIX  # the maps of runtime.procedural_train
 from csaot_dist.runtime.stats import EpisodeStat
@@ -97,7 +98,7 @@ class Monitor:
             rss = [p["rss_mb"] for p in self.worker_perf.values() if "rss_mb" in p]
             if rss:  # the largest worker: a leak shows there first
                 out.append(("perf/worker_rss_mb_max", max(rss), now))
-        upd = [m.get("updates_per_s") for m in self.learner.values() if "updates_per_s" in m]
+        upd = [m["updates_per_s"] for m in self.learner.values() if "updates_per_s" in m]
         if upd:
             out.append(("perf/learner_updates_per_s", sum(upd), now))
         return out
@@ -110,7 +111,7 @@ class Monitor:
             statistics.fmean(e.cumulative_reward for e in self.recent),
         )
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, Any]:
         el_cr = self.last_el_cr()
         return {
             "env_steps": self.env_steps,

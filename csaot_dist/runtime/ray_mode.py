@@ -3,6 +3,7 @@ the supervisor, the stats inbox, and the orderly stop (workers first, then learn
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import queue
@@ -104,12 +105,15 @@ def train_ray(
                 Member(
                     f"learner/{role}",
                     learners[role],
-                    incarnation=lambda role=role: f"v{newest(role)}",
-                    run_kwargs=lambda role=role: {"min_version": newest(role)},
+                    incarnation=functools.partial(lambda r: f"v{newest(r)}", role),
+                    run_kwargs=functools.partial(lambda r: {"min_version": newest(r)}, role),
                     on_restart="restarting it from its checkpoint",
                 )
             )
         ray.get([a.wait_ready.remote() for a in learners.values()])
+
+        def worker_incarnation(slot: int) -> str:  # the worker id reporting from that slot
+            return health.incarnation.get(slot, "")
 
         n_workers = cfg.runtime.num_workers or _default_workers(cfg, len(roles))
         for i in range(n_workers):
@@ -125,7 +129,7 @@ def train_ray(
                 Member(
                     f"worker/{i}",
                     actor,
-                    incarnation=lambda i=i: health.incarnation.get(i, ""),
+                    incarnation=functools.partial(worker_incarnation, i),
                     run_kwargs=dict,
                     on_restart="Ray restarts it, it resumes with current weights",
                 )

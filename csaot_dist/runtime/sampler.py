@@ -19,12 +19,13 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 
 from csaot_dist.agents import build_policy, obs_vector
+from csaot_dist.agents.policy import ActOutput
 from csaot_dist.config import Config
 from csaot_dist.env.maps import MapSpec, load_map
 from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
@@ -81,7 +82,7 @@ class _Slot:
         self.obs_buf: dict[str, list] = {}  # fragment.SHARED: what every role's fragment of the window holds
         self.h0: dict[str, np.ndarray] = {}
         self.c0: dict[str, np.ndarray] = {}
-        self.pending_out = None  # the act() output for self.obs, computed before the step
+        self.pending_out: ActOutput | None = None  # the act() output for self.obs, computed before the step
         self.n = 0  # steps in the fragment being filled
 
 
@@ -176,13 +177,13 @@ class Sampler:
         t = time.perf_counter()
         with torch.no_grad():
             outs = self.policy.act_batch(
-                [s.obs for s in slots],
+                [cast("dict[str, Any]", s.obs) for s in slots],  # a slot acts once it has observed
                 [s.state for s in slots],
                 [s.start for s in slots],
                 deterministic=False,
                 epsilon=self.epsilon,
                 rng=self.rng,
-                privileged=[s.privileged for s in slots],
+                privileged=[cast(np.ndarray, s.privileged) for s in slots],  # set with every observation
             )
         for slot, out in zip(slots, outs, strict=True):
             slot.pending_out = out
@@ -311,7 +312,7 @@ class Sampler:
         }
         slot.obs_buf = {k: [] for k in SHARED}
         for r in self.roles:
-            h, c = zero[r] if slot.start else slot.state[r]
+            h, c = zero[r] if slot.start or slot.state is None else slot.state[r]
             slot.h0[r], slot.c0[r] = np.asarray(h, np.float32).copy(), np.asarray(c, np.float32).copy()
 
     def _emit(self, slot: _Slot, bootstrap: dict[str, float]) -> list[Fragment]:
@@ -319,7 +320,7 @@ class Sampler:
         once and shared by all of them."""
         ob = slot.obs_buf
         n = len(ob["truth"])
-        shared = {
+        shared: dict[str, Any] = {
             "frame": (
                 np.zeros((n, 0, 0, 3), np.uint8)
                 if self.ship_features
@@ -384,6 +385,7 @@ class Sampler:
                 self._act(need)
             for slot in list(active):
                 out = slot.pending_out
+                assert out is not None  # every active slot acted above
                 if slot.n == T:
                     # This forward pass also chooses the next fragment's first action: keep it pending.
                     windows.append(self._emit(slot, {r: float(out.value[r]) for r in self.roles}))
@@ -395,8 +397,9 @@ class Sampler:
         self.steps_done += steps
         return SampleBatch(windows, episodes, steps)
 
-    def _step_slot(self, slot: _Slot, out, episodes: list[EpisodeStat]) -> None:
+    def _step_slot(self, slot: _Slot, out: ActOutput, episodes: list[EpisodeStat]) -> None:
         """Step one env with the chosen actions and append the step to the slot's buffers."""
+        assert slot.obs is not None and slot.info is not None  # a slot steps once it has observed
         t = time.perf_counter()
         actions, logprob, logprob_pi = out.actions, out.logprob, out.logprob_pi
         if slot.teacher_drives:
@@ -465,6 +468,7 @@ class Sampler:
             slot.episode_id += 1
             self._reset_slot(slot)
         else:
+            assert next_obs is not None  # only a finished episode has no next observation
             self._observe(slot, next_obs, info)
             slot.state, slot.start = out.state, False
 

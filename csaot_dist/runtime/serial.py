@@ -43,6 +43,7 @@ def train_serial(
     next_hook = hook_every
 
     def call_hook(final: bool) -> None:
+        assert hook is not None  # called only when there is one
         log_tick(tracker, mon)  # the hook's metrics land after the training metrics they follow
         hook(
             TrainPoint(

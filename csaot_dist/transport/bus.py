@@ -143,7 +143,12 @@ class Publisher:
     def wait_for_subscribers(self, timeout: float) -> bool:
         """Wait until some subscriber matches (declarations propagate asynchronously); True if one does."""
         ev = threading.Event()
-        listener = self._zpub.declare_matching_listener(lambda status: status.matching and ev.set())
+
+        def on_status(status: Any) -> None:
+            if status.matching:
+                ev.set()
+
+        listener = self._zpub.declare_matching_listener(on_status)
         try:
             return self.has_subscribers() or ev.wait(timeout)
         finally:
@@ -253,7 +258,7 @@ class Bus:
         return self.publisher(key).put(arrays, meta)
 
     def subscribe(
-        self, key: str, handler: Callable[[Message], None], on_reject: Callable[[str, Exception], None] | None = None
+        self, key: str, handler: Callable[[Message], object], on_reject: Callable[[str, Exception], None] | None = None
     ) -> Subscription:
         """Call ``handler`` with every valid message on ``key`` (wildcards * and ** allowed).
 
@@ -344,7 +349,8 @@ class Bus:
         kind = self._kind(key)
         for reply in self._session.get(self._full(key), timeout=timeout):
             if reply.ok is None:
-                log.warning("query %s answered with an error: %s", self._full(key), reply.err.payload.to_bytes()[:500])
+                why = reply.err.payload.to_bytes()[:500] if reply.err is not None else b"(no reason given)"
+                log.warning("query %s answered with an error: %s", self._full(key), why)
                 continue
             payload = reply.ok.payload.to_bytes()
             with self._counters.lock:
