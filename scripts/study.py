@@ -26,7 +26,8 @@ import numpy as np
 
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
-from csaot_dist.evaluate.evaluate import evaluate_baselines, evaluate_run, solvable_procedural
+from csaot_dist.evaluate.baseline_runs import evaluate_baselines, solvable_procedural
+from csaot_dist.evaluate.evaluate import evaluate_run
 from csaot_dist.evaluate.tables import (
     EpisodeResult,
     bootstrap_ci,

@@ -29,7 +29,8 @@ def measure(
     from csaot_dist.config import load_config
     from csaot_dist.env.maps import load_map
     from csaot_dist.env.scripted import CornerFollower
-    from csaot_dist.evaluate.evaluate import baseline_config, episode_seed, with_randomization
+    from csaot_dist.evaluate.baseline_runs import baseline_config
+    from csaot_dist.evaluate.evaluate import episode_seed, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
 
     cfg = load_config(REPO / "configs" / "recommended" / f"{map_name}.yaml")

@@ -33,7 +33,8 @@ class _Spy:
 
 
 def _env(map_name="SingleTurn"):
-    from csaot_dist.evaluate.evaluate import baseline_config, with_randomization
+    from csaot_dist.evaluate.baseline_runs import baseline_config
+    from csaot_dist.evaluate.evaluate import with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
 
     cfg = baseline_config(load_config(None, ["env.frame_size=[16,16]"]))
