@@ -40,8 +40,6 @@ preset keeps the paper's lr 0.003, γ = 1, ε = 0.99 with decay 0.9.
 from __future__ import annotations
 
 import functools
-import os
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -54,81 +52,21 @@ from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
 from csaot_dist.agents.role_agent import EvalOutput
 from csaot_dist.config import Config
 from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
-from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
+from csaot_dist.env.truth import MOVER_STATE
 from csaot_dist.fragment import Fragment, FragmentError
+from csaot_dist.ppo import checkpoint
 from csaot_dist.ppo.agac import Adversary, agac_terms
 from csaot_dist.ppo.batch import Batch, build_batch, stack_padded
+from csaot_dist.ppo.checkpoint import CHECKPOINT_SCHEMA, CheckpointError  # noqa: F401  (re-exported)
 from csaot_dist.ppo.dagger import ImitationSet
 from csaot_dist.ppo.gae import gae
-
-CHECKPOINT_SCHEMA = 2  # 2: separate critic, visibility head, return statistics
-
-
-class CheckpointError(ValueError):
-    """A checkpoint this version cannot load (another schema, another role)."""
+from csaot_dist.ppo.terms import RunningMoments, box_iou, imitation_weights, linear_schedule, masked_mean
 
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-class RunningMoments:
-    """Running mean and variance of a scalar stream (Chan et al.'s parallel update)."""
-
-    def __init__(self) -> None:
-        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
-
-    def update(self, x: np.ndarray) -> None:
-        if x.size == 0:
-            return
-        bm, bv, bc = float(x.mean()), float(x.var()), x.size
-        delta, total = bm - self.mean, self.count + bc
-        self.mean += delta * bc / total
-        self.var = (self.var * self.count + bv * bc + delta**2 * self.count * bc / total) / total
-        self.count = total
-
-    @property
-    def std(self) -> float:
-        return max(float(np.sqrt(self.var)), 1e-3)
-
-    def state(self) -> list[float]:
-        return [self.mean, self.var, self.count]
-
-    def load(self, v: list[float]) -> None:
-        self.mean, self.var, self.count = (float(x) for x in v)
-
-
-def linear_schedule(start: float, end: float, steps: int | None, t: int) -> float:
-    """``start`` moving linearly to ``end`` over ``steps`` (then ``end``); ``start`` when ``steps`` is None."""
-    if steps is None:
-        return start
-    return start + (end - start) * min(t / steps, 1.0)
-
-
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    return (x * mask).sum() / mask.sum().clamp(min=1)
-
-
-def imitation_weights(privileged: torch.Tensor, weight: float, radius: float) -> torch.Tensor:
-    """Per-step weights of the imitation term (``agents.teacher.mover_weight``): 1, plus ``weight`` where a
-    moving obstacle's centre is within ``radius`` m of the tracker's (privileged [..., 16], see env/truth.py).
-    The evasions that a teacher makes near movers are a few per cent of the steps, so a plain mean lets
-    the plain tracking of all other steps decide the fit."""
-    mover = privileged[..., MOVER_STATE]
-    near = (mover[..., 4] > 0.5) & (torch.hypot(mover[..., 0], mover[..., 1]) * REL_SCALE < radius)
-    return 1.0 + weight * near.to(privileged.dtype)
-
-
-def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """IoU of boxes [..., 4] (x_l, y_l, x_r, y_r); 0 for an empty union (as ``rewards.iou``)."""
-    w = (torch.minimum(a[..., 2], b[..., 2]) - torch.maximum(a[..., 0], b[..., 0])).clamp(min=0)
-    h = (torch.minimum(a[..., 3], b[..., 3]) - torch.maximum(a[..., 1], b[..., 1])).clamp(min=0)
-    inter = w * h
-    area = lambda x: (x[..., 2] - x[..., 0]).clamp(min=0) * (x[..., 3] - x[..., 1]).clamp(min=0)  # noqa: E731
-    union = area(a) + area(b) - inter
-    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(union))
 
 
 class PPOLearner:
@@ -323,8 +261,8 @@ class PPOLearner:
             mask = mask * (~batch.teacher_drove[idx]).to(mask.dtype)
         adv = batch.advantage[idx]
         if ppo.normalize_advantages:
-            mean = _masked_mean(adv, mask)
-            std = _masked_mean((adv - mean) ** 2, mask).sqrt()
+            mean = masked_mean(adv, mask)
+            std = masked_mean((adv - mean) ** 2, mask).sqrt()
             adv = (adv - mean) / (std + 1e-8)
         old_pi, mu = batch.logprob_pi[idx], batch.logprob[idx]
         agac: dict[str, float] = {}
@@ -338,17 +276,17 @@ class PPOLearner:
             # After the normalisation, so that c is in advantage standard deviations per nat whatever
             # the reward scale (the paper adds it before; its rewards are in [0, 1]).
             adv = adv + c * bonus
-            adversary_loss = _masked_mean(kl_adv, mask)
+            adversary_loss = masked_mean(kl_adv, mask)
             agac = {
                 "agac_coef": c,
-                "agac_bonus": _masked_mean(bonus, mask).item(),
+                "agac_bonus": masked_mean(bonus, mask).item(),
                 "adversary_kl": adversary_loss.item(),
             }
         rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
         logratio = torch.where(mask > 0, out.logprob - old_pi, torch.zeros_like(old_pi))
         ratio = logratio.exp()
         adv = adv * rho
-        policy_loss = _masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
+        policy_loss = masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
         # The critic regresses normalised returns; values are compared in those units.
         m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
         ret, old_value = (batch.ret[idx] - m) / sd, (batch.value[idx] - m) / sd
@@ -356,8 +294,8 @@ class PPOLearner:
         if ppo.clip_value:
             clipped = old_value + (out.value - old_value).clamp(-ppo.clip, ppo.clip)
             value_err = torch.max(value_err, (clipped - ret) ** 2)
-        value_loss = 0.5 * _masked_mean(value_err, value_mask)
-        entropy = _masked_mean(out.entropy, mask)
+        value_loss = 0.5 * masked_mean(value_err, value_mask)
+        entropy = masked_mean(out.entropy, mask)
         entropy_coef = self.entropy_coef
         loss = policy_loss + ppo.value_coef * value_loss - entropy_coef * entropy + out.load_balance_loss
         teacher = {}
@@ -373,17 +311,17 @@ class PPOLearner:
                     "teacher_loss": imitation.item(),
                     "teacher_coef": coef,
                     "teacher_steer_agreement": agreement,
-                    "teacher_drove": _masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
-                    "teacher_labelled": _masked_mean(labelled, value_mask).item(),
+                    "teacher_drove": masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
+                    "teacher_labelled": masked_mean(labelled, value_mask).item(),
                 }
                 if weights is not None:
-                    teacher["teacher_near_mover"] = _masked_mean((weights > 1).float(), value_mask).item()
+                    teacher["teacher_near_mover"] = masked_mean((weights > 1).float(), value_mask).item()
         aux = {}
         if self.agent.mover_head is not None:
             # agents.mover_aux: the memory predicts the nearest mover's state (env/truth.py: position and
             # velocity in the tracker's frame, scaled, and presence); on every step, the teacher's included.
             target = batch.privileged[idx][..., MOVER_STATE]
-            mover_loss = _masked_mean(((self.agent.mover_head(out.core) - target) ** 2).sum(-1), value_mask)
+            mover_loss = masked_mean(((self.agent.mover_head(out.core) - target) ** 2).sum(-1), value_mask)
             loss = loss + self.cfg.agents.mover_aux * mover_loss
             aux = {"mover_aux_loss": mover_loss.item()}
         with torch.no_grad():
@@ -395,9 +333,9 @@ class PPOLearner:
                 "policy_loss": policy_loss.item(),
                 "value_loss": value_loss.item(),
                 "entropy": entropy.item(),
-                "approx_kl": _masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
-                "clip_fraction": _masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
-                "is_weight": _masked_mean(rho, mask).item(),
+                "approx_kl": masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
+                "clip_fraction": masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
+                "is_weight": masked_mean(rho, mask).item(),
             }
         return loss, parts, adversary_loss
 
@@ -418,9 +356,9 @@ class PPOLearner:
             assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
             err = -self.agent.distribution(out.alpha, out.beta).log_prob(teacher)
         weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
-        imitation = _masked_mean(err, mask if weights is None else mask * weights)
+        imitation = masked_mean(err, mask if weights is None else mask * weights)
         with torch.no_grad():
-            agreement = _masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()
+            agreement = masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()
         return imitation, agreement, weights
 
     def _aggregate_steps(self) -> dict[str, float]:
@@ -465,25 +403,25 @@ class PPOLearner:
         parts: dict[str, float] = {}
         if role == "detection":
             box_err = (out.mean - truth[..., :4]).abs().sum(-1)
-            loss = _masked_mean(box_err, seen)
+            loss = masked_mean(box_err, seen)
             assert out.visibility is not None
             bce = nn.functional.binary_cross_entropy_with_logits(out.visibility, visible, reduction="none")
-            loss = loss + _masked_mean(bce, mask)
+            loss = loss + masked_mean(bce, mask)
             with torch.no_grad():
-                parts["box_l1"] = _masked_mean(box_err, seen).item()
-                parts["visibility_bce"] = _masked_mean(bce, mask).item()
-                parts["visibility_accuracy"] = _masked_mean(
+                parts["box_l1"] = masked_mean(box_err, seen).item()
+                parts["visibility_bce"] = masked_mean(bce, mask).item()
+                parts["visibility_accuracy"] = masked_mean(
                     ((out.visibility > 0).float() == visible).float(), mask
                 ).item()
-                parts["iou"] = _masked_mean(_box_iou(out.mean, truth[..., :4]), seen).item()
+                parts["iou"] = masked_mean(box_iou(out.mean, truth[..., :4]), seen).item()
         elif role == "movement":
             centre = (truth[..., :2] + truth[..., 2:4]) / 2
             err = (out.mean - centre).abs().sum(-1)
-            loss = _masked_mean(err, seen)
+            loss = masked_mean(err, seen)
             parts["centre_manhattan"] = loss.item()
         else:
             err = (out.mean[..., 0] - truth[..., 5]).abs() / lidar_range
-            loss = _masked_mean(err, mask)
+            loss = masked_mean(err, mask)
             parts["distance_mae_m"] = loss.item() * lidar_range
         parts["supervised_loss"] = loss.item()
         return loss, parts
@@ -529,79 +467,14 @@ class PPOLearner:
         return self.agent.role_weights()
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "schema": CHECKPOINT_SCHEMA,
-            "role": self.role,
-            "method": self.cfg.agents.method,
-            "version": self.version,
-            "epsilon": self.epsilon,
-            "steps_seen": self.steps_seen,
-            "returns": self.returns.state(),
-            "model": self.agent.role_weights(),
-            "optimizer": self.optimizer.state_dict(),
-            "numpy_rng": self._rng.bit_generator.state,
-            "torch_rng": self._gen.get_state(),
-            **(
-                {"adversary": self.adversary.state_dict(), "adversary_optimizer": self.adversary_optimizer.state_dict()}
-                if self.adversary is not None
-                else {}
-            ),
-        }
+        return checkpoint.learner_state(self)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        schema = state.get("schema")
-        if schema != CHECKPOINT_SCHEMA:
-            hint = (
-                (
-                    " (schema 1 is from before the learning-core fixes: its networks have no separate critic and read the first "
-                    "layer's sampled actions, so it cannot be migrated; train a new run)"
-                )
-                if schema == 1
-                else ""
-            )
-            raise CheckpointError(
-                f"learner checkpoint schema {schema!r}, this version reads schema {CHECKPOINT_SCHEMA}{hint}"
-            )
-        if state["role"] != self.role:
-            raise CheckpointError(f"checkpoint is for role {state['role']!r}, this learner is {self.role!r}")
-        if state.get("method", self.cfg.agents.method) != self.cfg.agents.method:
-            raise CheckpointError(
-                f"checkpoint is of method {state['method']!r}, the config's is {self.cfg.agents.method!r}"
-            )
-        try:
-            self.agent.load_role_weights(state["model"])
-        except ValueError as e:
-            raise CheckpointError(f"checkpoint does not fit the config's {self.role} agent: {e}") from None
-        if (self.adversary is not None) != ("adversary" in state):
-            raise CheckpointError(
-                f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "
-                f"config's ppo.agac_coef is {self.cfg.ppo.agac_coef}"
-            )
-        self.optimizer.load_state_dict(state["optimizer"])
-        if self.adversary is not None:
-            self.adversary.load_state_dict(state["adversary"])
-            self.adversary_optimizer.load_state_dict(state["adversary_optimizer"])
-        self.version = int(state["version"])
-        self.epsilon = float(state["epsilon"])
-        self.steps_seen = int(state["steps_seen"])
-        self.returns.load(state["returns"])
-        self._rng.bit_generator.state = state["numpy_rng"]
-        self._gen.set_state(state["torch_rng"])
+        checkpoint.restore(self, state)
 
     def save(self, path: str | Path) -> None:
-        """Write a checkpoint atomically: a temp file in the same folder, fsynced, then os.replace."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write a checkpoint atomically (``checkpoint.write_atomically``)."""
+        checkpoint.write_atomically(self.state_dict(), path)
 
     @classmethod
     def load(cls, path: str | Path, cfg: Config) -> PPOLearner:
