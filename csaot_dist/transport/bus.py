@@ -33,11 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
-import threading
-from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -45,6 +41,7 @@ import zenoh
 
 from csaot_dist.config import TransportConfig
 from csaot_dist.throttle import first_of_each_decade
+from csaot_dist.transport.channels import BusStats, Counters, Publisher, Subscription, check_key, check_part
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 from csaot_dist.transport.errors import TransportError
 from csaot_dist.transport.zenoh_config import build_config, endpoints
@@ -53,126 +50,7 @@ __all__ = ["Bus", "BusStats", "Publisher", "Subscription", "TransportError"]
 
 log = logging.getLogger(__name__)
 
-_PART = re.compile(r"[A-Za-z0-9_.:+=,-]+")  # no zenoh specials (* $ # ? /), no '@' (admin/verbatim chunks)
 Encodable = tuple[Mapping[str, np.ndarray], Mapping[str, str]]  # (arrays, meta), what encode() takes
-
-
-def _check_part(part: str, what: str) -> str:
-    if not isinstance(part, str) or not _PART.fullmatch(part):
-        raise ValueError(
-            f"invalid {what} {part!r}: must be non-empty and use only letters, digits and "
-            "_ . : + = , - (no '*', '$', '/', '#', '?', '@' or spaces)"
-        )
-    return part
-
-
-def _check_key(key: str, *, pattern: bool = False) -> str:
-    """A key relative to csaot/{run}/; ``pattern`` also allows whole-chunk wildcards * and **."""
-    if not isinstance(key, str) or not key:
-        raise ValueError(f"invalid key {key!r}: must be a non-empty string like 'traj/navigation'")
-    for part in key.split("/"):
-        if not (pattern and part in ("*", "**")):
-            _check_part(part, f"key part of {key!r}")
-    return key
-
-
-@dataclass(frozen=True)
-class BusStats:
-    bytes_sent: int
-    bytes_received: int
-    messages_sent: int
-    messages_received: int  # valid messages handed to handlers
-    rejected: dict[str, int]  # per subscribed key
-    handler_errors: dict[str, int]
-
-
-class _Counters:
-    """Counters touched from zenoh's threads and the caller's; one lock keeps ``+=`` exact."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.bytes_sent = self.bytes_received = self.messages_sent = self.messages_received = 0
-        self.rejected: Counter[str] = Counter()
-        self.handler_errors: Counter[str] = Counter()
-
-    def sent(self, n: int) -> None:
-        with self.lock:
-            self.bytes_sent += n
-            self.messages_sent += 1
-
-    def snapshot(self) -> BusStats:
-        with self.lock:
-            return BusStats(
-                self.bytes_sent,
-                self.bytes_received,
-                self.messages_sent,
-                self.messages_received,
-                dict(self.rejected),
-                dict(self.handler_errors),
-            )
-
-
-class Publisher:
-    """A declared zenoh publisher on one key (BLOCK congestion control, reliable)."""
-
-    def __init__(self, bus: Bus, key: str, zpub: zenoh.Publisher) -> None:
-        self.key = key
-        self._bus = bus
-        self._zpub = zpub
-
-    def put(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, str]) -> int:
-        """Encode and send; returns the bytes sent."""
-        return self.put_encoded(encode(arrays, meta))
-
-    def put_encoded(self, payload: bytes) -> int:
-        """Send an already encoded payload (e.g. weights encoded once for publisher and queryable)."""
-        limit = self._bus.cfg.max_payload_bytes
-        if len(payload) > limit:
-            raise ValueError(
-                f"message of {len(payload)} bytes on {self.key!r} exceeds "
-                f"transport.max_payload_bytes={limit}; receivers would reject it"
-            )
-        self._bus._check_usable()
-        self._zpub.put(payload)
-        self._bus._counters.sent(len(payload))
-        return len(payload)
-
-    def has_subscribers(self) -> bool:
-        return bool(self._zpub.matching_status)
-
-    def wait_for_subscribers(self, timeout: float) -> bool:
-        """Wait until some subscriber matches (declarations propagate asynchronously); True if one does."""
-        ev = threading.Event()
-
-        def on_status(status: Any) -> None:
-            if status.matching:
-                ev.set()
-
-        listener = self._zpub.declare_matching_listener(on_status)
-        try:
-            return self.has_subscribers() or ev.wait(timeout)
-        finally:
-            listener.undeclare()
-
-    def close(self) -> None:
-        self._bus._publishers.pop(self.key, None)
-        self._zpub.undeclare()
-
-
-class Subscription:
-    """A subscriber (or queryable) of the bus; counts what it received, rejected and failed on."""
-
-    def __init__(self, key: str) -> None:
-        self.key = key
-        self.received = 0
-        self.rejected = 0
-        self.handler_errors = 0
-        self._zobj: Any = None
-
-    def close(self) -> None:
-        if self._zobj is not None:
-            self._zobj.undeclare()
-            self._zobj = None
 
 
 class Bus:
@@ -193,13 +71,13 @@ class Bus:
         ``on_reject``); ``kinds(key)``: the one message kind a key carries, None where any may."""
         if role not in ("hub", "member"):
             raise ValueError(f"Bus role must be 'hub' or 'member', got {role!r}")
-        self.run_id = _check_part(run_id, "run id")
+        self.run_id = check_part(run_id, "run id")
         self.cfg = cfg
         self.role = role
         self.schema, self._kinds = schema, kinds
         self.prefix = f"csaot/{run_id}"
         self._pid = os.getpid()
-        self._counters = _Counters()
+        self._counters = Counters()
         self._publishers: dict[str, Publisher] = {}
         self._subs: list[Subscription] = []
         self._tokens: list[zenoh.LivelinessToken] = []
@@ -248,11 +126,16 @@ class Bus:
     def publisher(self, key: str) -> Publisher:
         """The (cached) publisher of ``key``, relative to csaot/{run}/, e.g. "traj/navigation"."""
         self._check_usable()
-        _check_key(key)
+        check_key(key)
         if key not in self._publishers:
             zpub = self._session.declare_publisher(self._full(key), congestion_control=zenoh.CongestionControl.BLOCK)
-            self._publishers[key] = Publisher(self, key, zpub)
+            self._publishers[key] = Publisher(
+                key, zpub, self.cfg.max_payload_bytes, self._counters, self._check_usable, self._forget_publisher
+            )
         return self._publishers[key]
+
+    def _forget_publisher(self, key: str) -> None:
+        self._publishers.pop(key, None)
 
     def publish(self, key: str, arrays: Mapping[str, np.ndarray], meta: Mapping[str, str]) -> int:
         return self.publisher(key).put(arrays, meta)
@@ -264,7 +147,7 @@ class Bus:
 
         ``on_reject(full_key, error)`` hears about every rejected payload (after it is counted)."""
         self._check_usable()
-        _check_key(key, pattern=True)
+        check_key(key, pattern=True)
         sub = Subscription(key)
         kind, schema = self._kind(key), self.schema
         counters, limit, strip = self._counters, self.cfg.max_payload_bytes, len(self.prefix) + 1
@@ -317,7 +200,7 @@ class Bus:
     def queryable(self, key: str, provider: Callable[[], Encodable | bytes | None]) -> Subscription:
         """Answer ``get(key)`` with ``provider()``: (arrays, meta), pre-encoded bytes, or None (nothing yet)."""
         self._check_usable()
-        _check_key(key)
+        check_key(key)
         sub = Subscription(key)
 
         def on_query(query: zenoh.Query) -> None:
@@ -345,7 +228,7 @@ class Bus:
     def get(self, key: str, timeout: float) -> Message | None:
         """Query ``key``; the first valid reply, or None when no queryable answers within ``timeout``."""
         self._check_usable()
-        _check_key(key)
+        check_key(key)
         kind = self._kind(key)
         for reply in self._session.get(self._full(key), timeout=timeout):
             if reply.ok is None:
@@ -372,7 +255,7 @@ class Bus:
     def declare_alive(self, component: str, ident: str) -> zenoh.LivelinessToken:
         """Declare csaot/{run}/alive/{component}/{ident}; it vanishes when undeclared, closed or the process dies."""
         self._check_usable()
-        key = f"alive/{_check_part(component, 'component')}/{_check_part(ident, 'component id')}"
+        key = f"alive/{check_part(component, 'component')}/{check_part(ident, 'component id')}"
         token = self._session.liveliness().declare_token(self._full(key))
         self._tokens.append(token)
         return token
