@@ -1,0 +1,3 @@
+from csaot_dist.cli import app
+
+app()

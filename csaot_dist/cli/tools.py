@@ -1,0 +1,99 @@
+"""``csaot ui``, the ``csaot bench`` commands and ``csaot ablations``."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from csaot_dist.cli.common import app, bench_app, err
+
+
+@app.command()
+def ui(
+    port: int = typer.Option(5000, help="Port on 127.0.0.1."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
+) -> None:
+    """Start the MLflow UI on 127.0.0.1 for the configured store."""
+
+    from csaot_dist.tracking import resolve_uri
+
+    store = resolve_uri(uri)
+    # One server worker and no job runner: a personal UI needs 2 processes, not 16, and starts in half the time.
+    cmd = [
+        sys.executable,
+        "-m",
+        "mlflow",
+        "ui",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--backend-store-uri",
+        store,
+        "--workers",
+        "1",
+    ]
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    Console().print(f"MLflow UI for {store} at http://127.0.0.1:{port}  (Ctrl-C stops it)", highlight=False)
+    try:
+        raise typer.Exit(subprocess.call(cmd, env=env))
+    except KeyboardInterrupt:
+        raise typer.Exit(0) from None
+
+
+def _run_main(module: str, args: list[str]) -> None:
+    """Run ``module.main(args)`` (an argparse main of its own: its ``--help`` lists the options)."""
+    import importlib
+
+    code = importlib.import_module(module).main(args)
+    if isinstance(code, int) and code:
+        raise typer.Exit(code)
+
+
+_PASSTHROUGH = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+_BENCHES = {
+    "env": ("env", "Env steps/s split into physics, rendering and LIDAR."),
+    "agents": ("agents", "Per-step inference time of the role agents."),
+    "learner": ("learner", "One PPO update per role: the LSTM replayed step by step against the fused replay."),
+    "transport": ("transport", "zenoh fragment throughput and latency."),
+    "wire": ("wire", "Bytes on the wire per env step: whole fragments, shared observations, compressed frames."),
+    "fanin": ("fanin", "Many simulated workers' messages on loopback against one learner's receive path."),
+    "train": ("train", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
+    "recovery": ("recovery", "Failure injection: recovery time and throughput around each failure."),
+    "scaling": ("scaling", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
+    "teacher": ("teacher", "The corner teacher's act() on recorded states, optionally against a git revision."),
+    "memory": ("memory", "Leak check: resident memory of a finished run's workers and learners over time."),
+    "profile": ("profile_system", "cProfile of a rollout worker and a learner, time by bucket."),
+}
+
+
+def _register_bench(name: str, module: str, doc: str) -> None:
+    def command(ctx: typer.Context) -> None:
+        _run_main(f"csaot_dist.bench.{module}", ctx.args)
+
+    command.__doc__ = f"{doc} (csaot_dist/bench/{module}.py; --help lists its options)"
+    bench_app.command(name, context_settings=_PASSTHROUGH)(command)
+
+
+for _name, (_module, _doc) in _BENCHES.items():
+    _register_bench(_name, _module, _doc)
+
+
+@app.command(context_settings=_PASSTHROUGH)
+def ablations(ctx: typer.Context) -> None:
+    """The method with one part changed or removed at a time: train and test, 3 seeds (--help lists the options)."""
+    _run_main("csaot_dist.evaluate.ablations", ctx.args)
+
+
+@bench_app.command("ablations", hidden=True, context_settings=_PASSTHROUGH)
+def bench_ablations(ctx: typer.Context) -> None:
+    """Old name of ``csaot ablations`` (a learning study, not a benchmark)."""
+    err.print("[yellow]`csaot bench ablations` is now `csaot ablations`; the old name will go[/]", highlight=False)
+    _run_main("csaot_dist.evaluate.ablations", ctx.args)
