@@ -150,7 +150,8 @@ def test_bootstrap_ci_hand_computed_cases():
 
 
 def test_results_table_rows_are_methods_and_columns_maps():
-    from csaot_dist.evaluate.tables import EpisodeResult, full_length_rate, method_label, results_table
+    from csaot_dist.evaluate.results_table import method_label, results_table
+    from csaot_dist.evaluate.tables import EpisodeResult, full_length_rate
 
     def eps(m, lengths, max_len):
         return [EpisodeResult(m, i, n, -float(n), max_len, False) for i, n in enumerate(lengths)]

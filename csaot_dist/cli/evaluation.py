@@ -129,7 +129,7 @@ def baselines(
     """Zero-action, random and the privileged scripted drivers (follow-target, route-follower, corner-follower) on the eval episodes; one MLflow
     run per baseline (tag method, paper_faithful=n/a) under a parent run with the results table."""
     from csaot_dist.evaluate.baseline_runs import evaluate_baselines
-    from csaot_dist.evaluate.tables import results_table
+    from csaot_dist.evaluate.results_table import results_table
 
     names = [m.strip() for item in maps for m in item.split(",") if m.strip()] or None
     which = [b.strip() for item in only for b in item.split(",") if b.strip()] or None

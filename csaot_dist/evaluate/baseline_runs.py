@@ -99,7 +99,7 @@ def evaluate_baselines(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from csaot_dist.evaluate.baselines import BASELINES, DEFAULT_BASELINES
-    from csaot_dist.evaluate.tables import results_table
+    from csaot_dist.evaluate.results_table import results_table
 
     if episodes < 1:
         raise EvalError(f"--episodes must be >= 1, got {episodes}")

@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
-from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError, EpisodeRandomization, RouteStart, config_from_dict
 from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.evaluate.episodes import (  # noqa: F401  (re-exported: the evaluation API)
@@ -45,70 +43,8 @@ from csaot_dist.evaluate.episodes import (  # noqa: F401  (re-exported: the eval
     run_episode,
 )
 from csaot_dist.evaluate.tables import EpisodeResult, MapSummary, episodes_csv, summarize, summary_csv, summary_markdown
-from csaot_dist.tracking import Tracker, resolve_uri
-
-
-# --------------------------------------------------------------------------------- run artifacts
-def _client(uri: str | None):
-    from mlflow import MlflowClient
-
-    return MlflowClient(tracking_uri=resolve_uri(uri))
-
-
-def get_training_run(uri: str | None, run_id: str):
-    from mlflow.exceptions import MlflowException
-
-    try:
-        return _client(uri).get_run(run_id)
-    except MlflowException:
-        raise EvalError(f"unknown run id {run_id!r} in MLflow store {resolve_uri(uri)}") from None
-
-
-def load_weights(cfg: Config, run_id: str, uri: str | None, checkpoint: str | Path | dict[str, str] | None) -> Weights:
-    """The trained weights of every role of ``cfg``'s method.
-
-    ``checkpoint``: None → the run's ``checkpoints/{role}.pt`` MLflow artifacts; a directory → its
-    ``{role}.pt`` files; a dict → role → checkpoint file (what ``driver.train`` returns).
-    """
-    from mlflow.artifacts import download_artifacts
-    from mlflow.exceptions import MlflowException
-
-    roles = roles_for(cfg.agents.method)
-    if checkpoint is None:
-        # The weights are read into memory, so the downloaded files need not outlive this call.
-        with tempfile.TemporaryDirectory(prefix="csaot-eval-ckpt-") as tmp:
-            paths: dict[str, Path] = {}
-            for role in roles:
-                try:
-                    paths[role] = Path(
-                        download_artifacts(
-                            run_id=run_id,
-                            artifact_path=f"checkpoints/{role}.pt",
-                            dst_path=tmp,
-                            tracking_uri=resolve_uri(uri),
-                        )
-                    )
-                except (MlflowException, OSError) as e:
-                    raise EvalError(
-                        f"run {run_id} has no checkpoint artifact checkpoints/{role}.pt ({e}); was it "
-                        "trained with tracking.log_checkpoints=false or stopped early? pass --checkpoint DIR"
-                    ) from None
-            return _load_checkpoints(cfg, paths)
-    if isinstance(checkpoint, dict):
-        return _load_checkpoints(cfg, {r: Path(checkpoint[r]) for r in roles if r in checkpoint})
-    return _load_checkpoints(cfg, {r: Path(checkpoint) / f"{r}.pt" for r in roles})
-
-
-def _load_checkpoints(cfg: Config, paths: dict[str, Path]) -> Weights:
-    from csaot_dist.ppo import PPOLearner
-
-    weights: Weights = {}
-    for role in roles_for(cfg.agents.method):
-        p = paths.get(role)
-        if p is None or not p.is_file():
-            raise EvalError(f"checkpoint for role {role!r} not found: {p}")
-        weights[role] = PPOLearner.load(p, cfg).weights()
-    return weights
+from csaot_dist.evaluate.trained import get_training_run, load_weights, mlflow_client  # noqa: F401  (re-exported)
+from csaot_dist.tracking import Tracker
 
 
 def resolve_maps(maps: Sequence[str | MapSpec] | None) -> list[MapSpec]:
@@ -303,7 +239,7 @@ def evaluate_run(
 
     summaries = {s.name: summarize(s.name, per_map[s.name]) for s in specs}
     all_eps = [e for s in specs for e in per_map[s.name]]
-    client = _client(uri)
+    client = mlflow_client(uri)
     experiment = client.get_experiment(parent.info.experiment_id).name
     method = parent.data.tags.get("method", cfg.agents.method)
     name = f"eval-{'blind-' if blind else ''}{parent.info.run_name or run_id[:8]}"
