@@ -29,163 +29,22 @@ from typing import cast
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from safetensors.torch import save_file
 from torch import nn
 
-from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, ConvEncoder, _to_float
-from csaot_dist.config import EnvConfig
-from csaot_dist.env.rewards import iou
+from csaot_dist.agents.encoders import PRETRAINED_SCHEMA, _to_float
 from csaot_dist.pretrain.config import PretrainConfig
-from csaot_dist.pretrain.data import (
-    BOX,
-    CENTRE,
-    DISTANCE,
-    MOVER_BOX,
-    MOVER_VISIBLE,
-    ROAD,
-    VISIBLE,
-    Dataset,
-    generate,
-    map_sources,
+from csaot_dist.pretrain.data import BOX, MOVER_BOX, MOVER_VISIBLE, VISIBLE, Dataset, generate, map_sources
+from csaot_dist.pretrain.models import (  # noqa: F401  (re-exported)
+    LIDAR_RANGE,
+    Decoder,
+    PretrainModel,
+    ReconstructionModel,
+    losses,
+    reconstruction_loss,
+    total_loss,
 )
-
-LIDAR_RANGE = float(EnvConfig.model_fields["lidar_range"].default)  # the data's distance label is divided by it
-
-
-class PretrainModel(nn.Module):
-    """The agents' ``ConvEncoder`` with linear heads; ``movers``: also the moving obstacles' box and
-    visibility (``mover_weight`` > 0), so that the features carry what crosses the road; ``road``: also
-    the road's bend ahead (``road_weight`` > 0), what a driver reads to slow down before a corner."""
-
-    def __init__(self, frame_size: tuple[int, int], feature_dim: int, movers: bool = False, road: bool = False):
-        super().__init__()
-        self.encoder = ConvEncoder(frame_size, feature_dim)
-        heads = {
-            "box": nn.Linear(feature_dim, 4),
-            "centre": nn.Linear(feature_dim, 2),
-            "visible": nn.Linear(feature_dim, 1),
-            "distance": nn.Linear(feature_dim, 1),
-        }
-        if movers:
-            heads.update(mover_box=nn.Linear(feature_dim, 4), mover_visible=nn.Linear(feature_dim, 1))
-        if road:
-            heads["road"] = nn.Linear(feature_dim, 4)
-        self.heads = nn.ModuleDict(heads)
-
-    def forward(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
-        f = self.encoder(frames)
-        return {k: h(f) for k, h in self.heads.items()}
-
-
-class Decoder(nn.Module):
-    """Features -> frame [N, 3, H, W] in [0, 1]: a linear map onto an 8×8 grid, then three ×2
-    transposed convolutions, resized to the frame (the reconstruction objective's only use)."""
-
-    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
-        super().__init__()
-        self.frame_size = (int(frame_size[0]), int(frame_size[1]))
-        self.fc = nn.Linear(feature_dim, 32 * 8 * 8)
-        self.net = nn.Sequential(
-            nn.ReLU(),
-            nn.ConvTranspose2d(32, 32, 4, 2, 1),
-            nn.ReLU(),
-            nn.ConvTranspose2d(32, 16, 4, 2, 1),
-            nn.ReLU(),
-            nn.ConvTranspose2d(16, 3, 4, 2, 1),
-        )
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        out = self.net(self.fc(features).view(-1, 32, 8, 8))
-        if tuple(out.shape[-2:]) != self.frame_size:
-            out = F.interpolate(out, size=self.frame_size, mode="bilinear", align_corners=False)
-        return torch.sigmoid(out)
-
-
-class ReconstructionModel(nn.Module):
-    """The agents' ``ConvEncoder`` and a ``Decoder``: an autoencoder of frames (no labels)."""
-
-    def __init__(self, frame_size: tuple[int, int], feature_dim: int):
-        super().__init__()
-        self.encoder = ConvEncoder(frame_size, feature_dim)
-        self.decoder = Decoder(frame_size, feature_dim)
-
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.decoder(self.encoder(frames))
-
-
-def reconstruction_loss(
-    model: ReconstructionModel, frames: torch.Tensor, mean_frame: torch.Tensor, saliency_weight: float
-) -> torch.Tensor:
-    """Squared error per pixel, weighted 1 + w·|x − mean frame| (summed over channels): label-free
-    emphasis on whatever differs from the usual background."""
-    x = _to_float(frames)
-    weight = 1.0 + saliency_weight * (x - mean_frame).abs().sum(dim=1, keepdim=True)
-    return (weight * (model(frames) - x) ** 2).mean()
-
-
-@torch.no_grad()
-def encode(encoder: nn.Module, frames: torch.Tensor, batch: int = 512) -> np.ndarray:
-    encoder.eval()
-    return torch.cat([encoder(frames[i : i + batch]) for i in range(0, len(frames), batch)]).numpy()
-
-
-def _ridge(x: np.ndarray, y: np.ndarray, alpha: float = 1.0) -> np.ndarray:
-    """Weights (and a last row of intercepts, not shrunk) of a ridge regression of ``y`` on ``x``."""
-    a = np.hstack([x, np.ones((len(x), 1), x.dtype)]).astype(np.float64)
-    shrink = alpha * np.eye(a.shape[1])
-    shrink[-1, -1] = 0.0
-    return np.linalg.solve(a.T @ a + shrink, a.T @ y)
-
-
-def linear_probe(
-    train_features: np.ndarray, train_y: np.ndarray, held_features: np.ndarray, held_y: np.ndarray
-) -> dict[str, np.ndarray]:
-    """Predictions on the held-out frames of ridge regressions fitted on frozen features: box and centre
-    on visible training frames, visibility (±1 targets, logit-like output) and distance on all. How
-    much of each label a linear read-out finds in the features: labels measure them, never train them."""
-    vis = train_y[:, VISIBLE] > 0.5
-    ones = np.ones((len(held_features), 1), held_features.dtype)
-    h = np.hstack([held_features, ones]).astype(np.float64)
-    out = {
-        "distance": h @ _ridge(train_features, train_y[:, [DISTANCE]]),
-        "visible": h @ _ridge(train_features, train_y[:, [VISIBLE]] * 2.0 - 1.0),
-    }
-    if vis.any():
-        out["box"] = h @ _ridge(train_features[vis], train_y[vis][:, BOX])
-        out["centre"] = h @ _ridge(train_features[vis], train_y[vis][:, CENTRE])
-    else:
-        out["box"], out["centre"] = np.zeros((len(h), 4)), np.zeros((len(h), 2))
-    return out
-
-
-def losses(out: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, torch.Tensor]:
-    vis = y[:, VISIBLE]
-    m = vis > 0.5
-    zero = out["box"].new_zeros(())
-    parts = {
-        "box": F.smooth_l1_loss(out["box"][m], y[m, BOX], beta=0.02) if m.any() else zero,
-        "centre": F.smooth_l1_loss(out["centre"][m], y[m, CENTRE], beta=0.02) if m.any() else zero,
-        "visible": F.binary_cross_entropy_with_logits(out["visible"][:, 0], vis),
-        "distance": F.l1_loss(out["distance"][:, 0], y[:, DISTANCE]),
-    }
-    if "mover_box" in out:
-        mv = y[:, MOVER_VISIBLE]
-        mm = mv > 0.5
-        parts["mover_box"] = F.smooth_l1_loss(out["mover_box"][mm], y[mm, MOVER_BOX], beta=0.02) if mm.any() else zero
-        parts["mover_visible"] = F.binary_cross_entropy_with_logits(out["mover_visible"][:, 0], mv)
-    if "road" in out:
-        parts["road"] = F.mse_loss(out["road"], y[:, ROAD])
-    return parts
-
-
-def total_loss(cfg: PretrainConfig, parts: dict[str, torch.Tensor]) -> torch.Tensor:
-    loss = cfg.box_weight * (parts["box"] + parts["centre"]) + parts["visible"] + parts["distance"]
-    if "mover_box" in parts:
-        loss = loss + cfg.mover_weight * (cfg.box_weight * parts["mover_box"] + parts["mover_visible"])
-    if "road" in parts:
-        loss = loss + cfg.road_weight * parts["road"]
-    return loss
+from csaot_dist.pretrain.quality import encode, linear_probe, metrics, predict  # noqa: F401  (re-exported)
 
 
 def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -200,52 +59,6 @@ def split(data: Dataset, holdout: float, seed: int) -> tuple[np.ndarray, np.ndar
     held = rng.choice(n_ep, size=min(max(1, round(holdout * n_ep)), n_ep - 1), replace=False)
     mask = np.isin(data.episode, held)
     return np.flatnonzero(~mask), np.flatnonzero(mask)
-
-
-@torch.no_grad()
-def predict(model: PretrainModel, frames: torch.Tensor, batch: int = 512) -> dict[str, np.ndarray]:
-    model.eval()
-    outs = [model(frames[i : i + batch]) for i in range(0, len(frames), batch)]
-    return {k: torch.cat([o[k] for o in outs]).numpy() for k in outs[0]}
-
-
-def _mean_iou(boxes: np.ndarray, targets: np.ndarray) -> float:
-    """Mean IoU of predicted boxes [N, 4] (or one box [4] for every target) against targets [N, 4]."""
-    boxes = np.broadcast_to(boxes, targets.shape)
-    return float(np.mean([iou(b, t) for b, t in zip(boxes, targets, strict=True)]))
-
-
-def metrics(
-    pred: dict[str, np.ndarray], y: np.ndarray, lidar_range: float = LIDAR_RANGE, mean_box: np.ndarray | None = None
-) -> dict[str, float]:
-    """Held-out metrics: box IoU and centre L1 (Manhattan) on visible frames, visibility accuracy,
-    distance MAE in metres; ``baseline_iou`` is the IoU of always predicting ``mean_box``."""
-    vis = y[:, VISIBLE] > 0.5
-    box = np.clip(pred["box"], 0.0, 1.0)
-    out = {
-        "visible_accuracy": float(np.mean((pred["visible"][:, 0] > 0) == vis)),
-        "distance_mae_m": float(np.mean(np.abs(np.clip(pred["distance"][:, 0], 0, 1) - y[:, DISTANCE])) * lidar_range),
-        "frames": float(len(y)),
-        "visible_frames": float(vis.sum()),
-    }
-    if "mover_visible" in pred:
-        mv, said = y[:, MOVER_VISIBLE] > 0.5, pred["mover_visible"][:, 0] > 0
-        out["mover_visible_accuracy"] = float(np.mean(said == mv))
-        if mv.any() and (~mv).any():  # the movers show in a few % of frames: accuracy alone says little
-            out["mover_balanced_accuracy"] = float(0.5 * (np.mean(said[mv]) + np.mean(~said[~mv])))
-            mbox = np.clip(pred["mover_box"], 0.0, 1.0)
-            out["mover_iou"] = _mean_iou(mbox[mv], y[mv, MOVER_BOX])
-    if "road" in pred:  # how much of the road's bend the head explains (R² of each label, averaged)
-        r = y[:, ROAD]
-        out["road_r2"] = float(
-            np.mean(1.0 - ((pred["road"] - r) ** 2).sum(0) / np.maximum(((r - r.mean(0)) ** 2).sum(0), 1e-12))
-        )
-    if vis.any():
-        out["iou"] = _mean_iou(box[vis], y[vis, BOX])
-        out["centre_l1"] = float(np.mean(np.abs(np.clip(pred["centre"][vis], 0, 1) - y[vis, CENTRE]).sum(axis=1)))
-        if mean_box is not None:
-            out["baseline_iou"] = _mean_iou(mean_box, y[vis, BOX])
-    return out
 
 
 @dataclass
