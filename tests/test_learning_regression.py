@@ -11,15 +11,9 @@ import pytest
 
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
+from csaot_dist.evaluate.baseline_runs import baseline_config
 from csaot_dist.evaluate.baselines import make_baseline
-from csaot_dist.evaluate.evaluate import (
-    baseline_config,
-    build_eval_policy,
-    episode_seed,
-    load_weights,
-    run_episode,
-    with_randomization,
-)
+from csaot_dist.evaluate.evaluate import build_eval_policy, episode_seed, load_weights, run_episode, with_randomization
 from csaot_dist.runtime.driver import train
 from csaot_dist.runtime.method_env import MethodEnv
 
