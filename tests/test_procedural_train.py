@@ -164,14 +164,8 @@ def test_generalize_refuses_training_maps_that_are_its_unseen_test_maps():
 
 def test_solvable_procedural_keeps_only_maps_follow_target_tracks_as_written():
     from csaot_dist.config import load_config
-    from csaot_dist.evaluate.evaluate import (
-        EvalError,
-        baseline_config,
-        baseline_episodes,
-        episode_seed,
-        solvable_procedural,
-        with_randomization,
-    )
+    from csaot_dist.evaluate.baseline_runs import baseline_config, baseline_episodes, solvable_procedural
+    from csaot_dist.evaluate.evaluate import EvalError, episode_seed, with_randomization
 
     cfg = load_config(None, ["env.frame_size=[36,36]"])
     refs = solvable_procedural(2, 4000, 0.3, config=cfg)
