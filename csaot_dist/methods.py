@@ -34,6 +34,12 @@ class Method:
     def roles(self) -> tuple[str, ...]:
         return ROLES if self.layout == "csaot" else ("navigation",)
 
+    @property
+    def label_with_learners(self) -> str:
+        """``CSAOT (4 learners)``, ``SingleAgent (1 learner)``: a benchmark row's name."""
+        n = len(self.roles)
+        return f"{self.label} ({n} learner{'s' if n > 1 else ''})"
+
 
 METHODS: dict[str, Method] = {
     m.name: m

@@ -159,7 +159,7 @@ def plot(
     if ns:
         ax.plot(ns, [raw[ns[0]] / ns[0] * n for n in ns], ":", color="tab:gray", alpha=0.6, label="raw env, linear")
     colors = {"csaot": "tab:blue", "single": "tab:orange"}
-    names = {n: f"{m.label} ({len(m.roles)} learner{'s' if len(m.roles) > 1 else ''})" for n, m in METHODS.items()}
+    names = {n: m.label_with_learners for n, m in METHODS.items()}
     for method, pts in local.items():
         ms = sorted(pts)
         ax.plot(

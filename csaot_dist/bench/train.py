@@ -173,8 +173,7 @@ def main(argv: list[str] | None = None) -> None:
     for method in args.methods:
         for e in args.envs_per_worker:
             res = system(method, args.workers, args.map, frame, args.seconds, args.warmup, store, f"{tmp}/ckpt", e)
-            m = METHODS[method]
-            label = f"{m.label} ({len(m.roles)} learner{'s' if len(m.roles) > 1 else ''})"
+            label = METHODS[method].label_with_learners
             rows.append((f"{label}, {e} env{'s' if e > 1 else ''}/worker", res["steps_per_s"], res))
     for config in args.configs:
         for i, variant in enumerate(variants):

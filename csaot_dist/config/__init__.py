@@ -16,11 +16,12 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from csaot_dist.config.agents import AgentsConfig, CriticConfig, EncoderConfig, MoPConfig, TeacherConfig  # noqa: F401  (every section, importable from csaot_dist.config)
-from csaot_dist.config.base import ConfigError, Section  # noqa: F401  (every section, importable from csaot_dist.config)
-from csaot_dist.config.env import EnvConfig, EpisodeRandomization, RewardConfig, RouteStart  # noqa: F401  (every section, importable from csaot_dist.config)
-from csaot_dist.config.ppo import PPOConfig  # noqa: F401  (every section, importable from csaot_dist.config)
-from csaot_dist.config.runtime import BudgetConfig, ProceduralTrain, RuntimeConfig, TrackingConfig, TransportConfig  # noqa: F401  (every section, importable from csaot_dist.config)
+# Every section, importable from csaot_dist.config:
+from csaot_dist.config.agents import AgentsConfig, CriticConfig, EncoderConfig, MoPConfig, TeacherConfig  # noqa: F401
+from csaot_dist.config.base import ConfigError, Section  # noqa: F401
+from csaot_dist.config.env import EnvConfig, EpisodeRandomization, RewardConfig, RouteStart  # noqa: F401
+from csaot_dist.config.ppo import PPOConfig  # noqa: F401
+from csaot_dist.config.runtime import BudgetConfig, ProceduralTrain, RuntimeConfig, TrackingConfig, TransportConfig  # noqa: F401
 
 
 class Config(Section):

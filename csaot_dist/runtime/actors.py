@@ -226,14 +226,20 @@ class LearnerActor:
             bus.declare_alive("learner", ident)
             weights_lock = threading.Lock()
 
-            def encoded_weights() -> bytes:  # once per update, for the publisher and the queryable alike
-                return encode(*msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights()))
+            current: dict[str, Any] = {}
 
-            current = {"payload": encoded_weights()}
-
-            def provide() -> bytes:
+            def refresh() -> None:  # after an update: the newest weights, encoded when first asked for
+                message = msg.encode_weights(role, core.version, core.learner.epsilon, core.learner.weights())
                 with weights_lock:
+                    current["message"], current["payload"] = message, None
+
+            def payload() -> bytes:  # encoded once per update, for the publisher and the queryable alike
+                with weights_lock:
+                    if current["payload"] is None:
+                        current["payload"] = encode(*current["message"])
                     return current["payload"]
+
+            refresh()
 
             def on_reject(_key: str, _err: Exception) -> None:  # counted here; the bus logs the reason
                 self.rejected += 1
@@ -246,9 +252,9 @@ class LearnerActor:
                     if first_of_each_decade(self.rejected):
                         log.warning("learner %s rejected message #%d: %s", role, self.rejected, e)
 
-            bus.queryable(msg.weights_key(role), provide)
+            bus.queryable(msg.weights_key(role), payload)
             weights_pub = bus.publisher(msg.weights_key(role))
-            weights_pub.put_encoded(current["payload"])
+            weights_pub.put_encoded(payload())
 
             def on_observations(m) -> None:
                 core.add_part(m.arrays, m.meta)  # the bus checked the kind; the join checks the rest
@@ -263,14 +269,10 @@ class LearnerActor:
                 metrics = core.train(timeout=0.5)
                 if metrics is not None:
                     n_updates += 1
-                    payload = encoded_weights()
-                    with weights_lock:
-                        current["payload"] = payload
+                    refresh()
                     unsent = True
                 if unsent and time.monotonic() - last_put >= interval:  # runtime.weights_interval_s
-                    with weights_lock:
-                        payload = current["payload"]
-                    weights_pub.put_encoded(payload)
+                    weights_pub.put_encoded(payload())
                     last_put, unsent, n_published = time.monotonic(), False, n_published + 1
                 if metrics is None:
                     continue

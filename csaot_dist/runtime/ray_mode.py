@@ -91,6 +91,12 @@ def train_ray(
         def newest(role: str) -> int:  # the newest version this role published: a restart never goes below it
             return int(mon.learner.get(role, {}).get("version", 0))
 
+        def learner_incarnation(role: str) -> str:  # what the replacement's first report is told apart from
+            return f"v{newest(role)}"
+
+        def learner_run_kwargs(role: str) -> dict[str, Any]:
+            return {"min_version": newest(role)}
+
         learners: dict[str, Any] = {}
         for i, role in enumerate(roles):
             learners[role] = RemoteLearner.options(
@@ -105,8 +111,8 @@ def train_ray(
                 Member(
                     f"learner/{role}",
                     learners[role],
-                    incarnation=functools.partial(lambda r: f"v{newest(r)}", role),
-                    run_kwargs=functools.partial(lambda r: {"min_version": newest(r)}, role),
+                    incarnation=functools.partial(learner_incarnation, role),
+                    run_kwargs=functools.partial(learner_run_kwargs, role),
                     on_restart="restarting it from its checkpoint",
                 )
             )
