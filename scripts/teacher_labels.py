@@ -27,8 +27,8 @@ def measure(
     map_name: str, weight: float, movers: str, episodes: int, clearance: float | None = None, accel_smooth: float = 0.0
 ) -> dict[str, float]:
     from csaot_dist.config import load_config
+    from csaot_dist.env.corner_follower import CornerFollower
     from csaot_dist.env.maps import load_map
-    from csaot_dist.env.scripted import CornerFollower
     from csaot_dist.evaluate.baseline_runs import baseline_config
     from csaot_dist.evaluate.evaluate import episode_seed, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv

@@ -294,14 +294,12 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
 
     from csaot_dist.bench import teacher as bench_teacher
 
-    if subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", "HEAD:csaot_dist/env/scripted.py"]).returncode:
+    if subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", "HEAD:csaot_dist/env"]).returncode:
         pytest.skip("not a git checkout with history")
     bench_teacher.main(["--episodes", "1", "--repeats", "1", "--against", "HEAD"])
     out = capsys.readouterr().out
     assert "| now |" in out and "| HEAD |" in out
-    dirty = subprocess.run(
-        ["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env/scripted.py"]
-    ).returncode
+    dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env"]).returncode
     if not dirty:
         assert "actions differ on 0 of" in out
 

@@ -418,7 +418,7 @@ def test_encounter_starts_meet_a_crossing_obstacle():
     the route and phases that mover to be there then: FollowTarget, blind to movers, hits most of them; the
     CornerFollower, which plans around them, none; seeded like every start."""
     from csaot_dist.config import RouteStart
-    from csaot_dist.env.scripted import CornerFollower
+    from csaot_dist.env.corner_follower import CornerFollower
 
     rs = RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0))
     env = TrackingEnv("Complex", frame_size=(16, 16), start_jitter=0.0, route_start=rs)
@@ -601,7 +601,7 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     keeps the tracker farther from the mover it meets (the room an imitating student has for error), and
     still never hits it."""
     from csaot_dist.config import RouteStart
-    from csaot_dist.env.scripted import CornerFollower
+    from csaot_dist.env.corner_follower import CornerFollower
 
     env = TrackingEnv(
         "Complex",

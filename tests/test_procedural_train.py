@@ -180,7 +180,7 @@ def test_solvable_procedural_keeps_only_maps_follow_target_tracks_as_written():
 
 
 def test_corner_teachers_are_built_once_per_map_and_env_and_label_every_step():
-    from csaot_dist.env.scripted import CornerFollower
+    from csaot_dist.env.corner_follower import CornerFollower
     from csaot_dist.runtime.sampler import Sampler
 
     cfg = _cfg(train_maps=["SingleTurn", "SimpleLoop"], procedural_train={"count": 1, "seed": 900})

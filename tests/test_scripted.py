@@ -1,4 +1,4 @@
-"""CornerFollower (env/scripted.py): its geometry helpers against hand-computed values, its predictions
+"""CornerFollower (env/corner_follower.py, env/planar.py, env/rollouts.py): its geometry helpers against hand-computed values, its predictions
 against the simulation, and full-length tracking of each paper map on seeded randomised test episodes."""
 
 import math
@@ -8,15 +8,10 @@ import pybullet as p
 import pytest
 
 from csaot_dist.config import EpisodeRandomization
+from csaot_dist.env.corner_follower import CornerFollower
 from csaot_dist.env.maps import load_map
-from csaot_dist.env.scripted import (
-    CornerFollower,
-    _box_distance,
-    _drive,
-    _Field,
-    _segment_hits_box,
-    _segment_point_distance,
-)
+from csaot_dist.env.planar import DistanceField, body_violation, box_distance, segment_hits_box, segment_point_distance
+from csaot_dist.env.scripted import _drive
 from csaot_dist.env.tracking_env import TrackingEnv
 from csaot_dist.evaluate.evaluate import episode_seed
 
@@ -24,39 +19,39 @@ EVAL_RANDOM = EpisodeRandomization.evaluation()
 
 
 # ------------------------------------------------------------------------------------ geometry
-def test_segment_point_distance():
+def testsegment_point_distance():
     # Segment (0,0)-(4,0): a point above its middle, beyond its end, before its start.
-    d = _segment_point_distance(0.0, 0.0, 4.0, 0.0, np.array([2.0, 7.0, -3.0]), np.array([3.0, 4.0, -4.0]))
+    d = segment_point_distance(0.0, 0.0, 4.0, 0.0, np.array([2.0, 7.0, -3.0]), np.array([3.0, 4.0, -4.0]))
     np.testing.assert_allclose(d, [3.0, 5.0, 5.0])
     # A degenerate (zero-length) segment is its point.
-    assert float(_segment_point_distance(1.0, 1.0, 1.0, 1.0, 4.0, 5.0)) == pytest.approx(5.0)
+    assert float(segment_point_distance(1.0, 1.0, 1.0, 1.0, 4.0, 5.0)) == pytest.approx(5.0)
 
 
-def test_box_distance():
+def testbox_distance():
     # A 4 x 2 box at (10, 0): beside a long face, off a corner, inside.
-    d = _box_distance(np.array([10.0, 15.0, 10.5]), np.array([4.0, 5.0, 0.2]), 10.0, 0.0, 0.0, 2.0, 1.0)
+    d = box_distance(np.array([10.0, 15.0, 10.5]), np.array([4.0, 5.0, 0.2]), 10.0, 0.0, 0.0, 2.0, 1.0)
     np.testing.assert_allclose(d, [3.0, 5.0, 0.0])
     # Turned by 90 degrees its long axis is y: (10, 4) is 2 m beyond the end face, (13, 0) 2 m off a side.
-    d = _box_distance(np.array([10.0, 13.0]), np.array([4.0, 0.0]), 10.0, 0.0, math.pi / 2, 2.0, 1.0)
+    d = box_distance(np.array([10.0, 13.0]), np.array([4.0, 0.0]), 10.0, 0.0, math.pi / 2, 2.0, 1.0)
     np.testing.assert_allclose(d, [2.0, 2.0], atol=1e-12)
 
 
-def test_segment_hits_box():
+def testsegment_hits_box():
     box = (0.0, 0.0, 0.0, 1.0, 1.0)  # the unit square [-1, 1]^2
     ax = np.array([-5.0, -5.0, -5.0, 0.0, -5.0, 0.0])
     ay = np.array([0.0, 2.0, -5.0, 0.0, 0.5, 5.0])
     bx = np.array([5.0, 5.0, 5.0, 0.2, -2.0, 0.0])
     by = np.array([0.0, 2.0, 5.0, 0.1, 0.5, 1.2])
     # Through, above (parallel), the diagonal, inside, stops short, stops short (vertical).
-    np.testing.assert_array_equal(_segment_hits_box(ax, ay, bx, by, *box), [True, False, True, True, False, False])
+    np.testing.assert_array_equal(segment_hits_box(ax, ay, bx, by, *box), [True, False, True, True, False, False])
     # A box turned 45 degrees: its corner reaches sqrt(2) along x, so a vertical line at x = 1.3 crosses it.
     turned = (0.0, 0.0, math.pi / 4, 1.0, 1.0)
-    assert _segment_hits_box(np.array(1.3), np.array(-3.0), np.array(1.3), np.array(3.0), *turned)
-    assert not _segment_hits_box(np.array(1.5), np.array(-3.0), np.array(1.5), np.array(3.0), *turned)
+    assert segment_hits_box(np.array(1.3), np.array(-3.0), np.array(1.3), np.array(3.0), *turned)
+    assert not segment_hits_box(np.array(1.5), np.array(-3.0), np.array(1.5), np.array(3.0), *turned)
 
 
 def test_field_interpolates_bilinearly_and_clamps():
-    f = _Field(lambda x, y: 2.0 * x - y + 0.5 * x * y, (0.0, 0.0), (4.0, 3.0), 0.5)
+    f = DistanceField(lambda x, y: 2.0 * x - y + 0.5 * x * y, (0.0, 0.0), (4.0, 3.0), 0.5)
     x, y = np.array([0.3, 1.75, 3.9]), np.array([0.2, 2.1, 0.05])
     # Bilinear interpolation is exact for a function bilinear in x and y.
     np.testing.assert_allclose(f(x, y), 2.0 * x - y + 0.5 * x * y, atol=1e-9)
@@ -67,13 +62,13 @@ def test_field_interpolates_bilinearly_and_clamps():
 
 def _rollouts_by_sample(ctl: CornerFollower, x: float, y: float, yaw: float, speed: float):
     """The rollouts as a loop over samples: the speed clamped at each, then the chord at the mid heading."""
-    dt, n = ctl.period / ctl.SUBSTEPS, len(ctl._accel)
+    dt, n = ctl.period / ctl.SUBSTEPS, len(ctl.rollouts.accel)
     px, py, pyaw, pv = np.full(n, x), np.full(n, y), np.full(n, yaw), np.full(n, speed)
     out = []
     for j in range(ctl.horizon * ctl.SUBSTEPS):
         h = j // ctl.SUBSTEPS
-        pv = np.clip(pv + ctl._accel[:, h] * dt, -ctl.max_speed, ctl.max_speed)
-        w = pv * ctl._k[:, h]
+        pv = np.clip(pv + ctl.rollouts.accel[:, h] * dt, -ctl.max_speed, ctl.max_speed)
+        w = pv * ctl.rollouts.k[:, h]
         mid = (pyaw + 0.5 * w * dt).astype(np.float32)
         px, py, pyaw = px + pv * np.cos(mid) * dt, py + pv * np.sin(mid) * dt, pyaw + w * dt
         out.append((px, py, pyaw))
@@ -83,13 +78,15 @@ def _rollouts_by_sample(ctl: CornerFollower, x: float, y: float, yaw: float, spe
 @pytest.mark.parametrize("speed", [0.0, 4.3, 7.6, -7.9])  # the last two reach the speed limit within the horizon
 def test_rollouts_are_the_sample_by_sample_bicycle_to_the_bit(speed):
     ctl = CornerFollower.for_map(load_map("Complex"), 1.0, 6.0, max_speed=8.0)
-    got = ctl._rollouts(3.0, -2.0, 0.7, speed)
+    got = ctl.rollouts(3.0, -2.0, 0.7, speed)
     for a, b in zip(got, _rollouts_by_sample(ctl, 3.0, -2.0, 0.7, speed), strict=True):
         np.testing.assert_array_equal(a, b)
     # After one decision step each sequence's pose is near the bicycle model's exact arc (_drive finely
     # integrated): five samples a step put it within a few cm even at full lock.
-    for i in (0, 27, len(ctl._accel) - 1):
-        end = _drive(3.0, -2.0, 0.7, speed, float(ctl._accel[i, 0]), float(ctl._steer_left[i, 0]), 1.0, n=2000)
+    for i in (0, 27, len(ctl.rollouts.accel) - 1):
+        end = _drive(
+            3.0, -2.0, 0.7, speed, float(ctl.rollouts.accel[i, 0]), float(ctl.rollouts.steer_left[i, 0]), 1.0, n=2000
+        )
         if abs(speed) + 0.5 < ctl.max_speed:  # _drive knows no speed limit
             np.testing.assert_allclose([got[k][i, ctl.SUBSTEPS - 1] for k in range(3)], end, atol=0.06)
 
@@ -207,12 +204,21 @@ def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     X = ox + rng.uniform(-10.0, 10.0, (300, 1)) + rng.uniform(-1.0, 1.0, (300, 15))
     Y = oy + rng.uniform(-10.0, 10.0, (300, 1)) + rng.uniform(-1.0, 1.0, (300, 15))
     YAW = rng.uniform(-math.pi, math.pi, (300, 15))
-    ctl._origin, ctl._reach = (ox, oy), 10.0
     # A moving obstacle crossing the same patch: one position per sample.
     mover = (np.stack([ox + np.linspace(-8.0, 8.0, 15), oy + np.linspace(5.0, -5.0, 15)], axis=1), 0.8)
     limit = ctl.CAR_RADIUS + ctl.clearance
     for movers in ([], [mover]):
-        got = ctl._obstacle_violation(X, Y, YAW, movers)
+        got = body_violation(
+            X,
+            Y,
+            YAW,
+            circles=ctl.CAR_CIRCLES,
+            limit=limit,
+            origin=(ox, oy),
+            reach=10.0 + limit,
+            static=ctl._static,
+            movers=movers,
+        )
         want = np.zeros(len(X))
         for o in ctl.CAR_CIRCLES:
             cx, cy = X + o * np.cos(YAW), Y + o * np.sin(YAW)

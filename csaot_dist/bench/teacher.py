@@ -1,5 +1,5 @@
 """The corner teacher's cost: ``CornerFollower.act`` on recorded states, optionally side by side with the
-same class at another git revision (its file loaded beside this one), with the actions compared.
+same class at another git revision (that revision's env package loaded beside this one), with the actions compared.
 
     csaot bench teacher [--against REV] [--episodes 3] [--repeats 4]
 
@@ -12,8 +12,11 @@ episode through a fresh ``reset`` of each teacher, alternating which goes first.
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
+import io
 import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -53,20 +56,27 @@ def record(episodes: int) -> list[tuple[str, list]]:
 
 
 def load_at(rev: str):
-    """csaot_dist/env/scripted.py as of git revision ``rev``, imported as a module of its own."""
-    src = subprocess.run(
-        ["git", "-C", str(HERE), "show", f"{rev}:csaot_dist/env/scripted.py"],
-        capture_output=True,
-        text=True,
-        check=True,
+    """``csaot_dist.env`` as of git revision ``rev``, imported beside this one as ``csaot_dist_at_rev.env``
+    (its own imports of ``csaot_dist.env`` rewritten to match; what it imports from the rest of the package
+    is this tree's), and its ``scripted`` module, which has CornerFollower at every revision."""
+    top = subprocess.run(
+        ["git", "-C", str(HERE), "rev-parse", "--show-toplevel"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    archive = subprocess.run(
+        ["git", "-C", top, "archive", "--format=tar", f"{rev}:csaot_dist/env"], capture_output=True, check=True
     ).stdout
-    path = Path(tempfile.mkdtemp(prefix="csaot-teacher-")) / "scripted_at_rev.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("csaot_dist.env.scripted_at_rev", path)
-    assert spec is not None and spec.loader is not None  # a .py file always gets a spec with a source loader
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    root = Path(tempfile.mkdtemp(prefix="csaot-teacher-"))
+    pkg = root / "csaot_dist_at_rev"
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(pkg / "env", filter="data")
+    (pkg / "__init__.py").write_text("")  # not the package's own: that would register the env id again
+    for f in (pkg / "env").glob("*.py"):
+        f.write_text(f.read_text().replace("csaot_dist.env", "csaot_dist_at_rev.env"))
+    sys.path.insert(0, str(root))
+    try:
+        return importlib.import_module("csaot_dist_at_rev.env.scripted")
+    finally:
+        sys.path.remove(str(root))
 
 
 def main(argv: list[str] | None = None) -> None:

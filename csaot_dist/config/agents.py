@@ -96,8 +96,8 @@ class TeacherConfig(Section):
         description="follow-target: FollowTarget (the target's trail and a straight-line gap); route: "
         "RouteFollower (drives the target's route, an arc-length gap behind; 20/20 randomised SimpleLoop episodes, "
         "but not SharpLoop's corners); corner: CornerFollower (a receding-horizon search against predictions of the "
-        "target and the moving obstacles; 20/20 randomised episodes on all four maps, ~4 ms a step). All in "
-        "env/scripted.py.",
+        "target and the moving obstacles; 20/20 randomised episodes on all four maps, ~4 ms a step; "
+        "env/corner_follower.py). The first two are in env/scripted.py.",
     )
     distance: float = Field(
         6.0, gt=0, description="The teacher's following gap in metres (FollowTarget on SharpLoop: 7)."

@@ -14,7 +14,7 @@ which ``evaluate.run_episode`` passes to any policy whose ``act`` has an ``info`
   which also knows the target's route (the teacher of ``agents.teacher.kind: route``): a teacher is only
   worth imitating where its own row tracks.
 - ``ScriptedPolicy(CornerFollower)`` (``corner-follower``): the privileged receding-horizon
-  ``env.scripted.CornerFollower`` (route, obstacles and their motion known; ``agents.teacher.kind:
+  ``env.corner_follower.CornerFollower`` (route, obstacles and their motion known; ``agents.teacher.kind:
   corner``). Built with the env's default camera and speed limit.
 - ``corner-follower-seen``, ``-visible``, ``-no-movers`` (opt-in, never in the default set): the same
   planner told of a moving obstacle from the first frame that shows it on (``info["dynamic_obstacles_in_view"]``;
@@ -36,8 +36,9 @@ from typing import Any
 import numpy as np
 
 from csaot_dist.agents.policy import ActOutput
+from csaot_dist.env.corner_follower import CornerFollower
 from csaot_dist.env.maps import MapSpec
-from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
+from csaot_dist.env.scripted import FollowTarget, RouteFollower
 from csaot_dist.env.spaces import NAV_BOUND
 
 NAV = "navigation"

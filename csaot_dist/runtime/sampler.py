@@ -27,8 +27,9 @@ import torch
 from csaot_dist.agents import build_policy, obs_vector
 from csaot_dist.agents.policy import ActOutput
 from csaot_dist.config import Config
+from csaot_dist.env.corner_follower import CornerFollower
 from csaot_dist.env.maps import MapSpec, load_map
-from csaot_dist.env.scripted import CornerFollower, FollowTarget, RouteFollower
+from csaot_dist.env.scripted import FollowTarget, RouteFollower
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM, privileged_vector, truth_vector
 from csaot_dist.fragment import SHARED, TEACHER_DIM, Fragment
 from csaot_dist.runtime.method_env import MethodEnv, train_map_pool
