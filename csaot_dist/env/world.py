@@ -7,7 +7,7 @@ velocities (see ``vehicles``), dynamic obstacles move, the engine steps, and a c
 tracker with any body ends the step early (the episode ends on a collision anyway). Then the
 camera renders once and the LIDAR scans once. With ``EnvConfig.physics = "kinematic"`` (the default)
 the same substeps are computed in Python and the engine steps only those near a contact (see
-``_step_kinematic``); ``"stepped"`` runs every substep through the engine.
+``env.kinematic``); ``"stepped"`` runs every substep through the engine.
 
 ``reset`` draws the episode's variation from the env's seeded generator: the tracker's start jitter
 (``EnvConfig.start_jitter``) and, when ``EnvConfig.randomize`` is on, the target's speed scale, the
@@ -28,11 +28,11 @@ import numpy as np
 import pybullet as p
 
 from csaot_dist.config import EnvConfig
-from csaot_dist.env import obstacles, paths, scenery
+from csaot_dist.env import kinematic, obstacles, paths, scenery
 from csaot_dist.env.camera import Camera, bbox_from_mask, choose_renderer
 from csaot_dist.env.lidar import Lidar
 from csaot_dist.env.maps import MapSpec
-from csaot_dist.env.vehicles import LENGTH, RADIUS, WHEELBASE, Car, PathDriver, Pose
+from csaot_dist.env.vehicles import LENGTH, Car, PathDriver, Pose
 
 TRACKER_RGBA = (0.15, 0.35, 0.85, 1.0)
 TARGET_RGBA = (0.85, 0.12, 0.1, 1.0)
@@ -93,7 +93,7 @@ class World:
         xy = np.vstack([route.points, [spec.tracker.start[:2]]])
         scenery.create_ground(c, float(np.abs(xy).max()) + GROUND_MARGIN)
         scenery.create_road(c, route)
-        self._static = static = [obstacles.create_static(c, o) for o in spec.static_obstacles]
+        self.static_bodies = static = [obstacles.create_static(c, o) for o in spec.static_obstacles]
         self.dynamic = [obstacles.DynamicObstacle(c, o) for o in spec.dynamic_obstacles]
 
         self.tracker = Car(c, TRACKER_RGBA)
@@ -219,14 +219,14 @@ class World:
         """Drive the tracker for one decision step: ``accel`` m/s², front-wheel angle ``steer_left`` rad (+ = left)."""
         t0 = time.perf_counter()
         if self.cfg.physics == "kinematic":
-            collision = self._step_kinematic(accel, steer_left)
+            collision = kinematic.step(self, accel, steer_left)
         else:
-            collision = self._step_stepped(accel, steer_left, 0)
+            collision = self.step_engine(accel, steer_left, 0)
         self.timings["physics_s"] += time.perf_counter() - t0
         self.timings["steps"] += 1
         return self._sense(collision)
 
-    def _step_stepped(self, accel: float, steer_left: float, start: int) -> bool:
+    def step_engine(self, accel: float, steer_left: float, start: int) -> bool:
         """Substeps ``start``… of the decision step, each through the engine; True on a contact."""
         c, tracker, dt, vmax = self.client, self.tracker, self.dt, self.cfg.max_speed
         for _ in range(start, self.substeps):
@@ -240,115 +240,6 @@ class World:
             if p.getContactPoints(bodyA=tracker.body, physicsClientId=c):
                 return True
         return False
-
-    # Gap (m, surface to surface) below which the engine steps the substep: Bullet reports a contact a
-    # few cm before the surfaces touch (collision margins, contact breaking threshold) and pushes from there.
-    NEAR = 0.3
-    REACH = 10.0  # range of the clearance query; a body beyond it counts as REACH away
-
-    def _step_kinematic(self, accel: float, steer_left: float) -> bool:
-        """The decision step with the engine asked only what it must answer.
-
-        The cars are kinematic (``vehicles``) and nothing else moves them until they touch something,
-        so between contacts the engine's integration is the bicycle model's semi-implicit Euler step,
-        which is computed here in plain Python, substep by substep, in the stepped loop's order. The
-        engine is asked for clearances (``getClosestPoints``) and, from a clearance, each later
-        substep's configuration is bounded: a body moved by ``t`` and turned by ``θ`` brings none of its
-        points closer than ``|t| + 2·r·|sin(θ/2)|`` (``r``: centre to farthest point). Where a bound
-        falls under ``NEAR`` even after a fresh query, the rest of the step is handed to the stepped loop
-        with the engine's bodies at exactly that substep's state, so contacts, pushes and the step's early
-        end are the engine's, as before.
-        """
-        tracker, target, driver, dt, vmax = self.tracker, self.target, self.driver, self.dt, self.cfg.max_speed
-        dyn, near, r2 = self.dynamic, self.NEAR, 2.0 * RADIUS
-        sin, cos, tan, hypot = math.sin, math.cos, math.tan, math.hypot
-        k_t = tan(steer_left) / WHEELBASE
-        tp, gp = tracker.pose(), target.pose()
-        x, y, yaw, speed = tp.x, tp.y, tp.yaw, tracker.speed
-        gx, gy, gyaw = gp.x, gp.y, gp.yaw
-        gv, gsteer = target.speed, target.steer
-        clear = None  # the last clearance query: (gaps, poses it was measured at)
-        dist_none: list[float] = []
-        for k in range(self.substeps):
-            # This substep as the stepped loop does it: speed, tracker, target, obstacles, then the engine's
-            # contact pass at (cars now, obstacles moved) and the cars' integration.
-            v = speed + accel * dt
-            v = -vmax if v < -vmax else (vmax if v > vmax else v)
-            saved = driver.segment, driver.progress
-            gv_k, gsteer_k = driver.command(gx, gy, gyaw)
-            dist = [o.distance + o.speed * dt for o in dyn] if dyn else dist_none
-            ok = False
-            for fresh in (False, True):
-                if fresh:
-                    if clear is not None and clear[1] == (x, y, yaw, gx, gy, gyaw):
-                        break  # measured right here already: it is close
-                    clear = self._clearance(x, y, yaw, gx, gy, gyaw)
-                elif clear is None:
-                    continue
-                (static, to_target, dynamic), (x0, y0, yaw0, gx0, gy0, gyaw0) = clear
-                tx, ty = x - x0, y - y0
-                turn = r2 * abs(sin(0.5 * (yaw - yaw0)))
-                ok = (
-                    static - hypot(tx, ty) - turn >= near
-                    and to_target - hypot(tx - gx + gx0, ty - gy + gy0) - turn - r2 * abs(sin(0.5 * (gyaw - gyaw0)))
-                    >= near
-                    and (not dyn or self._dynamic_apart(dynamic, dist, tx, ty, turn))
-                )
-                if ok:
-                    break
-            if not ok:
-                # Close to something: the engine takes this substep and the rest, from exactly here.
-                driver.segment, driver.progress = saved
-                tracker.place(x, y, yaw)
-                target.place(gx, gy, gyaw)
-                tracker.speed, target.speed, target.steer = speed, gv, gsteer
-                for o in dyn:
-                    o.place()
-                return self._step_stepped(accel, steer_left, k)
-            for o, d in zip(dyn, dist):
-                o.distance = d
-            speed, gv, gsteer = v, gv_k, gsteer_k
-            x, y, yaw = x + v * cos(yaw) * dt, y + v * sin(yaw) * dt, yaw + v * k_t * dt
-            gx, gy, gyaw = (
-                gx + gv * cos(gyaw) * dt,
-                gy + gv * sin(gyaw) * dt,
-                gyaw + gv * tan(gsteer) / WHEELBASE * dt,
-            )
-        # Leave the engine as the stepped loop would: bodies at their poses, cars at their last commands.
-        tracker.place(x, y, yaw)
-        target.place(gx, gy, gyaw)
-        tracker.drive(speed, steer_left, Pose(x, y, yaw))
-        target.drive(gv, gsteer, Pose(gx, gy, gyaw))
-        for o in dyn:
-            o.place()
-        return False
-
-    def _clearance(self, x: float, y: float, yaw: float, gx: float, gy: float, gyaw: float) -> tuple:
-        """Gaps from the tracker to the scenery (nearest static), the target and each dynamic obstacle,
-        with the engine's bodies placed at these poses; and the poses, for the bounds."""
-        c, reach = self.client, self.REACH
-        self.tracker.place(x, y, yaw)
-        self.target.place(gx, gy, gyaw)
-        for o in self.dynamic:
-            o.place()
-
-        def gap(body: int) -> float:
-            pts = p.getClosestPoints(self.tracker.body, body, reach, physicsClientId=c)
-            return min((q[8] for q in pts), default=reach)
-
-        static = min((gap(b) for b in self._static), default=reach)
-        dynamic = [(gap(o.body), *o.pose()) for o in self.dynamic]
-        return (static, gap(self.target.body), dynamic), (x, y, yaw, gx, gy, gyaw)
-
-    def _dynamic_apart(self, dynamic: list, dist: list[float], tx: float, ty: float, turn: float) -> bool:
-        """Whether each dynamic obstacle, at ``dist`` along its path, stays ``NEAR`` or more from a tracker
-        moved by (tx, ty) and a turn worth ``turn`` metres since the clearances ``dynamic`` were measured."""
-        for o, d, (gap, ox, oy, oh) in zip(self.dynamic, dist, dynamic, strict=True):
-            px, py = o.route.point_at(d)
-            turn_o = 2.0 * o.radius * abs(math.sin(0.5 * (o.route.heading_at(d) - oh)))
-            if gap - math.hypot(tx - (px - ox), ty - (py - oy)) - turn - turn_o < self.NEAR:
-                return False
-        return True
 
     def _sense(self, collision: bool) -> Sensed:
         t0 = time.perf_counter()
