@@ -216,12 +216,12 @@ def test_weights_that_do_not_fit_are_refused_before_use():
 
     sampler = Sampler(load_config(SMOKE), "w0-test", seed=0)
     good = sampler.policy.role_weights("navigation")
-    sampler.check_weights("navigation", good)
+    sampler.weights.check("navigation", good)
     name = next(iter(good))
     with pytest.raises(ValueError, match="wrong shape"):
-        sampler.check_weights("navigation", {**good, name: torch.zeros(3)})
+        sampler.weights.check("navigation", {**good, name: torch.zeros(3)})
     with pytest.raises(ValueError, match="missing"):
-        sampler.check_weights("navigation", {k: v for k, v in good.items() if k != name})
+        sampler.weights.check("navigation", {k: v for k, v in good.items() if k != name})
     with pytest.raises(KeyError, match="unknown role"):
-        sampler.check_weights("pilot", good)
+        sampler.weights.check("pilot", good)
     sampler.close()

@@ -57,7 +57,7 @@ class LiveLearner:
 
     def send_valid(self, n: int) -> None:
         w = self.learner.core.learner
-        self.sampler.set_weights("navigation", w.version, w.weights(), w.epsilon)
+        self.sampler.weights.put("navigation", w.version, w.weights(), w.epsilon)
         sent = 0
         while sent < n:
             for frag in self.sampler.sample().fragments:

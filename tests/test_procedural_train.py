@@ -66,7 +66,7 @@ def test_with_more_maps_than_envs_each_env_draws_its_episodes_map_and_the_teache
     cfg = _cfg(procedural_train={"count": 3, "seed": 900, "difficulty": [0.2, 0.4]})
     s = Sampler(cfg, "w0", seed=4)
     try:
-        assert s.draw and s.pool[0] == "SingleTurn" and len(s.pool) == 4
+        assert s.maps.drawing and s.maps.names[0] == "SingleTurn" and len(s.maps.names) == 4
         seen, routes_ok = set(), True
         for _ in range(8):
             batch = s.sample()
@@ -92,7 +92,7 @@ def test_share_sets_how_often_an_episode_plays_a_generated_map():
     cfg = _cfg(train_maps=["SingleTurn", "SimpleLoop"], procedural_train={"count": 50, "seed": 900, "share": 0.25})
     s = Sampler(cfg, "w0", seed=4)
     try:
-        draws = [s._draw(np.random.default_rng(k)) for k in range(4000)]
+        draws = [s.maps.draw(np.random.default_rng(k)) for k in range(4000)]
     finally:
         s.close()
     generated = np.mean([d.startswith("procedural:") for d in draws])
@@ -106,7 +106,7 @@ def test_up_to_one_map_per_env_each_env_keeps_its_map():
     cfg = _cfg(envs_per_worker=2, train_maps=["SingleTurn", "SimpleLoop"])
     s = Sampler(cfg, "w0", seed=4)
     try:
-        assert not s.draw
+        assert not s.maps.drawing
         for _ in range(3):
             s.sample()
         assert [slot.map_source for slot in s.slots] == ["SingleTurn", "SimpleLoop"]

@@ -232,7 +232,7 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
         while min(lr.core.version for lr in learners.values()) < 3 and time.monotonic() < deadline:
             for role, learner in learners.items():
                 w = learner.core.learner
-                sampler.set_weights(role, w.version, w.weights(), w.epsilon)
+                sampler.weights.put(role, w.version, w.weights(), w.epsilon)
             for window in sampler.sample().windows:
                 for key, arrays, meta in msg.window_messages(window, ref, share=True):
                     hub.publish(key, arrays, meta)

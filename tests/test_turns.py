@@ -207,9 +207,9 @@ def test_beta_decays_with_the_navigation_version() -> None:
     s = Sampler(_drive_config(1.0, drive_decay_steps=4 * 8 * 24), "w0", seed=0)  # 4 updates of 8 fragments x 24
     slot = s.slots[0]
     assert s._teacher_drives(slot)  # version -1: β = 1
-    s.versions["navigation"] = 4
+    s.weights.versions["navigation"] = 4
     assert not any(s._teacher_drives(slot) for _ in range(50))  # β = 0 from then on
-    s.versions["navigation"] = 2
+    s.weights.versions["navigation"] = 2
     share = np.mean([s._teacher_drives(slot) for _ in range(2000)])
     assert 0.45 < share < 0.55  # β = 0.5
     s.close()

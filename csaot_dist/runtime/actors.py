@@ -63,7 +63,7 @@ class RolloutWorker:
         return {
             "worker_id": self.worker_id,
             "fragments_sent": self.fragments_sent,
-            "weights_received": s.weights_received if s else 0,
+            "weights_received": s.weights.received if s else 0,
             "steps": s.steps_done if s else 0,
         }
 
@@ -94,11 +94,11 @@ class RolloutWorker:
                     expected = m.key.rsplit("/", 1)[-1] if m.key else role
                     if role != expected:
                         raise ValueError(f"weights for role {role!r} arrived on the key of {expected!r}")
-                    sampler.check_weights(role, tensors)
+                    sampler.weights.check(role, tensors)
                 except (CodecError, ValueError, KeyError) as e:
                     self._reject_weights(e)
                     return
-                sampler.set_weights(role, version, tensors, eps)
+                sampler.weights.put(role, version, tensors, eps)
 
             for role in sampler.roles:
                 bus.subscribe(msg.weights_key(role), on_weights)
@@ -112,7 +112,7 @@ class RolloutWorker:
                         continue
                     if reply is not None:
                         on_weights(reply)
-                        if sampler.versions[role] >= 0 or role in sampler.pending_roles():
+                        if sampler.weights.versions[role] >= 0 or role in sampler.weights.pending_roles():
                             break
                     if time.monotonic() > deadline:
                         raise TimeoutError(
@@ -150,9 +150,9 @@ class RolloutWorker:
                         "transport_bytes_per_step": sent / max(1, sampler.steps_done),
                         "steps": float(sampler.steps_done),
                         "env_errors": float(sampler.env_errors),
-                        "weights_received": float(sampler.weights_received),
+                        "weights_received": float(sampler.weights.received),
                         "rss_mb": process_rss_mb(),
-                        **{f"version/{r}": float(v) for r, v in sampler.versions.items()},
+                        **{f"version/{r}": float(v) for r, v in sampler.weights.versions.items()},
                     }
                     bus.publish(
                         msg.stats_key("worker", self.worker_id), *msg.encode_scalars("worker", self.worker_id, perf)
@@ -162,8 +162,8 @@ class RolloutWorker:
                 "worker_id": self.worker_id,
                 "node": self.node(),
                 "steps": sampler.steps_done,
-                "weights_received": sampler.weights_received,
-                "versions": dict(sampler.versions),
+                "weights_received": sampler.weights.received,
+                "versions": dict(sampler.weights.versions),
                 "env_errors": sampler.env_errors,
                 "fragments_sent": self.fragments_sent,
             }

@@ -68,3 +68,32 @@ class MethodEnv:
 
     def close(self) -> None:
         self.env.close()
+
+
+class MapPool:
+    """The maps a sampler's envs play: ``maps`` (default: ``train_map_pool``, the generated maps last) and
+    each one's loaded spec (a generated map costs ~0.1 s to build, so each is built once). Up to one map
+    per env, each env keeps its map (``drawing`` False); with more maps than envs each env draws the map of
+    its next episode (``draw``), a generated one with probability ``runtime.procedural_train.share``."""
+
+    def __init__(self, cfg: Config, maps: list[str] | None = None) -> None:
+        self.names = list(maps or train_map_pool(cfg))
+        self.share = cfg.runtime.procedural_train.share
+        self._generated = 0 if maps else cfg.runtime.procedural_train.count  # the pool's last entries
+        self.drawing = len(self.names) > cfg.runtime.envs_per_worker
+        self._specs: dict[str, MapSpec] = {}
+
+    def draw(self, rng: np.random.Generator) -> str:
+        split = len(self.names) - self._generated
+        named, generated = self.names[:split], self.names[split:]
+        if self.share is None or not named or not generated:
+            return self.names[int(rng.integers(len(self.names)))]
+        group = generated if rng.random() < self.share else named
+        return group[int(rng.integers(len(group)))]
+
+    def spec(self, source: str) -> MapSpec:
+        if source not in self._specs:
+            from csaot_dist.env.maps import load_map
+
+            self._specs[source] = load_map(source)
+        return self._specs[source]

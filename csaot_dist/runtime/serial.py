@@ -37,7 +37,7 @@ def train_serial(
     learners = {r: RoleTrainer(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0) for i, r in enumerate(roles)}
     sampler = Sampler(cfg, "serial-0", cfg.runtime.seed + 1000)
     for r, lc in learners.items():
-        sampler.set_weights(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
+        sampler.weights.put(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
     seq = 0
     last_log = time.monotonic()
     next_hook = hook_every
@@ -66,7 +66,7 @@ def train_serial(
                     if m is None:
                         break
                     mon.on_learner(r, m)
-                    sampler.set_weights(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
+                    sampler.weights.put(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
             progress.update(mon, {"workers": 1, "learners": len(learners)})
             if time.monotonic() - last_log >= cfg.runtime.stats_interval_s:
                 log_tick(tracker, mon)
@@ -90,8 +90,8 @@ def train_serial(
         worker_summaries=[
             {
                 "worker_id": sampler.worker_id,
-                "weights_received": sampler.weights_received,
-                "versions": dict(sampler.versions),
+                "weights_received": sampler.weights.received,
+                "versions": dict(sampler.weights.versions),
             }
         ],
         checkpoints=checkpoints,
