@@ -5,14 +5,30 @@ contact may come (``World.step_engine``). It gives the stepped loop's poses, con
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import pybullet as p
 
-from csaot_dist.env.vehicles import RADIUS, WHEELBASE, Pose
+from csaot_dist.config import EnvConfig
+from csaot_dist.env.obstacles import DynamicObstacle
+from csaot_dist.env.vehicles import RADIUS, WHEELBASE, Car, PathDriver, Pose
 
-if TYPE_CHECKING:
-    from csaot_dist.env.world import World
+
+class World(Protocol):
+    """What the kinematic step reads and moves of its ``world.World``."""
+
+    client: int
+    cfg: EnvConfig
+    dt: float
+    substeps: int
+    tracker: Car
+    target: Car
+    driver: PathDriver
+    dynamic: list[DynamicObstacle]
+    static_bodies: list[int]
+
+    def step_engine(self, accel: float, steer_left: float, start: int) -> bool: ...
+
 
 # Gap (m, surface to surface) below which the engine steps the substep: Bullet reports a contact a
 # few cm before the surfaces touch (collision margins, contact breaking threshold) and pushes from there.

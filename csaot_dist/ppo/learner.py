@@ -19,9 +19,8 @@ GAE. The first layer's task rewards are per step (a bandit), so its GAE uses
 approx-KL passes ``ppo.target_kl``.
 
 A supervised first-layer agent (``agents.first_layer=supervised``, ``csaot-gt``) is not trained by
-PPO: its Beta mean regresses the ground truth of the frame it saw (``fragment.truth``): detection an
-L1 box loss on visible frames plus a visibility BCE, movement the L1 (Manhattan) distance of its
-centre, obstacle the L1 distance / range — the objectives of their task rewards, by gradient.
+PPO: its Beta mean regresses the ground truth of the frame it saw (``losses.supervised_loss``). The
+losses are in ``ppo/losses.py``; this module is the update loop, the schedules and the state.
 
 Schedules count env steps of this learner's data (``steps_seen``): the entropy bonus may move linearly
 from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, and with ``agents.teacher`` (``*-gt``) the
@@ -49,18 +48,17 @@ import torch
 from torch import nn
 
 from csaot_dist.agents import RoleAgent, build_role_agent, roles_for
-from csaot_dist.agents.role_agent import EvalOutput
 from csaot_dist.config import Config
-from csaot_dist.env.spaces import FIRST_LAYER, NAV_BOUND
-from csaot_dist.env.truth import MOVER_STATE
+from csaot_dist.env.spaces import FIRST_LAYER
 from csaot_dist.fragment import Fragment, FragmentError
 from csaot_dist.ppo import checkpoint
-from csaot_dist.ppo.agac import Adversary, agac_terms
+from csaot_dist.ppo.agac import Adversary
 from csaot_dist.ppo.batch import Batch, build_batch, stack_padded
 from csaot_dist.ppo.checkpoint import CHECKPOINT_SCHEMA, CheckpointError  # noqa: F401  (re-exported)
 from csaot_dist.ppo.dagger import ImitationSet
 from csaot_dist.ppo.gae import gae
-from csaot_dist.ppo.terms import RunningMoments, box_iou, imitation_weights, linear_schedule, masked_mean
+from csaot_dist.ppo.losses import imitation_loss, ppo_loss, supervised_loss
+from csaot_dist.ppo.terms import RunningMoments, linear_schedule
 
 
 def resolve_device(name: str) -> torch.device:
@@ -136,11 +134,11 @@ class PPOLearner:
                 )
                 adversary_loss = None
                 if agent.supervised:
-                    loss, parts = self._supervised_loss(out, batch.truth[idx], mask)
+                    loss, parts = supervised_loss(self.role, out, batch.truth[idx], mask, self.cfg.env.lidar_range)
                     loss = ppo.supervised_coef * loss + out.load_balance_loss
                     kl = 0.0
                 else:
-                    loss, parts, adversary_loss = self._ppo_loss(out, batch, idx, mask)
+                    loss, parts, adversary_loss = ppo_loss(self, out, batch, idx, mask)
                     kl = parts["approx_kl"]
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -249,118 +247,6 @@ class PPOLearner:
         n = (self.steps_seen // ppo.epsilon_decay_steps - before) if ppo.epsilon_decay_steps else 1
         self.epsilon = max(ppo.epsilon_min, self.epsilon * ppo.epsilon_decay**n)
 
-    def _ppo_loss(
-        self, out, batch: Batch, idx: torch.Tensor, mask: torch.Tensor
-    ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor | None]:
-        """(PPO loss, its metrics, the AGAC adversary's loss or None)."""
-        ppo = self.cfg.ppo
-        value_mask = mask
-        if self.role == "navigation":
-            # Steps that the teacher drove (agents.teacher.drive) are no samples of π: no policy gradient,
-            # no entropy bonus; their values are still fitted and their labels imitated.
-            mask = mask * (~batch.teacher_drove[idx]).to(mask.dtype)
-        adv = batch.advantage[idx]
-        if ppo.normalize_advantages:
-            mean = masked_mean(adv, mask)
-            std = masked_mean((adv - mean) ** 2, mask).sqrt()
-            adv = (adv - mean) / (std + 1e-8)
-        old_pi, mu = batch.logprob_pi[idx], batch.logprob[idx]
-        agac: dict[str, float] = {}
-        adversary_loss = None
-        if self.adversary is not None:
-            actor = self.agent.distribution(out.alpha.flatten(0, 1), out.beta.flatten(0, 1))
-            adversary = self.agent.distribution(*self.adversary(out.inputs.flatten(0, 1), out.core.flatten(0, 1)))
-            bonus, kl_adv = agac_terms(actor, adversary, batch.action[idx].flatten(0, 1), old_pi.flatten(0, 1))
-            bonus, kl_adv = bonus.view_as(adv), kl_adv.view_as(adv)
-            c = self.agac_coef
-            # After the normalisation, so that c is in advantage standard deviations per nat whatever
-            # the reward scale (the paper adds it before; its rewards are in [0, 1]).
-            adv = adv + c * bonus
-            adversary_loss = masked_mean(kl_adv, mask)
-            agac = {
-                "agac_coef": c,
-                "agac_bonus": masked_mean(bonus, mask).item(),
-                "adversary_kl": adversary_loss.item(),
-            }
-        rho = (old_pi - mu).exp().clamp(max=1.0)  # 1 without ε-greedy
-        logratio = torch.where(mask > 0, out.logprob - old_pi, torch.zeros_like(old_pi))
-        ratio = logratio.exp()
-        adv = adv * rho
-        policy_loss = masked_mean(torch.max(-adv * ratio, -adv * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)), mask)
-        # The critic regresses normalised returns; values are compared in those units.
-        m, sd = (self.returns.mean, self.returns.std) if ppo.normalize_returns else (0.0, 1.0)
-        ret, old_value = (batch.ret[idx] - m) / sd, (batch.value[idx] - m) / sd
-        value_err = (out.value - ret) ** 2
-        if ppo.clip_value:
-            clipped = old_value + (out.value - old_value).clamp(-ppo.clip, ppo.clip)
-            value_err = torch.max(value_err, (clipped - ret) ** 2)
-        value_loss = 0.5 * masked_mean(value_err, value_mask)
-        entropy = masked_mean(out.entropy, mask)
-        entropy_coef = self.entropy_coef
-        loss = policy_loss + ppo.value_coef * value_loss - entropy_coef * entropy + out.load_balance_loss
-        teacher = {}
-        if self.teacher_on:
-            # Imitation of the teacher's labels on the student's own states (agents.teacher).
-            # Only on the labelled steps (agents.teacher.label_every leaves the others without a label).
-            labelled = value_mask * batch.teacher_labelled[idx].to(value_mask.dtype)
-            imitation, agreement, weights = self._imitation(out, batch.teacher[idx], labelled, batch.privileged[idx])
-            coef = self.teacher_coef
-            loss = loss + coef * imitation
-            with torch.no_grad():
-                teacher = {
-                    "teacher_loss": imitation.item(),
-                    "teacher_coef": coef,
-                    "teacher_steer_agreement": agreement,
-                    "teacher_drove": masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
-                    "teacher_labelled": masked_mean(labelled, value_mask).item(),
-                }
-                if weights is not None:
-                    teacher["teacher_near_mover"] = masked_mean((weights > 1).float(), value_mask).item()
-        aux = {}
-        if self.agent.mover_head is not None:
-            # agents.mover_aux: the memory predicts the nearest mover's state (env/truth.py: position and
-            # velocity in the tracker's frame, scaled, and presence); on every step, the teacher's included.
-            target = batch.privileged[idx][..., MOVER_STATE]
-            mover_loss = masked_mean(((self.agent.mover_head(out.core) - target) ** 2).sum(-1), value_mask)
-            loss = loss + self.cfg.agents.mover_aux * mover_loss
-            aux = {"mover_aux_loss": mover_loss.item()}
-        with torch.no_grad():
-            parts = {
-                **teacher,
-                **agac,
-                **aux,
-                "entropy_coef": entropy_coef,
-                "policy_loss": policy_loss.item(),
-                "value_loss": value_loss.item(),
-                "entropy": entropy.item(),
-                "approx_kl": masked_mean((ratio - 1) - logratio, mask).item(),  # CleanRL's k3 estimator
-                "clip_fraction": masked_mean(((ratio - 1).abs() > ppo.clip).float(), mask).item(),
-                "is_weight": masked_mean(rho, mask).item(),
-            }
-        return loss, parts, adversary_loss
-
-    def _imitation(
-        self, out: EvalOutput, teacher: torch.Tensor, mask: torch.Tensor, privileged: torch.Tensor
-    ) -> tuple[torch.Tensor, float, torch.Tensor | None]:
-        """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
-        ``evaluate`` output as a masked mean (weighted towards the steps near a mover with
-        ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of steps whose
-        steering is within 0.1 of the teacher's, and the per-step weights (None: a plain mean)."""
-        t = self.cfg.agents.teacher
-        mean = out.mean
-        if t.loss == "mse":
-            err = (((mean - teacher) / NAV_BOUND) ** 2).sum(-1)
-        elif t.loss == "l1":
-            err = ((mean - teacher).abs() / NAV_BOUND).sum(-1)
-        else:  # nll: the label's log-density under the policy's Beta, in env units
-            assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
-            err = -self.agent.distribution(out.alpha, out.beta).log_prob(teacher)
-        weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
-        imitation = masked_mean(err, mask if weights is None else mask * weights)
-        with torch.no_grad():
-            agreement = masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()
-        return imitation, agreement, weights
-
     def _aggregate_steps(self) -> dict[str, float]:
         """agents.teacher.aggregate: imitation-only steps on minibatches of the aggregated set (ppo/dagger.py),
         at the imitation term's current weight; returns the mean loss and steering agreement over them."""
@@ -382,7 +268,7 @@ class PPOLearner:
                 privileged=mb["privileged"] if agent.privileged_dim else None,
                 backbone_features=mb.get("features"),
             )
-            imitation, agreement, _ = self._imitation(out, mb["teacher"], mask, mb["privileged"])
+            imitation, agreement, _ = imitation_loss(out, mb["teacher"], mask, mb["privileged"], t, agent)
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()
             nn.utils.clip_grad_norm_(self._params, self.cfg.ppo.max_grad_norm)
@@ -394,37 +280,6 @@ class PPOLearner:
             "dagger_steer_agreement": float(np.mean(agreements)),
             "dagger_size": float(dagger.size),
         }
-
-    def _supervised_loss(self, out, truth: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """Regression of the Beta mean on the true labels of each step's frame (see the module doc)."""
-        role, lidar_range = self.role, self.cfg.env.lidar_range
-        visible = truth[..., 4]
-        seen = mask * visible
-        parts: dict[str, float] = {}
-        if role == "detection":
-            box_err = (out.mean - truth[..., :4]).abs().sum(-1)
-            loss = masked_mean(box_err, seen)
-            assert out.visibility is not None
-            bce = nn.functional.binary_cross_entropy_with_logits(out.visibility, visible, reduction="none")
-            loss = loss + masked_mean(bce, mask)
-            with torch.no_grad():
-                parts["box_l1"] = masked_mean(box_err, seen).item()
-                parts["visibility_bce"] = masked_mean(bce, mask).item()
-                parts["visibility_accuracy"] = masked_mean(
-                    ((out.visibility > 0).float() == visible).float(), mask
-                ).item()
-                parts["iou"] = masked_mean(box_iou(out.mean, truth[..., :4]), seen).item()
-        elif role == "movement":
-            centre = (truth[..., :2] + truth[..., 2:4]) / 2
-            err = (out.mean - centre).abs().sum(-1)
-            loss = masked_mean(err, seen)
-            parts["centre_manhattan"] = loss.item()
-        else:
-            err = (out.mean[..., 0] - truth[..., 5]).abs() / lidar_range
-            loss = masked_mean(err, mask)
-            parts["distance_mae_m"] = loss.item() * lidar_range
-        parts["supervised_loss"] = loss.item()
-        return loss, parts
 
     def _batch(self, fragments: list[Fragment]) -> Batch:
         ppo, T = self.cfg.ppo, max(f.length for f in fragments)
