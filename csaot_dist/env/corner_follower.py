@@ -13,11 +13,10 @@ import numpy as np
 
 from csaot_dist.env.paths import Polyline
 from csaot_dist.env.planar import (
-    Box,
-    Disc,
     DistanceField,
     body_violation,
     box_distance,
+    footprints,
     norm,
     segment_point_distance,
     sight_blocked,
@@ -117,15 +116,7 @@ class CornerFollower:
         # 23 % of steps), a label whose mean, which an imitating student fits, is a timid 0.
         self.accel_smooth_weight = float(accel_smooth_weight)
         self.hold_later, self.later_steer = hold_later, np.linspace(-NAV_BOUND, NAV_BOUND, int(later_steer))
-        # Static obstacles: discs (x, y, r) and boxes (x, y, yaw, half length, half width).
-        self._discs: list[Disc] = [
-            (o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"
-        ]
-        self._boxes: list[Box] = [
-            (o.position[0], o.position[1], o.yaw, o.size[0] / 2, o.size[1] / 2)
-            for o in static_obstacles
-            if o.shape == "box"
-        ]
+        self._discs, self._boxes = footprints(static_obstacles)
         # Dynamic obstacles as discs moving along their beats: (path, speed, radius).
         self._movers = [
             (

@@ -14,6 +14,17 @@ Disc = tuple[float, float, float]  # x, y, radius
 Box = tuple[float, float, float, float, float]  # x, y, yaw, half length, half width
 
 
+def footprints(static_obstacles: Any) -> tuple[list[Disc], list[Box]]:
+    """The static obstacles (map spec entries) as discs (x, y, r) and boxes (x, y, yaw, half length, half width)."""
+    discs = [(o.position[0], o.position[1], o.size[0]) for o in static_obstacles if o.shape == "cylinder"]
+    boxes = [
+        (o.position[0], o.position[1], o.yaw, o.size[0] / 2, o.size[1] / 2)
+        for o in static_obstacles
+        if o.shape == "box"
+    ]
+    return discs, boxes
+
+
 def norm(dx: Any, dy: Any) -> Any:
     """sqrt(dx² + dy²): np.hypot guards against overflow that metre-scale coordinates never reach, at ten
     times the cost on the rollouts' arrays."""
