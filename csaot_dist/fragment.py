@@ -76,7 +76,7 @@ class Fragment:
     c0: np.ndarray  # [L] float32 LSTM cell state before step 0
     bootstrap_value: np.ndarray  # [1] float32: value of the observation after the last step
     policy_version: np.ndarray  # [T] int64: learner version that produced each step's action
-    episode_id: np.ndarray  # [T] int64: worker-local episode counter (stats, de-duplication)
+    episode_id: np.ndarray  # [T] int64: worker-local episode counter (episode boundaries, de-duplication)
     truth: np.ndarray  # [T, 6] float32: ground truth of each step's frame (``env.truth.truth_vector``)
     privileged: np.ndarray  # [T, P] float32: simulator state for a privileged critic (``env.truth.privileged_vector``)
     teacher: np.ndarray  # [T, 2] float32: the teacher's navigation action for each step's state (zeros without one)

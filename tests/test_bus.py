@@ -96,7 +96,7 @@ def test_pubsub_5mb_fragment_same_process(hub: Bus, member: Bus) -> None:
     back = parse_fragment(got[0])
     np.testing.assert_array_equal(back.frame, frag.frame)
     assert got[0].key == "traj/navigation" and got[0].nbytes == sent
-    assert member.stats.bytes_sent == sent and hub.stats.bytes_received == sent and hub.stats.messages_received == 1
+    assert member.counts.bytes_sent == sent and hub.counts.bytes_received == sent and hub.counts.messages_received == 1
 
 
 def _child_member(run_id: str, endpoints: list[str], q: mp.Queue) -> None:
@@ -165,7 +165,7 @@ def test_queryable_nothing_yet_and_failing_provider(hub: Bus, member: Bus) -> No
     t0 = time.monotonic()
     assert hub.get(weights_key("obstacle"), 2.0) is None
     assert time.monotonic() - t0 < 1.0  # the error reply ends the query; no waiting for the timeout
-    assert member.stats.handler_errors == {"weights/obstacle": 1}  # logged with its traceback, and counted
+    assert member.counts.handler_errors == {"weights/obstacle": 1}  # logged with its traceback, and counted
 
 
 def test_liveliness_appears_and_disappears(hub: Bus) -> None:
@@ -224,7 +224,7 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
         f"unsupported schema '0' (this build speaks {SCHEMA_VERSION!r})"
     ]
     assert all(parse_fragment(m).seq == 0 for m in got)
-    assert not hub.stats.handler_errors  # rejections are not handler errors
+    assert not hub.counts.handler_errors  # rejections are not handler errors
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -257,7 +257,7 @@ def test_handler_errors_are_surfaced_not_swallowed(hub: Bus, member: Bus, caplog
     for _ in range(3):
         pub.put(*stats_message("w", {"el": 1}))
     assert wait_until(lambda: len(seen) == 3)  # the subscription survives its handler's exception
-    assert hub.stats.handler_errors == {"stats/worker": 1} and sub.received == 3
+    assert hub.counts.handler_errors == {"stats/worker": 1} and sub.received == 3
     assert any(r.exc_info and "learner bug" in str(r.exc_info[1]) for r in caplog.records)  # logged, traceback kept
 
 

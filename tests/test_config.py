@@ -20,6 +20,20 @@ def test_unknown_key_is_named(tmp_path):
         load_config(p)
 
 
+def test_a_renamed_key_still_loads_with_a_deprecation_message(tmp_path):
+    """runtime.stats_interval_s is now runtime.log_interval_s: users' configs (and older runs' stored
+    configs, which --resume reloads) keep working, told the new name; giving both is an error naming both."""
+    p = tmp_path / "old.yaml"
+    p.write_text("runtime:\n  stats_interval_s: 7.5\n")
+    with pytest.warns(DeprecationWarning, match=r"'stats_interval_s' is deprecated: it is now 'log_interval_s'"):
+        cfg = load_config(p)
+    assert cfg.runtime.log_interval_s == 7.5 and "runtime.stats_interval_s" not in cfg.flat()
+    with pytest.warns(DeprecationWarning):
+        assert load_config(None, ["runtime.stats_interval_s=3"]).runtime.log_interval_s == 3.0
+    with pytest.raises(ConfigError, match=r"runtime.*'stats_interval_s' is the old name of 'log_interval_s'"):
+        load_config(None, ["runtime.stats_interval_s=3", "runtime.log_interval_s=2"])
+
+
 def test_wrong_type_is_named(tmp_path):
     p = tmp_path / "bad.yaml"
     p.write_text("runtime:\n  fragment_length: many\n")

@@ -4,7 +4,7 @@ import torch
 
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.monitor import Monitor
-from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.runtime.records import EpisodeRecord
 from csaot_dist.transport.codec import CodecError, decode, encode
 
 
@@ -14,7 +14,7 @@ def _wire(pair):
 
 
 def test_episode_round_trip():
-    ep = EpisodeStat(
+    ep = EpisodeRecord(
         map="SingleTurn",
         length=15,
         cumulative_reward=-12.5,
@@ -54,7 +54,7 @@ def test_monitor_counts_steps_once_and_names_metrics():
     assert mon.on_steps("w0-a", 0, 32) and not mon.on_steps("w0-a", 0, 32)
     assert mon.on_steps("w0-b", 0, 32)  # a restarted worker has a new incarnation id
     assert mon.env_steps == 64
-    mon.on_episode(EpisodeStat("SimpleLoop", 25, 10.0, False, False, "w0-a"))
+    mon.on_episode(EpisodeRecord("SimpleLoop", 25, 10.0, False, False, "w0-a"))
     mon.on_learner("navigation", {"policy_loss": 0.1})
     keys = {k: v for k, v, _ in mon.drain_metrics()}
     assert keys["train/SimpleLoop/episode_length"] == 25.0
@@ -65,7 +65,7 @@ def test_monitor_counts_steps_once_and_names_metrics():
 
 
 def test_resident_memory_is_reported_for_the_largest_worker():
-    from csaot_dist.runtime.stats import process_rss_mb
+    from csaot_dist.runtime.records import process_rss_mb
 
     mine = process_rss_mb()
     assert 10 < mine < 1e6  # this test process: some MiB

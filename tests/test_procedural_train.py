@@ -11,7 +11,7 @@ from csaot_dist.config import ConfigError, config_from_dict
 from csaot_dist.env.maps import MapError, load_map
 from csaot_dist.env.procedural import generate_map, procedural_pool
 from csaot_dist.runtime.monitor import Monitor
-from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.runtime.records import EpisodeRecord
 
 
 def _cfg(**runtime):
@@ -119,7 +119,7 @@ def test_generated_training_maps_share_one_set_of_metrics():
     m = Monitor()
     for name, length in (("Procedural-900-0.20", 10), ("Procedural-901-0.40", 20), ("SingleTurn", 15)):
         m.on_episode(
-            EpisodeStat(
+            EpisodeRecord(
                 map=name, length=length, cumulative_reward=-1.0, terminated=False, collision=False, worker_id="w0"
             )
         )

@@ -29,7 +29,7 @@ TINY_BASE = {
         "mop": {"hidden": 32},
     },
     "ppo": {"batch_fragments": 2, "minibatches": 1, "epochs": 1},
-    "runtime": {"envs_per_worker": 2, "fragment_length": 16, "stats_interval_s": 1.0, "budget": {"env_steps": 100_000}},
+    "runtime": {"envs_per_worker": 2, "fragment_length": 16, "log_interval_s": 1.0, "budget": {"env_steps": 100_000}},
     "tracking": {"experiment": "tiny-base"},
 }
 

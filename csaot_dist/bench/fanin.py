@@ -134,7 +134,7 @@ def _learner(
     cpu = time.process_time() - cpu0
     done.set()
     thread.join(timeout=5)
-    stats = bus.stats
+    stats = bus.counts
     out.put(
         {
             "accepted": core.accepted,

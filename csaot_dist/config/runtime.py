@@ -51,6 +51,7 @@ class ProceduralTrain(Section):
 
 
 class RuntimeConfig(Section):
+    renamed = {"stats_interval_s": "log_interval_s"}
     mode: Literal["ray", "serial"] = Field("ray", description="ray: distributed; serial: one process, for debugging.")
     ship_features: bool = Field(
         True,
@@ -96,7 +97,9 @@ class RuntimeConfig(Section):
     torch_threads: int = Field(1, ge=1, description="torch threads in each process (avoid oversubscription).")
     checkpoint_every: int = Field(20, ge=1, description="Learner updates between checkpoints.")
     checkpoint_dir: str = Field("checkpoints", description="Where learners write checkpoints (per run id).")
-    stats_interval_s: float = Field(2.0, gt=0, description="How often the driver logs metrics to MLflow.")
+    log_interval_s: float = Field(
+        2.0, gt=0, description="How often the driver logs metrics to MLflow (was stats_interval_s, still accepted)."
+    )
     liveliness_timeout_s: float = Field(
         60.0,
         gt=0,

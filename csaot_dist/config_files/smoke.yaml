@@ -17,7 +17,7 @@ runtime:
   num_workers: 2
   fragment_length: 32
   checkpoint_every: 5
-  stats_interval_s: 1.0
+  log_interval_s: 1.0
   budget: {env_steps: 1500, wall_time_s: 240}
 tracking:
   experiment: smoke

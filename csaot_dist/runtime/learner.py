@@ -26,7 +26,7 @@ from csaot_dist.config import Config
 from csaot_dist.fragment import Fragment, FragmentError, Payload, join, window_key
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.runtime.messages import parse_fragment
-from csaot_dist.runtime.stats import process_rss_mb
+from csaot_dist.runtime.records import process_rss_mb
 from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.codec import Message
 

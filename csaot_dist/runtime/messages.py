@@ -33,7 +33,7 @@ import torch
 
 from csaot_dist.config import TransportConfig
 from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError, observations_payload, stripped_payload
-from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.runtime.records import EpisodeRecord
 from csaot_dist.transport.bus import Bus
 from csaot_dist.transport.codec import CodecError, Message
 
@@ -240,7 +240,7 @@ def decode_weights(msg: Message) -> tuple[str, int, float, dict[str, torch.Tenso
 
 
 # ---------------------------------------------------------------------------------------- stats
-def encode_episode(ep: EpisodeStat):
+def encode_episode(ep: EpisodeRecord):
     values = {
         "map": ep.map,
         "length": int(ep.length),
@@ -252,7 +252,7 @@ def encode_episode(ep: EpisodeStat):
     return stats_message(f"episode/{ep.worker_id}", values)
 
 
-def decode_episode(msg: Message) -> EpisodeStat:
+def decode_episode(msg: Message) -> EpisodeRecord:
     worker, v = _parse(msg, "episode")
     name = v.get("map")
     if not isinstance(name, str) or not 0 < len(name) <= MAX_NAME:
@@ -263,7 +263,7 @@ def decode_episode(msg: Message) -> EpisodeStat:
     if not isinstance(v.get("terminated"), bool) or not isinstance(v.get("collision"), bool):
         raise CodecError("episode terminated/collision must be booleans")
     roles = {k.split("/", 1)[1]: float(_number(v, k)) for k in v if k.startswith("return/")}
-    return EpisodeStat(
+    return EpisodeRecord(
         map=name,
         length=length,
         cumulative_reward=float(_number(v, "cumulative_reward")),

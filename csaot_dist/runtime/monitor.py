@@ -8,7 +8,7 @@ from collections import defaultdict, deque
 from typing import Any
 
 from csaot_dist.env.procedural import NAME_PREFIX as PROCEDURAL_PREFIX  # the maps of runtime.procedural_train
-from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.runtime.records import EpisodeRecord
 
 
 class Monitor:
@@ -16,7 +16,7 @@ class Monitor:
         self.env_steps = start_steps
         self.episodes = start_episodes
         self.history: dict[str, list[tuple[int, float, float]]] = defaultdict(list)  # map -> (step, EL, CR)
-        self.recent: deque[EpisodeStat] = deque(maxlen=20)
+        self.recent: deque[EpisodeRecord] = deque(maxlen=20)
         self._pending: list[tuple[str, float, int]] = []  # (key, value, step)
         self.learner: dict[str, dict[str, float]] = {}
         self._learner_fresh: dict[str, dict[str, float]] = {}
@@ -38,7 +38,7 @@ class Monitor:
         self.env_steps += steps
         return True
 
-    def on_episode(self, ep: EpisodeStat) -> None:
+    def on_episode(self, ep: EpisodeRecord) -> None:
         self.episodes += 1
         # Generated training maps (runtime.procedural_train, hundreds of them) share one set of metrics.
         name = "procedural" if ep.map.startswith(PROCEDURAL_PREFIX) else ep.map

@@ -157,7 +157,7 @@ def train_ray(
                 sup.restart_finished()
                 sup.replace_silent(cfg.runtime.liveliness_timeout_s, mon.env_steps, plenty)
                 progress.update(mon, {"workers": len(health.alive["worker"]), "learners": len(health.alive["learner"])})
-                if time.monotonic() - last_log >= cfg.runtime.stats_interval_s:
+                if time.monotonic() - last_log >= cfg.runtime.log_interval_s:
                     log_tick(tracker, mon)
                     last_log = time.monotonic()
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: the same orderly stop, then report it

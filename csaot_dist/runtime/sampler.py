@@ -30,7 +30,7 @@ from csaot_dist.env.truth import privileged_vector, truth_vector
 from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.adder import WindowAdder
 from csaot_dist.runtime.method_env import MapPool, MethodEnv
-from csaot_dist.runtime.stats import EpisodeStat
+from csaot_dist.runtime.records import EpisodeRecord
 from csaot_dist.runtime.teachers import Teacher, Teachers
 from csaot_dist.runtime.weights_inbox import WeightsInbox
 
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 class SampleBatch:
     # One list per env window: every role's fragment of the same T steps, so of the same observations.
     windows: list[list[Fragment]]
-    episodes: list[EpisodeStat]
+    episodes: list[EpisodeRecord]
     steps: int  # env steps delivered in these fragments (each step counted once, not per role)
 
     @property
@@ -209,7 +209,7 @@ class Sampler:
         """Run every env slot until it completes one fragment; return the fragments and finished episodes."""
         T = self.cfg.runtime.fragment_length
         windows: list[list[Fragment]] = []
-        episodes: list[EpisodeStat] = []
+        episodes: list[EpisodeRecord] = []
         steps = 0
         for slot in self.slots:
             if slot.obs is None:
@@ -238,7 +238,7 @@ class Sampler:
         self.steps_done += steps
         return SampleBatch(windows, episodes, steps)
 
-    def _step_slot(self, slot: _Slot, out: ActOutput, episodes: list[EpisodeStat]) -> None:
+    def _step_slot(self, slot: _Slot, out: ActOutput, episodes: list[EpisodeRecord]) -> None:
         """Step one env with the chosen actions and append the step to the slot's buffers."""
         assert slot.obs is not None and slot.info is not None  # a slot steps once it has observed
         t = time.perf_counter()
@@ -299,7 +299,7 @@ class Sampler:
         if done:
             if not slot.teacher_drives:  # the teacher's episodes are no measure of the student (nor counted)
                 episodes.append(
-                    EpisodeStat(
+                    EpisodeRecord(
                         map=slot.adapter.map_name,
                         length=slot.ep_len,
                         cumulative_reward=slot.ep_return,

@@ -68,7 +68,7 @@ def train_serial(
                     mon.on_learner(r, m)
                     sampler.weights.put(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
             progress.update(mon, {"workers": 1, "learners": len(learners)})
-            if time.monotonic() - last_log >= cfg.runtime.stats_interval_s:
+            if time.monotonic() - last_log >= cfg.runtime.log_interval_s:
                 log_tick(tracker, mon)
                 last_log = time.monotonic()
             # A point between the start and the budget; the end gets its own (final) call below.

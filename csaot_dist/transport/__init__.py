@@ -5,13 +5,13 @@
 config and endpoints. The system's messages and keys are ``csaot_dist.runtime.messages``.
 """
 
-from csaot_dist.transport.bus import Bus, BusStats, Publisher, Subscription
+from csaot_dist.transport.bus import Bus, BusCounts, Publisher, Subscription
 from csaot_dist.transport.codec import CodecError, Message, SchemaMismatch, decode, encode
 from csaot_dist.transport.errors import TransportError
 
 __all__ = [
     "Bus",
-    "BusStats",
+    "BusCounts",
     "CodecError",
     "Message",
     "Publisher",

@@ -18,7 +18,7 @@ mix. The bus knows no message types: which keys exist and what each carries is t
 carries). Every received payload is decoded with the size limit, and with that schema and kind where
 given; a payload that fails is counted in ``bus.rejected[key]``, reported to ``on_reject`` and dropped —
 it never reaches the handler nor crashes the receiver. A handler that raises is logged with its
-traceback and counted (``bus.stats.handler_errors``); the subscription goes on with the next message.
+traceback and counted (``bus.counts.handler_errors``); the subscription goes on with the next message.
 
 Handlers run on zenoh's receive thread: keep them short (decode-and-enqueue). Publishers use
 congestion control BLOCK, so a slow receiver slows its senders instead of losing data.
@@ -41,12 +41,12 @@ import zenoh
 
 from csaot_dist.config import TransportConfig
 from csaot_dist.throttle import first_of_each_decade
-from csaot_dist.transport.channels import BusStats, Counters, Publisher, Subscription, check_key, check_part
+from csaot_dist.transport.channels import BusCounts, Counters, Publisher, Subscription, check_key, check_part
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 from csaot_dist.transport.errors import TransportError
 from csaot_dist.transport.zenoh_config import build_config, endpoints
 
-__all__ = ["Bus", "BusStats", "Publisher", "Subscription", "TransportError"]
+__all__ = ["Bus", "BusCounts", "Publisher", "Subscription", "TransportError"]
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +294,7 @@ class Bus:
 
     # ------------------------------------------------------------------------------- state
     @property
-    def stats(self) -> BusStats:
+    def counts(self) -> BusCounts:
         return self._counters.snapshot()
 
     @property

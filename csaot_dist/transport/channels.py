@@ -37,7 +37,7 @@ def check_key(key: str, *, pattern: bool = False) -> str:
 
 
 @dataclass(frozen=True)
-class BusStats:
+class BusCounts:
     bytes_sent: int
     bytes_received: int
     messages_sent: int
@@ -60,9 +60,9 @@ class Counters:
             self.bytes_sent += n
             self.messages_sent += 1
 
-    def snapshot(self) -> BusStats:
+    def snapshot(self) -> BusCounts:
         with self.lock:
-            return BusStats(
+            return BusCounts(
                 self.bytes_sent,
                 self.bytes_received,
                 self.messages_sent,

@@ -1,4 +1,5 @@
-"""Statistics records shared by the sampler, the messages and the driver's monitor."""
+"""What workers and learners report about themselves: the record of a finished episode (it travels on
+stats/episode/{worker}) and the process's resident memory."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from dataclasses import dataclass, field
 
 
 @dataclass
-class EpisodeStat:
+class EpisodeRecord:
     map: str
     length: int
     cumulative_reward: float
