@@ -35,7 +35,9 @@ from csaot_dist.runtime.messages import (
 )
 from csaot_dist.transport import Bus, Message, TransportError, encode
 
-CFG = TransportConfig(max_payload_bytes=16 * 1024 * 1024)
+# The transport's own behaviour, on an open bus: who may join a run's bus and what each member may do
+# there (the default) is tests/test_security.py.
+CFG = TransportConfig(max_payload_bytes=16 * 1024 * 1024, insecure=True)
 
 
 def wait_until(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
@@ -375,7 +377,9 @@ def test_bus_cannot_be_pickled(hub: Bus) -> None:
 
 
 def test_sender_refuses_oversized(hub: Bus) -> None:
-    small = open_bus(hub.run_id, TransportConfig(max_payload_bytes=4096), role="member", connect=hub.endpoints)
+    small = open_bus(
+        hub.run_id, TransportConfig(max_payload_bytes=4096, insecure=True), role="member", connect=hub.endpoints
+    )
     with small, pytest.raises(ValueError, match="exceeds transport.max_payload_bytes=4096"):
         small.publish("stats/x", {"a": np.zeros(2048, np.float32)}, {"schema": SCHEMA_VERSION, "kind": "stats"})
 
@@ -385,7 +389,7 @@ def test_close_leaves_nothing_that_blocks_exit() -> None:
         import threading, time
         from csaot_dist.config import TransportConfig
         from csaot_dist.runtime.messages import open_bus, stats_message
-        cfg = TransportConfig()
+        cfg = TransportConfig(insecure=True)
         hub = open_bus("exit", cfg, role="hub")
         m = open_bus("exit", cfg, role="member", connect=hub.endpoints)
         hub.subscribe("stats/**", lambda msg: None)

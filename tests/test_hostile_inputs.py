@@ -46,7 +46,14 @@ class LiveLearner:
         )
         self.run_id = uuid.uuid4().hex
         self.hub = open_bus(self.run_id, self.cfg.transport, role="hub")
-        self.learner = LearnerActor(self.cfg.model_dump(mode="json"), "navigation", self.run_id, self.hub.endpoints, 0)
+        self.learner = LearnerActor(
+            self.cfg.model_dump(mode="json"),
+            "navigation",
+            self.run_id,
+            self.hub.endpoints,
+            0,
+            self.hub.secrets.credentials("learner"),
+        )
         self.result: dict = {}
         self.thread = threading.Thread(target=lambda: self.result.update(self.learner.run()), daemon=True)
         self.thread.start()

@@ -221,7 +221,9 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
     learners, threads, results = {}, [], {role: {} for role in intervals}
     for role in intervals:
         hub.subscribe(f"weights/{role}", lambda m, r=role: heard[r].append(msg.decode_weights(m)[1]))
-        learners[role] = LearnerActor(cfgs[role].model_dump(mode="json"), role, run_id, hub.endpoints, 0)
+        learners[role] = LearnerActor(
+            cfgs[role].model_dump(mode="json"), role, run_id, hub.endpoints, 0, hub.secrets.credentials("learner")
+        )
         threads.append(threading.Thread(target=lambda r=role: results[r].update(learners[r].run()), daemon=True))
         threads[-1].start()
     sampler = Sampler(cfgs["obstacle"], "w1-live", seed=4)

@@ -55,6 +55,7 @@ def _publisher(
     cfg_dict: dict,
     run_id: str,
     endpoints: list[str],
+    creds: Any,
     window: list,
     first: int,
     count: int,
@@ -71,7 +72,7 @@ def _publisher(
     from csaot_dist.runtime.supervisor import new_worker_id
 
     cfg = config_from_dict(cfg_dict)
-    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints)
+    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints, credentials=creds)
     rng = np.random.default_rng(first)
     ids = [new_worker_id(first + i) for i in range(count)]
     t0 = time.monotonic() + 1.0  # all processes connected before the schedule starts
@@ -101,7 +102,15 @@ def _publisher(
 
 
 def _learner(
-    cfg_dict: dict, role: str, run_id: str, endpoints: list[str], ready: Any, stop: Any, progress: Any, out: mp.Queue
+    cfg_dict: dict,
+    role: str,
+    run_id: str,
+    endpoints: list[str],
+    creds: Any,
+    ready: Any,
+    stop: Any,
+    progress: Any,
+    out: mp.Queue,
 ) -> None:
     """``LearnerActor``'s receive path, its queue emptied by a thread instead of PPO updates;
     ``progress``: fragments accepted or dropped so far, for the caller to wait on."""
@@ -111,7 +120,7 @@ def _learner(
 
     cfg = config_from_dict(cfg_dict)
     core = RoleTrainer(cfg, role, run_id, seed=0, resume=False)
-    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints)
+    bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints, credentials=creds)
     done = threading.Event()
 
     def drain() -> None:
@@ -183,11 +192,16 @@ def run_point(
     run_id = uuid.uuid4().hex
     cfg_dict = cfg.model_dump(mode="json")
     hub = open_bus(run_id, cfg.transport, role="hub")  # transport.listen: loopback, a free port by default
+
+    def creds(kind: str) -> Any:  # the run's credentials, as the driver gives them (None: an open bus)
+        return hub.secrets.credentials(kind) if hub.secrets is not None else None
+
     q_learner, q_pub = ctx.Queue(), ctx.Queue()
     ready, stop = ctx.Event(), ctx.Event()
     progress = ctx.Value("q", 0)
     learner = ctx.Process(
-        target=_learner, args=(cfg_dict, role, run_id, hub.endpoints, ready, stop, progress, q_learner)
+        target=_learner,
+        args=(cfg_dict, role, run_id, hub.endpoints, creds("learner"), ready, stop, progress, q_learner),
     )
     learner.start()
     try:
@@ -207,7 +221,19 @@ def run_point(
                 procs.append(
                     ctx.Process(
                         target=_publisher,
-                        args=(cfg_dict, run_id, hub.endpoints, window, first, count, rate, seconds, share, q_pub),
+                        args=(
+                            cfg_dict,
+                            run_id,
+                            hub.endpoints,
+                            creds("worker"),
+                            window,
+                            first,
+                            count,
+                            rate,
+                            seconds,
+                            share,
+                            q_pub,
+                        ),
                     )
                 )
                 procs[-1].start()

@@ -33,7 +33,9 @@ from csaot_dist.transport import Message, encode
 if TYPE_CHECKING:
     from multiprocessing.synchronize import Event as MPEvent
 
-CFG = TransportConfig()
+# The raw transport on an open bus (its ping-pong keys are no part of a run's access rules); a run's
+# secured bus is what `csaot bench fanin` and `csaot bench train` measure.
+CFG = TransportConfig(insecure=True)
 T, H, W = 32, 84, 84
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
@@ -109,6 +110,32 @@ class RuntimeConfig(Section):
     budget: BudgetConfig = Field(default_factory=lambda: BudgetConfig(env_steps=20_000))
 
 
+class TlsFiles(Section):
+    ca: str = Field(
+        description="PEM file of the CA that signed the hub's certificate (members verify the hub with it)."
+    )
+    certificate: str = Field(description="PEM file of the hub's certificate (its names must cover the endpoints).")
+    key: str = Field(description="PEM file of the hub's private key.")
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of a zenoh endpoint ``proto/host:port[?...][#...]`` (an IPv6 address without brackets)."""
+    rest = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
+    return (rest.rsplit(":", 1)[0] if ":" in rest else rest).strip("[]")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether an endpoint stays on this machine's loopback (``localhost`` or a loopback address; a DNS
+    name is assumed to leave it)."""
+    host = endpoint_host(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class TransportConfig(Section):
     listen: list[str] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:0"],
@@ -119,8 +146,19 @@ class TransportConfig(Section):
         default_factory=list,
         description="Endpoints workers and learners connect to, when the hub listens on 0.0.0.0 (e.g. tcp/HEAD_IP:7447).",
     )
-    zenoh_config: str | None = Field(None, description="A zenoh JSON5 config file passed through (TLS, ACL).")
+    zenoh_config: str | None = Field(None, description="A zenoh JSON5 config file passed through.")
     max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="Messages larger than this are rejected.")
+    tls: TlsFiles | None = Field(
+        None,
+        description="The hub's own CA, certificate and key for tls/ endpoints; default: the driver makes a "
+        "per-run CA and a certificate for the hub's addresses.",
+    )
+    insecure: bool = Field(
+        False,
+        description="INSECURE: no authentication, no encryption and no access control on the bus, so anyone who "
+        "can reach an endpoint can read and inject fragments and weights. Only for a trusted private network; "
+        "by default a non-loopback endpoint must be tls/ and every member authenticates.",
+    )
 
     @field_validator("listen", "connect", "advertise")
     @classmethod
@@ -129,6 +167,23 @@ class TransportConfig(Section):
             if "/" not in e:
                 raise ValueError(f"zenoh endpoint {e!r} must look like proto/host:port, e.g. tcp/127.0.0.1:7447")
         return v
+
+    @model_validator(mode="after")
+    def _closed_to_strangers(self) -> TransportConfig:
+        """Refuse, before anything is bound or spawned, a bus that would be open beyond loopback."""
+        if self.insecure:
+            return self
+        for name in ("listen", "connect", "advertise"):
+            for e in getattr(self, name):
+                if not is_loopback(e) and not e.lower().startswith("tls/"):
+                    proto, _, rest = e.partition("/")
+                    raise ValueError(
+                        f"transport.{name} {e!r} is not loopback and not TLS: anyone who can reach it could read "
+                        f"and inject fragments and weights. Use tls/{rest} (the driver makes a per-run CA and "
+                        "certificates, or give transport.tls; members authenticate with per-run passwords), or, on "
+                        "a trusted private network only, set transport.insecure: true"
+                    )
+        return self
 
 
 class TrackingConfig(Section):

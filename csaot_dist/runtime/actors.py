@@ -23,6 +23,7 @@ from csaot_dist.runtime.sampler import Sampler
 from csaot_dist.runtime.supervisor import incarnation_number, new_worker_id
 from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.codec import CodecError, encode
+from csaot_dist.transport.security import Credentials
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +38,14 @@ def _limit_threads(cfg: Config) -> None:
 class RolloutWorker:
     """Samples fragments with the latest weights and publishes them per role."""
 
-    def __init__(self, cfg: dict[str, Any], run_id: str, endpoints: list[str], index: int) -> None:
+    def __init__(
+        self, cfg: dict[str, Any], run_id: str, endpoints: list[str], index: int, credentials: Credentials | None = None
+    ) -> None:
+        """``credentials``: the run's worker credentials (``hub.secrets``), given in memory through Ray."""
         self.cfg = config_from_dict(cfg, "driver")
         _limit_threads(self.cfg)
         self.run_id, self.endpoints, self.index = run_id, endpoints, index
+        self._credentials = credentials
         self.worker_id = ""
         self._stop = threading.Event()
         self._runs = 0
@@ -81,7 +86,9 @@ class RolloutWorker:
         if self._runs or _reconstructed():
             seed += incarnation_number(self.worker_id) % 1_000_003
         self._runs += 1
-        bus = msg.open_bus(self.run_id, cfg.transport, role="member", connect=self.endpoints)
+        bus = msg.open_bus(
+            self.run_id, cfg.transport, role="member", connect=self.endpoints, credentials=self._credentials
+        )
         sampler: Sampler | None = None
         try:
             sampler = self._sampler = Sampler(cfg, self.worker_id, seed)
@@ -189,10 +196,20 @@ class LearnerActor:
     """The Ray actor of one role's learner: a ``RoleTrainer`` fed from the bus, serving (queryable) and
     publishing its weights, reporting its metrics."""
 
-    def __init__(self, cfg: dict[str, Any], role: str, run_id: str, endpoints: list[str], seed: int) -> None:
+    def __init__(
+        self,
+        cfg: dict[str, Any],
+        role: str,
+        run_id: str,
+        endpoints: list[str],
+        seed: int,
+        credentials: Credentials | None = None,
+    ) -> None:
+        """``credentials``: the run's learner credentials (``hub.secrets``), given in memory through Ray."""
         self.cfg = config_from_dict(cfg, "driver")
         _limit_threads(self.cfg)
         self.role, self.run_id, self.endpoints = role, run_id, endpoints
+        self._credentials = credentials
         self.core = RoleTrainer(self.cfg, role, run_id, seed, resume=True)
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -220,7 +237,9 @@ class LearnerActor:
                 min_version + 1,
             )
             core.learner.version = min_version + 1
-        bus = msg.open_bus(self.run_id, self.cfg.transport, role="member", connect=self.endpoints)
+        bus = msg.open_bus(
+            self.run_id, self.cfg.transport, role="member", connect=self.endpoints, credentials=self._credentials
+        )
         try:
             ident = f"{role}-{uuid.uuid4().hex[:8]}"
             bus.declare_alive("learner", ident)

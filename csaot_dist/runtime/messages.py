@@ -13,6 +13,10 @@ Keys, relative to ``csaot/{run}/`` (docs/design.md, "Transport"):
 | ``stats/learner/{role}``, ``stats/worker/{worker}`` | ``stats`` | learner, worker -> driver |
 | ``alive/{component}/{id}`` | liveliness token (the bus's own) | every member -> driver |
 
+Who may do what is ``ACCESS``, next to the keys: the hub admits only members with the run's credentials
+(per-run passwords, TLS off loopback) and lets each kind do only what its rule names (zenoh access
+control, default deny), so a key family added here without a rule is closed to every member.
+
 Stats travel as JSON scalars in the safetensors metadata (``kind: stats``); ``source`` says what they
 are (``episode/<worker>``, ``steps/<worker>``, ``learner/<role>``, ``worker/<worker>``). Decoders raise
 ``CodecError`` on anything that does not fit, so a receiver counts and skips it. Every message carries
@@ -23,6 +27,7 @@ key carries.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -36,6 +41,9 @@ from csaot_dist.fragment import SCHEMA_VERSION, Fragment, FragmentError, observa
 from csaot_dist.runtime.records import EpisodeRecord
 from csaot_dist.transport.bus import Bus
 from csaot_dist.transport.codec import CodecError, Message
+from csaot_dist.transport.security import AccessRule, Credentials, hub_hosts, make_secrets
+
+log = logging.getLogger(__name__)
 
 # -------------------------------------------------------------------------------------------- keys
 OBS_ALL = "traj/obs/*"
@@ -44,6 +52,25 @@ STATS_KINDS = ("episode", "steps", "learner", "worker")
 # The one message kind each key family carries (the longest matching prefix decides); on stats/** the
 # receiver checks the kind itself (parse_stats), so a stray message there is logged by the driver.
 _KIND_OF_KEY = {"traj": "fragment", "traj/obs": "observations", "weights": "weights"}
+
+
+MEMBER_KINDS = ("worker", "learner")
+ACCESS = (
+    AccessRule(
+        "worker",
+        publishes=("traj/**", "stats/episode/*", "stats/steps/*", "stats/worker/*"),
+        subscribes=("weights/*",),
+        queries=("weights/*",),
+        announces=("alive/worker/*",),
+    ),
+    AccessRule(
+        "learner",
+        publishes=("weights/*", "stats/learner/*"),
+        subscribes=("traj/**",),
+        serves=("weights/*",),
+        announces=("alive/learner/*",),
+    ),
+)
 
 
 def traj_key(role: str) -> str:
@@ -82,9 +109,31 @@ def open_bus(
     role: Literal["hub", "member"],
     listen: list[str] | None = None,
     connect: list[str] | None = None,
+    credentials: Credentials | None = None,
 ) -> Bus:
-    """A bus of this run that accepts only this build's wire schema and, on each key, its kind."""
-    return Bus(run_id, cfg, role=role, listen=listen, connect=connect, schema=SCHEMA_VERSION, kinds=kind_of_key)
+    """A bus of this run that accepts only this build's wire schema and, on each key, its kind. The hub
+    makes the run's secrets (``hub.secrets``; not with ``transport.insecure`` or external routers) and
+    admits only members with their ``credentials`` (``hub.secrets.credentials(kind)``), each kind to its
+    ``ACCESS`` rule."""
+    kw: dict[str, Any] = {}
+    if cfg.insecure and role == "hub":
+        log.warning(
+            "transport.insecure is on: the bus has no authentication, encryption or access control; anyone who "
+            "can reach %s can read and inject this run's fragments and weights",
+            ", ".join(listen if listen is not None else cfg.listen),
+        )
+    # With external routers (transport.connect) the routers' own zenoh configs secure the bus
+    # (cluster/zenoh/router.json5); transport.insecure turns security off.
+    if not cfg.insecure and not cfg.connect:
+        if role == "hub":
+            eps = [*(listen if listen is not None else cfg.listen), *cfg.advertise, *cfg.connect]
+            tls = any(e.lower().startswith("tls/") for e in eps)
+            kw = {"secrets": make_secrets(MEMBER_KINDS, hub_hosts(eps) if tls else None, cfg.tls), "rules": ACCESS}
+        elif credentials is None:
+            raise ValueError("a member of a run's bus needs its credentials: hub.secrets.credentials(kind)")
+        else:
+            kw = {"credentials": credentials}
+    return Bus(run_id, cfg, role=role, listen=listen, connect=connect, schema=SCHEMA_VERSION, kinds=kind_of_key, **kw)
 
 
 # ---------------------------------------------------------------------------------------- weights

@@ -20,6 +20,7 @@ from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.supervisor import Health, Member, Supervisor, actor_name, actor_prefix, handle_stats
 from csaot_dist.tracking import Tracker
 from csaot_dist.transport.codec import SchemaMismatch
+from csaot_dist.transport.security import Credentials
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,10 @@ def train_ray(
         endpoints = cfg.transport.advertise or cfg.transport.connect or bus.endpoints
         log.info("zenoh hub listening on %s (run %s)", ", ".join(bus.endpoints), run_id)
         cfg_dict = cfg.model_dump(mode="json")
+
+        def credentials(kind: str) -> Credentials | None:  # in memory, through Ray (None: transport.insecure)
+            return bus.secrets.credentials(kind) if bus.secrets is not None else None
+
         inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
 
         def sink(kind: str):
@@ -106,7 +111,7 @@ def train_ray(
                 max_task_retries=0,
                 max_concurrency=4,
                 name=actor_name(prefix, "learner", role),
-            ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i)
+            ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i, credentials("learner"))
             sup.start(
                 Member(
                     f"learner/{role}",
@@ -130,7 +135,7 @@ def train_ray(
                 max_concurrency=3,
                 scheduling_strategy="SPREAD",
                 name=actor_name(prefix, "worker", i),
-            ).remote(cfg_dict, run_id, endpoints, i)
+            ).remote(cfg_dict, run_id, endpoints, i, credentials("worker"))
             sup.start(
                 Member(
                     f"worker/{i}",

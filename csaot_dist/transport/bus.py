@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -44,6 +44,7 @@ from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.channels import BusCounts, Counters, Publisher, Subscription, check_key, check_part
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 from csaot_dist.transport.errors import TransportError
+from csaot_dist.transport.security import AccessRule, Credentials, PrivateDir, RunSecrets, hub_settings, member_settings
 from csaot_dist.transport.zenoh_config import build_config, endpoints
 
 __all__ = ["Bus", "BusCounts", "Publisher", "Subscription", "TransportError"]
@@ -66,9 +67,14 @@ class Bus:
         connect: list[str] | None = None,
         schema: str | None = None,
         kinds: Callable[[str], str | None] | None = None,
+        secrets: RunSecrets | None = None,
+        rules: Sequence[AccessRule] = (),
+        credentials: Credentials | None = None,
     ) -> None:
         """``schema``: the only wire schema accepted (another raises ``SchemaMismatch``, reported to
-        ``on_reject``); ``kinds(key)``: the one message kind a key carries, None where any may."""
+        ``on_reject``); ``kinds(key)``: the one message kind a key carries, None where any may.
+        A hub given ``secrets`` admits only members with their credentials, each to its ``rules``
+        (``transport/security.py``); a member joins such a hub with its ``credentials``."""
         if role not in ("hub", "member"):
             raise ValueError(f"Bus role must be 'hub' or 'member', got {role!r}")
         self.run_id = check_part(run_id, "run id")
@@ -83,10 +89,27 @@ class Bus:
         self._tokens: list[zenoh.LivelinessToken] = []
         self._closed = False
         zenoh.try_init_log_from_env()  # only acts when RUST_LOG is set
-        self._zconfig = build_config(cfg, role, listen, connect)
-        # hub: where members connect; member: where it connected
-        self.endpoints: list[str] = endpoints(self._zconfig, "listen" if role == "hub" else "connect")
-        self._session = self._open()
+        self._private: PrivateDir | None = None
+        self.secrets = secrets  # a hub's: what its members' credentials are made from
+        security: dict[str, Any] = {}
+        if secrets is not None or credentials is not None:
+            if (role == "hub") != (secrets is not None) or (role == "member") != (credentials is not None):
+                raise ValueError("a hub takes secrets (and rules), a member its credentials")
+            self._private = PrivateDir()
+            if secrets is not None:
+                security = hub_settings(secrets, rules, self.prefix, self._private)
+            else:
+                assert credentials is not None
+                security = member_settings(credentials, self._private)
+        try:
+            self._zconfig = build_config(cfg, role, listen, connect, security)
+            # hub: where members connect; member: where it connected
+            self.endpoints: list[str] = endpoints(self._zconfig, "listen" if role == "hub" else "connect")
+            self._session = self._open()
+        except BaseException:
+            if self._private is not None:
+                self._private.remove()
+            raise
 
     def config_value(self, key: str) -> Any:
         """A value of the zenoh config this bus was opened with (e.g. "listen/endpoints")."""
@@ -325,6 +348,8 @@ class Bus:
         if os.getpid() != self._pid:
             return  # a forked copy: the session belongs to the parent
         self._session.close()  # undeclares publishers, subscribers, queryables and tokens
+        if self._private is not None:
+            self._private.remove()
 
     def __enter__(self) -> Bus:
         return self

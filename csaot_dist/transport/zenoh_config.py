@@ -28,11 +28,17 @@ _ENDPOINT = re.compile(r"(?P<proto>[A-Za-z0-9-]+)/(?P<host>\[[^\]]*\]|[^:\[\]]*)
 
 
 def build_config(
-    cfg: TransportConfig, role: str, listen: list[str] | None = None, connect: list[str] | None = None
+    cfg: TransportConfig,
+    role: str,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    security: dict[str, Any] | None = None,
 ) -> zenoh.Config:
     """The zenoh config of a ``role`` ("hub" or "member") session: our defaults, applied only where the
     user's zenoh file (``transport.zenoh_config``, if any) leaves zenoh's default; explicit
-    ``listen=``/``connect=`` arguments always win."""
+    ``listen=``/``connect=`` arguments and the ``security`` entries (``transport.security``:
+    authentication, access control, TLS) always win. A hub or member whose endpoints leave loopback
+    refuses to open unless its links are TLS and the hub authenticates, or ``transport.insecure``."""
     hub = role == "hub"
     want_listen = listen if listen is not None else (cfg.listen if hub else [])
     want_connect = connect if connect is not None else cfg.connect
@@ -71,13 +77,32 @@ def build_config(
                 key,
                 conf.get_json(key),
             )
+    for key, value in (security or {}).items():
+        _insert(conf, key, value)
     if hub:
         _insert(conf, "listen/endpoints", [resolve_port0(e) for e in endpoints(conf, "listen")])
     elif not endpoints(conf, "connect"):
         raise TransportError(
             "a bus member needs the hub's endpoints: pass connect=hub.endpoints or set transport.connect"
         )
+    if not cfg.insecure:
+        _refuse_open_links(endpoints(conf, "listen" if hub else "connect"), hub, bool(security))
     return conf
+
+
+def _refuse_open_links(eps: list[str], hub: bool, authenticated: bool) -> None:
+    """Off loopback, the links must be TLS and (on the hub) members must authenticate."""
+    from csaot_dist.transport.security import is_loopback
+
+    open_ = [e for e in eps if not is_loopback(e)]
+    plain = [e for e in open_ if not e.lower().startswith("tls/")]
+    if plain or (open_ and hub and not authenticated):
+        raise TransportError(
+            f"{', '.join(plain or open_)} leaves loopback {'without TLS' if plain else 'without authentication'}: "
+            "anyone who can reach it could read and inject fragments and weights. Use tls/ endpoints (the "
+            "driver makes a per-run CA and certificates; members authenticate with per-run passwords), or on "
+            "a trusted private network only set transport.insecure: true"
+        )
 
 
 def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
