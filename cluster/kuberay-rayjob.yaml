@@ -81,9 +81,12 @@ metadata:
   name: csaot-train
 spec:
   # Runs on the Ray head; the same command as on a laptop, plus the cluster's address and endpoints.
+  # transport.insecure: the zenoh router above is a plain-TCP Service inside this namespace, so its pods
+  # are trusted; on a shared cluster give the router TLS and access control (router.json5's comments)
+  # and connect with tls/ instead (docs/reliability.md, "Security").
   entrypoint: >-
     csaot train --config configs/csaot_complex.yaml --address auto --no-progress
-    --set 'transport.connect=["tcp/csaot-zenoh:7447"]'
+    --set 'transport.connect=["tcp/csaot-zenoh:7447"]' --set transport.insecure=true
     --set runtime.num_workers=12
     --set tracking.uri=http://mlflow.mlflow.svc.cluster.local:5000
   submissionMode: K8sJobMode

@@ -49,6 +49,7 @@ def test_kuberay_manifest_runs_csaot_train_with_the_zenoh_service():
     )
     service = by_kind["Service"]
     assert cfg.transport.connect == [f"tcp/{service['metadata']['name']}:{service['spec']['ports'][0]['port']}"]
+    assert cfg.transport.insecure  # a plain-TCP router in the namespace: the opt-out is named, never implied
 
 
 def test_standalone_router_config_carries_csaot_traffic():
