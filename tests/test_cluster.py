@@ -156,6 +156,10 @@ def test_two_node_cluster_trains_on_both_nodes_survives_losing_one_and_evaluates
     its budget with that worker restarted on the remaining node, and the trained run evaluates as a
     nested MLflow run. (Its own process: a ray.cluster_utils.Cluster cannot share the session's Ray
     instance. One cluster for both halves: a cluster's start costs more than the assertions.)"""
+    from csaot_dist.bench.netns import can_create_namespaces
+
+    if can_create_namespaces()[0]:
+        pytest.skip("the network-namespace cluster test below covers this on a real link (and costs the same)")
     script = tmp_path / "cluster_job.py"
     script.write_text(_CLUSTER_JOB)
     # The timeout only guards against a hang: the job's own budget is in env steps.
@@ -183,3 +187,50 @@ def test_two_node_cluster_trains_on_both_nodes_survives_losing_one_and_evaluates
     from mlflow import MlflowClient
 
     assert MlflowClient(mlflow_store).get_run(out["eval_run"]).data.tags["mlflow.parentRunId"] == out["train_run"]
+
+
+@pytest.fixture
+def netns_or_skip() -> None:
+    """Network namespaces, or a skip with the reason; with CSAOT_REQUIRE_NETNS=1 (CI) a failure instead."""
+    import os
+
+    from csaot_dist.bench.netns import can_create_namespaces
+
+    ok, why = can_create_namespaces()
+    if not ok:
+        if os.environ.get("CSAOT_REQUIRE_NETNS") == "1":
+            pytest.fail(f"CSAOT_REQUIRE_NETNS=1, but this machine cannot make network namespaces: {why}")
+        pytest.skip(f"no network namespaces here: {why}")
+
+
+@pytest.mark.slow
+def test_two_ray_nodes_in_network_namespaces_over_tls_lose_one_and_leave_nothing(netns_or_skip, tmp_path):
+    """Two Ray nodes in two namespaces joined by a veth pair (10.213.0.1 and .2, inside them only), the
+    zenoh hub on TLS at the head's namespace address: workers on both nodes sample, the worker node is
+    killed (every process in its namespace), the run finishes its budget on the head with the lost worker
+    replaced, the trained run evaluates, and no namespace, link or process is left behind."""
+    import psutil
+
+    from csaot_dist.bench.netns import HEAD_IP, run
+
+    before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    r = run(str(REPO / "configs" / "smoke.yaml"), 1800, tmp_path / "job", evaluate=True)
+    assert r.get("status") == "FINISHED" and r["returncode"] == 0, r.get("driver_log_tail")
+    assert r["endpoints"] == [f"tls/{HEAD_IP}:0"]  # the hub listened in the head's namespace, over TLS
+    assert len(r["nodes"]) == 2 and sorted(set(r["placed"].values())) == r["nodes"], r["placed"]
+    assert r["ready"] and r["killed_processes"] > 0  # the second node's worker sampled, then the node was lost
+    assert r["steps"] >= 1800 and r["restarts"] >= 1 and r["recovery_s"] is not None, r
+    assert [w["node"] for w in r["workers"]] == [r["head"]] * 2, "the finished workers run on the head node"
+    assert all(w["fragments_sent"] > 0 and w["weights_received"] >= 4 for w in r["workers"])
+    assert all(v >= 1 for v in r["versions"].values())
+    assert 1 <= r["eval_el"] <= 15
+    # Torn down: the namespaces (and with them the veth pair), their processes, the temporary directories.
+    assert subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout == before
+    left = []
+    for p in psutil.process_iter(["cmdline"]):
+        try:
+            if any("csaot-netns-" in a for a in p.info["cmdline"] or ()):
+                left.append(p.info["cmdline"])
+        except psutil.Error:
+            pass
+    assert not left, left

@@ -67,3 +67,37 @@ def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
         proc.wait(timeout=STOP_TIMEOUT_S)
         log.close()
     assert not orphans, "processes of csaot ui outlived SIGTERM"
+
+
+def test_sigterm_to_csaot_ui_alone_stops_its_server(mlflow_store, tmp_path):
+    """As a user's ``kill PID`` or a process manager would stop it: only the csaot process gets SIGTERM
+    (not its group); the MLflow server and its workers go with it and the port is free again."""
+    port = free_port()
+    log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (closed in finally)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
+        cwd=tmp_path,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # a group for the test's cleanup only; the signal goes to the pid
+    )
+    children: list[psutil.Process] = []
+    try:
+        status, _ = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
+        assert status == 200, (tmp_path / "ui.log").read_text()[-2000:]
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert children  # the server runs in processes of its own
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(STOP_TIMEOUT_S)
+        gone, alive = psutil.wait_procs(children, timeout=STOP_TIMEOUT_S)
+        assert not alive, [p.cmdline() for p in alive]
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        while _listeners(port) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _listeners(port)
+    finally:
+        for p in [*children, psutil.Process(proc.pid) if proc.poll() is None else None]:
+            if p is not None and p.is_running():
+                p.kill()
+        proc.wait(STOP_TIMEOUT_S)
+        log.close()

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from typing import Optional
 
 import typer
@@ -42,10 +44,47 @@ def ui(
     ]
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     Console().print(f"MLflow UI for {store} at http://127.0.0.1:{port}  (Ctrl-C stops it)", highlight=False)
+    # The server in a process group of its own, stopped as a whole however this process is asked to stop
+    # (Ctrl-C, SIGTERM from kill or a process manager, a closed terminal): a plain call() left it running,
+    # re-parented to init and holding the port. If this process is SIGKILLed, the kernel tells the server.
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_die_with_parent)
+
+    def stop(signum: int, _frame: object) -> None:
+        _stop_group(proc)
+        raise typer.Exit(0 if signum == signal.SIGINT else 128 + signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, stop)
     try:
-        raise typer.Exit(subprocess.call(cmd, env=env))
-    except KeyboardInterrupt:
-        raise typer.Exit(0) from None
+        code = proc.wait()
+    finally:
+        _stop_group(proc)
+    raise typer.Exit(code)
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the parent dies (Linux's PR_SET_PDEATHSIG; elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+
+
+def _stop_group(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM the child's process group, SIGKILL what is left after ``grace_s``."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return  # the whole group is gone
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            proc.poll()  # reap the leader, so the group can empty
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.05)
 
 
 def _run_main(module: str, args: list[str]) -> None:
@@ -68,6 +107,7 @@ _BENCHES = {
     "train": ("train", "Training throughput against the raw env, RLlib PPO and a CleanRL-style loop."),
     "recovery": ("recovery", "Failure injection: recovery time and throughput around each failure."),
     "scaling": ("scaling", "Throughput vs number of workers (raw env, full system, multi-node cluster)."),
+    "netns": ("netns", "Two Ray nodes in two network namespaces over a veth link: train, lose a node, recover."),
     "teacher": ("teacher", "The corner teacher's act() on recorded states, optionally against a git revision."),
     "memory": ("memory", "Leak check: resident memory of a finished run's workers and learners over time."),
     "profile": ("profile_system", "cProfile of a rollout worker and a learner, time by bucket."),
