@@ -214,12 +214,14 @@ def test_two_ray_nodes_in_network_namespaces_over_tls_lose_one_and_leave_nothing
     from csaot_dist.bench.netns import HEAD_IP, run
 
     before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    r = run(str(REPO / "configs" / "smoke.yaml"), 1800, tmp_path / "job", evaluate=True)
+    r = run(str(REPO / "configs" / "smoke.yaml"), 3000, tmp_path / "job", evaluate=True)
     assert r.get("status") == "FINISHED" and r["returncode"] == 0, r.get("driver_log_tail")
     assert r["endpoints"] == [f"tls/{HEAD_IP}:0"]  # the hub listened in the head's namespace, over TLS
     assert len(r["nodes"]) == 2 and sorted(set(r["placed"].values())) == r["nodes"], r["placed"]
     assert r["ready"] and r["killed_processes"] > 0  # the second node's worker sampled, then the node was lost
-    assert r["steps"] >= 1800 and r["restarts"] >= 1 and r["recovery_s"] is not None, r
+    assert r["steps"] >= 3000 and r["restarts"] >= 1, r
+    # The lost worker sampled again on the head before the budget ran out, and both clocks of that are kept.
+    assert r["recovery_from_loss_s"] is not None and r["recovery_s"] is not None, r
     assert [w["node"] for w in r["workers"]] == [r["head"]] * 2, "the finished workers run on the head node"
     assert all(w["fragments_sent"] > 0 and w["weights_received"] >= 4 for w in r["workers"])
     assert all(v >= 1 for v in r["versions"].values())

@@ -243,8 +243,12 @@ def test_live_learners_train_on_split_windows_from_a_real_hub(tmp_path) -> None:
             assert learner.core.dropped["unjoined"] == 0 and learner.core.dropped["invalid"] == 0, role
             assert learner.rejected == 0, role
             newest = learner.core.version
-            got = msg.decode_weights(hub.get(f"weights/{role}", timeout=10.0))[1]
-            assert got >= newest, role  # queued data may add one
+            # The learner is still training on queued data: an update that has just raised its version
+            # serves its new weights a moment later (the refresh follows the update), so ask until it does.
+            deadline, got = time.monotonic() + 60, -1
+            while got < newest and time.monotonic() < deadline:
+                got = msg.decode_weights(hub.get(f"weights/{role}", timeout=10.0))[1]
+            assert got >= newest, role
         assert set(heard["movement"]) <= {0}, heard  # only the first publish (if heard at all): the interval holds
         deadline = time.monotonic() + 60
         while not {1, 2} <= set(heard["obstacle"]) and time.monotonic() < deadline:

@@ -99,6 +99,7 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
     """The label stored with step t is FollowTarget's action for the state of step t, the teacher fed every
     observation of the episode in order (its trail) and reset at each episode start."""
     from csaot_dist.runtime import sampler as sampler_mod
+    from csaot_dist.runtime import teachers as teachers_mod
 
     calls: list[tuple[float, np.ndarray]] = []
 
@@ -126,13 +127,13 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
             "runtime": {"envs_per_worker": 1, "fragment_length": 24},
         }
     )
-    orig = sampler_mod.FollowTarget
-    sampler_mod.FollowTarget = Recording
+    orig = teachers_mod.FollowTarget
+    teachers_mod.FollowTarget = Recording  # type: ignore[misc]
     try:
         s = sampler_mod.Sampler(cfg, "w0", seed=3)
         batch = s.sample()
     finally:
-        sampler_mod.FollowTarget = orig
+        teachers_mod.FollowTarget = orig  # type: ignore[misc]
     (frag,) = batch.fragments
     # Replay the recorded calls: each reset starts an episode; each act labels the next stored step.
     labels, speeds, starts = [], [], []
@@ -441,7 +442,7 @@ def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
 
 def test_imitation_weights_by_hand() -> None:
     from csaot_dist.env.truth import PRIVILEGED_DIM
-    from csaot_dist.ppo.learner import imitation_weights
+    from csaot_dist.ppo.terms import imitation_weights
 
     priv = torch.zeros(4, PRIVILEGED_DIM)
     priv[0, 11:16] = torch.tensor([0.3, 0.4, 0.0, 0.0, 1.0])  # (6 m, 8 m): 10 m away, not within 10

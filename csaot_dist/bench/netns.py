@@ -100,8 +100,11 @@ class NetnsCluster:
             _sh("ip", "-n", ns, "link", "set", dev, "up")
         ray = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
         common = ["--disable-usage-stats", "--include-dashboard=false"]
+        # A lost node is noticed by the head's health checks: every second, dead after three misses
+        # (Ray's defaults, 3 s x 5, would let a short run end before the loss is seen).
         self.exec(
             self.head_ns,
+            "env", "RAY_health_check_period_ms=1000", "RAY_health_check_failure_threshold=3",
             ray, "start", "--head", f"--node-ip-address={HEAD_IP}", f"--port={RAY_PORT}",
             f"--num-cpus={self.cpus[0]}", f"--temp-dir={self.tmp / 'head'}", *common,
         )  # fmt: skip
@@ -166,20 +169,25 @@ cfg = load_config(config, ["runtime.num_workers=2", f"runtime.budget.env_steps={
 out = {}
 t = threading.Thread(target=lambda: out.setdefault("r", train(cfg, address=address, show_progress=False)))
 t.start()
-placed, ready = {}, False
-while t.is_alive() and not ready:
+placed, ready, lost, recovered_at = {}, False, None, None
+while t.is_alive() and recovered_at is None:
     time.sleep(0.5)
     for a in ray.util.list_named_actors(all_namespaces=True):
         if "-worker-" not in a["name"]:
             continue
         try:
             actor = ray.get_actor(a["name"], namespace=a["namespace"])
-            placed.setdefault(a["name"], ray.get(actor.node.remote(), timeout=10))
-            if placed[a["name"]] != head and len(set(placed.values())) == 2:
+            if not ready:
+                placed.setdefault(a["name"], ray.get(actor.node.remote(), timeout=10))
+                if placed[a["name"]] != head and len(set(placed.values())) == 2:
+                    p = ray.get(actor.progress.remote(), timeout=10)
+                    if p["fragments_sent"] > 0 and p["weights_received"] >= 2:  # zenoh across the link both ways
+                        ready, lost = True, (a["name"], p["worker_id"])
+                        print("NODE_READY " + json.dumps(p), flush=True)
+            elif a["name"] == lost[0]:  # the lost worker's replacement sampling on the head
                 p = ray.get(actor.progress.remote(), timeout=10)
-                if p["fragments_sent"] > 0 and p["weights_received"] > 4:
-                    ready = True
-                    print("NODE_READY " + json.dumps(p), flush=True)
+                if p["worker_id"] != lost[1] and p["fragments_sent"] > 0:
+                    recovered_at = time.time()
         except (ValueError, ray.exceptions.RayError):
             pass
 t.join()
@@ -187,7 +195,7 @@ r = out["r"]
 ev = evaluate_run(r.run_id, maps=["SingleTurn"], episodes=1, uri=uri, show_progress=False) if "--eval" in sys.argv else None
 print("RESULT " + json.dumps({
     "eval_el": ev.summaries["SingleTurn"].el_mean if ev else None, "eval_run": ev.run_id if ev else None,
-    "nodes": nodes, "head": head, "placed": placed, "ready": ready, "steps": r.env_steps, "status": r.status,
+    "nodes": nodes, "head": head, "placed": placed, "ready": ready, "recovered_at": recovered_at, "steps": r.env_steps, "status": r.status,
     "restarts": r.restarts, "recoveries": r.recoveries, "versions": r.learner_versions,
     "workers": [{k: s[k] for k in ("node", "fragments_sent", "weights_received")} for s in r.worker_summaries],
     "run": r.run_id, "endpoints": cfg.transport.listen}), flush=True)
@@ -237,6 +245,10 @@ def run(config: str, steps: int, workdir: Path, timeout_s: float = 1200.0, evalu
             log.close()
         result["driver_log_tail"] = (workdir / "driver.log").read_text()[-4000:]
         result["returncode"] = proc.returncode
+    # From the kill to the replacement's first fragment on the head (detection, restart, weights, sampling),
+    # and the driver's own measure (from noticing the failure to the replacement's first report).
+    at = result.get("recovered_at")
+    result["recovery_from_loss_s"] = at - result["lost_at"] if at and "lost_at" in result else None
     result["recovery_s"] = max((s for k, s in result.get("recoveries", []) if k == "worker"), default=None)
     return result
 
@@ -246,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="csaot bench netns", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "config_files" / "smoke.yaml"))
-    ap.add_argument("--steps", type=int, default=1800, help="the run's env-step budget")
+    ap.add_argument("--steps", type=int, default=3000, help="the run's env-step budget")
     args = ap.parse_args(argv)
     ok, why = can_create_namespaces()
     if not ok:
@@ -261,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print("| measure | value |\n|---|---:|")
     print(f"| env steps | {r['steps']} |\n| workers restarted | {r['restarts']} |")
-    print(f"| worker recovery after the node was lost (s) | {r['recovery_s']:.1f} |")
+    print(f"| node lost to its worker sampling again on the head (s) | {r['recovery_from_loss_s']:.1f} |")
+    print(f"| driver: failure noticed to the replacement's first report (s) | {r['recovery_s']:.1f} |")
     print(f"| wall time, cluster start to teardown (s) | {wall:.0f} |")
     return 0
 

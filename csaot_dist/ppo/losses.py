@@ -60,6 +60,8 @@ def ppo_loss(
     agac: dict[str, float] = {}
     adversary_loss = None
     if learner.adversary is not None:
+        # RoleAgent.evaluate always sets these
+        assert out.alpha is not None and out.beta is not None and out.inputs is not None and out.core is not None
         actor = learner.agent.distribution(out.alpha.flatten(0, 1), out.beta.flatten(0, 1))
         adversary = learner.agent.distribution(*learner.adversary(out.inputs.flatten(0, 1), out.core.flatten(0, 1)))
         bonus, kl_adv = agac_terms(actor, adversary, batch.action[idx].flatten(0, 1), old_pi.flatten(0, 1))
