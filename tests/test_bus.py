@@ -216,7 +216,7 @@ def test_malformed_rejected_counted_and_receiver_keeps_going(hub: Bus, member: B
             pub.put(payload)
         pub.put(valid)
         assert wait_until(lambda: len(got) == len(bad) + 1)
-    assert wait_until(lambda: hub.rejected == {"traj/navigation": len(bad)})
+    assert wait_until(lambda: hub.counts.rejected == {"traj/navigation": len(bad)})
     assert len(rejects) == len(bad) and all(k == f"csaot/{hub.run_id}/traj/navigation" for k, _ in rejects)
     assert any("exceeds the limit" in str(e) for _, e in rejects)
     # Another wire schema is told apart from damage: its sender runs another version of the package.
@@ -292,9 +292,9 @@ def test_kind_checked_per_key_family(hub: Bus, member: Bus) -> None:
     member.publish("stats/episode/w1", *episode)
     member.publish("weights/navigation", *episode)  # not weights: rejected
     member.publish("weights/navigation", *weights_message("navigation", 1, 0.0, {"w": np.ones(1)}))
-    assert wait_until(lambda: len(got) == 2 and hub.rejected == {"weights/*": 1})
+    assert wait_until(lambda: len(got) == 2 and hub.counts.rejected == {"weights/*": 1})
     assert sorted(m.kind for m in got) == ["episode", "weights"]
-    assert member.messages_sent == 3 and hub.messages_received == 2 and member.bytes_sent == hub.bytes_received
+    assert member.counts.messages_sent == 3 and hub.counts.messages_received == 2 and member.counts.bytes_sent == hub.counts.bytes_received
 
 
 def test_a_bare_bus_knows_no_message_types(hub: Bus) -> None:
@@ -306,7 +306,7 @@ def test_a_bare_bus_knows_no_message_types(hub: Bus) -> None:
         pub = hub.publisher("weights/navigation")
         assert pub.wait_for_subscribers(5)
         pub.put({"x": np.ones(1, np.float32)}, {"schema": "99", "kind": "episode"})
-        assert wait_until(lambda: len(got) == 1) and not bare.rejected
+        assert wait_until(lambda: len(got) == 1) and not bare.counts.rejected
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "x$y", "a#1", "q?", "@admin", "has space"])

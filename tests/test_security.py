@@ -110,11 +110,11 @@ def test_a_worker_cannot_publish_weights_or_read_fragments(hub: Bus) -> None:
         assert frag_pub.wait_for_subscribers(10)
         not_a_fragment = msg.stats_message("not/a/fragment", {"x": 1})  # any payload: routing is what is tested
         assert resend_until(
-            lambda: frag_pub.put(*not_a_fragment), lambda: learner.rejected.get("traj/navigation", 0) > 0
+            lambda: frag_pub.put(*not_a_fragment), lambda: learner.counts.rejected.get("traj/navigation", 0) > 0
         )
         time.sleep(0.3)  # anything the access rules let through would have come by now
         assert 666 not in got_weights and 667 not in got_weights
-        assert got_traj_worker == [] and other.rejected == {}
+        assert got_traj_worker == [] and other.counts.rejected == {}
         # A worker serving weights (a learner's part) is not asked; the learner is.
         worker.queryable(msg.weights_key("detection"), lambda: weights(9))
         learner.queryable(msg.weights_key("movement"), lambda: weights(3))

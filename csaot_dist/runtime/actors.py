@@ -127,7 +127,7 @@ class RolloutWorker:
                         )
             share = cfg.runtime.share_observations and len(sampler.roles) > 1
             steps_seq = windows_sent = 0
-            t_start, transport_s, bytes0 = time.perf_counter(), 0.0, bus.bytes_sent
+            t_start, transport_s, bytes0 = time.perf_counter(), 0.0, bus.counts.bytes_sent
             last_perf = time.monotonic()
             while not self._stop.is_set():
                 batch = sampler.sample()
@@ -147,7 +147,7 @@ class RolloutWorker:
                 transport_s += time.perf_counter() - t
                 if time.monotonic() - last_perf > 2.0:
                     wall = time.perf_counter() - t_start
-                    sent = bus.bytes_sent - bytes0
+                    sent = bus.counts.bytes_sent - bytes0
                     perf = {
                         "inference_frac": sampler.timings["inference_s"] / wall,
                         "env_frac": sampler.timings["env_s"] / wall,

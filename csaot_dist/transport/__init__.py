@@ -2,7 +2,8 @@
 
 ``codec``: named arrays + string metadata as one safetensors buffer, decoded as hostile input;
 ``bus``: a zenoh session scoped to one run (publish/subscribe, query, liveliness); ``zenoh_config``: its
-config and endpoints. The system's messages and keys are ``csaot_dist.runtime.messages``.
+config and endpoints; ``security``: who may join a bus and what each member may do (passwords, access
+rules, TLS). The system's messages, keys and access rules are ``csaot_dist.runtime.messages``.
 """
 
 from csaot_dist.transport.bus import Bus, BusCounts, Publisher, Subscription

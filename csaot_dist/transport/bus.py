@@ -16,7 +16,7 @@ Keys are always ``csaot/{run}/{key}``: the run id scopes everything, so two runs
 mix. The bus knows no message types: which keys exist and what each carries is the runtime's
 (``runtime/messages.py``, which opens its buses with the wire ``schema`` and ``kinds``, the kind each key
 carries). Every received payload is decoded with the size limit, and with that schema and kind where
-given; a payload that fails is counted in ``bus.rejected[key]``, reported to ``on_reject`` and dropped —
+given; a payload that fails is counted in ``bus.counts.rejected[key]``, reported to ``on_reject`` and dropped —
 it never reaches the handler nor crashes the receiver. A handler that raises is logged with its
 traceback and counted (``bus.counts.handler_errors``); the subscription goes on with the next message.
 
@@ -44,7 +44,7 @@ from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.channels import BusCounts, Counters, Publisher, Subscription, check_key, check_part
 from csaot_dist.transport.codec import CodecError, Message, decode, encode
 from csaot_dist.transport.errors import TransportError
-from csaot_dist.transport.security import AccessRule, Credentials, PrivateDir, RunSecrets, hub_settings, member_settings
+from csaot_dist.transport.security import AccessRule, Credentials, RunSecrets, session_security
 from csaot_dist.transport.zenoh_config import build_config, endpoints
 
 __all__ = ["Bus", "BusCounts", "Publisher", "Subscription", "TransportError"]
@@ -89,18 +89,8 @@ class Bus:
         self._tokens: list[zenoh.LivelinessToken] = []
         self._closed = False
         zenoh.try_init_log_from_env()  # only acts when RUST_LOG is set
-        self._private: PrivateDir | None = None
         self.secrets = secrets  # a hub's: what its members' credentials are made from
-        security: dict[str, Any] = {}
-        if secrets is not None or credentials is not None:
-            if (role == "hub") != (secrets is not None) or (role == "member") != (credentials is not None):
-                raise ValueError("a hub takes secrets (and rules), a member its credentials")
-            self._private = PrivateDir()
-            if secrets is not None:
-                security = hub_settings(secrets, rules, self.prefix, self._private)
-            else:
-                assert credentials is not None
-                security = member_settings(credentials, self._private)
+        security, self._private = session_security(role, self.prefix, secrets, rules, credentials)
         try:
             self._zconfig = build_config(cfg, role, listen, connect, security)
             # hub: where members connect; member: where it connected
@@ -319,26 +309,6 @@ class Bus:
     @property
     def counts(self) -> BusCounts:
         return self._counters.snapshot()
-
-    @property
-    def rejected(self) -> dict[str, int]:
-        return self._counters.snapshot().rejected
-
-    @property
-    def bytes_sent(self) -> int:
-        return self._counters.bytes_sent
-
-    @property
-    def bytes_received(self) -> int:
-        return self._counters.bytes_received
-
-    @property
-    def messages_sent(self) -> int:
-        return self._counters.messages_sent
-
-    @property
-    def messages_received(self) -> int:
-        return self._counters.messages_received
 
     def close(self) -> None:
         """Undeclare everything and close the session; idempotent."""

@@ -257,3 +257,23 @@ def member_settings(creds: Credentials, private: PrivateDir) -> dict:
     if creds.ca_pem is not None:
         settings["transport/link/tls/root_ca_certificate"] = private.write("ca.pem", creds.ca_pem)
     return settings
+
+
+def session_security(
+    role: str, prefix: str, secrets_: RunSecrets | None, rules: Sequence[AccessRule], credentials: Credentials | None
+) -> tuple[dict[str, Any], PrivateDir | None]:
+    """A bus session's security entries and the private directory they use (None: an open session): a hub
+    given ``secrets_`` admits their members to ``rules``; a member joins with its ``credentials``."""
+    if secrets_ is None and credentials is None:
+        return {}, None
+    if (role == "hub") != (secrets_ is not None) or (role == "member") != (credentials is not None):
+        raise ValueError("a hub takes secrets (and rules), a member its credentials")
+    private = PrivateDir()
+    try:
+        if secrets_ is not None:
+            return hub_settings(secrets_, rules, prefix, private), private
+        assert credentials is not None
+        return member_settings(credentials, private), private
+    except BaseException:
+        private.remove()
+        raise
