@@ -294,7 +294,11 @@ def test_kind_checked_per_key_family(hub: Bus, member: Bus) -> None:
     member.publish("weights/navigation", *weights_message("navigation", 1, 0.0, {"w": np.ones(1)}))
     assert wait_until(lambda: len(got) == 2 and hub.counts.rejected == {"weights/*": 1})
     assert sorted(m.kind for m in got) == ["episode", "weights"]
-    assert member.counts.messages_sent == 3 and hub.counts.messages_received == 2 and member.counts.bytes_sent == hub.counts.bytes_received
+    assert (
+        member.counts.messages_sent == 3
+        and hub.counts.messages_received == 2
+        and member.counts.bytes_sent == hub.counts.bytes_received
+    )
 
 
 def test_a_bare_bus_knows_no_message_types(hub: Bus) -> None:

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import psutil
 from conftest import free_port, wait_for_http
@@ -15,6 +16,7 @@ from conftest import free_port, wait_for_http
 # a machine busy with a training study (MLflow's server starts several processes and migrates the store).
 START_TIMEOUT_S = 600.0
 STOP_TIMEOUT_S = 60.0
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _group_alive(pgid: int) -> bool:
@@ -100,4 +102,46 @@ def test_sigterm_to_csaot_ui_alone_stops_its_server(mlflow_store, tmp_path):
             if p is not None and p.is_running():
                 p.kill()
         proc.wait(STOP_TIMEOUT_S)
+        log.close()
+
+
+def test_train_with_dashboard_serves_rays_dashboard_on_loopback(mlflow_store, tmp_path):
+    """`csaot train --dashboard` (its own local Ray): the dashboard answers on 127.0.0.1 during the run, its
+    URL is printed beside the run id and kept as the run's tag; SIGTERM then stops the run in order (this
+    test found that, with a Ray the driver started itself, Ray's handler aborted it instead)."""
+    import re
+
+    from mlflow import MlflowClient
+
+    port = free_port()
+    log = open(tmp_path / "train.log", "w+")  # noqa: SIM115 (closed in finally)
+    proc = subprocess.Popen(
+        [
+            sys.executable, "-m", "csaot_dist.cli", "train", "-c", str(REPO / "configs" / "smoke.yaml"),
+            "--no-progress", "--dashboard", "--set", f"runtime.dashboard_port={port}",
+            "--set", "runtime.budget.wall_time_s=900", "--set", "runtime.budget.env_steps=100000000",
+            "--set", f"tracking.uri={mlflow_store}", "--set", f"runtime.checkpoint_dir={tmp_path / 'ckpt'}",
+        ],
+        cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline, url = time.monotonic() + START_TIMEOUT_S, None
+        while url is None and time.monotonic() < deadline and proc.poll() is None:
+            m = re.search(r"Ray dashboard at (http://\S+) \(run (\w+)\)", (tmp_path / "train.log").read_text())
+            url, run_id = (m[1], m[2]) if m else (None, None)
+            time.sleep(0.5)
+        assert url == f"http://127.0.0.1:{port}", (tmp_path / "train.log").read_text()[-3000:]
+        status, _ = wait_for_http(url, proc, START_TIMEOUT_S)
+        assert status == 200
+        assert _listeners(port) == {"127.0.0.1"}  # loopback only
+        assert MlflowClient(mlflow_store).get_run(run_id).data.tags["ray.dashboard"] == url
+        # The orderly stop: not Ray's own SIGTERM handler, which ray.init installs and which aborts the
+        # driver (exit -6, the run left RUNNING): the run is closed KILLED, exit 130.
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(STOP_TIMEOUT_S * 5) == 130, (tmp_path / "train.log").read_text()[-3000:]
+        assert MlflowClient(mlflow_store).get_run(run_id).info.status == "KILLED"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
         log.close()

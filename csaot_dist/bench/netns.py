@@ -56,13 +56,31 @@ def _sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
 class NetnsCluster:
     """The two namespaces, their link and a Ray node in each; ``close`` removes all of it."""
 
-    def __init__(self, cpus: tuple[int, int] = (2, 2)) -> None:
+    def __init__(self, cpus: tuple[int, int] = (2, 2), ray_tls: bool = False) -> None:
+        """``ray_tls``: Ray's own traffic (GCS, raylets, workers, the driver) over mutual TLS with a CA made
+        for the two addresses (``RAY_USE_TLS``; every Ray process of the cluster gets it)."""
         tag = uuid.uuid4().hex[:6]
         self.head_ns, self.node_ns = f"csaot-head-{tag}", f"csaot-node-{tag}"
         self.tmp = Path(tempfile.mkdtemp(prefix="csaot-netns-"))
         self.cpus = cpus
         self.address = f"{HEAD_IP}:{RAY_PORT}"
         self._made: list[str] = []
+        self.env: dict[str, str] = {}  # what every process of the cluster (the driver too) runs with
+        if ray_tls:
+            from csaot_dist.transport.security import make_certificates
+
+            ca, cert, key = make_certificates([HEAD_IP, NODE_IP, "127.0.0.1", "localhost"], client_auth=True)
+            tls = self.tmp / "ray-tls"
+            tls.mkdir(mode=0o700)
+            for name, data in (("ca.pem", ca), ("node.pem", cert), ("node.key", key)):
+                (tls / name).write_bytes(data)
+                (tls / name).chmod(0o600)
+            self.env = {
+                "RAY_USE_TLS": "1",
+                "RAY_TLS_SERVER_CERT": str(tls / "node.pem"),
+                "RAY_TLS_SERVER_KEY": str(tls / "node.key"),
+                "RAY_TLS_CA_CERT": str(tls / "ca.pem"),
+            }
 
     def __enter__(self) -> NetnsCluster:
         try:
@@ -115,10 +133,12 @@ class NetnsCluster:
         )  # fmt: skip
 
     def exec(self, ns: str, *cmd: str) -> subprocess.CompletedProcess:
-        return _sh("ip", "netns", "exec", ns, *cmd)
+        return _sh("ip", "netns", "exec", ns, "env", *(f"{k}={v}" for k, v in self.env.items()), *cmd)
 
     def popen(self, ns: str, cmd: list[str], **kw) -> subprocess.Popen:
-        return subprocess.Popen(["ip", "netns", "exec", ns, *cmd], **kw)
+        return subprocess.Popen(
+            ["ip", "netns", "exec", ns, "env", *(f"{k}={v}" for k, v in self.env.items()), *cmd], **kw
+        )
 
     def pids(self, ns: str) -> list[int]:
         out = _sh("ip", "netns", "pids", ns, check=False)
@@ -202,7 +222,9 @@ print("RESULT " + json.dumps({
 """
 
 
-def run(config: str, steps: int, workdir: Path, timeout_s: float = 1200.0, evaluate: bool = False) -> dict:
+def run(
+    config: str, steps: int, workdir: Path, timeout_s: float = 1200.0, evaluate: bool = False, ray_tls: bool = False
+) -> dict:
     """Train on the namespace cluster, kill the worker node once its worker has exchanged data with the
     head, and return the driver's result with ``lost_at`` and ``recovery_s`` (from the kill to the
     replacement worker's first fragment, as the driver measured it); with ``evaluate`` the trained run is
@@ -211,7 +233,7 @@ def run(config: str, steps: int, workdir: Path, timeout_s: float = 1200.0, evalu
     script = workdir / "netns_driver.py"
     script.write_text(DRIVER)
     uri = f"sqlite:///{workdir / 'mlflow.db'}"
-    with NetnsCluster() as cluster:
+    with NetnsCluster(ray_tls=ray_tls) as cluster:
         log = open(workdir / "driver.log", "w+")  # noqa: SIM115 (closed below)
         proc = cluster.popen(
             cluster.head_ns,
@@ -259,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "config_files" / "smoke.yaml"))
     ap.add_argument("--steps", type=int, default=3000, help="the run's env-step budget")
+    ap.add_argument("--ray-tls", action="store_true", help="Ray's own traffic over mutual TLS too (RAY_USE_TLS)")
     args = ap.parse_args(argv)
     ok, why = can_create_namespaces()
     if not ok:
@@ -266,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     with tempfile.TemporaryDirectory(prefix="csaot-bench-netns-") as d:
         t0 = time.monotonic()
-        r = run(args.config, args.steps, Path(d))
+        r = run(args.config, args.steps, Path(d), ray_tls=args.ray_tls)
         wall = time.monotonic() - t0
     if r.get("status") != "FINISHED":
         print(json.dumps(r, indent=1), file=sys.stderr)

@@ -31,6 +31,7 @@ def _user_error(e: Exception) -> bool:
         for mod, name in (
             ("csaot_dist.evaluate.episodes", "EvalError"),
             ("csaot_dist.tracking.mlflow_tracker", "TrackingError"),
+            ("csaot_dist.serve.tracker_model", "TrackerError"),
         )
     ]
     return any(k is not None and isinstance(e, k) for k in kinds)

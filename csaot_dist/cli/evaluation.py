@@ -8,13 +8,18 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import _user_errors, app
+from csaot_dist.cli.common import _fail, _user_errors, app
 from csaot_dist.config import load_config
 
 
 @app.command("eval")
 def eval_(
-    run: str = typer.Option(..., "--run", help="MLflow run id of a training run."),
+    run: Optional[str] = typer.Option(None, "--run", help="MLflow run id of a training run."),
+    model: Optional[str] = typer.Option(
+        None,
+        "--model",
+        help="A registered tracker instead: models:/NAME/VERSION (its eval run nests under its source run).",
+    ),
     maps: list[str] = typer.Option(
         [],
         "--maps",
@@ -49,12 +54,21 @@ def eval_(
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
-    """Evaluate a trained run on maps; results go to a nested MLflow run under it."""
+    """Evaluate a trained run (or a registered model) on maps; results go to a nested MLflow run under it."""
     from csaot_dist.evaluate import evaluate_run
     from csaot_dist.evaluate.tables import summary_markdown
 
     names = [m.strip() for item in maps for m in item.split(",") if m.strip()] or None
+    if (run is None) == (model is None):
+        _fail("give one of --run RUN_ID or --model models:/NAME/VERSION")
+    trained, tags = None, None
     with _user_errors():
+        if model is not None:
+            from csaot_dist.serve.registry import load_tracker, model_source_run, trained_weights
+
+            run = model_source_run(model, uri=uri)
+            trained, tags = trained_weights(load_tracker(model, uri=uri)), {"model": model}
+        assert run is not None
         result = evaluate_run(
             run,
             maps=names,
@@ -66,6 +80,8 @@ def eval_(
             address=address,
             show_progress=progress,
             randomize=randomize,
+            trained=trained,
+            tags=tags,
         )
         blind_result = None
         if blind:
@@ -80,6 +96,8 @@ def eval_(
                 show_progress=progress,
                 randomize=randomize,
                 blind=True,
+                trained=trained,
+                tags=tags,
             )
     out = Console()
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)

@@ -1,4 +1,4 @@
-"""``csaot train``, ``csaot pretrain`` and ``csaot tune``."""
+"""``csaot train``, ``csaot pretrain``, ``csaot tune``, and a trained tracker's ``csaot register`` and ``csaot export``."""
 
 from __future__ import annotations
 
@@ -20,9 +20,14 @@ def train(
     resume: Optional[str] = typer.Option(None, "--resume", help="Continue this MLflow run id from its checkpoints."),
     mode: Optional[str] = typer.Option(None, "--mode", help="ray (default) or serial (one process, for debugging)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    dashboard: bool = typer.Option(
+        False, "--dashboard", help="Ray's dashboard on 127.0.0.1:8265 during the run (runtime.dashboard)."
+    ),
 ) -> None:
     """Train CSAOT or SingleAgent; metrics, config and checkpoints go to MLflow."""
-    overrides = list(set_) + ([f"runtime.mode={mode}"] if mode else [])
+    overrides = (
+        list(set_) + ([f"runtime.mode={mode}"] if mode else []) + (["runtime.dashboard=true"] if dashboard else [])
+    )
     with _user_errors():
         if resume and config is None:  # the run's own resolved config, then the overrides
             from csaot_dist.config import apply_overrides, config_from_dict
@@ -37,14 +42,39 @@ def train(
         from csaot_dist.runtime.driver import train as run_train  # torch, Ray, MLflow: after the config is good
 
         result = run_train(cfg, address=address, resume=resume, show_progress=progress)
+        registered = ""
+        if cfg.tracking.register_model and cfg.tracking.log_checkpoints and result.status == "FINISHED":
+            from csaot_dist.serve.registry import default_model_name, log_tracker
+
+            name = cfg.tracking.model_name or default_model_name(cfg)
+            info = log_tracker(result.run_id, uri=cfg.tracking.uri, name=name)
+            registered = f"\nregistered as [bold]models:/{name}/{info.registered_model_version}[/]"
     from csaot_dist.tracking import resolve_uri
 
     uri = resolve_uri(cfg.tracking.uri)
     Console().print(
         f"[bold green]done[/] run [cyan]{result.run_id}[/]: {result.env_steps} env steps, {result.episodes} episodes, "
-        f"learner versions {result.learner_versions}\n"
+        f"learner versions {result.learner_versions}{registered}\n"
         f"open the UI with: [bold]csaot ui[/]  (store {uri}), then experiment '{cfg.tracking.experiment}'",
         highlight=False,
+    )
+
+
+@app.command()
+def register(
+    run: str = typer.Option(..., "--run", help="The training run whose tracker to register."),
+    name: str = typer.Option(..., "--name", help="Registered model name (a new version of it is made)."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
+) -> None:
+    """Log a trained run's tracker as an MLflow model and register it (models:/NAME/VERSION)."""
+    with _user_errors():
+        from csaot_dist.serve.registry import log_tracker
+
+        info = log_tracker(run, uri=uri, name=name)
+    Console().print(
+        f"registered [bold]models:/{name}/{info.registered_model_version}[/] from run {run}", highlight=False
     )
 
 
@@ -145,4 +175,24 @@ def tune(
         + "\n(best.yaml and the trials table are artifacts of the tune run)",
         highlight=False,
         soft_wrap=True,
+    )
+
+
+@app.command()
+def export(
+    model: str = typer.Option(..., "--model", help="A registered tracker: models:/NAME/VERSION."),
+    onnx: Path = typer.Option(..., "--onnx", help="Where to write the ONNX file."),
+    uri: Optional[str] = typer.Option(
+        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
+    ),
+) -> None:
+    """Export a registered tracker's decision step to ONNX (checked against PyTorch before it is kept)."""
+    with _user_errors():
+        from csaot_dist.serve.onnx_export import export as export_onnx
+        from csaot_dist.serve.registry import example_input, load_tracker
+
+        tracker = load_tracker(model, uri=uri)
+        path = export_onnx(tracker, onnx, example_input(tracker))
+    Console().print(
+        f"wrote [bold]{path}[/] (inputs and outputs as the MLflow model's; ONNX Runtime runs it)", highlight=False
     )

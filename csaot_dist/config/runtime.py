@@ -101,6 +101,13 @@ class RuntimeConfig(Section):
     log_interval_s: float = Field(
         2.0, gt=0, description="How often the driver logs metrics to MLflow (was stats_interval_s, still accepted)."
     )
+    dashboard: bool = Field(
+        False,
+        description="Start Ray's dashboard with a local Ray (actors, restarts, CPU and memory per process, logs); "
+        "its URL is printed beside the run id and logged as the run's tag ray.dashboard. Needs ray[default].",
+    )
+    dashboard_host: str = Field("127.0.0.1", description="Where the dashboard listens: loopback unless you say so.")
+    dashboard_port: int = Field(8265, ge=1, le=65535, description="The dashboard's port.")
     liveliness_timeout_s: float = Field(
         60.0,
         gt=0,
@@ -193,3 +200,11 @@ class TrackingConfig(Section):
     experiment: str = Field("csaot", description="MLflow experiment name.")
     run_name: str | None = None
     log_checkpoints: bool = Field(True, description="Upload final checkpoints as run artifacts.")
+    register_model: bool = Field(
+        True,
+        description="At the end of `csaot train`, log the trained tracker as an MLflow model (pyfunc) of the run "
+        "and register it as a new version of tracking.model_name (needs log_checkpoints).",
+    )
+    model_name: str | None = Field(
+        None, description="Registered model name; default '{method}-{train map}', e.g. 'csaot-SingleTurn'."
+    )

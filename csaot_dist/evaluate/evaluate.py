@@ -205,11 +205,13 @@ def evaluate_run(
     tags: dict[str, str] | None = None,
     randomize: bool | EpisodeRandomization = True,
     blind: bool = False,
+    trained: tuple[Config, Weights] | None = None,
 ) -> EvalResult:
     """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
 
     ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
-    ``blind``: the blind control (all-zero frames), tagged ``blind=true``."""
+    ``blind``: the blind control (all-zero frames), tagged ``blind=true``. ``trained``: the config and
+    weights to evaluate instead of the run's own (a registered model of the run, ``csaot eval --model``)."""
     import ray
 
     from csaot_dist.tracking import load_run_config
@@ -218,7 +220,7 @@ def evaluate_run(
         raise EvalError(f"--episodes must be >= 1, got {episodes}")
     parent = get_training_run(uri, run_id)
     try:
-        cfg = load_run_config(uri, run_id)
+        cfg = trained[0] if trained is not None else load_run_config(uri, run_id)
     except ConfigError as e:
         raise EvalError(f"run {run_id}: {e}") from None
     rand = eval_randomization(randomize)
@@ -228,7 +230,7 @@ def evaluate_run(
         from csaot_dist.evaluate.record import check_writer
 
         check_writer(record)
-    weights = load_weights(cfg, run_id, uri, checkpoint)
+    weights = trained[1] if trained is not None else load_weights(cfg, run_id, uri, checkpoint)
 
     started_ray = init_ray(address, num_cpus=min(os.cpu_count() or 1, len(specs)))
     try:

@@ -21,7 +21,7 @@ from csaot_dist.env.maps import load_map
 from csaot_dist.runtime.learner import checkpoint_path
 
 # StopTraining, TrainHook, TrainPoint, TrainResult: re-exported, what callers of train() use.
-from csaot_dist.runtime.loop import StopTraining, TrainHook, TrainPoint, TrainResult, log_tick  # noqa: F401
+from csaot_dist.runtime.loop import StopTraining, TrainHook, TrainPoint, TrainResult, log_tick, raise_keyboard_interrupt  # noqa: F401
 from csaot_dist.runtime.method_env import train_map_pool
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
@@ -160,7 +160,7 @@ def train(
     status = "FAILED"
     mon = Monitor()
     in_main = threading.current_thread() is threading.main_thread()
-    old_sigterm = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt) if in_main else None
+    old_sigterm = signal.signal(signal.SIGTERM, raise_keyboard_interrupt) if in_main else None
     result: TrainResult | None = None
     try:
         start_steps = int(tracker.last_metric("perf/env_steps") or 0) if resume else 0
@@ -207,7 +207,3 @@ def train(
     if not result.learner_versions:
         result.learner_versions = mon.summary()["learner_versions"]
     return result
-
-
-def _raise_keyboard_interrupt(signum, frame) -> None:  # SIGTERM shuts down like Ctrl-C
-    raise KeyboardInterrupt

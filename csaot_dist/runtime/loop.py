@@ -58,3 +58,8 @@ def log_tick(tracker: Tracker, mon: Monitor) -> None:
     for key, value, step in mon.drain_metrics():
         tracker.log_metric(key, value, step)
     tracker.flush()
+
+
+def raise_keyboard_interrupt(signum: int, frame: Any) -> None:
+    """The driver's SIGTERM handler: shut down like Ctrl-C (the orderly stop)."""
+    raise KeyboardInterrupt

@@ -7,6 +7,8 @@ import functools
 import logging
 import math
 import queue
+import signal
+import threading
 import time
 from typing import Any
 
@@ -14,7 +16,7 @@ from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import checkpoint_path
-from csaot_dist.runtime.loop import TrainResult, budget_done, log_tick
+from csaot_dist.runtime.loop import TrainResult, budget_done, log_tick, raise_keyboard_interrupt
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.supervisor import Health, Member, Supervisor, actor_name, actor_prefix, handle_stats
@@ -23,6 +25,17 @@ from csaot_dist.transport.codec import SchemaMismatch
 from csaot_dist.transport.security import Credentials
 
 log = logging.getLogger(__name__)
+
+
+def dashboard_url(ctx: Any = None) -> str | None:
+    """The dashboard URL (http://host:port) of the Ray that ``ray.init`` returned ``ctx`` for (or of the
+    one this process joined before), None where it has none."""
+    import ray._private.worker as worker
+
+    url = (ctx.address_info if ctx is not None else {}).get("webui_url")
+    node = getattr(worker, "_global_node", None)
+    url = url or getattr(node, "webui_url", None)
+    return f"http://{url}" if url and not url.startswith("http") else url
 
 
 def _default_workers(cfg: Config, n_learners: int) -> int:
@@ -47,18 +60,37 @@ def train_ray(
     sup: Supervisor | None = None
     result = TrainResult(run_id, 0, 0, {})
     try:
+        rt = cfg.runtime
+        from ray._private.utils import get_dashboard_dependency_error
+
+        if rt.dashboard and (missing := get_dashboard_dependency_error()) is not None:
+            raise ConfigError(
+                f"runtime.dashboard (--dashboard): Ray's dashboard needs its packages: pip install 'ray[default]' ({missing})"
+            )
+        ctx = None
         if not ray.is_initialized():
             # No --address means a fresh local instance (not whatever cluster happens to run here).
             try:
-                ray.init(
+                ctx = ray.init(
                     address=address or "local",
-                    include_dashboard=False,
+                    include_dashboard=rt.dashboard,
+                    dashboard_host=rt.dashboard_host,
+                    dashboard_port=rt.dashboard_port,
                     log_to_driver=True,
                     logging_level=logging.WARNING,
                 )
             except ConnectionError as e:
                 raise ConfigError(f"--address {address}: cannot connect to the Ray cluster: {e}") from None
             started_ray = True
+            # ray.init installs Ray's own SIGTERM handler in this process, which aborts it (exit -6, no final
+            # checkpoints, the run left RUNNING): put the driver's back, the orderly stop.
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, raise_keyboard_interrupt)
+        if rt.dashboard:
+            url = dashboard_url(ctx)
+            log.warning("Ray dashboard at %s (run %s)", url or "(none: this Ray has no dashboard)", run_id)
+            if url:
+                tracker.set_tags({"ray.dashboard": url})
         # Where members connect: the advertised address (cluster), an external router, or the hub itself.
         endpoints = cfg.transport.advertise or cfg.transport.connect or bus.endpoints
         log.info("zenoh hub listening on %s (run %s)", ", ".join(bus.endpoints), run_id)

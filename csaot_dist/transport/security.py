@@ -103,12 +103,13 @@ def make_secrets(users: Iterable[str], tls_hosts: Sequence[str] | None = None, t
         return RunSecrets(passwords, ca, cert, key)
     if tls_hosts is None:
         return RunSecrets(passwords)
-    ca, cert, key = _per_run_certificates(tls_hosts)
+    ca, cert, key = make_certificates(tls_hosts)
     return RunSecrets(passwords, ca, cert, key)
 
 
-def _per_run_certificates(hosts: Sequence[str]) -> tuple[bytes, bytes, bytes]:
-    """A CA valid for a week and a hub certificate it signs for ``hosts`` (IP addresses or DNS names)."""
+def make_certificates(hosts: Sequence[str], client_auth: bool = False) -> tuple[bytes, bytes, bytes]:
+    """(CA, certificate, key) PEMs: a CA valid for a week and a certificate it signs for ``hosts`` (IP
+    addresses or DNS names), for servers and, with ``client_auth``, for clients too (mutual TLS)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -163,7 +164,12 @@ def _per_run_certificates(hosts: Sequence[str]) -> tuple[bytes, bytes, bytes]:
         .not_valid_after(end)
         .add_extension(x509.SubjectAlternativeName(names), critical=False)
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, *([ExtendedKeyUsageOID.CLIENT_AUTH] if client_auth else [])]
+            ),
+            critical=False,
+        )
         .sign(ca_key, hashes.SHA256())
     )
     pem = serialization.Encoding.PEM
