@@ -285,6 +285,8 @@ def test_mlflow_lost_mid_run_does_not_stop_training(tmp_path):
             server.kill()
     assert proc.returncode == 0, err[-3000:]
     assert "unreachable" in err and "mlflow-fallback" in err
+    # The end's registration of the tracker waits for the store, and says how (the run itself succeeded).
+    assert "was not registered" in err and f"csaot register --run {run_id}" in err
     fallback = work / f"mlflow-fallback-{run_id}.jsonl"
     import json
 

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import _fail, _user_errors, app
+from csaot_dist.cli.common import _fail, _user_errors, app, err
 from csaot_dist.config import load_config
 
 
@@ -44,11 +44,23 @@ def train(
         result = run_train(cfg, address=address, resume=resume, show_progress=progress)
         registered = ""
         if cfg.tracking.register_model and cfg.tracking.log_checkpoints and result.status == "FINISHED":
+            from mlflow.exceptions import MlflowException
+
             from csaot_dist.serve.registry import default_model_name, log_tracker
+            from csaot_dist.serve.tracker_model import TrackerError
 
             name = cfg.tracking.model_name or default_model_name(cfg)
-            info = log_tracker(result.run_id, uri=cfg.tracking.uri, name=name)
-            registered = f"\nregistered as [bold]models:/{name}/{info.registered_model_version}[/]"
+            try:
+                info = log_tracker(result.run_id, uri=cfg.tracking.uri, name=name)
+                registered = f"\nregistered as [bold]models:/{name}/{info.registered_model_version}[/]"
+            except (TrackerError, MlflowException, OSError) as e:
+                # The training is done and recorded (or in the fallback file); only the registration waits.
+                err.print(
+                    f"[yellow]warning:[/] the trained tracker was not registered ({e}); once the store is "
+                    f"reachable: csaot register --run {result.run_id} --name {name}",
+                    highlight=False,
+                    soft_wrap=True,
+                )
     from csaot_dist.tracking import resolve_uri
 
     uri = resolve_uri(cfg.tracking.uri)
