@@ -206,7 +206,7 @@ def netns_or_skip() -> None:
 @pytest.mark.slow
 def test_two_ray_nodes_in_network_namespaces_over_tls_lose_one_and_leave_nothing(netns_or_skip, tmp_path):
     """Two Ray nodes in two namespaces joined by a veth pair (10.213.0.1 and .2, inside them only), the
-    zenoh hub on TLS at the head's namespace address: workers on both nodes sample, the worker node is
+    zenoh hub on TLS at the head's namespace address and Ray's own traffic on mutual TLS (RAY_USE_TLS): workers on both nodes sample, the worker node is
     killed (every process in its namespace), the run finishes its budget on the head with the lost worker
     replaced, the trained run evaluates, and no namespace, link or process is left behind."""
     import psutil
@@ -214,7 +214,7 @@ def test_two_ray_nodes_in_network_namespaces_over_tls_lose_one_and_leave_nothing
     from csaot_dist.bench.netns import HEAD_IP, run
 
     before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    r = run(str(REPO / "configs" / "smoke.yaml"), 3000, tmp_path / "job", evaluate=True)
+    r = run(str(REPO / "configs" / "smoke.yaml"), 3000, tmp_path / "job", evaluate=True, ray_tls=True)
     assert r.get("status") == "FINISHED" and r["returncode"] == 0, r.get("driver_log_tail")
     assert r["endpoints"] == [f"tls/{HEAD_IP}:0"]  # the hub listened in the head's namespace, over TLS
     assert len(r["nodes"]) == 2 and sorted(set(r["placed"].values())) == r["nodes"], r["placed"]
