@@ -18,6 +18,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_until(pred, timeout: float = 10.0, poll: float = 0.005) -> bool:
+    """Poll ``pred`` until it holds or ``timeout`` s pass (a bound against a hang, not a timing); its last value."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return pred()
+
+
 def metric_steps(client, run_id: str, key: str) -> list[int]:
     """The steps at which an MLflow run logged ``key``, in logging order."""
     return [m.step for m in client.get_metric_history(run_id, key)]

@@ -12,11 +12,12 @@ import sys
 import textwrap
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import zenoh
+from conftest import wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_codec import make_fragment  # noqa: E402  (tests/ is on sys.path under pytest)
@@ -38,15 +39,6 @@ from csaot_dist.transport import Bus, Message, TransportError, encode
 # The transport's own behaviour, on an open bus: who may join a run's bus and what each member may do
 # there (the default) is tests/test_security.py.
 CFG = TransportConfig(max_payload_bytes=16 * 1024 * 1024, insecure=True)
-
-
-def wait_until(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import wait_until
 from typer.testing import CliRunner
 
 from csaot_dist.config import ConfigError, TransportConfig, load_config
@@ -24,15 +25,6 @@ from csaot_dist.transport.security import Credentials
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = TransportConfig()  # the default: loopback, per-run passwords and access rules
-
-
-def wait_until(pred: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import psutil
 from conftest import free_port, wait_for_http
@@ -35,18 +36,23 @@ def _listeners(port: int) -> set[str]:
     }
 
 
-def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
-    port = free_port()
-    # Its own session: the UI's server workers share one process group we can stop as a whole.
-    # Its output goes to a file: a pipe nobody reads while waiting could fill up and stall the server.
-    log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (closed in finally)
+def _start_ui(port: int, store: str, tmp_path: Path) -> tuple[subprocess.Popen, Any]:
+    """`csaot ui` in a session of its own (its server workers share one process group we can stop as a
+    whole), its output in a file (a pipe nobody reads while waiting could fill up and stall the server)."""
+    log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (the caller closes it)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
+        [sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", store],
         cwd=tmp_path,
         stdout=log,
         stderr=subprocess.STDOUT,
         start_new_session=True,
     )
+    return proc, log
+
+
+def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
+    port = free_port()
+    proc, log = _start_ui(port, mlflow_store, tmp_path)
     pgid = proc.pid
     try:
         status, body = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
@@ -75,14 +81,7 @@ def test_sigterm_to_csaot_ui_alone_stops_its_server(mlflow_store, tmp_path):
     """As a user's ``kill PID`` or a process manager would stop it: only the csaot process gets SIGTERM
     (not its group); the MLflow server and its workers go with it and the port is free again."""
     port = free_port()
-    log = open(tmp_path / "ui.log", "w+b")  # noqa: SIM115 (closed in finally)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "csaot_dist.cli", "ui", "--port", str(port), "--uri", mlflow_store],
-        cwd=tmp_path,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,  # a group for the test's cleanup only; the signal goes to the pid
-    )
+    proc, log = _start_ui(port, mlflow_store, tmp_path)  # its group for the cleanup only; the signal goes to the pid
     children: list[psutil.Process] = []
     try:
         status, _ = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
