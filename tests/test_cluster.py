@@ -204,6 +204,7 @@ def netns_or_skip() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)  # the run's own bound is 1200 s; the suite's 300 s was hit on a loaded machine
 def test_two_ray_nodes_in_network_namespaces_over_tls_lose_one_and_leave_nothing(netns_or_skip, tmp_path):
     """Two Ray nodes in two namespaces joined by a veth pair (10.213.0.1 and .2, inside them only), the
     zenoh hub on TLS at the head's namespace address and Ray's own traffic on mutual TLS (RAY_USE_TLS): workers on both nodes sample, the worker node is

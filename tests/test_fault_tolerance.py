@@ -37,7 +37,8 @@ def _find_run(client: MlflowClient, experiment: str, timeout: float = 120):
     raise AssertionError(f"no run in experiment {experiment!r} after {timeout}s")
 
 
-def _wait_metric(client: MlflowClient, run_id: str, key: str, at_least: float, timeout: float = 180) -> float:
+def _wait_metric(client: MlflowClient, run_id: str, key: str, at_least: float, timeout: float = 900) -> float:
+    # A bound against a hang, not a timing: with two busy loops beside the suite a run's start took > 180 s.
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         v = client.get_run(run_id).data.metrics.get(key)
@@ -51,6 +52,7 @@ def _history(client: MlflowClient, run_id: str, key: str) -> list[float]:
     return [m.value for m in sorted(client.get_metric_history(run_id, key), key=lambda m: (m.timestamp, m.step))]
 
 
+@pytest.mark.timeout(1500)  # waits are hang guards (900 s each); a loaded machine needed > 300 s
 def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path):
     """Kill 2 of 2 workers (one of them twice) and a learner mid-run: the run finishes its budget,
     learner versions only go up, the learner resumes from its checkpoint, nothing is counted twice."""
@@ -105,6 +107,7 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
         assert received <= result.env_steps // frag_len + 2 * 2, s
 
 
+@pytest.mark.timeout(1500)  # waits are hang guards (900 s each); a loaded machine needed > 300 s
 def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
     """`csaot train --config configs/smoke.yaml` on the shared Ray instance, SIGKILLed mid-run, then
     `csaot train --resume RUN_ID`: the same MLflow run continues and finishes (exit 0), step counters and
