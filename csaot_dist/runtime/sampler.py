@@ -116,6 +116,8 @@ class Sampler:
         self.steps_done = 0
 
     def _apply_weights(self) -> bool:
+        if not self.weights.pending:  # the common case, every step: nothing to time
+            return False
         t = time.perf_counter()
         applied = self.weights.apply()
         self.timings["weights_s"] += time.perf_counter() - t

@@ -48,13 +48,18 @@ class WeightsInbox:
             if version > newest:
                 self._pending[role] = (version, tensors, epsilon)
 
+    @property
+    def pending(self) -> bool:
+        """Whether weights are queued (a racy read: a miss is picked up at the next step)."""
+        return bool(self._pending)
+
     def pending_roles(self) -> set[str]:
         with self._lock:
             return set(self._pending)
 
     def apply(self) -> bool:
         """Load what is queued into the policy; True if anything was."""
-        if not self._pending:  # racy read is fine: a miss is picked up next step
+        if not self.pending:
             return False
         with self._lock:
             pending, self._pending = self._pending, {}

@@ -100,11 +100,8 @@ class TrackerModel(_mlflow_base()):  # type: ignore[misc]
         start = self._array(inputs, "start", np.bool_).reshape(-1)
         if start.shape != (B,):
             raise TrackerError(f"start: expected bool [{B}], got {start.shape}")
-        states = []
-        for i in range(B):
-            states.append(
-                {r: (self._state(inputs, "h", r, B)[i], self._state(inputs, "c", r, B)[i]) for r in self.roles}
-            )
+        hc = {r: (self._state(inputs, "h", r, B), self._state(inputs, "c", r, B)) for r in self.roles}
+        states = [{r: (h[i], c[i]) for r, (h, c) in hc.items()} for i in range(B)]
         outs = self.policy.act_batch(obs_rows, states, [bool(s) for s in start], deterministic=True)
         result: dict[str, np.ndarray] = {
             r: np.stack([o.actions[r] for o in outs]).astype(np.float32) for r in self.roles

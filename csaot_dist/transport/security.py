@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from csaot_dist.config.runtime import endpoint_host, is_loopback  # noqa: F401  (re-exported)
+from csaot_dist.config.runtime import endpoint_host
 from csaot_dist.transport.errors import TransportError
 
 # The zenoh ACL's message kinds our rules use, by what a member does.

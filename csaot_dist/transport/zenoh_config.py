@@ -13,6 +13,7 @@ from typing import Any, Literal
 import zenoh
 
 from csaot_dist.config import ConfigError, TransportConfig
+from csaot_dist.config.runtime import is_loopback
 from csaot_dist.transport.errors import TransportError
 
 log = logging.getLogger(__name__)
@@ -92,8 +93,6 @@ def build_config(
 
 def _refuse_open_links(eps: list[str], hub: bool, authenticated: bool) -> None:
     """Off loopback, the links must be TLS and (on the hub) members must authenticate."""
-    from csaot_dist.transport.security import is_loopback
-
     open_ = [e for e in eps if not is_loopback(e)]
     plain = [e for e in open_ if not e.lower().startswith("tls/")]
     if plain or (open_ and hub and not authenticated):
