@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from csaot_dist.config import ConfigError, config_from_dict
+from csaot_dist.config import ConfigError, TeacherConfig, config_from_dict
 from csaot_dist.env.scripted import FollowTarget
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
@@ -449,8 +449,67 @@ def test_imitation_weights_by_hand() -> None:
     priv[1, 11:16] = torch.tensor([0.15, -0.2, 0.5, 0.0, 1.0])  # 5 m away: near
     priv[2, 11:16] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0])  # no mover on this map
     priv[3, 11:16] = torch.tensor([-0.1, 0.0, 0.0, 0.0, 1.0])  # 2 m behind: near
-    assert imitation_weights(priv, 4.0, 10.0).tolist() == [1.0, 5.0, 1.0, 5.0]
-    assert imitation_weights(priv, 4.0, 10.5).tolist() == [5.0, 5.0, 1.0, 5.0]
+    w, near = imitation_weights(priv, TeacherConfig(mover_weight=4.0, mover_radius=10.0))
+    assert w.tolist() == [1.0, 5.0, 1.0, 5.0] and near["near_mover"].tolist() == [0.0, 1.0, 0.0, 1.0]
+    assert list(near) == ["near_mover"]
+    assert imitation_weights(priv, TeacherConfig(mover_weight=4.0, mover_radius=10.5))[0].tolist() == [5, 5, 1, 5]
+
+
+def test_near_obstacle_by_hand_leaves_the_target_out() -> None:
+    """8 rays, 45° apart (ray 0 ahead, counter-clockwise), range 20 m, radius 5 m. The target's sector is
+    atan(2.1 / d) + 45° either side of its bearing."""
+    from csaot_dist.env.truth import PRIVILEGED_DIM
+    from csaot_dist.ppo.terms import imitation_weights, near_obstacle
+
+    priv = torch.zeros(5, PRIVILEGED_DIM)
+    scan = torch.ones(5, 8)
+    priv[0, :2] = torch.tensor([0.3, 0.0])  # target 6 m ahead...
+    scan[0, 0] = 6.0 / 20  # ...its own return: not an obstacle
+    priv[1, :2] = torch.tensor([0.3, 0.0])
+    scan[1, 0], scan[1, 2] = 6.0 / 20, 3.0 / 20  # and a wall 3 m to the left (ray 2, 90°): near
+    priv[2, :2] = torch.tensor([0.0, 0.15])  # target 3 m to the left: sector 90° ± (35° + 45°)...
+    scan[2, 1], scan[2, 3] = 2.0 / 20, 2.5 / 20  # ...holds rays 1-3 (45°-135°): nothing near
+    priv[3, :2] = torch.tensor([0.0, 0.15])
+    scan[3, 0] = 4.9 / 20  # ray 0 ahead, 90° from the target, outside its sector: near
+    priv[4, :2] = torch.tensor([0.3, 0.0])
+    scan[4, 4] = 5.1 / 20  # behind, but beyond the radius
+    assert near_obstacle(priv, scan, 20.0, 5.0).tolist() == [0.0, 1.0, 0.0, 1.0, 0.0]
+    t = TeacherConfig(mover_weight=2.0, mover_radius=10.0, obstacle_weight=3.0, obstacle_radius=5.0)
+    priv[1, 11:16] = torch.tensor([0.1, 0.0, 0.0, 0.0, 1.0])  # and a mover 2 m ahead on row 1
+    w, near = imitation_weights(priv, t, scan, 20.0)
+    assert w.tolist() == [1.0, 6.0, 1.0, 4.0, 1.0] and sorted(near) == ["near_mover", "near_obstacle"]
+
+
+def test_obstacle_weight_needs_the_lidar_input_and_weights_the_imitation() -> None:
+    teacher = {"enabled": True, "coef": 1.0, "decay_steps": None, "obstacle_weight": 3.0, "obstacle_radius": 5.0}
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.obstacle_weight > 0 needs agents\.lidar_input=true"):
+        _single_gt(teacher)
+    base = small_config(target_kl=None, epochs=1, minibatches=1).model_dump()
+    base["agents"].update(method="single-gt", lidar_input=True, teacher=teacher)
+    base["env"].update(lidar_observation=True, lidar_rays=8)
+    cfg = config_from_dict(base)
+    learner = PPOLearner("navigation", cfg)
+    assert learner.agent.lidar_slice == slice(0, 8)
+    frags = _labelled(_single_gt(), 2, (0.3, -0.35))  # collected without a scan; the scans are set below
+    rng = np.random.default_rng(0)
+    for i, f in enumerate(frags):
+        near = rng.random(f.length) < 0.3
+        f.privileged[:, :2] = [0.3, 0.0]  # the target 6 m ahead, its return on ray 0
+        scan = np.ones((f.length, 8), np.float32)
+        scan[:, 0] = 0.3
+        scan[near, 6] = 0.1  # 2 m to the right (270°)
+        frags[i] = Fragment(**{**f.__dict__, "extra": scan})
+        f = frags[i]
+        f.teacher[:] = rng.uniform(-0.5, 0.5, f.teacher.shape)
+    num = den = 0.0
+    for f in frags:
+        err = (((_mean_action(learner, f) - f.teacher) / 0.5) ** 2).sum(-1)
+        w = np.where(f.extra[:, 6] < 0.25, 4.0, 1.0)
+        num, den = num + float((w * err).sum()), den + float(w.sum())
+    m = learner.update(frags)
+    assert m["teacher_loss"] == pytest.approx(num / den, rel=1e-5)
+    assert m["teacher_near_obstacle"] == pytest.approx(np.mean(np.concatenate([f.extra[:, 6] < 0.25 for f in frags])))
+    assert "teacher_near_mover" not in m
 
 
 def test_mover_weight_makes_imitation_a_weighted_mean() -> None:
@@ -715,3 +774,31 @@ def test_lidar_input_reaches_navigation_only_and_trains() -> None:
     with pytest.raises(ValueError, match="no 'lidar_rate'"):
         policy.act({k: v for k, v in obs.items() if k != "lidar_rate"}, None, True)
     env.close()
+
+
+def test_near_obstacle_on_the_envs_own_scans_sees_the_block_and_never_the_target() -> None:
+    """A FollowTarget episode on SingleTurn, whose one obstacle is the 14.5 x 21.5 m block inside its
+    turn: with the radius 1 m beyond the target's distance (its car always within it, on the scan's rays
+    towards it), a step is near exactly where the block is within the radius (0.5 m either side left out,
+    the rays' 10° spacing)."""
+    from csaot_dist.env.tracking_env import TrackingEnv
+    from csaot_dist.env.truth import privileged_vector
+    from csaot_dist.ppo.terms import near_obstacle
+
+    env = TrackingEnv("SingleTurn", frame_size=(16, 16), lidar_observation=True)
+    obs, info = env.reset(seed=0)
+    driver, done, seen = FollowTarget(distance=6.0), False, {True: 0, False: 0}
+    while not done:
+        x, y, _ = info["tracker_pose"]
+        block = float(np.hypot(max(-x, 0.0, x - 14.5), max(4.5 - y, 0.0, y - 26.0)))
+        radius = float(info["target_distance"]) + 1.0
+        assert obs["lidar"].min() * env.config.lidar_range < radius  # the target's return at least
+        priv = torch.from_numpy(privileged_vector(info, env.config.lidar_range, 15))[None]
+        near = near_obstacle(priv, torch.from_numpy(obs["lidar"])[None], env.config.lidar_range, radius).item()
+        if abs(block - radius) > 0.5:
+            assert near == float(block < radius), (block, radius, info["episode_length"])
+            seen[block < radius] += 1
+        obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
+        done = terminated or truncated
+    env.close()
+    assert seen[True] >= 5 and seen[False] >= 1, seen

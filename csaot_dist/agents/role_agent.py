@@ -79,6 +79,9 @@ class RoleAgent(nn.Module):
             + (MOVER_DIM if self.mover_input else 0)
             + env_cfg.lidar_rays * (int(self.lidar_input) + int(self.lidar_rate))
         )
+        # Where the scan sits in the extra input (the imitation term's obstacle weights read it), or None.
+        scan_at = extra_dim(role, self.method) + (MOVER_DIM if self.mover_input else 0)
+        self.lidar_slice = slice(scan_at, scan_at + env_cfg.lidar_rays) if self.lidar_input else None
         space = action_space(role, env_cfg.lidar_range)
         self.action_dim = int(space.shape[0])
         margin = agents_cfg.navigation_margin if role == "navigation" else 0.0  # the env clips what lies beyond

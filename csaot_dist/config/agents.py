@@ -127,6 +127,17 @@ class TeacherConfig(Section):
         "weights 1 + mover_weight there, 1 elsewhere. The teacher's evasions are rare; 0: a plain mean.",
     )
     mover_radius: float = Field(10.0, gt=0, description="Metres: what counts as near for mover_weight.")
+    obstacle_weight: float = Field(
+        0.0,
+        ge=0,
+        description="Extra weight of the imitation term on steps with an obstacle other than the target within "
+        "obstacle_radius of the tracker's centre, read from the LIDAR scan navigation observes (the rays towards the "
+        "target left out; needs agents.lidar_input=true): weights 1 + obstacle_weight there (added to mover_weight's). "
+        "The teacher's clearance is kept on few steps, which a plain mean lets the open road outweigh. 0: off.",
+    )
+    obstacle_radius: float = Field(
+        5.0, gt=0, description="Metres from the tracker's centre: what counts as near for obstacle_weight."
+    )
     movers: Literal["known", "seen", "visible", "none"] = Field(
         "known",
         description="What the corner teacher knows of the moving obstacles: known, every one always; seen, "
@@ -307,6 +318,11 @@ class AgentsConfig(Section):
             raise ValueError(
                 "agents.teacher.loss=nll needs agents.navigation_margin > 0: the teacher's labels reach the "
                 "action bounds (full lock), where a Beta on the box itself has an unbounded density"
+            )
+        if self.teacher.obstacle_weight > 0 and not self.lidar_input:
+            raise ValueError(
+                "agents.teacher.obstacle_weight > 0 needs agents.lidar_input=true (the obstacles near the car are "
+                "read from the LIDAR scan in navigation's input)"
             )
         if self.critic.movers and not self.critic.privileged:
             raise ValueError(

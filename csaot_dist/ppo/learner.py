@@ -268,7 +268,9 @@ class PPOLearner:
                 privileged=mb["privileged"] if agent.privileged_dim else None,
                 backbone_features=mb.get("features"),
             )
-            imitation, agreement, _ = imitation_loss(out, mb["teacher"], mask, mb["privileged"], t, agent)
+            imitation, agreement, _ = imitation_loss(
+                out, mb["teacher"], mask, mb["privileged"], mb["extra"], t, agent, self.cfg.env.lidar_range
+            )
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()
             nn.utils.clip_grad_norm_(self._params, self.cfg.ppo.max_grad_norm)

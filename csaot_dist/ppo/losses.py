@@ -93,8 +93,15 @@ def ppo_loss(
         # Imitation of the teacher's labels on the student's own states (agents.teacher).
         # Only on the labelled steps (agents.teacher.label_every leaves the others without a label).
         labelled = value_mask * batch.teacher_labelled[idx].to(value_mask.dtype)
-        imitation, agreement, weights = imitation_loss(
-            out, batch.teacher[idx], labelled, batch.privileged[idx], learner.cfg.agents.teacher, learner.agent
+        imitation, agreement, near = imitation_loss(
+            out,
+            batch.teacher[idx],
+            labelled,
+            batch.privileged[idx],
+            batch.extra[idx],
+            learner.cfg.agents.teacher,
+            learner.agent,
+            learner.cfg.env.lidar_range,
         )
         coef = learner.teacher_coef
         loss = loss + coef * imitation
@@ -106,8 +113,8 @@ def ppo_loss(
                 "teacher_drove": masked_mean(batch.teacher_drove[idx].float(), value_mask).item(),
                 "teacher_labelled": masked_mean(labelled, value_mask).item(),
             }
-            if weights is not None:
-                teacher["teacher_near_mover"] = masked_mean((weights > 1).float(), value_mask).item()
+            for name, indicator in near.items():  # the shares of steps the weights lean on
+                teacher[f"teacher_{name}"] = masked_mean(indicator, value_mask).item()
     aux = {}
     if learner.agent.mover_head is not None:
         # agents.mover_aux: the memory predicts the nearest mover's state (env/truth.py: position and
@@ -137,14 +144,17 @@ def imitation_loss(
     teacher: torch.Tensor,
     mask: torch.Tensor,
     privileged: torch.Tensor,
+    extra: torch.Tensor,
     t: TeacherConfig,
     agent: RoleAgent,
-) -> tuple[torch.Tensor, float, torch.Tensor | None]:
+    lidar_range: float,
+) -> tuple[torch.Tensor, float, dict[str, torch.Tensor]]:
     """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
-    ``evaluate`` output as a masked mean (weighted towards the steps near a mover with
-    ``agents.teacher.mover_weight``: the term's scale stays, its weight moves), the share of steps whose
-    steering is within 0.1 of the teacher's, and the per-step weights (None: a plain mean). ``t`` is
-    ``agents.teacher``; ``agent`` gives the policy's distribution (the ``nll`` loss)."""
+    ``evaluate`` output as a masked mean (weighted towards the steps near a mover or an obstacle with
+    ``agents.teacher.mover_weight`` and ``obstacle_weight``: the term's scale stays, its weight moves), the share
+    of steps whose steering is within 0.1 of the teacher's, and the weights' indicators (``terms.imitation_weights``;
+    empty for a plain mean). ``t`` is ``agents.teacher``; ``agent`` gives the policy's distribution (the ``nll``
+    loss) and where the LIDAR scan sits in ``extra``, the role's extra input."""
     mean = out.mean
     if t.loss == "mse":
         err = (((mean - teacher) / NAV_BOUND) ** 2).sum(-1)
@@ -153,11 +163,14 @@ def imitation_loss(
     else:  # nll: the label's log-density under the policy's Beta, in env units
         assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
         err = -agent.distribution(out.alpha, out.beta).log_prob(teacher)
-    weights = imitation_weights(privileged, t.mover_weight, t.mover_radius) if t.mover_weight > 0 else None
-    imitation = masked_mean(err, mask if weights is None else mask * weights)
+    weights, near = torch.ones_like(mask), dict[str, torch.Tensor]()
+    if t.mover_weight > 0 or t.obstacle_weight > 0:
+        scan = extra[..., agent.lidar_slice] if agent.lidar_slice is not None else None
+        weights, near = imitation_weights(privileged, t, scan, lidar_range)
+    imitation = masked_mean(err, mask * weights)
     with torch.no_grad():
         agreement = masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()
-    return imitation, agreement, weights
+    return imitation, agreement, near
 
 
 def supervised_loss(

@@ -3,9 +3,12 @@ masked mean, the imitation term's per-step weights and box IoU (the supervised d
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
+from csaot_dist.config import TeacherConfig
 from csaot_dist.env.truth import MOVER_STATE, REL_SCALE
 
 
@@ -46,14 +49,50 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1)
 
 
-def imitation_weights(privileged: torch.Tensor, weight: float, radius: float) -> torch.Tensor:
-    """Per-step weights of the imitation term (``agents.teacher.mover_weight``): 1, plus ``weight`` where a
-    moving obstacle's centre is within ``radius`` m of the tracker's (privileged [..., 16], see env/truth.py).
-    The evasions that a teacher makes near movers are a few per cent of the steps, so a plain mean lets
-    the plain tracking of all other steps decide the fit."""
+def imitation_weights(
+    privileged: torch.Tensor, teacher: TeacherConfig, scan: torch.Tensor | None = None, lidar_range: float = 0.0
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Per-step weights of the imitation term, and the indicators they were made of (``near_mover``,
+    ``near_obstacle``; the switched-on ones): 1, plus ``teacher.mover_weight`` where ``near_mover``, plus
+    ``teacher.obstacle_weight`` where ``near_obstacle`` (``scan``: the LIDAR scan navigation observed).
+    The evasions and the clearance that a teacher keeps are a few per cent of the steps, so a plain mean
+    lets the plain tracking of all other steps decide the fit."""
+    weights = torch.ones(privileged.shape[:-1], dtype=privileged.dtype, device=privileged.device)
+    near: dict[str, torch.Tensor] = {}
+    if teacher.mover_weight > 0:
+        near["near_mover"] = near_mover(privileged, teacher.mover_radius)
+        weights = weights + teacher.mover_weight * near["near_mover"]
+    if teacher.obstacle_weight > 0:
+        assert scan is not None, "obstacle_weight reads the LIDAR scan (config validation asks for lidar_input)"
+        near["near_obstacle"] = near_obstacle(privileged, scan, lidar_range, teacher.obstacle_radius)
+        weights = weights + teacher.obstacle_weight * near["near_obstacle"]
+    return weights, near
+
+
+def near_mover(privileged: torch.Tensor, radius: float) -> torch.Tensor:
+    """float [...]: 1 where a moving obstacle's centre is within ``radius`` m of the tracker's (the privileged
+    state [..., 16], env/truth.py)."""
     mover = privileged[..., MOVER_STATE]
     near = (mover[..., 4] > 0.5) & (torch.hypot(mover[..., 0], mover[..., 1]) * REL_SCALE < radius)
-    return 1.0 + weight * near.to(privileged.dtype)
+    return near.to(privileged.dtype)
+
+
+TARGET_HALF_EXTENT = 2.1  # metres: half the target car's diagonal (3.6 x 1.8 m) and a margin
+
+
+def near_obstacle(privileged: torch.Tensor, scan: torch.Tensor, lidar_range: float, radius: float) -> torch.Tensor:
+    """float [...]: 1 where some ray of the LIDAR ``scan`` [..., rays] (each ray's range / ``lidar_range``, ray 0
+    ahead, counter-clockwise) outside the target's sector hits within ``radius`` m. The sector is
+    the target's angular half-extent at its true distance (privileged x ahead, y left, / REL_SCALE) widened by
+    one ray's spacing, so that the target car itself never counts as an obstacle."""
+    rays = scan.shape[-1]
+    angles = torch.arange(rays, dtype=scan.dtype, device=scan.device) * (2 * math.pi / rays)
+    x, y = privileged[..., 0] * REL_SCALE, privileged[..., 1] * REL_SCALE
+    bearing = torch.atan2(y, x)
+    half = torch.atan2(torch.full_like(x, TARGET_HALF_EXTENT), torch.hypot(x, y)) + 2 * math.pi / rays
+    off = torch.remainder(angles - bearing[..., None] + math.pi, 2 * math.pi) - math.pi
+    near = (scan * lidar_range < radius) & (off.abs() > half[..., None])
+    return near.any(-1).to(privileged.dtype)
 
 
 def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
