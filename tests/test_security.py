@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import stat
+import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -21,7 +23,7 @@ from typer.testing import CliRunner
 from csaot_dist.config import ConfigError, TransportConfig, load_config
 from csaot_dist.runtime import messages as msg
 from csaot_dist.transport import Bus, Message, TransportError
-from csaot_dist.transport.security import Credentials
+from csaot_dist.transport.security import Credentials, PrivateDir, sweep_stale
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = TransportConfig()  # the default: loopback, per-run passwords and access rules
@@ -173,10 +175,35 @@ def test_the_hubs_secrets_are_private_and_go_with_the_bus() -> None:
     mode = stat.S_IMODE(private.path.stat().st_mode)
     assert mode == 0o700, oct(mode)
     files = sorted(p.name for p in private.path.iterdir())
-    assert files == ["hub.key", "hub.pem", "users"]
+    assert files == ["hub.key", "hub.pem", "owner", "users"]
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in private.path.iterdir())
     bus.close()
     assert not private.path.exists()
+
+
+def test_a_killed_owners_private_dir_is_swept_by_the_next_one(tmp_path) -> None:
+    """A SIGKILLed process cannot remove its password file and TLS key: the next private directory made
+    removes it, and leaves the directories of live owners, of other pid namespaces and without an owner."""
+    made = "import sys, time; from csaot_dist.transport.security import PrivateDir; "
+    made += f"print(PrivateDir({str(tmp_path)!r}).write('users', b'worker:pw'), flush=True); time.sleep(600)"
+    child = subprocess.Popen([sys.executable, "-c", made], stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    dead = Path(child.stdout.readline().strip()).parent
+    child.kill()
+    child.wait()
+    assert (dead / "users").exists()
+    live = PrivateDir(tmp_path)
+    assert not dead.exists()
+    elsewhere, unowned = PrivateDir(tmp_path), tmp_path / "csaot-bus-unowned"
+    _, start, _ = (elsewhere.path / "owner").read_text().split()
+    (elsewhere.path / "owner").unlink()
+    elsewhere.write("owner", f"{child.pid} {start} pid:[1]".encode())  # a dead pid, but another namespace's
+    unowned.mkdir()
+    newest = PrivateDir(tmp_path)
+    assert live.path.exists() and elsewhere.path.exists() and unowned.exists() and newest.path.exists()
+    assert sorted(sweep_stale(tmp_path)) == []  # nothing else is stale
+    for d in (live, elsewhere, newest):
+        d.remove()
 
 
 @pytest.mark.parametrize("key", ["listen", "connect", "advertise"])

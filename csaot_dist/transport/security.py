@@ -223,11 +223,55 @@ def acl(prefix: str, rules: Sequence[AccessRule]) -> dict[str, Any]:
     return {"enabled": True, "default_permission": "deny", "rules": zrules, "subjects": subjects, "policies": policies}
 
 
-class PrivateDir:
-    """A directory only this user can read (0700, files 0600), removed by ``remove``."""
+PRIVATE_PREFIX = "csaot-bus-"
+_OWNER = "owner"  # "pid start-time pid-namespace" of the process that made the directory
 
-    def __init__(self) -> None:
-        self.path = Path(tempfile.mkdtemp(prefix="csaot-bus-"))  # mkdtemp makes it 0700
+
+def _start_time(pid: int) -> str | None:
+    """``pid``'s start time (``/proc/PID/stat`` field 22: what tells a live owner from a dead one whose pid was
+    reused), or None where there is no such process or no /proc."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _pid_namespace() -> str | None:
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
+
+
+def sweep_stale(root: str | Path | None = None) -> list[Path]:
+    """Remove the private directories under ``root`` (the temp dir) that this user's processes made and that
+    outlived them (a SIGKILLed driver or worker cannot remove its own), returning them. A directory is left
+    where its owner lives, where it was made in another pid namespace (its pid means nothing here), where
+    it names no owner, or where it is not this user's."""
+    removed = []
+    for d in Path(root or tempfile.gettempdir()).glob(f"{PRIVATE_PREFIX}*"):
+        try:
+            if d.stat().st_uid != os.getuid():
+                continue
+            pid, start, ns = (d / _OWNER).read_text().split()
+        except (OSError, ValueError):
+            continue  # no (readable) owner record yet or at all
+        if ns == _pid_namespace() and _start_time(int(pid)) != start:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
+class PrivateDir:
+    """A directory only this user can read (0700, files 0600), removed by ``remove``; one left by a process
+    that died without removing it is removed when the next one is made (``sweep_stale``)."""
+
+    def __init__(self, root: str | Path | None = None) -> None:
+        sweep_stale(root)
+        self.path = Path(tempfile.mkdtemp(prefix=PRIVATE_PREFIX, dir=root))  # mkdtemp makes it 0700
+        start, ns = _start_time(os.getpid()), _pid_namespace()
+        if start is not None and ns is not None:
+            self.write(_OWNER, f"{os.getpid()} {start} {ns}".encode())
 
     def write(self, name: str, data: bytes) -> str:
         p = self.path / name
