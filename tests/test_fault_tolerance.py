@@ -228,3 +228,28 @@ def test_weights_that_do_not_fit_are_refused_before_use():
     with pytest.raises(KeyError, match="unknown role"):
         sampler.weights.check("pilot", good)
     sampler.close()
+
+
+def test_a_starting_worker_is_given_the_start_timeout_and_a_started_one_the_liveliness_timeout(monkeypatch):
+    """A new worker process imports torch and builds its envs before its first report (over a minute on a
+    loaded machine): until that report only runtime.start_timeout_s replaces it; after it, a silence of
+    runtime.liveliness_timeout_s does. Times are set back by hand; nothing waits."""
+    import ray
+
+    from csaot_dist.runtime.supervisor import Health, Member, Supervisor
+
+    killed: list[str] = []
+    monkeypatch.setattr(ray, "kill", lambda actor, no_restart: killed.append(actor))
+    health = Health()
+    sup = Supervisor(health)
+    for slot in (0, 1, 2):
+        sup.members[f"worker/{slot}"] = Member(f"worker/{slot}", f"actor{slot}", str, dict, "resumes")
+    now = time.monotonic()
+    health.started_at.update({0: now - 100, 1: now - 100, 2: now - 700})
+    health.last_seen.update({1: now - 70, 0: now - 200})  # worker 0's report is its last incarnation's
+    sup.replace_silent(60.0, 600.0, env_steps=0, plenty=10**9)
+    # 0: started 100 s ago, no report of its own yet: within 600; 1: silent 70 s after reporting; 2: never started
+    assert killed == ["actor1", "actor2"]
+    assert health.started_at[1] >= now and health.started_at[2] >= now and health.started_at[0] == now - 100
+    sup.replace_silent(60.0, 90.0, env_steps=0, plenty=10**9)
+    assert killed[2:] == ["actor0"]

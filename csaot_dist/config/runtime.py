@@ -113,6 +113,13 @@ class RuntimeConfig(Section):
         gt=0,
         description="A worker with no steps, or a learner with no update while data flows, for this long is replaced.",
     )
+    start_timeout_s: float = Field(
+        600.0,
+        gt=0,
+        description="A worker that has not reported its first steps this long after it was (re)started is "
+        "replaced (a hang at start); until then liveliness_timeout_s does not apply, since a new process imports "
+        "torch and builds its envs first, which a loaded machine stretches past a minute.",
+    )
     seed: int = Field(0, ge=0)
     budget: BudgetConfig = Field(default_factory=lambda: BudgetConfig(env_steps=20_000))
 

@@ -4,7 +4,7 @@ restart routine for every kind.
 Workers and learners are Ray actors with ``max_restarts=-1``: Ray brings a dead actor back, and the
 supervisor calls ``run()`` on it again (a worker resumes with the current weights, a learner from its
 checkpoint and never below the newest version it published). A worker silent for
-``runtime.liveliness_timeout_s``, or a learner with no update while plenty of data flows to it, is
+``runtime.liveliness_timeout_s`` (or, before its first report, ``runtime.start_timeout_s``), or a learner with no update while plenty of data flows to it, is
 killed so that Ray replaces it. The first report of a replacement logs how long the recovery took
 (``perf/{worker|learner}_recovery_s``).
 """
@@ -12,6 +12,7 @@ killed so that Ray replaces it. The first report of a replacement logs how long 
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 from collections.abc import Callable
@@ -184,17 +185,23 @@ class Supervisor:
                 self.health.failed(member.component, member.incarnation())
             self._run(member)
 
-    def replace_silent(self, timeout_s: float, env_steps: int, plenty: int) -> None:
-        """Kill (for Ray to replace) a worker silent for ``timeout_s`` (hung env, lost node), and a
-        learner that reported no update for ``timeout_s`` while ``plenty`` env steps arrived for it."""
+    def replace_silent(self, timeout_s: float, start_timeout_s: float, env_steps: int, plenty: int) -> None:
+        """Kill (for Ray to replace) a worker silent for ``timeout_s`` since its last report (hung env, lost
+        node) or, before its first, for ``start_timeout_s`` since it was (re)started (a new process imports
+        torch and builds its envs first, which on a loaded machine took > 60 s and had every replacement
+        killed in turn), and a learner that reported no update for ``timeout_s``
+        while ``plenty`` env steps arrived for it."""
         import ray
 
         now, h = time.monotonic(), self.health
         for m in self.of_kind("worker"):
             slot = int(m.component.split("/", 1)[1])
-            seen = max(h.last_seen.get(slot, h.started_at[slot]), h.started_at[slot])
-            if now - seen > timeout_s:
-                log.warning("%s silent for %.0fs; replacing it", m.component, now - seen)
+            started, seen = h.started_at[slot], h.last_seen.get(slot, -math.inf)
+            reported = seen > started  # this incarnation has reported steps
+            limit = timeout_s if reported else start_timeout_s
+            if now - max(seen, started) > limit:
+                what = "silent" if reported else "not started"
+                log.warning("%s %s for %.0fs; replacing it", m.component, what, now - max(seen, started))
                 ray.kill(m.actor, no_restart=False)
                 h.started_at[slot] = now
         for m in self.of_kind("learner"):
