@@ -153,6 +153,27 @@ def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp
         Path(client.download_artifacts(result.run_id, "figures/learning_curves.png", str(tmp_path))).stat().st_size > 0
     )
 
+    # The same job again (as after a session's end): every cell's training and eval run is taken as it is,
+    # and the tables come out the same; with other test episodes only the evaluations run again.
+    trainings = lambda: client.search_runs(  # noqa: E731
+        [parent.info.experiment_id], "tags.`generalize.cell` != ''", max_results=100
+    )
+    before = {r.info.run_id for r in trainings()}
+    again = generalize(g, budget_scale=0.01, show_progress=False)
+    assert again.reused == 8 and {r.info.run_id for r in trainings()} == before
+    assert [(c.train_run_id, c.eval_run_id) for c in again.cells] == [
+        (c.train_run_id, c.eval_run_id) for c in result.cells
+    ]
+    np.testing.assert_allclose(again.tables["el_diff"].mean, result.tables["el_diff"].mean)
+    more = generalize(
+        g.model_copy(update={"eval": g.eval.model_copy(update={"episodes": 2})}), budget_scale=0.01, show_progress=False
+    )
+    assert more.reused == 4 and {r.info.run_id for r in trainings()} == before
+    assert all(
+        c.eval_run_id != o.eval_run_id and len(c.episodes) == 2 * len(test_maps)
+        for c, o in zip(more.cells, result.cells)
+    )
+
 
 def test_binned_mean_and_seed_curves():
     from csaot_dist.evaluate.plots import binned_mean, seed_curves

@@ -196,7 +196,8 @@ def generalize(
         if key in result.tables:
             out.print(result.tables[key].to_markdown(), highlight=False, markup=False)
     out.print(
-        f"[bold green]done[/] generalization run [cyan]{result.run_id}[/] ({len(result.cells)} cells); "
+        f"[bold green]done[/] generalization run [cyan]{result.run_id}[/] ({len(result.cells)} cells, "
+        f"{result.reused} finished runs of earlier jobs reused); "
         "tables, heat maps and the CR tables are its artifacts (csaot ui)",
         highlight=False,
     )

@@ -9,6 +9,11 @@ test-map tables of EL and CR per method (mean ± std over seeds and episodes, po
 Markdown, a heat map of each, the CSAOT − SingleAgent difference tables (and CSAOT-gt − SingleAgent-gt), the per-cell CSV, the
 generated map specs, the paper-format table (each map trained and tested on itself, beside the
 paper's Tables 2–3) and the learning curves (training EL against env steps, mean ± std over seeds).
+
+A job stopped part-way (a session's end, a lost node) is finished by re-running the same command: a
+cell whose training config an earlier job in the experiment trained to the end, and whose eval run
+tested the same maps and episodes, is taken as it is (``reuse``; evaluate/cells.py), so its runs stay
+nested under the parent that made them.
 """
 
 from __future__ import annotations
@@ -21,6 +26,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from csaot_dist.config import flatten
+from csaot_dist.evaluate.cells import (
+    CELL_TAG,
+    CONFIG_TAG,
+    EVAL_TAG,
+    config_digest,
+    eval_digest,
+    finished_eval,
+    finished_training,
+)
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.generalize_config import (  # noqa: F401  (re-exported: the job's config API)
     METHOD_LABEL,
@@ -61,6 +75,7 @@ class GeneralizeResult:
     cells: list[Cell]
     tables: dict[str, Table] = field(default_factory=dict)  # "el_csaot", "cr_single", "el_diff", ...
     artifacts: list[str] = field(default_factory=list)
+    reused: int = 0  # finished training and eval runs of earlier jobs taken instead of being run again
 
 
 def build_tables(
@@ -204,6 +219,7 @@ def generalize(
     show_progress: bool = True,
 ) -> GeneralizeResult:
     import ray
+    from mlflow import MlflowClient
 
     from csaot_dist.evaluate.plots import heatmap, seed_curves
     from csaot_dist.runtime.driver import train
@@ -238,23 +254,44 @@ def generalize(
             parent.log_text(spec.to_yaml(), f"maps/{spec.name}.yaml")
         # One Ray instance for every cell's training and evaluation.
         started_ray = init_ray(address, num_cpus=os.cpu_count() or 1)
+        client = MlflowClient(resolve_uri(uri))
+        tested = eval_digest(g.eval.model_dump(mode="json"), test_specs)
         for i, ((method, train_map, seed), cfg) in enumerate(configs.items()):
-            log.info("generalize cell %d/%d: %s on %s, seed %d", i + 1, len(configs), method, train_map, seed)
-            trained = train(cfg, show_progress=show_progress, parent_run_id=parent.run_id)
-            ev = evaluate_run(
-                trained.run_id,
-                maps=test_specs,
-                episodes=g.eval.episodes,
-                seed=g.eval.seed,
-                checkpoint=trained.checkpoints,
-                uri=uri,
-                show_progress=show_progress,
-                randomize=g.eval.randomize,
-                tags={"generalize.parent": parent.run_id},
-            )
-            result.cells.append(
-                Cell(method, train_names[g.train_maps.index(train_map)], seed, trained.run_id, ev.run_id, ev.episodes)
-            )
+            name = f"{method}/{train_names[g.train_maps.index(train_map)]}/seed{seed}"
+            digest = config_digest(cfg)
+            done = finished_training(client, g.experiment, digest) if g.reuse else None
+            if done is not None:  # trained before (an earlier, stopped job): only what is missing runs
+                train_id, checkpoints = done.info.run_id, None  # its checkpoints: the run's artifacts
+                log.info(
+                    "generalize cell %d/%d: %s, reusing finished training run %s", i + 1, len(configs), name, train_id
+                )
+            else:
+                log.info("generalize cell %d/%d: %s", i + 1, len(configs), name)
+                trained = train(
+                    cfg,
+                    show_progress=show_progress,
+                    parent_run_id=parent.run_id,
+                    tags={CELL_TAG: name, CONFIG_TAG: digest},
+                )
+                train_id, checkpoints = trained.run_id, trained.checkpoints
+            old = finished_eval(client, client.get_run(train_id), tested) if done is not None else None
+            if old is not None:
+                eval_id, episodes = old
+            else:
+                ev = evaluate_run(
+                    train_id,
+                    maps=test_specs,
+                    episodes=g.eval.episodes,
+                    seed=g.eval.seed,
+                    checkpoint=checkpoints,
+                    uri=uri,
+                    show_progress=show_progress,
+                    randomize=g.eval.randomize,
+                    tags={"generalize.parent": parent.run_id, EVAL_TAG: tested},
+                )
+                eval_id, episodes = ev.run_id, ev.episodes
+            result.cells.append(Cell(method, name.split("/")[1], seed, train_id, eval_id, episodes))
+            result.reused += int(done is not None) + int(old is not None)
             parent.log_metrics({"generalize/cells_done": i + 1}, step=i + 1)
             parent.flush()
 

@@ -88,6 +88,12 @@ class GeneralizationConfig(Section):
     budget: CellBudget = Field(default_factory=lambda: CellBudget(env_steps=50_000))
     eval: EvalSettings = Field(default_factory=EvalSettings)
     procedural: ProceduralMaps = Field(default_factory=ProceduralMaps)
+    reuse: bool = Field(
+        True,
+        description="Take a cell that an earlier job in this experiment finished (the same training config, "
+        "tag generalize.config; and its eval run if it tested the same maps and episodes) instead of running it "
+        "again: a job stopped part-way is finished by re-running the same command. false: run every cell afresh.",
+    )
     _source_dir: Path = PrivateAttr(default_factory=Path.cwd)  # base_config is relative to the YAML file
 
     @field_validator("overrides")
