@@ -15,6 +15,10 @@ bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (resul
 app.add_typer(bench_app, name="bench")
 err = Console(stderr=True)
 
+# Options that several commands take, with one help text each.
+URI = typer.Option(None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db).")
+ADDRESS = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one).")
+
 
 def _fail(message: str, code: int = 2) -> None:
     err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)  # unwrapped: greppable

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import _fail, _user_errors, app
+from csaot_dist.cli.common import ADDRESS, URI, _fail, _user_errors, app
 from csaot_dist.config import load_config
 
 
@@ -48,10 +48,8 @@ def eval_(
         None, "--checkpoint", help="Directory with {role}.pt checkpoints (default: the run's checkpoints/ artifacts)."
     ),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write one episode (first map) as .gif or .mp4."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    address: Optional[str] = ADDRESS,
+    uri: Optional[str] = URI,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Evaluate a trained run (or a registered model) on maps; results go to a nested MLflow run under it."""
@@ -139,9 +137,7 @@ def baselines(
         True, "--randomize/--no-randomize", help="Randomised test episodes (as csaot eval)."
     ),
     experiment: str = typer.Option("baselines", "--experiment", help="MLflow experiment."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    uri: Optional[str] = URI,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Zero-action, random and the privileged scripted drivers (follow-target, route-follower, corner-follower) on the eval episodes; one MLflow
@@ -178,10 +174,8 @@ def generalize(
         1.0, "--budget", help="Multiplier of the per-cell training budget (e.g. 0.01 for a quick pass)."
     ),
     set_: list[str] = typer.Option([], "--set", help="Override a key of the generalization YAML: --set seeds=[0]."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    address: Optional[str] = ADDRESS,
+    uri: Optional[str] = URI,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
 ) -> None:
     """Train each method on each map (× seeds), test on all maps; tables and heat maps go to one MLflow run."""

@@ -12,16 +12,11 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import app, bench_app, err
+from csaot_dist.cli.common import URI, app, bench_app, err
 
 
 @app.command()
-def ui(
-    port: int = typer.Option(5000, help="Port on 127.0.0.1."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
-) -> None:
+def ui(port: int = typer.Option(5000, help="Port on 127.0.0.1."), uri: Optional[str] = URI) -> None:
     """Start the MLflow UI on 127.0.0.1 for the configured store."""
 
     from csaot_dist.tracking import resolve_uri

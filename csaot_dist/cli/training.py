@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import _fail, _user_errors, app, err
+from csaot_dist.cli.common import ADDRESS, URI, _fail, _user_errors, app, err
 from csaot_dist.config import load_config
 
 
@@ -16,7 +16,7 @@ from csaot_dist.config import load_config
 def train(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="Experiment YAML (default: built-in defaults)."),
     set_: list[str] = typer.Option([], "--set", help="Override a key: --set ppo.learning_rate=0.001 (repeatable)."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
+    address: Optional[str] = ADDRESS,
     resume: Optional[str] = typer.Option(None, "--resume", help="Continue this MLflow run id from its checkpoints."),
     mode: Optional[str] = typer.Option(None, "--mode", help="ray (default) or serial (one process, for debugging)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
@@ -76,9 +76,7 @@ def train(
 def register(
     run: str = typer.Option(..., "--run", help="The training run whose tracker to register."),
     name: str = typer.Option(..., "--name", help="Registered model name (a new version of it is made)."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    uri: Optional[str] = URI,
 ) -> None:
     """Log a trained run's tracker as an MLflow model and register it (models:/NAME/VERSION)."""
     with _user_errors():
@@ -97,9 +95,7 @@ def pretrain(
     ),
     set_: list[str] = typer.Option([], "--set", help="Override a key: --set frames=8000 (repeatable)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Weights file to write (overrides the config's out)."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    uri: Optional[str] = URI,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bars."),
 ) -> None:
     """Pre-train the frame encoder on simulator frames: on their ground truth (agents.encoder.kind: pretrained,
@@ -147,10 +143,8 @@ def tune(
     ),
     num_samples: Optional[int] = typer.Option(None, "--num-samples", "-n", min=1, help="Trials (sets num_samples)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Also write the best config (best.yaml) here."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' joins a running one)."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    address: Optional[str] = ADDRESS,
+    uri: Optional[str] = URI,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Ray Tune search (ASHA) over a config's hyperparameters on validation episodes (never reported);
@@ -194,9 +188,7 @@ def tune(
 def export(
     model: str = typer.Option(..., "--model", help="A registered tracker: models:/NAME/VERSION."),
     onnx: Path = typer.Option(..., "--onnx", help="Where to write the ONNX file."),
-    uri: Optional[str] = typer.Option(
-        None, "--uri", help="Tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)."
-    ),
+    uri: Optional[str] = URI,
 ) -> None:
     """Export a registered tracker's decision step to ONNX (checked against PyTorch before it is kept)."""
     with _user_errors():
