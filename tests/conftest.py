@@ -9,6 +9,9 @@ import pytest
 
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+# Ray starts its workers at nice 15: beside other work on the machine (the suite under load, a busy CI host)
+# they got ~3 % of a core each and every Ray test slowed thirtyfold. The suite competes as one equal.
+os.environ.setdefault("RAY_worker_niceness", "0")
 
 
 def free_port() -> int:
