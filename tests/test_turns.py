@@ -93,6 +93,14 @@ def test_navigation_imitates_the_teacher_and_the_weight_decays() -> None:
     assert decaying.teacher_coef == pytest.approx(0.5)  # 64 of 128 steps
     decaying.update(frags)
     assert decaying.teacher_coef == 0.0
+    # With decay_start the weight holds for that many env steps, then falls over decay_steps.
+    held = PPOLearner("navigation", _single_gt({"enabled": True, "coef": 1.0, "decay_steps": 128, "decay_start": 64}))
+    held.update(frags)
+    assert held.teacher_coef == pytest.approx(1.0)  # 64 steps seen: the fall starts here
+    held.update(frags)
+    assert held.teacher_coef == pytest.approx(0.5)  # 128 seen: 64 into the 128-step fall
+    with pytest.raises(ConfigError, match=r"decay_start > 0 needs agents\.teacher\.decay_steps"):
+        _single_gt({"enabled": True, "decay_steps": None, "decay_start": 64})
 
 
 def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:

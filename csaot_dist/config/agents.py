@@ -108,6 +108,13 @@ class TeacherConfig(Section):
         ge=1,
         description="Env steps of learner data over which the weight falls linearly to 0 (None: constant).",
     )
+    decay_start: int = Field(
+        0,
+        ge=0,
+        description="Env steps of learner data before the weight starts to fall (then over decay_steps): "
+        "imitation at full weight first, then PPO fine-tuning on the task reward alone, as the teacher-student "
+        "recipe goes (PPO sees what imitation cannot fit, e.g. an evasion's timing). 0: it falls from the start.",
+    )
     drive: float = Field(
         0.0,
         ge=0,
@@ -195,6 +202,10 @@ class TeacherConfig(Section):
 
     @model_validator(mode="after")
     def _drive_needs_teacher(self) -> TeacherConfig:
+        if self.decay_start > 0 and self.decay_steps is None:
+            raise ValueError(
+                "agents.teacher.decay_start > 0 needs agents.teacher.decay_steps (how long the fall takes)"
+            )
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
         if self.smooth > 0 and self.kind != "corner":

@@ -221,7 +221,7 @@ class PPOLearner:
     @property
     def teacher_coef(self) -> float:
         t = self.cfg.agents.teacher
-        return linear_schedule(t.coef, 0.0, t.decay_steps, self.steps_seen)
+        return linear_schedule(t.coef, 0.0, t.decay_steps, max(0, self.steps_seen - t.decay_start))
 
     @property
     def learning_rate(self) -> float:
