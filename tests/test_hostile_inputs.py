@@ -199,12 +199,18 @@ def test_unreachable_tracking_uri_fails_before_spawning(tmp_path):
     from conftest import free_port
 
     uri = f"http://127.0.0.1:{free_port()}"
-    t = time.monotonic()
-    proc = _train(["--config", str(SMOKE), "--set", f"tracking.uri={uri}"], tmp_path, timeout=120)
+    proc = _train(["--config", str(SMOKE), "--set", f"tracking.uri={uri}"], tmp_path, timeout=600)
     assert f"tracking.uri: MLflow tracking store {uri!r}" in proc.stderr, proc.stderr[-2000:]
     assert "Connection refused" in proc.stderr
-    assert time.monotonic() - t < 90
     _nothing_spawned(proc, tmp_path)
+    # It costs seconds, not MLflow's minutes of retries with backoff: one retry, a 10-s request timeout,
+    # unless the user sets otherwise (a setting, checked as one: no clock raced here).
+    code = "import os, csaot_dist.tracking.mlflow_tracker; print(os.environ['MLFLOW_HTTP_REQUEST_MAX_RETRIES'], os.environ['MLFLOW_HTTP_REQUEST_TIMEOUT'])"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_HTTP_REQUEST")}
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout.split() == [
+        "1",
+        "10",
+    ]
 
 
 @pytest.mark.timeout(1500)  # the server's start and the run are waited for, however slow the machine

@@ -183,7 +183,7 @@ def test_mismatched_frame_size_and_foreign_files_are_refused_by_name(weights: Pa
     agents, env = agents_cfg(weights, frame_size=(64, 64))
     with pytest.raises(ValueError, match=r"encoder\.weights_path .*enc\.safetensors.*frame_size"):
         build_policy(agents, env)
-    from csaot_dist.runtime.driver import preflight  # `csaot train` refuses it before starting anything
+    from csaot_dist.runtime.preflight import preflight  # `csaot train` refuses it before starting anything
 
     cfg = config_from_dict(
         {

@@ -133,7 +133,7 @@ def test_generated_training_maps_share_one_set_of_metrics():
 
 
 def test_preflight_names_the_pool_and_refuses_a_bad_reference():
-    from csaot_dist.runtime.driver import preflight
+    from csaot_dist.runtime.preflight import preflight
 
     cfg = _cfg(procedural_train={"count": 5, "seed": 900, "difficulty": [0.2, 0.4]}, mode="serial")
     assert preflight(cfg) == ["SingleTurn", "procedural[900..904]@0.2-0.4"]

@@ -39,6 +39,9 @@ def train(
             cfg = config_from_dict(apply_overrides(base, overrides), f"run {resume} + --set")
         else:
             cfg = load_config(config, overrides)
+        from csaot_dist.runtime.preflight import preflight
+
+        preflight(cfg)  # a bad map or a taken port named before torch, Ray and MLflow are imported
         from csaot_dist.runtime.driver import train as run_train  # torch, Ray, MLflow: after the config is good
 
         result = run_train(cfg, address=address, resume=resume, show_progress=progress)
