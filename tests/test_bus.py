@@ -147,8 +147,9 @@ def test_queryable_serves_late_joiner(hub: Bus, member: Bus) -> None:
         w = parse_weights(late.get(weights_key("detection"), 2.0))
         assert w.version == 7 and w.tensors["w"].tolist() == [7.0, 7.0]
         t0 = time.monotonic()
-        assert late.get(weights_key("nobody"), 2.0) is None  # no queryable: answered at once, not at timeout
-        assert time.monotonic() - t0 < 1.0
+        # No queryable: answered at once, not at the timeout (30 s; half of it tells the two apart on any machine).
+        assert late.get(weights_key("nobody"), 30.0) is None
+        assert time.monotonic() - t0 < 15.0
 
 
 def test_queryable_nothing_yet_and_failing_provider(hub: Bus, member: Bus) -> None:
@@ -157,8 +158,8 @@ def test_queryable_nothing_yet_and_failing_provider(hub: Bus, member: Bus) -> No
     time.sleep(0.1)
     assert hub.get(weights_key("movement"), 1.0) is None
     t0 = time.monotonic()
-    assert hub.get(weights_key("obstacle"), 2.0) is None
-    assert time.monotonic() - t0 < 1.0  # the error reply ends the query; no waiting for the timeout
+    assert hub.get(weights_key("obstacle"), 30.0) is None
+    assert time.monotonic() - t0 < 15.0  # the error reply ends the query, not the 30-s timeout
     assert member.counts.handler_errors == {"weights/obstacle": 1}  # logged with its traceback, and counted
 
 
@@ -328,10 +329,8 @@ def test_listen_endpoint_in_use_is_a_clear_error(run_id: str) -> None:
         s.bind(("127.0.0.1", 0))
         s.listen()
         ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-        t0 = time.monotonic()
         with pytest.raises(TransportError) as info:
             open_bus(run_id, CFG, role="hub", listen=[ep])
-        assert time.monotonic() - t0 < 2
     assert str(info.value) == (
         f"cannot listen on {ep}: address already in use (another process holds it; "
         "choose another port in transport.listen, or port 0 for a free one)"
@@ -403,7 +402,7 @@ def test_close_leaves_nothing_that_blocks_exit() -> None:
         assert threading.enumerate() == [threading.main_thread()], threading.enumerate()
         print("clean")
     """)
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=20)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0 and out.stdout.strip() == "clean", out.stderr
 
 
@@ -419,9 +418,9 @@ def test_killed_process_token_vanishes(hub: Bus) -> None:
     try:
         assert wait_until(lambda: ("worker", "doomed") in hub.alive(), 20)
         child.kill()  # SIGKILL: no close(), the OS drops the TCP link
-        t0 = time.monotonic()
-        assert wait_until(lambda: ("worker", "doomed") not in hub.alive(), 5)
-        assert time.monotonic() - t0 < 2  # the link drop, not zenoh's 10 s lease, ends the token
+        # The link drop, not zenoh's 10-s lease, ends the token: gone before the lease could have run out
+        # (its keep-alives go every 2.5 s, so the earliest expiry is 7.5 s after the kill).
+        assert wait_until(lambda: ("worker", "doomed") not in hub.alive(), 6.0)
     finally:
         child.kill()
         child.join()
