@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,33 +27,40 @@ ROLES = ("detection", "movement", "obstacle", "navigation")
 pytestmark = pytest.mark.slow
 
 
-def _find_run(client: MlflowClient, experiment: str, timeout: float = 120):
-    deadline = time.monotonic() + timeout
+HANG = 1200  # s: a bound against a hang only; every wait below ends on its condition or on the run ending
+
+
+def _find_run(client: MlflowClient, experiment: str, running: Callable[[], bool]):
+    """The experiment's run, once the driver has made it; a driver that ended without one fails at once."""
+    deadline = time.monotonic() + HANG
     while time.monotonic() < deadline:
         exp = client.get_experiment_by_name(experiment)
         runs = client.search_runs([exp.experiment_id]) if exp else []
         if runs:
             return runs[0]
+        assert running(), f"the driver ended without a run in experiment {experiment!r}"
         time.sleep(0.5)
-    raise AssertionError(f"no run in experiment {experiment!r} after {timeout}s")
+    raise AssertionError(f"no run in experiment {experiment!r} after {HANG}s (hung?)")
 
 
-def _wait_metric(client: MlflowClient, run_id: str, key: str, at_least: float, timeout: float = 900) -> float:
-    # A bound against a hang, not a timing: with two busy loops beside the suite a run's start took > 180 s.
-    deadline = time.monotonic() + timeout
+def _wait_metric(client: MlflowClient, run_id: str, key: str, at_least: float, running: Callable[[], bool]) -> float:
+    """Wait for ``key`` to reach ``at_least`` while the run goes on: a loaded machine may take minutes (two
+    busy loops beside the suite once needed > 180 s to start a run); a run that ended short fails at once."""
+    deadline = time.monotonic() + HANG
     while time.monotonic() < deadline:
         v = client.get_run(run_id).data.metrics.get(key)
         if v is not None and v >= at_least:
             return v
+        assert running(), f"the run ended with {key} = {v}, short of {at_least}"
         time.sleep(0.5)
-    raise AssertionError(f"{key} did not reach {at_least} within {timeout}s")
+    raise AssertionError(f"{key} did not reach {at_least} within {HANG}s (hung?)")
 
 
 def _history(client: MlflowClient, run_id: str, key: str) -> list[float]:
     return [m.value for m in sorted(client.get_metric_history(run_id, key), key=lambda m: (m.timestamp, m.step))]
 
 
-@pytest.mark.timeout(1500)  # waits are hang guards (900 s each); a loaded machine needed > 300 s
+@pytest.mark.timeout(1500)  # the whole test's hang guard; a loaded machine needed > 300 s
 def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path):
     """Kill 2 of 2 workers (one of them twice) and a learner mid-run: the run finishes its budget,
     learner versions only go up, the learner resumes from its checkpoint, nothing is counted twice."""
@@ -75,17 +83,17 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
     t = threading.Thread(target=lambda: out.setdefault("result", train(cfg, show_progress=False)), daemon=True)
     t.start()
     client = MlflowClient(mlflow_store)
-    run_id = _find_run(client, "faults").info.run_id
+    run_id = _find_run(client, "faults", t.is_alive).info.run_id
 
-    _wait_metric(client, run_id, "perf/env_steps", 200)
+    _wait_metric(client, run_id, "perf/env_steps", 200, t.is_alive)
     for slot in (0, 1):
         ray.kill(find_actor(run_id, "worker", slot), no_restart=False)
-    v_before = _wait_metric(client, run_id, "learner/navigation/version", 3)
+    v_before = _wait_metric(client, run_id, "learner/navigation/version", 3, t.is_alive)
     ray.kill(find_actor(run_id, "learner", "navigation"), no_restart=False)
     steps_at_kill = client.get_run(run_id).data.metrics["perf/env_steps"]
-    _wait_metric(client, run_id, "perf/env_steps", steps_at_kill + 128)
+    _wait_metric(client, run_id, "perf/env_steps", steps_at_kill + 128, t.is_alive)
     ray.kill(find_actor(run_id, "worker", 0), no_restart=False)  # the same slot again
-    t.join(timeout=400)
+    t.join(timeout=HANG)  # the budget's end, however slow the machine
     assert not t.is_alive(), "training did not finish after the failures"
     result = out["result"]
     assert result.status == "FINISHED" and result.env_steps >= 2400
@@ -107,7 +115,7 @@ def test_killed_workers_and_learner_recover(ray_session, mlflow_store, tmp_path)
         assert received <= result.env_steps // frag_len + 2 * 2, s
 
 
-@pytest.mark.timeout(1500)  # waits are hang guards (900 s each); a loaded machine needed > 300 s
+@pytest.mark.timeout(1500)  # the whole test's hang guard; a loaded machine needed > 300 s
 def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_path):
     """`csaot train --config configs/smoke.yaml` on the shared Ray instance, SIGKILLed mid-run, then
     `csaot train --resume RUN_ID`: the same MLflow run continues and finishes (exit 0), step counters and
@@ -139,8 +147,8 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     )
     try:
         client = MlflowClient(mlflow_store)
-        run_id = _find_run(client, "smoke").info.run_id
-        _wait_metric(client, run_id, "learner/navigation/version", 2)
+        run_id = _find_run(client, "smoke", lambda: first.poll() is None).info.run_id
+        _wait_metric(client, run_id, "learner/navigation/version", 2, lambda: first.poll() is None)
         steps_before = client.get_run(run_id).data.metrics["perf/env_steps"]
         assert steps_before < 1000
         first.send_signal(signal.SIGKILL)
@@ -154,7 +162,7 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
 
     v_ckpt = torch.load(ckpt, weights_only=True)["version"]
     second = subprocess.run(
-        base + ["--resume", run_id], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400
+        base + ["--resume", run_id], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=HANG
     )
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-6000:]
     run = client.get_run(run_id)
