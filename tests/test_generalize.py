@@ -29,6 +29,26 @@ def test_shipped_config_gives_a_valid_config_for_every_cell():
     assert cell_config(g, "single", "SingleTurn", 0, 1.0, None).agents.task_rewards is False
 
 
+@pytest.mark.parametrize("name", ["generalization_gt.yaml", "generalization_paper.yaml"])
+def test_the_per_map_configs_give_each_cell_its_own_config_and_budget(name):
+    """The shipped jobs that train each map with the config made for it: every cell validates, keeps its
+    base config's budget (scaled by --budget), and is the method its column says."""
+    from csaot_dist.config import load_config
+
+    g = load_generalization_config(REPO / "configs" / name)
+    for method in g.methods:
+        for train_map in g.train_maps:
+            cell = cell_config(g, method, train_map, 0, 0.5, None)
+            base = load_config(REPO / "configs" / g.base_configs[method][train_map])
+            assert cell.agents.method == method and cell.env.map == train_map
+            assert cell.runtime.budget.wall_time_s == base.runtime.budget.wall_time_s * 0.5
+            assert cell.agents.encoder.weights_path == base.agents.encoder.weights_path
+    with pytest.raises(ConfigError, match="base_configs.csaot: not one of methods"):
+        load_generalization_config(SHIPPED, ["methods=[single]", "base_configs={csaot: {SingleTurn: smoke.yaml}}"])
+    with pytest.raises(ConfigError, match="base_configs.csaot.Mars: not one of train_maps"):
+        load_generalization_config(SHIPPED, ["base_configs={csaot: {Mars: smoke.yaml}}"])
+
+
 def test_gt_methods_keep_the_base_configs_encoder_and_get_their_own_difference_table():
     from csaot_dist.evaluate.generalize import Cell, build_tables
     from csaot_dist.evaluate.tables import EpisodeResult

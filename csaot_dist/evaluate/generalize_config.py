@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Literal, cast
 
 import yaml
-from pydantic import Field, PrivateAttr, ValidationError, field_validator
+from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from csaot_dist.config import (
     BudgetConfig,
@@ -85,7 +85,17 @@ class GeneralizationConfig(Section):
     train_maps: list[str] = Field(default_factory=lambda: list(PAPER_MAPS), min_length=1)
     test_maps: list[str] = Field(default_factory=lambda: list(PAPER_MAPS), min_length=1)
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
-    budget: CellBudget = Field(default_factory=lambda: CellBudget(env_steps=50_000))
+    base_configs: dict[str, dict[str, str]] = Field(
+        default_factory=dict,
+        description="Per method and training map, the experiment YAML that cell starts from instead of base_config "
+        "(relative to this file): e.g. {csaot-gt: {SharpLoop: recommended/SharpLoop.yaml}}, so that each map trains "
+        "with the config made for it.",
+    )
+    budget: CellBudget | None = Field(
+        default_factory=lambda: CellBudget(env_steps=50_000),
+        description="runtime.budget of every cell (before --budget scaling); null: each cell keeps its base "
+        "config's own budget (the recommended configs' minutes), scaled the same way.",
+    )
     eval: EvalSettings = Field(default_factory=EvalSettings)
     procedural: ProceduralMaps = Field(default_factory=ProceduralMaps)
     reuse: bool = Field(
@@ -103,6 +113,18 @@ class GeneralizationConfig(Section):
         if bad:
             raise ValueError(f"{bad[0]!r}: a cell's method comes from `methods`, not from the overrides")
         return v
+
+    @model_validator(mode="after")
+    def _base_configs_name_cells(self) -> GeneralizationConfig:
+        for method, per_map in self.base_configs.items():
+            if method not in self.methods:
+                raise ValueError(f"base_configs.{method}: not one of methods ({', '.join(self.methods)})")
+            extra = sorted(set(per_map) - set(self.train_maps))
+            if extra:
+                raise ValueError(
+                    f"base_configs.{method}.{extra[0]}: not one of train_maps ({', '.join(self.train_maps)})"
+                )
+        return self
 
     @field_validator("methods", "train_maps", "test_maps", "seeds")
     @classmethod
@@ -157,18 +179,20 @@ def cell_config(
 ) -> Config:
     """The full experiment config of one cell: base → method preset → overrides → cell values (the
     overrides come after the preset, so that an ablation can take one of a method's switches away)."""
-    if g.base_config is None:
+    source = g.base_configs.get(method, {}).get(train_map, g.base_config)
+    if source is None:
         data: dict[str, Any] = {}
     else:
-        base = Path(g.base_config)
+        base = Path(source)
         base = base if base.is_absolute() else g._source_dir / base
         data = load_config(base).model_dump(mode="json")
+    budget = g.budget if g.budget is not None else CellBudget.model_validate(data.get("runtime", {}).get("budget", {}))
     for key, value in flatten(METHOD_PRESET[method]).items():
         set_dotted(data, key, value, f"method {method!r}")
     data = apply_overrides(data, g.overrides)
     data.setdefault("env", {})["map"] = train_map
     rt = data.setdefault("runtime", {})
-    rt.update({"train_maps": [train_map], "seed": seed, "budget": scaled_budget(g.budget, budget_scale)})
+    rt.update({"train_maps": [train_map], "seed": seed, "budget": scaled_budget(budget, budget_scale)})
     tr = data.setdefault("tracking", {})
     # Checkpoint artifacts make every cell re-evaluable later with `csaot eval --run`.
     tr.update(
