@@ -20,14 +20,6 @@ STOP_TIMEOUT_S = 60.0
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 def _listeners(port: int) -> set[str]:
     return {
         c.laddr.ip
@@ -50,42 +42,21 @@ def _start_ui(port: int, store: str, tmp_path: Path) -> tuple[subprocess.Popen, 
     return proc, log
 
 
-def test_ui_serves_http_on_loopback_and_stops_cleanly(mlflow_store, tmp_path):
+def test_ui_serves_on_loopback_and_sigterm_to_csaot_alone_stops_its_server(mlflow_store, tmp_path):
+    """The UI answers on 127.0.0.1 only. Stopped as a user's ``kill PID`` or a process manager would stop
+    it, only the csaot process getting SIGTERM (not its group): the MLflow server and its workers go with
+    it and the port is free again. (One start for both: an MLflow server takes ~20 s to come up.)"""
     port = free_port()
-    proc, log = _start_ui(port, mlflow_store, tmp_path)
-    pgid = proc.pid
+    proc, log = _start_ui(port, mlflow_store, tmp_path)  # its group for the cleanup only; the signal goes to the pid
+    children: list[psutil.Process] = []
     try:
         status, body = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
         assert proc.poll() is None, (
             f"csaot ui exited with {proc.returncode}: {(tmp_path / 'ui.log').read_text()[-2000:]}"
         )
-        assert status == 200, f"no HTTP answer on 127.0.0.1:{port} within {START_TIMEOUT_S}s"
+        assert status == 200, (tmp_path / "ui.log").read_text()[-2000:]
         assert "mlflow" in body.lower()
         assert _listeners(port) == {"127.0.0.1"}  # loopback only, never all interfaces
-    finally:
-        if _group_alive(pgid):
-            os.killpg(pgid, signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        while _group_alive(pgid) and time.monotonic() < deadline:
-            proc.poll()  # reap the leader so the group can disappear
-            time.sleep(0.2)
-        orphans = _group_alive(pgid)
-        if orphans:
-            os.killpg(pgid, signal.SIGKILL)
-        proc.wait(timeout=STOP_TIMEOUT_S)
-        log.close()
-    assert not orphans, "processes of csaot ui outlived SIGTERM"
-
-
-def test_sigterm_to_csaot_ui_alone_stops_its_server(mlflow_store, tmp_path):
-    """As a user's ``kill PID`` or a process manager would stop it: only the csaot process gets SIGTERM
-    (not its group); the MLflow server and its workers go with it and the port is free again."""
-    port = free_port()
-    proc, log = _start_ui(port, mlflow_store, tmp_path)  # its group for the cleanup only; the signal goes to the pid
-    children: list[psutil.Process] = []
-    try:
-        status, _ = wait_for_http(f"http://127.0.0.1:{port}/", proc, START_TIMEOUT_S)
-        assert status == 200, (tmp_path / "ui.log").read_text()[-2000:]
         children = psutil.Process(proc.pid).children(recursive=True)
         assert children  # the server runs in processes of its own
         proc.send_signal(signal.SIGTERM)
