@@ -74,3 +74,9 @@ def test_resident_memory_is_reported_for_the_largest_worker():
     mon.on_worker("w1-a", {"rss_mb": 410.0, "env_frac": 0.4})
     keys = {k: v for k, v, _ in mon.drain_metrics()}
     assert keys["perf/worker_rss_mb_max"] == 410.0
+    # Worker 1 replaced (a new id in the same slot): its figures replace the dead one's, counts add up.
+    mon.on_worker("w1-a", {"rss_mb": 420.0, "env_frac": 0.4, "env_errors": 2.0})
+    mon.on_worker("w1-b", {"rss_mb": 250.0, "env_frac": 0.6, "env_errors": 1.0})
+    keys = {k: v for k, v, _ in mon.drain_metrics()}
+    assert keys["perf/worker_rss_mb_max"] == 300.0 and keys["perf/worker_env_frac"] == pytest.approx(0.55)
+    assert keys["perf/worker_env_errors"] == 3.0

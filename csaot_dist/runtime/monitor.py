@@ -10,6 +10,8 @@ from typing import Any
 from csaot_dist.env.procedural import NAME_PREFIX as PROCEDURAL_PREFIX  # the maps of runtime.procedural_train
 from csaot_dist.runtime.records import EpisodeRecord
 
+_COUNTS = ("weights_received", "env_errors")  # per-incarnation counters among a worker's figures
+
 
 class Monitor:
     def __init__(self, start_steps: int = 0, start_episodes: int = 0) -> None:
@@ -20,7 +22,9 @@ class Monitor:
         self._pending: list[tuple[str, float, int]] = []  # (key, value, step)
         self.learner: dict[str, dict[str, float]] = {}
         self._learner_fresh: dict[str, dict[str, float]] = {}
-        self.worker_perf: dict[str, dict[str, float]] = {}
+        self.worker_perf: dict[str, dict[str, float]] = {}  # worker slot ("w3") -> its current incarnation's
+        self._incarnation: dict[str, str] = {}  # worker slot -> the worker id those figures are from
+        self._retired: dict[str, float] = defaultdict(float)  # counts of replaced incarnations, kept in the totals
         self.recoveries: list[tuple[str, float]] = []
         self._last_seq: dict[str, int] = {}
         self.t0 = time.monotonic()
@@ -54,7 +58,16 @@ class Monitor:
         self._learner_fresh[role] = metrics
 
     def on_worker(self, worker_id: str, perf: dict[str, float]) -> None:
-        self.worker_perf[worker_id] = perf
+        # One entry per worker slot (``w3-1a2b3c4d`` -> ``w3``): a replacement's figures replace its dead
+        # predecessor's, which otherwise stayed in every mean and max for the rest of the run (a soak's worker
+        # RSS max never fell after its kills); the predecessor's counts stay in the run's totals.
+        slot = worker_id.split("-", 1)[0]
+        old = self.worker_perf.get(slot)
+        if old is not None and self._incarnation.get(slot) != worker_id:
+            for k in _COUNTS:
+                self._retired[k] += old.get(k, 0.0)
+        self._incarnation[slot] = worker_id
+        self.worker_perf[slot] = perf
 
     def on_recovery(self, kind: str, seconds: float) -> None:
         """A replaced worker or restarted learner reported again ``seconds`` after its failure."""
@@ -94,7 +107,8 @@ class Monitor:
                 vals = [p[k] for p in self.worker_perf.values() if k in p]
                 if vals:  # shares and per-step figures are a mean over workers, rates and counts a sum
                     mean = "frac" in k or k.endswith("per_step")
-                    out.append((f"perf/worker_{k}", statistics.fmean(vals) if mean else sum(vals), now))
+                    total = statistics.fmean(vals) if mean else sum(vals) + self._retired.get(k, 0.0)
+                    out.append((f"perf/worker_{k}", total, now))
             rss = [p["rss_mb"] for p in self.worker_perf.values() if "rss_mb" in p]
             if rss:  # the largest worker: a leak shows there first
                 out.append(("perf/worker_rss_mb_max", max(rss), now))
