@@ -102,7 +102,8 @@ class GeneralizationConfig(Section):
         True,
         description="Take a cell that an earlier job in this experiment finished (the same training config, "
         "tag generalize.config; and its eval run if it tested the same maps and episodes) instead of running it "
-        "again: a job stopped part-way is finished by re-running the same command. false: run every cell afresh.",
+        "again: a job stopped part-way is finished by re-running the same command. The digest sees the config, "
+        "not the code: after a change to the code that trains, set false (every cell afresh) or a new experiment.",
     )
     _source_dir: Path = PrivateAttr(default_factory=Path.cwd)  # base_config is relative to the YAML file
 
