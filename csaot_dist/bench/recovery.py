@@ -99,6 +99,17 @@ def main(argv: list[str] | None = None) -> None:
         "--soak-every 60), then check the run's memory with `csaot bench memory --run RUN_ID`",
     )
     ap.add_argument(
+        "--soak-kinds",
+        nargs="+",
+        choices=("worker", "learner"),
+        default=["worker", "learner"],
+        help="what the soak kills (e.g. worker alone: which kind of replacement costs the memory)",
+    )
+    ap.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override a key of the smoke config (repeatable), e.g. runtime.share_observations=false",
+    )  # fmt: skip
+    ap.add_argument(
         "--driver",
         action="store_true",
         help="instead: SIGKILL the driver (and its Ray) mid-run and time `csaot train --resume`",
@@ -132,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
             "tracking.experiment=recovery",
             f"runtime.checkpoint_dir={tmp}/ckpt",
             "tracking.log_checkpoints=false",
+            *args.overrides,
         ],
     )
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -154,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
         gap = args.soak_every
         plan = []
         for i in range(n):
-            kind = draw.choice(("worker", "learner"))
+            kind = draw.choice(tuple(args.soak_kinds))
             ident: str | int = draw.choice((0, 1)) if kind == "worker" else draw.choice(roles)
             plan.append((f"{kind} {ident} (#{i + 1})", (kind, ident)))
     else:
