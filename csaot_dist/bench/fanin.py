@@ -69,7 +69,7 @@ def _publisher(
 
     from csaot_dist.config import config_from_dict
     from csaot_dist.runtime.messages import open_bus, window_messages
-    from csaot_dist.runtime.supervisor import new_worker_id
+    from csaot_dist.runtime.records import new_worker_id
 
     cfg = config_from_dict(cfg_dict)
     bus = open_bus(run_id, cfg.transport, role="member", connect=endpoints, credentials=creds)

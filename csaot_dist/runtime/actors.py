@@ -18,9 +18,8 @@ import torch
 from csaot_dist.config import Config, config_from_dict
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import RoleTrainer
-from csaot_dist.runtime.records import process_rss_mb
+from csaot_dist.runtime.records import incarnation_number, new_worker_id, process_rss_mb
 from csaot_dist.runtime.sampler import Sampler
-from csaot_dist.runtime.supervisor import incarnation_number, new_worker_id
 from csaot_dist.throttle import first_of_each_decade
 from csaot_dist.transport.codec import CodecError, encode
 from csaot_dist.transport.security import Credentials

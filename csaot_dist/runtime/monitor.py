@@ -8,7 +8,7 @@ from collections import defaultdict, deque
 from typing import Any
 
 from csaot_dist.env.procedural import NAME_PREFIX as PROCEDURAL_PREFIX  # the maps of runtime.procedural_train
-from csaot_dist.runtime.records import EpisodeRecord
+from csaot_dist.runtime.records import EpisodeRecord, worker_slot
 
 _COUNTS = ("weights_received", "env_errors")  # per-incarnation counters among a worker's figures
 
@@ -61,7 +61,8 @@ class Monitor:
         # One entry per worker slot (``w3-1a2b3c4d`` -> ``w3``): a replacement's figures replace its dead
         # predecessor's, which otherwise stayed in every mean and max for the rest of the run (a soak's worker
         # RSS max never fell after its kills); the predecessor's counts stay in the run's totals.
-        slot = worker_id.split("-", 1)[0]
+        n = worker_slot(worker_id)
+        slot = f"w{n}" if n >= 0 else worker_id
         old = self.worker_perf.get(slot)
         if old is not None and self._incarnation.get(slot) != worker_id:
             for k in _COUNTS:

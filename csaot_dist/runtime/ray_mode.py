@@ -192,7 +192,6 @@ def train_ray(
                         break
                     handle_stats(kind, m, mon, health)
                 sup.restart_finished()
-                rt = cfg.runtime
                 sup.replace_silent(rt.liveliness_timeout_s, rt.start_timeout_s, mon.env_steps, plenty)
                 progress.update(mon, {"workers": len(health.alive["worker"]), "learners": len(health.alive["learner"])})
                 if time.monotonic() - last_log >= cfg.runtime.log_interval_s:

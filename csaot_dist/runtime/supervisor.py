@@ -4,8 +4,8 @@ restart routine for every kind.
 Workers and learners are Ray actors with ``max_restarts=-1``: Ray brings a dead actor back, and the
 supervisor calls ``run()`` on it again (a worker resumes with the current weights, a learner from its
 checkpoint and never below the newest version it published). A worker silent for
-``runtime.liveliness_timeout_s`` (or, before its first report, ``runtime.start_timeout_s``), or a learner with no update while plenty of data flows to it, is
-killed so that Ray replaces it. The first report of a replacement logs how long the recovery took
+``runtime.liveliness_timeout_s`` (or, before its first report, ``runtime.start_timeout_s``), or a learner
+with no update while plenty of data flows to it, is killed so that Ray replaces it. The first report of a replacement logs how long the recovery took
 (``perf/{worker|learner}_recovery_s``).
 """
 
@@ -21,6 +21,7 @@ from typing import Any
 
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.monitor import Monitor
+from csaot_dist.runtime.records import worker_slot
 from csaot_dist.transport.codec import CodecError
 from csaot_dist.transport.errors import TransportError
 
@@ -46,22 +47,6 @@ def find_actor(run_id: str, kind: str, ident: str | int) -> Any:
     suffix = f"-{kind}-{ident}"
     (name,) = [a for a in ray.util.list_named_actors() if a.startswith(f"csaot-{run_id[:8]}") and a.endswith(suffix)]
     return ray.get_actor(name)
-
-
-def new_worker_id(slot: int) -> str:
-    """``w3-1a2b3c4d``: the actor slot, and a suffix that changes with every (re)start of it."""
-    return f"w{slot}-{uuid.uuid4().hex[:8]}"
-
-
-def incarnation_number(worker_id: str) -> int:
-    """``w3-1a2b3c4d`` -> 0x1a2b3c4d: what tells this (re)start of the slot from the others."""
-    return int(worker_id.split("-", 1)[1], 16)
-
-
-def worker_slot(worker_id: str) -> int:
-    """``w3-1a2b3c4d`` -> 3; -1 for an id of another form."""
-    head = worker_id.split("-", 1)[0]
-    return int(head[1:]) if head[:1] == "w" and head[1:].isdigit() else -1
 
 
 # ------------------------------------------------------------------------------------------- health
@@ -189,8 +174,8 @@ class Supervisor:
         """Kill (for Ray to replace) a worker silent for ``timeout_s`` since its last report (hung env, lost
         node) or, before its first, for ``start_timeout_s`` since it was (re)started (a new process imports
         torch and builds its envs first, which on a loaded machine took > 60 s and had every replacement
-        killed in turn), and a learner that reported no update for ``timeout_s``
-        while ``plenty`` env steps arrived for it."""
+        killed in turn), and a learner that reported no update for ``timeout_s`` while ``plenty`` env steps
+        arrived for it."""
         import ray
 
         now, h = time.monotonic(), self.health
