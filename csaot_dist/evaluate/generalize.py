@@ -274,7 +274,7 @@ def generalize(
                     tags={CELL_TAG: name, CONFIG_TAG: digest},
                 )
                 train_id, checkpoints = trained.run_id, trained.checkpoints
-            old = finished_eval(client, client.get_run(train_id), tested) if done is not None else None
+            old = finished_eval(client, done, tested) if done is not None else None
             if old is not None:
                 eval_id, episodes = old
             else:

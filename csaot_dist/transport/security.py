@@ -248,7 +248,7 @@ def sweep_stale(root: str | Path | None = None) -> list[Path]:
     outlived them (a SIGKILLed driver or worker cannot remove its own), returning them. A directory is left
     where its owner lives, where it was made in another pid namespace (its pid means nothing here), where
     it names no owner, or where it is not this user's."""
-    removed = []
+    removed, here = [], _pid_namespace()
     for d in Path(root or tempfile.gettempdir()).glob(f"{PRIVATE_PREFIX}*"):
         try:
             if d.stat().st_uid != os.getuid():
@@ -256,7 +256,7 @@ def sweep_stale(root: str | Path | None = None) -> list[Path]:
             pid, start, ns = (d / _OWNER).read_text().split()
         except (OSError, ValueError):
             continue  # no (readable) owner record yet or at all
-        if ns == _pid_namespace() and _start_time(int(pid)) != start:
+        if ns == here and _start_time(int(pid)) != start:
             shutil.rmtree(d, ignore_errors=True)
             removed.append(d)
     return removed
