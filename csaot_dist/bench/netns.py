@@ -132,13 +132,15 @@ class NetnsCluster:
             f"--num-cpus={self.cpus[1]}", f"--temp-dir={self.tmp / 'node'}", "--disable-usage-stats",
         )  # fmt: skip
 
+    def _inside(self, ns: str) -> list[str]:
+        """The prefix that runs a command in ``ns`` with the cluster's environment."""
+        return ["ip", "netns", "exec", ns, "env", *(f"{k}={v}" for k, v in self.env.items())]
+
     def exec(self, ns: str, *cmd: str) -> subprocess.CompletedProcess:
-        return _sh("ip", "netns", "exec", ns, "env", *(f"{k}={v}" for k, v in self.env.items()), *cmd)
+        return _sh(*self._inside(ns), *cmd)
 
     def popen(self, ns: str, cmd: list[str], **kw) -> subprocess.Popen:
-        return subprocess.Popen(
-            ["ip", "netns", "exec", ns, "env", *(f"{k}={v}" for k, v in self.env.items()), *cmd], **kw
-        )
+        return subprocess.Popen([*self._inside(ns), *cmd], **kw)
 
     def pids(self, ns: str) -> list[int]:
         out = _sh("ip", "netns", "pids", ns, check=False)
