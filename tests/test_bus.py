@@ -93,9 +93,9 @@ def test_pubsub_5mb_fragment_same_process(hub: Bus, member: Bus) -> None:
     assert member.counts.bytes_sent == sent and hub.counts.bytes_received == sent and hub.counts.messages_received == 1
 
 
-def _child_member(run_id: str, endpoints: list[str], q: mp.Queue) -> None:
+def _child_member(run_id: str, endpoints: list[str], q: mp.Queue, cfg: TransportConfig = CFG) -> None:
     """Runs in a spawned process: a late-joining worker that fetches weights, then ships a fragment."""
-    with open_bus(run_id, CFG, role="member", connect=endpoints) as bus:
+    with open_bus(run_id, cfg, role="member", connect=endpoints) as bus:
         w = parse_weights(bus.get(weights_key("navigation"), timeout=5))
         frag = make_fragment(T=32, hw=(128, 128), seed=w.version)  # 1.5 MB ...
         frag.frame = np.random.default_rng(w.version).integers(0, 256, (32, 236, 236, 3), dtype=np.uint8)  # 5.3 MB
@@ -133,6 +133,40 @@ def test_member_in_another_process(hub: Bus) -> None:
         if child.is_alive():
             child.kill()
             child.join()
+
+
+def _zenoh_shm_mappings() -> set[str]:
+    """The zenoh shared-memory segments (/dev/shm/*.zenoh) this process has mapped."""
+    with open("/proc/self/maps") as f:
+        return {line.split()[-1] for line in f if line.rstrip().endswith(".zenoh")}
+
+
+@pytest.mark.parametrize("shared_memory", [False, True])
+def test_shared_memory_off_by_default(run_id: str, shared_memory: bool) -> None:
+    """zenoh maps each sender's 16 MiB pool into every receiver and keeps it after the sender is gone
+    (eclipse-zenoh/zenoh#2787): ~20 MiB per replaced worker in every learner (the soak). Off by default,
+    no sender's segment is ever mapped here; on, the hub maps the child's."""
+    cfg = CFG if not shared_memory else CFG.model_copy(update={"shared_memory": True})
+    before = _zenoh_shm_mappings()
+    ctx = mp.get_context("spawn")
+    q: mp.Queue = ctx.Queue()
+    got: list[Message] = []
+    with open_bus(run_id, cfg, role="hub") as hub:
+        hub.queryable(weights_key("navigation"), lambda: weights_message("navigation", 1, 0.5, {"w": np.ones(4)}))
+        hub.subscribe(traj_key("navigation"), got.append)
+        child = ctx.Process(target=_child_member, args=(run_id, hub.endpoints, q, cfg))
+        child.start()
+        try:
+            assert isinstance(q.get(timeout=30), int)
+            assert wait_until(lambda: len(got) == 1, 10)
+            q.put("done")
+            child.join(15)
+        finally:
+            if child.is_alive():
+                child.kill()
+                child.join()
+        mapped = _zenoh_shm_mappings() - before
+    assert bool(mapped) == shared_memory, mapped
 
 
 def test_queryable_serves_late_joiner(hub: Bus, member: Bus) -> None:

@@ -1,6 +1,6 @@
 """Transport benchmark: ~700 KB fragments (32 steps of 84x84x3 frames) between processes over the bus.
 
-    csaot bench transport [--messages 400] [--pings 200]
+    csaot bench transport [--messages 400] [--pings 200] [--shared-memory]
 
 Measures, with one hub (this process) and members in spawned processes, everything on loopback:
   worker→hub      a member publishes fragments, the hub's own subscriber decodes them (driver path);
@@ -8,6 +8,8 @@ Measures, with one hub (this process) and members in spawned processes, everythi
   latency         round trip: the worker sends a fragment, the learner answers with a small ack;
   raw zenoh       the same bytes with bare zenoh sessions (no codec), router+clients vs a peer mesh,
                   the measurement behind the topology choice in csaot_dist/transport/bus.py.
+``--shared-memory`` turns zenoh's shared-memory transport on everywhere (``transport.shared_memory``;
+off by default, docs/reliability.md: the soak), to compare the two side by side.
 Throughput counts the encoded payload at the receiver, first to last arrival, encode and decode included.
 """
 
@@ -96,8 +98,8 @@ class Receiver:
         return {"MB/s": (len(self.times) - 1) * per_msg / span / 1e6, "msgs/s": (len(self.times) - 1) / span}
 
 
-def worker(run: str, endpoints: list[str], n: int, pings: int, ready: MPEvent) -> None:
-    with open_bus(run, CFG, role="member", connect=endpoints) as bus:
+def worker(run: str, cfg: TransportConfig, endpoints: list[str], n: int, pings: int, ready: MPEvent) -> None:
+    with open_bus(run, cfg, role="member", connect=endpoints) as bus:
         pub = bus.publisher("traj/navigation")
         acks: list[float] = []
         got = threading.Event()
@@ -124,8 +126,10 @@ def worker(run: str, endpoints: list[str], n: int, pings: int, ready: MPEvent) -
         bus.publish("stats/rtt", {"rtt": np.array(rtts)}, stats_message("worker", {})[1])
 
 
-def learner(run: str, endpoints: list[str], n: int, pings: int, out: mp.Queue, ready: MPEvent) -> None:
-    with open_bus(run, CFG, role="member", connect=endpoints) as bus:
+def learner(
+    run: str, cfg: TransportConfig, endpoints: list[str], n: int, pings: int, out: mp.Queue, ready: MPEvent
+) -> None:
+    with open_bus(run, cfg, role="member", connect=endpoints) as bus:
         recv = Receiver(n)
         ack = bus.publisher("stats/ack")
         ack_payload = encode(*stats_message("learner", {"ok": True}))
@@ -149,17 +153,17 @@ def learner(run: str, endpoints: list[str], n: int, pings: int, out: mp.Queue, r
         time.sleep(0.5)
 
 
-def bench_bus(n: int, pings: int) -> dict[str, dict[str, float]]:
+def bench_bus(n: int, pings: int, cfg: TransportConfig = CFG) -> dict[str, dict[str, float]]:
     ctx = mp.get_context("spawn")
     run = uuid.uuid4().hex[:8]
     results: dict[str, dict[str, float]] = {}
-    with open_bus(run, CFG, role="hub") as hub:
+    with open_bus(run, cfg, role="hub") as hub:
         # worker → hub
         recv = Receiver(n)
         sub = hub.subscribe("traj/navigation", recv)
         ready = ctx.Event()
         ready.set()
-        w = ctx.Process(target=worker, args=(run, hub.endpoints, n, 0, ready))
+        w = ctx.Process(target=worker, args=(run, cfg, hub.endpoints, n, 0, ready))
         w.start()
         recv.done.wait(120)
         results["worker→hub"] = recv.result()
@@ -169,9 +173,9 @@ def bench_bus(n: int, pings: int) -> dict[str, dict[str, float]]:
         rtts: list[np.ndarray] = []
         hub.subscribe("stats/rtt", lambda m: rtts.append(m.arrays["rtt"]))
         out, ready = ctx.Queue(), ctx.Event()
-        lp = ctx.Process(target=learner, args=(run, hub.endpoints, n, pings, out, ready))
+        lp = ctx.Process(target=learner, args=(run, cfg, hub.endpoints, n, pings, out, ready))
         lp.start()
-        w = ctx.Process(target=worker, args=(run, hub.endpoints, n, pings, ready))
+        w = ctx.Process(target=worker, args=(run, cfg, hub.endpoints, n, pings, ready))
         w.start()
         results["worker→learner (via hub)"] = out.get(timeout=180)
         w.join(120)
@@ -188,8 +192,9 @@ def bench_bus(n: int, pings: int) -> dict[str, dict[str, float]]:
 
 
 # ------------------------------------------------------------------ raw zenoh, topology comparison
-def _zconf(mode: str, listen: list[str], connect: list[str]) -> zenoh.Config:
+def _zconf(mode: str, listen: list[str], connect: list[str], shm: bool) -> zenoh.Config:
     c = zenoh.Config()
+    c.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
@@ -206,9 +211,9 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _raw_sub(mode: str, hub_ep: str, n: int, out: mp.Queue, ready: MPEvent) -> None:
+def _raw_sub(mode: str, hub_ep: str, n: int, shm: bool, out: mp.Queue, ready: MPEvent) -> None:
     listen = [_free_endpoint()] if mode == "peer" else []
-    with zenoh.open(_zconf(mode, listen, [hub_ep])) as s:
+    with zenoh.open(_zconf(mode, listen, [hub_ep], shm)) as s:
         times: list[float] = []
         done = threading.Event()
 
@@ -224,9 +229,9 @@ def _raw_sub(mode: str, hub_ep: str, n: int, out: mp.Queue, ready: MPEvent) -> N
         out.put((n - 1) / (times[-1] - times[0]))
 
 
-def _raw_pub(mode: str, hub_ep: str, n: int, payload: bytes) -> None:
+def _raw_pub(mode: str, hub_ep: str, n: int, shm: bool, payload: bytes) -> None:
     listen = [_free_endpoint()] if mode == "peer" else []
-    with zenoh.open(_zconf(mode, listen, [hub_ep])) as s:
+    with zenoh.open(_zconf(mode, listen, [hub_ep], shm)) as s:
         pub = s.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 10
         while not pub.matching_status and time.monotonic() < deadline:
@@ -237,17 +242,17 @@ def _raw_pub(mode: str, hub_ep: str, n: int, payload: bytes) -> None:
         time.sleep(1.0)
 
 
-def bench_raw(n: int, payload: bytes) -> dict[str, dict[str, float]]:
+def bench_raw(n: int, payload: bytes, shm: bool = False) -> dict[str, dict[str, float]]:
     ctx = mp.get_context("spawn")
     results = {}
     for hub_mode, member_mode in (("router", "client"), ("peer", "peer")):
         ep = _free_endpoint()
-        with zenoh.open(_zconf(hub_mode, [ep], [])):
+        with zenoh.open(_zconf(hub_mode, [ep], [], shm)):
             out, ready = ctx.Queue(), ctx.Event()
-            sp = ctx.Process(target=_raw_sub, args=(member_mode, ep, n, out, ready))
+            sp = ctx.Process(target=_raw_sub, args=(member_mode, ep, n, shm, out, ready))
             sp.start()
             ready.wait(30)
-            pp = ctx.Process(target=_raw_pub, args=(member_mode, ep, n, payload))
+            pp = ctx.Process(target=_raw_pub, args=(member_mode, ep, n, shm, payload))
             pp.start()
             rate = out.get(timeout=180)
             pp.join(30)
@@ -262,10 +267,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--messages", type=int, default=400, help="fragments per throughput measurement")
     ap.add_argument("--pings", type=int, default=200, help="round trips for the latency measurement")
+    ap.add_argument("--shared-memory", action="store_true", help="zenoh's shared-memory transport on")
     args = ap.parse_args(argv)
     payload = encode(*fragment_message(fragment(0)))
-    print(f"fragment: {T}x{H}x{W}x3 frames, {len(payload) / 1e3:.0f} KB encoded")
-    results = {**bench_bus(args.messages, args.pings), **bench_raw(args.messages, payload)}
+    print(f"fragment: {T}x{H}x{W}x3 frames, {len(payload) / 1e3:.0f} KB encoded, shared memory {args.shared_memory}")
+    cfg = TransportConfig(insecure=True, shared_memory=args.shared_memory)
+    results = {**bench_bus(args.messages, args.pings, cfg), **bench_raw(args.messages, payload, args.shared_memory)}
     for name, r in results.items():
         print(f"{name:28s} " + "  ".join(f"{k} {v:8.1f}" for k, v in r.items()))
 

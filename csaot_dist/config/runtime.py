@@ -162,6 +162,12 @@ class TransportConfig(Section):
     )
     zenoh_config: str | None = Field(None, description="A zenoh JSON5 config file passed through.")
     max_payload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="Messages larger than this are rejected.")
+    shared_memory: bool = Field(
+        False,
+        description="zenoh's shared-memory transport between processes of one host. Off by default: every "
+        "receiver maps each sender's 16 MiB pool and keeps the mapping after the sender is gone, so each "
+        "replaced worker added ~20 MiB to every learner (docs/reliability.md, the soak).",
+    )
     tls: TlsFiles | None = Field(
         None,
         description="The hub's own CA, certificate and key for tls/ endpoints; default: the driver makes a "

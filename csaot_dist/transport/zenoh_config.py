@@ -56,6 +56,9 @@ def build_config(
         # 5 s for a slow receiver. A learner busy in an update or a flood of hostile messages can
         # stall its receive thread that long; waiting keeps backpressure lossless.
         "transport/link/tx/queue/congestion_control/block/wait_before_close": (BLOCK_WAIT_US, False),
+        # zenoh's default (on) copies every message over 3 KiB into a 16 MiB pool per sender, which each
+        # receiver maps and never unmaps after that sender dies: ~20 MiB per replaced worker per learner.
+        "transport/shared_memory/enabled": (cfg.shared_memory, False),
     }
     default = zenoh.Config()
     if cfg.zenoh_config:
