@@ -4,10 +4,10 @@ Topology: hub and members. The driver opens the *hub*, a zenoh **router** listen
 ``transport.listen`` (loopback, a free port by default); workers and learners open *members*,
 zenoh **clients** that connect to ``hub.endpoints``. All traffic goes through the hub's router.
 Why not a peer mesh: on this 2-core machine (docs/benchmarks.md, ``csaot bench transport``) raw
-~700 KB payloads move at 1.6-2.9 GB/s member→router→member and 1.6-3.4 GB/s in a peer mesh — the
-same within run-to-run noise, and ~10x what the bus reaches once Python encodes and decodes (~350
-MB/s, ~500 fragments/s, itself far above what rollout workers produce). So the simpler topology
-wins: members need no listening port (no firewall hole, no port allocation per worker), no gossip
+~700 KB payloads move at 0.6-0.7 GB/s member→router→member and 1.0-1.2 GB/s in a peer mesh (zenoh's
+shared memory off, our default: ``transport.shared_memory``), while the bus itself, once Python encodes
+and decodes, reaches ~0.5 GB/s (~700 fragments/s) either way — ~70x what 100 rollout workers send. So
+the simpler topology wins: members need no listening port (no firewall hole, no port allocation per worker), no gossip
 or scouting; there is one endpoint to secure (TLS/ACL through ``transport.zenoh_config``); and every
 member's liveliness token hangs on one link, so the driver sees a dead process as soon as its TCP
 connection drops. The price: members cannot talk while the hub (driver) is down.
