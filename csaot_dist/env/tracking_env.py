@@ -177,7 +177,7 @@ class TrackingEnv(gym.Env):
         lo, hi = float(self.action_space.low[0]), float(self.action_space.high[0])
         return min(max(float(a[0]), lo), hi), min(max(float(a[1]), lo), hi)
 
-    def render(self) -> np.ndarray | None:
+    def render(self) -> np.ndarray | None:  # type: ignore[override]  # gymnasium's RenderFrame is a TypeVar
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None

@@ -201,7 +201,10 @@ def train(args: Args) -> dict[str, float]:
                 with torch.no_grad():
                     action, logprob, _, value = agent.get_action_and_value(next_obs)
                 values[step], actions[step], logprobs[step] = value.flatten(), action, logprob
-                o, r, term, trunc, _ = envs.step(torch.clamp(action, low, high).numpy())
+                o, r, term, trunc, _ = cast(
+                    tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict],
+                    envs.step(torch.clamp(action, low, high).numpy()),
+                )
                 done = np.logical_or(term, trunc)
                 rewards[step] = torch.as_tensor(r, dtype=torch.float32)
                 next_obs, next_done = torch.as_tensor(o), torch.as_tensor(done, dtype=torch.float32)
