@@ -7,10 +7,10 @@ Why not a peer mesh: on this 2-core machine (docs/benchmarks.md, ``csaot bench t
 ~700 KB payloads move at 0.6-0.7 GB/s member→router→member and 1.0-1.2 GB/s in a peer mesh (zenoh's
 shared memory off, our default: ``transport.shared_memory``), while the bus itself, once Python encodes
 and decodes, reaches ~0.5 GB/s (~700 fragments/s) either way — ~70x what 100 rollout workers send. So
-the simpler topology wins: members need no listening port (no firewall hole, no port allocation per worker), no gossip
-or scouting; there is one endpoint to secure (TLS/ACL through ``transport.zenoh_config``); and every
-member's liveliness token hangs on one link, so the driver sees a dead process as soon as its TCP
-connection drops. The price: members cannot talk while the hub (driver) is down.
+the simpler topology wins: members need no listening port (no firewall hole, no port allocation per
+worker), no gossip or scouting; there is one endpoint to secure (TLS/ACL through
+``transport.zenoh_config``); and every member's liveliness token hangs on one link, so the driver sees a
+dead process as soon as its TCP connection drops. The price: members cannot talk while the hub (driver) is down.
 
 Keys are always ``csaot/{run}/{key}``: the run id scopes everything, so two runs on one network never
 mix. The bus knows no message types: which keys exist and what each carries is the runtime's
