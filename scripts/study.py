@@ -5,7 +5,8 @@ beside the zero-action, random and FollowTarget baselines on the same maps and e
 Each (config, seed) is one cell: a training run tagged ``study.cell`` in the config's MLflow
 experiment plus its two nested eval runs. A cell that already finished (in an earlier session, say)
 is reused, not retrained, so a long study is run in pieces: rerun the same command until it has
-every cell. The table's EL is the mean over seeds of each seed's mean over its test episodes, with
+every cell; so is a run with the same training config that another study or ``csaot generalize`` finished
+(tag ``generalize.config``, evaluate/cells.py), whichever experiment holds it. The table's EL is the mean over seeds of each seed's mean over its test episodes, with
 a percentile bootstrap 95 % interval over the seeds (``tables.seed_means_ci``); full-length % and CR
 pool the episodes. The learning curves (training EL against env steps, binned, mean over seeds)
 and their area under the curve (AUC: the binned curve's mean, i.e. normalised by the budget) are
@@ -27,6 +28,7 @@ import numpy as np
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.baseline_runs import evaluate_baselines, solvable_procedural
+from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training
 from csaot_dist.evaluate.evaluate import evaluate_run
 from csaot_dist.evaluate.tables import (
     EpisodeResult,
@@ -74,12 +76,16 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
         if exp is None
         else client.search_runs([exp.experiment_id], f"tags.`study.cell` = '{key}' and attributes.status = 'FINISHED'")
     )
+    digest = config_digest(cfg)
     if runs:
         run = runs[0]
         log.info("%s: reusing finished training run %s", key, run.info.run_id)
+    elif (same := finished_training(client, digest)) is not None:  # this config and seed, trained by another job
+        run = same
+        log.info("%s: reusing finished training run %s (the same config, trained by another job)", key, run.info.run_id)
     else:
         t0 = time.monotonic()
-        result = train(cfg, show_progress=True)
+        result = train(cfg, show_progress=True, tags={CONFIG_TAG: digest})
         client.set_tag(result.run_id, "study.cell", key)
         client.set_tag(result.run_id, "study.train_wall_s", f"{time.monotonic() - t0:.1f}")
         run = client.get_run(result.run_id)

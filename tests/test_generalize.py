@@ -49,6 +49,59 @@ def test_the_per_map_configs_give_each_cell_its_own_config_and_budget(name):
         load_generalization_config(SHIPPED, ["base_configs={csaot: {Mars: smoke.yaml}}"])
 
 
+def test_a_study_seed_of_a_recommended_config_is_the_generalize_cell_of_that_map():
+    """The config digest that finds a finished cell again: a seed trained from the recommended config (as
+    scripts/study.py trains it) and the generalize cell of that map and seed are one training run."""
+    from csaot_dist.config import load_config
+    from csaot_dist.evaluate.cells import config_digest
+
+    g = load_generalization_config(REPO / "configs" / "generalization_gt.yaml")
+    for train_map in g.train_maps:
+        base = REPO / "configs" / g.base_configs["csaot-gt"][train_map]
+        study = load_config(base, ["runtime.seed=1", "tracking.experiment=a-study", "tracking.run_name=x"])
+        cell = cell_config(g, "csaot-gt", train_map, 1, 1.0, "sqlite:///elsewhere.db")
+        assert study.runtime.train_maps is None and cell.runtime.train_maps == [train_map]
+        assert config_digest(study) == config_digest(cell), train_map
+        assert config_digest(study) != config_digest(cell_config(g, "csaot-gt", train_map, 2, 1.0, None))
+        assert config_digest(study) != config_digest(cell_config(g, "csaot-gt", train_map, 1, 0.5, None))
+    complex_ = load_config(REPO / "configs" / "recommended" / "Complex.yaml")
+    other_maps = load_config(REPO / "configs" / "recommended" / "Complex.yaml", ["runtime.train_maps=[SimpleLoop]"])
+    assert config_digest(complex_) != config_digest(other_maps)
+
+
+def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_store, tmp_path):
+    """``reuse_scope``'s two lookups, on a real store: only FINISHED runs with the digest and with their
+    checkpoint artifacts count; the experiment scope does not see another experiment's run."""
+    from csaot_dist.evaluate.cells import CONFIG_TAG, finished_training
+
+    client = MlflowClient(mlflow_store)
+    ckpt = tmp_path / "navigation.pt"
+    ckpt.write_bytes(b"weights")
+
+    def run(experiment: str, digest: str, status: str = "FINISHED", checkpoints: bool = True) -> str:
+        exp = client.get_experiment_by_name(experiment)
+        exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+        r = client.create_run(exp_id, tags={CONFIG_TAG: digest})
+        if checkpoints:
+            client.log_artifact(r.info.run_id, str(ckpt), "checkpoints")
+        client.set_terminated(r.info.run_id, status)
+        return r.info.run_id
+
+    study_run = run("a-study", "abc")
+    run("a-study", "abc", status="FAILED")  # newer, but not finished
+    run("a-study", "abc", checkpoints=False)  # newer, finished, but cannot be tested again
+    run("a-study", "other")
+    assert finished_training(client, "abc", "generalization-gt") is None  # no such experiment yet
+    run("generalization-gt", "zzz")
+    assert finished_training(client, "abc", "generalization-gt") is None
+    assert finished_training(client, "abc").info.run_id == study_run
+    assert finished_training(client, "abc", "a-study").info.run_id == study_run
+    assert finished_training(client, "nothing") is None
+    own = run("generalization-gt", "abc")
+    assert finished_training(client, "abc", "generalization-gt").info.run_id == own
+    assert finished_training(client, "abc").info.run_id == own  # the newest anywhere
+
+
 def test_gt_methods_keep_the_base_configs_encoder_and_get_their_own_difference_table():
     from csaot_dist.evaluate.generalize import Cell, build_tables
     from csaot_dist.evaluate.tables import EpisodeResult

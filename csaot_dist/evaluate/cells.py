@@ -1,7 +1,8 @@
 """Finished cells of a long job, found again: a cell's training run is tagged with what it trained (its
 config, less where it was logged) and its eval run with what it tested, so that a job stopped by the
 clock (a session's end, a lost node) is re-run with the same command and trains and tests only what is
-missing. ``csaot generalize`` uses it; ``scripts/study.py`` keeps its own ``study.cell`` tag."""
+missing. ``csaot generalize`` uses it, and ``scripts/study.py`` tags its training runs with the same digest
+(beside its own ``study.cell``), so that either job takes a run the other trained with the same config."""
 
 from __future__ import annotations
 
@@ -27,7 +28,11 @@ def config_digest(cfg: Config) -> str:
     """What a cell trained: its whole config but ``tracking`` (where it is logged) and the checkpoint dir."""
     data = cfg.model_dump(mode="json")
     data.pop("tracking", None)
-    data.get("runtime", {}).pop("checkpoint_dir", None)
+    runtime = data.setdefault("runtime", {})
+    runtime.pop("checkpoint_dir", None)
+    # No train_maps trains on env.map alone: the same run as train_maps [env.map], which a generalize cell sets.
+    if not runtime.get("train_maps"):
+        runtime["train_maps"] = [data["env"]["map"]]
     return _digest(data)
 
 
@@ -37,18 +42,25 @@ def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:
     return _digest({"eval": settings, "maps": [m.model_dump(mode="json") for m in maps]})
 
 
-def finished_training(client: Any, experiment: str, digest: str) -> Any | None:
-    """The newest FINISHED training run in ``experiment`` tagged with config ``digest``, or None."""
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
+def finished_training(client: Any, digest: str, experiment: str | None = None) -> Any | None:
+    """The newest FINISHED training run tagged with config ``digest`` that has its checkpoints (a cell is
+    re-evaluated from them), in ``experiment``, or anywhere in the store when ``experiment`` is None."""
+    if experiment is None:
+        ids = [e.experiment_id for e in client.search_experiments()]
+    else:
+        exp = client.get_experiment_by_name(experiment)
+        ids = [] if exp is None else [exp.experiment_id]
+    if not ids:
         return None
     runs = client.search_runs(
-        [exp.experiment_id],
+        ids,
         f"tags.`{CONFIG_TAG}` = '{digest}' and attributes.status = 'FINISHED'",
         order_by=["attributes.start_time DESC"],
-        max_results=1,
+        max_results=20,
     )
-    return runs[0] if runs else None
+    # A run logged without checkpoint artifacts (tracking.log_checkpoints=false, outside the digest) cannot be
+    # tested again: it does not count as the cell.
+    return next((r for r in runs if client.list_artifacts(r.info.run_id, "checkpoints")), None)
 
 
 def finished_eval(client: Any, train_run: Any, digest: str) -> tuple[str, list[EpisodeResult]] | None:

@@ -13,7 +13,9 @@ paper's Tables 2–3) and the learning curves (training EL against env steps, me
 A job stopped part-way (a session's end, a lost node) is finished by re-running the same command: a
 cell whose training config an earlier job in the experiment trained to the end, and whose eval run
 tested the same maps and episodes, is taken as it is (``reuse``; evaluate/cells.py), so its runs stay
-nested under the parent that made them.
+nested under the parent that made them. With ``reuse_scope: store`` (the default) a finished run with the
+cell's config in any other experiment counts too (a seed that ``scripts/study.py`` trained, say): it is
+tested, not trained again, and stays in its own experiment.
 """
 
 from __future__ import annotations
@@ -259,7 +261,9 @@ def generalize(
         for i, ((method, train_map, seed), cfg) in enumerate(configs.items()):
             name = f"{method}/{train_names[g.train_maps.index(train_map)]}/seed{seed}"
             digest = config_digest(cfg)
-            done = finished_training(client, g.experiment, digest) if g.reuse else None
+            done = finished_training(client, digest, g.experiment) if g.reuse else None
+            if done is None and g.reuse and g.reuse_scope == "store":
+                done = finished_training(client, digest)
             if done is not None:  # trained before (an earlier, stopped job): only what is missing runs
                 train_id, checkpoints = done.info.run_id, None  # its checkpoints: the run's artifacts
                 log.info(

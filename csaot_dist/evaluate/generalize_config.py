@@ -105,6 +105,12 @@ class GeneralizationConfig(Section):
         "again: a job stopped part-way is finished by re-running the same command. The digest sees the config, "
         "not the code: after a change to the code that trains, set false (every cell afresh) or a new experiment.",
     )
+    reuse_scope: Literal["experiment", "store"] = Field(
+        "store",
+        description="Where reuse looks for a finished training run with the cell's config: this job's experiment "
+        "only, or (first there, then) every experiment of the store, so that a seed that scripts/study.py or "
+        "another job trained with the same config is tested instead of trained again (its runs stay where they were).",
+    )
     _source_dir: Path = PrivateAttr(default_factory=Path.cwd)  # base_config is relative to the YAML file
 
     @field_validator("overrides")
