@@ -7,8 +7,8 @@ experiment plus its two nested eval runs. A cell that already finished (in an ea
 is reused, not retrained, so a long study is run in pieces: rerun the same command until it has
 every cell; so is a run with the same training config that another study or ``csaot generalize``
 finished (tag ``generalize.config``, evaluate/cells.py), whichever experiment holds it. The table's EL
-is the mean over seeds of each seed's mean over its test episodes, with a percentile bootstrap 95 % interval over the seeds (``tables.seed_means_ci``); full-length % and CR
-pool the episodes. The learning curves (training EL against env steps, binned, mean over seeds)
+is the mean over seeds of each seed's mean over its test episodes, with a percentile bootstrap 95 %
+interval over the seeds (``tables.seed_means_ci``); full-length % and CR pool the episodes. The learning curves (training EL against env steps, binned, mean over seeds)
 and their area under the curve (AUC: the binned curve's mean, i.e. normalised by the budget) are
 written too.
 
