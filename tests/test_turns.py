@@ -365,6 +365,28 @@ def test_agac_adversary_learns_to_predict_the_actor_and_checkpoints(tmp_path) ->
         PPOLearner.load(tmp_path / "nav.pt", off)
 
 
+def test_agac_slower_adversary_lags_the_actor() -> None:
+    """ppo.agac_adversary_lr_scale: at a twentieth of the actor's rate the adversary is still far from a fixed
+    actor after the eight updates in which the full-rate one has caught it (its KL to the actor near 0)."""
+    base = small_config(agac_coef=1e-6, learning_rate=3e-3, target_kl=None)
+    base = config_from_dict({**base.model_dump(), "agents": {**base.agents.model_dump(), "method": "single"}})
+    kls = {}
+    for scale in (1.0, 0.05):
+        cfg = config_from_dict(
+            {**base.model_dump(), "ppo": {**base.ppo.model_dump(), "agac_adversary_lr_scale": scale}}
+        )
+        learner = PPOLearner("navigation", cfg, seed=3)
+        assert learner.adversary is not None
+        assert learner.adversary_optimizer.param_groups[0]["lr"] == pytest.approx(3e-3 * scale)
+        with torch.no_grad():  # an actor far from the adversary's near-uniform start
+            learner.agent.head[-1].bias.copy_(torch.tensor([3.0, -1.0, 0.0, 2.5]))
+        frags = _on_policy(learner, _fragments(cfg, "navigation", 4))
+        kls[scale] = [learner.update(frags)["adversary_kl"] for _ in range(8)]
+    fast, slow = kls[1.0], kls[0.05]
+    assert fast[-1] < 0.02 * fast[0], fast
+    assert slow[-1] > 0.5 * slow[0] > 10 * fast[-1], (fast, slow)
+
+
 def test_kl_early_stop_waits_while_imitating() -> None:
     frags_cfg = _single_gt({"enabled": True, "coef": 5.0, "decay_steps": 64}, target_kl=1e-9, learning_rate=3e-3)
     frags = _labelled(frags_cfg, 4, (0.4, 0.4))

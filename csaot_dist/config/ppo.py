@@ -44,6 +44,12 @@ class PPOConfig(Section):
         None, ge=1, description="Env steps of learner data over which agac_coef falls linearly to 0 (None: constant)."
     )
     agac_hidden: int = Field(64, ge=1, description="Width of the AGAC adversary's MLP.")
+    agac_adversary_lr_scale: float = Field(
+        1.0,
+        gt=0,
+        description="The AGAC adversary's learning rate as a fraction of learning_rate (the paper's adversary is "
+        "trained more slowly than the actor: its lag behind the actor is what the bonus rewards).",
+    )
     entropy_coef: float = Field(
         0.01, ge=0, description="Entropy bonus (the schedule's start when entropy_decay_steps is set)."
     )

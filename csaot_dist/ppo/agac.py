@@ -11,6 +11,10 @@ features and memory output with the gradient stopped (not a third full network);
 the advantage only (the paper also adds ``c · KL`` to the critic's target), and after the advantage's
 normalisation, so that ``c`` does not depend on the reward scale (returns here reach −50; the
 paper's rewards lie in [0, 1]). Learner-only: the adversary never travels to the workers.
+
+At the actor's own rate the adversary catches the actor within a few updates (its KL 0.005-0.008 on
+SimpleLoop, docs/results.md), leaving no bonus; ``ppo.agac_adversary_lr_scale`` below 1 trains it more
+slowly, as the paper does, so that it lags the actor and the gap is what the bonus rewards.
 """
 
 from __future__ import annotations

@@ -85,7 +85,10 @@ class PPOLearner:
             a = self.agent
             self.adversary = Adversary(a.input_dim, a.core_dim, a.action_dim, cfg.ppo.agac_hidden).to(self.device)
             self.adversary_optimizer = torch.optim.Adam(
-                self.adversary.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5, fused=True
+                self.adversary.parameters(),
+                lr=cfg.ppo.learning_rate * cfg.ppo.agac_adversary_lr_scale,
+                eps=1e-5,
+                fused=True,
             )
         self.dagger: ImitationSet | None = None  # agents.teacher.aggregate, navigation only
         if self.teacher_on and cfg.agents.teacher.aggregate > 0:
