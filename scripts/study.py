@@ -80,7 +80,9 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
     if runs:
         run = runs[0]
         log.info("%s: reusing finished training run %s", key, run.info.run_id)
-    elif (same := finished_training(client, digest)) is not None:  # this config and seed, trained by another job
+    elif (
+        same := finished_training(client, digest, cfg=cfg)
+    ) is not None:  # this config and seed, trained by another job
         run = same
         log.info("%s: reusing finished training run %s (the same config, trained by another job)", key, run.info.run_id)
     else:

@@ -102,6 +102,66 @@ def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_sto
     assert finished_training(client, "abc").info.run_id == own  # the newest anywhere
 
 
+def test_config_digest_reads_the_encoder_weights_by_content(tmp_path):
+    """The same weights in another checkout's folder are the same cell; other bytes at the same path are not."""
+    from csaot_dist.config import load_config
+    from csaot_dist.evaluate.cells import config_digest
+
+    a, b = tmp_path / "a" / "enc.safetensors", tmp_path / "b" / "enc.safetensors"
+    for p in (a, b):
+        p.parent.mkdir()
+        p.write_bytes(b"the same weights")
+
+    def digest(path: Path) -> str:
+        return config_digest(
+            load_config(REPO / "configs" / "recommended" / "SingleTurn.yaml", [f"agents.encoder.weights_path={path}"])
+        )
+
+    assert digest(a) == digest(b)
+    before = digest(b)
+    b.write_bytes(b"retrained weights")
+    assert digest(b) != before
+    assert digest(tmp_path / "gone.safetensors") != digest(a)  # not here: only its path is known
+
+
+def test_finished_training_found_again_after_the_config_tree_grows(mlflow_store, tmp_path):
+    """A run tagged by an older revision (its config.yaml lacks a field added since) is the cell when its
+    config, read now, has the cell's digest; a run whose config differs, or no longer validates, is not."""
+    import yaml
+
+    from csaot_dist.config import load_config
+    from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training
+
+    client = MlflowClient(mlflow_store)
+    exp_id = client.create_experiment("older-study")
+    cfg = load_config(REPO / "configs" / "recommended" / "SingleTurn.yaml")
+    ckpt = tmp_path / "navigation.pt"
+    ckpt.write_bytes(b"weights")
+
+    def run(edit) -> str:
+        data = cfg.model_dump(mode="json")
+        edit(data)
+        r = client.create_run(exp_id, tags={CONFIG_TAG: "older-revision"})
+        for k in ("env.map", "agents.method", "runtime.seed"):
+            client.log_param(r.info.run_id, k, cfg.flat()[k])
+        (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+        client.log_artifact(r.info.run_id, str(tmp_path / "config.yaml"))
+        client.log_artifact(r.info.run_id, str(ckpt), "checkpoints")
+        client.set_terminated(r.info.run_id, "FINISHED")
+        return r.info.run_id
+
+    digest = config_digest(cfg)
+    run(lambda d: d["ppo"].update(learning_rate=1e-5))  # another config: never the cell
+    run(lambda d: d["ppo"].update(no_such_field=1))  # does not validate now: skipped, no error
+    assert finished_training(client, digest, cfg=cfg) is None
+    older = run(lambda d: d["ppo"].pop("agac_adversary_lr_scale"))  # trained before the field existed
+    assert finished_training(client, digest) is None  # the tag alone does not find it
+    assert finished_training(client, digest, cfg=cfg).info.run_id == older
+    assert finished_training(client, digest, "older-study", cfg).info.run_id == older
+    other_seed = cfg.model_copy(update={"runtime": cfg.runtime.model_copy(update={"seed": 1})})
+    assert finished_training(client, config_digest(other_seed), cfg=other_seed) is None
+
+
 def test_gt_methods_keep_the_base_configs_encoder_and_get_their_own_difference_table():
     from csaot_dist.evaluate.generalize import Cell, build_tables
     from csaot_dist.evaluate.tables import EpisodeResult

@@ -6,14 +6,20 @@ missing. ``csaot generalize`` uses it, and ``scripts/study.py`` tags its trainin
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import logging
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from csaot_dist.config import Config
+from mlflow.exceptions import MlflowException
+
+from csaot_dist.config import Config, ConfigError, config_from_dict
 from csaot_dist.evaluate.tables import EpisodeResult, episodes_from_csv
+
+log = logging.getLogger(__name__)
 
 CELL_TAG = "generalize.cell"  # "{method}/{train map}/seed{seed}", for people reading the store
 CONFIG_TAG = "generalize.config"  # digest of the cell's training config (config_digest)
@@ -25,7 +31,8 @@ def _digest(data: Any) -> str:
 
 
 def config_digest(cfg: Config) -> str:
-    """What a cell trained: its whole config but ``tracking`` (where it is logged) and the checkpoint dir."""
+    """What a cell trained: its whole config but ``tracking`` (where it is logged) and the checkpoint dir,
+    with the encoder's weights file by its content."""
     data = cfg.model_dump(mode="json")
     data.pop("tracking", None)
     runtime = data.setdefault("runtime", {})
@@ -33,7 +40,29 @@ def config_digest(cfg: Config) -> str:
     # No train_maps trains on env.map alone: the same run as train_maps [env.map], which a generalize cell sets.
     if not runtime.get("train_maps"):
         runtime["train_maps"] = [data["env"]["map"]]
+    # The encoder's weights by their content, not their absolute path (another checkout, another folder).
+    encoder = data.get("agents", {}).get("encoder", {})
+    if encoder.get("weights_path"):
+        encoder["weights_path"] = _file_digest(encoder["weights_path"])
     return _digest(data)
+
+
+@functools.lru_cache(maxsize=16)
+def _file_digest_at(path: str, mtime_ns: int, size: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return "sha256:" + h.hexdigest()[:16]
+
+
+def _file_digest(path: str) -> str:
+    """A file's content digest, or its path where it is not here (then only the same path matches)."""
+    p = Path(path).expanduser()
+    if not p.is_file():
+        return path
+    st = p.stat()
+    return _file_digest_at(str(p.resolve()), st.st_mtime_ns, st.st_size)
 
 
 def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:
@@ -42,9 +71,13 @@ def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:
     return _digest({"eval": settings, "maps": [m.model_dump(mode="json") for m in maps]})
 
 
-def finished_training(client: Any, digest: str, experiment: str | None = None) -> Any | None:
+def finished_training(client: Any, digest: str, experiment: str | None = None, cfg: Config | None = None) -> Any | None:
     """The newest FINISHED training run tagged with config ``digest`` that has its checkpoints (a cell is
-    re-evaluated from them), in ``experiment``, or anywhere in the store when ``experiment`` is None."""
+    re-evaluated from them), in ``experiment``, or anywhere in the store when ``experiment`` is None.
+
+    With ``cfg`` (whose digest is ``digest``), also a run tagged by an older revision of the config tree: a
+    field added since (at its default, which keeps the old behaviour) changes every digest, so such a run's
+    own ``config.yaml``, read by this revision, is digested again and taken when it matches."""
     if experiment is None:
         ids = [e.experiment_id for e in client.search_experiments()]
     else:
@@ -58,9 +91,38 @@ def finished_training(client: Any, digest: str, experiment: str | None = None) -
         order_by=["attributes.start_time DESC"],
         max_results=20,
     )
+    hit = next((r for r in runs if _has_checkpoints(client, r)), None)
+    if hit is not None or cfg is None:
+        return hit
+    older = client.search_runs(
+        ids,
+        f"tags.`{CONFIG_TAG}` != '{digest}' and attributes.status = 'FINISHED' "
+        f"and params.`env.map` = '{cfg.env.map}' and params.`agents.method` = '{cfg.agents.method}' "
+        f"and params.`runtime.seed` = '{cfg.runtime.seed}'",
+        order_by=["attributes.start_time DESC"],
+        max_results=50,
+    )
+    return next((r for r in older if _digest_now(client, r) == digest and _has_checkpoints(client, r)), None)
+
+
+def _has_checkpoints(client: Any, run: Any) -> bool:
     # A run logged without checkpoint artifacts (tracking.log_checkpoints=false, outside the digest) cannot be
     # tested again: it does not count as the cell.
-    return next((r for r in runs if client.list_artifacts(r.info.run_id, "checkpoints")), None)
+    return bool(client.list_artifacts(run.info.run_id, "checkpoints"))
+
+
+def _digest_now(client: Any, run: Any) -> str | None:
+    """config_digest of a run's config.yaml as this revision reads it; None if it has none or no longer
+    validates (a field since removed or renamed: not the same config)."""
+    import yaml
+
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            text = Path(client.download_artifacts(run.info.run_id, "config.yaml", tmp)).read_text()
+        return config_digest(config_from_dict(yaml.safe_load(text), f"run {run.info.run_id} config.yaml"))
+    except (OSError, MlflowException, ConfigError) as e:
+        log.info("run %s: not reusable as a cell (%s)", run.info.run_id, str(e).splitlines()[0] if str(e) else e)
+        return None
 
 
 def finished_eval(client: Any, train_run: Any, digest: str) -> tuple[str, list[EpisodeResult]] | None:

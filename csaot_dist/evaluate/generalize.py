@@ -261,9 +261,9 @@ def generalize(
         for i, ((method, train_map, seed), cfg) in enumerate(configs.items()):
             name = f"{method}/{train_names[g.train_maps.index(train_map)]}/seed{seed}"
             digest = config_digest(cfg)
-            done = finished_training(client, digest, g.experiment) if g.reuse else None
+            done = finished_training(client, digest, g.experiment, cfg) if g.reuse else None
             if done is None and g.reuse and g.reuse_scope == "store":
-                done = finished_training(client, digest)
+                done = finished_training(client, digest, cfg=cfg)
             if done is not None:  # trained before (an earlier, stopped job): only what is missing runs
                 train_id, checkpoints = done.info.run_id, None  # its checkpoints: the run's artifacts
                 log.info(
