@@ -102,6 +102,15 @@ def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_sto
     assert finished_training(client, "abc").info.run_id == own  # the newest anywhere
 
 
+def test_the_store_wide_lookup_pages_through_every_experiment(mlflow_store):
+    from csaot_dist.evaluate.cells import _all_experiment_ids
+
+    client = MlflowClient(mlflow_store)
+    made = {client.create_experiment(f"e{i}") for i in range(5)}
+    assert made <= set(_all_experiment_ids(client, page_size=2))
+    assert _all_experiment_ids(client, page_size=2) == _all_experiment_ids(client)
+
+
 def test_config_digest_reads_the_encoder_weights_by_content(tmp_path):
     """The same weights in another checkout's folder are the same cell; other bytes at the same path are not."""
     from csaot_dist.config import load_config

@@ -79,7 +79,7 @@ def finished_training(client: Any, digest: str, experiment: str | None = None, c
     field added since (at its default, which keeps the old behaviour) changes every digest, so such a run's
     own ``config.yaml``, read by this revision, is digested again and taken when it matches."""
     if experiment is None:
-        ids = [e.experiment_id for e in client.search_experiments()]
+        ids = _all_experiment_ids(client)
     else:
         exp = client.get_experiment_by_name(experiment)
         ids = [] if exp is None else [exp.experiment_id]
@@ -103,6 +103,16 @@ def finished_training(client: Any, digest: str, experiment: str | None = None, c
         max_results=50,
     )
     return next((r for r in older if _digest_now(client, r) == digest and _has_checkpoints(client, r)), None)
+
+
+def _all_experiment_ids(client: Any, page_size: int = 1000) -> list[str]:
+    ids, token = [], None
+    while True:  # MLflow returns at most 1,000 experiments a page
+        page = client.search_experiments(max_results=page_size, page_token=token)
+        ids += [e.experiment_id for e in page]
+        token = page.token
+        if not token:
+            return ids
 
 
 def _has_checkpoints(client: Any, run: Any) -> bool:
