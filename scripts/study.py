@@ -101,11 +101,20 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
             and c.info.status == "FINISHED"
             and c.data.params.get("eval.episodes") == str(episodes)
             and c.data.tags.get("eval.maps") == ",".join(maps)
+            and c.data.params.get("eval.action_point", "mean") == cfg.agents.action_point
         ]
         if done:
             out["blind" if blind else "eval"] = _eval_episodes(client, done[0])
         else:
-            res = evaluate_run(run.info.run_id, maps=maps, episodes=episodes, uri=uri, blind=blind, show_progress=False)
+            res = evaluate_run(
+                run.info.run_id,
+                maps=maps,
+                episodes=episodes,
+                uri=uri,
+                blind=blind,
+                show_progress=False,
+                action_point=cfg.agents.action_point,
+            )
             out["blind" if blind else "eval"] = res.episodes
     return out
 

@@ -91,6 +91,40 @@ def test_deterministic_act_returns_the_mean_and_is_repeatable() -> None:
         assert a.logprob[role] == b.logprob[role]
 
 
+def test_action_point_mode_acts_with_each_betas_mode_and_passes_on_the_mean() -> None:
+    """agents.action_point=mode: a PPO role's deterministic action is low + (high − low)·(α−1)/(α+β−2) of its
+    Beta, the estimates navigation reads stay the first layer's means, and sampling is unchanged."""
+    agents, env = small()
+    mean_policy = build_policy(agents, env, seed=1)
+    mode_policy = build_policy(agents.model_copy(update={"action_point": "mode"}), env, seed=1)
+    assert mode_policy.action_point == "mode" and mean_policy.action_point == "mean"
+    obs = observations(env, 1)[0]
+    a = mean_policy.act(obs, None, True, deterministic=True)
+    b = mode_policy.act(obs, None, True, deterministic=True)
+    np.testing.assert_array_equal(a.extra["navigation"], b.extra["navigation"])  # the first layer's means
+    det = mode_policy.agents["detection"]
+    with torch.no_grad():
+        step = det.step(
+            torch.from_numpy(obs["frame"])[None],
+            torch.from_numpy(obs_vector(obs))[None],
+            torch.zeros(1, 0),
+            (torch.zeros(1, det.state_dim), torch.zeros(1, det.state_dim)),
+            True,
+        )
+    alpha, beta = step.alpha[0].numpy().astype(np.float64), step.beta[0].numpy().astype(np.float64)
+    low, high = det.action_low, det.action_high
+    np.testing.assert_allclose(b.actions["detection"], low + (high - low) * (alpha - 1) / (alpha + beta - 2), atol=1e-5)
+    np.testing.assert_allclose(a.actions["detection"], low + (high - low) * alpha / (alpha + beta), atol=1e-5)
+    for role in ROLES:  # the mode lies beyond the mean, away from the box's centre
+        centre = (mean_policy.agents[role].action_low + mean_policy.agents[role].action_high) / 2
+        assert np.all(np.abs(b.actions[role] - centre) >= np.abs(a.actions[role] - centre) - 1e-6), role
+        assert not np.allclose(a.actions[role], b.actions[role]), role
+    x = mean_policy.act(obs, None, True, rng=np.random.default_rng(3))
+    y = mode_policy.act(obs, None, True, rng=np.random.default_rng(3))
+    for role in ROLES:
+        np.testing.assert_array_equal(x.actions[role], y.actions[role])
+
+
 def test_seeded_sampling_is_reproducible() -> None:
     agents, env = small()
     obs = observations(env, 4)

@@ -102,6 +102,20 @@ def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_sto
     assert finished_training(client, "abc").info.run_id == own  # the newest anywhere
 
 
+def test_the_action_point_is_an_evaluation_setting_not_a_training_one():
+    """A cell evaluated with the mode reuses the training run of the same config with the mean (the digest
+    leaves agents.action_point out) but not its eval run; the mean's eval digest is the one from before."""
+    from csaot_dist.config import load_config
+    from csaot_dist.evaluate.cells import config_digest, eval_settings
+
+    mean = load_config(REPO / "configs" / "recommended" / "SingleTurn.yaml")
+    mode = load_config(REPO / "configs" / "recommended" / "SingleTurn.yaml", ["agents.action_point=mode"])
+    assert config_digest(mean) == config_digest(mode)
+    settings = {"episodes": 20, "seed": 0}
+    assert eval_settings(settings, mean) == settings
+    assert eval_settings(settings, mode) == {**settings, "action_point": "mode"}
+
+
 def test_the_store_wide_lookup_pages_through_every_experiment(mlflow_store):
     from csaot_dist.evaluate.cells import _all_experiment_ids
 

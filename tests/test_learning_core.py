@@ -209,6 +209,12 @@ def test_supervised_agents_act_with_their_estimate() -> None:
     for role in ("detection", "movement", "obstacle"):
         np.testing.assert_array_equal(a.actions[role], d.actions[role])  # no exploration, even at ε = 1
     assert not np.array_equal(a.actions["navigation"], d.actions["navigation"])  # navigation still explores
+    # agents.action_point=mode: only the PPO role acts with its mode; the regression's estimate stays its mean.
+    mode = build_policy(cfg.agents.model_copy(update={"action_point": "mode"}), cfg.env)
+    m = mode.act(obs, None, True, deterministic=True)
+    for role in ("detection", "movement", "obstacle"):
+        np.testing.assert_array_equal(m.actions[role], d.actions[role])
+    assert not np.allclose(m.actions["navigation"], d.actions["navigation"])
 
 
 # --------------------------------------------------------------------------- methods and switches

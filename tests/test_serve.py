@@ -224,3 +224,40 @@ def test_onnx_runtime_gives_pytorchs_actions_over_recorded_steps_of_all_four_map
         env.close()
         steps += n
     assert steps >= 1000 and worst <= 1e-5, (steps, worst)
+
+
+def test_onnx_export_follows_the_action_point(trained, tmp_path):
+    """A tracker that acts with its Betas' modes (agents.action_point=mode) exports a step that gives the
+    modes too (to 1e-5 of PyTorch), not the means."""
+    from csaot_dist.serve.onnx_export import OnnxTracker, export
+    from csaot_dist.serve.registry import example_input
+
+    uri, _, _ = trained
+    model = load_tracker("models:/csaot-SingleTurn/1", uri=uri)
+    rng = np.random.default_rng(0)
+    x = example_input(model, batch=4)
+    x["frame"] = rng.integers(0, 255, x["frame"].shape, dtype=np.uint8)
+    means = model.step(x)
+    model.policy.action_point = "mode"
+    modes = model.step(x)
+    onnx = OnnxTracker(export(model, tmp_path / "mode.onnx", example_input(model)))
+    got = onnx.step(x)
+    for role in model.policy.roles:
+        np.testing.assert_allclose(got[role], modes[role], atol=1e-5)
+        assert not np.allclose(modes[role], means[role], atol=1e-4), role
+
+
+def test_eval_takes_the_action_point_and_logs_it(trained):
+    uri, run_id, _ = trained
+    args = ["eval", "--run", run_id, "--maps", "SingleTurn", "-n", "1", "--uri", uri, "--no-progress"]
+    out = CliRunner().invoke(app, [*args, "--action-point", "mode"])
+    assert out.exit_code == 0, out.output
+    client = MlflowClient(uri)
+    exp = client.get_run(run_id).info.experiment_id
+    points = {
+        r.data.params.get("eval.action_point")
+        for r in client.search_runs([exp], f"tags.mlflow.parentRunId = '{run_id}' and tags.`csaot.kind` = 'eval'")
+    }
+    assert "mode" in points
+    bad = CliRunner().invoke(app, [*args, "--action-point", "median"])
+    assert bad.exit_code == 2 and "median" in bad.output

@@ -86,6 +86,19 @@ class BoxBeta:
         return per_dim.sum(-1)
 
 
+def beta_mode(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """Mode of Beta(α, β) on [0, 1] for α, β ≥ 1: (α−1)/(α+β−2), the most likely value (agents.action_point);
+    the flat Beta(1, 1) has none and gets its centre. Near flat the mode moves fast with α and β."""
+    denom = alpha + beta - 2.0
+    return np.where(denom > 1e-6, (alpha - 1.0) / np.maximum(denom, 1e-6), 0.5)
+
+
+def beta_mode_torch(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """``beta_mode`` for tensors (the exported tracker step)."""
+    denom = alpha + beta - 2.0
+    return torch.where(denom > 1e-6, (alpha - 1.0) / denom.clamp_min(1e-6), torch.full_like(denom, 0.5))
+
+
 def _lgamma(v: np.ndarray) -> np.ndarray:
     return np.array([math.lgamma(t) for t in v.ravel().tolist()], np.float64).reshape(v.shape)
 

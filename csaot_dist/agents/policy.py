@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from csaot_dist.agents.distributions import behaviour_log_prob, log_prob_rows, sample_rows
+from csaot_dist.agents.distributions import behaviour_log_prob, beta_mode, log_prob_rows, sample_rows
 from csaot_dist.agents.encoders import Backbone, load_backbone
 from csaot_dist.agents.fused import FusedRoles, fusable
 from csaot_dist.agents.role_agent import RoleAgent, StepOutput, box_visible, navigation_extra, obs_vector, roles_for
@@ -59,8 +59,10 @@ def build_role_agent(
 
 
 class Policy(nn.Module):
-    def __init__(self, agents: dict[str, RoleAgent], lidar_range: float, seed: int = 0):
+    def __init__(self, agents: dict[str, RoleAgent], lidar_range: float, seed: int = 0, action_point: str = "mean"):
         super().__init__()
+        #: agents.action_point: a PPO role's deterministic action, its Beta's mean or its mode
+        self.action_point = action_point
         self.agents = nn.ModuleDict(agents)
         self.roles: tuple[str, ...] = tuple(agents)
         self.lidar_range = lidar_range
@@ -225,7 +227,12 @@ class Policy(nn.Module):
             eps = 0.0 if (deterministic or agent.supervised) else float((epsilon or {}).get(role, 0.0))
             # Every row at once (per-row numpy calls cost more than the role's forward pass).
             means = np.clip((low + (high - low) * alpha / (alpha + beta)).astype(np.float32), low, high)
-            actions = means if (deterministic or agent.supervised) else sample_rows(alpha, beta, low, high, eps, rng)
+            if agent.supervised or (deterministic and self.action_point == "mean"):
+                actions = means
+            elif deterministic:
+                actions = np.clip((low + (high - low) * beta_mode(alpha, beta)).astype(np.float32), low, high)
+            else:
+                actions = sample_rows(alpha, beta, low, high, eps, rng)
             log_pis = log_prob_rows(alpha, beta, low, high, actions).tolist()
             for i, out in enumerate(outs):
                 mean, log_pi = means[i], log_pis[i]
@@ -272,4 +279,4 @@ def build_policy(agents_cfg: AgentsConfig, env_cfg: EnvConfig, seed: int = 0) ->
     backbone = load_backbone(agents_cfg.encoder, cast(tuple[int, int], tuple(env_cfg.frame_size)))
     roles = roles_for(agents_cfg.method)
     agents = {r: build_role_agent(r, agents_cfg, env_cfg, seed, backbone) for r in roles}
-    return Policy(agents, env_cfg.lidar_range, seed)
+    return Policy(agents, env_cfg.lidar_range, seed, agents_cfg.action_point)

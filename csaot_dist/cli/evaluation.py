@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +11,11 @@ from rich.console import Console
 
 from csaot_dist.cli.common import ADDRESS, URI, _fail, _user_errors, app
 from csaot_dist.config import load_config
+
+
+class ActionPoint(StrEnum):
+    mean = "mean"
+    mode = "mode"
 
 
 @app.command("eval")
@@ -47,6 +53,11 @@ def eval_(
     checkpoint: Optional[Path] = typer.Option(
         None, "--checkpoint", help="Directory with {role}.pt checkpoints (default: the run's checkpoints/ artifacts)."
     ),
+    action_point: Optional[ActionPoint] = typer.Option(
+        None,
+        "--action-point",
+        help="A trained role's deterministic action: its Beta's mean or mode (default: the run's agents.action_point).",
+    ),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write one episode (first map) as .gif or .mp4."),
     address: Optional[str] = ADDRESS,
     uri: Optional[str] = URI,
@@ -60,6 +71,7 @@ def eval_(
     if (run is None) == (model is None):
         _fail("give one of --run RUN_ID or --model models:/NAME/VERSION")
     trained, tags = None, None
+    point = None if action_point is None else action_point.value
     with _user_errors():
         if model is not None:
             from csaot_dist.serve.registry import load_tracker, model_source_run, trained_weights
@@ -80,6 +92,7 @@ def eval_(
             randomize=randomize,
             trained=trained,
             tags=tags,
+            action_point=point,
         )
         blind_result = None
         if blind:
@@ -96,6 +109,7 @@ def eval_(
                 blind=True,
                 trained=trained,
                 tags=tags,
+                action_point=point,
             )
     out = Console()
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)

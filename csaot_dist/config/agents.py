@@ -283,6 +283,14 @@ class AgentsConfig(Section):
         "also the scan's change since the last step), so that it can "
         "place the obstacles, moving ones included, around the car without reading them from the frame.",
     )
+    action_point: Literal["mean", "mode"] = Field(
+        "mean",
+        description="The deterministic action of a role trained by PPO (evaluation, serving; training always "
+        "samples): each Beta's mean, or its mode (α−1)/(α+β−2), the most likely action, which is sharper where the "
+        "policy is concentrated (a full brake or lock, not its average). Roles learned by regression (the "
+        "supervised first layer) and the estimates a role passes on keep the mean. Chosen per config on "
+        "validation episodes (docs/results.md).",
+    )
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)

@@ -31,8 +31,8 @@ def _digest(data: Any) -> str:
 
 
 def config_digest(cfg: Config) -> str:
-    """What a cell trained: its whole config but ``tracking`` (where it is logged) and the checkpoint dir,
-    with the encoder's weights file by its content."""
+    """What a cell trained: its whole config but ``tracking`` (where it is logged), the checkpoint dir and
+    ``agents.action_point`` (an evaluation setting), with the encoder's weights file by its content."""
     data = cfg.model_dump(mode="json")
     data.pop("tracking", None)
     runtime = data.setdefault("runtime", {})
@@ -40,6 +40,8 @@ def config_digest(cfg: Config) -> str:
     # No train_maps trains on env.map alone: the same run as train_maps [env.map], which a generalize cell sets.
     if not runtime.get("train_maps"):
         runtime["train_maps"] = [data["env"]["map"]]
+    # How the trained tracker acts at evaluation is no part of its training: it goes into the eval digest.
+    data.get("agents", {}).pop("action_point", None)
     # The encoder's weights by their content, not their absolute path (another checkout, another folder).
     encoder = data.get("agents", {}).get("encoder", {})
     if encoder.get("weights_path"):
@@ -63,6 +65,13 @@ def _file_digest(path: str) -> str:
         return path
     st = p.stat()
     return _file_digest_at(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def eval_settings(settings: dict[str, Any], cfg: Config) -> dict[str, Any]:
+    """What a cell's eval run tests beyond its episodes: the config's ``agents.action_point`` where it is not
+    the mean (so that evaluations made before the option existed keep their digest)."""
+    point = cfg.agents.action_point
+    return settings if point == "mean" else {**settings, "action_point": point}
 
 
 def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:

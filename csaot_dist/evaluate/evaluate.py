@@ -206,12 +206,14 @@ def evaluate_run(
     randomize: bool | EpisodeRandomization = True,
     blind: bool = False,
     trained: tuple[Config, Weights] | None = None,
+    action_point: str | None = None,
 ) -> EvalResult:
     """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
 
     ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
     ``blind``: the blind control (all-zero frames), tagged ``blind=true``. ``trained``: the config and
-    weights to evaluate instead of the run's own (a registered model of the run, ``csaot eval --model``)."""
+    weights to evaluate instead of the run's own (a registered model of the run, ``csaot eval --model``).
+    ``action_point``: ``agents.action_point`` for these episodes (None: the run's own)."""
     import ray
 
     from csaot_dist.tracking import load_run_config
@@ -225,6 +227,8 @@ def evaluate_run(
         raise EvalError(f"run {run_id}: {e}") from None
     rand = eval_randomization(randomize)
     cfg = with_randomization(cfg, rand)
+    if action_point is not None:
+        cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"action_point": action_point})})
     specs = resolve_maps(maps)
     if record is not None:
         from csaot_dist.evaluate.record import check_writer
@@ -270,6 +274,7 @@ def evaluate_run(
                 **eval_params(episodes, seed, rand, blind),
                 "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
                 "eval.training_run": run_id,
+                "eval.action_point": cfg.agents.action_point,
             }
         )
         step = int(parent.data.metrics.get("perf/env_steps", 0))

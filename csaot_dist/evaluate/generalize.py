@@ -34,6 +34,7 @@ from csaot_dist.evaluate.cells import (
     EVAL_TAG,
     config_digest,
     eval_digest,
+    eval_settings,
     finished_eval,
     finished_training,
 )
@@ -257,10 +258,10 @@ def generalize(
         # One Ray instance for every cell's training and evaluation.
         started_ray = init_ray(address, num_cpus=os.cpu_count() or 1)
         client = MlflowClient(resolve_uri(uri))
-        tested = eval_digest(g.eval.model_dump(mode="json"), test_specs)
         for i, ((method, train_map, seed), cfg) in enumerate(configs.items()):
             name = f"{method}/{train_names[g.train_maps.index(train_map)]}/seed{seed}"
             digest = config_digest(cfg)
+            tested = eval_digest(eval_settings(g.eval.model_dump(mode="json"), cfg), test_specs)
             done = finished_training(client, digest, g.experiment, cfg) if g.reuse else None
             if done is None and g.reuse and g.reuse_scope == "store":
                 done = finished_training(client, digest, cfg=cfg)
@@ -292,6 +293,7 @@ def generalize(
                     show_progress=show_progress,
                     randomize=g.eval.randomize,
                     tags={"generalize.parent": parent.run_id, EVAL_TAG: tested},
+                    action_point=cfg.agents.action_point,
                 )
                 eval_id, episodes = ev.run_id, ev.episodes
             result.cells.append(Cell(method, name.split("/")[1], seed, train_id, eval_id, episodes))

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from csaot_dist.agents.distributions import beta_mode_torch
 from csaot_dist.serve.tracker_model import OBS_KEYS, TrackerError, TrackerModel
 
 NEXT = "_next"  # the suffix of the state outputs' ONNX names
@@ -29,6 +30,7 @@ class TrackerStep(nn.Module):
         policy = model.policy
         self.roles = model.roles
         self.agents = nn.ModuleDict({r: policy.agents[r] for r in self.roles})
+        self.action_point = policy.action_point
         self.extra_keys = model.extra_keys
         self.lidar_range = float(model.cfg.env.lidar_range)
         for r in self.roles:
@@ -90,7 +92,11 @@ class TrackerStep(nn.Module):
                     visible = torch.sigmoid(step.visibility).reshape(-1, 1)
                 else:
                     visible = ((mean[:, 2] > mean[:, 0]) & (mean[:, 3] > mean[:, 1])).float().reshape(-1, 1)
-            actions.append(mean)
+            if self.action_point == "mode" and not agent.supervised:
+                mode = low + (high - low) * beta_mode_torch(step.alpha, step.beta)
+                actions.append(torch.minimum(torch.maximum(mode, low), high))
+            else:
+                actions.append(mean)
             states += [step.state[0], step.state[1]]
         return (*actions, *states)
 
