@@ -97,6 +97,7 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
             c
             for c in _children(client, run)
             if c.data.tags.get("csaot.kind") == "eval"
+            and c.data.tags.get("eval.split", "test") == "test"
             and c.data.tags.get("blind") == str(blind).lower()
             and c.info.status == "FINISHED"
             and c.data.params.get("eval.episodes") == str(episodes)

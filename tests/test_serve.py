@@ -247,17 +247,23 @@ def test_onnx_export_follows_the_action_point(trained, tmp_path):
         assert not np.allclose(modes[role], means[role], atol=1e-4), role
 
 
-def test_eval_takes_the_action_point_and_logs_it(trained):
+def test_eval_on_validation_episodes_with_the_mode_is_tagged_so(trained, tmp_path):
+    """`csaot eval --validation --action-point mode`: the episodes come from the validation seed space (never
+    a test episode's), the run says so (tag eval.split, name val-...) and logs the action point."""
+    from csaot_dist.evaluate.episodes import episode_seed, validation_seed
+    from csaot_dist.evaluate.tables import episodes_from_csv
+
     uri, run_id, _ = trained
     args = ["eval", "--run", run_id, "--maps", "SingleTurn", "-n", "1", "--uri", uri, "--no-progress"]
-    out = CliRunner().invoke(app, [*args, "--action-point", "mode"])
+    out = CliRunner().invoke(app, [*args, "--validation", "--action-point", "mode"])
     assert out.exit_code == 0, out.output
     client = MlflowClient(uri)
     exp = client.get_run(run_id).info.experiment_id
-    points = {
-        r.data.params.get("eval.action_point")
-        for r in client.search_runs([exp], f"tags.mlflow.parentRunId = '{run_id}' and tags.`csaot.kind` = 'eval'")
-    }
-    assert "mode" in points
+    (val,) = client.search_runs([exp], f"tags.mlflow.parentRunId = '{run_id}' and tags.`eval.split` = 'validation'")
+    assert val.info.run_name.startswith("val-") and val.data.params["eval.action_point"] == "mode"
+    assert val.data.params["eval.seed_space"].startswith("validation_seed")
+    text = Path(client.download_artifacts(val.info.run_id, "eval/episodes.csv", str(tmp_path))).read_text()
+    (episode,) = episodes_from_csv(text)
+    assert episode.seed == validation_seed(0, 0) != episode_seed(0, 0)
     bad = CliRunner().invoke(app, [*args, "--action-point", "median"])
     assert bad.exit_code == 2 and "median" in bad.output

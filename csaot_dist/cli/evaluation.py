@@ -53,6 +53,12 @@ def eval_(
     checkpoint: Optional[Path] = typer.Option(
         None, "--checkpoint", help="Directory with {role}.pt checkpoints (default: the run's checkpoints/ artifacts)."
     ),
+    validation: bool = typer.Option(
+        False,
+        "--validation",
+        help="Validation episodes instead of the test ones (csaot tune's seed space, which no reported number "
+        "comes from): to choose a setting such as --action-point; the eval run is tagged eval.split=validation.",
+    ),
     action_point: Optional[ActionPoint] = typer.Option(
         None,
         "--action-point",
@@ -72,6 +78,7 @@ def eval_(
         _fail("give one of --run RUN_ID or --model models:/NAME/VERSION")
     trained, tags = None, None
     point = None if action_point is None else action_point.value
+    split = "validation" if validation else "test"
     with _user_errors():
         if model is not None:
             from csaot_dist.serve.registry import load_tracker, model_source_run, trained_weights
@@ -93,6 +100,7 @@ def eval_(
             trained=trained,
             tags=tags,
             action_point=point,
+            split=split,
         )
         blind_result = None
         if blind:
@@ -110,6 +118,7 @@ def eval_(
                 trained=trained,
                 tags=tags,
                 action_point=point,
+                split=split,
             )
     out = Console()
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)

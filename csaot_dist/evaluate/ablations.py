@@ -93,6 +93,7 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "c
 
     from mlflow import MlflowClient
 
+    from csaot_dist.evaluate.cells import EVAL_TAG
     from csaot_dist.evaluate.generalize import Cell
     from csaot_dist.evaluate.tables import episodes_from_csv
 
@@ -104,7 +105,10 @@ def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "c
     for r in runs:
         if r.data.params.get("agents.method") != method or r.data.params.get("env.map") != map_name:
             continue
-        evals = client.search_runs([r.info.experiment_id], f"tags.mlflow.parentRunId = '{r.info.run_id}'")
+        # the cell's own eval run (tagged by the generalization job), never a blind or validation one
+        evals = client.search_runs(
+            [r.info.experiment_id], f"tags.mlflow.parentRunId = '{r.info.run_id}' and tags.`{EVAL_TAG}` LIKE '%'"
+        )
         if not evals:
             continue
         with tempfile.TemporaryDirectory() as tmp:

@@ -46,6 +46,22 @@ def episode_seed(seed: int, index: int) -> int:
     return EVAL_SEED_BASE | (low & (EVAL_SEED_BASE - 1))
 
 
+# Validation episodes (``csaot tune``'s, and ``csaot eval --validation``) have a third space: bit 61 set and
+# bit 62 clear, so that a setting is chosen on episodes no reported number comes from.
+VAL_SALT = 0x7A11D  # "valid"; fixed: changing it changes every validation episode
+VAL_SEED_BASE = 1 << 61
+
+
+def validation_seed(seed: int, index: int) -> int:
+    """Env reset seed of validation episode ``index``: in [2**61, 2**62), so never a training reset seed
+    (< 2**40) nor a test episode's (``episode_seed``, >= 2**62)."""
+    low = int(np.random.SeedSequence([VAL_SALT, seed, index]).generate_state(1, np.uint64)[0])
+    return VAL_SEED_BASE | (low & (VAL_SEED_BASE - 1))
+
+
+SPLITS = {"test": episode_seed, "validation": validation_seed}  # csaot eval --validation
+
+
 # ------------------------------------------------------------------------------------ one episode
 @dataclass(frozen=True)
 class StepView:

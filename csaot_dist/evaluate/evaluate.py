@@ -33,7 +33,9 @@ from csaot_dist.env.maps import PAPER_MAPS, MapSpec, load_map
 from csaot_dist.evaluate.episodes import (  # noqa: F401  (re-exported: the evaluation API)
     EVAL_SALT,
     EVAL_SEED_BASE,
+    SPLITS,
     TASK_CPUS,
+    VAL_SALT,
     EvalError,
     StepView,
     Weights,
@@ -91,15 +93,17 @@ def run_map_tasks(
     show_progress: bool = True,
     task_cpus: float = TASK_CPUS,
     blind: bool = False,
+    split: str = "test",
 ) -> dict[str, list[EpisodeResult]]:
-    """Episodes of every map, one Ray task per map (Ray must be initialised)."""
+    """Episodes of every map, one Ray task per map (Ray must be initialised); ``split``: the test episodes or
+    the validation ones (``episodes.SPLITS``)."""
     import ray
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     task = ray.remote(num_cpus=task_cpus, max_retries=0)(map_episodes)
     cfg_ref = ray.put(cfg.model_dump(mode="json"))
     weights_ref = ray.put({r: {k: v.detach().cpu().numpy() for k, v in t.items()} for r, t in weights.items()})
-    seeds = [episode_seed(seed, i) for i in range(episodes)]
+    seeds = [SPLITS[split](seed, i) for i in range(episodes)]
     gens = {task.remote(cfg_ref, weights_ref, s.model_dump(mode="json"), seeds, blind): s.name for s in specs}
     results: dict[str, list[EpisodeResult]] = {s.name: [] for s in specs}
     label = "eval blind" if blind else "eval"
@@ -153,11 +157,14 @@ def with_randomization(cfg: Config, randomize: bool | EpisodeRandomization) -> C
     return config_from_dict(data, "eval config")
 
 
-def eval_params(episodes: int, seed: int, randomize: EpisodeRandomization, blind: bool) -> dict[str, Any]:
+def eval_params(
+    episodes: int, seed: int, randomize: EpisodeRandomization, blind: bool, split: str = "test"
+) -> dict[str, Any]:
+    space = f"episode_seed salt {EVAL_SALT:#x}" if split == "test" else f"validation_seed salt {VAL_SALT:#x}"
     return {
         "eval.episodes": episodes,
         "eval.seed": seed,
-        "eval.seed_space": f"episode_seed salt {EVAL_SALT:#x}",
+        "eval.seed_space": space,
         "eval.blind": blind,
         **{f"eval.randomize.{k}": v for k, v in randomize.model_dump().items()},
     }
@@ -207,13 +214,18 @@ def evaluate_run(
     blind: bool = False,
     trained: tuple[Config, Weights] | None = None,
     action_point: str | None = None,
+    split: str = "test",
 ) -> EvalResult:
     """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
 
     ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
     ``blind``: the blind control (all-zero frames), tagged ``blind=true``. ``trained``: the config and
     weights to evaluate instead of the run's own (a registered model of the run, ``csaot eval --model``).
-    ``action_point``: ``agents.action_point`` for these episodes (None: the run's own)."""
+    ``action_point``: ``agents.action_point`` for these episodes (None: the run's own). ``split``: ``test``,
+    or ``validation`` (``csaot tune``'s seed space: episodes no reported number comes from, to choose a
+    setting on; the run is tagged ``eval.split=validation`` and named ``val-...``)."""
+    if split not in SPLITS:
+        raise EvalError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
     import ray
 
     from csaot_dist.tracking import load_run_config
@@ -238,7 +250,9 @@ def evaluate_run(
 
     started_ray = init_ray(address, num_cpus=min(os.cpu_count() or 1, len(specs)))
     try:
-        per_map = run_map_tasks(cfg, weights, specs, episodes, seed, show_progress=show_progress, blind=blind)
+        per_map = run_map_tasks(
+            cfg, weights, specs, episodes, seed, show_progress=show_progress, blind=blind, split=split
+        )
     finally:
         if started_ray:
             ray.shutdown()
@@ -248,7 +262,8 @@ def evaluate_run(
     client = mlflow_client(uri)
     experiment = client.get_experiment(parent.info.experiment_id).name
     method = parent.data.tags.get("method", cfg.agents.method)
-    name = f"eval-{'blind-' if blind else ''}{parent.info.run_name or run_id[:8]}"
+    prefix = "eval" if split == "test" else "val"
+    name = f"{prefix}-{'blind-' if blind else ''}{parent.info.run_name or run_id[:8]}"
     tracker = Tracker(
         uri,
         experiment,
@@ -262,6 +277,7 @@ def evaluate_run(
             "eval.maps": ",".join(summaries),
             "blind": str(blind).lower(),
             "eval.randomized": str(rand.enabled).lower(),
+            "eval.split": split,
             **(tags or {}),
         },
     )
@@ -271,7 +287,7 @@ def evaluate_run(
         tracker.log_params(
             {
                 "eval.maps": ",".join(summaries),
-                **eval_params(episodes, seed, rand, blind),
+                **eval_params(episodes, seed, rand, blind, split),
                 "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
                 "eval.training_run": run_id,
                 "eval.action_point": cfg.agents.action_point,
@@ -289,7 +305,7 @@ def evaluate_run(
 
             policy = build_eval_policy(cfg, weights)
             info = record_episode(
-                BlindPolicy(policy) if blind else policy, cfg, specs[0], episode_seed(seed, 0), record
+                BlindPolicy(policy) if blind else policy, cfg, specs[0], SPLITS[split](seed, 0), record
             )
             tracker.log_artifact(info.path, "recordings")
             result.recording = info.path

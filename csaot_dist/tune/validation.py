@@ -18,17 +18,10 @@ import numpy as np
 
 from csaot_dist.config import Config, EpisodeRandomization
 from csaot_dist.env.maps import MapSpec
+from csaot_dist.evaluate.episodes import VAL_SALT, VAL_SEED_BASE, validation_seed
 from csaot_dist.evaluate.tables import EpisodeResult
 
-VAL_SALT = 0x7A11D  # "valid"; fixed: changing it changes every validation episode
-VAL_SEED_BASE = 1 << 61
-
-
-def validation_seed(seed: int, index: int) -> int:
-    """Env reset seed of validation episode ``index``: in [2**61, 2**62), so never a training reset seed
-    (< 2**40) nor a test episode's (``evaluate.episode_seed``, >= 2**62)."""
-    low = int(np.random.SeedSequence([VAL_SALT, seed, index]).generate_state(1, np.uint64)[0])
-    return VAL_SEED_BASE | (low & (VAL_SEED_BASE - 1))
+__all__ = ["VAL_SALT", "VAL_SEED_BASE", "ValidationResult", "Validator", "validation_seed"]
 
 
 @dataclass
