@@ -10,6 +10,9 @@
 # (env.route_start.encounter), navigation reads the tracker's LIDAR scan (beyond the paper, not ground truth:
 # the car's own sensor, at test too), the teacher keeps 1.2 m from obstacles (its widest that still tracks the
 # 20 test episodes) and navigation's Beta reaches full lock (navigation_margin).
+# Navigation acts with its Beta's mode, not its mean (agents.action_point; evaluation and serving only, the
+# training is the same): chosen on validation episodes, never the test ones (`csaot eval --validation`), where
+# the mode drove 2-5 EL further in each of the five Complex runs measured (docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]
@@ -25,6 +28,7 @@ agents:
             drive_decay_steps: 120000, clearance: 1.2}
   navigation_margin: 0.1
   lidar_input: true
+  action_point: mode
   mlp_hidden: 64
   lstm_hidden: 64
 ppo:
