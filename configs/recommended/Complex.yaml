@@ -12,7 +12,8 @@
 # 20 test episodes) and navigation's Beta reaches full lock (navigation_margin).
 # Navigation acts with its Beta's mode, not its mean (agents.action_point; evaluation and serving only, the
 # training is the same): chosen on validation episodes, never the test ones (`csaot eval --validation`), where
-# the mode drove 2-5 EL further in each of the five Complex runs measured (docs/results.md).
+# the mode drove at least as far in each of the eight Complex runs measured, 3.6 EL further on average; on the
+# test episodes 68.7 over 3 seeds retrained in session 23, 67.8 with the mean (docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]
