@@ -8,9 +8,9 @@ is reused, not retrained, so a long study is run in pieces: rerun the same comma
 every cell; so is a run with the same training config that another study or ``csaot generalize``
 finished (tag ``generalize.config``, evaluate/cells.py), whichever experiment holds it. The table's EL
 is the mean over seeds of each seed's mean over its test episodes, with a percentile bootstrap 95 %
-interval over the seeds (``tables.seed_means_ci``); full-length % and CR pool the episodes. The learning curves (training EL against env steps, binned, mean over seeds)
-and their area under the curve (AUC: the binned curve's mean, i.e. normalised by the budget) are
-written too.
+interval over the seeds (``tables.seed_means_ci``); full-length % and CR pool the episodes. The
+learning curves (training EL against env steps, binned, mean over seeds) and their area under the
+curve (AUC: the binned curve's mean, i.e. normalised by the budget) are written too.
 
     python scripts/study.py configs/recommended/SingleTurn.yaml --seeds 0 1 2 3 4 \
         --uri sqlite:///study.db --out docs/results/singleturn
@@ -80,9 +80,8 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
     if runs:
         run = runs[0]
         log.info("%s: reusing finished training run %s", key, run.info.run_id)
-    elif (
-        same := finished_training(client, digest, cfg=cfg)
-    ) is not None:  # this config and seed, trained by another job
+    # this config and seed, trained by another job
+    elif (same := finished_training(client, digest, cfg=cfg)) is not None:
         run = same
         log.info("%s: reusing finished training run %s (the same config, trained by another job)", key, run.info.run_id)
     else:

@@ -12,8 +12,8 @@ the first layer's estimates and the next state, so a caller runs any number of e
 Inputs (B rows): ``frame`` uint8 [B, H, W, 3]; ``speed``, ``acceleration``, ``steering`` float32 [B, 1];
 ``lidar`` (and ``lidar_rate``) float32 [B, rays] where an agent reads the scan; ``start`` bool [B] (True on an
 episode's first step: the state is reset); ``h_{role}``, ``c_{role}`` float32 [B, L] per role. Outputs:
-each role's deterministic action (its Beta's mean or mode, ``agents.action_point``; ``navigation`` is what drives the car), and ``h_{role}``,
-``c_{role}`` after the step.
+each role's deterministic action (its Beta's mean or mode, ``agents.action_point``; ``navigation`` is what
+drives the car), and ``h_{role}``, ``c_{role}`` after the step.
 """
 
 from __future__ import annotations
