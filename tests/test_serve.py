@@ -267,3 +267,7 @@ def test_eval_on_validation_episodes_with_the_mode_is_tagged_so(trained, tmp_pat
     assert episode.seed == validation_seed(0, 0) != episode_seed(0, 0)
     bad = CliRunner().invoke(app, [*args, "--action-point", "median"])
     assert bad.exit_code == 2 and "median" in bad.output
+    from csaot_dist.evaluate import EvalError, evaluate_run
+
+    with pytest.raises(EvalError, match="agents.action_point"):  # the Python API checks it as the config does
+        evaluate_run(run_id, maps=["SingleTurn"], episodes=1, uri=uri, action_point="median", show_progress=False)

@@ -239,8 +239,13 @@ def evaluate_run(
         raise EvalError(f"run {run_id}: {e}") from None
     rand = eval_randomization(randomize)
     cfg = with_randomization(cfg, rand)
-    if action_point is not None:
-        cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"action_point": action_point})})
+    if action_point is not None:  # validated as the config's own field (a clear error naming the key)
+        data = cfg.model_dump(mode="json")
+        data["agents"]["action_point"] = action_point
+        try:
+            cfg = config_from_dict(data, "eval config")
+        except ConfigError as e:
+            raise EvalError(str(e)) from None
     specs = resolve_maps(maps)
     if record is not None:
         from csaot_dist.evaluate.record import check_writer
