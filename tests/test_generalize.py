@@ -239,7 +239,7 @@ def test_budget_scaling_and_config_errors(tmp_path):
         load_generalization_config(tmp_path / "missing.yaml")
 
 
-def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp_path):
+def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp_path, monkeypatch):
     g = load_generalization_config(
         SHIPPED,
         [
@@ -329,6 +329,20 @@ def test_smallest_generalization_fills_every_cell(mlflow_store, ray_session, tmp
         c.eval_run_id != o.eval_run_id and len(c.episodes) == 2 * len(test_maps)
         for c, o in zip(more.cells, result.cells)
     )
+
+    # The finished cells carried to a fresh store on another machine (`csaot runs export` / `import`): the
+    # job there trains and tests nothing again, and its tables are the first job's.
+    from csaot_dist.tracking.archive import export_runs, import_runs
+
+    export_runs(mlflow_store, tmp_path / "carried", experiments=[g.experiment])
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # that store's artifacts under its own folder
+    far = f"sqlite:///{elsewhere / 'mlflow.db'}"
+    import_runs(far, tmp_path / "carried")
+    there = generalize(g, budget_scale=0.01, show_progress=False, uri=far)
+    assert there.reused == 8
+    np.testing.assert_allclose(there.tables["el_diff"].mean, result.tables["el_diff"].mean)
 
 
 def test_binned_mean_and_seed_curves():

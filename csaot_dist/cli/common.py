@@ -13,6 +13,10 @@ from csaot_dist.config import ConfigError
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Distributed CSAOT active-object-tracking trainer.")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (results go to docs/benchmarks.md).")
 app.add_typer(bench_app, name="bench")
+runs_app = typer.Typer(
+    no_args_is_help=True, help="Finished runs carried between tracking stores (a study's cells to another machine)."
+)
+app.add_typer(runs_app, name="runs")
 err = Console(stderr=True)
 
 # Options that several commands take, with one help text each.
@@ -34,7 +38,7 @@ def _user_error(e: Exception) -> bool:
         getattr(sys.modules.get(mod), name, None)
         for mod, name in (
             ("csaot_dist.evaluate.episodes", "EvalError"),
-            ("csaot_dist.tracking.mlflow_tracker", "TrackingError"),
+            ("csaot_dist.tracking.mlflow_tracker", "TrackingError"),  # and archive.ArchiveError
             ("csaot_dist.serve.tracker_model", "TrackerError"),
         )
     ]

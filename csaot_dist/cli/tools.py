@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import URI, app, bench_app, err
+from csaot_dist.cli.common import URI, _fail, _user_errors, app, bench_app, err, runs_app
 
 
 @app.command()
@@ -132,3 +132,36 @@ def bench_ablations(ctx: typer.Context) -> None:
     """Old name of ``csaot ablations`` (a learning study, not a benchmark)."""
     err.print("[yellow]`csaot bench ablations` is now `csaot ablations`; the old name will go[/]", highlight=False)
     _run_main("csaot_dist.evaluate.ablations", ctx.args)
+
+
+@runs_app.command("export")
+def runs_export(
+    out: str = typer.Option(..., "--out", help="Folder to write the runs to, one subfolder per run."),
+    experiment: list[str] = typer.Option(
+        [], "--experiment", "-e", help="Export every finished run of it (repeatable)."
+    ),
+    run: list[str] = typer.Option([], "--run", help="Export this run and the runs nested under it (repeatable)."),
+    uri: Optional[str] = URI,
+) -> None:
+    """Write finished runs (tags, params, metric histories, artifacts) to a folder that `csaot runs import` reads."""
+    if not experiment and not run:
+        _fail("name the runs to export: --experiment NAME or --run RUN_ID")
+    with _user_errors():
+        from csaot_dist.tracking.archive import export_runs
+
+        moved = export_runs(uri, out, experiments=experiment, run_ids=run, progress=err.print)
+    skipped = f", {len(moved.skipped)} not finished and left out" if moved.skipped else ""
+    Console().print(f"exported {len(moved.runs)} runs to {out}{skipped}", highlight=False)
+
+
+@runs_app.command("import")
+def runs_import(
+    src: str = typer.Argument(..., help="A folder written by `csaot runs export`."), uri: Optional[str] = URI
+) -> None:
+    """Re-create exported runs in this store (experiments by name; runs already imported are left alone)."""
+    with _user_errors():
+        from csaot_dist.tracking.archive import import_runs
+
+        moved = import_runs(uri, src, progress=err.print)
+    new = len(moved.runs) - len(moved.skipped)
+    Console().print(f"imported {new} runs from {src}, {len(moved.skipped)} already here", highlight=False)

@@ -1,0 +1,117 @@
+"""``csaot runs export`` / ``import``: finished runs carried to another store, whole and only once."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mlflow import MlflowClient
+from typer.testing import CliRunner
+
+from csaot_dist.cli import app
+from csaot_dist.evaluate.cells import CONFIG_TAG, finished_training
+from csaot_dist.tracking.archive import SOURCE_TAG, ArchiveError, export_runs, import_runs
+
+
+def _store(path) -> str:
+    return f"sqlite:///{path / 'mlflow.db'}"
+
+
+def _make_runs(client: MlflowClient, tmp_path) -> tuple[str, str, str]:
+    """A finished training run with a metric history, params, a digest tag and a checkpoint; a finished eval
+    run nested under it; a failed run beside them."""
+    exp = client.create_experiment("a-study")
+    train = client.create_run(exp, tags={CONFIG_TAG: "d1", "study.cell": "csaot/SingleTurn/seed0"}, run_name="t")
+    tid = train.info.run_id
+    client.log_param(tid, "env.map", "SingleTurn")
+    for step, value in ((0, 1.5), (100, 2.25), (200, float("nan"))):
+        client.log_metric(tid, "train/SingleTurn/episode_length", value, timestamp=1000 + step, step=step)
+    ckpt = tmp_path / "navigation.pt"
+    ckpt.write_bytes(b"\x00weights\xff")
+    client.log_artifact(tid, str(ckpt), "checkpoints")
+    client.set_terminated(tid, "FINISHED", end_time=train.info.start_time + 5000)
+    ev = client.create_run(exp, tags={"mlflow.parentRunId": tid, "generalize.eval": "e1"}, run_name="eval")
+    client.log_text(ev.info.run_id, "map,length\nSingleTurn,15\n", "eval/episodes.csv")
+    client.set_terminated(ev.info.run_id, "FINISHED")
+    failed = client.create_run(exp, run_name="crashed")
+    client.set_terminated(failed.info.run_id, "FAILED")
+    return tid, ev.info.run_id, failed.info.run_id
+
+
+def test_export_then_import_recreates_runs_in_another_store(tmp_path, monkeypatch):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path / "a")  # each store's artifacts under its own working directory
+    src = MlflowClient(_store(tmp_path / "a"))
+    tid, eid, failed = _make_runs(src, tmp_path)
+    out = tmp_path / "export"
+    moved = export_runs(_store(tmp_path / "a"), out, experiments=["a-study"])
+    assert set(moved.runs) == {tid, eid} and moved.skipped == [failed]
+    assert json.loads((out / tid / "run.json").read_text())["tags"][CONFIG_TAG] == "d1"
+
+    monkeypatch.chdir(tmp_path / "b")
+    dst = MlflowClient(_store(tmp_path / "b"))
+    got = import_runs(_store(tmp_path / "b"), out)
+    new_t, new_e = got.runs[tid], got.runs[eid]
+    assert new_t != tid and got.skipped == []
+    t, e = dst.get_run(new_t), dst.get_run(new_e)
+    assert t.info.status == "FINISHED" and t.info.run_name == "t"
+    assert t.info.start_time == src.get_run(tid).info.start_time and t.info.end_time == t.info.start_time + 5000
+    assert t.data.params == {"env.map": "SingleTurn"} and t.data.tags[SOURCE_TAG] == tid
+    hist = [(m.step, m.timestamp, m.value) for m in dst.get_metric_history(new_t, "train/SingleTurn/episode_length")]
+    assert hist[:2] == [(0, 1000, 1.5), (100, 1100, 2.25)] and hist[2][2] != hist[2][2]  # NaN stays NaN
+    assert e.data.tags["mlflow.parentRunId"] == new_t  # the nesting follows the new ids
+    ck = dst.download_artifacts(new_t, "checkpoints/navigation.pt", str(tmp_path / "dl"))
+    assert open(ck, "rb").read() == b"\x00weights\xff"
+    # What the long jobs look for is found in the new store: the cell by its digest, with its checkpoints.
+    assert finished_training(dst, "d1").info.run_id == new_t
+
+    # Idempotent: a second import (or an import back into the source store) adds nothing.
+    again = import_runs(_store(tmp_path / "b"), out)
+    assert again.runs == got.runs and sorted(again.skipped) == sorted([tid, eid])
+    assert len(dst.search_runs([t.info.experiment_id])) == 2
+    monkeypatch.chdir(tmp_path / "a")
+    back = import_runs(_store(tmp_path / "a"), out)
+    assert back.runs == {tid: tid, eid: eid} and len(src.search_runs([t.info.experiment_id])) == 3
+
+
+def test_a_re_export_of_the_same_runs_writes_the_same_bytes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    tid, _, _ = _make_runs(MlflowClient(_store(tmp_path)), tmp_path)
+    export_runs(_store(tmp_path), tmp_path / "x", run_ids=[tid])
+    first = {p.relative_to(tmp_path / "x"): p.read_bytes() for p in (tmp_path / "x").rglob("*") if p.is_file()}
+    export_runs(_store(tmp_path), tmp_path / "x", run_ids=[tid])
+    second = {p.relative_to(tmp_path / "x"): p.read_bytes() for p in (tmp_path / "x").rglob("*") if p.is_file()}
+    assert first == second and len({p.parts[0] for p in first}) == 2  # the run and the eval nested under it
+
+
+def test_bad_inputs_are_named(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    uri = _store(tmp_path)
+    with pytest.raises(ArchiveError, match="no experiment 'nope'"):
+        export_runs(uri, tmp_path / "x", experiments=["nope"])
+    with pytest.raises(ArchiveError, match="unknown run id 'abc'"):
+        export_runs(uri, tmp_path / "x", run_ids=["abc"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ArchiveError, match="no exported runs"):
+        import_runs(uri, tmp_path / "empty")
+    (tmp_path / "bad" / "r1").mkdir(parents=True)
+    (tmp_path / "bad" / "r1" / "run.json").write_text('{"format": 99}')
+    with pytest.raises(ArchiveError, match="export format 99"):
+        import_runs(uri, tmp_path / "bad")
+
+
+def test_cli_export_and_import(tmp_path, monkeypatch):
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path)
+    tid, _, _ = _make_runs(MlflowClient(_store(tmp_path)), tmp_path)
+    runner = CliRunner()
+    r = runner.invoke(app, ["runs", "export", "-e", "a-study", "--out", "x", "--uri", _store(tmp_path)])
+    assert r.exit_code == 0 and "exported 2 runs" in r.output and "1 not finished" in r.output, r.output
+    monkeypatch.chdir(tmp_path / "b")
+    r = runner.invoke(app, ["runs", "import", str(tmp_path / "x"), "--uri", _store(tmp_path / "b")])
+    assert r.exit_code == 0 and "imported 2 runs" in r.output, r.output
+    r = runner.invoke(app, ["runs", "export", "--out", "x", "--uri", _store(tmp_path)])
+    assert r.exit_code == 2 and "--experiment NAME or --run RUN_ID" in r.output
+    r = runner.invoke(app, ["runs", "import", str(tmp_path / "nothing"), "--uri", _store(tmp_path / "b")])
+    assert r.exit_code == 2 and "no exported runs" in r.output
