@@ -115,3 +115,36 @@ def test_cli_export_and_import(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "--experiment NAME or --run RUN_ID" in r.output
     r = runner.invoke(app, ["runs", "import", str(tmp_path / "nothing"), "--uri", _store(tmp_path / "b")])
     assert r.exit_code == 2 and "no exported runs" in r.output
+
+
+def test_slim_export_keeps_what_evaluation_loads(tmp_path, monkeypatch):
+    """``--slim``: the checkpoints carried with the weights only; the imported run's tracker is the trained one."""
+    import torch
+
+    from csaot_dist.agents.roles import roles_for
+    from csaot_dist.evaluate.trained import load_weights
+    from csaot_dist.ppo import PPOLearner
+    from tests.test_ppo import small_config
+
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path)
+    cfg = small_config()
+    client = MlflowClient(_store(tmp_path))
+    run = client.create_run(client.create_experiment("cells"))
+    learners = {role: PPOLearner(role, cfg, seed=i) for i, role in enumerate(roles_for(cfg.agents.method))}
+    for role, learner in learners.items():
+        learner.save(tmp_path / f"{role}.pt")
+        client.log_artifact(run.info.run_id, str(tmp_path / f"{role}.pt"), "checkpoints")
+    client.set_terminated(run.info.run_id, "FINISHED")
+    r = CliRunner().invoke(
+        app, ["runs", "export", "--run", run.info.run_id, "--slim", "--out", "x", "--uri", _store(tmp_path)]
+    )
+    assert r.exit_code == 0, r.output
+    carried = sorted((tmp_path / "x").rglob("*.pt"))
+    assert len(carried) == 4 and all(torch.load(p, weights_only=True)["slim"] for p in carried)
+    monkeypatch.chdir(tmp_path / "b")
+    new = import_runs(_store(tmp_path / "b"), tmp_path / "x").runs[run.info.run_id]
+    weights = load_weights(cfg, new, _store(tmp_path / "b"), None)
+    for role, learner in learners.items():
+        for k, v in learner.weights().items():
+            torch.testing.assert_close(weights[role][k], v, rtol=0, atol=0)

@@ -333,6 +333,27 @@ def test_a_checkpoint_of_another_method_is_refused(tmp_path: Path) -> None:
         PPOLearner.load(tmp_path / "m.pt", _gt_config())
 
 
+def test_a_slim_checkpoint_acts_the_same_and_is_refused_for_training(tmp_path: Path) -> None:
+    """``csaot runs export --slim``: the weights only, a fraction of the bytes; evaluation loads the same
+    weights, a resumed learner is told why it cannot start from it."""
+    from csaot_dist.ppo.checkpoint import slim_file
+
+    cfg = small_config()
+    learner = PPOLearner("movement", cfg, seed=3)
+    learner.update(_fragments(cfg, "movement", 2))  # optimizer moments and counters worth keeping
+    learner.save(tmp_path / "n.pt")
+    full = (tmp_path / "n.pt").stat().st_size
+    slim_file(tmp_path / "n.pt")
+    assert (tmp_path / "n.pt").stat().st_size < 0.6 * full
+    slim_file(tmp_path / "n.pt")  # already slim: left alone
+    back = PPOLearner.load(tmp_path / "n.pt", cfg, for_training=False)
+    assert back.version == learner.version and back.steps_seen == learner.steps_seen
+    for k, v in learner.weights().items():
+        torch.testing.assert_close(back.weights()[k], v, rtol=0, atol=0)
+    with pytest.raises(CheckpointError, match="weights only.*evaluated, not trained further"):
+        PPOLearner.load(tmp_path / "n.pt", cfg)
+
+
 # --------------------------------------------------------------------------- update size (defect 5)
 def _kl_of_one_update(**ppo: object) -> float:
     """KL(π_old‖π_new) (k3 estimator) on the batch of one update, on data that is on-policy for it."""

@@ -141,15 +141,33 @@ def runs_export(
         [], "--experiment", "-e", help="Export every finished run of it (repeatable)."
     ),
     run: list[str] = typer.Option([], "--run", help="Export this run and the runs nested under it (repeatable)."),
+    slim: bool = typer.Option(
+        False, "--slim", help="Checkpoints with the weights only (a third of the bytes): evaluable, not resumable."
+    ),
     uri: Optional[str] = URI,
 ) -> None:
     """Write finished runs (tags, params, metric histories, artifacts) to a folder that `csaot runs import` reads."""
     if not experiment and not run:
         _fail("name the runs to export: --experiment NAME or --run RUN_ID")
     with _user_errors():
+        from pathlib import PurePosixPath
+
         from csaot_dist.tracking.archive import export_runs
 
-        moved = export_runs(uri, out, experiments=experiment, run_ids=run, progress=err.print)
+        def slim_checkpoints(artifact: str, path) -> None:
+            if PurePosixPath(artifact).match("checkpoints/*.pt"):
+                from csaot_dist.ppo.checkpoint import slim_file
+
+                slim_file(path)
+
+        moved = export_runs(
+            uri,
+            out,
+            experiments=experiment,
+            run_ids=run,
+            rewrite=slim_checkpoints if slim else None,
+            progress=err.print,
+        )
     skipped = f", {len(moved.skipped)} not finished and left out" if moved.skipped else ""
     Console().print(f"exported {len(moved.runs)} runs to {out}{skipped}", highlight=False)
 

@@ -42,9 +42,27 @@ def learner_state(learner: Any) -> dict[str, Any]:
     }
 
 
-def restore(learner: Any, state: dict[str, Any]) -> None:
+# What a checkpoint keeps when slimmed for archiving (``csaot runs export --slim``): enough to act and be
+# evaluated, not to continue training (no optimizer moments, no RNG states).
+_SLIM_KEYS = ("schema", "role", "method", "version", "epsilon", "steps_seen", "returns", "model")
+
+
+def slim_state(state: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint without what only training needs (about a third of the bytes), marked ``slim``."""
+    return {**{k: state[k] for k in _SLIM_KEYS if k in state}, "slim": True}
+
+
+def slim_file(path: str | Path) -> None:
+    """Rewrite the checkpoint at ``path`` slimmed (atomically); one already slim is left as it is."""
+    state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not state.get("slim"):
+        write_atomically(slim_state(state), path)
+
+
+def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -> None:
     """Load ``learner_state`` into ``learner``, refusing by name a checkpoint of another schema, role,
-    method, network shape or AGAC setting."""
+    method, network shape or AGAC setting. A slim checkpoint (``slim_state``) loads only where
+    ``for_training`` is False (evaluation): resumed, its optimizer would silently start again."""
     schema = state.get("schema")
     if schema != CHECKPOINT_SCHEMA:
         hint = (
@@ -68,6 +86,16 @@ def restore(learner: Any, state: dict[str, Any]) -> None:
         learner.agent.load_role_weights(state["model"])
     except ValueError as e:
         raise CheckpointError(f"checkpoint does not fit the config's {learner.role} agent: {e}") from None
+    if state.get("slim"):
+        if for_training:
+            raise CheckpointError(
+                f"the {learner.role} checkpoint holds the weights only (slimmed by `csaot runs export --slim`): "
+                "it can be evaluated, not trained further"
+            )
+        learner.version, learner.epsilon = int(state["version"]), float(state["epsilon"])
+        learner.steps_seen = int(state["steps_seen"])
+        learner.returns.load(state["returns"])
+        return
     if (learner.adversary is not None) != ("adversary" in state):
         raise CheckpointError(
             f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "

@@ -329,16 +329,17 @@ class PPOLearner:
     def state_dict(self) -> dict[str, Any]:
         return checkpoint.learner_state(self)
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        checkpoint.restore(self, state)
+    def load_state_dict(self, state: dict[str, Any], *, for_training: bool = True) -> None:
+        checkpoint.restore(self, state, for_training=for_training)
 
     def save(self, path: str | Path) -> None:
         """Write a checkpoint atomically (``checkpoint.write_atomically``)."""
         checkpoint.write_atomically(self.state_dict(), path)
 
     @classmethod
-    def load(cls, path: str | Path, cfg: Config) -> PPOLearner:
+    def load(cls, path: str | Path, cfg: Config, *, for_training: bool = True) -> PPOLearner:
+        """A learner from a checkpoint; ``for_training=False`` (evaluation) also takes a slim one."""
         state = torch.load(Path(path), map_location="cpu", weights_only=True)
         learner = cls(state["role"], cfg)
-        learner.load_state_dict(state)
+        learner.load_state_dict(state, for_training=for_training)
         return learner

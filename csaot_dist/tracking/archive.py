@@ -79,11 +79,13 @@ def export_runs(
     *,
     experiments: Sequence[str] = (),
     run_ids: Sequence[str] = (),
+    rewrite: Callable[[str, Path], None] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Moved:
     """Write the FINISHED runs of ``experiments`` (all of each) and ``run_ids`` (with the runs nested under
     them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so; one already in
-    ``out`` is written again (the newest state wins)."""
+    ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
+    change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it)."""
     client = MlflowClient(resolve_uri(uri))
     runs: list[Any] = []
     for name in experiments:
@@ -100,14 +102,14 @@ def export_runs(
         if run.info.status != "FINISHED":
             moved.skipped.append(rid)
             continue
-        _export_one(client, run, out)
+        _export_one(client, run, out, rewrite)
         moved.runs[rid] = rid
         if progress:
             progress(f"exported {rid} ({run.info.run_name})")
     return moved
 
 
-def _export_one(client: MlflowClient, run: Any, out: Path) -> None:
+def _export_one(client: MlflowClient, run: Any, out: Path, rewrite: Callable[[str, Path], None] | None = None) -> None:
     rid = run.info.run_id
     exp = client.get_experiment(run.info.experiment_id)
     meta = {
@@ -131,11 +133,14 @@ def _export_one(client: MlflowClient, run: Any, out: Path) -> None:
             for m in client.get_metric_history(rid, key):
                 w.writerow((key, m.step, m.timestamp, repr(float(m.value))))
         # mtime 0: the same history gives the same bytes (a re-export changes nothing in git).
-        with gzip.GzipFile(tmp / METRICS_FILE, "wb", mtime=0) as f:
-            f.write(buf.getvalue().encode())
+        with gzip.GzipFile(tmp / METRICS_FILE, "wb", mtime=0) as gz:
+            gz.write(buf.getvalue().encode())
         if client.list_artifacts(rid):
             (tmp / ARTIFACTS_DIR).mkdir()
             client.download_artifacts(rid, "", str(tmp / ARTIFACTS_DIR))
+            if rewrite is not None:
+                for f in sorted(p for p in (tmp / ARTIFACTS_DIR).rglob("*") if p.is_file()):
+                    rewrite(f.relative_to(tmp / ARTIFACTS_DIR).as_posix(), f)
         final = out / rid
         if final.exists():
             shutil.rmtree(final)
