@@ -100,6 +100,10 @@ def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_sto
     own = run("generalization-gt", "abc")
     assert finished_training(client, "abc", "generalization-gt").info.run_id == own
     assert finished_training(client, "abc").info.run_id == own  # the newest anywhere
+    newer = run("a-study", "abc")
+    assert finished_training(client, "abc").info.run_id == newer
+    assert finished_training(client, "abc", prefer="generalization-gt").info.run_id == own  # the job's own first
+    assert finished_training(client, "abc", prefer="a-study").info.run_id == newer
 
 
 def test_the_action_point_is_an_evaluation_setting_not_a_training_one():

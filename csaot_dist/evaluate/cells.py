@@ -80,9 +80,12 @@ def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:
     return _digest({"eval": settings, "maps": [m.model_dump(mode="json") for m in maps]})
 
 
-def finished_training(client: Any, digest: str, experiment: str | None = None, cfg: Config | None = None) -> Any | None:
+def finished_training(
+    client: Any, digest: str, experiment: str | None = None, cfg: Config | None = None, *, prefer: str | None = None
+) -> Any | None:
     """The newest FINISHED training run tagged with config ``digest`` that has its checkpoints (a cell is
-    re-evaluated from them), in ``experiment``, or anywhere in the store when ``experiment`` is None.
+    re-evaluated from them), in ``experiment``, or anywhere in the store when ``experiment`` is None; there,
+    a run of experiment ``prefer`` comes before any other (a job's own cells before another study's).
 
     With ``cfg`` (whose digest is ``digest``), also a run tagged by an older revision of the config tree: a
     field added since (at its default, which keeps the old behaviour) changes every digest, so such a run's
@@ -94,13 +97,18 @@ def finished_training(client: Any, digest: str, experiment: str | None = None, c
         ids = [] if exp is None else [exp.experiment_id]
     if not ids:
         return None
+    own = client.get_experiment_by_name(prefer) if prefer else None
+
+    def preferred(runs: list[Any]) -> list[Any]:  # stable: newest first within each group
+        return sorted(runs, key=lambda r: own is None or r.info.experiment_id != own.experiment_id)
+
     runs = client.search_runs(
         ids,
         f"tags.`{CONFIG_TAG}` = '{digest}' and attributes.status = 'FINISHED'",
         order_by=["attributes.start_time DESC"],
-        max_results=20,
+        max_results=50,
     )
-    hit = next((r for r in runs if _has_checkpoints(client, r)), None)
+    hit = next((r for r in preferred(runs) if _has_checkpoints(client, r)), None)
     if hit is not None or cfg is None:
         return hit
     older = client.search_runs(
@@ -111,7 +119,7 @@ def finished_training(client: Any, digest: str, experiment: str | None = None, c
         order_by=["attributes.start_time DESC"],
         max_results=50,
     )
-    return next((r for r in older if _digest_now(client, r) == digest and _has_checkpoints(client, r)), None)
+    return next((r for r in preferred(older) if _digest_now(client, r) == digest and _has_checkpoints(client, r)), None)
 
 
 def _all_experiment_ids(client: Any, page_size: int = 1000) -> list[str]:

@@ -262,9 +262,9 @@ def generalize(
             name = f"{method}/{train_names[g.train_maps.index(train_map)]}/seed{seed}"
             digest = config_digest(cfg)
             tested = eval_digest(eval_settings(g.eval.model_dump(mode="json"), cfg), test_specs)
-            done = finished_training(client, digest, g.experiment, cfg) if g.reuse else None
-            if done is None and g.reuse and g.reuse_scope == "store":
-                done = finished_training(client, digest, cfg=cfg)
+            # One lookup: the job's own experiment, or the whole store with the job's own runs first.
+            scope = None if g.reuse_scope == "store" else g.experiment
+            done = finished_training(client, digest, scope, cfg, prefer=g.experiment) if g.reuse else None
             if done is not None:  # trained before (an earlier, stopped job): only what is missing runs
                 train_id, checkpoints = done.info.run_id, None  # its checkpoints: the run's artifacts
                 log.info(
