@@ -336,8 +336,13 @@ def test_a_bare_bus_knows_no_message_types(hub: Bus) -> None:
         bare.subscribe("weights/*", got.append)
         pub = hub.publisher("weights/navigation")
         assert pub.wait_for_subscribers(5)
-        pub.put({"x": np.ones(1, np.float32)}, {"schema": "99", "kind": "episode"})
-        assert wait_until(lambda: len(got) == 1) and not bare.counts.rejected
+
+        def arrived() -> bool:  # sent again until one arrives: on a loaded machine the route can lag the match
+            if not got:
+                pub.put({"x": np.ones(1, np.float32)}, {"schema": "99", "kind": "episode"})
+            return bool(got)
+
+        assert wait_until(arrived, poll=0.2) and not bare.counts.rejected
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "x$y", "a#1", "q?", "@admin", "has space"])

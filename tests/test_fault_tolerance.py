@@ -126,6 +126,9 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
     address = ray.get_runtime_context().gcs_address
     base = [sys.executable, "-m", "csaot_dist.cli", "train", "--address", address, "--no-progress"]
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_store}
+    # The store's tables made here, before the driver starts: two processes creating a fresh SQLite store at
+    # once race in MLflow's migrations ("no such column: spans.dimension_attributes", MLflow 3.18).
+    client = MlflowClient(mlflow_store)
     first = subprocess.Popen(
         base
         + [
@@ -146,7 +149,6 @@ def test_cli_train_sigkill_driver_then_resume(ray_session, mlflow_store, tmp_pat
         start_new_session=True,
     )
     try:
-        client = MlflowClient(mlflow_store)
         run_id = _find_run(client, "smoke", lambda: first.poll() is None).info.run_id
         _wait_metric(client, run_id, "learner/navigation/version", 2, lambda: first.poll() is None)
         steps_before = client.get_run(run_id).data.metrics["perf/env_steps"]

@@ -108,7 +108,9 @@ def test_rllib_multi_agent_ppo_smoke(ray_session):
         assert set(rewards) == set(obs) and "__all__" in term and "__all__" in trunc
     finally:
         env.close()
-    res = ref_rllib.rllib_ppo(1, "SingleTurn", (64, 64), seconds=3.0, warmup=1.0, init_ray=False, multi_agent=True)
+    res = ref_rllib.rllib_ppo(
+        1, "SingleTurn", (64, 64), seconds=3.0, warmup=1.0, init_ray=False, multi_agent=True, min_steady=2
+    )
     assert math.isfinite(res["steps_per_s"]) and res["steps_per_s"] > 0
     assert res["iterations"] >= 3
 

@@ -118,9 +118,11 @@ def rllib_ppo(
     init_ray: bool = True,
     verbose: bool = False,
     multi_agent: bool = False,
+    min_steady: int = 2,
 ) -> dict[str, float]:
-    """Train for ``warmup + seconds`` after the first iteration; {"steps_per_s": ..., ...} (env steps:
-    one per step of the world, however many agents act in it).
+    """Train for ``warmup + seconds`` after the first iteration, and on until ``min_steady`` iterations
+    have ended after the warm-up (a loaded machine gets a longer run, not too few iterations);
+    {"steps_per_s": ..., ...} (env steps: one per step of the world, however many agents act in it).
 
     ``init_ray``: start (and afterwards shut down) a fresh local Ray instance with all the cores;
     False uses the caller's (e.g. the tests' session fixture) and leaves it running.
@@ -146,7 +148,11 @@ def rllib_ppo(
         marks: list[tuple[float, int]] = []
         returns: list[float] = []
         deadline = math.inf
-        while time.perf_counter() < deadline:
+
+        def steady_count() -> int:
+            return sum(1 for m in marks if m[0] - marks[0][0] >= warmup)
+
+        while time.perf_counter() < deadline or steady_count() < min_steady:
             res = algo.train()
             now = time.perf_counter()
             env = res[ENV_RUNNER_RESULTS]
