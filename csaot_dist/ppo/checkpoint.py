@@ -86,15 +86,16 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
         learner.agent.load_role_weights(state["model"])
     except ValueError as e:
         raise CheckpointError(f"checkpoint does not fit the config's {learner.role} agent: {e}") from None
+    learner.version = int(state["version"])
+    learner.epsilon = float(state["epsilon"])
+    learner.steps_seen = int(state["steps_seen"])
+    learner.returns.load(state["returns"])
     if state.get("slim"):
         if for_training:
             raise CheckpointError(
                 f"the {learner.role} checkpoint holds the weights only (slimmed by `csaot runs export --slim`): "
                 "it can be evaluated, not trained further"
             )
-        learner.version, learner.epsilon = int(state["version"]), float(state["epsilon"])
-        learner.steps_seen = int(state["steps_seen"])
-        learner.returns.load(state["returns"])
         return
     if (learner.adversary is not None) != ("adversary" in state):
         raise CheckpointError(
@@ -105,10 +106,6 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
     if learner.adversary is not None:
         learner.adversary.load_state_dict(state["adversary"])
         learner.adversary_optimizer.load_state_dict(state["adversary_optimizer"])
-    learner.version = int(state["version"])
-    learner.epsilon = float(state["epsilon"])
-    learner.steps_seen = int(state["steps_seen"])
-    learner.returns.load(state["returns"])
     learner._rng.bit_generator.state = state["numpy_rng"]
     learner._gen.set_state(state["torch_rng"])
 

@@ -52,7 +52,7 @@ class Moved:
     skipped: list[str]  # runs left as they were: not finished (export) or already in the store (import)
 
 
-def _runs_under(client: MlflowClient, experiment_ids: Sequence[str], run_ids: Iterable[str]) -> list[Any]:
+def _runs_under(client: MlflowClient, run_ids: Iterable[str]) -> list[Any]:
     """The runs ``run_ids`` and every run nested under them, at any depth, parents first."""
     out: list[Any] = []
     frontier = list(run_ids)
@@ -67,8 +67,7 @@ def _runs_under(client: MlflowClient, experiment_ids: Sequence[str], run_ids: It
         except MlflowException:
             raise ArchiveError(f"unknown run id {rid!r}") from None
         out.append(run)
-        ids = list(experiment_ids) or [run.info.experiment_id]
-        children = client.search_runs(ids, f"tags.`{PARENT_TAG}` = '{rid}'", max_results=50_000)
+        children = client.search_runs([run.info.experiment_id], f"tags.`{PARENT_TAG}` = '{rid}'", max_results=50_000)
         frontier += [c.info.run_id for c in children]
     return out
 
@@ -93,7 +92,7 @@ def export_runs(
         if exp is None:
             raise ArchiveError(f"no experiment {name!r} in {resolve_uri(uri)}")
         runs += client.search_runs([exp.experiment_id], max_results=50_000, order_by=["attributes.start_time ASC"])
-    runs += _runs_under(client, [], run_ids)
+    runs += _runs_under(client, run_ids)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     moved = Moved({}, [])

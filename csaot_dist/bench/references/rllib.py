@@ -149,10 +149,10 @@ def rllib_ppo(
         returns: list[float] = []
         deadline = math.inf
 
-        def steady_count() -> int:
-            return sum(1 for m in marks if m[0] - marks[0][0] >= warmup)
+        def steady() -> list[tuple[float, int]]:  # the iterations that ended after the warm-up
+            return [m for m in marks if m[0] - marks[0][0] >= warmup]
 
-        while time.perf_counter() < deadline or steady_count() < min_steady:
+        while time.perf_counter() < deadline or len(steady()) < min_steady:
             res = algo.train()
             now = time.perf_counter()
             env = res[ENV_RUNNER_RESULTS]
@@ -173,10 +173,10 @@ def rllib_ppo(
         torch.set_num_threads(threads)
         if init_ray:
             ray.shutdown()
-    steady = [m for m in marks if m[0] - marks[0][0] >= warmup]
-    if len(steady) < 2 or steady[-1][0] <= steady[0][0]:
+    done = steady()
+    if len(done) < 2 or done[-1][0] <= done[0][0]:
         raise RuntimeError("rllib: too few iterations for a steady rate; raise --seconds")
-    rate = (steady[-1][1] - steady[0][1]) / (steady[-1][0] - steady[0][0])
+    rate = (done[-1][1] - done[0][1]) / (done[-1][0] - done[0][0])
     out = {"steps_per_s": rate, "iterations": float(len(marks))}
     if returns:
         out["episode_return_mean"] = returns[-1]
