@@ -117,6 +117,27 @@ def test_cli_export_and_import(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "no exported runs" in r.output
 
 
+def test_history_filter_keeps_whole_curves_only_where_asked(tmp_path, monkeypatch):
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path)
+    client = MlflowClient(_store(tmp_path))
+    tid, _, _ = _make_runs(client, tmp_path)
+    for step, value in ((1, 0.5), (2, 0.25), (3, 0.125)):
+        client.log_metric(tid, "learner/navigation/kl", value, timestamp=5000 - step, step=step)
+    r = CliRunner().invoke(
+        app, ["runs", "export", "--run", tid, "--history", "train/*", "--out", "x", "--uri", _store(tmp_path)]
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "x" / tid / "run.json").read_text())["history"] == ["train/*"]
+    monkeypatch.chdir(tmp_path / "b")
+    new = import_runs(_store(tmp_path / "b"), tmp_path / "x").runs[tid]
+    dst = MlflowClient(_store(tmp_path / "b"))
+    assert len(dst.get_metric_history(new, "train/SingleTurn/episode_length")) == 3  # matched: whole
+    kl = dst.get_metric_history(new, "learner/navigation/kl")
+    assert [(m.step, m.value) for m in kl] == [(3, 0.125)]  # the last step's value, though its timestamp is oldest
+    assert dst.get_run(new).data.metrics["learner/navigation/kl"] == 0.125
+
+
 def test_slim_export_keeps_what_evaluation_loads(tmp_path, monkeypatch):
     """``--slim``: the checkpoints carried with the weights only; the imported run's tracker is the trained one."""
     import torch

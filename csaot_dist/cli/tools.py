@@ -144,6 +144,12 @@ def runs_export(
     slim: bool = typer.Option(
         False, "--slim", help="Checkpoints with the weights only (a third of the bytes): evaluable, not resumable."
     ),
+    history: list[str] = typer.Option(
+        [],
+        "--history",
+        help="Keep the whole history only of metrics matching this glob (repeatable, e.g. 'train/*'); "
+        "the others keep their last value. Default: every history.",
+    ),
     uri: Optional[str] = URI,
 ) -> None:
     """Write finished runs (tags, params, metric histories, artifacts) to a folder that `csaot runs import` reads."""
@@ -166,6 +172,7 @@ def runs_export(
             experiments=experiment,
             run_ids=run,
             rewrite=slim_checkpoints if slim else None,
+            history=history,
             progress=err.print,
         )
     skipped = f", {len(moved.skipped)} not finished and left out" if moved.skipped else ""

@@ -13,6 +13,7 @@ pickle. Import is idempotent: each imported run is tagged with the id it had, an
 from __future__ import annotations
 
 import csv
+import fnmatch
 import gzip
 import io
 import json
@@ -79,12 +80,15 @@ def export_runs(
     experiments: Sequence[str] = (),
     run_ids: Sequence[str] = (),
     rewrite: Callable[[str, Path], None] | None = None,
+    history: Sequence[str] = (),
     progress: Callable[[str], None] | None = None,
 ) -> Moved:
     """Write the FINISHED runs of ``experiments`` (all of each) and ``run_ids`` (with the runs nested under
     them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so; one already in
     ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
-    change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it)."""
+    change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it). ``history``, if
+    given, is glob patterns of metric keys whose whole history is written; every other metric keeps its last
+    value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes)."""
     client = MlflowClient(resolve_uri(uri))
     runs: list[Any] = []
     for name in experiments:
@@ -101,14 +105,20 @@ def export_runs(
         if run.info.status != "FINISHED":
             moved.skipped.append(rid)
             continue
-        _export_one(client, run, out, rewrite)
+        _export_one(client, run, out, rewrite, tuple(history))
         moved.runs[rid] = rid
         if progress:
             progress(f"exported {rid} ({run.info.run_name})")
     return moved
 
 
-def _export_one(client: MlflowClient, run: Any, out: Path, rewrite: Callable[[str, Path], None] | None = None) -> None:
+def _export_one(
+    client: MlflowClient,
+    run: Any,
+    out: Path,
+    rewrite: Callable[[str, Path], None] | None = None,
+    history: tuple[str, ...] = (),
+) -> None:
     rid = run.info.run_id
     exp = client.get_experiment(run.info.experiment_id)
     meta = {
@@ -122,6 +132,8 @@ def _export_one(client: MlflowClient, run: Any, out: Path, rewrite: Callable[[st
         "tags": dict(run.data.tags),
         "params": dict(run.data.params),
     }
+    if history:
+        meta["history"] = list(history)  # said in the export: the other metrics were cut to their last value
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{rid}."))
     try:
         (tmp / RUN_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True))
@@ -129,7 +141,11 @@ def _export_one(client: MlflowClient, run: Any, out: Path, rewrite: Callable[[st
         w = csv.writer(buf)
         w.writerow(("key", "step", "timestamp", "value"))
         for key in sorted(run.data.metrics):
-            for m in client.get_metric_history(rid, key):
+            points = client.get_metric_history(rid, key)
+            if history and not any(fnmatch.fnmatchcase(key, pat) for pat in history):
+                # The last value as MLflow reports it: the largest step, the latest timestamp at that step.
+                points = [max(points, key=lambda m: (m.step, m.timestamp))] if points else []
+            for m in points:
                 w.writerow((key, m.step, m.timestamp, repr(float(m.value))))
         # mtime 0: the same history gives the same bytes (a re-export changes nothing in git).
         with gzip.GzipFile(tmp / METRICS_FILE, "wb", mtime=0) as gz:
