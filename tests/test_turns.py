@@ -419,6 +419,25 @@ def test_learning_rate_is_sized_by_measured_kl() -> None:
     assert fixed.learning_rate == 1e-3
 
 
+def test_learning_rate_anneals_linearly_with_steps_seen(tmp_path) -> None:
+    cfg = small_config(learning_rate=1e-3, lr_final=1e-4, lr_decay_steps=100, target_kl=None)
+    learner = PPOLearner("movement", cfg)
+    frags = _fragments(cfg, "movement", 2)
+    assert learner.update(frags)["learning_rate"] == pytest.approx(1e-3)  # nothing seen yet: the full rate
+    seen = learner.steps_seen
+    assert 0 < seen < 100
+    assert learner.update(frags)["learning_rate"] == pytest.approx(1e-3 - 9e-4 * seen / 100)
+    learner.save(tmp_path / "m.pt")  # resumed, the schedule goes on from the counter, not from the start
+    resumed = PPOLearner.load(tmp_path / "m.pt", cfg)
+    want = linear_schedule(1e-3, 1e-4, 100, learner.steps_seen)
+    assert resumed.update(frags)["learning_rate"] == learner.update(frags)["learning_rate"] == pytest.approx(want)
+    while learner.steps_seen < 100:
+        learner.update(frags)
+    assert learner.update(frags)["learning_rate"] == pytest.approx(1e-4)  # then it stays at lr_final
+    with pytest.raises(ConfigError, match="ppo.lr_decay_steps and ppo.lr_kl_target"):
+        small_config(lr_decay_steps=100, lr_kl_target=0.01)
+
+
 def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:
     """With a margin the navigation Beta spans a wider box; a mean past ±0.5 is clipped by the env, and a
     modest concentration already asks for full lock."""

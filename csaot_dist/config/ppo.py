@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from csaot_dist.config.base import Section
 
@@ -16,6 +16,16 @@ class PPOConfig(Section):
         "when its mean approx-KL exceeded 2x this, multiplied by 1.5 when it fell below half of it (None: fixed rate).",
     )
     lr_bounds: tuple[float, float] = Field((1e-5, 3e-3), description="The range lr_kl_target may move the rate in.")
+    lr_final: float = Field(
+        0.0, ge=0, description="The rate at the end of the lr_decay_steps schedule (CleanRL's anneal: 0)."
+    )
+    lr_decay_steps: int | None = Field(
+        None,
+        ge=1,
+        description="Env steps of learner data over which the rate moves linearly from learning_rate to lr_final, "
+        "then stays (None: constant learning_rate). The last updates' small steps leave the policy where the "
+        "training brought it instead of where one last batch pushed it (CleanRL's anneal_lr).",
+    )
     epochs: int = Field(4, ge=1, description="Passes over each batch (paper: 2 epochs per sample).")
     minibatches: int = Field(4, ge=1, description="Minibatches per epoch; each holds whole fragments (sequences).")
     batch_fragments: int = Field(8, ge=1, description="Fragments gathered before one update.")
@@ -90,3 +100,9 @@ class PPOConfig(Section):
     )
     epsilon_min: float = Field(0.0, ge=0, le=1)
     device: str = Field("cpu", description="Torch device of the learner: cpu, cuda, or auto.")
+
+    @model_validator(mode="after")
+    def _one_rate_rule(self) -> PPOConfig:
+        if self.lr_decay_steps is not None and self.lr_kl_target is not None:
+            raise ValueError("ppo.lr_decay_steps and ppo.lr_kl_target both set the learning rate: choose one")
+        return self

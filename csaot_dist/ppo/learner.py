@@ -23,7 +23,8 @@ PPO: its Beta mean regresses the ground truth of the frame it saw (``losses.supe
 losses are in ``ppo/losses.py``; this module is the update loop, the schedules and the state.
 
 Schedules count env steps of this learner's data (``steps_seen``): the entropy bonus may move linearly
-from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, and with ``agents.teacher`` (``*-gt``) the
+from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, the learning rate from ``ppo.learning_rate`` to
+``ppo.lr_final`` (``ppo.lr_decay_steps``), and with ``agents.teacher`` (``*-gt``) the
 navigation loss adds ``coef · Σ((mean − teacher) / bound)²``, the squared gap between its Beta mean and
 the scripted teacher's action on the same state (``fragment.teacher``), its weight falling linearly to 0:
 imitation first, PPO fine-tuning after. With ``agents.teacher.aggregate`` the learner also keeps DAgger's
@@ -113,6 +114,9 @@ class PPOLearner:
         batch = self._batch(fragments)
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 
+        if ppo.lr_decay_steps is not None:  # from steps_seen, so a resumed run continues the schedule exactly
+            for group in self.optimizer.param_groups:
+                group["lr"] = linear_schedule(ppo.learning_rate, ppo.lr_final, ppo.lr_decay_steps, self.steps_seen)
         agent.train()
         sums: dict[str, list[float]] = defaultdict(list)
         routed = torch.zeros(agent.mop.n_experts if agent.mop is not None else 0, device=self.device)
