@@ -115,8 +115,9 @@ class PPOLearner:
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 
         if ppo.lr_decay_steps is not None:  # from steps_seen, so a resumed run continues the schedule exactly
-            for group in self.optimizer.param_groups:
-                group["lr"] = linear_schedule(ppo.learning_rate, ppo.lr_final, ppo.lr_decay_steps, self.steps_seen)
+            self._set_learning_rate(
+                linear_schedule(ppo.learning_rate, ppo.lr_final, ppo.lr_decay_steps, self.steps_seen)
+            )
         agent.train()
         sums: dict[str, list[float]] = defaultdict(list)
         routed = torch.zeros(agent.mop.n_experts if agent.mop is not None else 0, device=self.device)
@@ -244,8 +245,11 @@ class PPOLearner:
         elif kl < 0.5 * target:
             lr *= 1.5
         lo, hi = ppo.lr_bounds
+        self._set_learning_rate(min(max(lr, lo), hi))
+
+    def _set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
-            group["lr"] = min(max(lr, lo), hi)
+            group["lr"] = lr
 
     def _decay_epsilon(self, steps: int) -> None:
         ppo = self.cfg.ppo
