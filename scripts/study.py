@@ -63,6 +63,15 @@ def _eval_episodes(client, eval_run) -> list[EpisodeResult]:
     return episodes_from_csv(Path(path).read_text())
 
 
+def _train_wall_s(run) -> float:
+    """The cell's training time: the study's own tag, else (a run reused from another job) the run's span."""
+    if (tag := run.data.tags.get("study.train_wall_s")) is not None:
+        return float(tag)
+    if run.info.end_time is None:
+        return float("nan")
+    return (run.info.end_time - run.info.start_time) / 1000.0
+
+
 def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], episodes: int, label: str) -> dict:
     """Train (unless finished before) and evaluate (unless done before) one seed of one config."""
     cfg = load_config(
@@ -270,7 +279,7 @@ def main() -> None:
     name_of = {m: load_map(m).name for m in all_maps}  # episodes carry the map's own name
     rows, worst = [], []
     for label, cs in cells.items():
-        wall = np.mean([float(c["run"].data.tags.get("study.train_wall_s", "nan")) for c in cs])
+        wall = np.mean([_train_wall_s(c["run"]) for c in cs])
         for m in maps_of[label]:
             rows.append(_row(label, [c["eval"] for c in cs], name_of[m], f"{wall / 60:.1f} min"))
             rows.append(_row(f"{label} (blind)", [c["blind"] for c in cs], name_of[m]))

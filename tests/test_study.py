@@ -83,3 +83,13 @@ def test_improvement_compares_seed_means() -> None:
     # Seed means A (15, 14, 15) against B (9, 14, 10): 8 pairs won, one tie (14 = 14) → 8.5 / 9.
     row = study._improvement("A", "B", a, b, "SingleTurn")
     assert row[:3] == ["A", "B", "SingleTurn"] and row[3].startswith("0.94 [")
+
+
+def test_train_time_is_the_study_tag_else_the_reused_run_span() -> None:
+    def run(tags: dict, start: int, end: int | None) -> SimpleNamespace:
+        return SimpleNamespace(data=SimpleNamespace(tags=tags), info=SimpleNamespace(start_time=start, end_time=end))
+
+    assert study._train_wall_s(run({"study.train_wall_s": "61.5"}, 0, 999_000)) == 61.5
+    # A cell trained by another job (generalize) carries no tag: its span in ms, as seconds.
+    assert study._train_wall_s(run({}, 1_000, 91_000)) == 90.0
+    assert np.isnan(study._train_wall_s(run({}, 1_000, None)))
