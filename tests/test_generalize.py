@@ -118,6 +118,14 @@ def test_the_action_point_is_an_evaluation_setting_not_a_training_one():
     settings = {"episodes": 20, "seed": 0}
     assert eval_settings(settings, mean) == settings
     assert eval_settings(settings, mode) == {**settings, "action_point": "mode"}
+    # The weight average: which weights act is an evaluation setting too; keeping the average is training's.
+    kept = load_config(REPO / "configs" / "recommended" / "SingleTurn.yaml", ["ppo.weight_average=0.99"])
+    average = load_config(
+        REPO / "configs" / "recommended" / "SingleTurn.yaml", ["ppo.weight_average=0.99", "agents.weights=average"]
+    )
+    assert config_digest(kept) == config_digest(average) != config_digest(mean)
+    assert eval_settings(settings, kept) == settings
+    assert eval_settings(settings, average) == {**settings, "weights": "average"}
 
 
 def test_the_store_wide_lookup_pages_through_every_experiment(mlflow_store):

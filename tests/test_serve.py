@@ -267,6 +267,11 @@ def test_eval_on_validation_episodes_with_the_mode_is_tagged_so(trained, tmp_pat
     assert episode.seed == validation_seed(0, 0) != episode_seed(0, 0)
     bad = CliRunner().invoke(app, [*args, "--action-point", "median"])
     assert bad.exit_code == 2 and "median" in bad.output
+    # The run kept no weight average: asking for it is refused by the key's name, and nothing is logged.
+    before = len(client.search_runs([exp], f"tags.mlflow.parentRunId = '{run_id}'"))
+    no_avg = CliRunner().invoke(app, [*args, "--weights", "average"])
+    assert no_avg.exit_code != 0 and "ppo.weight_average" in no_avg.output
+    assert len(client.search_runs([exp], f"tags.mlflow.parentRunId = '{run_id}'")) == before
     from csaot_dist.evaluate import EvalError, evaluate_run
 
     with pytest.raises(EvalError, match="agents.action_point"):  # the Python API checks it as the config does

@@ -12,6 +12,7 @@ from csaot_dist.config import ConfigError, TeacherConfig, config_from_dict
 from csaot_dist.env.scripted import FollowTarget
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
+from csaot_dist.ppo.checkpoint import CheckpointError, slim_file
 from csaot_dist.ppo.learner import linear_schedule
 from tests.test_ppo import _fragments, replay, small_config
 
@@ -436,6 +437,59 @@ def test_learning_rate_anneals_linearly_with_steps_seen(tmp_path) -> None:
     assert learner.update(frags)["learning_rate"] == pytest.approx(1e-4)  # then it stays at lr_final
     with pytest.raises(ConfigError, match="ppo.lr_decay_steps and ppo.lr_kl_target"):
         small_config(lr_decay_steps=100, lr_kl_target=0.01)
+
+
+def test_weight_average_is_a_polyak_average_kept_beside_the_weights(tmp_path) -> None:
+    cfg = small_config(weight_average=0.75, target_kl=None)
+    learner = PPOLearner("movement", cfg)
+    before = learner.weights()
+    assert all(torch.equal(v, before[k]) for k, v in learner.weights(average=True).items())  # starts at them
+    learner.update(_fragments(cfg, "movement", 2))
+    after, avg = learner.weights(), learner.weights(average=True)
+    changed = [k for k in after if after[k].is_floating_point() and not torch.equal(after[k], before[k])]
+    assert changed  # an update moved the weights; their average moved a quarter of the way
+    for k in changed:
+        torch.testing.assert_close(avg[k], 0.75 * before[k] + 0.25 * after[k])
+    # A checkpoint keeps it: resumed exactly, and still there once slimmed for archiving.
+    learner.save(tmp_path / "m.pt")
+    resumed = PPOLearner.load(tmp_path / "m.pt", cfg)
+    assert all(torch.equal(v, avg[k]) for k, v in resumed.weights(average=True).items())
+    slim_file(tmp_path / "m.pt")
+    evaluated = PPOLearner.load(tmp_path / "m.pt", cfg, for_training=False)
+    assert all(torch.equal(v, avg[k]) for k, v in evaluated.weights(average=True).items())
+    # A run that kept none has none to give (never the fresh learner's initial weights), and a resume that
+    # disagrees with the config is refused by the key's name.
+    plain_cfg = small_config(target_kl=None)
+    plain = PPOLearner("movement", plain_cfg)
+    with pytest.raises(CheckpointError, match="no weight average"):
+        plain.weights(average=True)
+    plain.save(tmp_path / "p.pt")
+    with pytest.raises(CheckpointError, match="ppo.weight_average"):
+        PPOLearner.load(tmp_path / "p.pt", cfg)
+    learner.save(tmp_path / "m.pt")
+    with pytest.raises(CheckpointError, match="ppo.weight_average"):
+        PPOLearner.load(tmp_path / "m.pt", plain_cfg)
+    with pytest.raises(ConfigError, match="agents.weights=average needs ppo.weight_average"):
+        config_from_dict({"agents": {"weights": "average"}})
+
+
+def test_evaluation_loads_the_average_where_agents_weights_says_so(tmp_path) -> None:
+    from csaot_dist.agents import roles_for
+    from csaot_dist.evaluate.trained import load_weights
+
+    cfg = small_config(weight_average=0.5, target_kl=None)
+    want = {}
+    for role in roles_for(cfg.agents.method):
+        learner = PPOLearner(role, cfg)
+        if role == "movement":  # the test task's actions fit movement's; one role that moved is enough
+            learner.update(_fragments(cfg, role, 2))
+        learner.save(tmp_path / f"{role}.pt")
+        want[role] = (learner.weights(), learner.weights(average=True))
+    average_cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"weights": "average"})})
+    for c, which in ((cfg, 0), (average_cfg, 1)):
+        got = load_weights(c, "unused", None, str(tmp_path))
+        assert all(torch.equal(got[r][k], want[r][which][k]) for r in got for k in got[r])
+    assert any(not torch.equal(want[r][0][k], want[r][1][k]) for r in want for k in want[r][0])
 
 
 def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:

@@ -18,6 +18,11 @@ class ActionPoint(StrEnum):
     mode = "mode"
 
 
+class WeightsChoice(StrEnum):
+    current = "current"
+    average = "average"
+
+
 @app.command("eval")
 def eval_(
     run: Optional[str] = typer.Option(None, "--run", help="MLflow run id of a training run."),
@@ -64,6 +69,12 @@ def eval_(
         "--action-point",
         help="A trained role's deterministic action: its Beta's mean or mode (default: the run's agents.action_point).",
     ),
+    weights: Optional[WeightsChoice] = typer.Option(
+        None,
+        "--weights",
+        help="The last update's weights or their Polyak average (kept by runs trained with ppo.weight_average; "
+        "default: the run's agents.weights).",
+    ),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write one episode (first map) as .gif or .mp4."),
     address: Optional[str] = ADDRESS,
     uri: Optional[str] = URI,
@@ -78,6 +89,7 @@ def eval_(
         _fail("give one of --run RUN_ID or --model models:/NAME/VERSION")
     trained, tags = None, None
     point = None if action_point is None else action_point.value
+    which = None if weights is None else weights.value
     split = "validation" if validation else "test"
     with _user_errors():
         if model is not None:
@@ -100,6 +112,7 @@ def eval_(
             trained=trained,
             tags=tags,
             action_point=point,
+            weights=which,
             split=split,
         )
         blind_result = None
@@ -118,6 +131,7 @@ def eval_(
                 trained=trained,
                 tags=tags,
                 action_point=point,
+                weights=which,
                 split=split,
             )
     out = Console()

@@ -38,6 +38,12 @@ class Config(Section):
             raise ValueError("agents.lidar_input=true needs env.lidar_observation=true (the scan navigation reads)")
         return self
 
+    @model_validator(mode="after")
+    def _average_kept(self) -> Config:
+        if self.agents.weights == "average" and self.ppo.weight_average is None:
+            raise ValueError("agents.weights=average needs ppo.weight_average (the run must keep the average)")
+        return self
+
     def flat(self) -> dict[str, Any]:
         """The config as dotted keys, for MLflow params."""
         return flatten(self.model_dump(mode="json"))

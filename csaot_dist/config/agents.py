@@ -291,6 +291,12 @@ class AgentsConfig(Section):
         "supervised first layer) and the estimates a role passes on keep the mean. Chosen per config on "
         "validation episodes (docs/results.md).",
     )
+    weights: Literal["current", "average"] = Field(
+        "current",
+        description="Which trained weights evaluation, serving and export act with: the last update's (current) or "
+        "their Polyak average (average; the run must have kept one: ppo.weight_average). Like action_point, an "
+        "evaluation setting, chosen on validation episodes.",
+    )
     critic: CriticConfig = Field(default_factory=CriticConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)

@@ -26,6 +26,15 @@ class PPOConfig(Section):
         "then stays (None: constant learning_rate). The last updates' small steps leave the policy where the "
         "training brought it instead of where one last batch pushed it (CleanRL's anneal_lr).",
     )
+    weight_average: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="Polyak average of each role's weights, kept beside them: after every update average <- d * "
+        "average + (1 - d) * weights with this d (0.99: about the last 100 updates; None: none kept). Acting during "
+        "training always uses the current weights (PPO is on-policy); evaluation, serving and export use the average "
+        "where agents.weights=average. It smooths the last updates' noise away, as the annealed rate does.",
+    )
     epochs: int = Field(4, ge=1, description="Passes over each batch (paper: 2 epochs per sample).")
     minibatches: int = Field(4, ge=1, description="Minibatches per epoch; each holds whole fragments (sequences).")
     batch_fragments: int = Field(8, ge=1, description="Fragments gathered before one update.")

@@ -32,7 +32,7 @@ def _digest(data: Any) -> str:
 
 def config_digest(cfg: Config) -> str:
     """What a cell trained: its whole config but ``tracking`` (where it is logged), the checkpoint dir and
-    ``agents.action_point`` (an evaluation setting), with the encoder's weights file by its content."""
+    ``agents.action_point`` and ``agents.weights`` (evaluation settings), with the encoder's weights file by its content."""
     data = cfg.model_dump(mode="json")
     data.pop("tracking", None)
     runtime = data.setdefault("runtime", {})
@@ -42,6 +42,7 @@ def config_digest(cfg: Config) -> str:
         runtime["train_maps"] = [data["env"]["map"]]
     # How the trained tracker acts at evaluation is no part of its training: it goes into the eval digest.
     data.get("agents", {}).pop("action_point", None)
+    data.get("agents", {}).pop("weights", None)
     # The encoder's weights by their content, not their absolute path (another checkout, another folder).
     encoder = data.get("agents", {}).get("encoder", {})
     if encoder.get("weights_path"):
@@ -68,10 +69,15 @@ def _file_digest(path: str) -> str:
 
 
 def eval_settings(settings: dict[str, Any], cfg: Config) -> dict[str, Any]:
-    """What a cell's eval run tests beyond its episodes: the config's ``agents.action_point`` where it is not
-    the mean (so that evaluations made before the option existed keep their digest)."""
-    point = cfg.agents.action_point
-    return settings if point == "mean" else {**settings, "action_point": point}
+    """What a cell's eval run tests beyond its episodes: the config's ``agents.action_point`` and
+    ``agents.weights`` where they are not the defaults (so that evaluations made before the options existed
+    keep their digest)."""
+    a = cfg.agents
+    return {
+        **settings,
+        **({"action_point": a.action_point} if a.action_point != "mean" else {}),
+        **({"weights": a.weights} if a.weights != "current" else {}),
+    }
 
 
 def eval_digest(settings: dict[str, Any], maps: list[Any]) -> str:

@@ -214,6 +214,7 @@ def evaluate_run(
     blind: bool = False,
     trained: tuple[Config, Weights] | None = None,
     action_point: str | None = None,
+    weights: str | None = None,
     split: str = "test",
 ) -> EvalResult:
     """Evaluate training run ``run_id`` and log a nested eval run under it (see the module doc).
@@ -221,7 +222,8 @@ def evaluate_run(
     ``randomize``: True, the test setting; False, the maps as written; or an ``EpisodeRandomization``.
     ``blind``: the blind control (all-zero frames), tagged ``blind=true``. ``trained``: the config and
     weights to evaluate instead of the run's own (a registered model of the run, ``csaot eval --model``).
-    ``action_point``: ``agents.action_point`` for these episodes (None: the run's own). ``split``: ``test``,
+    ``action_point``, ``weights``: ``agents.action_point`` and ``agents.weights`` (the current weights or their
+    Polyak average) for these episodes (None: the run's own). ``split``: ``test``,
     or ``validation`` (``csaot tune``'s seed space: episodes no reported number comes from, to choose a
     setting on; the run is tagged ``eval.split=validation`` and named ``val-...``)."""
     if split not in SPLITS:
@@ -239,9 +241,10 @@ def evaluate_run(
         raise EvalError(f"run {run_id}: {e}") from None
     rand = eval_randomization(randomize)
     cfg = with_randomization(cfg, rand)
-    if action_point is not None:  # validated as the config's own field (a clear error naming the key)
+    settings = {k: v for k, v in (("action_point", action_point), ("weights", weights)) if v is not None}
+    if settings:  # validated as the config's own fields (a clear error naming the key)
         data = cfg.model_dump(mode="json")
-        data["agents"]["action_point"] = action_point
+        data["agents"].update(settings)
         try:
             cfg = config_from_dict(data, "eval config")
         except ConfigError as e:
@@ -296,6 +299,7 @@ def evaluate_run(
                 "eval.checkpoint": "mlflow artifacts" if checkpoint is None else str(checkpoint),
                 "eval.training_run": run_id,
                 "eval.action_point": cfg.agents.action_point,
+                "eval.weights": cfg.agents.weights,
             }
         )
         step = int(parent.data.metrics.get("perf/env_steps", 0))

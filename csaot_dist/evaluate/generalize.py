@@ -294,6 +294,7 @@ def generalize(
                     randomize=g.eval.randomize,
                     tags={"generalize.parent": parent.run_id, EVAL_TAG: tested},
                     action_point=cfg.agents.action_point,
+                    weights=cfg.agents.weights,
                 )
                 eval_id, episodes = ev.run_id, ev.episodes
             result.cells.append(Cell(method, name.split("/")[1], seed, train_id, eval_id, episodes))

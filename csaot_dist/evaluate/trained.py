@@ -71,5 +71,5 @@ def _load_checkpoints(cfg: Config, paths: dict[str, Path]) -> Weights:
         p = paths.get(role)
         if p is None or not p.is_file():
             raise EvalError(f"checkpoint for role {role!r} not found: {p}")
-        weights[role] = PPOLearner.load(p, cfg, for_training=False).weights()
+        weights[role] = PPOLearner.load(p, cfg, for_training=False).weights(average=cfg.agents.weights == "average")
     return weights

@@ -31,6 +31,7 @@ def learner_state(learner: Any) -> dict[str, Any]:
         "optimizer": learner.optimizer.state_dict(),
         "numpy_rng": learner._rng.bit_generator.state,
         "torch_rng": learner._gen.get_state(),
+        **({"average": learner.weights(average=True)} if learner.average is not None else {}),
         **(
             {
                 "adversary": learner.adversary.state_dict(),
@@ -44,7 +45,7 @@ def learner_state(learner: Any) -> dict[str, Any]:
 
 # What a checkpoint keeps when slimmed for archiving (``csaot runs export --slim``): enough to act and be
 # evaluated, not to continue training (no optimizer moments, no RNG states).
-_SLIM_KEYS = ("schema", "role", "method", "version", "epsilon", "steps_seen", "returns", "model")
+_SLIM_KEYS = ("schema", "role", "method", "version", "epsilon", "steps_seen", "returns", "model", "average")
 
 
 def slim_state(state: dict[str, Any]) -> dict[str, Any]:
@@ -86,6 +87,12 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
         learner.agent.load_role_weights(state["model"])
     except ValueError as e:
         raise CheckpointError(f"checkpoint does not fit the config's {learner.role} agent: {e}") from None
+    if "average" in state:  # evaluation may act with it whatever the config; training checks below
+        if set(state["average"]) != set(state["model"]):
+            raise CheckpointError(f"the {learner.role} checkpoint's weight average does not match its weights' keys")
+        learner.average = {k: v.to(learner.device) for k, v in state["average"].items()}
+    else:  # never the fresh learner's copy of its initial weights
+        learner.average = None
     learner.version = int(state["version"])
     learner.epsilon = float(state["epsilon"])
     learner.steps_seen = int(state["steps_seen"])
@@ -97,6 +104,11 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
                 "it can be evaluated, not trained further"
             )
         return
+    if (learner.cfg.ppo.weight_average is not None) != ("average" in state):
+        raise CheckpointError(
+            f"checkpoint {'keeps' if 'average' in state else 'keeps no'} weight average, the config's "
+            f"ppo.weight_average is {learner.cfg.ppo.weight_average}"
+        )
     if (learner.adversary is not None) != ("adversary" in state):
         raise CheckpointError(
             f"checkpoint {'has' if 'adversary' in state else 'has no'} AGAC adversary, the "

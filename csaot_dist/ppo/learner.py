@@ -94,6 +94,10 @@ class PPOLearner:
         self.dagger: ImitationSet | None = None  # agents.teacher.aggregate, navigation only
         if self.teacher_on and cfg.agents.teacher.aggregate > 0:
             self.dagger = ImitationSet(cfg.agents.teacher.aggregate, self.device)
+        # ppo.weight_average: the Polyak average of the shipped weights, on the learner's device; never acts in training.
+        self.average: dict[str, torch.Tensor] | None = None
+        if cfg.ppo.weight_average is not None:
+            self.average = {k: v.to(self.device) for k, v in self.agent.role_weights().items()}
         self.version = 0
         self.epsilon = float(cfg.ppo.epsilon_greedy)
         self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
@@ -180,6 +184,8 @@ class PPOLearner:
                 for k, v in self._aggregate_steps().items():
                     sums[k].append(v)
         agent.eval()
+        if self.average is not None:
+            self._update_average()
 
         metrics = {k: float(np.mean(v)) for k, v in sums.items()}
         for i, share in enumerate((routed / routed.sum().clamp(min=1)).tolist()):
@@ -250,6 +256,16 @@ class PPOLearner:
     def _set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
+
+    def _update_average(self) -> None:
+        d, current = self.cfg.ppo.weight_average, self.agent.state_dict()
+        assert self.average is not None and d is not None
+        with torch.no_grad():
+            for k, avg in self.average.items():
+                if avg.is_floating_point():
+                    avg.lerp_(current[k], 1.0 - d)
+                else:  # counters (a BatchNorm's batches seen) are not averaged
+                    avg.copy_(current[k])
 
     def _decay_epsilon(self, steps: int) -> None:
         ppo = self.cfg.ppo
@@ -330,9 +346,16 @@ class PPOLearner:
         return build_batch(fragments, T, self.device, frame, features, values, list(adv), list(ret))
 
     # ----------------------------------------------------------------------------- weights, state
-    def weights(self) -> dict[str, torch.Tensor]:
-        """What workers load with ``Policy.load_role_weights(role, ...)``."""
-        return self.agent.role_weights()
+    def weights(self, average: bool = False) -> dict[str, torch.Tensor]:
+        """What workers load with ``Policy.load_role_weights(role, ...)``: the current weights, or with
+        ``average`` their Polyak average (``ppo.weight_average``; evaluation and serving only)."""
+        if not average:
+            return self.agent.role_weights()
+        if self.average is None:
+            raise checkpoint.CheckpointError(
+                f"the {self.role} learner kept no weight average (the run was trained without ppo.weight_average)"
+            )
+        return {k: v.to("cpu", copy=True).contiguous() for k, v in self.average.items()}
 
     def state_dict(self) -> dict[str, Any]:
         return checkpoint.learner_state(self)
