@@ -14,6 +14,9 @@
 # training is the same): chosen on validation episodes, never the test ones (`csaot eval --validation`), where
 # the mode drove at least as far in each of the eight Complex runs measured, 3.6 EL further on average; on the
 # test episodes 68.7 over 3 seeds retrained in session 23, 67.8 with the mean (docs/results.md).
+# Every rate anneals linearly to 0 over the 400k env steps (ppo.lr_decay_steps; CleanRL's anneal_lr): chosen on
+# validation episodes over 3 seeds (65.2 against the constant rate's 64.2, its seeds far closer together: 64.3-66.9
+# against 59.6-68.8), on the test episodes 69.9 [68.6, 72.3] against 65.9 (session 26, docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]
@@ -34,6 +37,8 @@ agents:
   lstm_hidden: 64
 ppo:
   learning_rate: 0.0003
+  lr_decay_steps: 400000
+  lr_final: 0.0
   entropy_coef: 0.03
   epochs: 4
   supervised_epochs: 2
