@@ -254,12 +254,12 @@ def evaluate_run(
         from csaot_dist.evaluate.record import check_writer
 
         check_writer(record)
-    weights = trained[1] if trained is not None else load_weights(cfg, run_id, uri, checkpoint)
+    tensors = trained[1] if trained is not None else load_weights(cfg, run_id, uri, checkpoint)
 
     started_ray = init_ray(address, num_cpus=min(os.cpu_count() or 1, len(specs)))
     try:
         per_map = run_map_tasks(
-            cfg, weights, specs, episodes, seed, show_progress=show_progress, blind=blind, split=split
+            cfg, tensors, specs, episodes, seed, show_progress=show_progress, blind=blind, split=split
         )
     finally:
         if started_ray:
@@ -312,7 +312,7 @@ def evaluate_run(
             from csaot_dist.evaluate.baselines import BlindPolicy
             from csaot_dist.evaluate.record import record_episode
 
-            policy = build_eval_policy(cfg, weights)
+            policy = build_eval_policy(cfg, tensors)
             info = record_episode(
                 BlindPolicy(policy) if blind else policy, cfg, specs[0], SPLITS[split](seed, 0), record
             )
