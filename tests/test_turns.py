@@ -490,6 +490,14 @@ def test_evaluation_loads_the_average_where_agents_weights_says_so(tmp_path) -> 
         got = load_weights(c, "unused", None, str(tmp_path))
         assert all(torch.equal(got[r][k], want[r][which][k]) for r in got for k in got[r])
     assert any(not torch.equal(want[r][0][k], want[r][1][k]) for r in want for k in want[r][0])
+    # Checkpoints that kept no average, under a config that says they did: a clear error, not a traceback.
+    from csaot_dist.evaluate.episodes import EvalError
+
+    plain = small_config(target_kl=None)
+    for role in roles_for(plain.agents.method):
+        PPOLearner(role, plain).save(tmp_path / "plain" / f"{role}.pt")
+    with pytest.raises(EvalError, match="ppo.weight_average"):
+        load_weights(average_cfg, "unused", None, str(tmp_path / "plain"))
 
 
 def test_navigation_margin_lets_the_mean_reach_full_lock() -> None:

@@ -65,11 +65,16 @@ def load_weights(cfg: Config, run_id: str, uri: str | None, checkpoint: str | Pa
 
 def _load_checkpoints(cfg: Config, paths: dict[str, Path]) -> Weights:
     from csaot_dist.ppo import PPOLearner
+    from csaot_dist.ppo.checkpoint import CheckpointError
 
     weights: Weights = {}
     for role in roles_for(cfg.agents.method):
         p = paths.get(role)
         if p is None or not p.is_file():
             raise EvalError(f"checkpoint for role {role!r} not found: {p}")
-        weights[role] = PPOLearner.load(p, cfg, for_training=False).weights(average=cfg.agents.weights == "average")
+        try:
+            learner = PPOLearner.load(p, cfg, for_training=False)
+            weights[role] = learner.weights(average=cfg.agents.weights == "average")
+        except CheckpointError as e:  # another schema, role or setting: the user's to fix, not a traceback
+            raise EvalError(f"checkpoint {p}: {e}") from None
     return weights
