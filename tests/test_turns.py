@@ -471,6 +471,13 @@ def test_weight_average_is_a_polyak_average_kept_beside_the_weights(tmp_path) ->
         PPOLearner.load(tmp_path / "m.pt", plain_cfg)
     with pytest.raises(ConfigError, match="agents.weights=average needs ppo.weight_average"):
         config_from_dict({"agents": {"weights": "average"}})
+    # An average that does not fit the agent (here a tensor of the wrong shape) is refused as the weights are.
+    state = torch.load(tmp_path / "m.pt", weights_only=True)
+    k = changed[0]
+    state["average"][k] = torch.zeros(3, 1)
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=f"weight average does not fit.*{k}"):
+        PPOLearner.load(tmp_path / "bad.pt", cfg, for_training=False)
 
 
 def test_evaluation_loads_the_average_where_agents_weights_says_so(tmp_path) -> None:

@@ -323,6 +323,14 @@ class RoleAgent(nn.Module):
 
     def load_role_weights(self, tensors: dict[str, torch.Tensor]) -> None:
         """Load ``role_weights`` output strictly: same keys, shapes and dtypes, or a ValueError naming them."""
+        expected = self.check_role_weights(tensors)
+        with torch.no_grad():
+            for k, v in expected.items():
+                v.copy_(tensors[k])
+
+    def check_role_weights(self, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """This agent's shipped tensors, once ``tensors`` is shown to fit them (keys, shapes, dtypes); else a
+        ValueError naming what does not."""
         expected = {k: v for k, v in self.state_dict().items() if self._shipped(k)}
         missing = sorted(set(expected) - set(tensors))
         unexpected = sorted(set(tensors) - set(expected))
@@ -336,6 +344,4 @@ class RoleAgent(nn.Module):
                 f"weights do not fit the {self.role} agent: missing {missing}, unexpected {unexpected}, "
                 f"mismatched {wrong}"
             )
-        with torch.no_grad():
-            for k, v in expected.items():
-                v.copy_(tensors[k])
+        return expected

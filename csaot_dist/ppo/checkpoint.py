@@ -88,8 +88,10 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
     except ValueError as e:
         raise CheckpointError(f"checkpoint does not fit the config's {learner.role} agent: {e}") from None
     if "average" in state:  # evaluation may act with it whatever the config; training checks below
-        if set(state["average"]) != set(state["model"]):
-            raise CheckpointError(f"the {learner.role} checkpoint's weight average does not match its weights' keys")
+        try:
+            learner.agent.check_role_weights(state["average"])
+        except ValueError as e:
+            raise CheckpointError(f"the checkpoint's weight average does not fit the config's agent: {e}") from None
         learner.average = {k: v.to(learner.device) for k, v in state["average"].items()}
     else:  # never the fresh learner's copy of its initial weights
         learner.average = None
