@@ -169,3 +169,32 @@ def test_slim_export_keeps_what_evaluation_loads(tmp_path, monkeypatch):
     for role, learner in learners.items():
         for k, v in learner.weights().items():
             torch.testing.assert_close(weights[role][k], v, rtol=0, atol=0)
+
+
+def test_leave_out_drops_matching_artifacts_and_says_so(tmp_path, monkeypatch):
+    """``--leave-out 'checkpoints/*'``: the run's other artifacts and metrics travel, the checkpoint does not, and
+    the export and the imported run both name what was left out; evaluation then says why it cannot load."""
+    from csaot_dist.evaluate.trained import EvalError, load_weights
+    from csaot_dist.tracking.archive import LEFT_OUT_TAG
+    from tests.test_ppo import small_config
+
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path)
+    tid, eid, _ = _make_runs(MlflowClient(_store(tmp_path)), tmp_path)
+    r = CliRunner().invoke(
+        app,
+        ["runs", "export", "-e", "a-study", "--leave-out", "checkpoints/*", "--out", "x", "--uri", _store(tmp_path)],
+    )
+    assert r.exit_code == 0 and "exported 2 runs" in r.output, r.output
+    assert not (tmp_path / "x" / tid / "artifacts" / "checkpoints").exists()
+    assert json.loads((tmp_path / "x" / tid / "run.json").read_text())["left_out"] == ["checkpoints/navigation.pt"]
+    assert (tmp_path / "x" / eid / "artifacts" / "eval" / "episodes.csv").exists()  # no match: kept
+    assert "left_out" not in json.loads((tmp_path / "x" / eid / "run.json").read_text())
+    monkeypatch.chdir(tmp_path / "b")
+    ids = import_runs(_store(tmp_path / "b"), tmp_path / "x").runs
+    dst = MlflowClient(_store(tmp_path / "b"))
+    assert dst.get_run(ids[tid]).data.tags[LEFT_OUT_TAG] == "checkpoints/navigation.pt"
+    assert len(dst.get_metric_history(ids[tid], "train/SingleTurn/episode_length")) == 3
+    assert [a.path for a in dst.list_artifacts(ids[tid])] == []
+    with pytest.raises(EvalError, match="--leave-out"):
+        load_weights(small_config(), ids[tid], _store(tmp_path / "b"), None)

@@ -150,6 +150,13 @@ def runs_export(
         help="Keep the whole history only of metrics matching this glob (repeatable, e.g. 'train/*'); "
         "the others keep their last value. Default: every history.",
     ),
+    leave_out: list[str] = typer.Option(
+        [],
+        "--leave-out",
+        help="Leave out the artifacts whose path matches this glob (repeatable, e.g. 'checkpoints/*': a run kept "
+        "for its curves and results only, no longer evaluable); the export and the imported run's "
+        "csaot.archive.left_out tag name them.",
+    ),
     uri: Optional[str] = URI,
 ) -> None:
     """Write finished runs (tags, params, metric histories, artifacts) to a folder that `csaot runs import` reads."""
@@ -173,6 +180,7 @@ def runs_export(
             run_ids=run,
             rewrite=slim_checkpoints if slim else None,
             history=history,
+            leave_out=leave_out,
             progress=err.print,
         )
     skipped = f", {len(moved.skipped)} not finished and left out" if moved.skipped else ""

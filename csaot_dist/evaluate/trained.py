@@ -55,7 +55,8 @@ def load_weights(cfg: Config, run_id: str, uri: str | None, checkpoint: str | Pa
                 except (MlflowException, OSError) as e:
                     raise EvalError(
                         f"run {run_id} has no checkpoint artifact checkpoints/{role}.pt ({e}); was it "
-                        "trained with tracking.log_checkpoints=false or stopped early? pass --checkpoint DIR"
+                        "trained with tracking.log_checkpoints=false, stopped early, or exported with `csaot runs export "
+                        "--leave-out`? pass --checkpoint DIR"
                     ) from None
             return _load_checkpoints(cfg, paths)
     if isinstance(checkpoint, dict):

@@ -33,6 +33,7 @@ from csaot_dist.tracking.mlflow_tracker import TrackingError, resolve_uri
 
 FORMAT = 1
 SOURCE_TAG = "csaot.archive.source"  # the run id a run had in the store it was exported from
+LEFT_OUT_TAG = "csaot.archive.left_out"  # artifacts the export left out on purpose (comma-separated paths)
 PARENT_TAG = "mlflow.parentRunId"
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.csv.gz"
@@ -81,6 +82,7 @@ def export_runs(
     run_ids: Sequence[str] = (),
     rewrite: Callable[[str, Path], None] | None = None,
     history: Sequence[str] = (),
+    leave_out: Sequence[str] = (),
     progress: Callable[[str], None] | None = None,
 ) -> Moved:
     """Write the FINISHED runs of ``experiments`` (all of each) and ``run_ids`` (with the runs nested under
@@ -88,7 +90,9 @@ def export_runs(
     ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
     change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it). ``history``, if
     given, is glob patterns of metric keys whose whole history is written; every other metric keeps its last
-    value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes)."""
+    value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes).
+    ``leave_out``, if given, is glob patterns of artifact paths not written at all (``checkpoints/*``: a cell kept
+    for its curves and results only); the export names them, so the imported run says what it lacks."""
     client = MlflowClient(resolve_uri(uri))
     runs: list[Any] = []
     for name in experiments:
@@ -105,7 +109,7 @@ def export_runs(
         if run.info.status != "FINISHED":
             moved.skipped.append(rid)
             continue
-        _export_one(client, run, out, rewrite, tuple(history))
+        _export_one(client, run, out, rewrite, tuple(history), tuple(leave_out))
         moved.runs[rid] = rid
         if progress:
             progress(f"exported {rid} ({run.info.run_name})")
@@ -118,6 +122,7 @@ def _export_one(
     out: Path,
     rewrite: Callable[[str, Path], None] | None = None,
     history: tuple[str, ...] = (),
+    leave_out: tuple[str, ...] = (),
 ) -> None:
     rid = run.info.run_id
     exp = client.get_experiment(run.info.experiment_id)
@@ -153,9 +158,21 @@ def _export_one(
         if client.list_artifacts(rid):
             (tmp / ARTIFACTS_DIR).mkdir()
             client.download_artifacts(rid, "", str(tmp / ARTIFACTS_DIR))
-            if rewrite is not None:
-                for f in sorted(p for p in (tmp / ARTIFACTS_DIR).rglob("*") if p.is_file()):
-                    rewrite(f.relative_to(tmp / ARTIFACTS_DIR).as_posix(), f)
+            left: list[str] = []
+            for f in sorted(p for p in (tmp / ARTIFACTS_DIR).rglob("*") if p.is_file()):
+                artifact = f.relative_to(tmp / ARTIFACTS_DIR).as_posix()
+                if any(fnmatch.fnmatchcase(artifact, pat) for pat in leave_out):
+                    f.unlink()
+                    left.append(artifact)
+                elif rewrite is not None:
+                    rewrite(artifact, f)
+            for d in sorted((p for p in (tmp / ARTIFACTS_DIR).rglob("*") if p.is_dir()), reverse=True):
+                if not any(d.iterdir()):
+                    d.rmdir()
+            if left:  # said in the export, and kept as a tag on import: the run lacks these on purpose
+                meta["left_out"] = left
+                meta["tags"][LEFT_OUT_TAG] = ",".join(left)
+                (tmp / RUN_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True))
         final = out / rid
         if final.exists():
             shutil.rmtree(final)
