@@ -16,7 +16,8 @@
 # test episodes 68.7 over 3 seeds retrained in session 23, 67.8 with the mean (docs/results.md).
 # Every rate anneals linearly to 0 over the 400k env steps (ppo.lr_decay_steps; CleanRL's anneal_lr): chosen on
 # validation episodes over 3 seeds (65.2 against the constant rate's 64.2, its seeds far closer together: 64.3-66.9
-# against 59.6-68.8), on the test episodes 69.9 [68.6, 72.3] against 65.9 (session 26, docs/results.md).
+# against 59.6-68.8), on the test episodes 69.9 [68.6, 72.3] against 65.9 (session 26, docs/results.md); over 5 seeds
+# 69.4 [68.6, 70.9] (session 27).
 env:
   map: Complex
   frame_size: [64, 64]
