@@ -206,12 +206,22 @@ def _worst(label: str, per_seed: list[list[EpisodeResult]], names: list[str]) ->
     return [label, low, f"{share[low]:.2f}", f"{sum(v >= 0.8 for v in share.values())} of {len(share)}"]
 
 
+def map_names(values: list[str] | None) -> list[str]:
+    """``--maps`` as given: space-separated values, each of which may be comma-separated (as ``csaot eval --maps``)."""
+    return [m.strip() for item in values or () for m in item.split(",") if m.strip()]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("configs", nargs="+", type=Path)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--set", dest="sets", action="append", default=[], help="override for every config")
-    ap.add_argument("--maps", nargs="+", default=None, help="test maps (default: each config's env.map)")
+    ap.add_argument(
+        "--maps",
+        nargs="+",
+        default=None,
+        help="test maps, space- or comma-separated as csaot eval's (default: each config's env.map)",
+    )
     ap.add_argument(
         "--procedural",
         action="append",
@@ -249,7 +259,7 @@ def main() -> None:
     for config in args.configs:
         cfg = load_config(config, args.sets)
         label = f"{cfg.agents.method} [{config.stem}]"
-        maps = [*(args.maps or ([] if extra_maps else [cfg.env.map])), *extra_maps]
+        maps = [*(map_names(args.maps) or ([] if extra_maps else [cfg.env.map])), *extra_maps]
         maps_of[label], budgets[label] = maps, cfg.runtime.budget.env_steps
         train_map_of[label] = load_map(cfg.env.map).name
         cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]

@@ -93,3 +93,13 @@ def test_train_time_is_the_study_tag_else_the_reused_run_span() -> None:
     # A cell trained by another job (generalize) carries no tag: its span in ms, as seconds.
     assert study._train_wall_s(run({}, 1_000, 91_000)) == 90.0
     assert np.isnan(study._train_wall_s(run({}, 1_000, None)))
+
+
+def test_maps_take_spaces_and_commas_as_csaot_eval() -> None:
+    assert study.map_names(["SingleTurn", "SimpleLoop,SharpLoop", " Complex , "]) == [
+        "SingleTurn",
+        "SimpleLoop",
+        "SharpLoop",
+        "Complex",
+    ]
+    assert study.map_names(None) == [] and study.map_names([","]) == []
