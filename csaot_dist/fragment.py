@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from csaot_dist.env.truth import PRIVILEGED_DIM, TRUTH_DIM
 
-SCHEMA_VERSION = "7"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16;
-# 7: teacher_labelled
+SCHEMA_VERSION = "8"  # 2: logprob_pi, truth, privileged; 3: teacher; 4: teacher_drove; 5: features; 6: privileged 16;
+# 7: teacher_labelled; 8: teacher_gap
 TEACHER_DIM = 2  # the teacher's navigation action (acceleration, steering)
 Payload = tuple[dict[str, np.ndarray], dict[str, str]]  # (arrays, meta): what the transport codec encodes
 
@@ -49,6 +49,7 @@ SHARED = (
     "teacher",
     "teacher_drove",
     "teacher_labelled",
+    "teacher_gap",
 )
 
 
@@ -89,6 +90,13 @@ class Fragment:
     # [T] bool: ``teacher`` holds a label for this step (False without a teacher, and on the steps that
     # ``agents.teacher.label_every`` leaves unlabelled: their ``teacher`` is zeros and imitation skips them).
     teacher_labelled: np.ndarray
+    # [T] float32: how far the movers moved the teacher's label (the largest |label - a mover-blind twin's label| over
+    # the action's dimensions; ``agents.teacher.evasion_weight``). Left out: zeros (no twin, nothing measured).
+    teacher_gap: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    def __post_init__(self) -> None:
+        if self.teacher_gap.size == 0 and self.action.ndim >= 1 and self.action.shape[0] > 0:
+            self.teacher_gap = np.zeros(self.action.shape[0], np.float32)
 
     @property
     def length(self) -> int:
@@ -169,6 +177,7 @@ class Fragment:
             "teacher_drove": (np.bool_, 1),
             "features": (np.float32, 2),
             "teacher_labelled": (np.bool_, 1),
+            "teacher_gap": (np.float32, 1),
         }
         for name, (dtype, ndim) in expect.items():
             a = getattr(self, name)

@@ -920,3 +920,101 @@ def test_near_obstacle_on_the_envs_own_scans_sees_the_block_and_never_the_target
         done = terminated or truncated
     env.close()
     assert seen[True] >= 5 and seen[False] >= 1, seen
+
+
+# ------------------------------------------------------------------------------ evasion weight
+def test_evasion_weight_needs_a_corner_teacher_that_knows_the_movers() -> None:
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.evasion_weight > 0 needs agents\.teacher\.kind=corner"):
+        _drive_config(0.0, evasion_weight=3.0)  # follow-target
+    with pytest.raises(ConfigError, match=r"movers other than none.*movers 'none'"):
+        _drive_config(0.0, kind="corner", movers="none", evasion_weight=3.0)
+    assert _drive_config(0.0, kind="corner", evasion_weight=3.0).agents.teacher.evasion_gap == 0.2
+
+
+def test_evasion_weights_by_hand() -> None:
+    from csaot_dist.env.truth import PRIVILEGED_DIM
+    from csaot_dist.ppo.terms import imitation_weights
+
+    priv = torch.zeros(4, PRIVILEGED_DIM)
+    gap = torch.tensor([0.0, 0.19, 0.21, 1.0])  # above evasion_gap (0.2) counts
+    w, near = imitation_weights(priv, TeacherConfig(kind="corner", evasion_weight=4.0), gap=gap)
+    assert w.tolist() == [1.0, 1.0, 5.0, 5.0] and list(near) == ["evasion"]
+    priv[3, 11:16] = torch.tensor([0.1, 0.0, 0.0, 0.0, 1.0])  # a mover 2 m ahead on the last row too
+    w, near = imitation_weights(
+        priv, TeacherConfig(kind="corner", evasion_weight=4.0, evasion_gap=0.5, mover_weight=2.0), gap=gap
+    )
+    assert w.tolist() == [1.0, 1.0, 1.0, 7.0] and sorted(near) == ["evasion", "near_mover"]
+
+
+def test_evasion_weight_makes_imitation_a_weighted_mean_on_the_gap() -> None:
+    """One epoch, one minibatch: the reported imitation loss is the mean weighted 1 + evasion_weight on the steps
+    whose ``teacher_gap`` exceeds ``evasion_gap``, computed here from the agent's own means."""
+    teacher = {"enabled": True, "kind": "corner", "coef": 1.0, "decay_steps": None, "evasion_weight": 3.0}
+    cfg = _single_gt(teacher, target_kl=None, epochs=1, minibatches=1)
+    learner = PPOLearner("navigation", cfg)
+    rng = np.random.default_rng(1)
+    frags = [
+        Fragment(**{**f.__dict__, "teacher_gap": (rng.random(f.length) < 0.25).astype(np.float32) * 0.6})
+        for f in _labelled(cfg, 2, (0.3, -0.35))
+    ]
+    for f in frags:
+        f.teacher[:] = rng.uniform(-0.5, 0.5, f.teacher.shape)
+    num = den = 0.0
+    for f in frags:
+        err = (((_mean_action(learner, f) - f.teacher) / 0.5) ** 2).sum(-1)
+        w = np.where(f.teacher_gap > 0.2, 4.0, 1.0)
+        num, den = num + float((w * err).sum()), den + float(w.sum())
+    m = learner.update(frags)
+    assert m["teacher_loss"] == pytest.approx(num / den, rel=1e-5)
+    assert m["teacher_evasion"] == pytest.approx(np.mean(np.concatenate([f.teacher_gap > 0.2 for f in frags])))
+
+
+def _complex_corner_config(**teacher: object):
+    return config_from_dict(
+        {
+            "env": {
+                "frame_size": [36, 36],
+                "map": "Complex",
+                # Every episode starts shortly before a crossing mover, so that the movers matter early.
+                "route_start": {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0, "encounter": 1.0},
+            },
+            "agents": {
+                "method": "single-gt",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "mop": {"hidden": 8},
+                "teacher": {"enabled": True, "kind": "corner", "distance": 6.0, "drive": 1.0, **teacher},
+            },
+            "runtime": {"envs_per_worker": 2, "fragment_length": 24},
+        }
+    )
+
+
+def test_the_sampler_measures_each_label_against_a_mover_blind_twin() -> None:
+    """evasion_weight: every labelled step carries |label - the mover-blind twin's label| (largest over the action),
+    which on Complex's encounter starts is above evasion_gap on some steps and 0 on most; the labels and the
+    trajectories are those of the sampler without the twin (it steers nothing); off, the gap is 0 everywhere."""
+    from csaot_dist.env.corner_follower import CornerFollower
+    from csaot_dist.runtime.sampler import Sampler
+
+    twin = Sampler(_complex_corner_config(evasion_weight=3.0), "w0", seed=2)
+    plain = Sampler(_complex_corner_config(), "w0", seed=2)
+    assert all(isinstance(s.blind, CornerFollower) and s.blind.movers == "none" for s in twin.slots)
+    assert all(s.teacher.movers == "known" for s in twin.slots)  # the copy left the teacher as it was
+    gaps = []
+    for _ in range(12):  # encounters start a few steps in; 12 windows of 2 x 24 steps hold several
+        a, b = twin.sample(), plain.sample()
+        for fa, fb in zip(a.fragments, b.fragments, strict=True):
+            np.testing.assert_array_equal(fa.action, fb.action)
+            np.testing.assert_array_equal(fa.teacher, fb.teacher)
+            assert not fb.teacher_gap.any()
+            assert fa.teacher_gap.min() >= 0 and fa.teacher_gap.max() <= 1.0 + 1e-6  # actions range over +-0.5
+        gaps.append(np.concatenate([f.teacher_gap for f in a.fragments if f.role == "navigation"]))
+        if (np.concatenate(gaps) > 0.2).any():
+            break
+    gap = np.concatenate(gaps)
+    assert (gap > 0.2).any(), "no step where the movers changed the label"
+    assert np.median(gap) < 0.05  # most steps: the movers change nothing
+    twin.close()
+    plain.close()

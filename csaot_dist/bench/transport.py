@@ -73,6 +73,7 @@ def fragment(seq: int) -> Fragment:
         teacher_drove=np.zeros(T, np.bool_),
         teacher_labelled=np.zeros(T, np.bool_),
         features=f32(T, 0),
+        teacher_gap=f32(T),
     )
 
 

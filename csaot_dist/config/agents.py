@@ -145,6 +145,22 @@ class TeacherConfig(Section):
     obstacle_radius: float = Field(
         5.0, gt=0, description="Metres from the tracker's centre: what counts as near for obstacle_weight."
     )
+    evasion_weight: float = Field(
+        0.0,
+        ge=0,
+        description="Extra weight of the imitation term on the steps where the movers change the teacher's label: "
+        "a mover-blind twin of the corner teacher (movers: none, otherwise the same) labels every state too, and "
+        "where the two labels differ by more than evasion_gap in either action the step weighs 1 + evasion_weight "
+        "(added to mover_weight's and obstacle_weight's). Those are the evasions themselves, a few steps an "
+        "encounter, where a student that fits the plain mean drives as the blind twin does (kind: corner, movers "
+        "not none; the twin costs a second plan a labelled step). 0: off.",
+    )
+    evasion_gap: float = Field(
+        0.2,
+        gt=0,
+        description="The label difference (acceleration or steering, in action units; both range over +-0.5) "
+        "above which a step counts as an evasion for evasion_weight.",
+    )
     movers: Literal["known", "seen", "visible", "none"] = Field(
         "known",
         description="What the corner teacher knows of the moving obstacles: known, every one always; seen, "
@@ -208,6 +224,12 @@ class TeacherConfig(Section):
             )
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
+        if self.evasion_weight > 0 and (self.kind != "corner" or self.movers == "none"):
+            raise ValueError(
+                "agents.teacher.evasion_weight > 0 needs agents.teacher.kind=corner and movers other than none (its "
+                f"evasions are where its label differs from a mover-blind twin's), got kind {self.kind!r}, movers "
+                f"{self.movers!r}"
+            )
         if self.smooth > 0 and self.kind != "corner":
             raise ValueError(f"agents.teacher.smooth > 0 needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.accel_smooth > 0 and self.kind != "corner":

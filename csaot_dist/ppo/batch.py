@@ -33,6 +33,7 @@ class Batch:
     teacher: torch.Tensor  # [B, T, 2] the teacher's navigation actions
     teacher_drove: torch.Tensor  # [B, T] bool: the teacher's action was executed (no sample of π)
     teacher_labelled: torch.Tensor  # [B, T] bool: ``teacher`` holds a label (agents.teacher.label_every)
+    teacher_gap: torch.Tensor  # [B, T] how far the movers moved the label (agents.teacher.evasion_weight)
     features: torch.Tensor | None  # [B, T, F] frozen backbone features, computed once per update
 
 
@@ -82,5 +83,6 @@ def build_batch(
         teacher=stack([f.teacher for f in fragments]),
         teacher_drove=stack([f.teacher_drove for f in fragments], fill=False),
         teacher_labelled=stack([f.teacher_labelled for f in fragments], fill=False),
+        teacher_gap=stack([f.teacher_gap for f in fragments]),
         features=features,
     )

@@ -33,6 +33,7 @@ FIELDS = (
     "c0",
     "teacher",
     "teacher_labelled",
+    "teacher_gap",
     "privileged",
 )
 PER_FRAGMENT = ("h0", "c0")  # the others are per step: [n, T, ...]

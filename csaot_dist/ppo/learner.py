@@ -296,7 +296,15 @@ class PPOLearner:
                 backbone_features=mb.get("features"),
             )
             imitation, agreement, _ = imitation_loss(
-                out, mb["teacher"], mask, mb["privileged"], mb["extra"], t, agent, self.cfg.env.lidar_range
+                out,
+                mb["teacher"],
+                mask,
+                mb["privileged"],
+                mb["extra"],
+                t,
+                agent,
+                self.cfg.env.lidar_range,
+                mb["teacher_gap"],
             )
             self.optimizer.zero_grad(set_to_none=True)
             (self.teacher_coef * imitation).backward()

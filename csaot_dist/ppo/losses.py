@@ -102,6 +102,7 @@ def ppo_loss(
             learner.cfg.agents.teacher,
             learner.agent,
             learner.cfg.env.lidar_range,
+            batch.teacher_gap[idx],
         )
         coef = learner.teacher_coef
         loss = loss + coef * imitation
@@ -148,10 +149,12 @@ def imitation_loss(
     t: TeacherConfig,
     agent: RoleAgent,
     lidar_range: float,
+    gap: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, float, dict[str, torch.Tensor]]:
     """The imitation term (``agents.teacher.loss``; by default ``Σ((mean − teacher) / bound)²``) of an
     ``evaluate`` output as a masked mean (weighted towards the steps near a mover or an obstacle with
-    ``agents.teacher.mover_weight`` and ``obstacle_weight``: the term's scale stays, its weight moves), the share
+    ``agents.teacher.mover_weight``, ``obstacle_weight`` and ``evasion_weight``, whose ``gap`` is
+    ``fragment.teacher_gap``: the term's scale stays, its weight moves), the share
     of steps whose steering is within 0.1 of the teacher's, and the weights' indicators (``terms.imitation_weights``;
     empty for a plain mean). ``t`` is ``agents.teacher``; ``agent`` gives the policy's distribution (the ``nll``
     loss) and where the LIDAR scan sits in ``extra``, the role's extra input."""
@@ -164,9 +167,9 @@ def imitation_loss(
         assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
         err = -agent.distribution(out.alpha, out.beta).log_prob(teacher)
     weights, near = torch.ones_like(mask), dict[str, torch.Tensor]()
-    if t.mover_weight > 0 or t.obstacle_weight > 0:
+    if t.mover_weight > 0 or t.obstacle_weight > 0 or t.evasion_weight > 0:
         scan = extra[..., agent.lidar_slice] if agent.lidar_slice is not None else None
-        weights, near = imitation_weights(privileged, t, scan, lidar_range)
+        weights, near = imitation_weights(privileged, t, scan, lidar_range, gap)
     imitation = masked_mean(err, mask * weights)
     with torch.no_grad():
         agreement = masked_mean(((mean[..., 1] - teacher[..., 1]).abs() < 0.1).float(), mask).item()

@@ -50,11 +50,17 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def imitation_weights(
-    privileged: torch.Tensor, teacher: TeacherConfig, scan: torch.Tensor | None = None, lidar_range: float = 0.0
+    privileged: torch.Tensor,
+    teacher: TeacherConfig,
+    scan: torch.Tensor | None = None,
+    lidar_range: float = 0.0,
+    gap: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Per-step weights of the imitation term, and the indicators they were made of (``near_mover``,
-    ``near_obstacle``; the switched-on ones): 1, plus ``teacher.mover_weight`` where ``near_mover``, plus
-    ``teacher.obstacle_weight`` where ``near_obstacle`` (``scan``: the LIDAR scan navigation observed).
+    ``near_obstacle``, ``evasion``; the switched-on ones): 1, plus ``teacher.mover_weight`` where ``near_mover``,
+    plus ``teacher.obstacle_weight`` where ``near_obstacle`` (``scan``: the LIDAR scan navigation observed), plus
+    ``teacher.evasion_weight`` where ``evasion``: the label's ``gap`` to a mover-blind twin's exceeds
+    ``teacher.evasion_gap`` (``fragment.teacher_gap``).
     The evasions and the clearance that a teacher keeps are a few per cent of the steps, so a plain mean
     lets the plain tracking of all other steps decide the fit."""
     weights = torch.ones(privileged.shape[:-1], dtype=privileged.dtype, device=privileged.device)
@@ -66,6 +72,10 @@ def imitation_weights(
         assert scan is not None, "obstacle_weight reads the LIDAR scan (config validation asks for lidar_input)"
         near["near_obstacle"] = near_obstacle(privileged, scan, lidar_range, teacher.obstacle_radius)
         weights = weights + teacher.obstacle_weight * near["near_obstacle"]
+    if teacher.evasion_weight > 0:
+        assert gap is not None, "evasion_weight reads the label's gap to the mover-blind twin (fragment.teacher_gap)"
+        near["evasion"] = (gap > teacher.evasion_gap).to(privileged.dtype)
+        weights = weights + teacher.evasion_weight * near["evasion"]
     return weights, near
 
 

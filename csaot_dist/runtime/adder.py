@@ -66,6 +66,7 @@ class WindowAdder:
             "teacher": np.asarray(ob["teacher"], np.float32).reshape(-1, TEACHER_DIM),
             "teacher_drove": np.asarray(ob["teacher_drove"], np.bool_),
             "teacher_labelled": np.asarray(ob["teacher_labelled"], np.bool_),
+            "teacher_gap": np.asarray(ob["teacher_gap"], np.float32),
         }
         frags = []
         for r in self.roles:

@@ -72,6 +72,8 @@ class _Slot:
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
         self.teacher_labelled = False  # teacher_action is a label of obs (agents.teacher.label_every)
+        self.blind: Any = None  # agents.teacher.evasion_weight: the teacher's mover-blind twin (Teachers.blind_twin)
+        self.teacher_gap = 0.0  # |teacher_action - the twin's label|, largest over the action (0 without a twin)
         self.observed = 0  # observations of this episode so far (agents.teacher.label_every's clock)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
@@ -109,6 +111,7 @@ class Sampler:
             slot = _Slot(MethodEnv(cfg, self.maps.spec(source)), self.roles, source, slot_seed, self.ship_features)
             slot.draw_rng = draw_rng
             slot.teacher = self._teacher(slot)
+            slot.blind = self.teachers.blind_twin(slot.teacher)
             self.slots.append(slot)
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
@@ -151,10 +154,16 @@ class Sampler:
             if slot.teacher_drives or slot.observed % self.cfg.agents.teacher.label_every == 0:
                 slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
                 slot.teacher_labelled = True
+                if slot.blind is not None:
+                    blind = np.asarray(slot.blind.act(obs, info), np.float32)
+                    slot.teacher_gap = float(np.abs(slot.teacher_action - blind).max())
             else:
                 slot.teacher.observe(obs, info)
+                if slot.blind is not None:
+                    slot.blind.observe(obs, info)
                 slot.teacher_action = np.zeros(TEACHER_DIM, np.float32)
                 slot.teacher_labelled = False
+                slot.teacher_gap = 0.0
             self.timings["teacher_s"] += time.perf_counter() - t
         slot.observed += 1
 
@@ -170,6 +179,7 @@ class Sampler:
             slot.adapter.close()
             slot.adapter, slot.map_source = MethodEnv(self.cfg, self.maps.spec(source)), source
             slot.teacher = self._teacher(slot)
+            slot.blind = self.teachers.blind_twin(slot.teacher)
 
     def _reset_slot(self, slot: _Slot) -> None:
         self._next_map(slot)
@@ -178,6 +188,8 @@ class Sampler:
         slot.resets += 1
         if slot.teacher is not None:
             slot.teacher.reset()
+        if slot.blind is not None:
+            slot.blind.reset()
         slot.teacher_drives = self._teacher_drives(slot)
         slot.observed = 0
         try:
@@ -279,6 +291,7 @@ class Sampler:
                 "teacher": slot.teacher_action,
                 "teacher_drove": slot.teacher_drives,
                 "teacher_labelled": slot.teacher_labelled,
+                "teacher_gap": slot.teacher_gap,
             },
             {
                 r: {
