@@ -2,20 +2,22 @@
 test EL and full-length episodes on the evaluation's randomised episodes (``episode_seed(0, i)``, the
 episodes every results table uses), and how much its steering label changes from one step to the next.
 
-    python scripts/teacher_labels.py --weights 0 0.5 1 2 [--movers known] [--clearance 1.2] [--accel-smooth 3] [--maps Complex] [--episodes 20]
+    python scripts/teacher_labels.py --weights 0 0.5 1 2 [--movers known] [--clearance 1.2] [--accel-smooth 3] [--maps Complex] [--episodes 20] [--per-episode]
 
 Each map uses its recommended config (``configs/recommended/MAP.yaml``: frame size, teacher distance).
 A label that flips between neighbouring grid cells from step to step cannot be fitted from what the
 student observes; ``agents.teacher.smooth`` is the weight a training run gives the teacher, and
 ``--clearance`` is ``agents.teacher.clearance`` (the teacher's clearance from obstacles; default its own), and
 ``--accel-smooth`` is ``agents.teacher.accel_smooth`` (the same cost for the acceleration; its label's change a
-step is reported too).
+step is reported too). ``--per-episode`` also prints each episode's length (``c``: it ended in a collision), in
+the form the results' per-episode lines use, to set beside a trained student's.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +27,7 @@ MAPS = ("SimpleLoop", "SharpLoop", "Complex", "SingleTurn")
 
 def measure(
     map_name: str, weight: float, movers: str, episodes: int, clearance: float | None = None, accel_smooth: float = 0.0
-) -> dict[str, float]:
+) -> dict[str, Any]:
     from csaot_dist.config import load_config
     from csaot_dist.env.corner_follower import CornerFollower
     from csaot_dist.env.maps import load_map
@@ -47,7 +49,7 @@ def measure(
         accel_smooth_weight=accel_smooth,
         **({} if clearance is None else {"clearance": clearance}),
     )
-    lengths, full, steer, change, accel_change = [], 0, [], [], []
+    lengths, full, steer, change, accel_change, ends = [], 0, [], [], [], []
     try:
         for i in range(episodes):
             obs, info = env.reset(episode_seed(0, i))
@@ -65,6 +67,7 @@ def measure(
                 if term or trunc:
                     break
             lengths.append(n)
+            ends.append(f"{n}{'c' if info['collision'] else ''}")
             full += int(n == spec.max_episode_length and not info["collision"])
     finally:
         env.close()
@@ -78,6 +81,7 @@ def measure(
         "change": float(change_a.mean()),
         "big": float((change_a >= 0.2 - 1e-6).mean()),
         "accel_change": float(np.mean(accel_change)),
+        "episodes_line": " ".join(ends),
     }
 
 
@@ -99,6 +103,7 @@ def main(argv: list[str] | None = None) -> None:
         default=0.0,
         help="the teacher's cost per unit of acceleration change (agents.teacher.accel_smooth; default 0)",
     )
+    ap.add_argument("--per-episode", action="store_true", help="print each episode's length after the table row")
     args = ap.parse_args(argv)
     print(
         "| smooth weight | map | EL | full length | mean abs steering | mean abs change a step | change >= 0.2 "
@@ -113,6 +118,8 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['change']:.3f} | {100 * r['big']:.0f} % | {r['accel_change']:.3f} |",
                 flush=True,
             )
+            if args.per_episode:
+                print(f"  {m}, smooth {w:g}, movers {args.movers}: {r['episodes_line']}", flush=True)
 
 
 if __name__ == "__main__":

@@ -367,6 +367,12 @@ def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys
     teacher_labels.main(["--weights", "0", "--accel-smooth", "1000", "--maps", "SingleTurn", "--episodes", "1"])
     (row,) = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
     assert float(row[7]) < float(rows[0][7])  # and the acceleration the car has, with --accel-smooth
+    teacher_labels.main(["--weights", "0", "--maps", "SingleTurn", "--episodes", "2", "--per-episode"])
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].startswith("  SingleTurn, smooth 0, movers known: ")
+    lengths = [int(x.rstrip("c")) for x in out[-1].split(": ")[-1].split()]
+    el = float(out[-2].split("|")[3].split("/")[0])  # the row's EL: the mean of the lengths printed below it
+    assert len(lengths) == 2 and sum(lengths) / 2 == pytest.approx(el, abs=0.05)
 
 
 def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(capsys) -> None:
