@@ -164,10 +164,10 @@ def test_the_sampler_labels_each_visited_state_with_follow_target() -> None:
 
 
 # ------------------------------------------------------------------------------------------ AGAC
-def _drive_config(drive: float, **teacher: object):
+def _drive_config(drive: float, env: dict | None = None, **teacher: object):
     return config_from_dict(
         {
-            "env": {"frame_size": [36, 36], "map": "SingleTurn"},
+            "env": {"frame_size": [36, 36], "map": "SingleTurn", **(env or {})},
             "agents": {
                 "method": "single-gt",
                 "encoder": {"feature_dim": 8},
@@ -970,25 +970,9 @@ def test_evasion_weight_makes_imitation_a_weighted_mean_on_the_gap() -> None:
 
 
 def _complex_corner_config(**teacher: object):
-    return config_from_dict(
-        {
-            "env": {
-                "frame_size": [36, 36],
-                "map": "Complex",
-                # Every episode starts shortly before a crossing mover, so that the movers matter early.
-                "route_start": {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0, "encounter": 1.0},
-            },
-            "agents": {
-                "method": "single-gt",
-                "encoder": {"feature_dim": 8},
-                "mlp_hidden": 8,
-                "lstm_hidden": 8,
-                "mop": {"hidden": 8},
-                "teacher": {"enabled": True, "kind": "corner", "distance": 6.0, "drive": 1.0, **teacher},
-            },
-            "runtime": {"envs_per_worker": 2, "fragment_length": 24},
-        }
-    )
+    # Every episode starts shortly before a crossing mover, so that the movers matter early; the teacher drives.
+    start = {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0, "encounter": 1.0}
+    return _drive_config(1.0, {"map": "Complex", "route_start": start}, kind="corner", **teacher)
 
 
 def test_the_sampler_measures_each_label_against_a_mover_blind_twin() -> None:
