@@ -31,7 +31,7 @@ from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.adder import WindowAdder
 from csaot_dist.runtime.method_env import MapPool, MethodEnv
 from csaot_dist.runtime.records import EpisodeRecord
-from csaot_dist.runtime.teachers import Teacher, Teachers
+from csaot_dist.runtime.teachers import Teachers
 from csaot_dist.runtime.weights_inbox import WeightsInbox
 
 log = logging.getLogger(__name__)
@@ -110,8 +110,7 @@ class Sampler:
             source = self.maps.draw(draw_rng) if draw_rng else self.maps.names[i % len(self.maps.names)]
             slot = _Slot(MethodEnv(cfg, self.maps.spec(source)), self.roles, source, slot_seed, self.ship_features)
             slot.draw_rng = draw_rng
-            slot.teacher = self._teacher(slot)
-            slot.blind = self.teachers.blind_twin(slot.teacher)
+            self._attach_teacher(slot)
             self.slots.append(slot)
         self.seq = {r: 0 for r in self.roles}
         self.env_errors = 0
@@ -167,8 +166,10 @@ class Sampler:
             self.timings["teacher_s"] += time.perf_counter() - t
         slot.observed += 1
 
-    def _teacher(self, slot: _Slot) -> Teacher | None:
-        return self.teachers.for_env(id(slot), str(slot.map_source), slot.adapter.spec)
+    def _attach_teacher(self, slot: _Slot) -> None:
+        """The slot's teacher for its env and map, and its mover-blind twin (``Teachers.blind_twin``), together."""
+        slot.teacher = self.teachers.for_env(id(slot), str(slot.map_source), slot.adapter.spec)
+        slot.blind = self.teachers.blind_twin(slot.teacher)
 
     def _next_map(self, slot: _Slot) -> None:
         """In draw mode: the map of ``slot``'s next episode; a new one rebuilds its env (and teacher)."""
@@ -178,8 +179,7 @@ class Sampler:
         if source != slot.map_source:
             slot.adapter.close()
             slot.adapter, slot.map_source = MethodEnv(self.cfg, self.maps.spec(source)), source
-            slot.teacher = self._teacher(slot)
-            slot.blind = self.teachers.blind_twin(slot.teacher)
+            self._attach_teacher(slot)
 
     def _reset_slot(self, slot: _Slot) -> None:
         self._next_map(slot)
