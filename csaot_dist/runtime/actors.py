@@ -128,6 +128,28 @@ class RolloutWorker:
             steps_seq = windows_sent = 0
             t_start, transport_s, bytes0 = time.perf_counter(), 0.0, bus.counts.bytes_sent
             last_perf = time.monotonic()
+
+            def publish_perf() -> None:
+                """This worker's figures since it started (shares of its wall time, counts, versions)."""
+                wall = time.perf_counter() - t_start
+                sent = bus.counts.bytes_sent - bytes0
+                perf = {
+                    "inference_frac": sampler.timings["inference_s"] / wall,
+                    "env_frac": sampler.timings["env_s"] / wall,
+                    "teacher_frac": sampler.timings["teacher_s"] / wall,
+                    "transport_frac": transport_s / wall,
+                    "transport_bytes_per_s": sent / wall,
+                    "transport_bytes_per_step": sent / max(1, sampler.steps_done),
+                    "steps": float(sampler.steps_done),
+                    "env_errors": float(sampler.env_errors),
+                    "weights_received": float(sampler.weights.received),
+                    "rss_mb": process_rss_mb(),
+                    **{f"version/{r}": float(v) for r, v in sampler.weights.versions.items()},
+                }
+                bus.publish(
+                    msg.stats_key("worker", self.worker_id), *msg.encode_scalars("worker", self.worker_id, perf)
+                )
+
             while not self._stop.is_set():
                 batch = sampler.sample()
                 t = time.perf_counter()
@@ -145,25 +167,10 @@ class RolloutWorker:
                 steps_seq += 1
                 transport_s += time.perf_counter() - t
                 if time.monotonic() - last_perf > 2.0:
-                    wall = time.perf_counter() - t_start
-                    sent = bus.counts.bytes_sent - bytes0
-                    perf = {
-                        "inference_frac": sampler.timings["inference_s"] / wall,
-                        "env_frac": sampler.timings["env_s"] / wall,
-                        "teacher_frac": sampler.timings["teacher_s"] / wall,
-                        "transport_frac": transport_s / wall,
-                        "transport_bytes_per_s": sent / wall,
-                        "transport_bytes_per_step": sent / max(1, sampler.steps_done),
-                        "steps": float(sampler.steps_done),
-                        "env_errors": float(sampler.env_errors),
-                        "weights_received": float(sampler.weights.received),
-                        "rss_mb": process_rss_mb(),
-                        **{f"version/{r}": float(v) for r, v in sampler.weights.versions.items()},
-                    }
-                    bus.publish(
-                        msg.stats_key("worker", self.worker_id), *msg.encode_scalars("worker", self.worker_id, perf)
-                    )
+                    publish_perf()
                     last_perf = time.monotonic()
+            # A last report as it stops: a run shorter than the interval still logs its figures.
+            publish_perf()
             return {
                 "worker_id": self.worker_id,
                 "node": self.node(),
