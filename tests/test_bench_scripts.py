@@ -5,6 +5,7 @@ other bench; scripts/teacher_labels.py (a probe that stays a script)."""
 from __future__ import annotations
 
 import csv
+import re
 import sys
 from pathlib import Path
 
@@ -302,6 +303,15 @@ def test_bench_teacher_runs_side_by_side_with_a_git_revision(capsys):
     dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "csaot_dist/env"]).returncode
     if not dirty:
         assert "actions differ on 0 of" in out
+
+
+def test_bench_teacher_times_the_mover_blind_labels_and_finds_them_equal(capsys):
+    from csaot_dist.bench import teacher as bench_teacher
+
+    bench_teacher.main(["--evasion", "--episodes", "1", "--repeats", "1"])
+    out = capsys.readouterr().out
+    assert "| act_and_blind |" in out and "| act + blind copy's act |" in out
+    assert re.search(r"blind labels differ on 0 of [1-9]\d* states", out), out
 
 
 def test_bench_wire_reports_bytes_per_step_each_way(capsys) -> None:

@@ -627,3 +627,36 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     gain = np.array(closest[1.2]) - np.array(closest[0.6])
     assert gain.mean() > 0.3 and (gain > -0.1).all(), closest
     env.close()
+
+
+def test_the_corner_teachers_mover_blind_plan_is_a_blind_copys_to_the_bit():
+    """``CornerFollower.act_and_blind`` (``agents.teacher.evasion_weight``'s labels): its action is ``act``'s,
+    and its blind one is what a ``movers="none"`` copy that followed the same states takes, bit for bit, along
+    encounter episodes on Complex, where the two differ on some steps (the movers change the plan)."""
+    import copy
+
+    from csaot_dist.config import RouteStart
+    from csaot_dist.env.corner_follower import CornerFollower
+
+    env = TrackingEnv(
+        "Complex",
+        frame_size=(16, 16),
+        start_jitter=0.0,
+        route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0)),
+    )
+    parted = 0
+    for seed in range(3):
+        teacher, both = (CornerFollower.for_map(env.map_spec, 1.0) for _ in range(2))
+        blind = copy.copy(teacher)
+        blind.movers = "none"
+        obs, info = env.reset(seed=seed)
+        for _ in range(12):
+            action, blind_action = both.act_and_blind(obs, info)
+            np.testing.assert_array_equal(action, teacher.act(obs, info))
+            np.testing.assert_array_equal(blind_action, blind.act(obs, info))
+            parted += int(np.abs(action - blind_action).max() > 0.2)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    assert parted > 0, "the movers never changed the plan: the test shows nothing"
+    env.close()

@@ -984,8 +984,8 @@ def test_the_sampler_measures_each_label_against_a_mover_blind_twin() -> None:
 
     twin = Sampler(_complex_corner_config(evasion_weight=3.0), "w0", seed=2)
     plain = Sampler(_complex_corner_config(), "w0", seed=2)
-    assert all(isinstance(s.blind, CornerFollower) and s.blind.movers == "none" for s in twin.slots)
-    assert all(s.teacher.movers == "known" for s in twin.slots)  # the copy left the teacher as it was
+    assert all(s.evasion and isinstance(s.teacher, CornerFollower) for s in twin.slots)
+    assert all(s.teacher.movers == "known" for s in twin.slots)
     gaps = []
     for _ in range(12):  # encounters start a few steps in; 12 windows of 2 x 24 steps hold several
         a, b = twin.sample(), plain.sample()

@@ -1,12 +1,16 @@
 """The corner teacher's cost: ``CornerFollower.act`` on recorded states, optionally side by side with the
 same class at another git revision (that revision's env package loaded beside this one), with the actions compared.
 
-    csaot bench teacher [--against REV] [--episodes 3] [--repeats 4]
+    csaot bench teacher [--against REV] [--evasion] [--episodes 3] [--repeats 4]
 
 States come from seeded ``FollowTarget`` episodes (distance 7 m) on SharpLoop and Complex under the
 evaluation randomisation, so they include corners and crossing obstacles; each repeat replays every
 episode through a fresh ``reset`` of each teacher, alternating which goes first. A csaot-gt worker with
 ``agents.teacher.kind: corner`` calls ``act`` once per env step (the label of every state).
+
+``--evasion``: ``agents.teacher.evasion_weight``'s labels, side by side on the same states: ``act`` alone,
+``act_and_blind`` (the mover-blind label from the same search), and ``act`` plus a mover-blind copy's ``act``
+(two plans, what the sampler did before ``act_and_blind``), with the blind labels compared.
 """
 
 from __future__ import annotations
@@ -84,6 +88,7 @@ def main(argv: list[str] | None = None) -> None:
         prog="csaot bench teacher", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--against", help="git revision whose CornerFollower runs beside this one")
+    ap.add_argument("--evasion", action="store_true", help="time the mover-blind label's ways instead")
     ap.add_argument("--episodes", type=int, default=3, help="FollowTarget episodes per map")
     ap.add_argument("--repeats", type=int, default=4)
     args = ap.parse_args(argv)
@@ -94,6 +99,9 @@ def main(argv: list[str] | None = None) -> None:
 
     torch.set_num_threads(1)
     cases = record(args.episodes)
+    if args.evasion:
+        evasion(cases, args.episodes, args.repeats)
+        return
     mods = {"now": scripted}
     if args.against:
         mods[args.against] = load_at(args.against)
@@ -129,6 +137,50 @@ def main(argv: list[str] | None = None) -> None:
         a, b = np.array(actions["now"]), np.array(actions[args.against])
         differ = int((np.abs(a - b) > 1e-6).any(axis=1).sum())
         print(f"\nactions differ on {differ} of {len(a)} states (largest difference {np.abs(a - b).max():.2e})")
+
+
+def evasion(cases: list[tuple[str, list]], episodes: int, repeats: int) -> None:
+    """The three ways of labelling a state with the teacher's action and its mover-blind one, timed in turn."""
+    import copy
+
+    from csaot_dist.env.corner_follower import CornerFollower
+    from csaot_dist.env.maps import load_map
+
+    def alone(t, obs, info):
+        return t[0].act(obs, info), None
+
+    def shared(t, obs, info):
+        return t[0].act_and_blind(obs, info)
+
+    def two_plans(t, obs, info):
+        return t[0].act(obs, info), t[1].act(obs, info)
+
+    ways = {"act": alone, "act_and_blind": shared, "act + blind copy's act": two_plans}
+    seconds = dict.fromkeys(ways, 0.0)
+    blind: dict[str, list] = {k: [] for k in ways}
+    n = 0
+    for rep in range(repeats):
+        order = list(ways) if rep % 2 == 0 else list(reversed(ways))
+        for m, case in cases:
+            for k in order:
+                teacher = CornerFollower.for_map(load_map(m), 1.0, 6.0)
+                twin = copy.copy(teacher)
+                twin.movers = "none"
+                twin.reset()
+                for obs, info in case:
+                    t = time.process_time()  # CPU time, as main()'s
+                    _, b = ways[k]((teacher, twin), obs, info)
+                    seconds[k] += time.process_time() - t
+                    if rep == 0 and b is not None:
+                        blind[k].append(b)
+        n += sum(len(c) for _, c in cases)
+    print(f"{n // repeats} states ({episodes} FollowTarget episodes on each of {', '.join(MAPS)}), {repeats} repeats")
+    print("| label | CPU ms per state | ratio to act |")
+    print("|---|---:|---:|")
+    for k in ways:
+        print(f"| {k} | {1e3 * seconds[k] / n:.3f} | {seconds[k] / seconds['act']:.2f} |")
+    a, b = np.array(blind["act_and_blind"]), np.array(blind["act + blind copy's act"])
+    print(f"\nblind labels differ on {int((a != b).any(axis=1).sum())} of {len(a)} states")
 
 
 if __name__ == "__main__":

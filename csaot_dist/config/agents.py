@@ -153,7 +153,7 @@ class TeacherConfig(Section):
         "where the two labels differ by more than evasion_gap in either action the step weighs 1 + evasion_weight "
         "(added to mover_weight's and obstacle_weight's). Those are the evasions themselves, a few steps an "
         "encounter, where a student that fits the plain mean drives as the blind twin does (kind: corner, movers "
-        "not none; the twin costs a second plan a labelled step). 0: off.",
+        "not none; the twin's plan is the teacher's own search scored without the movers, at almost no extra cost). 0: off.",
     )
     evasion_gap: float = Field(
         0.2,

@@ -14,7 +14,7 @@ import numpy as np
 from csaot_dist.env.paths import Polyline
 from csaot_dist.env.planar import (
     DistanceField,
-    body_violation,
+    body_violations,
     box_distance,
     footprints,
     norm,
@@ -275,6 +275,19 @@ class CornerFollower:
 
     def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         """The navigation action (acceleration, steering; paper convention, + = right) for this step."""
+        return self._plan(obs, info, blind=False)[0]
+
+    def act_and_blind(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """``act``'s action, and the one that the same search picks with the moving obstacles left out: to the
+        bit what a mover-blind copy of this planner (``movers="none"``) that followed the same states would
+        take (``agents.teacher.evasion_weight``'s labels), for the cost of one plan, not two."""
+        action, blind = self._plan(obs, info, blind=True)
+        assert blind is not None
+        return action, blind
+
+    def _plan(
+        self, obs: dict[str, np.ndarray], info: dict[str, Any], *, blind: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         self.observe(obs, info)
         x, y, yaw = (float(v) for v in info["tracker_pose"])
         tx, ty, tyaw = (float(v) for v in info["target_pose"])
@@ -316,7 +329,7 @@ class CornerFollower:
         cost += self.visibility_weight * (out_of_view + hidden).sum(axis=1) + self.bearing_weight * bearing.sum(axis=1)
         # Obstacles: the body's discs against static and moving obstacles at every sample.
         limit = self.CAR_RADIUS + self.clearance
-        cost += 100.0 * body_violation(
+        static_only, violation = body_violations(
             X,
             Y,
             YAW,
@@ -327,15 +340,27 @@ class CornerFollower:
             static=self._static,
             movers=movers,
         )
+        # The blind plan's cost: the same terms, added in the same order, without the movers' violations.
+        blind_cost = cost + 100.0 * static_only if blind else None
+        cost += 100.0 * violation
+        later: list[np.ndarray] = []
         # The road.
         if self.road_weight > 0:
             off = self._road(X[:, ends], Y[:, ends])
-            cost += self.road_weight * np.maximum(off - self.road_width, 0.0).sum(axis=1)
-        cost += self.steer_weight * np.abs(self.rollouts.steer_left[:, 0])
+            later.append(self.road_weight * np.maximum(off - self.road_width, 0.0).sum(axis=1))
+        later.append(self.steer_weight * np.abs(self.rollouts.steer_left[:, 0]))
         if self.smooth_weight > 0:
             held_left = -float(obs["steering"][0])  # obs: the paper's convention, + = right
-            cost += self.smooth_weight * np.abs(self.rollouts.steer_left[:, 0] - held_left)
+            later.append(self.smooth_weight * np.abs(self.rollouts.steer_left[:, 0] - held_left))
         if self.accel_smooth_weight > 0:
-            cost += self.accel_smooth_weight * np.abs(self.rollouts.accel[:, 0] - float(obs["acceleration"][0]))
+            later.append(self.accel_smooth_weight * np.abs(self.rollouts.accel[:, 0] - float(obs["acceleration"][0])))
+        for term in later:
+            cost += term
+            if blind_cost is not None:
+                blind_cost += term
+        return self._action(cost), None if blind_cost is None else self._action(blind_cost)
+
+    def _action(self, cost: np.ndarray) -> np.ndarray:
+        """The first action of the cheapest sequence."""
         best = int(np.argmin(cost))
         return np.array([self.rollouts.accel[best, 0], -self.rollouts.steer_left[best, 0]], dtype=np.float32)

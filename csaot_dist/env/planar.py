@@ -95,7 +95,7 @@ class DistanceField:
         return top * (1 - fv) + bottom * fv
 
 
-def body_violation(
+def body_violations(
     X: np.ndarray,
     Y: np.ndarray,
     YAW: np.ndarray,
@@ -106,11 +106,12 @@ def body_violation(
     reach: float,
     static: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
     movers: list[tuple[np.ndarray, float]],
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Per rollout (row of the (N, S) poses): the summed metres by which the body's discs (centred
     ``circles`` metres along its axis) come within ``limit`` of an obstacle: the ``static`` distance field,
     and each mover's (S, 2) positions with its radius. ``reach`` bounds how far any rollout's body gets
-    from ``origin`` (an obstacle beyond it is skipped)."""
+    from ``origin`` (an obstacle beyond it is skipped). Returns (the static obstacles' share, the total):
+    the first is, to the bit, the total without the movers (a mover-blind plan at no extra cost)."""
     N = X.shape[0]
     total = np.zeros(N)
     x0, y0 = origin
@@ -142,6 +143,7 @@ def body_violation(
             centre < limit + math.sqrt(2.0) * far + 1e-3,
             lambda cx, cy, _samples: np.maximum(limit - static(cx, cy), 0.0),
         )
+    static_only = total.copy()
     for pos, rad in movers:
         if float(np.min(norm(pos[:, 0] - x0, pos[:, 1] - y0))) - rad > reach:
             continue
@@ -152,7 +154,7 @@ def body_violation(
             return np.maximum(limit + rad - norm(cx - pos[samples, 0], cy - pos[samples, 1]), 0.0)
 
         off_centre(centre < limit + rad + far, moving)
-    return total
+    return static_only, total
 
 
 def sight_blocked(

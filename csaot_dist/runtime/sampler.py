@@ -72,8 +72,9 @@ class _Slot:
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
         self.teacher_labelled = False  # teacher_action is a label of obs (agents.teacher.label_every)
-        self.blind: Any = None  # agents.teacher.evasion_weight: the teacher's mover-blind twin (Teachers.blind_twin)
-        self.teacher_gap = 0.0  # |teacher_action - the twin's label|, largest over the action (0 without a twin)
+        # agents.teacher.evasion_weight: each label comes with the mover-blind plan's (CornerFollower.act_and_blind)
+        self.evasion = False
+        self.teacher_gap = 0.0  # |teacher_action - the mover-blind label|, largest over the action (0 when off)
         self.observed = 0  # observations of this episode so far (agents.teacher.label_every's clock)
         self.state: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self.start = True
@@ -151,15 +152,15 @@ class Sampler:
             # agents.teacher.label_every: the teacher follows every step and labels one in N; every step of an
             # episode that it drives (its actions are the ones executed).
             if slot.teacher_drives or slot.observed % self.cfg.agents.teacher.label_every == 0:
-                slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
-                slot.teacher_labelled = True
-                if slot.blind is not None:
-                    blind = np.asarray(slot.blind.act(obs, info), np.float32)
+                if slot.evasion:
+                    action, blind = slot.teacher.act_and_blind(obs, info)
+                    slot.teacher_action = np.asarray(action, np.float32)
                     slot.teacher_gap = float(np.abs(slot.teacher_action - blind).max())
+                else:
+                    slot.teacher_action = np.asarray(slot.teacher.act(obs, info), np.float32)
+                slot.teacher_labelled = True
             else:
                 slot.teacher.observe(obs, info)
-                if slot.blind is not None:
-                    slot.blind.observe(obs, info)
                 slot.teacher_action = np.zeros(TEACHER_DIM, np.float32)
                 slot.teacher_labelled = False
                 slot.teacher_gap = 0.0
@@ -167,9 +168,9 @@ class Sampler:
         slot.observed += 1
 
     def _attach_teacher(self, slot: _Slot) -> None:
-        """The slot's teacher for its env and map, and its mover-blind twin (``Teachers.blind_twin``), together."""
+        """The slot's teacher for its env and map (and whether it labels the mover-blind plan too)."""
         slot.teacher = self.teachers.for_env(id(slot), str(slot.map_source), slot.adapter.spec)
-        slot.blind = self.teachers.blind_twin(slot.teacher)
+        slot.evasion = self.teachers.evasion(slot.teacher)
 
     def _next_map(self, slot: _Slot) -> None:
         """In draw mode: the map of ``slot``'s next episode; a new one rebuilds its env (and teacher)."""
@@ -188,8 +189,6 @@ class Sampler:
         slot.resets += 1
         if slot.teacher is not None:
             slot.teacher.reset()
-        if slot.blind is not None:
-            slot.blind.reset()
         slot.teacher_drives = self._teacher_drives(slot)
         slot.observed = 0
         try:

@@ -53,17 +53,13 @@ class Teachers:
             self._made[key] = made
         return self._made[key]
 
-    def blind_twin(self, teacher: Teacher | None) -> CornerFollower | None:
-        """``agents.teacher.evasion_weight``: a mover-blind copy (``movers="none"``) of an env's corner teacher,
-        sharing its map's grids; it follows the same states, and where its label and the teacher's part, the
-        movers made the difference. None when the weight is off."""
+    def evasion(self, teacher: Teacher | None) -> bool:
+        """``agents.teacher.evasion_weight``: whether ``teacher`` labels each state with its mover-blind plan too
+        (``CornerFollower.act_and_blind``); where the two labels part, the movers made the difference."""
         if self.cfg.agents.teacher.evasion_weight <= 0 or teacher is None:
-            return None
+            return False
         assert isinstance(teacher, CornerFollower)  # config validation: evasion_weight needs kind=corner
-        twin = copy.copy(teacher)
-        twin.movers = "none"
-        twin.reset()
-        return twin
+        return True
 
     def drives(self, rng: np.random.Generator, navigation_version: int) -> bool:
         """DAgger's β (``agents.teacher.drive``): whether the next episode executes the teacher's actions. Its
