@@ -28,7 +28,7 @@ import numpy as np
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.baseline_runs import evaluate_baselines, solvable_procedural
-from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training
+from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training, retire_stale
 from csaot_dist.evaluate.evaluate import evaluate_run
 from csaot_dist.evaluate.tables import (
     EpisodeResult,
@@ -94,6 +94,9 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
         run = same
         log.info("%s: reusing finished training run %s (the same config, trained by another job)", key, run.info.run_id)
     else:
+        retire_stale(
+            client, digest, cfg.runtime.log_interval_s
+        )  # an earlier attempt that a stopped session left RUNNING
         t0 = time.monotonic()
         result = train(cfg, show_progress=True, tags={CONFIG_TAG: digest})
         client.set_tag(result.run_id, "study.cell", key)

@@ -106,6 +106,44 @@ def test_finished_training_in_the_experiment_or_anywhere_in_the_store(mlflow_sto
     assert finished_training(client, "abc", prefer="a-study").info.run_id == newer
 
 
+def test_a_cell_left_running_by_a_stopped_job_is_marked_killed_and_a_live_one_is_not(mlflow_store):
+    """``retire_stale`` on a real store, its clock given: a RUNNING run of the digest whose last perf/env_steps is
+    older than the idle limit (or that never logged, started before it) is KILLED, tagged, ended at its last metric;
+    one that logged within the limit, one of another digest and a FINISHED one are left as they were."""
+    from csaot_dist.evaluate.cells import CONFIG_TAG, STALE_AFTER_S, retire_stale
+
+    client = MlflowClient(mlflow_store)
+    exp = client.create_experiment("cells")
+    now = 10_000_000_000_000  # ms
+    limit = int(1000 * STALE_AFTER_S)
+
+    def run(digest: str, last: int | None, start: int, finished: bool = False) -> str:
+        r = client.create_run(exp, start_time=start, tags={CONFIG_TAG: digest})
+        if last is not None:
+            client.log_metric(r.info.run_id, "perf/env_steps", 100.0, timestamp=last - 5000, step=100)
+            client.log_metric(r.info.run_id, "perf/env_steps", 200.0, timestamp=last, step=200)
+        if finished:
+            client.set_terminated(r.info.run_id, "FINISHED")
+        return r.info.run_id
+
+    dead = run("abc", last=now - limit - 1, start=now - 2 * limit)
+    silent = run("abc", last=None, start=now - limit - 1)
+    live = run("abc", last=now - limit + 60_000, start=now - 2 * limit)
+    young = run("abc", last=None, start=now - 1000)
+    other = run("xyz", last=now - 2 * limit, start=now - 3 * limit)
+    done = run("abc", last=now - 2 * limit, start=now - 3 * limit, finished=True)
+    assert sorted(retire_stale(client, "abc", now_ms=now)) == sorted([dead, silent])
+    for rid in (dead, silent):
+        info = client.get_run(rid)
+        assert info.info.status == "KILLED" and "marked KILLED" in info.data.tags["csaot.stale"]
+    assert client.get_run(dead).info.end_time == now - limit - 1
+    assert [client.get_run(r).info.status for r in (live, young, other, done)] == ["RUNNING"] * 3 + ["FINISHED"]
+    # A slow logger's limit scales with its interval: 20 intervals of 60 s is more than STALE_AFTER_S.
+    slow = run("abc", last=now - limit - 1, start=now - 2 * limit)
+    assert retire_stale(client, "abc", log_interval_s=60.0, now_ms=now) == []
+    assert client.get_run(slow).info.status == "RUNNING"
+
+
 def test_the_action_point_is_an_evaluation_setting_not_a_training_one():
     """A cell evaluated with the mode reuses the training run of the same config with the mean (the digest
     leaves agents.action_point out) but not its eval run; the mean's eval digest is the one from before."""

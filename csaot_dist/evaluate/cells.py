@@ -128,6 +128,40 @@ def finished_training(
     return next((r for r in preferred(older) if _digest_now(client, r) == digest and _has_checkpoints(client, r)), None)
 
 
+STALE_AFTER_S = 900.0  # a live training run logs perf/env_steps every runtime.log_interval_s (2 s by default)
+
+
+def retire_stale(client: Any, digest: str, log_interval_s: float = 2.0, *, now_ms: int | None = None) -> list[str]:
+    """Mark KILLED the RUNNING training runs tagged with config ``digest`` that have logged nothing for
+    ``max(STALE_AFTER_S, 20 x log_interval_s)``: a job stopped without warning (a session's end, a lost node, SIGKILL)
+    leaves its cell RUNNING in the store for ever, where the MLflow UI shows it as training. Each gets the tag
+    ``csaot.stale`` saying why; its end time is its last metric. A run that still logs is left alone, so two
+    jobs that share a store do not retire each other's cells. Returns the ids marked."""
+    import time
+
+    now_ms = int(time.time() * 1000) if now_ms is None else now_ms
+    idle_ms = 1000.0 * max(STALE_AFTER_S, 20.0 * log_interval_s)
+    runs = client.search_runs(
+        _all_experiment_ids(client), f"tags.`{CONFIG_TAG}` = '{digest}' and attributes.status = 'RUNNING'"
+    )
+    marked = []
+    for run in runs:
+        steps = client.get_metric_history(run.info.run_id, "perf/env_steps")
+        last = max((m.timestamp for m in steps), default=run.info.start_time)
+        if now_ms - last < idle_ms:
+            continue
+        minutes = (now_ms - last) / 60000.0
+        client.set_tag(run.info.run_id, "csaot.stale", f"RUNNING with no metric for {minutes:.0f} min; marked KILLED")
+        client.set_terminated(run.info.run_id, "KILLED", end_time=last)
+        log.warning(
+            "training run %s of this cell was left RUNNING by a stopped job (no metric for %.0f min): marked KILLED",
+            run.info.run_id,
+            minutes,
+        )
+        marked.append(run.info.run_id)
+    return marked
+
+
 def _all_experiment_ids(client: Any, page_size: int = 1000) -> list[str]:
     ids, token = [], None
     while True:  # MLflow returns at most 1,000 experiments a page

@@ -37,6 +37,7 @@ from csaot_dist.evaluate.cells import (
     eval_settings,
     finished_eval,
     finished_training,
+    retire_stale,
 )
 from csaot_dist.evaluate.evaluate import evaluate_run, init_ray, resolve_maps
 from csaot_dist.evaluate.generalize_config import (  # noqa: F401  (re-exported: the job's config API)
@@ -272,6 +273,7 @@ def generalize(
                 )
             else:
                 log.info("generalize cell %d/%d: %s", i + 1, len(configs), name)
+                retire_stale(client, digest, cfg.runtime.log_interval_s)
                 trained = train(
                     cfg,
                     show_progress=show_progress,
