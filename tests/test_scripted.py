@@ -10,7 +10,7 @@ import pytest
 from csaot_dist.config import EpisodeRandomization
 from csaot_dist.env.corner_follower import CornerFollower
 from csaot_dist.env.maps import load_map
-from csaot_dist.env.planar import DistanceField, body_violation, box_distance, segment_hits_box, segment_point_distance
+from csaot_dist.env.planar import DistanceField, body_violations, box_distance, segment_hits_box, segment_point_distance
 from csaot_dist.env.scripted import _drive
 from csaot_dist.env.tracking_env import TrackingEnv
 from csaot_dist.evaluate.evaluate import episode_seed
@@ -194,7 +194,8 @@ def test_observe_on_the_skipped_steps_keeps_every_label_that_of_a_teacher_labell
 def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     """The front and rear discs are read only where the centre disc is near an obstacle (a Lipschitz
     bound of the static field, the triangle inequality for a moving one): the violations equal reading
-    every disc at every sample."""
+    every disc at every sample; the static share returned beside the total is, to the bit, the total
+    without the movers (the mover-blind plan's, CornerFollower.act_and_blind)."""
     from csaot_dist.env.maps import load_map
 
     ctl = CornerFollower.for_map(load_map("Complex"), 1.0, 6.0)
@@ -207,8 +208,9 @@ def test_obstacle_violation_skips_only_discs_that_cannot_touch():
     # A moving obstacle crossing the same patch: one position per sample.
     mover = (np.stack([ox + np.linspace(-8.0, 8.0, 15), oy + np.linspace(5.0, -5.0, 15)], axis=1), 0.8)
     limit = ctl.CAR_RADIUS + ctl.clearance
+    totals = []
     for movers in ([], [mover]):
-        got = body_violation(
+        static_only, got = body_violations(
             X,
             Y,
             YAW,
@@ -227,6 +229,11 @@ def test_obstacle_violation_skips_only_discs_that_cannot_touch():
                 want += np.maximum(limit + rad - np.hypot(cx - pos[None, :, 0], cy - pos[None, :, 1]), 0.0).sum(axis=1)
         assert (got > 0).sum() > 10 and (got == 0).sum() > 10
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        totals.append((static_only, got))
+    (none_static, none_total), (static_only, with_mover) = totals
+    np.testing.assert_array_equal(none_static, none_total)
+    np.testing.assert_array_equal(static_only, none_total)
+    assert (with_mover > static_only).any()  # the mover adds violations somewhere
 
 
 def test_seen_movers_enter_the_plan_only_once_the_frame_showed_them():
