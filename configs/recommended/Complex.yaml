@@ -18,6 +18,10 @@
 # validation episodes over 3 seeds (65.2 against the constant rate's 64.2, its seeds far closer together: 64.3-66.9
 # against 59.6-68.8), on the test episodes 69.9 [68.6, 72.3] against 65.9 (session 26, docs/results.md); over 5 seeds
 # 69.4 [68.6, 70.9] (session 27).
+# The imitation weighs 11x on the steps where the movers change the teacher's label (teacher.evasion_weight: the
+# teacher's own plan scored without the movers is the other label), with navigation and every role 128 wide (was 64):
+# chosen on validation episodes over 5 seeds (66.8 [64.7, 68.9] against 65.4 [64.6, 66.2]; the rule set before the
+# seeds ran), on the test episodes 68.0 [66.8, 69.2] against 69.4, collisions 21 % against 37 % (session 28).
 env:
   map: Complex
   frame_size: [64, 64]
@@ -30,12 +34,12 @@ agents:
   critic: {separate: true, privileged: true}
   encoder: {kind: pretrained, weights_path: ../weights/encoder64_movers.safetensors, freeze: true, feature_dim: 128}
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
-            drive_decay_steps: 120000, clearance: 1.2}
+            drive_decay_steps: 120000, clearance: 1.2, evasion_weight: 10.0}
   navigation_margin: 0.1
   lidar_input: true
   action_point: mode
-  mlp_hidden: 64
-  lstm_hidden: 64
+  mlp_hidden: 128
+  lstm_hidden: 128
 ppo:
   learning_rate: 0.0003
   lr_decay_steps: 400000
