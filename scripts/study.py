@@ -14,6 +14,9 @@ curve (AUC: the binned curve's mean, i.e. normalised by the budget) are written 
 
     python scripts/study.py configs/recommended/SingleTurn.yaml --seeds 0 1 2 3 4 \
         --uri sqlite:///study.db --out docs/results/singleturn
+
+``--validation N`` adds each seed's N validation episodes (``csaot eval --validation``: seeds no reported number
+comes from) and their own table with the probability of improvement, to choose between configs on.
 """
 
 from __future__ import annotations
@@ -72,8 +75,11 @@ def _train_wall_s(run) -> float:
     return (run.info.end_time - run.info.start_time) / 1000.0
 
 
-def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], episodes: int, label: str) -> dict:
-    """Train (unless finished before) and evaluate (unless done before) one seed of one config."""
+def cell(
+    uri: str, config: Path, seed: int, sets: list[str], maps: list[str], episodes: int, label: str, validation: int = 0
+) -> dict:
+    """Train (unless finished before) and evaluate (unless done before) one seed of one config; with
+    ``validation`` > 0 also on that many validation episodes (``csaot eval --validation``)."""
     cfg = load_config(
         config, [*sets, f"runtime.seed={seed}", f"tracking.uri={uri}", f"tracking.run_name={label}-seed{seed}"]
     )
@@ -103,31 +109,35 @@ def cell(uri: str, config: Path, seed: int, sets: list[str], maps: list[str], ep
         client.set_tag(result.run_id, "study.train_wall_s", f"{time.monotonic() - t0:.1f}")
         run = client.get_run(result.run_id)
     out = {"run": run, "label": label, "seed": seed}
-    for blind in (False, True):
+    wanted = [("eval", "test", False, episodes), ("blind", "test", True, episodes)]
+    if validation > 0:
+        wanted.append(("validation", "validation", False, validation))
+    for key, split, blind, n in wanted:
         done = [
             c
             for c in _children(client, run)
             if c.data.tags.get("csaot.kind") == "eval"
-            and c.data.tags.get("eval.split", "test") == "test"
+            and c.data.tags.get("eval.split", "test") == split
             and c.data.tags.get("blind") == str(blind).lower()
             and c.info.status == "FINISHED"
-            and c.data.params.get("eval.episodes") == str(episodes)
+            and c.data.params.get("eval.episodes") == str(n)
             and c.data.tags.get("eval.maps") == ",".join(maps)
             and c.data.params.get("eval.action_point", "mean") == cfg.agents.action_point
         ]
         if done:
-            out["blind" if blind else "eval"] = _eval_episodes(client, done[0])
+            out[key] = _eval_episodes(client, done[0])
         else:
             res = evaluate_run(
                 run.info.run_id,
                 maps=maps,
-                episodes=episodes,
+                episodes=n,
                 uri=uri,
                 blind=blind,
                 show_progress=False,
                 action_point=cfg.agents.action_point,
+                split=split,
             )
-            out["blind" if blind else "eval"] = res.episodes
+            out[key] = res.episodes
     return out
 
 
@@ -187,6 +197,37 @@ def _row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: 
     ]
 
 
+def validation_tables(
+    cells: dict[str, list[dict]], maps_of: dict[str, list[str]], name_of: dict[str, str], episodes: int
+) -> str:
+    """The validation episodes' table (each seed's mean EL, their mean over seeds with its interval) and the
+    probability of improvement between the configs on them: where a study chooses, never what it reports."""
+    rows, pairs = [], []
+    labels = list(cells)
+    for label in labels:
+        for m in maps_of[label]:
+            per_seed = [c["validation"] for c in cells[label]]
+            seeds = " / ".join(f"{np.mean([e.length for e in s if e.map == name_of[m]]):.1f}" for s in per_seed)
+            rows.append([*_row(label, per_seed, name_of[m])[:5], seeds])
+    for i, a in enumerate(labels):
+        for b in labels[i + 1 :]:
+            for m in maps_of[a]:
+                if m in maps_of[b]:
+                    va = [c["validation"] for c in cells[a]]
+                    vb = [c["validation"] for c in cells[b]]
+                    pairs.append(_improvement(a, b, va, vb, name_of[m]))
+    md = markdown_table(
+        ["method [config]", "map", "seeds", "episodes", "EL mean [95 % CI]", "EL per seed"],
+        rows,
+        f"{episodes} validation episodes per seed and map (choose configs on these; report the test episodes)",
+    )
+    if pairs:
+        md += "\n" + markdown_table(
+            ["method A", "method B", "map", "P(A > B) [95 % CI]"], pairs, "Probability of improvement on validation"
+        )
+    return md
+
+
 def _improvement(
     a: str, b: str, per_seed_a: list[list[EpisodeResult]], per_seed_b: list[list[EpisodeResult]], map_name: str
 ) -> list[str]:
@@ -234,6 +275,14 @@ def main() -> None:
         "(evaluate.solvable_procedural); repeatable, e.g. --procedural 5:7000:0.5 --procedural 5:7100:0.8",
     )
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument(
+        "--validation",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also evaluate each seed on N validation episodes (episodes no reported number comes from: choose "
+        "between configs on these) and add their table; 0: off",
+    )
     ap.add_argument("--uri", default="sqlite:///mlflow.db")
     ap.add_argument("--out", type=Path, required=True, help="folder for results.md, results.csv, curves.png")
     ap.add_argument(
@@ -265,7 +314,9 @@ def main() -> None:
         maps = [*(map_names(args.maps) or ([] if extra_maps else [cfg.env.map])), *extra_maps]
         maps_of[label], budgets[label] = maps, cfg.runtime.budget.env_steps
         train_map_of[label] = load_map(cfg.env.map).name
-        cells[label] = [cell(args.uri, config, s, args.sets, maps, args.episodes, label) for s in args.seeds]
+        cells[label] = [
+            cell(args.uri, config, s, args.sets, maps, args.episodes, label, args.validation) for s in args.seeds
+        ]
 
     all_maps = list(dict.fromkeys(m for ms in maps_of.values() for m in ms))
     base = evaluate_baselines(
@@ -321,6 +372,8 @@ def main() -> None:
             pairs,
             "Probability of improvement (a seed of A against a seed of B, mean test EL)",
         )
+    if args.validation > 0:
+        md += "\n" + validation_tables(cells, maps_of, name_of, args.validation)
     if len(all_maps) > 1:
         md += "\n" + markdown_table(
             ["method [config]", "worst map", "its EL / max EL", "maps at >= 0.8 of max EL"],

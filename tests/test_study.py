@@ -103,3 +103,16 @@ def test_maps_take_spaces_and_commas_as_csaot_eval() -> None:
         "Complex",
     ]
     assert study.map_names(None) == [] and study.map_names([","]) == []
+
+
+def test_validation_tables_give_each_seed_and_the_improvement_between_configs() -> None:
+    """--validation: per config the seeds' validation means (and their mean over seeds), then P(A > B) on them."""
+    a = [{"validation": [_ep(15), _ep(13)]}, {"validation": [_ep(12), _ep(12)]}]
+    b = [{"validation": [_ep(9), _ep(9)]}, {"validation": [_ep(10), _ep(10)]}]
+    md = study.validation_tables(
+        {"A": a, "B": b}, {"A": ["SingleTurn"], "B": ["SingleTurn"]}, {"SingleTurn": "SingleTurn"}, 2
+    )
+    assert "2 validation episodes per seed and map" in md
+    assert "| A | SingleTurn | 2 | 4 | 13.0 [12.0, 14.0] / 15 | 14.0 / 12.0 |" in md
+    assert "| B | SingleTurn | 2 | 4 | 9.5 [9.0, 10.0] / 15 | 9.0 / 10.0 |" in md
+    assert "| A | B | SingleTurn | 1.00 [" in md
