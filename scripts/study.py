@@ -100,9 +100,8 @@ def cell(
         run = same
         log.info("%s: reusing finished training run %s (the same config, trained by another job)", key, run.info.run_id)
     else:
-        retire_stale(
-            client, digest, cfg.runtime.log_interval_s
-        )  # an earlier attempt that a stopped session left RUNNING
+        # An earlier attempt at this cell that a stopped session left RUNNING is marked KILLED first.
+        retire_stale(client, digest, cfg.runtime.log_interval_s)
         t0 = time.monotonic()
         result = train(cfg, show_progress=True, tags={CONFIG_TAG: digest})
         client.set_tag(result.run_id, "study.cell", key)
