@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from csaot_dist.config import ConfigError, TeacherConfig, config_from_dict
+from csaot_dist.config import Config, ConfigError, TeacherConfig, config_from_dict
 from csaot_dist.env.scripted import FollowTarget
 from csaot_dist.fragment import Fragment
 from csaot_dist.ppo import PPOLearner
 from csaot_dist.ppo.checkpoint import CheckpointError, slim_file
 from csaot_dist.ppo.learner import linear_schedule
+from csaot_dist.runtime.learner import RoleTrainer
 from tests.test_ppo import _fragments, replay, small_config
 
 
@@ -437,6 +438,58 @@ def test_learning_rate_anneals_linearly_with_steps_seen(tmp_path) -> None:
     assert learner.update(frags)["learning_rate"] == pytest.approx(1e-4)  # then it stays at lr_final
     with pytest.raises(ConfigError, match="ppo.lr_decay_steps and ppo.lr_kl_target"):
         small_config(lr_decay_steps=100, lr_kl_target=0.01)
+
+
+def _clock_config(tmp_path, decay_steps: int | None = 10**6) -> Config:
+    """small_config with the rate annealed by the clock too (a 100 s wall budget), checkpoints under tmp_path."""
+    data = small_config(learning_rate=1e-3, lr_final=0.0, target_kl=None).model_dump(mode="json")
+    data["ppo"].update(lr_decay_clock=True, lr_decay_steps=decay_steps)
+    data["runtime"].update(budget={"wall_time_s": 100.0}, checkpoint_dir=str(tmp_path))
+    return config_from_dict(data)
+
+
+def test_learning_rate_anneals_by_the_clock_when_it_is_further_along(tmp_path) -> None:
+    cfg = _clock_config(tmp_path)
+    learner = PPOLearner("movement", cfg)
+    frags = _fragments(cfg, "movement", 2)
+    assert learner.update(frags)["learning_rate"] == 1e-3  # nothing seen, no time gone
+    learner.clock_progress = 0.5  # half the wall budget used, a tiny share of the 10^6 steps
+    assert learner.update(frags)["learning_rate"] == pytest.approx(5e-4)
+    learner.clock_progress = 0.25  # never back (a resumed run's clock starts again)
+    assert learner.update(frags)["learning_rate"] == pytest.approx(5e-4)
+    learner.save(tmp_path / "m.pt")
+    resumed = PPOLearner.load(tmp_path / "m.pt", cfg)
+    assert resumed.lr_progress == learner.lr_progress == 0.5
+    assert resumed.update(frags)["learning_rate"] == pytest.approx(5e-4)
+    learner.clock_progress = 1.7  # past the budget (the run's last updates): lr_final, not below it
+    assert learner.update(frags)["learning_rate"] == 0.0
+    # The steps further along than the clock: they lead.
+    steps_first = PPOLearner("movement", _clock_config(tmp_path, decay_steps=100))
+    steps_first.update(frags)
+    seen = steps_first.steps_seen
+    steps_first.clock_progress = 0.01 * seen / 100
+    assert steps_first.update(frags)["learning_rate"] == pytest.approx(linear_schedule(1e-3, 0.0, 100, seen))
+    # With the switch off the clock is never read: the anneal is linear_schedule over the steps, as before.
+    plain = PPOLearner("movement", small_config(learning_rate=1e-3, lr_final=0.0, lr_decay_steps=100, target_kl=None))
+    plain.update(frags)
+    plain.clock_progress, seen = 0.9, plain.steps_seen
+    assert plain.update(frags)["learning_rate"] == linear_schedule(1e-3, 0.0, 100, seen)
+    with pytest.raises(ConfigError, match=r"ppo.lr_decay_clock=true needs runtime.budget.wall_time_s"):
+        small_config(lr_decay_clock=True)
+    with pytest.raises(ConfigError, match="ppo.lr_decay_clock and ppo.lr_kl_target"):
+        small_config(lr_decay_clock=True, lr_kl_target=0.01)
+
+
+def test_the_learning_room_tells_its_learner_the_share_of_the_wall_budget_used(tmp_path) -> None:
+    """RoleTrainer measures the clock from the run's start (the driver's, given) and the learner anneals by it."""
+    now = [1000.0]
+    cfg = _clock_config(tmp_path)
+    core = RoleTrainer(cfg, "movement", "run", 0, resume=False, started_at=960.0, clock=lambda: now[0])
+    for f in _fragments(cfg, "movement", cfg.ppo.batch_fragments):
+        assert core.add(f) is None
+    m = core.train(timeout=0)
+    assert m is not None and m["learning_rate"] == pytest.approx(6e-4)  # 40 of the 100 s gone
+    assert core.learner.clock_progress == pytest.approx(0.4)
 
 
 def test_weight_average_is_a_polyak_average_kept_beside_the_weights(tmp_path) -> None:

@@ -44,6 +44,12 @@ class Config(Section):
             raise ValueError("agents.weights=average needs ppo.weight_average (the run must keep the average)")
         return self
 
+    @model_validator(mode="after")
+    def _clock_to_anneal_by(self) -> Config:
+        if self.ppo.lr_decay_clock and self.runtime.budget.wall_time_s is None:
+            raise ValueError("ppo.lr_decay_clock=true needs runtime.budget.wall_time_s (the clock it anneals by)")
+        return self
+
     def flat(self) -> dict[str, Any]:
         """The config as dotted keys, for MLflow params."""
         return flatten(self.model_dump(mode="json"))

@@ -26,6 +26,13 @@ class PPOConfig(Section):
         "then stays (None: constant learning_rate). The last updates' small steps leave the policy where the "
         "training brought it instead of where one last batch pushed it (CleanRL's anneal_lr).",
     )
+    lr_decay_clock: bool = Field(
+        False,
+        description="Anneal by the run's wall clock too: the rate follows whichever of lr_decay_steps and the share "
+        "of runtime.budget.wall_time_s used is further along, so a clock-capped run still reaches lr_final when the "
+        "clock stops it on a machine slower than the one that set its step cap. The anneal never goes back (a "
+        "resumed run, whose clock starts again, goes on from where the rate was).",
+    )
     weight_average: float | None = Field(
         None,
         gt=0,
@@ -114,4 +121,6 @@ class PPOConfig(Section):
     def _one_rate_rule(self) -> PPOConfig:
         if self.lr_decay_steps is not None and self.lr_kl_target is not None:
             raise ValueError("ppo.lr_decay_steps and ppo.lr_kl_target both set the learning rate: choose one")
+        if self.lr_decay_clock and self.lr_kl_target is not None:
+            raise ValueError("ppo.lr_decay_clock and ppo.lr_kl_target both set the learning rate: choose one")
         return self

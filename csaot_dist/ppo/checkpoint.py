@@ -26,6 +26,7 @@ def learner_state(learner: Any) -> dict[str, Any]:
         "version": learner.version,
         "epsilon": learner.epsilon,
         "steps_seen": learner.steps_seen,
+        "lr_progress": learner.lr_progress,
         "returns": learner.returns.state(),
         "model": learner.agent.role_weights(),
         "optimizer": learner.optimizer.state_dict(),
@@ -98,6 +99,7 @@ def restore(learner: Any, state: dict[str, Any], *, for_training: bool = True) -
     learner.version = int(state["version"])
     learner.epsilon = float(state["epsilon"])
     learner.steps_seen = int(state["steps_seen"])
+    learner.lr_progress = float(state.get("lr_progress", 0.0))  # older checkpoints: steps_seen alone rebuilds it
     learner.returns.load(state["returns"])
     if state.get("slim"):
         if for_training:

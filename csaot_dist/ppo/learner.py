@@ -24,7 +24,8 @@ losses are in ``ppo/losses.py``; this module is the update loop, the schedules a
 
 Schedules count env steps of this learner's data (``steps_seen``): the entropy bonus may move linearly
 from ``ppo.entropy_coef`` to ``ppo.entropy_coef_final``, the learning rate from ``ppo.learning_rate`` to
-``ppo.lr_final`` (``ppo.lr_decay_steps``), and with ``agents.teacher`` (``*-gt``) the
+``ppo.lr_final`` (``ppo.lr_decay_steps``; with ``ppo.lr_decay_clock`` the share of the run's wall-clock
+budget used counts too, whichever is further along, told by the runtime), and with ``agents.teacher`` (``*-gt``) the
 navigation loss adds ``coef · Σ((mean − teacher) / bound)²``, the squared gap between its Beta mean and
 the scripted teacher's action on the same state (``fragment.teacher``), its weight falling linearly to 0:
 imitation first, PPO fine-tuning after. With ``agents.teacher.aggregate`` the learner also keeps DAgger's
@@ -103,6 +104,10 @@ class PPOLearner:
         self.gamma = cfg.ppo.first_layer_gamma if role in FIRST_LAYER else cfg.ppo.gamma
         self.returns = RunningMoments()
         self.steps_seen = 0  # env steps of data consumed (ε decay interval)
+        # ppo.lr_decay_clock: the share of the run's wall-clock budget used, told by the runtime (the learner keeps
+        # no clock); lr_progress is how far the anneal has gone, never back, kept in the checkpoint.
+        self.clock_progress = 0.0
+        self.lr_progress = 0.0
         self._rng = np.random.default_rng(seed)  # minibatch shuffling
         self._gen = torch.Generator(device=self.device).manual_seed(seed)  # noisy-gate noise
 
@@ -118,10 +123,8 @@ class PPOLearner:
         batch = self._batch(fragments)
         lag = float(np.mean(np.concatenate([self.version - f.policy_version for f in fragments])))
 
-        if ppo.lr_decay_steps is not None:  # from steps_seen, so a resumed run continues the schedule exactly
-            self._set_learning_rate(
-                linear_schedule(ppo.learning_rate, ppo.lr_final, ppo.lr_decay_steps, self.steps_seen)
-            )
+        if ppo.lr_decay_steps is not None or ppo.lr_decay_clock:
+            self._set_learning_rate(self._annealed_rate())
         agent.train()
         sums: dict[str, list[float]] = defaultdict(list)
         routed = torch.zeros(agent.mop.n_experts if agent.mop is not None else 0, device=self.device)
@@ -252,6 +255,15 @@ class PPOLearner:
             lr *= 1.5
         lo, hi = ppo.lr_bounds
         self._set_learning_rate(min(max(lr, lo), hi))
+
+    def _annealed_rate(self) -> float:
+        """The linear anneal (CleanRL's anneal_lr) at the furthest of the steps' and the clock's progress; from
+        steps_seen alone it is ``linear_schedule`` over lr_decay_steps, so a resumed run continues it exactly."""
+        ppo = self.cfg.ppo
+        by_steps = self.steps_seen / ppo.lr_decay_steps if ppo.lr_decay_steps is not None else 0.0
+        by_clock = self.clock_progress if ppo.lr_decay_clock else 0.0
+        self.lr_progress = max(self.lr_progress, by_steps, by_clock)
+        return ppo.learning_rate + (ppo.lr_final - ppo.learning_rate) * min(self.lr_progress, 1.0)
 
     def _set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:

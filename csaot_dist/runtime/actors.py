@@ -210,13 +210,15 @@ class LearnerActor:
         endpoints: list[str],
         seed: int,
         credentials: Credentials | None = None,
+        started_at: float | None = None,
     ) -> None:
-        """``credentials``: the run's learner credentials (``hub.secrets``), given in memory through Ray."""
+        """``credentials``: the run's learner credentials (``hub.secrets``), given in memory through Ray;
+        ``started_at``: the driver's wall-clock start (``time.time()``), which ``ppo.lr_decay_clock`` anneals by."""
         self.cfg = config_from_dict(cfg, "driver")
         _limit_threads(self.cfg)
         self.role, self.run_id, self.endpoints = role, run_id, endpoints
         self._credentials = credentials
-        self.core = RoleTrainer(self.cfg, role, run_id, seed, resume=True)
+        self.core = RoleTrainer(self.cfg, role, run_id, seed, resume=True, started_at=started_at)
         self._stop = threading.Event()
         self._ready = threading.Event()
         self.rejected = 0

@@ -91,9 +91,22 @@ class RoleTrainer:
     driver's process; ``actors.LearnerActor`` runs it on the bus. (``ppo.PPOLearner`` is the algorithm.)"""
 
     def __init__(
-        self, cfg: Config, role: str, run_id: str, seed: int, *, resume: bool = True, put_timeout: float = 1.0
+        self,
+        cfg: Config,
+        role: str,
+        run_id: str,
+        seed: int,
+        *,
+        resume: bool = True,
+        put_timeout: float = 1.0,
+        started_at: float | None = None,
+        clock: Callable[[], float] = time.time,
     ) -> None:
+        """``started_at``: when the run's wall-clock budget began (``clock()``'s scale: the driver's, so that a
+        learner started later or restarted anneals by the same clock; None: now)."""
         self.cfg = cfg
+        self.clock = clock
+        self.started_at = clock() if started_at is None else started_at
         self.role = role
         self.ckpt = checkpoint_path(cfg, run_id, role)
         if resume and self.ckpt.is_file():
@@ -211,6 +224,9 @@ class RoleTrainer:
             return None
         lags = [self.learner.version - int(v) for f in batch for v in np.unique(f.policy_version)]
         self.lags.extend(lags)
+        wall = self.cfg.runtime.budget.wall_time_s
+        if self.cfg.ppo.lr_decay_clock and wall is not None:  # the config refuses the clock without a wall budget
+            self.learner.clock_progress = (self.clock() - self.started_at) / wall
         t = time.perf_counter()
         metrics = self.learner.update(batch)
         dt = time.perf_counter() - t

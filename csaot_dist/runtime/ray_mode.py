@@ -122,6 +122,7 @@ def train_ray(
         bus.watch_alive(on_alive)
 
         prefix = actor_prefix(run_id)
+        started_at = time.time() - (time.monotonic() - t0)  # the budget's clock, on the scale every node shares
         RemoteLearner = ray.remote(LearnerActor)
         RemoteWorker = ray.remote(RolloutWorker)
 
@@ -143,7 +144,7 @@ def train_ray(
                 max_task_retries=0,
                 max_concurrency=4,
                 name=actor_name(prefix, "learner", role),
-            ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i, credentials("learner"))
+            ).remote(cfg_dict, role, run_id, endpoints, cfg.runtime.seed + i, credentials("learner"), started_at)
             sup.start(
                 Member(
                     f"learner/{role}",

@@ -34,7 +34,11 @@ def train_serial(
     torch.set_num_threads(cfg.runtime.torch_threads)
     run_id = tracker.run_id
     roles = roles_for(cfg.agents.method)
-    learners = {r: RoleTrainer(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0) for i, r in enumerate(roles)}
+    started_at = time.time() - (time.monotonic() - t0)  # the budget's clock began at t0
+    learners = {
+        r: RoleTrainer(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0, started_at=started_at)
+        for i, r in enumerate(roles)
+    }
     sampler = Sampler(cfg, "serial-0", cfg.runtime.seed + 1000)
     for r, lc in learners.items():
         sampler.weights.put(r, lc.version, lc.learner.weights(), lc.learner.epsilon)
