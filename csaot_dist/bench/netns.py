@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -65,7 +66,13 @@ class NetnsCluster:
         self.cpus = cpus
         self.address = f"{HEAD_IP}:{RAY_PORT}"
         self._made: list[str] = []
-        self.env: dict[str, str] = {}  # what every process of the cluster (the driver too) runs with
+        # What every process of the cluster (the driver too) runs with. Ray's token authentication (on
+        # by default in recent Ray: `ray start --head` refuses to start without a token) with one
+        # token for the cluster, as `ray get-auth-token --generate` makes it, kept in a 0600 file.
+        token = self.tmp / "ray-auth-token"
+        token.write_text(secrets.token_hex(32))
+        token.chmod(0o600)
+        self.env: dict[str, str] = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
         if ray_tls:
             from csaot_dist.transport.security import make_certificates
 
@@ -75,7 +82,7 @@ class NetnsCluster:
             for name, data in (("ca.pem", ca), ("node.pem", cert), ("node.key", key)):
                 (tls / name).write_bytes(data)
                 (tls / name).chmod(0o600)
-            self.env = {
+            self.env |= {
                 "RAY_USE_TLS": "1",
                 "RAY_TLS_SERVER_CERT": str(tls / "node.pem"),
                 "RAY_TLS_SERVER_KEY": str(tls / "node.key"),
