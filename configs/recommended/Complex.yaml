@@ -22,6 +22,11 @@
 # teacher's own plan scored without the movers is the other label), with navigation and every role 128 wide (was 64):
 # chosen on validation episodes over 5 seeds (66.8 [64.7, 68.9] against 65.4 [64.6, 66.2]; the rule set before the
 # seeds ran), on the test episodes 68.0 [66.8, 69.2] against 69.4, collisions 21 % against 37 % (session 28).
+# The whole 30 minutes used: the env-step cap raised to 800k, the rate's anneal over 800k env steps or the wall
+# budget, whichever is further along (ppo.lr_decay_clock), so that every machine ends at lr_final when its clock
+# stops (one 2-core VM reached 475k-800k env steps in the 30 minutes): chosen on validation episodes over 4 seeds
+# (73.6 [71.8, 75.5] against 66.8 [64.7, 68.9]; every seed above every seed of the 400k config), on the test
+# episodes 71.9 [68.4, 75.3] against 68.0 (session 30, docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]
@@ -42,7 +47,8 @@ agents:
   lstm_hidden: 128
 ppo:
   learning_rate: 0.0003
-  lr_decay_steps: 400000
+  lr_decay_steps: 800000
+  lr_decay_clock: true  # ...or the share of runtime.budget.wall_time_s used, whichever is further along
   lr_final: 0.0
   entropy_coef: 0.03
   epochs: 4
@@ -52,6 +58,6 @@ ppo:
 runtime:
   envs_per_worker: 4
   fragment_length: 32
-  budget: {env_steps: 400000, wall_time_s: 1800}  # the 30-minute target: the clock decides
+  budget: {env_steps: 800000, wall_time_s: 1800}  # the 30-minute target: the clock decides on most machines
 tracking:
   experiment: recommended-Complex
