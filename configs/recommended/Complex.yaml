@@ -24,9 +24,9 @@
 # seeds ran), on the test episodes 68.0 [66.8, 69.2] against 69.4, collisions 21 % against 37 % (session 28).
 # The whole 30 minutes used: the env-step cap raised to 800k, the rate's anneal over 800k env steps or the wall
 # budget, whichever is further along (ppo.lr_decay_clock), so that every machine ends at lr_final when its clock
-# stops (one 2-core VM reached 475k-800k env steps in the 30 minutes): chosen on validation episodes over 4 seeds
-# (73.6 [71.8, 75.5] against 66.8 [64.7, 68.9]; every seed above every seed of the 400k config), on the test
-# episodes 71.9 [68.4, 75.3] against 68.0 (session 30, docs/results.md).
+# stops (one 2-core VM reached 475k-800k env steps in the 30 minutes): chosen on validation episodes over 5 seeds
+# (74.1 [72.3, 75.8] against 66.8 [64.7, 68.9]; every seed above every seed of the 400k config), on the test
+# episodes 71.6 [68.8, 74.7] against 68.0 (session 30, docs/results.md).
 env:
   map: Complex
   frame_size: [64, 64]
