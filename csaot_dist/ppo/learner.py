@@ -263,7 +263,7 @@ class PPOLearner:
         by_steps = self.steps_seen / ppo.lr_decay_steps if ppo.lr_decay_steps is not None else 0.0
         by_clock = self.clock_progress if ppo.lr_decay_clock else 0.0
         self.lr_progress = max(self.lr_progress, by_steps, by_clock)
-        return ppo.learning_rate + (ppo.lr_final - ppo.learning_rate) * min(self.lr_progress, 1.0)
+        return linear_schedule(ppo.learning_rate, ppo.lr_final, 1, self.lr_progress)  # progress: a share already
 
     def _set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:

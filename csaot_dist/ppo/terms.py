@@ -38,7 +38,7 @@ class RunningMoments:
         self.mean, self.var, self.count = (float(x) for x in v)
 
 
-def linear_schedule(start: float, end: float, steps: int | None, t: int) -> float:
+def linear_schedule(start: float, end: float, steps: int | None, t: float) -> float:
     """``start`` moving linearly to ``end`` over ``steps`` (then ``end``); ``start`` when ``steps`` is None."""
     if steps is None:
         return start

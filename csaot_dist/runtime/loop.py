@@ -54,6 +54,12 @@ def budget_done(cfg: Config, mon: Monitor, t0: float) -> bool:
     )
 
 
+def budget_started_at(t0: float) -> float:
+    """The wall-clock time (``time.time()``) at which the budget's monotonic clock read ``t0``: the scale that every
+    process and node shares, for the learners' ``ppo.lr_decay_clock``."""
+    return time.time() - (time.monotonic() - t0)
+
+
 def log_tick(tracker: Tracker, mon: Monitor) -> None:
     for key, value, step in mon.drain_metrics():
         tracker.log_metric(key, value, step)

@@ -16,7 +16,7 @@ from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config, ConfigError
 from csaot_dist.runtime import messages as msg
 from csaot_dist.runtime.learner import checkpoint_path
-from csaot_dist.runtime.loop import TrainResult, budget_done, log_tick, raise_keyboard_interrupt
+from csaot_dist.runtime.loop import TrainResult, budget_done, budget_started_at, log_tick, raise_keyboard_interrupt
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.supervisor import Health, Member, Supervisor, actor_name, actor_prefix, handle_stats
@@ -122,7 +122,7 @@ def train_ray(
         bus.watch_alive(on_alive)
 
         prefix = actor_prefix(run_id)
-        started_at = time.time() - (time.monotonic() - t0)  # the budget's clock, on the scale every node shares
+        started_at = budget_started_at(t0)
         RemoteLearner = ray.remote(LearnerActor)
         RemoteWorker = ray.remote(RolloutWorker)
 

@@ -9,7 +9,15 @@ import time
 from csaot_dist.agents.role_agent import roles_for
 from csaot_dist.config import Config
 from csaot_dist.runtime.learner import RoleTrainer
-from csaot_dist.runtime.loop import StopTraining, TrainHook, TrainPoint, TrainResult, budget_done, log_tick
+from csaot_dist.runtime.loop import (
+    StopTraining,
+    TrainHook,
+    TrainPoint,
+    TrainResult,
+    budget_done,
+    budget_started_at,
+    log_tick,
+)
 from csaot_dist.runtime.monitor import Monitor
 from csaot_dist.runtime.progress import Progress
 from csaot_dist.runtime.sampler import Sampler
@@ -34,7 +42,7 @@ def train_serial(
     torch.set_num_threads(cfg.runtime.torch_threads)
     run_id = tracker.run_id
     roles = roles_for(cfg.agents.method)
-    started_at = time.time() - (time.monotonic() - t0)  # the budget's clock began at t0
+    started_at = budget_started_at(t0)
     learners = {
         r: RoleTrainer(cfg, r, run_id, cfg.runtime.seed + i, put_timeout=0.0, started_at=started_at)
         for i, r in enumerate(roles)
