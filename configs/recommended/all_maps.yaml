@@ -1,7 +1,7 @@
 # The generalist (candidate): csaot-gt (CSAOT with ground-truth training signals; NOT the paper's
 # method). One policy trained on the four paper maps and 200 generated maps (runtime.procedural_train:
-# seeds 100000-100199, difficulty 0.3-0.9, half the episodes on a generated map; each env draws its next
-# episode's map), with everything configs/recommended/SharpLoop.yaml uses (the frozen encoder64_scene,
+# seeds 100000-100199, difficulty 0.5-0.9, half the episodes on a generated map; each env draws its next
+# episode's map), with everything configs/recommended/SharpLoop.yaml uses (a frozen pre-trained encoder,
 # supervised first layer, privileged critic, start-state curriculum, the CornerFollower teacher with a
 # constant imitation term, DAgger's beta 0.5 -> 0 over 120k env steps, navigation's Beta widened to reach
 # full lock) and what Complex's best runs add (encounter starts where a map has crossing movers, the LIDAR
@@ -11,6 +11,14 @@
 # Test on unseen generated maps, each checked solvable by FollowTarget (seeds 7000+ are never training maps):
 #   python scripts/study.py configs/recommended/all_maps.yaml --seeds 0 \
 #     --maps SingleTurn SimpleLoop SharpLoop Complex --procedural 5:7000:0.5 --procedural 5:7100:0.8 --out ...
+# With what lifted Complex (configs/recommended/Complex.yaml): the encoder pre-trained with the movers labelled
+# (encoder64_movers), the imitation weighted 11x where the movers change the teacher's label (evasion_weight),
+# every role 128 wide, navigation acting with its Beta's mode, the generated training maps at the test maps'
+# density (difficulty 0.5-0.9), and the rate annealed to 0 over 1M env steps or the 40 minutes, whichever is
+# further along (ppo.lr_decay_clock): chosen on validation episodes (the paper maps and six generated maps never
+# trained or tested on, seed 0): every map at or above session 26's run, the mean share of max EL 0.853 against
+# 0.818, the worst generated map 0.70 against 0.64; on the test maps the worst unseen map 0.66 against 0.56
+# (session 31, docs/results.md).
 env:
   map: SingleTurn
   frame_size: [64, 64]
@@ -21,15 +29,19 @@ agents:
   method: csaot-gt
   first_layer: supervised
   critic: {separate: true, privileged: true}
-  encoder: {kind: pretrained, weights_path: ../weights/encoder64_scene.safetensors, freeze: true, feature_dim: 128}
+  encoder: {kind: pretrained, weights_path: ../weights/encoder64_movers.safetensors, freeze: true, feature_dim: 128}
   teacher: {enabled: true, kind: corner, distance: 6.0, coef: 5.0, decay_steps: null, drive: 0.5,
-            drive_decay_steps: 120000}
+            drive_decay_steps: 120000, evasion_weight: 10.0}
   navigation_margin: 0.1
   lidar_input: true
-  mlp_hidden: 64
-  lstm_hidden: 64
+  action_point: mode
+  mlp_hidden: 128
+  lstm_hidden: 128
 ppo:
   learning_rate: 0.0003
+  lr_decay_steps: 1000000
+  lr_decay_clock: true  # ...or the share of runtime.budget.wall_time_s used, whichever is further along
+  lr_final: 0.0
   entropy_coef: 0.03
   epochs: 4
   supervised_epochs: 2
@@ -39,7 +51,7 @@ runtime:
   envs_per_worker: 4
   fragment_length: 32
   train_maps: [SingleTurn, SimpleLoop, SharpLoop, Complex]
-  procedural_train: {count: 200, seed: 100000, difficulty: [0.3, 0.9], share: 0.5}
-  budget: {env_steps: 600000, wall_time_s: 2400}  # the 40-minute target: the clock decides
+  procedural_train: {count: 200, seed: 100000, difficulty: [0.5, 0.9], share: 0.5}
+  budget: {env_steps: 1000000, wall_time_s: 2400}  # the 40-minute target: the clock decides
 tracking:
   experiment: recommended-all_maps
