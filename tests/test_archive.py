@@ -198,3 +198,17 @@ def test_leave_out_drops_matching_artifacts_and_says_so(tmp_path, monkeypatch):
     assert [a.path for a in dst.list_artifacts(ids[tid])] == []
     with pytest.raises(EvalError, match="--leave-out"):
         load_weights(small_config(), ids[tid], _store(tmp_path / "b"), None)
+
+
+def test_run_names_and_paths_with_brackets_print_as_they_are(tmp_path, monkeypatch):
+    """rich reads ``[all_maps]`` as a markup tag and drops it; the progress lines and errors must not."""
+    monkeypatch.chdir(tmp_path)
+    client = MlflowClient(_store(tmp_path))
+    run = client.create_run(client.create_experiment("gen"), run_name="eval-csaot-gt [all_maps]-seed0")
+    client.set_terminated(run.info.run_id, "FINISHED")
+    runner = CliRunner()
+    r = runner.invoke(app, ["runs", "export", "-e", "gen", "--out", "x", "--uri", _store(tmp_path)])
+    assert r.exit_code == 0 and "eval-csaot-gt [all_maps]-seed0" in r.output, r.output
+    missing = tmp_path / "cells [all_maps]"
+    r = runner.invoke(app, ["runs", "import", str(missing), "--uri", _store(tmp_path)])
+    assert r.exit_code == 2 and "cells [all_maps]" in r.output, r.output

@@ -7,6 +7,7 @@ from contextlib import contextmanager
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from csaot_dist.config import ConfigError
 
@@ -25,8 +26,14 @@ ADDRESS = typer.Option(None, "--address", help="Ray cluster address ('auto' join
 
 
 def _fail(message: str, code: int = 2) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)  # unwrapped: greppable
+    # escaped: a run name such as ``csaot-gt [all_maps]`` would otherwise be read as rich markup and vanish
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)  # unwrapped: greppable
     raise typer.Exit(code)
+
+
+def say(message: str) -> None:
+    """A progress line on stderr, printed as it is (run names hold brackets that rich would take for markup)."""
+    err.print(message, markup=False, highlight=False)
 
 
 def _user_error(e: Exception) -> bool:

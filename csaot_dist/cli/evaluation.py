@@ -8,6 +8,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from csaot_dist.cli.common import ADDRESS, URI, _fail, _user_errors, app
 from csaot_dist.config import load_config
@@ -201,7 +202,9 @@ def baselines(
     out = Console()
     out.print(table.to_markdown(), highlight=False, markup=False, soft_wrap=True)  # unwrapped: a valid table
     parent = next(iter(results.values())).parent_run_id
-    out.print(f"[bold green]done[/] baselines run [cyan]{parent}[/] (experiment '{experiment}')", highlight=False)
+    out.print(
+        f"[bold green]done[/] baselines run [cyan]{parent}[/] (experiment '{escape(experiment)}')", highlight=False
+    )
 
 
 @app.command()

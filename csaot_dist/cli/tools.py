@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from csaot_dist.cli.common import URI, _fail, _user_errors, app, bench_app, err, runs_app
+from csaot_dist.cli.common import URI, _fail, _user_errors, app, bench_app, err, runs_app, say
 
 
 @app.command()
@@ -38,7 +38,9 @@ def ui(port: int = typer.Option(5000, help="Port on 127.0.0.1."), uri: Optional[
         "1",
     ]
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    Console().print(f"MLflow UI for {store} at http://127.0.0.1:{port}  (Ctrl-C stops it)", highlight=False)
+    Console().print(
+        f"MLflow UI for {store} at http://127.0.0.1:{port}  (Ctrl-C stops it)", highlight=False, markup=False
+    )
     # The server in a process group of its own, stopped as a whole however this process is asked to stop
     # (Ctrl-C, SIGTERM from kill or a process manager, a closed terminal): a plain call() left it running,
     # re-parented to init and holding the port. If this process is SIGKILLed, the kernel tells the server.
@@ -181,10 +183,10 @@ def runs_export(
             rewrite=slim_checkpoints if slim else None,
             history=history,
             leave_out=leave_out,
-            progress=err.print,
+            progress=say,
         )
     skipped = f", {len(moved.skipped)} not finished and left out" if moved.skipped else ""
-    Console().print(f"exported {len(moved.runs)} runs to {out}{skipped}", highlight=False)
+    Console().print(f"exported {len(moved.runs)} runs to {out}{skipped}", highlight=False, markup=False)
 
 
 @runs_app.command("import")
@@ -195,6 +197,6 @@ def runs_import(
     with _user_errors():
         from csaot_dist.tracking.archive import import_runs
 
-        moved = import_runs(uri, src, progress=err.print)
+        moved = import_runs(uri, src, progress=say)
     new = len(moved.runs) - len(moved.skipped)
-    Console().print(f"imported {new} runs from {src}, {len(moved.skipped)} already here", highlight=False)
+    Console().print(f"imported {new} runs from {src}, {len(moved.skipped)} already here", highlight=False, markup=False)
