@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from csaot_dist.cli.common import ADDRESS, URI, _fail, _user_errors, app, err
 from csaot_dist.config import load_config
@@ -55,12 +56,12 @@ def train(
             name = cfg.tracking.model_name or default_model_name(cfg)
             try:
                 info = log_tracker(result.run_id, uri=cfg.tracking.uri, name=name)
-                registered = f"\nregistered as [bold]models:/{name}/{info.registered_model_version}[/]"
+                registered = f"\nregistered as [bold]models:/{escape(name)}/{info.registered_model_version}[/]"
             except (TrackerError, MlflowException, OSError) as e:
                 # The training is done and recorded (or in the fallback file); only the registration waits.
                 err.print(
-                    f"[yellow]warning:[/] the trained tracker was not registered ({e}); once the store is "
-                    f"reachable: csaot register --run {result.run_id} --name {name}",
+                    f"[yellow]warning:[/] the trained tracker was not registered ({escape(str(e))}); once the store is "
+                    f"reachable: csaot register --run {result.run_id} --name {escape(name)}",
                     highlight=False,
                     soft_wrap=True,
                 )
@@ -70,7 +71,7 @@ def train(
     Console().print(
         f"[bold green]done[/] run [cyan]{result.run_id}[/]: {result.env_steps} env steps, {result.episodes} episodes, "
         f"learner versions {result.learner_versions}{registered}\n"
-        f"open the UI with: [bold]csaot ui[/]  (store {uri}), then experiment '{cfg.tracking.experiment}'",
+        f"open the UI with: [bold]csaot ui[/]  (store {escape(uri)}), then experiment '{escape(cfg.tracking.experiment)}'",
         highlight=False,
     )
 
@@ -152,7 +153,6 @@ def tune(
 ) -> None:
     """Ray Tune search (ASHA) over a config's hyperparameters on validation episodes (never reported);
     each trial a nested MLflow run; prints the best --set list and writes best.yaml."""
-    from rich.markup import escape
     from rich.table import Table
 
     from csaot_dist.tune import TuneError, load_tune_config, run_tune
