@@ -139,7 +139,7 @@ def eval_(
     out.print(summary_markdown(list(result.summaries.values())), highlight=False, markup=False)
     out.print(
         f"[bold green]done[/] eval run [cyan]{result.run_id}[/] (nested under {run})"
-        + (f"; recording {result.recording}" if result.recording else ""),
+        + (f"; recording {escape(str(result.recording))}" if result.recording else ""),
         highlight=False,
     )
     if blind_result is not None:

@@ -88,7 +88,7 @@ def register(
 
         info = log_tracker(run, uri=uri, name=name)
     Console().print(
-        f"registered [bold]models:/{name}/{info.registered_model_version}[/] from run {run}", highlight=False
+        f"registered [bold]models:/{escape(name)}/{info.registered_model_version}[/] from run {run}", highlight=False
     )
 
 
@@ -124,12 +124,12 @@ def pretrain(
         else "--set agents.method=csaot-gt --set agents.encoder.kind=pretrained"
     )
     Console().print(
-        f"[bold green]done[/] wrote [cyan]{result.path}[/] ({result.path.stat().st_size / 1e6:.2f} MB) from "
+        f"[bold green]done[/] wrote [cyan]{escape(str(result.path))}[/] ({result.path.stat().st_size / 1e6:.2f} MB) from "
         f"{result.data_size} frames of {result.episodes} episodes in {sum(result.seconds.values()):.0f} s; held out"
         f"{' (a linear probe of the frozen features)' if label_free else ''}: "
         f"box IoU {m.get('iou', float('nan')):.3f}, visibility accuracy {m['visible_accuracy']:.3f}, centre L1 "
         f"{m.get('centre_l1', float('nan')):.3f}, distance MAE {m['distance_mae_m']:.2f} m; MLflow run "
-        f"[cyan]{result.run_id}[/] (experiment '{cfg.experiment}')\n"
+        f"[cyan]{result.run_id}[/] (experiment '{escape(cfg.experiment)}')\n"
         f"use it with: {use} "
         f"--set agents.encoder.weights_path={result.path} --set env.frame_size=[{cfg.frame_size[0]},{cfg.frame_size[1]}]",
         highlight=False,
@@ -201,5 +201,6 @@ def export(
         tracker = load_tracker(model, uri=uri)
         path = export_onnx(tracker, onnx, example_input(tracker))
     Console().print(
-        f"wrote [bold]{path}[/] (inputs and outputs as the MLflow model's; ONNX Runtime runs it)", highlight=False
+        f"wrote [bold]{escape(str(path))}[/] (inputs and outputs as the MLflow model's; ONNX Runtime runs it)",
+        highlight=False,
     )
