@@ -89,7 +89,36 @@ def test_crash_into_an_obstacle_ends_with_minus_50():
             break
     assert terminated and not truncated
     assert info["collision"] and reward == -50.0 and info["reward_terms"] == {"collision": -50.0}
-    assert info["obstacle_distance"] < 1.5
+    assert info["obstacle_distance"] < 1.5 and info["collided_with"] == "static"
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("kind", "extra"),
+    [
+        # a mover pacing across the tracker's lane 8 m ahead (its beat spans the lane, so it is there when the car is)
+        (
+            "mover",
+            {"dynamic_obstacles": [{"shape": "box", "size": [2, 2, 2], "path": [[9, -1.5], [9, 1.5]], "speed": 0.5}]},
+        ),
+        ("target", {}),  # the target, 6 m ahead on the tracker's lane and slower
+    ],
+)
+def test_a_collision_says_what_the_tracker_hit(kind: str, extra: dict) -> None:
+    target = [[40, 30], [80, 30]] if kind == "mover" else [[6, 0], [80, 0]]
+    spec = MapSpec(
+        name="Hit", max_episode_length=20, min_cumulative_reward=-150,
+        target={"path": target, "speed": 0.5}, tracker={"start": [0, 0, 0], "speed": 4.0}, **extra,
+    )  # fmt: skip
+    env = TrackingEnv(spec, start_jitter=0.0)
+    _, info = env.reset(seed=0)
+    assert info["collided_with"] == ""
+    for _ in range(10):
+        _, _, terminated, _, info = env.step([1.0, 0.0])
+        if terminated:
+            break
+        assert info["collided_with"] == ""  # only a colliding step names a body
+    assert info["collision"] and info["collided_with"] == kind
     env.close()
 
 

@@ -127,9 +127,31 @@ def test_episodes_csv_round_trip():
 
     eps = [
         EpisodeResult("SingleTurn", 3, 15, -12.5, 15, False, 0.4375),
-        EpisodeResult("Complex", 4, 7, -48.25, 80, True, None),
+        EpisodeResult("Complex", 4, 7, -48.25, 80, True, None, "mover"),
+        EpisodeResult("Complex", 5, 9, -50.0, 80, True, None, "mover+static"),
     ]
     assert episodes_from_csv(episodes_csv(eps)) == eps
+
+
+def test_collisions_are_split_by_what_was_hit_and_unknown_kinds_are_not_counted_as_none():
+    from csaot_dist.evaluate.tables import EpisodeResult, episodes_csv, episodes_from_csv, summarize, summary_markdown
+
+    eps = [EpisodeResult("Complex", i, 80, 0.0, 80, False) for i in range(5)] + [
+        EpisodeResult("Complex", 5, 10, -50.0, 80, True, collided_with="mover"),
+        EpisodeResult("Complex", 6, 12, -50.0, 80, True, collided_with="mover+static"),
+        EpisodeResult("Complex", 7, 30, -50.0, 80, True, collided_with="target"),
+    ]
+    s = summarize("Complex", eps)
+    assert s.collision_rate == 3 / 8
+    assert s.collision_by == {"mover": 2 / 8, "static": 1 / 8, "target": 1 / 8}
+    assert s.metrics("eval")["eval/Complex/collision_rate_mover"] == 0.25
+    assert "| 38% (25% / 12% / 12%) |" in summary_markdown([s])
+    # A CSV from before the env named the body: its crashes are of unknown kind, so no split at all.
+    old = "\n".join(",".join(line.split(",")[:-1]) for line in episodes_csv(eps).splitlines()) + "\n"
+    assert "collided_with" not in old
+    s_old = summarize("Complex", episodes_from_csv(old))
+    assert s_old.collision_by == {} and "eval/Complex/collision_rate_mover" not in s_old.metrics("eval")
+    assert "| 38% |" in summary_markdown([s_old])
 
 
 # ---------------------------------------------------------------------- randomised test episodes

@@ -71,7 +71,9 @@ class TrackingEnv(gym.Env):
         obstacle (map order), whether the frame shows any of its pixels; ``dynamic_obstacles_bbox``
         np.float32[4], the normalised box around all their pixels (zeros when none shows);
         ``dynamic_obstacles_state`` np.float32[n, 4], each one's x, y, heading (direction of travel) and
-        speed (m/s), privileged; ``collision`` bool; ``target_distance`` float,
+        speed (m/s), privileged; ``collision`` bool; ``collided_with`` str, on a collision what the
+        tracker touches (``mover``, ``static``, ``target``, several joined by ``+``), else empty;
+        ``target_distance`` float,
         centre to centre (m); ``tracker_pose``, ``target_pose`` np.float32[3] (x, y, yaw),
         privileged, for scripted controllers; ``episode_length`` int; ``cumulative_reward`` float;
         ``reward_terms`` dict of the global reward's components (``track nav move steer diff lost``,
@@ -217,6 +219,7 @@ class TrackingEnv(gym.Env):
             ),
             "dynamic_obstacles_state": np.array(s.dynamic_state, dtype=np.float32).reshape(-1, 4),
             "collision": s.collision,
+            "collided_with": "+".join(s.collided_with),
             "target_distance": s.target_distance,
             "lost_steps": self._lost_steps,
             "tracker_pose": np.array([s.tracker.x, s.tracker.y, s.tracker.yaw], dtype=np.float32),

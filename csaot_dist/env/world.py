@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,8 @@ class Sensed:
     dynamic_bbox: np.ndarray | None = None  # normalised box around every dynamic obstacle's pixels, None if none
     dynamic_state: tuple[tuple[float, float, float, float], ...] = ()  # per dynamic obstacle: x, y, heading, speed
     lidar: np.ndarray | None = None  # float32 [rays]: each ray's range / lidar_range (1: nothing hit), ray 0 ahead
+    # On a collision, what the tracker touches: sorted kinds among "mover", "static", "target".
+    collided_with: tuple[str, ...] = ()
 
     @property
     def target_distance(self) -> float:
@@ -106,6 +109,10 @@ class World:
         # The scripted target must never be derailed by scenery; only the tracker can hit it.
         for body in static + [o.body for o in self.dynamic]:
             p.setCollisionFilterPair(self.target.body, body, -1, -1, 0, physicsClientId=c)
+        # What a contact's other body is, for ``Sensed.collided_with`` (the ground and road have no collision shape).
+        self._body_kind = {b: "static" for b in static} | {o.body: "mover" for o in self.dynamic}
+        self._body_kind[self.target.body] = "target"
+        self._hit: tuple[str, ...] = ()  # the kinds behind the last contact found, read by _sense
 
         self.camera = Camera(c, cfg.frame_size, cfg.camera_fov, flag)
         self.chase = Camera(c, cfg.render_size, 60.0, flag)
@@ -213,7 +220,12 @@ class World:
     def _tracker_in_contact(self) -> bool:
         # One zero-length collision pass so that contacts reflect the new poses.
         p.performCollisionDetection(physicsClientId=self.client)
-        return bool(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client))
+        return self._contact(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client))
+
+    def _contact(self, points: Sequence[tuple]) -> bool:
+        """Whether the tracker's contact points hold any; keeps the bodies' kinds for ``Sensed.collided_with``."""
+        self._hit = tuple(sorted({self._body_kind.get(q[2], "other") for q in points}))
+        return bool(points)
 
     def step(self, accel: float, steer_left: float) -> Sensed:
         """Drive the tracker for one decision step: ``accel`` m/s², front-wheel angle ``steer_left`` rad (+ = left)."""
@@ -237,7 +249,7 @@ class World:
             for o in self.dynamic:
                 o.move(dt)
             p.stepSimulation(physicsClientId=c)
-            if p.getContactPoints(bodyA=tracker.body, physicsClientId=c):
+            if self._contact(p.getContactPoints(bodyA=tracker.body, physicsClientId=c)):
                 return True
         return False
 
@@ -268,6 +280,7 @@ class World:
             dynamic_bbox,
             tuple((*o.pose(), o.speed) for o in self.dynamic),
             self.lidar.ranges.copy(),
+            self._hit if collision else (),
         )
 
     def render_chase(self) -> np.ndarray:

@@ -83,7 +83,7 @@ def run_episode(
 
     obs, info = env.reset(seed)
     state, start = None, True
-    length, cr, collision = 0, 0.0, False
+    length, cr, collision, collided_with = 0, 0.0, False, ""
     ious: list[float] = []
     with_info = accepts_info(policy)  # baselines read the ground truth; a trained Policy never does
     with_privileged = getattr(policy, "reads_privileged", False)  # agents.mover_input, a diagnostic
@@ -101,7 +101,8 @@ def run_episode(
         next_obs, rewards, term, trunc, next_info = env.step(out.actions)
         length += 1
         cr += rewards["navigation"]  # the global reward
-        collision = collision or bool(next_info["collision"])
+        if next_info["collision"]:
+            collision, collided_with = True, next_info["collided_with"]
         if term or trunc:
             break
         assert next_obs is not None  # MethodEnv returns no observation only once the episode has ended
@@ -117,6 +118,7 @@ def run_episode(
         max_length=env.spec.max_episode_length,
         collision=collision,
         iou=mean_iou,
+        collided_with=collided_with,
     )
 
 

@@ -20,6 +20,8 @@ import numpy as np
 
 from csaot_dist.evaluate.statistics import bootstrap_ci, iqm, iqm_ci, probability_of_improvement, seed_means_ci  # noqa: F401  (re-exported: the tables' statistics)
 
+COLLISION_KINDS = ("mover", "static", "target")  # World's body kinds, as in the env's info["collided_with"]
+
 
 @dataclass(frozen=True)
 class EpisodeResult:
@@ -33,6 +35,7 @@ class EpisodeResult:
     max_length: int
     collision: bool
     iou: float | None = None
+    collided_with: str = ""  # the env's info["collided_with"] on the crash: mover, static, target ("+"-joined)
 
     @property
     def success(self) -> bool:
@@ -53,6 +56,8 @@ class MapSummary:
     collision_rate: float
     iou_mean: float | None  # None: the method has no detection agent
     el_ci: tuple[float, float] = (math.nan, math.nan)  # 95 % bootstrap CI of el_mean (bootstrap_ci)
+    # The share of episodes that crashed into each kind of body (an episode touching two counts for both).
+    collision_by: dict[str, float] = field(default_factory=dict)
 
     def metrics(self, prefix: str) -> dict[str, float]:
         """MLflow metrics under ``{prefix}/{map}/...`` (the names in docs/design.md, "Tracking")."""
@@ -67,6 +72,7 @@ class MapSummary:
             f"{p}/episode_length_ci_low": self.el_ci[0],
             f"{p}/episode_length_ci_high": self.el_ci[1],
         }
+        out.update({f"{p}/collision_rate_{kind}": v for kind, v in self.collision_by.items()})
         if self.iou_mean is not None:
             out[f"{p}/detection_iou_mean"] = self.iou_mean
         return out
@@ -94,7 +100,16 @@ def summarize(map_name: str, episodes: Sequence[EpisodeResult]) -> MapSummary:
         collision_rate=float(np.mean([e.collision for e in episodes])),
         iou_mean=iou_mean,
         el_ci=bootstrap_ci(el),
+        collision_by=collision_by(episodes),
     )
+
+
+def collision_by(episodes: Sequence[EpisodeResult]) -> dict[str, float]:
+    """Per body kind, the share of episodes that crashed into one; empty where a crash's kind is unknown
+    (episodes read from a CSV written before the env reported it), rather than counting those as none."""
+    if any(e.collision and not e.collided_with for e in episodes):
+        return {}
+    return {k: float(np.mean([k in e.collided_with.split("+") for e in episodes])) for k in COLLISION_KINDS}
 
 
 def full_length_rate(episodes: Sequence[EpisodeResult]) -> float:
@@ -137,6 +152,7 @@ _SUMMARY_COLS = (
     "detection_iou_mean",
     "el_ci_low",
     "el_ci_high",
+    *(f"collision_rate_{k}" for k in COLLISION_KINDS),
 )
 
 
@@ -157,6 +173,7 @@ def summary_csv(summaries: Sequence[MapSummary]) -> str:
                 "" if s.iou_mean is None else f"{s.iou_mean:.4f}",
                 f"{s.el_ci[0]:.4f}",
                 f"{s.el_ci[1]:.4f}",
+                *(f"{s.collision_by[k]:.4f}" if k in s.collision_by else "" for k in COLLISION_KINDS),
             )
             for s in summaries
         ],
@@ -165,7 +182,7 @@ def summary_csv(summaries: Sequence[MapSummary]) -> str:
 
 def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
     with_iou = any(s.iou_mean is not None for s in summaries)
-    header = ["Map", "Episodes", "EL", "EL 95 % CI", "CR", "Full-length", "Collision"] + (
+    header = ["Map", "Episodes", "EL", "EL 95 % CI", "CR", "Full-length", "Collision (mover / static / target)"] + (
         ["Detection IoU"] if with_iou else []
     )
     rows = []
@@ -177,7 +194,7 @@ def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
             f"[{s.el_ci[0]:.1f}, {s.el_ci[1]:.1f}]",
             pm(s.cr_mean, s.cr_std),
             f"{s.success_rate:.0%}",
-            f"{s.collision_rate:.0%}",
+            f"{s.collision_rate:.0%}" + collision_split(s),
         ]
         if with_iou:
             row.append("–" if s.iou_mean is None else f"{s.iou_mean:.3f}")
@@ -185,9 +202,26 @@ def summary_markdown(summaries: Sequence[MapSummary], title: str = "") -> str:
     return markdown_table(header, rows, title)
 
 
+def collision_split(s: MapSummary) -> str:
+    """`` (a / b / c)``: the collision rate's share per body kind, empty without collisions or kinds (old CSVs)."""
+    if s.collision_rate == 0 or not s.collision_by:
+        return ""
+    return " (" + " / ".join(f"{s.collision_by.get(k, 0.0):.0%}" for k in COLLISION_KINDS) + ")"
+
+
 def episodes_csv(episodes: Sequence[EpisodeResult]) -> str:
     return csv_text(
-        ("map", "seed", "episode_length", "max_el", "cumulative_reward", "collision", "success", "detection_iou"),
+        (
+            "map",
+            "seed",
+            "episode_length",
+            "max_el",
+            "cumulative_reward",
+            "collision",
+            "success",
+            "detection_iou",
+            "collided_with",
+        ),
         [
             (
                 e.map,
@@ -198,6 +232,7 @@ def episodes_csv(episodes: Sequence[EpisodeResult]) -> str:
                 int(e.collision),
                 int(e.success),
                 "" if e.iou is None else f"{e.iou:.4f}",
+                e.collided_with,
             )
             for e in episodes
         ],
@@ -217,6 +252,7 @@ def episodes_from_csv(text: str) -> list[EpisodeResult]:
                 max_length=int(r["max_el"]),
                 collision=bool(int(r["collision"])),
                 iou=None if r["detection_iou"] == "" else float(r["detection_iou"]),
+                collided_with=r.get("collided_with", ""),  # absent from CSVs written before session 32
             )
         )
     return out
