@@ -223,8 +223,10 @@ class World:
         return self._contact(p.getContactPoints(bodyA=self.tracker.body, physicsClientId=self.client))
 
     def _contact(self, points: Sequence[tuple]) -> bool:
-        """Whether the tracker's contact points hold any; keeps the bodies' kinds for ``Sensed.collided_with``."""
-        self._hit = tuple(sorted({self._body_kind.get(q[2], "other") for q in points}))
+        """Whether the tracker's contact points hold any; on a contact keeps the bodies' kinds for ``Sensed.collided_with``
+        (only a colliding step reads them, so the substeps without a contact skip the work)."""
+        if points:
+            self._hit = tuple(sorted({self._body_kind.get(q[2], "other") for q in points}))
         return bool(points)
 
     def step(self, accel: float, steer_left: float) -> Sensed:

@@ -206,7 +206,7 @@ def collision_split(s: MapSummary) -> str:
     """`` (a / b / c)``: the collision rate's share per body kind, empty without collisions or kinds (old CSVs)."""
     if s.collision_rate == 0 or not s.collision_by:
         return ""
-    return " (" + " / ".join(f"{s.collision_by.get(k, 0.0):.0%}" for k in COLLISION_KINDS) + ")"
+    return " (" + " / ".join(f"{s.collision_by[k]:.0%}" for k in COLLISION_KINDS) + ")"
 
 
 def episodes_csv(episodes: Sequence[EpisodeResult]) -> str:
