@@ -383,6 +383,20 @@ def test_teacher_labels_reports_el_and_label_changes_per_smoothing_weight(capsys
     lengths = [int(x.rstrip("c")) for x in out[-1].split(": ")[-1].split()]
     el = float(out[-2].split("|")[3].split("/")[0])  # the row's EL: the mean of the lengths printed below it
     assert len(lengths) == 2 and sum(lengths) / 2 == pytest.approx(el, abs=0.05)
+    # A generated map needs a config; with one, the validation episodes and the pooled row of every map
+    with pytest.raises(SystemExit, match="pass --config"):
+        teacher_labels.main(["--weights", "0", "--maps", "procedural:8000:0.5", "--episodes", "1"])
+    config = str(REPO / "configs" / "recommended" / "all_maps.yaml")
+    args = ["--weights", "0", "--maps", "procedural:8000:0.5", "Complex", "--episodes", "1", "--validation"]
+    teacher_labels.main([*args, "--config", config, "--mover-clearance", "1.5"])
+    *per_map, pooled = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [r[1].strip() for r in per_map] == ["procedural:8000:0.5", "Complex"] and pooled[1].strip() == "all 2"
+    shares = [float(r[2].split("/")[0]) / float(r[2].split("/")[1]) for r in per_map]
+    assert float(pooled[2].split()[0]) == pytest.approx(sum(shares) / 2, abs=1e-3)
+    evasions = [float(r[8].rstrip(" %")) for r in per_map]
+    assert (
+        0 <= min(evasions) and max(evasions) > 0
+    )  # a mover on one of the two maps makes the teacher part from its twin
 
 
 def test_bench_agents_times_the_fused_first_layer_against_one_pass_per_role(capsys) -> None:

@@ -625,10 +625,11 @@ def test_lidar_rate_is_the_scans_change_since_the_last_step():
         TrackingEnv("SingleTurn", frame_size=(16, 16), lidar_rate=True)
 
 
-def test_a_wider_corner_teacher_clearance_passes_movers_wider():
-    """``CornerFollower(clearance=...)`` (``agents.teacher.clearance``): on encounter starts a larger clearance
-    keeps the tracker farther from the mover it meets (the room an imitating student has for error), and
-    still never hits it."""
+@pytest.mark.parametrize("option", ["clearance", "mover_clearance"])
+def test_a_wider_corner_teacher_clearance_passes_movers_wider(option):
+    """``CornerFollower(clearance=...)`` (``agents.teacher.clearance``) and ``mover_clearance`` (the movers' alone):
+    on encounter starts a larger clearance keeps the tracker farther from the mover it meets (the room an
+    imitating student has for error), and still never hits it."""
     from csaot_dist.config import RouteStart
     from csaot_dist.env.corner_follower import CornerFollower
 
@@ -641,7 +642,7 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     closest: dict[float, list[float]] = {0.6: [], 1.2: []}
     for seed in range(6):
         for clearance, out in closest.items():
-            ctl = CornerFollower.for_map(env.map_spec, 1.0, clearance=clearance)
+            ctl = CornerFollower.for_map(env.map_spec, 1.0, **{option: clearance})
             obs, info = env.reset(seed=seed)
             e = info["episode_params"]["encounter"]
             near = np.inf
@@ -656,6 +657,70 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider():
     gain = np.array(closest[1.2]) - np.array(closest[0.6])
     assert gain.mean() > 0.3 and (gain > -0.1).all(), closest
     env.close()
+
+
+def test_the_mover_clearance_leaves_the_static_obstacles_alone():
+    """``mover_clearance`` grows only the movers' discs: on a map without movers the plan is the default one to
+    the bit (so is ``evade="speed"``'s), and on one with movers each predicted disc is wider by ``mover_clearance - clearance``."""
+    from csaot_dist.env.corner_follower import CornerFollower
+
+    env = TrackingEnv("SharpLoop", frame_size=(16, 16))  # static obstacles, no movers
+    plain, wide, speed = (
+        CornerFollower.for_map(env.map_spec, 1.0, **kw) for kw in ({}, {"mover_clearance": 2.0}, {"evade": "speed"})
+    )
+    obs, info = env.reset(seed=1)
+    for _ in range(8):
+        action = plain.act(obs, info)
+        np.testing.assert_array_equal(wide.act(obs, info), action)
+        np.testing.assert_array_equal(speed.act(obs, info), action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    complex_env = TrackingEnv("Complex", frame_size=(16, 16))
+    spec = complex_env.map_spec
+    complex_env.close()
+    radii = {
+        mc: [r for _, r in CornerFollower.for_map(spec, 1.0, mover_clearance=mc)._predict_movers(0.0, 3)]
+        for mc in (None, 1.5)
+    }
+    np.testing.assert_allclose(np.array(radii[1.5]) - np.array(radii[None]), 0.9)
+    with pytest.raises(ValueError, match="mover_clearance must be >= 0"):
+        CornerFollower.for_map(spec, 1.0, mover_clearance=-0.1)
+
+
+def test_a_corner_teacher_that_evades_by_speed_keeps_its_blind_twins_steering():
+    """``CornerFollower(evade="speed")`` (``agents.teacher.evade``): on encounter starts it answers the mover by
+    braking or waiting, its steering that of its mover-blind twin on most steps where the movers change its label
+    (the cheapest plan, ``evade="any"``, swerves on nearly all), and it still never hits the mover."""
+    from csaot_dist.config import RouteStart
+    from csaot_dist.env.corner_follower import CornerFollower
+
+    env = TrackingEnv(
+        "Complex",
+        frame_size=(16, 16),
+        start_jitter=0.0,
+        route_start=RouteStart(probability=1.0, encounter=1.0, encounter_lead=(4.0, 8.0)),
+    )
+    same_steer: dict[str, list[bool]] = {"any": [], "speed": []}
+    for seed in range(6):
+        for evade, out in same_steer.items():
+            ctl = CornerFollower.for_map(env.map_spec, 1.0, evade=evade)
+            obs, info = env.reset(seed=seed)
+            for _ in range(int(info["episode_params"]["encounter"]["lead"]) + 4):
+                action, blind = ctl.act_and_blind(obs, info)
+                if np.abs(action - blind).max() > 0.2:  # agents.teacher.evasion_gap's default
+                    out.append(bool(action[1] == blind[1]))
+                obs, _, terminated, truncated, info = env.step(action)
+                assert not info["collision"], (seed, evade)
+                if terminated or truncated:
+                    break
+    env.close()
+    assert len(same_steer["speed"]) >= 5, same_steer
+    # (12 seeds: 57 % of 28 such steps against 8 % of 24; a swerve only where no speed clears the mover)
+    assert np.mean(same_steer["speed"]) >= 0.5 and np.mean(same_steer["speed"]) > np.mean(same_steer["any"]) + 0.3
+    with pytest.raises(ValueError, match="evade must be one of any, speed"):
+        CornerFollower.for_map(env.map_spec, 1.0, evade="swerve")
 
 
 def test_the_corner_teachers_mover_blind_plan_is_a_blind_copys_to_the_bit():

@@ -214,13 +214,14 @@ def test_corner_teachers_are_built_once_per_map_and_env_and_label_every_step():
 
 
 def test_the_corner_teacher_can_know_only_the_movers_the_camera_has_shown():
-    """agents.teacher.movers (and smooth, accel_smooth, clearance) reach the sampler's CornerFollower, which reads the env's own info."""
+    """agents.teacher.movers (and smooth, accel_smooth, clearance, mover_clearance, evade) reach the sampler's CornerFollower, which reads the env's own info."""
     from csaot_dist.config import ConfigError, config_from_dict
     from csaot_dist.runtime.sampler import Sampler
 
     cfg = _cfg(envs_per_worker=1, train_maps=["Complex"])
     cfg.agents.teacher.kind, cfg.agents.teacher.movers, cfg.agents.teacher.smooth = "corner", "seen", 0.5
     cfg.agents.teacher.clearance, cfg.agents.teacher.accel_smooth = 1.2, 3.0
+    cfg.agents.teacher.mover_clearance, cfg.agents.teacher.evade = 1.5, "speed"
     s = Sampler(cfg, "w2", seed=5)
     try:
         for _ in range(3):
@@ -228,9 +229,21 @@ def test_the_corner_teacher_can_know_only_the_movers_the_camera_has_shown():
             assert (np.abs(frag.teacher).sum(axis=1) > 0).mean() > 0.8
         assert s.slots[0].teacher.movers == "seen" and s.slots[0].teacher.smooth_weight == 0.5
         assert s.slots[0].teacher.clearance == 1.2 and s.slots[0].teacher.accel_smooth_weight == 3.0
+        assert s.slots[0].teacher.mover_clearance == 1.5 and s.slots[0].teacher.evade == "speed"
     finally:
         s.close()
     with pytest.raises(ConfigError, match="agents.teacher.movers='seen' needs agents.teacher.kind=corner"):
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "movers": "seen"}}})
     with pytest.raises(ConfigError, match="agents.teacher.clearance needs agents.teacher.kind=corner"):
         config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "clearance": 1.2}}})
+    with pytest.raises(ConfigError, match="agents.teacher.evade='speed' needs agents.teacher.kind=corner and movers"):
+        config_from_dict(
+            {
+                "agents": {
+                    "method": "csaot-gt",
+                    "teacher": {"enabled": True, "kind": "corner", "movers": "none", "evade": "speed"},
+                }
+            }
+        )
+    with pytest.raises(ConfigError, match="agents.teacher.mover_clearance needs agents.teacher.kind=corner"):
+        config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "mover_clearance": 1.2}}})

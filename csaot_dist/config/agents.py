@@ -189,6 +189,20 @@ class TeacherConfig(Section):
         "(None: the planner's 0.6). Larger: its evasions start earlier and pass wider, leaving an imitating student "
         "more room for error (Complex: 1.2 still tracks the 20 test episodes; kind: corner only).",
     )
+    mover_clearance: float | None = Field(
+        None,
+        gt=0,
+        description="The corner teacher's clearance in metres from the moving obstacles alone (None: clearance's). "
+        "Wider than clearance: it parts from a crossing mover's beat earlier and by more, while the static obstacles "
+        "beside a generated map's road keep the narrow clearance its route needs (kind: corner only).",
+    )
+    evade: Literal["any", "speed"] = Field(
+        "any",
+        description="How the corner teacher answers a mover: any, its cheapest plan (a swerve as often as a "
+        "braking, the side flipping with the mover's phase); speed, by its speed alone, steering as its mover-blind "
+        "twin, while some speed clears every mover, a swerve only where none does: labels an imitating student "
+        "fits more easily (kind: corner, movers not none).",
+    )
     label_every: int = Field(
         1,
         ge=1,
@@ -241,8 +255,14 @@ class TeacherConfig(Section):
                 f"agents.teacher.label_every > 1 needs agents.teacher.kind=corner (the teacher that can "
                 f"follow a step without labelling it), got kind {self.kind!r}"
             )
-        if self.clearance is not None and self.kind != "corner":
-            raise ValueError(f"agents.teacher.clearance needs agents.teacher.kind=corner, got kind {self.kind!r}")
+        if self.evade != "any" and (self.kind != "corner" or self.movers == "none"):
+            raise ValueError(
+                f"agents.teacher.evade={self.evade!r} needs agents.teacher.kind=corner and movers other than none, "
+                f"got kind {self.kind!r}, movers {self.movers!r}"
+            )
+        for name in ("clearance", "mover_clearance"):
+            if getattr(self, name) is not None and self.kind != "corner":
+                raise ValueError(f"agents.teacher.{name} needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:
             raise ValueError(
                 "agents.teacher.aggregate > 0 needs agents.teacher.enabled=true (a teacher's labels to keep)"

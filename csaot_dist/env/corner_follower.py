@@ -26,6 +26,7 @@ from csaot_dist.env.spaces import NAV_BOUND
 from csaot_dist.env.vehicles import WHEELBASE, PathDriver
 
 MOVER_KNOWLEDGE = ("known", "seen", "visible", "none")  # CornerFollower(movers=...): see its __init__
+EVADE = ("any", "speed")  # CornerFollower(evade=...): see its __init__
 
 
 class CornerFollower:
@@ -82,6 +83,7 @@ class CornerFollower:
         fov_margin: float = 0.1,
         min_gap: float = 4.5,
         clearance: float = 0.6,
+        mover_clearance: float | None = None,
         road_width: float = 3.0,
         gap_weight: float = 1.0,
         visibility_weight: float = 20.0,
@@ -93,9 +95,16 @@ class CornerFollower:
         movers: str = "known",
         smooth_weight: float = 0.0,
         accel_smooth_weight: float = 0.0,
+        evade: str = "any",
     ) -> None:
         if movers not in MOVER_KNOWLEDGE:
             raise ValueError(f"movers must be one of {', '.join(MOVER_KNOWLEDGE)}, got {movers!r}")
+        if evade not in EVADE:
+            raise ValueError(f"evade must be one of {', '.join(EVADE)}, got {evade!r}")
+        # How it answers a mover: "any", the cheapest plan; "speed", by its speed alone while a plan with the
+        # mover-blind plan's first steering clears every mover, a swerve only where none does. A student
+        # imitates a braking or a waiting more easily than a swerve whose side flips with the mover's phase.
+        self.evade = evade
         self.route, self.period, self.distance = route, control_period, distance
         # What the planner knows of the moving obstacles (MOVER_KNOWLEDGE): "known", all of them always;
         # "seen", each from the first frame that shows it (info["dynamic_obstacles_in_view"]), its whole
@@ -105,6 +114,12 @@ class CornerFollower:
         self.half_fov = math.radians(camera_fov) / 2.0
         self.max_speed, self.horizon, self.fov_margin = max_speed, int(horizon), fov_margin
         self.min_gap, self.clearance, self.road_width = min_gap, clearance, road_width
+        # The clearance kept from the moving obstacles alone (None: ``clearance``). A wider one makes the
+        # planner part from a crossing mover's beat earlier and by more, while the static obstacles that
+        # line a generated map's road keep the narrow clearance the route needs.
+        if mover_clearance is not None and mover_clearance < 0:
+            raise ValueError(f"mover_clearance must be >= 0, got {mover_clearance}")
+        self.mover_clearance = clearance if mover_clearance is None else float(mover_clearance)
         self.gap_weight, self.visibility_weight, self.bearing_weight = gap_weight, visibility_weight, bearing_weight
         self.road_weight, self.steer_weight = road_weight, steer_weight
         # Cost per unit of change from the steering the car holds (obs["steering"]): without it the search's
@@ -220,14 +235,18 @@ class CornerFollower:
         return out
 
     def _predict_movers(self, t0: float, n: int) -> list[tuple[np.ndarray, float]]:
-        """Each dynamic obstacle's (n, 2) positions at the sample times after ``t0`` s, and its radius."""
+        """Each dynamic obstacle's (n, 2) positions at the sample times after ``t0`` s, and its radius (grown by
+        what ``mover_clearance`` adds to ``clearance``, so that one limit serves both kinds of obstacle)."""
         dt = self.period / self.SUBSTEPS
+        extra = self.mover_clearance - self.clearance
         phases = self._phases or [0.0] * len(self._movers)
         out = []
         for (path, speed, radius), phase, seen in zip(self._movers, phases, self._seen, strict=True):
             if self.movers == "none" or (self.movers in ("seen", "visible") and not seen):
                 continue
-            out.append((np.array([path.point_at(phase + speed * (t0 + dt * (i + 1))) for i in range(n)]), radius))
+            out.append(
+                (np.array([path.point_at(phase + speed * (t0 + dt * (i + 1))) for i in range(n)]), radius + extra)
+            )
         return out
 
     # ------------------------------------------------------------------------------------- act
@@ -341,7 +360,9 @@ class CornerFollower:
             movers=movers,
         )
         # The blind plan's cost: the same terms, added in the same order, without the movers' violations.
-        blind_cost = cost + 100.0 * static_only if blind else None
+        speed_only = self.evade == "speed" and bool(movers)
+        blind_cost = cost + 100.0 * static_only if blind or speed_only else None
+        mover_part = violation - static_only
         cost += 100.0 * violation
         later: list[np.ndarray] = []
         # The road.
@@ -358,7 +379,17 @@ class CornerFollower:
             cost += term
             if blind_cost is not None:
                 blind_cost += term
-        return self._action(cost), None if blind_cost is None else self._action(blind_cost)
+        if speed_only:
+            assert blind_cost is not None
+            steer = self.rollouts.steer_left[:, 0]
+            kept = np.flatnonzero(steer == steer[int(np.argmin(blind_cost))])  # the blind plan's first steering
+            best = int(kept[np.argmin(cost[kept])])
+            if mover_part[best] > 0:  # no speed clears the movers: the cheapest plan, a swerve
+                best = int(np.argmin(cost))
+            action = np.array([self.rollouts.accel[best, 0], -steer[best]], dtype=np.float32)
+        else:
+            action = self._action(cost)
+        return action, None if not blind or blind_cost is None else self._action(blind_cost)
 
     def _action(self, cost: np.ndarray) -> np.ndarray:
         """The first action of the cheapest sequence."""

@@ -45,6 +45,8 @@ class Teachers:
                         smooth_weight=teacher.smooth,
                         accel_smooth_weight=teacher.accel_smooth,
                         **({} if teacher.clearance is None else {"clearance": teacher.clearance}),
+                        mover_clearance=teacher.mover_clearance,
+                        evade=teacher.evade,
                     )
                 made = copy.copy(self._corner_grids[source])
                 made.reset()
