@@ -1055,3 +1055,41 @@ def test_the_sampler_measures_each_label_against_a_mover_blind_twin() -> None:
     assert np.median(gap) < 0.05  # most steps: the movers change nothing
     twin.close()
     plain.close()
+
+
+def test_the_teacher_takes_over_the_evasion_steps_and_those_episodes_are_not_reported() -> None:
+    """takeover=1: in the episodes the student drives, exactly the evasion steps (label parting from the mover-blind
+    twin's by more than evasion_gap) execute the teacher's label and are flagged as driven (PPO skips them), every
+    other step is the student's; the episodes are not reported as the student's. takeover=0 with the same twin: no
+    step is driven."""
+    from csaot_dist.runtime.sampler import Sampler
+
+    def run(takeover: float, **teacher: object):
+        # drive 0: the student drives every episode (encounter starts: a mover within the first steps)
+        start = {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0, "encounter": 1.0}
+        cfg = _drive_config(0.0, {"map": "Complex", "route_start": start}, kind="corner", takeover=takeover, **teacher)
+        sampler = Sampler(cfg, "w0", seed=2)
+        assert all(slot.evasion for slot in sampler.slots)  # takeover alone labels the mover-blind plan too
+        frags, episodes = [], []
+        for _ in range(12):
+            batch = sampler.sample()
+            frags += [f for f in batch.fragments if f.role == "navigation"]
+            episodes += batch.episodes
+            if takeover and any((f.teacher_gap > 0.2).any() for f in frags) and any(f.done.any() for f in frags):
+                break
+        sampler.close()
+        return frags, episodes
+
+    frags, episodes = run(1.0)
+    evasion = np.concatenate([f.teacher_gap > 0.2 for f in frags])
+    drove = np.concatenate([f.teacher_drove for f in frags])
+    assert evasion.any() and not evasion.all()
+    np.testing.assert_array_equal(drove, evasion)
+    for f in frags:
+        np.testing.assert_array_equal(f.action[f.teacher_drove], f.teacher[f.teacher_drove])
+    assert episodes == []  # every episode could be taken over: none is the student's alone
+    frags, episodes = run(0.0, evasion_weight=3.0)
+    assert (np.concatenate([f.teacher_gap for f in frags]) > 0.2).any()
+    assert not np.concatenate([f.teacher_drove for f in frags]).any()
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.takeover > 0 needs agents\.teacher\.kind=corner"):
+        _drive_config(0.0, takeover=0.5)  # follow-target

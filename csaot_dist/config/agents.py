@@ -126,6 +126,17 @@ class TeacherConfig(Section):
     drive_decay_steps: int | None = Field(
         None, ge=1, description="Env steps of learner data over which β falls linearly to 0 (None: constant)."
     )
+    takeover: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="The probability that an episode the student drives hands the wheel to the teacher on its "
+        "evasion steps (where the teacher's label parts from its mover-blind twin's by more than evasion_gap): "
+        "the teacher's own evasion is executed from its first step, so the student is also labelled along an "
+        "early, consistent evasion, not only along the rescues its own late states get. Those steps train "
+        "navigation by imitation and value regression only, as drive's do; such episodes are left out of the "
+        "training metrics (the student did not drive them alone). Needs kind corner, movers not none. 0: off.",
+    )
     mover_weight: float = Field(
         0.0,
         ge=0,
@@ -254,6 +265,12 @@ class TeacherConfig(Section):
             raise ValueError(
                 f"agents.teacher.label_every > 1 needs agents.teacher.kind=corner (the teacher that can "
                 f"follow a step without labelling it), got kind {self.kind!r}"
+            )
+        if self.takeover > 0 and (self.kind != "corner" or self.movers == "none"):
+            raise ValueError(
+                "agents.teacher.takeover > 0 needs agents.teacher.kind=corner and movers other than none (its "
+                f"evasion steps are where its label parts from a mover-blind twin's), got kind {self.kind!r}, "
+                f"movers {self.movers!r}"
             )
         if self.evade != "any" and (self.kind != "corner" or self.movers == "none"):
             raise ValueError(

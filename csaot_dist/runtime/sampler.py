@@ -51,6 +51,7 @@ class SampleBatch:
 
 MAP_DRAW_SALT = 0x3A95  # draw mode: env k's map sequence is SeedSequence([MAP_DRAW_SALT, its seed])
 DRIVE_SALT = 0x5D21  # agents.teacher.drive: who drives each episode, a stream of its own (the others keep theirs)
+TAKEOVER_SALT = 0x7A4E  # agents.teacher.takeover: the same, its own stream, so that drive's draws stay as they were
 
 
 class _Slot:
@@ -71,6 +72,7 @@ class _Slot:
         self.teacher: Any = None  # agents.teacher (teachers.Teacher): labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
+        self.takeover = False  # agents.teacher.takeover: this episode executes the teacher's actions on evasion steps
         self.teacher_labelled = False  # teacher_action is a label of obs (agents.teacher.label_every)
         # agents.teacher.evasion_weight: each label comes with the mover-blind plan's (CornerFollower.act_and_blind)
         self.evasion = False
@@ -94,6 +96,7 @@ class Sampler:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self._drive_rng = np.random.default_rng([DRIVE_SALT, seed])
+        self._takeover_rng = np.random.default_rng([TAKEOVER_SALT, seed])
         self.policy = build_policy(cfg.agents, cfg.env)
         self.policy.eval()
         self.roles: tuple[str, ...] = tuple(self.policy.roles)
@@ -190,6 +193,7 @@ class Sampler:
         if slot.teacher is not None:
             slot.teacher.reset()
         slot.teacher_drives = self._teacher_drives(slot)
+        slot.takeover = slot.evasion and not slot.teacher_drives and self.teachers.takes_over(self._takeover_rng)
         slot.observed = 0
         try:
             self._observe(slot, *slot.adapter.reset(seed))
@@ -256,7 +260,12 @@ class Sampler:
         assert slot.obs is not None and slot.info is not None  # a slot steps once it has observed
         t = time.perf_counter()
         actions, logprob, logprob_pi = out.actions, out.logprob, out.logprob_pi
-        if slot.teacher_drives:
+        # agents.teacher.takeover: on an evasion step (a labelled one whose label parts from the mover-blind twin's)
+        # the teacher drives this step, as in a driven episode.
+        drove = slot.teacher_drives or (
+            slot.takeover and slot.teacher_labelled and slot.teacher_gap > self.cfg.agents.teacher.evasion_gap
+        )
+        if drove:
             # The teacher's action is executed; the student's log-densities are of no use (PPO skips the step).
             actions = {**actions, "navigation": slot.teacher_action.copy()}
             logprob, logprob_pi = {**logprob, "navigation": 0.0}, {**logprob_pi, "navigation": 0.0}
@@ -288,7 +297,7 @@ class Sampler:
                 "start": slot.start,
                 "episode_id": slot.episode_id,
                 "teacher": slot.teacher_action,
-                "teacher_drove": slot.teacher_drives,
+                "teacher_drove": drove,
                 "teacher_labelled": slot.teacher_labelled,
                 "teacher_gap": slot.teacher_gap,
             },
@@ -311,7 +320,8 @@ class Sampler:
         slot.ep_return += rewards["navigation"]
         slot.n += 1
         if done:
-            if not slot.teacher_drives:  # the teacher's episodes are no measure of the student (nor counted)
+            # The teacher's episodes, and those it could take over, are no measure of the student (nor counted).
+            if not slot.teacher_drives and not slot.takeover:
                 episodes.append(
                     EpisodeRecord(
                         map=slot.adapter.map_name,

@@ -56,12 +56,19 @@ class Teachers:
         return self._made[key]
 
     def evasion(self, teacher: Teacher | None) -> bool:
-        """``agents.teacher.evasion_weight``: whether ``teacher`` labels each state with its mover-blind plan too
-        (``CornerFollower.act_and_blind``); where the two labels part, the movers made the difference."""
-        if self.cfg.agents.teacher.evasion_weight <= 0 or teacher is None:
+        """``agents.teacher.evasion_weight`` or ``takeover``: whether ``teacher`` labels each state with its mover-blind
+        plan too (``CornerFollower.act_and_blind``); where the two labels part, the movers made the difference."""
+        t = self.cfg.agents.teacher
+        if (t.evasion_weight <= 0 and t.takeover <= 0) or teacher is None:
             return False
-        assert isinstance(teacher, CornerFollower)  # config validation: evasion_weight needs kind=corner
+        assert isinstance(teacher, CornerFollower)  # config validation: both need kind=corner
         return True
+
+    def takes_over(self, rng: np.random.Generator) -> bool:
+        """``agents.teacher.takeover``: whether the next episode the student drives hands the wheel to the teacher
+        on its evasion steps."""
+        p = self.cfg.agents.teacher.takeover
+        return p > 0 and bool(rng.random() < p)
 
     def drives(self, rng: np.random.Generator, navigation_version: int) -> bool:
         """DAgger's β (``agents.teacher.drive``): whether the next episode executes the teacher's actions. Its
