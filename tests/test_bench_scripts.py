@@ -1,6 +1,6 @@
 """The benchmarks in csaot_dist/bench (``csaot bench``): the bucketing of profiles, a short real worker and
 learner profile, the scaling bench's arithmetic, CSV, figure and rate measurement, and a short run of each
-other bench; scripts/teacher_labels.py (a probe that stays a script)."""
+other bench; scripts/teacher_labels.py and scripts/student_labels.py (probes that stay scripts)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from csaot_dist.bench import common as bs
@@ -452,3 +453,51 @@ def test_bench_train_runs_each_config_again_with_each_variant(monkeypatch, capsy
                 "agents.teacher.label_evry=2",
             ]
         )
+
+
+def test_student_labels_sets_a_student_beside_its_teacher_and_the_mover_blind_twin(tmp_path, capsys):
+    """scripts/student_labels.py on checkpoints a test writes itself (an untrained single-gt student): every step of
+    the episodes it drives is labelled, the evasion steps are those whose two labels part by more than evasion_gap,
+    and the table's rows count them."""
+    import yaml
+
+    from csaot_dist.config import config_from_dict
+    from csaot_dist.ppo import PPOLearner
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    import student_labels
+
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36], "map": "Complex"},
+            "agents": {
+                "method": "single-gt",
+                "encoder": {"feature_dim": 8},
+                "mlp_hidden": 8,
+                "lstm_hidden": 8,
+                "teacher": {"enabled": True, "kind": "corner", "evasion_gap": 0.05},
+            },
+        }
+    )
+    PPOLearner("navigation", cfg).save(tmp_path / "ckpt" / "navigation.pt")
+    (tmp_path / "cfg.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    from csaot_dist.evaluate.trained import load_weights
+
+    weights = load_weights(cfg, "", None, str(tmp_path / "ckpt"))
+    r = student_labels.measure(cfg, weights, ["Complex", "procedural:8000:0.5"], 1, validation=True)
+    assert len(r["S"]) == len(r["T"]) == len(r["B"]) == sum(k for _, k, _, _ in r["ends"]) > 0
+    np.testing.assert_array_equal(r["evasion"], np.abs(r["T"] - r["B"]).max(axis=1) > 0.05)
+    student_labels.main(
+        ["--config", str(tmp_path / "cfg.yaml"), "--checkpoint", str(tmp_path / "ckpt"), "--maps", "Complex",
+         "--episodes", "1", "--validation", "--before-collisions", "2"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    n = int(re.search(r"steps (\d+), evasion steps (\d+)", out).group(1))
+    rows = {
+        line.split("|")[1].strip(): int(line.split("|")[2])
+        for line in out.splitlines()
+        if line.startswith(("| evasion", "| other"))
+    }
+    assert rows["evasion"] + rows["other"] == n
+    with pytest.raises(SystemExit):
+        student_labels.main(["--config", str(tmp_path / "cfg.yaml"), "--maps", "Complex"])  # no --checkpoint
