@@ -20,32 +20,23 @@ import numpy as np
 
 
 def measure(cfg: Any, weights: Any, maps: list[str], episodes: int, validation: bool) -> dict[str, Any]:
-    from csaot_dist.env.corner_follower import CornerFollower
     from csaot_dist.evaluate.episodes import build_eval_policy, episode_seed, privileged_vector, validation_seed
     from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
+    from csaot_dist.runtime.teachers import corner_teacher
 
     cfg = with_randomization(cfg, eval_randomization(True))
     policy = build_eval_policy(cfg, weights)
-    t, e = cfg.agents.teacher, cfg.env
+    t = cfg.agents.teacher
+    if t.movers == "none":  # the twin needs a teacher that knows the movers
+        t = t.model_copy(update={"movers": "known"})
+        cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"teacher": t})})
     seed_of = validation_seed if validation else episode_seed
     steps: list[dict[str, Any]] = []  # one per step: map, episode, step, student / teacher / blind, what it hit
     ends = []
     for spec in resolve_maps(maps):
         env = MethodEnv(cfg, spec)
-        teacher = CornerFollower.for_map(
-            spec,
-            e.control_period,
-            t.distance,
-            camera_fov=e.camera_fov,
-            max_speed=e.max_speed,
-            movers="known" if t.movers == "none" else t.movers,  # the twin needs a teacher that knows them
-            smooth_weight=t.smooth,
-            accel_smooth_weight=t.accel_smooth,
-            mover_clearance=t.mover_clearance,
-            evade=t.evade,
-            **({} if t.clearance is None else {"clearance": t.clearance}),
-        )
+        teacher = corner_teacher(spec, cfg)
         try:
             for i in range(episodes):
                 obs, info = env.reset(seed_of(0, i))

@@ -56,29 +56,28 @@ def measure(
     validation: bool = False,
 ) -> dict[str, Any]:
     from csaot_dist.config import load_config
-    from csaot_dist.env.corner_follower import CornerFollower
     from csaot_dist.evaluate.baseline_runs import baseline_config
     from csaot_dist.evaluate.episodes import episode_seed, validation_seed
     from csaot_dist.evaluate.evaluate import resolve_maps, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
+    from csaot_dist.runtime.teachers import corner_teacher
 
     cfg = load_config(config_for(map_name, config))
     (spec,) = resolve_maps([map_name])
     seed_of = validation_seed if validation else episode_seed
     env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
-    teacher = CornerFollower.for_map(
-        spec,
-        cfg.env.control_period,
-        cfg.agents.teacher.distance,
-        camera_fov=cfg.env.camera_fov,
-        max_speed=cfg.env.max_speed,
-        movers=movers,
-        smooth_weight=weight,
-        accel_smooth_weight=accel_smooth,
-        mover_clearance=mover_clearance,
-        evade=evade,
-        **({} if clearance is None else {"clearance": clearance}),
-    )
+    # The flags, not the config, set the planner (clearance None: the planner's own 0.6, as the docstring says).
+    overrides = {
+        "movers": movers,
+        "smooth": weight,
+        "accel_smooth": accel_smooth,
+        "clearance": clearance,
+        "mover_clearance": mover_clearance,
+        "evade": evade,
+    }
+    t = cfg.agents.teacher.model_copy(update=overrides)
+    cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"teacher": t})})
+    teacher = corner_teacher(spec, cfg)
     gap_limit = cfg.agents.teacher.evasion_gap
     lengths, full, steer, change, accel_change, ends = [], 0, [], [], [], []
     labelled, evasions, evasion_change = 0, 0, []

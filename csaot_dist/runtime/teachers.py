@@ -15,6 +15,24 @@ from csaot_dist.env.scripted import FollowTarget, RouteFollower
 Teacher = FollowTarget | RouteFollower | CornerFollower
 
 
+def corner_teacher(spec: MapSpec, cfg: Config) -> CornerFollower:
+    """The corner teacher that ``cfg.agents.teacher`` describes, for one map (the env's camera and top speed)."""
+    teacher, env = cfg.agents.teacher, cfg.env
+    return CornerFollower.for_map(
+        spec,
+        env.control_period,
+        teacher.distance,
+        camera_fov=env.camera_fov,
+        max_speed=env.max_speed,
+        movers=teacher.movers,
+        smooth_weight=teacher.smooth,
+        accel_smooth_weight=teacher.accel_smooth,
+        mover_clearance=teacher.mover_clearance,
+        evade=teacher.evade,
+        **({} if teacher.clearance is None else {"clearance": teacher.clearance}),
+    )
+
+
 class Teachers:
     """``agents.teacher`` for each (env, map) pair, built on first use (route and corner teachers know the
     map). A corner teacher's obstacle grids (up to a second and ~5 MB a map) are built once per map and
@@ -35,19 +53,7 @@ class Teachers:
                 made: Teacher = RouteFollower(spec.target_path(), env.control_period, teacher.distance)
             elif teacher.kind == "corner":
                 if source not in self._corner_grids:
-                    self._corner_grids[source] = CornerFollower.for_map(
-                        spec,
-                        env.control_period,
-                        teacher.distance,
-                        camera_fov=env.camera_fov,
-                        max_speed=env.max_speed,
-                        movers=teacher.movers,
-                        smooth_weight=teacher.smooth,
-                        accel_smooth_weight=teacher.accel_smooth,
-                        **({} if teacher.clearance is None else {"clearance": teacher.clearance}),
-                        mover_clearance=teacher.mover_clearance,
-                        evade=teacher.evade,
-                    )
+                    self._corner_grids[source] = corner_teacher(spec, self.cfg)
                 made = copy.copy(self._corner_grids[source])
                 made.reset()
             else:
