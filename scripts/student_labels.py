@@ -28,15 +28,13 @@ def measure(cfg: Any, weights: Any, maps: list[str], episodes: int, validation: 
     cfg = with_randomization(cfg, eval_randomization(True))
     policy = build_eval_policy(cfg, weights)
     t = cfg.agents.teacher
-    if t.movers == "none":  # the twin needs a teacher that knows the movers
-        t = t.model_copy(update={"movers": "known"})
-        cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"teacher": t})})
+    movers = "known" if t.movers == "none" else t.movers  # the twin needs a teacher that knows the movers
     seed_of = validation_seed if validation else episode_seed
     steps: list[dict[str, Any]] = []  # one per step: map, episode, step, student / teacher / blind, what it hit
     ends = []
     for spec in resolve_maps(maps):
         env = MethodEnv(cfg, spec)
-        teacher = corner_teacher(spec, cfg)
+        teacher = corner_teacher(spec, cfg, movers=movers)
         try:
             for i in range(episodes):
                 obs, info = env.reset(seed_of(0, i))

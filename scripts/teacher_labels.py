@@ -67,20 +67,19 @@ def measure(
     seed_of = validation_seed if validation else episode_seed
     env = MethodEnv(with_randomization(baseline_config(cfg), True), spec)
     # The flags, not the config, set the planner (clearance None: the planner's own 0.6, as the docstring says).
-    overrides = {
-        "movers": movers,
-        "smooth": weight,
-        "accel_smooth": accel_smooth,
-        "clearance": clearance,
-        "mover_clearance": mover_clearance,
-        "evade": evade,
-    }
-    t = cfg.agents.teacher.model_copy(update=overrides)
-    cfg = cfg.model_copy(update={"agents": cfg.agents.model_copy(update={"teacher": t})})
-    teacher = corner_teacher(spec, cfg)
+    teacher = corner_teacher(
+        spec,
+        cfg,
+        movers=movers,
+        smooth=weight,
+        accel_smooth=accel_smooth,
+        clearance=clearance,
+        mover_clearance=mover_clearance,
+        evade=evade,
+    )
     gap_limit = cfg.agents.teacher.evasion_gap
     lengths, full, steer, change, accel_change, ends = [], 0, [], [], [], []
-    labelled, evasions, evasion_change = 0, 0, []
+    evasions, evasion_change = 0, []
     try:
         for i in range(episodes):
             obs, info = env.reset(seed_of(0, i))
@@ -94,7 +93,6 @@ def measure(
                 else:
                     action, blind = teacher.act_and_blind(obs, info)
                     evading = bool(np.abs(action - blind).max() > gap_limit)
-                labelled += 1
                 evasions += int(evading)
                 if evading and last_evasion is not None:
                     evasion_change.append(float(np.abs(action - last_evasion).sum()))
@@ -123,7 +121,7 @@ def measure(
         "change": float(change_a.mean()),
         "big": float((change_a >= 0.2 - 1e-6).mean()),
         "accel_change": float(np.mean(accel_change)),
-        "evasion": evasions / labelled,
+        "evasion": evasions / len(steer),  # steer holds every step's label
         "evasion_change": float(np.mean(evasion_change)) if evasion_change else float("nan"),
         "episodes_line": " ".join(ends),
     }

@@ -362,7 +362,6 @@ class CornerFollower:
         # The blind plan's cost: the same terms, added in the same order, without the movers' violations.
         speed_only = self.evade == "speed" and bool(movers)
         blind_cost = cost + 100.0 * static_only if blind or speed_only else None
-        mover_part = violation - static_only
         cost += 100.0 * violation
         later: list[np.ndarray] = []
         # The road.
@@ -379,19 +378,19 @@ class CornerFollower:
             cost += term
             if blind_cost is not None:
                 blind_cost += term
+        best = int(np.argmin(cost))
         if speed_only:
             assert blind_cost is not None
             steer = self.rollouts.steer_left[:, 0]
             kept = np.flatnonzero(steer == steer[int(np.argmin(blind_cost))])  # the blind plan's first steering
-            best = int(kept[np.argmin(cost[kept])])
-            if mover_part[best] > 0:  # no speed clears the movers: the cheapest plan, a swerve
-                best = int(np.argmin(cost))
-            action = np.array([self.rollouts.accel[best, 0], -steer[best]], dtype=np.float32)
-        else:
-            action = self._action(cost)
-        return action, None if not blind or blind_cost is None else self._action(blind_cost)
+            pick = int(kept[np.argmin(cost[kept])])
+            if violation[pick] == static_only[pick]:  # some speed clears the movers; else the cheapest plan, a swerve
+                best = pick
+        if not blind:
+            return self._first(best), None
+        assert blind_cost is not None  # computed whenever the blind plan is asked for
+        return self._first(best), self._first(int(np.argmin(blind_cost)))
 
-    def _action(self, cost: np.ndarray) -> np.ndarray:
-        """The first action of the cheapest sequence."""
-        best = int(np.argmin(cost))
+    def _first(self, best: int) -> np.ndarray:
+        """The first action of sequence ``best``."""
         return np.array([self.rollouts.accel[best, 0], -self.rollouts.steer_left[best, 0]], dtype=np.float32)

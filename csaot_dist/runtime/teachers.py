@@ -4,6 +4,7 @@ one per env and map, and DAgger's β, the chance that an episode executes the te
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import numpy as np
 
@@ -15,9 +16,10 @@ from csaot_dist.env.scripted import FollowTarget, RouteFollower
 Teacher = FollowTarget | RouteFollower | CornerFollower
 
 
-def corner_teacher(spec: MapSpec, cfg: Config) -> CornerFollower:
-    """The corner teacher that ``cfg.agents.teacher`` describes, for one map (the env's camera and top speed)."""
-    teacher, env = cfg.agents.teacher, cfg.env
+def corner_teacher(spec: MapSpec, cfg: Config, **overrides: Any) -> CornerFollower:
+    """The corner teacher that ``cfg.agents.teacher`` describes, for one map (the env's camera and top speed);
+    ``overrides`` replace some of its ``agents.teacher`` settings (a probe's flags)."""
+    teacher, env = cfg.agents.teacher.model_copy(update=overrides), cfg.env
     return CornerFollower.for_map(
         spec,
         env.control_period,
