@@ -17,7 +17,14 @@ import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 # Every section, importable from csaot_dist.config:
-from csaot_dist.config.agents import AgentsConfig, CriticConfig, EncoderConfig, MoPConfig, TeacherConfig  # noqa: F401
+from csaot_dist.config.agents import (  # noqa: F401
+    AgentsConfig,
+    CriticConfig,
+    EncoderConfig,
+    MoPConfig,
+    MoverShapingConfig,
+    TeacherConfig,
+)
 from csaot_dist.config.base import ConfigError, Section  # noqa: F401
 from csaot_dist.config.env import EnvConfig, EpisodeRandomization, RewardConfig, RouteStart  # noqa: F401
 from csaot_dist.config.ppo import PPOConfig  # noqa: F401

@@ -80,6 +80,21 @@ class CriticConfig(Section):
     hidden: int = Field(128, ge=1, description="Width of the separate critic's MLP.")
 
 
+class MoverShapingConfig(Section):
+    """A privileged, shaped term on navigation's training reward for the nearest moving obstacle (*-gt only;
+    beyond the paper). The collision penalty is one sparse −50 at the crash; this term tells PPO on every step
+    that a mover is getting close, so that the evasion is credited where it starts. The potential is
+    Φ(s) = −coef·max(0, 1 − d/reach), d the centre-to-centre distance (m) to the nearest mover (0 where the map
+    has none). ``potential``: the reward gets γ·Φ(s') − Φ(s) (Ng et al. 1999: the optimal policy is unchanged,
+    the crash's own step included, as s' is the state the crash leaves); otherwise Φ(s') itself, a per-step
+    penalty for lingering near a mover. Only navigation's PPO reward changes: episode CR and every reported
+    metric stay the env's reward."""
+
+    coef: float = Field(0.0, ge=0, description="Depth of the potential at d = 0 (reward units). 0: off.")
+    reach: float = Field(6.0, gt=0, description="Metres, centre to centre: beyond this a mover costs nothing.")
+    potential: bool = Field(True, description="Potential-based (γΦ(s') − Φ(s)); False: the penalty Φ(s').")
+
+
 class TeacherConfig(Section):
     """Teacher–student (a *-gt switch): a privileged scripted driver (``kind``) labels every state the
     student visits (DAgger's labelling; the student always acts, DAgger's β = 0 after its first round),
@@ -357,6 +372,7 @@ class AgentsConfig(Section):
         "evaluation setting, chosen on validation episodes.",
     )
     critic: CriticConfig = Field(default_factory=CriticConfig)
+    mover_shaping: MoverShapingConfig = Field(default_factory=MoverShapingConfig)
     teacher: TeacherConfig = Field(default_factory=TeacherConfig)
     mop: MoPConfig = Field(default_factory=MoPConfig)
 
@@ -381,6 +397,7 @@ class AgentsConfig(Section):
                     ("agents.teacher.enabled=true", self.teacher.enabled),
                     ("agents.mover_aux > 0", self.mover_aux > 0),
                     ("agents.mover_input=true", self.mover_input),
+                    ("agents.mover_shaping.coef > 0", self.mover_shaping.coef > 0),
                 )
                 if on
             ]

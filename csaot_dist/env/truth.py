@@ -31,6 +31,18 @@ def truth_vector(info: dict[str, Any]) -> np.ndarray:
     )
 
 
+def nearest_mover(info: dict[str, Any]) -> tuple[np.ndarray, float] | None:
+    """The moving obstacle nearest the tracker (centre to centre): its state row (x, y, heading, speed) and
+    its distance (m); None where the map has none (``info["dynamic_obstacles_state"]`` absent or empty)."""
+    movers = np.asarray(info.get("dynamic_obstacles_state", ()), np.float64).reshape(-1, 4)
+    if not len(movers):
+        return None
+    x, y = (float(v) for v in info["tracker_pose"][:2])
+    dist = np.hypot(movers[:, 0] - x, movers[:, 1] - y)
+    k = int(np.argmin(dist))
+    return movers[k], float(dist[k])
+
+
 def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_length: int) -> np.ndarray:
     """float32 [16]: the target's position in the tracker's frame (x ahead, y left, / 20 m), sin and cos
     of its heading relative to the tracker, visibility, true box, obstacle distance / range, and the
@@ -45,10 +57,9 @@ def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_leng
     rel = math.remainder(tyaw - yaw, math.tau)
     t = truth_vector(info)
     mover = [0.0] * MOVER_DIM
-    movers = np.asarray(info.get("dynamic_obstacles_state", ()), np.float64).reshape(-1, 4)
-    if len(movers):
-        k = int(np.argmin(np.hypot(movers[:, 0] - x, movers[:, 1] - y)))
-        mx, my, heading, speed = movers[k]
+    near = nearest_mover(info)
+    if near is not None:
+        mx, my, heading, speed = near[0]
         vx, vy = speed * math.cos(heading), speed * math.sin(heading)
         mover = [
             (c * (mx - x) + s * (my - y)) / REL_SCALE,

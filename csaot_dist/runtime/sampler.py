@@ -31,6 +31,7 @@ from csaot_dist.fragment import TEACHER_DIM, Fragment
 from csaot_dist.runtime.adder import WindowAdder
 from csaot_dist.runtime.method_env import MapPool, MethodEnv
 from csaot_dist.runtime.records import EpisodeRecord
+from csaot_dist.runtime.shaping import info_potential, shaping_term
 from csaot_dist.runtime.teachers import Teachers
 from csaot_dist.runtime.weights_inbox import WeightsInbox
 
@@ -69,6 +70,7 @@ class _Slot:
         self.obs: dict[str, Any] | None = None
         self.info: dict[str, Any] | None = None  # ground truth of ``obs``'s frame (labels, privileged critic)
         self.privileged: np.ndarray | None = None  # privileged_vector(info), computed once per observation
+        self.mover_phi = 0.0  # agents.mover_shaping: the potential of obs's state (0 when off)
         self.teacher: Any = None  # agents.teacher (teachers.Teacher): labels each observation once, in order
         self.teacher_action = np.zeros(TEACHER_DIM, np.float32)
         self.teacher_drives = False  # agents.teacher.drive: this episode executes the teacher's actions
@@ -150,6 +152,8 @@ class Sampler:
     def _observe(self, slot: _Slot, obs: dict[str, Any], info: dict[str, Any]) -> None:
         slot.obs, slot.info = obs, info
         slot.privileged = privileged_vector(info, self.cfg.env.lidar_range, slot.adapter.spec.max_episode_length)
+        shaping = self.cfg.agents.mover_shaping
+        slot.mover_phi = info_potential(info, shaping) if shaping.coef > 0 else 0.0
         if slot.teacher is not None:
             t = time.perf_counter()
             # agents.teacher.label_every: the teacher follows every step and labels one in N; every step of an
@@ -284,6 +288,11 @@ class Sampler:
             return
         self.timings["env_s"] += time.perf_counter() - t
         done = term or trunc
+        shaping = self.cfg.agents.mover_shaping
+        trained = rewards  # what the learners get; the episode's CR and returns stay the env's
+        if shaping.coef > 0:
+            shaped = shaping_term(slot.mover_phi, info_potential(info, shaping), self.cfg.ppo.gamma, shaping)
+            trained = {**rewards, "navigation": rewards["navigation"] + shaped}
         slot.window.add(
             {
                 ("features" if self.ship_features else "frame"): (
@@ -308,7 +317,7 @@ class Sampler:
                     "logprob": logprob[r],
                     "logprob_pi": logprob_pi[r],
                     "value": out.value[r],
-                    "reward": rewards[r],
+                    "reward": trained[r],
                     "policy_version": self.weights.versions[r],
                 }
                 for r in self.roles
