@@ -52,6 +52,7 @@ def measure(
     *,
     mover_clearance: float | None = None,
     evade: str = "any",
+    horizon: int | None = None,
     config: str | Path | None = None,
     validation: bool = False,
 ) -> dict[str, Any]:
@@ -76,6 +77,7 @@ def measure(
         clearance=clearance,
         mover_clearance=mover_clearance,
         evade=evade,
+        **({} if horizon is None else {"horizon": horizon}),
     )
     gap_limit = cfg.agents.teacher.evasion_gap
     lengths, full, steer, change, accel_change, ends = [], 0, [], [], [], []
@@ -159,6 +161,12 @@ def main(argv: list[str] | None = None) -> None:
         default=0.0,
         help="the teacher's cost per unit of acceleration change (agents.teacher.accel_smooth; default 0)",
     )
+    ap.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="the teacher's planning horizon in decision steps (agents.teacher.horizon; default: the config's)",
+    )
     ap.add_argument("--per-episode", action="store_true", help="print each episode's length after the table row")
     args = ap.parse_args(argv)
     for m in args.maps:  # before the table starts
@@ -180,6 +188,7 @@ def main(argv: list[str] | None = None) -> None:
                 args.accel_smooth,
                 mover_clearance=args.mover_clearance,
                 evade=args.evade,
+                horizon=args.horizon,
                 config=args.config,
                 validation=args.validation,
             )

@@ -659,6 +659,35 @@ def test_a_wider_corner_teacher_clearance_passes_movers_wider(option):
     env.close()
 
 
+def test_the_corner_teachers_horizon_comes_from_the_config_and_a_longer_one_still_evades():
+    """``agents.teacher.horizon``: ``runtime.teachers.corner_teacher`` plans that many decision steps (3 by
+    default); at 4 it still never hits the mover of an encounter start."""
+    from csaot_dist.config import config_from_dict
+    from csaot_dist.runtime.teachers import corner_teacher
+
+    def cfg(**teacher: object):
+        return config_from_dict(
+            {"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "kind": "corner", **teacher}}}
+        )
+
+    start = {"probability": 1.0, "encounter": 1.0, "encounter_lead": (4.0, 8.0)}
+    env = TrackingEnv("Complex", frame_size=(16, 16), start_jitter=0.0, route_start=start)
+    assert corner_teacher(env.map_spec, cfg()).horizon == 3
+    ctl = corner_teacher(env.map_spec, cfg(horizon=4))
+    assert ctl.horizon == 4
+    for seed in range(4):
+        obs, info = env.reset(seed=seed)
+        ctl.reset()
+        for _ in range(int(info["episode_params"]["encounter"]["lead"]) + 4):
+            obs, _, terminated, truncated, info = env.step(ctl.act(obs, info))
+            assert not info["collision"], seed
+            if terminated or truncated:
+                break
+    env.close()
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.horizon"):
+        cfg(horizon=0)
+
+
 def test_the_mover_clearance_leaves_the_static_obstacles_alone():
     """``mover_clearance`` grows only the movers' discs: on a map without movers the plan is the default one to
     the bit (so is ``evade="speed"``'s), and on one with movers each predicted disc is wider by ``mover_clearance - clearance``."""

@@ -229,6 +229,13 @@ class TeacherConfig(Section):
         "twin, while some speed clears every mover, a swerve only where none does: labels an imitating student "
         "fits more easily (kind: corner, movers not none).",
     )
+    horizon: int = Field(
+        3,
+        ge=1,
+        le=6,
+        description="The corner teacher's planning horizon in decision steps (each a control_period): a longer one "
+        "sees a crossing mover earlier and starts its evasion sooner, at ~(horizon/3) times the cost (kind: corner only).",
+    )
     label_every: int = Field(
         1,
         ge=1,

@@ -31,6 +31,7 @@ def corner_teacher(spec: MapSpec, cfg: Config, **overrides: Any) -> CornerFollow
         accel_smooth_weight=teacher.accel_smooth,
         mover_clearance=teacher.mover_clearance,
         evade=teacher.evade,
+        horizon=teacher.horizon,
         **({} if teacher.clearance is None else {"clearance": teacher.clearance}),
     )
 
