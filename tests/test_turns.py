@@ -977,7 +977,7 @@ def test_near_obstacle_on_the_envs_own_scans_sees_the_block_and_never_the_target
 
 # ------------------------------------------------------------------------------ evasion weight
 def test_evasion_weight_needs_a_corner_teacher_that_knows_the_movers() -> None:
-    with pytest.raises(ConfigError, match=r"agents\.teacher\.evasion_weight > 0 needs agents\.teacher\.kind=corner"):
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.evasion_weight != 0 needs agents\.teacher\.kind=corner"):
         _drive_config(0.0, evasion_weight=3.0)  # follow-target
     with pytest.raises(ConfigError, match=r"movers other than none.*movers 'none'"):
         _drive_config(0.0, kind="corner", movers="none", evasion_weight=3.0)
@@ -997,12 +997,23 @@ def test_evasion_weights_by_hand() -> None:
         priv, TeacherConfig(kind="corner", evasion_weight=4.0, evasion_gap=0.5, mover_weight=2.0), gap=gap
     )
     assert w.tolist() == [1.0, 1.0, 1.0, 7.0] and sorted(near) == ["evasion", "near_mover"]
+    # negative: a share of what the step would weigh (mover_weight's included); -1 leaves the evasions to PPO
+    w, _ = imitation_weights(
+        priv, TeacherConfig(kind="corner", evasion_weight=-0.5, evasion_gap=0.5, mover_weight=2.0), gap=gap
+    )
+    assert w.tolist() == [1.0, 1.0, 1.0, 1.5]
+    w, _ = imitation_weights(priv, TeacherConfig(kind="corner", evasion_weight=-1.0), gap=gap)
+    assert w.tolist() == [1.0, 1.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="evasion_weight"):
+        TeacherConfig(kind="corner", evasion_weight=-1.5)
 
 
-def test_evasion_weight_makes_imitation_a_weighted_mean_on_the_gap() -> None:
+@pytest.mark.parametrize("weight", [3.0, -1.0])
+def test_evasion_weight_makes_imitation_a_weighted_mean_on_the_gap(weight: float) -> None:
     """One epoch, one minibatch: the reported imitation loss is the mean weighted 1 + evasion_weight on the steps
-    whose ``teacher_gap`` exceeds ``evasion_gap``, computed here from the agent's own means."""
-    teacher = {"enabled": True, "kind": "corner", "coef": 1.0, "decay_steps": None, "evasion_weight": 3.0}
+    whose ``teacher_gap`` exceeds ``evasion_gap`` (-1: those steps left out), computed here from the agent's own
+    means."""
+    teacher = {"enabled": True, "kind": "corner", "coef": 1.0, "decay_steps": None, "evasion_weight": weight}
     cfg = _single_gt(teacher, target_kl=None, epochs=1, minibatches=1)
     learner = PPOLearner("navigation", cfg)
     rng = np.random.default_rng(1)
@@ -1015,7 +1026,7 @@ def test_evasion_weight_makes_imitation_a_weighted_mean_on_the_gap() -> None:
     num = den = 0.0
     for f in frags:
         err = (((_mean_action(learner, f) - f.teacher) / 0.5) ** 2).sum(-1)
-        w = np.where(f.teacher_gap > 0.2, 4.0, 1.0)
+        w = np.where(f.teacher_gap > 0.2, 1.0 + weight, 1.0)
         num, den = num + float((w * err).sum()), den + float(w.sum())
     m = learner.update(frags)
     assert m["teacher_loss"] == pytest.approx(num / den, rel=1e-5)

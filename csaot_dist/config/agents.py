@@ -173,13 +173,15 @@ class TeacherConfig(Section):
     )
     evasion_weight: float = Field(
         0.0,
-        ge=0,
+        ge=-1,
         description="Extra weight of the imitation term on the steps where the movers change the teacher's label: "
         "a mover-blind twin of the corner teacher (movers: none, otherwise the same) labels every state too, and "
         "where the two labels differ by more than evasion_gap in either action the step weighs 1 + evasion_weight "
         "(added to mover_weight's and obstacle_weight's). Those are the evasions themselves, a few steps an "
         "encounter, where a student that fits the plain mean drives as the blind twin does (kind: corner, movers "
-        "not none; the twin's plan is the teacher's own search scored without the movers, at almost no extra cost). 0: off.",
+        "not none; the twin's plan is the teacher's own search scored without the movers, at almost no extra cost). Negative, down to -1: those steps weigh (1 + evasion_weight) times what they would, "
+        "-1 leaving them to PPO alone, where a label that flips between passing ahead and waiting would teach its "
+        "mean, as blind a drive as any (ADVISOR's idea: imitate only where the student can). 0: off.",
     )
     evasion_gap: float = Field(
         0.2,
@@ -271,9 +273,9 @@ class TeacherConfig(Section):
             )
         if self.drive > 0 and not self.enabled:
             raise ValueError("agents.teacher.drive > 0 needs agents.teacher.enabled=true (a teacher to drive)")
-        if self.evasion_weight > 0 and (self.kind != "corner" or self.movers == "none"):
+        if self.evasion_weight != 0 and (self.kind != "corner" or self.movers == "none"):
             raise ValueError(
-                "agents.teacher.evasion_weight > 0 needs agents.teacher.kind=corner and movers other than none (its "
+                "agents.teacher.evasion_weight != 0 needs agents.teacher.kind=corner and movers other than none (its "
                 f"evasions are where its label differs from a mover-blind twin's), got kind {self.kind!r}, movers "
                 f"{self.movers!r}"
             )

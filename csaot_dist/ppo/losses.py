@@ -167,7 +167,7 @@ def imitation_loss(
         assert out.alpha is not None and out.beta is not None  # RoleAgent.evaluate always sets them
         err = -agent.distribution(out.alpha, out.beta).log_prob(teacher)
     weights, near = torch.ones_like(mask), dict[str, torch.Tensor]()
-    if t.mover_weight > 0 or t.obstacle_weight > 0 or t.evasion_weight > 0:
+    if t.mover_weight > 0 or t.obstacle_weight > 0 or t.evasion_weight != 0:
         scan = extra[..., agent.lidar_slice] if agent.lidar_slice is not None else None
         weights, near = imitation_weights(privileged, t, scan, lidar_range, gap)
     imitation = masked_mean(err, mask * weights)

@@ -60,7 +60,8 @@ def imitation_weights(
     ``near_obstacle``, ``evasion``; the switched-on ones): 1, plus ``teacher.mover_weight`` where ``near_mover``,
     plus ``teacher.obstacle_weight`` where ``near_obstacle`` (``scan``: the LIDAR scan navigation observed), plus
     ``teacher.evasion_weight`` where ``evasion``: the label's ``gap`` to a mover-blind twin's exceeds
-    ``teacher.evasion_gap`` (``fragment.teacher_gap``).
+    ``teacher.evasion_gap`` (``fragment.teacher_gap``); a negative ``evasion_weight`` scales those steps' weight by
+    ``1 + evasion_weight`` instead (-1: 0).
     The evasions and the clearance that a teacher keeps are a few per cent of the steps, so a plain mean
     lets the plain tracking of all other steps decide the fit."""
     weights = torch.ones(privileged.shape[:-1], dtype=privileged.dtype, device=privileged.device)
@@ -72,10 +73,13 @@ def imitation_weights(
         assert scan is not None, "obstacle_weight reads the LIDAR scan (config validation asks for lidar_input)"
         near["near_obstacle"] = near_obstacle(privileged, scan, lidar_range, teacher.obstacle_radius)
         weights = weights + teacher.obstacle_weight * near["near_obstacle"]
-    if teacher.evasion_weight > 0:
+    if teacher.evasion_weight != 0:
         assert gap is not None, "evasion_weight reads the label's gap to the mover-blind twin (fragment.teacher_gap)"
         near["evasion"] = (gap > teacher.evasion_gap).to(privileged.dtype)
-        weights = weights + teacher.evasion_weight * near["evasion"]
+        if teacher.evasion_weight > 0:
+            weights = weights + teacher.evasion_weight * near["evasion"]
+        else:  # a share of what the step would weigh; -1: no imitation there at all
+            weights = weights * (1 + teacher.evasion_weight * near["evasion"])
     return weights, near
 
 

@@ -68,7 +68,7 @@ class Teachers:
         """``agents.teacher.evasion_weight`` or ``takeover``: whether ``teacher`` labels each state with its mover-blind
         plan too (``CornerFollower.act_and_blind``); where the two labels part, the movers made the difference."""
         t = self.cfg.agents.teacher
-        if (t.evasion_weight <= 0 and t.takeover <= 0) or teacher is None:
+        if (t.evasion_weight == 0 and t.takeover <= 0) or teacher is None:
             return False
         assert isinstance(teacher, CornerFollower)  # config validation: both need kind=corner
         return True
