@@ -1,6 +1,6 @@
 """The benchmarks in csaot_dist/bench (``csaot bench``): the bucketing of profiles, a short real worker and
 learner profile, the scaling bench's arithmetic, CSV, figure and rate measurement, and a short run of each
-other bench; scripts/teacher_labels.py and scripts/student_labels.py (probes that stay scripts)."""
+other bench; scripts/teacher_labels.py, scripts/student_labels.py and scripts/evasion_fit.py (probes that stay scripts)."""
 
 from __future__ import annotations
 
@@ -501,3 +501,24 @@ def test_student_labels_sets_a_student_beside_its_teacher_and_the_mover_blind_tw
     assert rows["evasion"] + rows["other"] == n
     with pytest.raises(SystemExit):
         student_labels.main(["--config", str(tmp_path / "cfg.yaml"), "--maps", "Complex"])  # no --checkpoint
+
+
+def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys):
+    """scripts/evasion_fit.py: on a few generated maps the fit memorises the training maps' evasions (its error
+    there well below driving as the blind twin), a held-out row is printed for each fit, and a bad --teacher
+    setting is named before anything runs."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    import evasion_fit
+
+    evasion_fit.main(["--maps", "6", "--episodes", "1", "--epochs", "60", "--without-mover", "--teacher", "horizon=4"])
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split()[1:4] == ["steps", "on", "6"]
+    rows = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in out[3:]}
+    assert set(rows) == {"all", "all, without the mover"}
+    train_error, train_blind = (float(v) for v in rows["all"][2].replace("(", "").replace(")", "").split())
+    assert train_error < 0.5 * train_blind
+    held_out, held_blind = (float(v) for v in rows["all"][4].replace("(", "").replace(")", "").split())
+    assert held_out >= 0 and held_blind > 0
+    with pytest.raises(SystemExit):
+        evasion_fit.main(["--maps", "1", "--teacher", "no_such_setting=1"])
+    assert "no_such_setting" in capsys.readouterr().err
