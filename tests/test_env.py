@@ -686,6 +686,8 @@ def test_the_corner_teachers_horizon_comes_from_the_config_and_a_longer_one_stil
     env.close()
     with pytest.raises(ConfigError, match=r"agents\.teacher\.horizon"):
         cfg(horizon=0)
+    with pytest.raises(ConfigError, match=r"agents\.teacher\.horizon needs agents\.teacher\.kind=corner"):
+        config_from_dict({"agents": {"method": "csaot-gt", "teacher": {"enabled": True, "horizon": 4}}})
 
 
 def test_the_mover_clearance_leaves_the_static_obstacles_alone():

@@ -85,9 +85,10 @@ class MoverShapingConfig(Section):
     beyond the paper). The collision penalty is one sparse −50 at the crash; this term tells PPO on every step
     that a mover is getting close, so that the evasion is credited where it starts. The potential is
     Φ(s) = −coef·max(0, 1 − d/reach), d the centre-to-centre distance (m) to the nearest mover (0 where the map
-    has none). ``potential``: the reward gets γ·Φ(s') − Φ(s) (Ng et al. 1999: the optimal policy is unchanged,
-    the crash's own step included, as s' is the state the crash leaves); otherwise Φ(s') itself, a per-step
-    penalty for lingering near a mover. Only navigation's PPO reward changes: episode CR and every reported
+    has none). ``potential``: the reward gets γ·Φ(s') − Φ(s) (Ng et al. 1999: the optimal policy unchanged where
+    a terminal state's Φ is 0; here a crash's own step keeps the Φ(s') of the state it leaves, so that the
+    telescoping term never pays for a crash, a departure of at most γ·coef on that one step); otherwise Φ(s')
+    itself, a per-step penalty for lingering near a mover. Only navigation's PPO reward changes: episode CR and every reported
     metric stay the env's reward."""
 
     coef: float = Field(0.0, ge=0, description="Depth of the potential at d = 0 (reward units). 0: off.")
@@ -304,6 +305,8 @@ class TeacherConfig(Section):
         for name in ("clearance", "mover_clearance"):
             if getattr(self, name) is not None and self.kind != "corner":
                 raise ValueError(f"agents.teacher.{name} needs agents.teacher.kind=corner, got kind {self.kind!r}")
+        if self.horizon != 3 and self.kind != "corner":
+            raise ValueError(f"agents.teacher.horizon needs agents.teacher.kind=corner, got kind {self.kind!r}")
         if self.aggregate > 0 and not self.enabled:
             raise ValueError(
                 "agents.teacher.aggregate > 0 needs agents.teacher.enabled=true (a teacher's labels to keep)"
