@@ -26,13 +26,14 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-GOLDEN = (5**0.5 - 1) / 2
 HELD_OUT = 5  # every fifth map
 
 
 def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str, Any], seed: int = 0) -> dict:
-    """Steps of the teacher (plus noise) on ``maps`` generated training maps (seeds 100000+, difficulty 0.5-0.9)."""
+    """Steps of the teacher (plus noise) on the first ``maps`` of the config's generated training maps
+    (``runtime.procedural_train``'s seeds and difficulties), every episode an encounter start."""
     from csaot_dist.config import config_from_dict
+    from csaot_dist.env.procedural import procedural_pool
     from csaot_dist.env.truth import privileged_vector
     from csaot_dist.evaluate.baseline_runs import baseline_config
     from csaot_dist.evaluate.evaluate import resolve_maps
@@ -40,10 +41,11 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
     from csaot_dist.runtime.teachers import corner_teacher
 
     data = baseline_config(cfg).model_dump(mode="json")
-    data["env"]["route_start"] = {"probability": 1.0, "max_fraction": 0.9, "gap": 6.0, "encounter": 1.0}
+    data["env"]["route_start"] = {**data["env"]["route_start"], "probability": 1.0, "encounter": 1.0}
     env_cfg = config_from_dict(data, "evasion_fit env")
     rng = np.random.default_rng(seed)
-    refs = [f"procedural:{100000 + k}:{0.5 + 0.4 * ((k * GOLDEN) % 1.0):.2f}" for k in range(maps)]
+    pool = cfg.runtime.procedural_train
+    refs = procedural_pool(maps, pool.seed, pool.difficulty)
     map_ix, x, y = [], [], []
     for k, spec in enumerate(resolve_maps(refs)):
         env = MethodEnv(env_cfg, spec)
