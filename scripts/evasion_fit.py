@@ -126,16 +126,13 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     from csaot_dist.config import load_config
     from csaot_dist.env.truth import MOVER_STATE
+    from csaot_dist.runtime.teachers import teacher_overrides
 
     cfg = load_config(args.config)
-    raw = dict(item.partition("=")[::2] for item in args.teacher)
-    if any(not k or not v for k, v in raw.items()):
-        ap.error(f"--teacher takes KEY=VALUE, got {args.teacher}")
-    try:  # validated, so "4" is a horizon and a bad key or value is named
-        checked = type(cfg.agents.teacher).model_validate({**cfg.agents.teacher.model_dump(), **raw})
+    try:
+        overrides = teacher_overrides(cfg, args.teacher)
     except ValueError as e:
         ap.error(f"--teacher: {e}")
-    overrides = {k: getattr(checked, k) for k in raw}
     t0 = time.perf_counter()
     d = collect(cfg, args.maps, args.episodes, args.noise, overrides)
     gap = cfg.agents.teacher.evasion_gap

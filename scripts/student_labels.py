@@ -5,9 +5,14 @@ a corner teacher with the run's ``agents.teacher`` settings labels the state wit
 twin's, as in training (``CornerFollower.act_and_blind``). On the evasion steps (the two labels part by more than
 ``agents.teacher.evasion_gap``) and on the others: the student's mean |gap| to the teacher's label and to the blind
 twin's, per action part, and the share of evasion steps where it is nearer the teacher than the twin. With
-``--before-collisions N``, the last N steps before each collision (student, teacher, blind twin).
+``--before-collisions N``, the last N steps before each collision (student, teacher, blind twin). With ``--takeover teacher``
+the teacher's label is executed on each evasion step instead of the student's navigation action (the student drives
+every other step): the share of max EL that a student that evaded exactly as its teacher would reach, the ceiling of
+what learning the evasions can give; ``--takeover brake`` brakes at full there, keeping the student's steering (a
+student that knew only when to evade, not how). ``--teacher KEY=VALUE`` changes the teacher's settings (validated as
+``agents.teacher``), to read another teacher's evasions.
 
-    python scripts/student_labels.py --run RUN --uri sqlite:///mlflow.db --maps procedural:8000:0.5 Complex [--episodes 5] [--validation] [--before-collisions 5]
+    python scripts/student_labels.py --run RUN --uri sqlite:///mlflow.db --maps procedural:8000:0.5 Complex [--episodes 5] [--validation] [--before-collisions 5] [--takeover teacher|brake] [--teacher evade=speed ...]
     python scripts/student_labels.py --config CONFIG --checkpoint DIR --maps ...   (a run's checkpoints folder)
 """
 
@@ -19,7 +24,16 @@ from typing import Any
 import numpy as np
 
 
-def measure(cfg: Any, weights: Any, maps: list[str], episodes: int, validation: bool) -> dict[str, Any]:
+def measure(
+    cfg: Any,
+    weights: Any,
+    maps: list[str],
+    episodes: int,
+    validation: bool,
+    takeover: str | None = None,
+    teacher: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    from csaot_dist.env.spaces import NAV_BOUND
     from csaot_dist.evaluate.episodes import build_eval_policy, episode_seed, privileged_vector, validation_seed
     from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
@@ -28,28 +42,37 @@ def measure(cfg: Any, weights: Any, maps: list[str], episodes: int, validation: 
     cfg = with_randomization(cfg, eval_randomization(True))
     policy = build_eval_policy(cfg, weights)
     t = cfg.agents.teacher
-    movers = "known" if t.movers == "none" else t.movers  # the twin needs a teacher that knows the movers
+    overrides = {"movers": "known" if t.movers == "none" else t.movers, **(teacher or {})}  # the twin knows the movers
     seed_of = validation_seed if validation else episode_seed
     steps: list[dict[str, Any]] = []  # one per step: map, episode, step, student / teacher / blind, what it hit
     ends = []
     for spec in resolve_maps(maps):
         env = MethodEnv(cfg, spec)
-        teacher = corner_teacher(spec, cfg, movers=movers)
+        planner = corner_teacher(spec, cfg, **overrides)
         try:
             for i in range(episodes):
                 obs, info = env.reset(seed_of(0, i))
-                teacher.reset()
+                planner.reset()
                 state, start, k = None, True, 0
                 while True:
                     kwargs = {}
                     if getattr(policy, "reads_privileged", False):  # agents.mover_input, a diagnostic
                         kwargs["privileged"] = privileged_vector(info, env.lidar_range, spec.max_episode_length)
                     out = policy.act(obs, state, start=start, deterministic=True, **kwargs)
-                    label, blind = teacher.act_and_blind(obs, info)
+                    label, blind = planner.act_and_blind(obs, info)
                     student = np.asarray(out.actions["navigation"], dtype=np.float64)[:2]
-                    obs, _, term, trunc, info = env.step(out.actions)
+                    actions = out.actions
+                    if takeover and np.abs(label - blind).max() > t.evasion_gap:  # the teacher drives the evasion
+                        nav = np.array(actions["navigation"], dtype=np.float32, copy=True)
+                        if takeover == "teacher":
+                            nav[:2] = label
+                        else:  # "brake": full brake, the student's own steering
+                            nav[0] = -NAV_BOUND
+                        actions = {**actions, "navigation": nav}
+                    obs, _, term, trunc, info = env.step(actions)
                     hit = info["collided_with"] if info["collision"] else ""
-                    steps.append(dict(map=spec.name, episode=i, step=k, s=student, t=label, b=blind, hit=hit))
+                    done = np.asarray(actions["navigation"], dtype=np.float64)[:2]  # what was executed
+                    steps.append(dict(map=spec.name, episode=i, step=k, s=student, t=label, b=blind, e=done, hit=hit))
                     k += 1
                     if term or trunc:
                         ends.append((spec.name, k, spec.max_episode_length, hit))
@@ -57,15 +80,18 @@ def measure(cfg: Any, weights: Any, maps: list[str], episodes: int, validation: 
                     state, start = out.state, False
         finally:
             env.close()
-    S, T, B = (np.array([row[key] for row in steps], dtype=np.float64).reshape(-1, 2) for key in "stb")
+    S, T, B, E = (np.array([row[key] for row in steps], dtype=np.float64).reshape(-1, 2) for key in "stbe")
     evasion = np.abs(T - B).max(axis=1) > t.evasion_gap
-    return {"steps": steps, "S": S, "T": T, "B": B, "evasion": evasion, "ends": ends, "gap": t.evasion_gap}
+    return {"steps": steps, "S": S, "T": T, "B": B, "E": E, "evasion": evasion, "ends": ends, "gap": t.evasion_gap}
 
 
 def report(r: dict[str, Any], before: int) -> None:
     S, T, B, ev = r["S"], r["T"], r["B"], r["evasion"]
+    share: dict[str, list[float]] = {}
     for name, k, max_el, hit in r["ends"]:
         print(f"{name}: EL {k}/{max_el}{' hit ' + hit if hit else ''}")
+        share.setdefault(name, []).append(k / max_el)
+    print("share of max EL: " + ", ".join(f"{m} {np.mean(v):.2f}" for m, v in share.items()))
     print(f"\nsteps {len(S)}, evasion steps {int(ev.sum())} ({ev.mean():.1%}; evasion_gap {r['gap']})")
     print("| steps | n | student - teacher: acceleration | steering | student - blind twin: acceleration | steering |")
     print("|---|---:|---:|---:|---:|---:|")
@@ -102,16 +128,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--validation", action="store_true", help="the validation episodes, not the test ones")
     ap.add_argument("--before-collisions", type=int, default=0, metavar="N", help="print the N steps before each")
+    ap.add_argument("--teacher", nargs="*", default=[], metavar="KEY=VALUE", help="agents.teacher overrides")
+    ap.add_argument(
+        "--takeover",
+        choices=("teacher", "brake"),
+        help="on every evasion step execute the teacher's label, or a full brake with the student's steering",
+    )
     args = ap.parse_args(argv)
     if (args.run is None) == (args.config is None) or (args.config is None) != (args.checkpoint is None):
         ap.error("give --run, or --config with --checkpoint")
     from csaot_dist.config import load_config
     from csaot_dist.evaluate.trained import load_weights
+    from csaot_dist.runtime.teachers import teacher_overrides
     from csaot_dist.tracking import load_run_config
 
     cfg = load_run_config(args.uri, args.run) if args.run else load_config(args.config)
+    try:
+        overrides = teacher_overrides(cfg, args.teacher)
+    except ValueError as e:
+        ap.error(f"--teacher: {e}")
     weights = load_weights(cfg, args.run or "", args.uri, args.checkpoint)
-    report(measure(cfg, weights, args.maps, args.episodes, args.validation), args.before_collisions)
+    r = measure(cfg, weights, args.maps, args.episodes, args.validation, args.takeover, overrides)
+    report(r, args.before_collisions)
 
 
 if __name__ == "__main__":

@@ -487,9 +487,26 @@ def test_student_labels_sets_a_student_beside_its_teacher_and_the_mover_blind_tw
     r = student_labels.measure(cfg, weights, ["Complex", "procedural:8000:0.5"], 1, validation=True)
     assert len(r["S"]) == len(r["T"]) == len(r["B"]) == sum(k for _, k, _, _ in r["ends"]) > 0
     np.testing.assert_array_equal(r["evasion"], np.abs(r["T"] - r["B"]).max(axis=1) > 0.05)
+    np.testing.assert_array_equal(r["E"], r["S"])  # no takeover: the student's own actions
+    # --takeover: the evasion steps execute the teacher's label (or a full brake with the student's steering), the
+    # others the student's action (a teacher that keeps 4 m from the movers evades on these episodes).
+    wide = {"mover_clearance": 4.0}
+    for mode in ("teacher", "brake"):
+        t = student_labels.measure(cfg, weights, ["Complex", "procedural:8000:0.5"], 2, True, mode, wide)
+        ev = t["evasion"]
+        assert ev.any() and (~ev).any()
+        np.testing.assert_allclose(t["E"][~ev], t["S"][~ev], atol=1e-6)
+        if mode == "teacher":
+            np.testing.assert_allclose(t["E"][ev], t["T"][ev], atol=1e-6)
+        else:
+            np.testing.assert_array_equal(t["E"][ev, 0], -0.5)
+            np.testing.assert_allclose(t["E"][ev, 1], t["S"][ev, 1], atol=1e-6)
+    # --teacher overrides reach the planner (a 2-step horizon plans otherwise) and are validated
+    h2 = student_labels.measure(cfg, weights, ["Complex"], 1, validation=True, teacher={"horizon": 2})
+    assert not np.array_equal(h2["T"], r["T"][: len(h2["T"])])
     student_labels.main(
         ["--config", str(tmp_path / "cfg.yaml"), "--checkpoint", str(tmp_path / "ckpt"), "--maps", "Complex",
-         "--episodes", "1", "--validation", "--before-collisions", "2"]
+         "--episodes", "1", "--validation", "--before-collisions", "2", "--takeover", "teacher"]
     )  # fmt: skip
     out = capsys.readouterr().out
     n = int(re.search(r"steps (\d+), evasion steps (\d+)", out).group(1))
@@ -499,8 +516,15 @@ def test_student_labels_sets_a_student_beside_its_teacher_and_the_mover_blind_tw
         if line.startswith(("| evasion", "| other"))
     }
     assert rows["evasion"] + rows["other"] == n
+    assert "share of max EL: Complex " in out
     with pytest.raises(SystemExit):
         student_labels.main(["--config", str(tmp_path / "cfg.yaml"), "--maps", "Complex"])  # no --checkpoint
+    with pytest.raises(SystemExit):
+        student_labels.main(
+            ["--config", str(tmp_path / "cfg.yaml"), "--checkpoint", str(tmp_path / "ckpt"), "--maps", "Complex",
+             "--teacher", "horizn=4"]
+        )  # fmt: skip
+    assert "horizn" in capsys.readouterr().err
 
 
 def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys):

@@ -36,6 +36,16 @@ def corner_teacher(spec: MapSpec, cfg: Config, **overrides: Any) -> CornerFollow
     )
 
 
+def teacher_overrides(cfg: Config, items: list[str]) -> dict[str, Any]:
+    """A probe's ``KEY=VALUE`` flags for ``corner_teacher``'s ``overrides``, validated as ``agents.teacher`` (so that
+    "4" is a horizon, and a bad key or value is named): ValueError otherwise."""
+    raw = dict(item.partition("=")[::2] for item in items)
+    if any(not k or not v for k, v in raw.items()):
+        raise ValueError(f"teacher overrides take KEY=VALUE, got {items}")
+    checked = type(cfg.agents.teacher).model_validate({**cfg.agents.teacher.model_dump(), **raw})
+    return {k: getattr(checked, k) for k in raw}
+
+
 class Teachers:
     """``agents.teacher`` for each (env, map) pair, built on first use (route and corner teachers know the
     map). A corner teacher's obstacle grids (up to a second and ~5 MB a map) are built once per map and
