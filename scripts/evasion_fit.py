@@ -14,6 +14,18 @@ own inconsistency leaves (a label the state does not decide); the held-out one w
       [--noise 0.1] [--epochs 40] [--scaling] [--without-mover] [--teacher evade=speed ...]
 
 ``--scaling``: fits on 1/8, 1/4, 1/2 and all of the training maps, with equal gradient steps, for the data curve.
+``--features``: what the fit reads (``FEATURES``): the privileged state with the blind label (the default), without
+it, or the LIDAR scans the student observes (this step's and the last) with the car's state, and with the first layer's
+targets (visibility, box, obstacle distance: what the student's supervised first layer estimates).
+
+``--deploy RUN``: each fit (on all of the training maps) drives the evasions of a trained student on generated
+validation maps: the student acts, and where the fit's evasion exceeds ``evasion_gap`` (the fit gates itself) the
+executed action is the student's own plus the fit's evasion (``--deploy-base blind``: the teacher's mover-blind
+label plus the fit's, a route plan the student does not have); the share of max EL per map. How good a learned
+evasion must be, measured on the student it would serve (``scripts/student_labels.py --takeover teacher``: the
+teacher's own evasion there):
+
+    python scripts/evasion_fit.py --maps 300 --features state+blind state lidar lidar+truth --deploy RUN --uri URI
 """
 
 from __future__ import annotations
@@ -27,14 +39,58 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = 5  # every fifth map
+VALIDATION_MAPS = [
+    f"procedural:{m}" for m in ("8000:0.50", "8001:0.50", "8002:0.50", "8101:0.80", "8108:0.80", "8112:0.80")
+]
+
+
+def _truth_part(d: dict) -> np.ndarray:
+    """The first layer's targets in the privileged vector: visibility, box, obstacle distance (env.truth)."""
+    return d["priv"][..., 4:10]
+
+
+# What a fit reads, from one step's parts: priv (env.truth.privileged_vector), car (speed, acceleration, steering),
+# blind (the mover-blind label, or at deployment the action the evasion is added to), lidar and prev (this step's
+# and the last step's scans, obs["lidar"]).
+FEATURES = {
+    "state+blind": lambda d: [d["priv"], d["car"], d["blind"]],
+    "state": lambda d: [d["priv"], d["car"]],
+    "lidar": lambda d: [d["lidar"], d["prev"], d["car"]],
+    "lidar+truth": lambda d: [d["lidar"], d["prev"], d["car"], _truth_part(d)],
+}
+NEEDS_LIDAR = ("lidar", "lidar+truth")
+
+
+def features(d: dict, name: str, without_mover: bool = False) -> np.ndarray:
+    """The fit's input for feature set ``name`` (``without_mover``: the mover's part of the privileged state left out)."""
+    from csaot_dist.env.truth import MOVER_STATE
+
+    parts = FEATURES[name](d)
+    if without_mover:
+        keep = [c for c in range(d["priv"].shape[-1]) if c not in range(MOVER_STATE.start, MOVER_STATE.stop)]
+        parts = [p[..., keep] if p is d["priv"] else p for p in parts]
+    return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def step_parts(obs: dict, info: dict, prev: np.ndarray | None, lidar_range: float, max_el: int) -> dict:
+    """One step's parts (all but ``blind``), ``prev`` the last step's scan (this one's on an episode's first step)."""
+    from csaot_dist.env.truth import privileged_vector
+
+    lidar = np.asarray(obs.get("lidar", np.zeros(0)), np.float32).reshape(-1)
+    return {
+        "priv": privileged_vector(info, lidar_range, max_el),
+        "car": np.concatenate([obs["speed"], obs["acceleration"], obs["steering"]]).astype(np.float32),
+        "lidar": lidar,
+        "prev": lidar if prev is None else prev,
+    }
 
 
 def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str, Any], seed: int = 0) -> dict:
     """Steps of the teacher (plus noise) on the first ``maps`` of the config's generated training maps
-    (``runtime.procedural_train``'s seeds and difficulties), every episode an encounter start."""
+    (``runtime.procedural_train``'s seeds and difficulties), every episode an encounter start: each step's parts
+    (``step_parts``, ``blind``), its map's index and the evasion ``y`` = label - blind."""
     from csaot_dist.config import config_from_dict
     from csaot_dist.env.procedural import procedural_pool
-    from csaot_dist.env.truth import privileged_vector
     from csaot_dist.evaluate.baseline_runs import baseline_config
     from csaot_dist.evaluate.evaluate import resolve_maps
     from csaot_dist.runtime.method_env import MethodEnv
@@ -46,7 +102,7 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
     rng = np.random.default_rng(seed)
     pool = cfg.runtime.procedural_train
     refs = procedural_pool(maps, pool.seed, pool.difficulty)
-    map_ix, x, y = [], [], []
+    rows: dict[str, list] = {k: [] for k in ("map", "priv", "car", "blind", "lidar", "prev", "y")}
     for k, spec in enumerate(resolve_maps(refs)):
         env = MethodEnv(env_cfg, spec)
         planner = corner_teacher(spec, cfg, **teacher)
@@ -54,25 +110,25 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
             for _ in range(episodes):
                 obs, info = env.reset(int(rng.integers(1 << 30)))
                 planner.reset()
+                prev = None
                 while True:
                     label, blind = planner.act_and_blind(obs, info)
-                    priv = privileged_vector(info, env.lidar_range, spec.max_episode_length)
-                    car = np.concatenate([obs["speed"], obs["acceleration"], obs["steering"]])
-                    map_ix.append(k)
-                    x.append(np.concatenate([priv, car, blind]))
-                    y.append(label - blind)
+                    parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
+                    prev = parts["lidar"]
+                    for key, value in {**parts, "map": k, "blind": blind, "y": label - blind}.items():
+                        rows[key].append(value)
                     act = np.clip(label + rng.normal(0.0, noise, 2), -0.5, 0.5).astype(np.float32)
                     obs, _, term, trunc, info = env.step({"navigation": act})
                     if term or trunc:
                         break
         finally:
             env.close()
-    return {"map": np.array(map_ix), "x": np.stack(x).astype(np.float32), "y": np.stack(y).astype(np.float32)}
+    return {k: np.array(v) if k == "map" else np.stack(v).astype(np.float32) for k, v in rows.items()}
 
 
-def fit(d: dict, columns: list[int], gap: float, epochs: int, share: float = 1.0, hidden: int = 256) -> dict | None:
-    """Fit label - blind on the training maps (the first ``share`` of them); errors on the evasion steps (None
-    where the training or the held-out maps have none)."""
+def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0, hidden: int = 256) -> dict | None:
+    """Fit label - blind from ``inputs`` on the training maps (the first ``share`` of them); errors on the evasion
+    steps (None where the training or the held-out maps have none), and the fitted ``predict`` (inputs -> evasion)."""
     import torch
 
     torch.manual_seed(0)
@@ -81,7 +137,7 @@ def fit(d: dict, columns: list[int], gap: float, epochs: int, share: float = 1.0
     evasion = np.abs(d["y"]).max(1) > gap
     if not (train & evasion).any() or not (test & evasion).any():
         return None  # too few maps for this share: nothing to fit or to hold out
-    x, y = torch.tensor(d["x"][:, columns]), torch.tensor(d["y"])
+    x, y = torch.tensor(inputs), torch.tensor(d["y"])
     tr = torch.tensor(train)
     mu, sd = x[tr].mean(0), x[tr].std(0) + 1e-6
     x = (x - mu) / sd
@@ -103,7 +159,13 @@ def fit(d: dict, columns: list[int], gap: float, epochs: int, share: float = 1.0
     with torch.no_grad():
         err = np.abs(net(x).numpy() - d["y"]).sum(1)
     blind = np.abs(d["y"]).sum(1)
-    out = {"steps": int(train.sum()), "evasions": int((train & evasion).sum())}
+    net.eval()
+
+    def predict(rows: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net((torch.as_tensor(rows, dtype=torch.float32) - mu) / sd).numpy()
+
+    out: dict[str, Any] = {"steps": int(train.sum()), "evasions": int((train & evasion).sum()), "predict": predict}
     for name, m in (("train", train & evasion), ("held_out", test & evasion)):
         out[name] = {
             "error": float(err[m].mean()),
@@ -111,6 +173,54 @@ def fit(d: dict, columns: list[int], gap: float, epochs: int, share: float = 1.0
             "nearer": float((err[m] < blind[m]).mean()),
         }
     return out
+
+
+def deploy(
+    predict: Any, feature_set: str, run_cfg: Any, weights: Any, maps: list[str], episodes: int, base: str, gap: float
+) -> dict[str, float]:
+    """A trained student on ``maps`` (validation episodes, deterministic), the fit driving its evasions: where the
+    fit's evasion exceeds ``gap``, the executed action is ``base`` (the student's own action, or the teacher's
+    mover-blind label) plus it. The share of max EL per map."""
+    from csaot_dist.env.spaces import NAV_BOUND
+    from csaot_dist.evaluate.episodes import build_eval_policy, validation_seed
+    from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
+    from csaot_dist.runtime.method_env import MethodEnv
+    from csaot_dist.runtime.teachers import corner_teacher
+
+    cfg = with_randomization(run_cfg, eval_randomization(True))
+    policy = build_eval_policy(cfg, weights)
+    shares = {}
+    for spec in resolve_maps(maps):
+        env = MethodEnv(cfg, spec)
+        planner = corner_teacher(spec, cfg, movers="known") if base == "blind" else None
+        lengths = []
+        try:
+            for i in range(episodes):
+                obs, info = env.reset(validation_seed(0, i))
+                if planner is not None:
+                    planner.reset()
+                state, start, prev, k = None, True, None, 0
+                while True:
+                    out = policy.act(obs, state, start=start, deterministic=True)
+                    nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
+                    parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
+                    prev = parts["lidar"]
+                    parts["blind"] = nav[:2] if planner is None else planner.act_and_blind(obs, info)[1]
+                    evasion = predict(features({key: v[None] for key, v in parts.items()}, feature_set))[0]
+                    actions = out.actions
+                    if np.abs(evasion).max() > gap:
+                        nav[:2] = np.clip(parts["blind"] + evasion, -NAV_BOUND, NAV_BOUND)
+                        actions = {**actions, "navigation": nav}
+                    obs, _, term, trunc, info = env.step(actions)
+                    k += 1
+                    if term or trunc:
+                        break
+                    state, start = out.state, False
+                lengths.append(k / spec.max_episode_length)
+        finally:
+            env.close()
+        shares[spec.name] = float(np.mean(lengths))
+    return shares
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -123,9 +233,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scaling", action="store_true", help="also fit on 1/8, 1/4 and 1/2 of the training maps")
     ap.add_argument("--without-mover", action="store_true", help="also fit without the mover's part of the state")
     ap.add_argument("--teacher", nargs="*", default=[], metavar="KEY=VALUE", help="agents.teacher overrides")
+    ap.add_argument("--features", nargs="+", default=["state+blind"], choices=list(FEATURES), help="what the fit reads")
+    ap.add_argument("--deploy", metavar="RUN", help="a trained run whose student the fits' evasions then drive")
+    ap.add_argument("--uri", default=None, help="MLflow tracking URI of --deploy")
+    ap.add_argument("--deploy-maps", nargs="+", default=VALIDATION_MAPS, help="maps --deploy drives")
+    ap.add_argument("--deploy-episodes", type=int, default=10, help="validation episodes per map")
+    ap.add_argument(
+        "--deploy-base", choices=("student", "blind"), default="student", help="what the evasion is added to"
+    )
     args = ap.parse_args(argv)
     from csaot_dist.config import load_config
-    from csaot_dist.env.truth import MOVER_STATE
     from csaot_dist.runtime.teachers import teacher_overrides
 
     cfg = load_config(args.config)
@@ -133,6 +250,17 @@ def main(argv: list[str] | None = None) -> None:
         overrides = teacher_overrides(cfg, args.teacher)
     except ValueError as e:
         ap.error(f"--teacher: {e}")
+    if not cfg.env.lidar_observation and set(args.features) & set(NEEDS_LIDAR):
+        ap.error(f"--features {' '.join(NEEDS_LIDAR)} read obs['lidar']: {args.config} has env.lidar_observation false")
+    run = None
+    if args.deploy:
+        from csaot_dist.evaluate.trained import load_weights
+        from csaot_dist.tracking import load_run_config
+
+        run_cfg = load_run_config(args.uri, args.deploy)
+        if run_cfg.env.lidar_rays != cfg.env.lidar_rays or run_cfg.env.lidar_range != cfg.env.lidar_range:
+            ap.error("--deploy: the run's LIDAR (env.lidar_rays, lidar_range) differs from --config's")
+        run = (run_cfg, load_weights(run_cfg, args.deploy, args.uri, None))
     t0 = time.perf_counter()
     d = collect(cfg, args.maps, args.episodes, args.noise, overrides)
     gap = cfg.agents.teacher.evasion_gap
@@ -145,17 +273,17 @@ def main(argv: list[str] | None = None) -> None:
         "held-out maps (blind) | nearer the label |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    columns = list(range(d["x"].shape[1]))
-    fits: list[tuple[str, list[int], float]] = []
-    if args.scaling:
-        fits += [(f"{s:g} of the maps", columns, s) for s in (0.125, 0.25, 0.5)]
-    fits.append(("all", columns, 1.0))
-    if args.without_mover:
-        fits.append(
-            ("all, without the mover", [c for c in columns if c not in range(MOVER_STATE.start, MOVER_STATE.stop)], 1.0)
-        )
-    for name, cols, share in fits:
-        r = fit(d, cols, gap, max(1, int(args.epochs / share)), share)  # equal gradient steps per fit
+    fits: list[tuple[str, str, bool, float]] = []  # (row, feature set, without the mover, share of the maps)
+    for fs in args.features:
+        tag = "" if fs == "state+blind" else f" ({fs})"
+        if args.scaling:
+            fits += [(f"{s:g} of the maps{tag}", fs, False, s) for s in (0.125, 0.25, 0.5)]
+        fits.append((f"all{tag}", fs, False, 1.0))
+        if args.without_mover and fs in ("state+blind", "state"):
+            fits.append((f"all, without the mover{tag}", fs, True, 1.0))
+    deployed: list[tuple[str, dict[str, float]]] = []
+    for name, fs, without_mover, share in fits:
+        r = fit(d, features(d, fs, without_mover), gap, max(1, int(args.epochs / share)), share)  # equal steps
         if r is None:
             print(f"| {name} | no evasion steps to fit or hold out: more --maps | | | | | |")
             continue
@@ -165,6 +293,17 @@ def main(argv: list[str] | None = None) -> None:
             f"{ho['error']:.3f} ({ho['blind']:.3f}) | {ho['nearer']:.1%} |",
             flush=True,
         )
+        if run is not None and share == 1.0 and not without_mover:
+            shares = deploy(r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap)
+            deployed.append((name, shares))
+    if deployed:
+        names = list(deployed[0][1])
+        print(f"\nthe fits driving {args.deploy}'s evasions (base: {args.deploy_base}), share of max EL:")
+        print("| fit | " + " | ".join(names) + " | mean | worst |")
+        print("|---|" + "---:|" * (len(names) + 2))
+        for name, shares in deployed:
+            v = list(shares.values())
+            print(f"| {name} | " + " | ".join(f"{x:.2f}" for x in v) + f" | {np.mean(v):.3f} | {min(v):.2f} |")
 
 
 if __name__ == "__main__":

@@ -546,3 +546,38 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys):
     with pytest.raises(SystemExit):
         evasion_fit.main(["--maps", "1", "--teacher", "no_such_setting=1"])
     assert "no_such_setting" in capsys.readouterr().err
+    # the other feature sets: one row each, the LIDAR's from this step's and the last step's scans
+    evasion_fit.main(["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "state", "lidar+truth"])
+    rows = [r.split("|")[1].strip() for r in capsys.readouterr().out.splitlines()[3:]]
+    assert rows == ["all (state)", "all (lidar+truth)"]
+
+
+def test_evasion_fit_deploys_a_fit_on_a_student(tmp_path):
+    """evasion_fit.deploy: a fit that never evades leaves the student's own episodes (the same lengths as
+    student_labels drives on the same validation seeds); one that always evades by +1 (full throttle and full lock
+    from the first step) changes them."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    import evasion_fit
+    import student_labels
+
+    from csaot_dist.config import config_from_dict
+    from csaot_dist.evaluate.trained import load_weights
+    from csaot_dist.ppo import PPOLearner
+
+    cfg = config_from_dict(
+        {
+            "env": {"frame_size": [36, 36], "map": "Complex", "lidar_observation": True},
+            "agents": {"method": "single-gt", "encoder": {"feature_dim": 8}, "mlp_hidden": 8, "lstm_hidden": 8},
+        }
+    )
+    PPOLearner("navigation", cfg).save(tmp_path / "navigation.pt")
+    weights = load_weights(cfg, "", None, str(tmp_path))
+    maps = ["procedural:8000:0.5"]
+    d = evasion_fit.collect(cfg, 1, 1, 0.1, {})
+    n_in = evasion_fit.features(d, "lidar").shape[1]
+    assert n_in == 2 * cfg.env.lidar_rays + 3
+    never = evasion_fit.deploy(lambda x: np.zeros((len(x), 2)), "lidar", cfg, weights, maps, 2, "student", 0.2)
+    own = student_labels.measure(cfg, weights, maps, 2, validation=True)["ends"]
+    assert never == {"Procedural-8000-0.50": np.mean([k / m for _, k, m, _ in own])}
+    always = evasion_fit.deploy(lambda x: np.ones((len(x), 2)), "state+blind", cfg, weights, maps, 2, "student", 0.2)
+    assert always != never
