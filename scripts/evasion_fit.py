@@ -18,7 +18,7 @@ own inconsistency leaves (a label the state does not decide); the held-out one w
 it, or the LIDAR scans the student observes (this step's and the last) with the car's state, and with the first layer's
 targets (visibility, box, obstacle distance: what the student's supervised first layer estimates).
 
-``--deploy RUN``: each fit (on all of the training maps) drives the evasions of a trained student on generated
+``--deploy RUN``: each fit (but those without the mover) drives the evasions of a trained student on generated
 validation maps: the student acts, and where the fit's evasion exceeds ``evasion_gap`` (the fit gates itself) the
 executed action is the student's own plus the fit's evasion (``--deploy-base blind``: the teacher's mover-blind
 label plus the fit's, a route plan the student does not have); the share of max EL per map. How good a learned
@@ -26,11 +26,14 @@ evasion must be, measured on the student it would serve (``scripts/student_label
 teacher's own evasion there):
 
     python scripts/evasion_fit.py --maps 300 --features state+blind state lidar lidar+truth --deploy RUN --uri URI
+
+``--cache FILE.npz`` keeps the collected steps (and what they were collected with) for the next call.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -234,6 +237,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--without-mover", action="store_true", help="also fit without the mover's part of the state")
     ap.add_argument("--teacher", nargs="*", default=[], metavar="KEY=VALUE", help="agents.teacher overrides")
     ap.add_argument("--features", nargs="+", default=["state+blind"], choices=list(FEATURES), help="what the fit reads")
+    ap.add_argument("--cache", metavar="FILE.npz", help="keep the collected steps here, and reuse them from here")
     ap.add_argument("--deploy", metavar="RUN", help="a trained run whose student the fits' evasions then drive")
     ap.add_argument("--uri", default=None, help="MLflow tracking URI of --deploy")
     ap.add_argument("--deploy-maps", nargs="+", default=VALIDATION_MAPS, help="maps --deploy drives")
@@ -262,7 +266,20 @@ def main(argv: list[str] | None = None) -> None:
             ap.error("--deploy: the run's LIDAR (env.lidar_rays, lidar_range) differs from --config's")
         run = (run_cfg, load_weights(run_cfg, args.deploy, args.uri, None))
     t0 = time.perf_counter()
-    d = collect(cfg, args.maps, args.episodes, args.noise, overrides)
+    # What the collected steps depend on: a --cache file made under other settings is refused, not reused.
+    made_by = json.dumps(
+        {"config": cfg.model_dump(mode="json"), "maps": args.maps, "episodes": args.episodes, "noise": args.noise,
+         "teacher": overrides}, sort_keys=True, default=str,
+    )  # fmt: skip
+    if args.cache and Path(args.cache).is_file():
+        with np.load(args.cache) as z:
+            if str(z["made_by"]) != made_by:
+                ap.error(f"--cache {args.cache} was collected with other settings; remove it or name another file")
+            d = {k: z[k] for k in z.files if k != "made_by"}
+    else:
+        d = collect(cfg, args.maps, args.episodes, args.noise, overrides)
+        if args.cache:
+            np.savez(args.cache, made_by=np.array(made_by), **d)
     gap = cfg.agents.teacher.evasion_gap
     evasion = np.abs(d["y"]).max(1) > gap
     print(
@@ -293,7 +310,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{ho['error']:.3f} ({ho['blind']:.3f}) | {ho['nearer']:.1%} |",
             flush=True,
         )
-        if run is not None and share == 1.0 and not without_mover:
+        if run is not None and not without_mover:
             shares = deploy(r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap)
             deployed.append((name, shares))
     if deployed:

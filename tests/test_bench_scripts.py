@@ -527,7 +527,7 @@ def test_student_labels_sets_a_student_beside_its_teacher_and_the_mover_blind_tw
     assert "horizn" in capsys.readouterr().err
 
 
-def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys):
+def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     """scripts/evasion_fit.py: on a few generated maps the fit memorises the training maps' evasions (its error
     there well below driving as the blind twin), a held-out row is printed for each fit, and a bad --teacher
     setting is named before anything runs."""
@@ -547,9 +547,19 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys):
         evasion_fit.main(["--maps", "1", "--teacher", "no_such_setting=1"])
     assert "no_such_setting" in capsys.readouterr().err
     # the other feature sets: one row each, the LIDAR's from this step's and the last step's scans
-    evasion_fit.main(["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "state", "lidar+truth"])
-    rows = [r.split("|")[1].strip() for r in capsys.readouterr().out.splitlines()[3:]]
-    assert rows == ["all (state)", "all (lidar+truth)"]
+    cache = tmp_path / "steps.npz"
+    tables = []
+    for _ in range(2):  # collected, then read back from --cache: the same steps and fits
+        evasion_fit.main(
+            ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "state", "lidar+truth", "--cache", str(cache)]
+        )  # fmt: skip
+        out = capsys.readouterr().out.splitlines()
+        assert [r.split("|")[1].strip() for r in out[3:]] == ["all (state)", "all (lidar+truth)"]
+        tables.append((out[0].split()[0], out[3:]))
+    assert tables[0] == tables[1]
+    with pytest.raises(SystemExit):  # a cache made with other settings is refused
+        evasion_fit.main(["--maps", "6", "--episodes", "2", "--cache", str(cache)])
+    assert "other settings" in capsys.readouterr().err
 
 
 def test_evasion_fit_deploys_a_fit_on_a_student(tmp_path):
