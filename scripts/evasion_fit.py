@@ -16,7 +16,9 @@ own inconsistency leaves (a label the state does not decide); the held-out one w
 ``--scaling``: fits on 1/8, 1/4, 1/2 and all of the training maps, with equal gradient steps, for the data curve.
 ``--features``: what the fit reads (``FEATURES``): the privileged state with the blind label (the default), without
 it, or the LIDAR scans the student observes (this step's and the last) with the car's state, and with the first layer's
-targets (visibility, box, obstacle distance: what the student's supervised first layer estimates).
+targets (visibility, box, obstacle distance: what the student's supervised first layer estimates); or those
+targets with the nearest mover's exact state and the action (``first-layer+mover``: what a student that estimated
+the mover would read).
 
 ``--deploy RUN``: each fit (but those without the mover) drives the evasions of a trained student on generated
 validation maps: the student acts, and where the fit's evasion exceeds ``evasion_gap`` (the fit gates itself) the
@@ -40,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from csaot_dist.env.truth import MOVER_STATE
+
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = 5  # every fifth map
 VALIDATION_MAPS = [
@@ -58,6 +62,9 @@ def _truth_part(d: dict) -> np.ndarray:
 FEATURES = {
     "state+blind": lambda d: [d["priv"], d["car"], d["blind"]],
     "state": lambda d: [d["priv"], d["car"]],
+    # what a student that estimated the nearest mover's state would read: its first layer's targets, the mover's
+    # exact state, the car and its own action (no exact pose of the target)
+    "first-layer+mover": lambda d: [_truth_part(d), d["priv"][..., MOVER_STATE], d["car"], d["blind"]],
     "lidar": lambda d: [d["lidar"], d["prev"], d["car"]],
     "lidar+truth": lambda d: [d["lidar"], d["prev"], d["car"], _truth_part(d)],
 }
@@ -66,8 +73,6 @@ NEEDS_LIDAR = ("lidar", "lidar+truth")
 
 def features(d: dict, name: str, without_mover: bool = False) -> np.ndarray:
     """The fit's input for feature set ``name`` (``without_mover``: the mover's part of the privileged state left out)."""
-    from csaot_dist.env.truth import MOVER_STATE
-
     parts = FEATURES[name](d)
     if without_mover:
         keep = [c for c in range(d["priv"].shape[-1]) if c not in range(MOVER_STATE.start, MOVER_STATE.stop)]

@@ -551,10 +551,13 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     tables = []
     for _ in range(2):  # collected, then read back from --cache: the same steps and fits
         evasion_fit.main(
-            ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "state", "lidar+truth", "--cache", str(cache)]
+            ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "state", "lidar+truth", "first-layer+mover",
+             "--cache", str(cache)]
         )  # fmt: skip
         out = capsys.readouterr().out.splitlines()
-        assert [r.split("|")[1].strip() for r in out[3:]] == ["all (state)", "all (lidar+truth)"]
+        assert [r.split("|")[1].strip() for r in out[3:]] == [
+            "all (state)", "all (lidar+truth)", "all (first-layer+mover)"
+        ]  # fmt: skip
         tables.append((out[0].split()[0], out[3:]))
     assert tables[0] == tables[1]
     with pytest.raises(SystemExit):  # a cache made with other settings is refused
@@ -584,8 +587,8 @@ def test_evasion_fit_deploys_a_fit_on_a_student(tmp_path):
     weights = load_weights(cfg, "", None, str(tmp_path))
     maps = ["procedural:8000:0.5"]
     d = evasion_fit.collect(cfg, 1, 1, 0.1, {})
-    n_in = evasion_fit.features(d, "lidar").shape[1]
-    assert n_in == 2 * cfg.env.lidar_rays + 3
+    assert evasion_fit.features(d, "lidar").shape[1] == 2 * cfg.env.lidar_rays + 3
+    assert evasion_fit.features(d, "first-layer+mover").shape[1] == 6 + 5 + 3 + 2
     never = evasion_fit.deploy(lambda x: np.zeros((len(x), 2)), "lidar", cfg, weights, maps, 2, "student", 0.2)
     own = student_labels.measure(cfg, weights, maps, 2, validation=True)["ends"]
     assert never == {"Procedural-8000-0.50": np.mean([k / m for _, k, m, _ in own])}
