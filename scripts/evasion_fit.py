@@ -29,6 +29,9 @@ teacher's own evasion there):
 
     python scripts/evasion_fit.py --maps 300 --features state+blind state lidar lidar+truth --deploy RUN --uri URI
 
+``--estimate-mover`` first fits the nearest mover's position and velocity from the two LIDAR scans and the car
+(dense labels: every step with a mover within 12 m) and prints its error on training and held-out maps;
+``--features first-layer+estimate`` then reads that estimate where ``first-layer+mover`` reads the truth.
 ``--cache FILE.npz`` keeps the collected steps (and what they were collected with) for the next call.
 """
 
@@ -67,8 +70,11 @@ FEATURES = {
     "first-layer+mover": lambda d: [_truth_part(d), d["priv"][..., MOVER_STATE], d["car"], d["blind"]],
     "lidar": lambda d: [d["lidar"], d["prev"], d["car"]],
     "lidar+truth": lambda d: [d["lidar"], d["prev"], d["car"], _truth_part(d)],
+    # the same with the mover's state estimated from the scans (--estimate-mover's fit, not the truth)
+    "first-layer+estimate": lambda d: [_truth_part(d), d["estimate"], d["car"], d["blind"]],
 }
-NEEDS_LIDAR = ("lidar", "lidar+truth")
+NEEDS_LIDAR = ("lidar", "lidar+truth", "first-layer+estimate")
+NEAR = 12.0  # m: the movers the estimator is fitted and scored on (an evasion's mover is nearer)
 
 
 def features(d: dict, name: str, without_mover: bool = False) -> np.ndarray:
@@ -183,12 +189,68 @@ def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0
     return out
 
 
+def fit_mover_estimator(d: dict, epochs: int = 30, hidden: int = 256) -> tuple[Any, dict]:
+    """The nearest mover's position and velocity in the tracker's frame (MOVER_STATE's first four, scaled) fitted from
+    the two LIDAR scans and the car's state, on every step of the training maps whose nearest mover is within
+    ``NEAR`` (dense labels, unlike the evasions); its mean |error| in m and m/s there and on the held-out maps, and
+    ``estimate(parts) -> [N, 4]``."""
+    import torch
+
+    from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
+
+    torch.manual_seed(0)
+    mover = d["priv"][:, MOVER_STATE][:, :4]
+    present = d["priv"][:, MOVER_STATE][:, 4] > 0.5
+    near = present & (np.hypot(mover[:, 0], mover[:, 1]) * REL_SCALE < NEAR)
+    held = d["map"] % HELD_OUT == 0
+    x = torch.tensor(np.concatenate([d["lidar"], d["prev"], d["car"]], 1))
+    mu, sd = x[~held].mean(0), x[~held].std(0) + 1e-6
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+        torch.nn.Linear(hidden, 4),
+    )  # fmt: skip
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    xn, y = (x - mu) / sd, torch.tensor(mover)
+    rows = torch.tensor(np.flatnonzero(~held & near))
+    for _ in range(epochs):
+        order = rows[torch.randperm(len(rows))]
+        for b in range(0, len(order), 512):
+            i = order[b : b + 512]
+            loss = ((net(xn[i]) - y[i]) ** 2).sum(-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    net.eval()
+
+    def estimate(parts: dict) -> np.ndarray:
+        with torch.no_grad():
+            rows = torch.as_tensor(np.concatenate([parts["lidar"], parts["prev"], parts["car"]], -1))
+            return net((rows - mu) / sd).numpy()
+
+    err = np.abs(estimate(d) - mover) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
+    scale = np.abs(mover - mover[~held & near].mean(0)) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
+    errors = {
+        name: {"error": err[m].mean(0), "mean": scale[m].mean(0), "steps": int(m.sum())}
+        for name, m in (("train", ~held & near), ("held_out", held & near))
+    }
+    return estimate, errors
+
+
 def deploy(
-    predict: Any, feature_set: str, run_cfg: Any, weights: Any, maps: list[str], episodes: int, base: str, gap: float
+    predict: Any,
+    feature_set: str,
+    run_cfg: Any,
+    weights: Any,
+    maps: list[str],
+    episodes: int,
+    base: str,
+    gap: float,
+    estimate: Any = None,
 ) -> dict[str, float]:
     """A trained student on ``maps`` (validation episodes, deterministic), the fit driving its evasions: where the
     fit's evasion exceeds ``gap``, the executed action is ``base`` (the student's own action, or the teacher's
-    mover-blind label) plus it. The share of max EL per map."""
+    mover-blind label) plus it (``estimate``: the mover estimator a ``first-layer+estimate`` fit reads). The share of
+    max EL per map."""
     from csaot_dist.env.spaces import NAV_BOUND
     from csaot_dist.evaluate.episodes import build_eval_policy, validation_seed
     from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
@@ -214,7 +276,10 @@ def deploy(
                     parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
                     prev = parts["lidar"]
                     parts["blind"] = nav[:2] if planner is None else planner.act_and_blind(obs, info)[1]
-                    evasion = predict(features({key: v[None] for key, v in parts.items()}, feature_set))[0]
+                    rows = {key: v[None] for key, v in parts.items()}
+                    if estimate is not None:
+                        rows["estimate"] = estimate(rows)
+                    evasion = predict(features(rows, feature_set))[0]
                     actions = out.actions
                     if np.abs(evasion).max() > gap:
                         nav[:2] = np.clip(parts["blind"] + evasion, -NAV_BOUND, NAV_BOUND)
@@ -242,6 +307,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--without-mover", action="store_true", help="also fit without the mover's part of the state")
     ap.add_argument("--teacher", nargs="*", default=[], metavar="KEY=VALUE", help="agents.teacher overrides")
     ap.add_argument("--features", nargs="+", default=["state+blind"], choices=list(FEATURES), help="what the fit reads")
+    ap.add_argument(
+        "--estimate-mover",
+        action="store_true",
+        help="fit the nearest mover's state from the LIDAR scans first (needed by --features first-layer+estimate)",
+    )
     ap.add_argument("--cache", metavar="FILE.npz", help="keep the collected steps here, and reuse them from here")
     ap.add_argument("--deploy", metavar="RUN", help="a trained run whose student the fits' evasions then drive")
     ap.add_argument("--uri", default=None, help="MLflow tracking URI of --deploy")
@@ -259,7 +329,9 @@ def main(argv: list[str] | None = None) -> None:
         overrides = teacher_overrides(cfg, args.teacher)
     except ValueError as e:
         ap.error(f"--teacher: {e}")
-    if not cfg.env.lidar_observation and set(args.features) & set(NEEDS_LIDAR):
+    if "first-layer+estimate" in args.features and not args.estimate_mover:
+        ap.error("--features first-layer+estimate reads --estimate-mover's estimate: add --estimate-mover")
+    if not cfg.env.lidar_observation and (set(args.features) & set(NEEDS_LIDAR) or args.estimate_mover):
         ap.error(f"--features {' '.join(NEEDS_LIDAR)} read obs['lidar']: {args.config} has env.lidar_observation false")
     run = None
     if args.deploy:
@@ -295,6 +367,17 @@ def main(argv: list[str] | None = None) -> None:
         "held-out maps (blind) | nearer the label |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
+    estimate = None
+    if args.estimate_mover:
+        estimate, errors = fit_mover_estimator(d)
+        print(
+            f"the nearest mover's state from the LIDAR scans, movers within {NEAR:g} m, mean |error| (predicting the mean):"
+        )
+        print("| maps | steps | x, m | y, m | vx, m/s | vy, m/s |\n|---|---:|---:|---:|---:|---:|")
+        for name, e in errors.items():
+            cells = " | ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(e["error"], e["mean"], strict=True))
+            print(f"| {name.replace('_', '-')} | {e['steps']} | {cells} |")
+        d["estimate"] = estimate(d)
     fits: list[tuple[str, str, bool, float]] = []  # (row, feature set, without the mover, share of the maps)
     for fs in args.features:
         tag = "" if fs == "state+blind" else f" ({fs})"
@@ -316,7 +399,9 @@ def main(argv: list[str] | None = None) -> None:
             flush=True,
         )
         if run is not None and not without_mover:
-            shares = deploy(r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap)
+            shares = deploy(
+                r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap, estimate
+            )
             deployed.append((name, shares))
     if deployed:
         names = list(deployed[0][1])

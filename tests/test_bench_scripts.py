@@ -560,6 +560,20 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
         ]  # fmt: skip
         tables.append((out[0].split()[0], out[3:]))
     assert tables[0] == tables[1]
+    # the mover estimated from the scans first: its error table, then the fit that reads the estimate
+    evasion_fit.main(
+        ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "first-layer+estimate", "--estimate-mover",
+         "--cache", str(cache)]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    est = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in out.splitlines() if r.startswith(("| train", "| held"))}
+    assert set(est) == {"train", "held-out"} and all(int(v[0]) > 0 for v in est.values())
+    assert "| all (first-layer+estimate) |" in out
+    with pytest.raises(SystemExit):  # the estimate's fit needs --estimate-mover
+        evasion_fit.main(
+            ["--maps", "6", "--episodes", "1", "--features", "first-layer+estimate", "--cache", str(cache)]
+        )
+    assert "--estimate-mover" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a cache made with other settings is refused
         evasion_fit.main(["--maps", "6", "--episodes", "2", "--cache", str(cache)])
     assert "other settings" in capsys.readouterr().err
