@@ -271,9 +271,11 @@ def deploy(
                     planner.reset()
                 state, start, prev, k = None, True, None, 0
                 while True:
-                    out = policy.act(obs, state, start=start, deterministic=True)
-                    nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
                     parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
+                    # agents.mover_input (a diagnostic) reads the privileged vector, as in csaot eval
+                    kwargs = {"privileged": parts["priv"]} if getattr(policy, "reads_privileged", False) else {}
+                    out = policy.act(obs, state, start=start, deterministic=True, **kwargs)
+                    nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
                     prev = parts["lidar"]
                     parts["blind"] = nav[:2] if planner is None else planner.act_and_blind(obs, info)[1]
                     rows = {key: v[None] for key, v in parts.items()}
