@@ -31,7 +31,8 @@ teacher's own evasion there):
 
 ``--estimate-mover`` first fits the nearest mover's position and velocity from the two LIDAR scans and the car
 (dense labels: every step with a mover within 12 m) and prints its error on training and held-out maps;
-``--features first-layer+estimate`` then reads that estimate where ``first-layer+mover`` reads the truth.
+``--features first-layer+estimate`` then reads that estimate where ``first-layer+mover`` reads the truth;
+``--estimator conv`` makes it a circular convolution over the rays, and ``--lidar-rays N`` collects with N rays.
 ``--cache FILE.npz`` keeps the collected steps (and what they were collected with) for the next call.
 """
 
@@ -189,11 +190,47 @@ def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0
     return out
 
 
-def fit_mover_estimator(d: dict, epochs: int = 30, hidden: int = 256) -> tuple[Any, dict]:
+ESTIMATORS = ("mlp", "conv")  # --estimator: a dense MLP over the scans, or a circular convolution over the rays
+
+
+def _estimator_net(kind: str, rays: int, hidden: int) -> Any:
+    """``mlp``: a dense net over [scan, last scan, car] (standardised); ``conv``: three circular 1-D convolutions over
+    the rays of (scan, last scan, their difference), the same weights at every angle, so that a mover is the same
+    pattern wherever it lies, then a dense head with the car's state."""
+    import torch
+
+    if kind == "mlp":
+        return torch.nn.Sequential(
+            torch.nn.Linear(2 * rays + 3, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+            torch.nn.Linear(hidden, 4),
+        )  # fmt: skip
+
+    class RayConv(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            conv = [
+                torch.nn.Conv1d(c, o, 5, padding=2, padding_mode="circular") for c, o in ((3, 32), (32, 32), (32, 16))
+            ]
+            self.conv = torch.nn.Sequential(
+                conv[0], torch.nn.ReLU(), conv[1], torch.nn.ReLU(), conv[2], torch.nn.ReLU()
+            )
+            self.head = torch.nn.Sequential(
+                torch.nn.Linear(16 * rays + 3, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 4)
+            )
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            scan, last, car = x[:, :rays], x[:, rays : 2 * rays], x[:, 2 * rays :]
+            rings = self.conv(torch.stack([scan, last, scan - last], 1))
+            return self.head(torch.cat([rings.flatten(1), car], 1))
+
+    return RayConv()
+
+
+def fit_mover_estimator(d: dict, kind: str = "mlp", epochs: int = 30, hidden: int = 256) -> tuple[Any, dict]:
     """The nearest mover's position and velocity in the tracker's frame (MOVER_STATE's first four, scaled) fitted from
-    the two LIDAR scans and the car's state, on every step of the training maps whose nearest mover is within
-    ``NEAR`` (dense labels, unlike the evasions); its mean |error| in m and m/s there and on the held-out maps, and
-    ``estimate(parts) -> [N, 4]``."""
+    the two LIDAR scans and the car's state (``kind``: ``_estimator_net``), on every step of the training maps whose
+    nearest mover is within ``NEAR`` (dense labels, unlike the evasions); its mean |error| in m and m/s there and on
+    the held-out maps, and ``estimate(parts) -> [N, 4]``."""
     import torch
 
     from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
@@ -203,12 +240,12 @@ def fit_mover_estimator(d: dict, epochs: int = 30, hidden: int = 256) -> tuple[A
     present = d["priv"][:, MOVER_STATE][:, 4] > 0.5
     near = present & (np.hypot(mover[:, 0], mover[:, 1]) * REL_SCALE < NEAR)
     held = d["map"] % HELD_OUT == 0
+    rays = d["lidar"].shape[1]
     x = torch.tensor(np.concatenate([d["lidar"], d["prev"], d["car"]], 1))
     mu, sd = x[~held].mean(0), x[~held].std(0) + 1e-6
-    net = torch.nn.Sequential(
-        torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
-        torch.nn.Linear(hidden, 4),
-    )  # fmt: skip
+    if kind == "conv":  # the scans stay ranges (a ray's own scale would break the angle's symmetry)
+        mu[: 2 * rays], sd[: 2 * rays] = 0.0, 1.0
+    net = _estimator_net(kind, rays, hidden)
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     xn, y = (x - mu) / sd, torch.tensor(mover)
     rows = torch.tensor(np.flatnonzero(~held & near))
@@ -225,7 +262,7 @@ def fit_mover_estimator(d: dict, epochs: int = 30, hidden: int = 256) -> tuple[A
     def estimate(parts: dict) -> np.ndarray:
         with torch.no_grad():
             rows = torch.as_tensor(np.concatenate([parts["lidar"], parts["prev"], parts["car"]], -1))
-            return net((rows - mu) / sd).numpy()
+            return np.concatenate([net(c).numpy() for c in torch.split((rows - mu) / sd, 8192)])
 
     err = np.abs(estimate(d) - mover) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
     scale = np.abs(mover - mover[~held & near].mean(0)) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
@@ -314,6 +351,10 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="fit the nearest mover's state from the LIDAR scans first (needed by --features first-layer+estimate)",
     )
+    ap.add_argument("--estimator", choices=ESTIMATORS, default="mlp", help="--estimate-mover's model")
+    ap.add_argument(
+        "--lidar-rays", type=int, help="collect with env.lidar_rays set to this (a --deploy run must match)"
+    )
     ap.add_argument("--cache", metavar="FILE.npz", help="keep the collected steps here, and reuse them from here")
     ap.add_argument("--deploy", metavar="RUN", help="a trained run whose student the fits' evasions then drive")
     ap.add_argument("--uri", default=None, help="MLflow tracking URI of --deploy")
@@ -327,6 +368,15 @@ def main(argv: list[str] | None = None) -> None:
     from csaot_dist.runtime.teachers import teacher_overrides
 
     cfg = load_config(args.config)
+    if args.lidar_rays is not None:
+        from csaot_dist.config import config_from_dict
+
+        data = cfg.model_dump(mode="json")
+        data["env"]["lidar_rays"] = args.lidar_rays
+        try:
+            cfg = config_from_dict(data, "--lidar-rays")
+        except ValueError as e:  # ConfigError names the key
+            ap.error(str(e))
     try:
         overrides = teacher_overrides(cfg, args.teacher)
     except ValueError as e:
@@ -371,9 +421,10 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---:|---:|---:|---:|---:|---:|")
     estimate = None
     if args.estimate_mover:
-        estimate, errors = fit_mover_estimator(d)
+        estimate, errors = fit_mover_estimator(d, args.estimator)
         print(
-            f"the nearest mover's state from the LIDAR scans, movers within {NEAR:g} m, mean |error| (predicting the mean):"
+            f"the nearest mover's state from the LIDAR scans ({args.estimator}, {cfg.env.lidar_rays} rays), movers "
+            f"within {NEAR:g} m, mean |error| (predicting the mean):"
         )
         print("| maps | steps | x, m | y, m | vx, m/s | vy, m/s |\n|---|---:|---:|---:|---:|---:|")
         for name, e in errors.items():

@@ -569,6 +569,16 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     est = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in out.splitlines() if r.startswith(("| train", "| held"))}
     assert set(est) == {"train", "held-out"} and all(int(v[0]) > 0 for v in est.values())
     assert "| all (first-layer+estimate) |" in out
+    # the convolution over the rays, on a scan of 72 rays
+    evasion_fit.main(
+        ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "first-layer+estimate", "--estimate-mover",
+         "--estimator", "conv", "--lidar-rays", "72"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert "(conv, 72 rays)" in out and "| all (first-layer+estimate) |" in out
+    with pytest.raises(SystemExit):
+        evasion_fit.main(["--maps", "6", "--lidar-rays", "2"])  # fewer than env.lidar_rays allows
+    assert "lidar_rays" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # the estimate's fit needs --estimate-mover
         evasion_fit.main(
             ["--maps", "6", "--episodes", "1", "--features", "first-layer+estimate", "--cache", str(cache)]
