@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from csaot_dist.env.truth import MOVER_STATE
+from csaot_dist.env.truth import FIRST_LAYER_STATE, MOVER_STATE
 
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = 5  # every fifth map
@@ -57,7 +57,7 @@ VALIDATION_MAPS = [
 
 def _truth_part(d: dict) -> np.ndarray:
     """The first layer's targets in the privileged vector: visibility, box, obstacle distance (env.truth)."""
-    return d["priv"][..., 4:10]
+    return d["priv"][..., FIRST_LAYER_STATE]
 
 
 # What a fit reads, from one step's parts: priv (env.truth.privileged_vector), car (speed, acceleration, steering),
@@ -226,11 +226,13 @@ def _estimator_net(kind: str, rays: int, hidden: int) -> Any:
     return RayConv()
 
 
-def fit_mover_estimator(d: dict, kind: str = "mlp", epochs: int = 30, hidden: int = 256) -> tuple[Any, dict]:
+def fit_mover_estimator(
+    d: dict, kind: str = "mlp", epochs: int = 30, hidden: int = 256
+) -> tuple[Any, dict, np.ndarray]:
     """The nearest mover's position and velocity in the tracker's frame (MOVER_STATE's first four, scaled) fitted from
     the two LIDAR scans and the car's state (``kind``: ``_estimator_net``), on every step of the training maps whose
     nearest mover is within ``NEAR`` (dense labels, unlike the evasions); its mean |error| in m and m/s there and on
-    the held-out maps, and ``estimate(parts) -> [N, 4]``."""
+    the held-out maps, ``estimate(parts) -> [N, 4]``, and its estimate of ``d``'s steps."""
     import torch
 
     from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
@@ -264,13 +266,57 @@ def fit_mover_estimator(d: dict, kind: str = "mlp", epochs: int = 30, hidden: in
             rows = torch.as_tensor(np.concatenate([parts["lidar"], parts["prev"], parts["car"]], -1))
             return np.concatenate([net(c).numpy() for c in torch.split((rows - mu) / sd, 8192)])
 
-    err = np.abs(estimate(d) - mover) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
+    estimated = estimate(d)
+    err = np.abs(estimated - mover) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
     scale = np.abs(mover - mover[~held & near].mean(0)) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
     errors = {
         name: {"error": err[m].mean(0), "mean": scale[m].mean(0), "steps": int(m.sum())}
         for name, m in (("train", ~held & near), ("held_out", held & near))
     }
-    return estimate, errors
+    return estimate, errors, estimated
+
+
+class FitDriven:
+    """A trained student whose navigation action a fit changes where the fit evades (``deploy``): the executed action
+    is ``base`` (the student's own action, or ``planner``'s mover-blind label) plus the fit's evasion wherever that
+    exceeds ``gap``. A policy for ``evaluate.episodes.run_episode``, which hands it the step's info (and the
+    privileged vector to a student that reads it)."""
+
+    def __init__(
+        self, policy: Any, predict: Any, feature_set: str, gap: float, planner: Any, estimate: Any, env: Any
+    ) -> None:
+        self.policy, self.predict, self.feature_set, self.gap = policy, predict, feature_set, gap
+        self.planner, self.estimate, self.env = planner, estimate, env
+        self.roles = tuple(policy.roles)
+        self._prev: np.ndarray | None = None
+
+    def act(
+        self, obs: dict, state: Any, start: bool, deterministic: bool = True, info: Any = None, **kwargs: Any
+    ) -> Any:
+        from csaot_dist.env.spaces import NAV_BOUND
+
+        if start:
+            self._prev = None
+            if self.planner is not None:
+                self.planner.reset()
+        parts = step_parts(obs, info, self._prev, self.env.lidar_range, self.env.spec.max_episode_length)
+        self._prev = parts["lidar"]
+        out = self.policy.act(obs, state, start=start, deterministic=deterministic, **kwargs)
+        nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
+        parts["blind"] = nav[:2] if self.planner is None else self.planner.act_and_blind(obs, info)[1]
+        rows = {key: v[None] for key, v in parts.items()}
+        if self.estimate is not None:
+            rows["estimate"] = self.estimate(rows)
+        evasion = self.predict(features(rows, self.feature_set))[0]
+        if np.abs(evasion).max() > self.gap:
+            nav[:2] = np.clip(parts["blind"] + evasion, -NAV_BOUND, NAV_BOUND)
+            out.actions = {**out.actions, "navigation": nav}
+        return out
+
+    def __getattr__(self, name: str) -> Any:  # reads_privileged, initial_state, ... of the student
+        if name == "policy":
+            raise AttributeError(name)
+        return getattr(self.policy, name)
 
 
 def deploy(
@@ -284,12 +330,9 @@ def deploy(
     gap: float,
     estimate: Any = None,
 ) -> dict[str, float]:
-    """A trained student on ``maps`` (validation episodes, deterministic), the fit driving its evasions: where the
-    fit's evasion exceeds ``gap``, the executed action is ``base`` (the student's own action, or the teacher's
-    mover-blind label) plus it (``estimate``: the mover estimator a ``first-layer+estimate`` fit reads). The share of
-    max EL per map."""
-    from csaot_dist.env.spaces import NAV_BOUND
-    from csaot_dist.evaluate.episodes import build_eval_policy, validation_seed
+    """A trained student on ``maps`` (validation episodes, deterministic), the fit driving its evasions (``FitDriven``;
+    ``estimate``: the mover estimator a ``first-layer+estimate`` fit reads). The share of max EL per map."""
+    from csaot_dist.evaluate.episodes import build_eval_policy, run_episode, validation_seed
     from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
     from csaot_dist.runtime.teachers import corner_teacher
@@ -300,38 +343,12 @@ def deploy(
     for spec in resolve_maps(maps):
         env = MethodEnv(cfg, spec)
         planner = corner_teacher(spec, cfg, movers="known") if base == "blind" else None
-        lengths = []
+        driven = FitDriven(policy, predict, feature_set, gap, planner, estimate, env)
         try:
-            for i in range(episodes):
-                obs, info = env.reset(validation_seed(0, i))
-                if planner is not None:
-                    planner.reset()
-                state, start, prev, k = None, True, None, 0
-                while True:
-                    parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
-                    # agents.mover_input (a diagnostic) reads the privileged vector, as in csaot eval
-                    kwargs = {"privileged": parts["priv"]} if getattr(policy, "reads_privileged", False) else {}
-                    out = policy.act(obs, state, start=start, deterministic=True, **kwargs)
-                    nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
-                    prev = parts["lidar"]
-                    parts["blind"] = nav[:2] if planner is None else planner.act_and_blind(obs, info)[1]
-                    rows = {key: v[None] for key, v in parts.items()}
-                    if estimate is not None:
-                        rows["estimate"] = estimate(rows)
-                    evasion = predict(features(rows, feature_set))[0]
-                    actions = out.actions
-                    if np.abs(evasion).max() > gap:
-                        nav[:2] = np.clip(parts["blind"] + evasion, -NAV_BOUND, NAV_BOUND)
-                        actions = {**actions, "navigation": nav}
-                    obs, _, term, trunc, info = env.step(actions)
-                    k += 1
-                    if term or trunc:
-                        break
-                    state, start = out.state, False
-                lengths.append(k / spec.max_episode_length)
+            ends = [run_episode(driven, env, validation_seed(0, i)) for i in range(episodes)]
         finally:
             env.close()
-        shares[spec.name] = float(np.mean(lengths))
+        shares[spec.name] = float(np.mean([e.length / e.max_length for e in ends]))
     return shares
 
 
@@ -421,7 +438,7 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---:|---:|---:|---:|---:|---:|")
     estimate = None
     if args.estimate_mover:
-        estimate, errors = fit_mover_estimator(d, args.estimator)
+        estimate, errors, d["estimate"] = fit_mover_estimator(d, args.estimator)
         print(
             f"the nearest mover's state from the LIDAR scans ({args.estimator}, {cfg.env.lidar_rays} rays), movers "
             f"within {NEAR:g} m, mean |error| (predicting the mean):"
@@ -430,7 +447,6 @@ def main(argv: list[str] | None = None) -> None:
         for name, e in errors.items():
             cells = " | ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(e["error"], e["mean"], strict=True))
             print(f"| {name.replace('_', '-')} | {e['steps']} | {cells} |")
-        d["estimate"] = estimate(d)
     fits: list[tuple[str, str, bool, float]] = []  # (row, feature set, without the mover, share of the maps)
     for fs in args.features:
         tag = "" if fs == "state+blind" else f" ({fs})"

@@ -71,8 +71,10 @@ def measure(
                         actions = {**actions, "navigation": nav}
                     obs, _, term, trunc, info = env.step(actions)
                     hit = info["collided_with"] if info["collision"] else ""
-                    done = np.asarray(actions["navigation"], dtype=np.float64)[:2]  # what was executed
-                    steps.append(dict(map=spec.name, episode=i, step=k, s=student, t=label, b=blind, e=done, hit=hit))
+                    executed = np.asarray(actions["navigation"], dtype=np.float64)[:2]
+                    steps.append(
+                        dict(map=spec.name, episode=i, step=k, s=student, t=label, b=blind, e=executed, hit=hit)
+                    )
                     k += 1
                     if term or trunc:
                         ends.append((spec.name, k, spec.max_episode_length, hit))

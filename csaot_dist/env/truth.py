@@ -18,6 +18,7 @@ PRIVILEGED_BASE_DIM = 11  # what a privileged critic reads by default (agents.cr
 MOVER_DIM = 5  # the nearest moving obstacle: position and velocity in the tracker's frame, and whether there is one
 PRIVILEGED_DIM = PRIVILEGED_BASE_DIM + MOVER_DIM  # what fragments carry
 MOVER_STATE = slice(PRIVILEGED_BASE_DIM, PRIVILEGED_DIM)  # the nearest mover's part: x, y, vx, vy (scaled), present
+FIRST_LAYER_STATE = slice(4, 4 + TRUTH_DIM)  # visibility, box, obstacle distance / range: a first layer's targets
 REL_SCALE = 20.0  # metres: relative positions are divided by this (about a map's sight range)
 SPEED_SCALE = 10.0  # m/s: velocities are divided by this
 
