@@ -200,3 +200,15 @@ def test_iqm_ci_resamples_seeds_and_probability_of_improvement_counts_pairs():
     p, lo, hi = probability_of_improvement([3, 4, 5], [1, 4, 6])
     assert p == pytest.approx(0.5) and 0.0 <= lo <= p <= hi <= 1.0
     assert probability_of_improvement([15, 15, 15], [9, 10, 11])[:3] == (1.0, 1.0, 1.0)
+
+
+def test_difference_ci_bootstraps_each_method_on_its_own():
+    from csaot_dist.evaluate.statistics import difference_ci
+
+    # Constant groups: the difference is exact, and so is every resample's.
+    assert difference_ci([15, 15], [9, 9, 9]) == (6.0, 6.0, 6.0)
+    # X = (10, 14), Y = (8,): resamples of X take means 10, 12 or 14, so the interval lies in [2, 6] around 4.
+    d, lo, hi = difference_ci([10, 14], [8])
+    assert d == pytest.approx(4.0) and lo == pytest.approx(2.0) and hi == pytest.approx(6.0)
+    with pytest.raises(ValueError, match="at least one run"):
+        difference_ci([], [1.0])

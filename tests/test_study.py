@@ -1,20 +1,15 @@
-"""scripts/study.py's table rows and learning curves (the training and evaluation it drives are
-tested where they live)."""
+"""csaot_dist/evaluate/study.py (scripts/study.py, csaot ablations): the table rows and learning curves (the
+training and evaluation it drives are tested where they live)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
-
-import study  # noqa: E402
-
-from csaot_dist.evaluate.tables import EpisodeResult  # noqa: E402
+from csaot_dist.evaluate import study
+from csaot_dist.evaluate.tables import EpisodeResult
 
 
 def _ep(length: int, max_length: int = 15) -> EpisodeResult:
@@ -31,16 +26,16 @@ def _ep(length: int, max_length: int = 15) -> EpisodeResult:
 
 def test_row_interval_is_over_seeds_for_trained_rows_and_over_episodes_for_baselines() -> None:
     # Two seeds whose means are 10 and 14: the interval is that of the two seed means.
-    row = study._row("m", [[_ep(10), _ep(10)], [_ep(14), _ep(14)]], "SingleTurn")
+    row = study.row("m", [[_ep(10), _ep(10)], [_ep(14), _ep(14)]], "SingleTurn")
     assert row[4] == "12.0 [10.0, 14.0] / 15" and row[6] == "0%"
     assert row[5] == "12.0 [10.0, 14.0]"  # the IQM of the pooled episodes, its interval over seeds
     # One group (a baseline): the bootstrap runs over its episodes, so equal episodes give a point.
-    assert study._row("b", [[_ep(8)] * 5], "SingleTurn")[4] == "8.0 [8.0, 8.0] / 15"
-    spread = study._row("b", [[_ep(5), _ep(15)] * 10], "SingleTurn")[4]
+    assert study.row("b", [[_ep(8)] * 5], "SingleTurn")[4] == "8.0 [8.0, 8.0] / 15"
+    spread = study.row("b", [[_ep(5), _ep(15)] * 10], "SingleTurn")[4]
     lo, hi = (float(x) for x in spread.split("[")[1].split("]")[0].split(","))
     assert 5 < lo < 10 < hi < 15
-    assert study._row("f", [[_ep(15)] * 3], "SingleTurn")[6] == "100%"
-    assert study._row("b", [[_ep(8)] * 5], "SingleTurn")[5] == "8.0"  # a baseline: the IQM, no interval
+    assert study.row("f", [[_ep(15)] * 3], "SingleTurn")[6] == "100%"
+    assert study.row("b", [[_ep(8)] * 5], "SingleTurn")[5] == "8.0"  # a baseline: the IQM, no interval
 
 
 def test_learning_curve_bins_by_env_steps_and_carries_empty_bins() -> None:
@@ -61,7 +56,7 @@ def test_curve_span_is_the_budget_or_the_fewest_steps_a_seed_reached() -> None:
 
 def test_row_refuses_no_seeds() -> None:
     with pytest.raises(ValueError):
-        study._row("m", [], "SingleTurn")
+        study.row("m", [], "SingleTurn")
 
 
 def test_worst_map_is_the_lowest_share_of_its_max_el() -> None:
@@ -74,14 +69,14 @@ def test_worst_map_is_the_lowest_share_of_its_max_el() -> None:
         [ep("A", 15, 15), ep("B", 30, 50), ep("C", 45, 50)],
         [ep("A", 13, 15), ep("B", 40, 50), ep("C", 40, 50)],
     ]
-    assert study._worst("m", per_seed, ["A", "B", "C"]) == ["m", "B", "0.70", "2 of 3"]
+    assert study.worst("m", per_seed, ["A", "B", "C"]) == ["m", "B", "0.70", "2 of 3"]
 
 
 def test_improvement_compares_seed_means() -> None:
     a = [[_ep(15), _ep(15)], [_ep(15), _ep(13)], [_ep(15), _ep(15)]]
     b = [[_ep(9), _ep(9)], [_ep(14), _ep(14)], [_ep(10), _ep(10)]]
     # Seed means A (15, 14, 15) against B (9, 14, 10): 8 pairs won, one tie (14 = 14) → 8.5 / 9.
-    row = study._improvement("A", "B", a, b, "SingleTurn")
+    row = study.improvement("A", "B", a, b, "SingleTurn")
     assert row[:3] == ["A", "B", "SingleTurn"] and row[3].startswith("0.94 [")
 
 
@@ -89,10 +84,10 @@ def test_train_time_is_the_study_tag_else_the_reused_run_span() -> None:
     def run(tags: dict, start: int, end: int | None) -> SimpleNamespace:
         return SimpleNamespace(data=SimpleNamespace(tags=tags), info=SimpleNamespace(start_time=start, end_time=end))
 
-    assert study._train_wall_s(run({"study.train_wall_s": "61.5"}, 0, 999_000)) == 61.5
+    assert study.train_wall_s(run({"study.train_wall_s": "61.5"}, 0, 999_000)) == 61.5
     # A cell trained by another job (generalize) carries no tag: its span in ms, as seconds.
-    assert study._train_wall_s(run({}, 1_000, 91_000)) == 90.0
-    assert np.isnan(study._train_wall_s(run({}, 1_000, None)))
+    assert study.train_wall_s(run({}, 1_000, 91_000)) == 90.0
+    assert np.isnan(study.train_wall_s(run({}, 1_000, None)))
 
 
 def test_maps_take_spaces_and_commas_as_csaot_eval() -> None:

@@ -1,8 +1,11 @@
-"""Ablations the paper's discussion asks for: CSAOT with one part removed or swapped, same budget.
+"""``csaot ablations``: the method with one part removed or swapped at a time, each variant trained on the
+same seeds and budget and tested as a study is (csaot_dist/evaluate/study.py): randomised test episodes, the
+blind control, the zero-action, random and scripted baselines on the same episodes, bootstrap intervals over
+seeds, IQM, the learning curves and their area. A last table says what each part is worth: the variant's
+test EL and AUC less the full method's, with intervals, and P(full > variant).
 
-    csaot ablations --map SingleTurn --seeds 0 1 2 --env-steps 15000
-    csaot ablations --method csaot-gt --base recommended/SimpleLoop.yaml --map SimpleLoop \
-        --env-steps 150000 --episodes 20
+    csaot ablations --base studies/csaot-ae_SingleTurn.yaml --env-steps 20000 --seeds 0 1 2
+    csaot ablations --method csaot-gt --base recommended/SimpleLoop.yaml --env-steps 150000 --seeds 0 1 2
 
 Variants of ``--method csaot`` (the paper's method; each a set of ``--set`` overrides on top of ``--base``):
   full        CSAOT as shipped: MoP heads (softmax gate), LSTM, task rewards
@@ -18,20 +21,27 @@ uses them all, e.g. ``recommended/SimpleLoop.yaml``):
   no-privileged-critic   the critic reads what the actor reads (``agents.critic.privileged=false``)
   no-pretrained-encoder  a CNN trained from scratch instead of the pre-trained encoder (``agents.encoder.kind=cnn``)
   no-supervised          the first layer on PPO and its task rewards (``agents.first_layer=ppo``)
-Each variant runs through ``csaot generalize``'s machinery (train on the map, test on it
-deterministically), so every cell is an ordinary MLflow training run with a nested eval run.
-``--reuse VARIANT=PARENT_RUN_ID`` takes a variant's cells from an earlier generalization run (e.g.
-the protocol's CSAOT cells for ``full``) instead of training them again.
-
-Prints a Markdown table (EL, CR, full-length and collision rates, mean ± std over seeds and
-episodes) and writes the learning curves of every variant to ``--figure``.
+Every cell is an ordinary MLflow training run (tag ``study.cell``) with its nested eval runs in experiment
+``ablations[-METHOD]-MAP``; a finished cell is reused when the command is run again (so is a run of the same
+training config finished by a study or ``csaot generalize``), so a long ablation runs across sessions. A cell
+stops at ``--env-steps`` or at the base config's own clock, whichever comes first: the table gives the env
+steps each variant reached.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from csaot_dist.config import load_config
+from csaot_dist.env.maps import load_map
+from csaot_dist.evaluate.statistics import difference_ci, probability_of_improvement
+from csaot_dist.evaluate.study import Arm, StudyResult, run_study
+from csaot_dist.evaluate.tables import markdown_table
 
 VARIANTS: dict[str, list[str]] = {
     "full": [],
@@ -51,159 +61,118 @@ GT_VARIANTS: dict[str, list[str]] = {
 METHOD_VARIANTS = {"csaot": VARIANTS, "csaot-gt": GT_VARIANTS}
 
 
-def generalization_config(
-    variant: str,
-    map_name: str,
-    seeds: list[int],
-    env_steps: int,
-    episodes: int,
-    base: str,
-    extra: list[str],
-    method: str = "csaot",
-):
-    """The one-map, one-method generalization job that trains and tests ``variant`` of ``method``."""
-    from csaot_dist.evaluate import load_generalization_config
-
-    variants = METHOD_VARIANTS[method]
-    if variant not in variants:
-        raise SystemExit(f"unknown {method} variant {variant!r}; variants are {', '.join(variants)}")
-    overrides = [*extra, *variants[variant]]
+def arms(
+    method: str, variants: list[str], base: str, map_name: str | None, env_steps: int | None, extra: list[str]
+) -> list[Arm]:
+    """One study arm per variant: ``base`` (a path, or one under configs/) with ``extra``, the budget, the experiment and the
+    variant's overrides on top (the variant's last, so that it wins)."""
+    table = METHOD_VARIANTS[method]
+    config = Path(base) if Path(base).is_file() else Path("configs") / base
+    if not config.is_file():
+        raise SystemExit(f"--base {base}: no such file (as given, or under configs/)")
+    cfg = load_config(config, extra)
+    if cfg.agents.method != method:
+        raise SystemExit(f"--base {base} trains {cfg.agents.method!r}, not --method {method!r}")
+    map_name = map_name or cfg.env.map
     suffix = "" if method == "csaot" else f"-{method}"
-    return load_generalization_config(
-        Path("configs/generalization.yaml"),
-        [
-            f"experiment=ablations{suffix}-{map_name}",
-            f"run_name={variant}",
-            f"base_config={base}",
-            f"methods=[{method}]",
-            f"train_maps=[{map_name}]",
-            f"test_maps=[{map_name}]",
-            f"seeds=[{', '.join(map(str, seeds))}]",
-            f"budget={{env_steps: {env_steps}}}",
-            f"eval={{episodes: {episodes}, seed: 0}}",
-            "procedural.count=0",
-            f"overrides=[{', '.join(repr(o) for o in overrides)}]",
-        ],
-    )
-
-
-def cells_from_run(uri: str, parent_run_id: str, map_name: str, method: str = "csaot"):
-    """The (train run, eval episodes) of every ``method`` cell of an earlier generalization run on ``map_name``."""
-    import tempfile
-
-    from mlflow import MlflowClient
-
-    from csaot_dist.evaluate.cells import EVAL_TAG
-    from csaot_dist.evaluate.generalize import Cell
-    from csaot_dist.evaluate.tables import episodes_from_csv
-
-    client = MlflowClient(uri)
-    runs = client.search_runs(
-        [client.get_run(parent_run_id).info.experiment_id], f"tags.mlflow.parentRunId = '{parent_run_id}'"
-    )
-    cells = []
-    for r in runs:
-        if r.data.params.get("agents.method") != method or r.data.params.get("env.map") != map_name:
-            continue
-        # the cell's own eval run (tagged by the generalization job), never a blind or validation one
-        evals = client.search_runs(
-            [r.info.experiment_id], f"tags.mlflow.parentRunId = '{r.info.run_id}' and tags.`{EVAL_TAG}` LIKE '%'"
-        )
-        if not evals:
-            continue
-        with tempfile.TemporaryDirectory() as tmp:
-            text = Path(client.download_artifacts(evals[0].info.run_id, "eval/episodes.csv", tmp)).read_text()
-        episodes = [e for e in episodes_from_csv(text) if e.map == map_name]
-        cells.append(
-            Cell(method, map_name, int(r.data.params["runtime.seed"]), r.info.run_id, evals[0].info.run_id, episodes)
-        )
-    if not cells:
-        raise SystemExit(f"no {method} cells on {map_name} with an eval run under generalization run {parent_run_id}")
-    return cells
-
-
-def row(variant: str, cells) -> list[str]:
-    from csaot_dist.evaluate.tables import pm, summarize
-
-    s = summarize(cells[0].train_map, [e for c in cells for e in c.episodes])
-    return [
-        variant,
-        str(len(cells)),
-        f"{pm(s.el_mean, s.el_std, 1)} / {s.max_length}",
-        pm(s.cr_mean, s.cr_std),
-        f"{s.success_rate:.0%}",
-        f"{s.collision_rate:.0%}",
+    common = [
+        *extra,
+        *([f"env.map={map_name}"] if map_name != cfg.env.map else []),
+        *([f"runtime.budget.env_steps={env_steps}"] if env_steps else []),
+        f"tracking.experiment=ablations{suffix}-{load_map(map_name).name}",
     ]
+    out = []
+    for variant in variants:
+        if variant not in table:
+            raise SystemExit(f"unknown {method} variant {variant!r}; variants are {', '.join(table)}")
+        out.append(Arm(f"{method} [{config.stem}] {variant}", config, (*common, *table[variant])))
+    return out
+
+
+def worth_table(result: StudyResult, labels: dict[str, str], map_name: str) -> str:
+    """What each part is worth: every variant's test EL and AUC less the full method's (bootstrap intervals over
+    each one's seeds), P(full > variant) on the test EL, and the env steps its cells reached."""
+    full = labels["full"]
+
+    def seed_els(label: str) -> list[float]:
+        return [float(np.mean([e.length for e in c["eval"] if e.map == map_name])) for c in result.cells[label]]
+
+    def reached(label: str) -> str:
+        steps = [int(c["run"].data.metrics.get("perf/env_steps", 0)) for c in result.cells[label]]
+        return f"{min(steps)}–{max(steps)}" if min(steps) != max(steps) else str(steps[0])
+
+    rows = []
+    for variant, label in labels.items():
+        el = seed_els(label)
+        d, lo, hi = difference_ci(el, seed_els(full))
+        da, alo, ahi = difference_ci(result.auc[label], result.auc[full])
+        p, plo, phi = probability_of_improvement(seed_els(full), el)
+        same = variant == "full"
+        rows.append(
+            [
+                variant,
+                str(len(el)),
+                f"{np.mean(el):.1f}",
+                "–" if same else f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]",
+                f"{np.mean(result.auc[label]):.2f}",
+                "–" if same else f"{da:+.2f} [{alo:+.2f}, {ahi:+.2f}]",
+                "–" if same else f"{p:.2f} [{plo:.2f}, {phi:.2f}]",
+                reached(label),
+            ]
+        )
+    return markdown_table(
+        [
+            "variant",
+            "seeds",
+            "test EL",
+            "Δ test EL vs full [95 % CI]",
+            "AUC",
+            "Δ AUC vs full [95 % CI]",
+            "P(full > variant) [95 % CI]",
+            "env steps reached",
+        ],
+        rows,
+        "What each part is worth (a part matters where its Δ interval excludes 0)",
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
         prog="csaot ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--map", default="SingleTurn")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--env-steps", type=int, default=15000, help="training budget per cell")
-    ap.add_argument("--episodes", type=int, default=5, help="deterministic test episodes per cell")
+    ap.add_argument("--method", default="csaot", choices=list(METHOD_VARIANTS), help="whose parts are removed")
     ap.add_argument(
-        "--method",
-        default="csaot",
-        choices=list(METHOD_VARIANTS),
-        help="csaot: the paper's parts; csaot-gt: each ground-truth switch removed in turn",
+        "--base", default="studies/csaot-ae_SingleTurn.yaml", help="experiment YAML (a path, or one under configs/)"
     )
+    ap.add_argument("--map", default=None, help="training and test map (default: the base config's)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--env-steps", type=int, default=None, help="training budget per cell (default: the base's)")
+    ap.add_argument("--episodes", type=int, default=20, help="randomised test episodes per cell")
     ap.add_argument(
         "--variants",
         nargs="+",
         default=None,
         help=f"csaot: {', '.join(VARIANTS)}; csaot-gt: {', '.join(GT_VARIANTS)} (default: all of the method's)",
     )
-    ap.add_argument("--base", default="smoke.yaml", help="experiment YAML in configs/ every cell starts from")
     ap.add_argument("--set", dest="extra", action="append", default=[], help="override for every cell")
-    ap.add_argument("--reuse", action="append", default=[], metavar="VARIANT=PARENT_RUN_ID")
     ap.add_argument("--uri", default=None, help="tracking store (default MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
-    ap.add_argument("--figure", type=Path, default=Path("docs/figures/ablations.png"))
+    ap.add_argument("--out", type=Path, default=None, help="folder for results.md and curves.png")
     args = ap.parse_args(argv)
     variants = args.variants or list(METHOD_VARIANTS[args.method])
+    if "full" not in variants:
+        variants = ["full", *variants]  # what every part is measured against
 
-    from csaot_dist.env.maps import load_map
-    from csaot_dist.evaluate import generalize
-    from csaot_dist.evaluate.generalize import training_curves
-    from csaot_dist.evaluate.plots import seed_curves
-    from csaot_dist.evaluate.tables import markdown_table
     from csaot_dist.tracking import resolve_uri
-    from csaot_dist.tracking.figures import plt
 
-    uri = resolve_uri(args.uri)
-    reuse = dict(r.split("=", 1) for r in args.reuse)
-    results, curves = {}, {}
-    for variant in variants:
-        if variant in reuse:
-            cells = cells_from_run(uri, reuse[variant], args.map, args.method)
-        else:
-            g = generalization_config(
-                variant, args.map, args.seeds, args.env_steps, args.episodes, args.base, args.extra, args.method
-            )
-            cells = generalize(g, uri=uri, show_progress=False).cells
-        results[variant] = cells
-        for (_, name), per_seed in training_curves(cells, uri).items():
-            curves[(variant, name)] = per_seed
-        print(f"{variant}: {row(variant, cells)}", file=sys.stderr, flush=True)
-
-    print(
-        markdown_table(
-            ["variant", "seeds", "EL", "CR", "full-length", "collision"],
-            [row(v, c) for v, c in results.items()],
-            f"Ablations of {args.method} on {args.map}, {args.env_steps} env steps per seed",
-        )
-    )
-    args.figure.parent.mkdir(parents=True, exist_ok=True)
-    fig = seed_curves(
-        curves,
-        {args.map: load_map(args.map).max_episode_length},
-        title=f"Ablations on {args.map}: training EL (mean ± std over seeds)",
-    )
-    fig.savefig(args.figure, dpi=120)
-    plt.close(fig)
-    print(f"learning curves: {args.figure}")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    study_arms = arms(args.method, variants, args.base, args.map, args.env_steps, args.extra)
+    map_name = load_map(load_config(study_arms[0].config, list(study_arms[0].sets)).env.map).name
+    out = args.out or Path("results") / "ablations" / f"{args.method}-{map_name}"
+    result = run_study(study_arms, args.seeds, resolve_uri(args.uri), out, episodes=args.episodes)
+    md = result.markdown + "\n" + worth_table(result, dict(zip(variants, (a.label for a in study_arms))), map_name)
+    (out / "results.md").write_text(md)
+    print(md)
+    print(f"tables and learning curves: {out}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 ``bootstrap_ci`` is a seeded percentile bootstrap of the mean (95 % by default: the 2.5th and 97.5th
 percentiles of the means of ``n_boot`` resamples with replacement); ``seed_means_ci`` the same over
 per-seed means (the unit of replication when several training seeds exist); ``iqm`` / ``iqm_ci`` the
-interquartile mean with a bootstrap over seeds; ``probability_of_improvement`` P(X > Y) over runs.
+interquartile mean with a bootstrap over seeds; ``probability_of_improvement`` P(X > Y) over runs;
+``difference_ci`` the difference of two methods' means with a bootstrap over each method's runs.
 """
 
 from __future__ import annotations
@@ -103,3 +104,23 @@ def probability_of_improvement(
     boots = [p(a[rng.integers(0, a.size, a.size)], b[rng.integers(0, b.size, b.size)]) for _ in range(n_boot)]
     lo, hi = np.quantile(boots, [(1 - confidence) / 2, (1 + confidence) / 2])
     return p(a, b), float(lo), float(hi)
+
+
+def difference_ci(
+    x: Sequence[float] | np.ndarray,
+    y: Sequence[float] | np.ndarray,
+    confidence: float = 0.95,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """(mean(X) − mean(Y), lo, hi): the percentile bootstrap of the difference, each method's runs (e.g. seeds'
+    mean EL) resampled with replacement on their own, as they are independent samples (not paired by seed)."""
+    a, b = np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()
+    if a.size == 0 or b.size == 0:
+        raise ValueError("difference_ci needs at least one run of each method")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    rng = np.random.default_rng(seed)
+    diffs = a[rng.integers(0, a.size, (n_boot, a.size))].mean(1) - b[rng.integers(0, b.size, (n_boot, b.size))].mean(1)
+    lo, hi = np.quantile(diffs, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return float(a.mean() - b.mean()), float(lo), float(hi)
