@@ -111,3 +111,15 @@ def test_validation_tables_give_each_seed_and_the_improvement_between_configs() 
     assert "| A | SingleTurn | 2 | 4 | 13.0 [12.0, 14.0] / 15 | 14.0 / 12.0 |" in md
     assert "| B | SingleTurn | 2 | 4 | 9.5 [9.0, 10.0] / 15 | 9.0 / 10.0 |" in md
     assert "| A | B | SingleTurn | 1.00 [" in md
+
+
+def test_a_seed_stopped_before_the_span_is_named_and_left_out_of_the_area() -> None:
+    """A cell whose clock ran out before its step budget carries its last EL over the rest of the span: not a curve."""
+
+    def cell(seed: int, steps: float) -> dict:
+        return {"seed": seed, "run": SimpleNamespace(data=SimpleNamespace(metrics={"perf/env_steps": steps}))}
+
+    cells = [cell(0, 100_352), cell(1, 27_008), cell(2, 98_500), cell(3, 97_000)]
+    assert study.short_of(cells, 100_000) == {1: 27_008, 3: 97_000}  # 98 % of the span counts as reached
+    assert study.short_of(cells, 20_000) == {}
+    assert study._stopped({3: 97_000, 1: 27_008}) == "seed 1 stopped at 27008, 3 stopped at 97000"

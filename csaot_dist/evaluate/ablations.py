@@ -105,7 +105,8 @@ def worth_table(result: StudyResult, labels: dict[str, str], map_name: str) -> s
     for variant, label in labels.items():
         el = seed_els(label)
         d, lo, hi = difference_ci(el, seed_els(full))
-        da, alo, ahi = difference_ci(result.auc[label], result.auc[full])
+        has_auc = result.auc[label].size > 0 and result.auc[full].size > 0  # none where no seed reached the span
+        da, alo, ahi = difference_ci(result.auc[label], result.auc[full]) if has_auc else (np.nan,) * 3
         p, plo, phi = probability_of_improvement(seed_els(full), el)
         same = variant == "full"
         rows.append(
@@ -114,8 +115,8 @@ def worth_table(result: StudyResult, labels: dict[str, str], map_name: str) -> s
                 str(len(el)),
                 f"{np.mean(el):.1f}",
                 "–" if same else f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]",
-                f"{np.mean(result.auc[label]):.2f}",
-                "–" if same else f"{da:+.2f} [{alo:+.2f}, {ahi:+.2f}]",
+                f"{np.mean(result.auc[label]):.2f}" if result.auc[label].size else "–",
+                "–" if same or not has_auc else f"{da:+.2f} [{alo:+.2f}, {ahi:+.2f}]",
                 "–" if same else f"{p:.2f} [{plo:.2f}, {phi:.2f}]",
                 reached(label),
             ]

@@ -163,6 +163,23 @@ def curve_span(budget: int | None, runs: list) -> int:
     return min(reached)
 
 
+REACHED = 0.98  # a run counts as having reached a span at this share of it (steps come in whole fragments)
+
+
+def short_of(cells: list[dict], span: int) -> dict[int, int]:
+    """{seed: env steps reached} of the cells whose run stopped before ``REACHED`` × ``span`` (``perf/env_steps``)."""
+    out = {}
+    for c in cells:
+        steps = int(c["run"].data.metrics.get("perf/env_steps", 0))
+        if steps < REACHED * span:
+            out[c["seed"]] = steps
+    return out
+
+
+def _stopped(short: dict[int, int]) -> str:
+    return "seed " + ", ".join(f"{s} stopped at {n}" for s, n in sorted(short.items()))
+
+
 def row(label: str, per_seed: list[list[EpisodeResult]], map_name: str, extra: str = "") -> list[str]:
     eps = [e for s in per_seed for e in s if e.map == map_name]
     if len(per_seed) == 1:  # a baseline (no training seeds): the interval is over its episodes
@@ -378,13 +395,22 @@ def run_study(
     for label, cs in cells.items():
         m = train_map_of[label]
         span = auc_budget or curve_span(budgets[label], [c["run"] for c in cs])
-        curves = np.array([learning_curve(client, c["run"], m, span) for c in cs])
+        # A seed that stopped before the span (its clock ran out first) would carry its last value over the rest
+        # of the span: its curve says nothing there, so it is left out of the curve and the area, and named.
+        short = short_of(cs, span)
+        kept = [c for c in cs if c["seed"] not in short]
+        if not kept:
+            auc_rows.append([label, m, f"{span}", f"no seed reached {span} env steps ({_stopped(short)})"])
+            aucs[label] = np.array([])
+            continue
+        curves = np.array([learning_curve(client, c["run"], m, span) for c in kept])
         x = np.linspace(0, span, curves.shape[1] + 1)[1:]
         ax.plot(x, curves.mean(0), label=label)
         ax.fill_between(x, curves.min(0), curves.max(0), alpha=0.2)
         aucs[label] = np.nanmean(curves, axis=1)
         auc, lo, hi = seed_means_ci([[float(a)] for a in aucs[label]])
-        auc_rows.append([label, m, f"{span}", f"{auc:.2f} [{lo:.2f}, {hi:.2f}]"])
+        note = f" ({_stopped(short)}: left out)" if short else ""
+        auc_rows.append([label, m, f"{span}", f"{auc:.2f} [{lo:.2f}, {hi:.2f}]{note}"])
     ax.set_xlabel("env steps")
     ax.set_ylabel("training EL (stochastic policy)")
     ax.legend(fontsize=8)
