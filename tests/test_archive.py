@@ -38,6 +38,24 @@ def _make_runs(client: MlflowClient, tmp_path) -> tuple[str, str, str]:
     return tid, ev.info.run_id, failed.info.run_id
 
 
+def test_the_runs_nested_under_a_run_left_out_are_left_out_too(tmp_path, monkeypatch):
+    """A killed training run's finished evals (and theirs) stay behind with it: carried alone they would be orphans."""
+    monkeypatch.chdir(tmp_path)
+    client = MlflowClient(_store(tmp_path))
+    exp = client.create_experiment("a-study")
+    killed = client.create_run(exp, run_name="stopped by the clock").info.run_id
+    client.set_terminated(killed, "KILLED")
+    ev = client.create_run(exp, tags={"mlflow.parentRunId": killed}, run_name="its eval").info.run_id
+    client.set_terminated(ev, "FINISHED")
+    inner = client.create_run(exp, tags={"mlflow.parentRunId": ev}, run_name="nested deeper").info.run_id
+    client.set_terminated(inner, "FINISHED")
+    kept = client.create_run(exp, run_name="a finished one").info.run_id
+    client.set_terminated(kept, "FINISHED")
+    moved = export_runs(_store(tmp_path), tmp_path / "out", experiments=["a-study"])
+    assert set(moved.runs) == {kept} and set(moved.skipped) == {killed, ev, inner}
+    assert not (tmp_path / "out" / ev).exists()
+
+
 def test_export_then_import_recreates_runs_in_another_store(tmp_path, monkeypatch):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()

@@ -86,13 +86,14 @@ def export_runs(
     progress: Callable[[str], None] | None = None,
 ) -> Moved:
     """Write the FINISHED runs of ``experiments`` (all of each) and ``run_ids`` (with the runs nested under
-    them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so; one already in
-    ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
-    change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it). ``history``, if
-    given, is glob patterns of metric keys whose whole history is written; every other metric keeps its last
-    value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes).
-    ``leave_out``, if given, is glob patterns of artifact paths not written at all (``checkpoints/*``: a cell kept
-    for its curves and results only); the export names them, so the imported run says what it lacks."""
+        them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so, and so are the runs
+    nested under it; one already in
+        ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
+        change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it). ``history``, if
+        given, is glob patterns of metric keys whose whole history is written; every other metric keeps its last
+        value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes).
+        ``leave_out``, if given, is glob patterns of artifact paths not written at all (``checkpoints/*``: a cell kept
+        for its curves and results only); the export names them, so the imported run says what it lacks."""
     client = MlflowClient(resolve_uri(uri))
     runs: list[Any] = []
     for name in experiments:
@@ -104,9 +105,17 @@ def export_runs(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     moved = Moved({}, [])
-    for run in {r.info.run_id: r for r in runs}.values():
+    by_id = {r.info.run_id: r for r in runs}
+    # A run left out takes the runs nested under it along (a killed training run's evals would arrive orphaned,
+    # and a study would read them as a finished cell's).
+    left = {rid for rid, r in by_id.items() if r.info.status != "FINISHED"}
+    while grown := {
+        rid for rid, r in by_id.items() if rid not in left and r.data.tags.get("mlflow.parentRunId") in left
+    }:
+        left |= grown
+    for run in by_id.values():
         rid = run.info.run_id
-        if run.info.status != "FINISHED":
+        if rid in left:
             moved.skipped.append(rid)
             continue
         _export_one(client, run, out, rewrite, tuple(history), tuple(leave_out))
