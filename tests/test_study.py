@@ -123,3 +123,35 @@ def test_a_seed_stopped_before_the_span_is_named_and_left_out_of_the_area() -> N
     assert study.short_of(cells, 100_000) == {1: 27_008, 3: 97_000}  # 98 % of the span counts as reached
     assert study.short_of(cells, 20_000) == {}
     assert study._stopped({3: 97_000, 1: 27_008}) == "seed 1 stopped at 27008, 3 stopped at 97000"
+
+
+def test_a_cell_is_its_label_and_its_config_not_the_label_alone(mlflow_store, monkeypatch) -> None:
+    """The same label under other overrides (another budget) is another cell: trained, not taken from the first."""
+    from pathlib import Path
+
+    from mlflow import MlflowClient
+
+    client = MlflowClient(mlflow_store)
+    trained: list[int] = []
+
+    def fake_train(cfg, show_progress, tags):
+        exp = client.get_experiment_by_name(cfg.tracking.experiment)
+        eid = exp.experiment_id if exp else client.create_experiment(cfg.tracking.experiment)
+        rid = client.create_run(eid, tags=tags).info.run_id
+        client.set_terminated(rid, "FINISHED")
+        trained.append(cfg.runtime.budget.env_steps)
+        return SimpleNamespace(run_id=rid)
+
+    monkeypatch.setattr(study, "train", fake_train)
+    monkeypatch.setattr(study, "evaluate_run", lambda *a, **k: SimpleNamespace(episodes=[]))
+    config = Path(__file__).resolve().parent.parent / "configs" / "smoke.yaml"
+
+    def run(steps: int) -> str:
+        sets = [f"runtime.budget.env_steps={steps}", "tracking.experiment=cells"]
+        return study.cell(mlflow_store, config, 0, sets, ["SingleTurn"], 1, "csaot [smoke]")["run"].info.run_id
+
+    first = run(100)
+    assert run(100) == first and trained == [100]  # the same cell: found again
+    other = run(200)
+    assert other != first and trained == [100, 200]  # the same label, another budget: trained
+    assert run(100) == first and run(200) == other and trained == [100, 200]

@@ -178,6 +178,12 @@ def _has_checkpoints(client: Any, run: Any) -> bool:
     return bool(client.list_artifacts(run.info.run_id, "checkpoints"))
 
 
+def trained_with(client: Any, run: Any, digest: str) -> bool:
+    """Whether ``run`` was trained with the config of ``digest``: its tag says so, or (a run of an older revision
+    of the config tree) its own config.yaml, read by this revision, digests to it."""
+    return run.data.tags.get(CONFIG_TAG) == digest or _digest_now(client, run) == digest
+
+
 def _digest_now(client: Any, run: Any) -> str | None:
     """config_digest of a run's config.yaml as this revision reads it; None if it has none or no longer
     validates (a field since removed or renamed: not the same config)."""

@@ -25,7 +25,7 @@ import numpy as np
 from csaot_dist.config import load_config
 from csaot_dist.env.maps import load_map
 from csaot_dist.evaluate.baseline_runs import evaluate_baselines, solvable_procedural
-from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training, retire_stale
+from csaot_dist.evaluate.cells import CONFIG_TAG, config_digest, finished_training, retire_stale, trained_with
 from csaot_dist.evaluate.evaluate import evaluate_run
 from csaot_dist.evaluate.tables import (
     EpisodeResult,
@@ -86,6 +86,8 @@ def cell(
         else client.search_runs([exp.experiment_id], f"tags.`study.cell` = '{key}' and attributes.status = 'FINISHED'")
     )
     digest = config_digest(cfg)
+    # The label alone does not make a cell: the same label under other overrides (another budget) is another one.
+    runs = [r for r in runs if trained_with(client, r, digest)]
     if runs:
         run = runs[0]
         log.info("%s: reusing finished training run %s", key, run.info.run_id)
