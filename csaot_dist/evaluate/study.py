@@ -352,8 +352,12 @@ def run_study(
     rows, worst_rows = [], []
     for label, cs in cells.items():
         wall = np.mean([train_wall_s(c["run"]) for c in cs])
+        # a seed its clock stopped before the env-step budget is said beside the train time: not the budget's policy
+        budget = budgets[label]
+        short = short_of(cs, budget) if budget else {}
+        time_note = f"{wall / 60:.1f} min" + (f"; {_stopped(short)}" if short else "")
         for m in maps_of[label]:
-            rows.append(row(label, [c["eval"] for c in cs], name_of[m], f"{wall / 60:.1f} min"))
+            rows.append(row(label, [c["eval"] for c in cs], name_of[m], time_note))
             rows.append(row(f"{label} (blind)", [c["blind"] for c in cs], name_of[m]))
         worst_rows.append(worst(label, [c["eval"] for c in cs], [name_of[m] for m in maps_of[label]]))
     for name, res in base.items():
