@@ -98,7 +98,6 @@ def test_worth_table_gives_each_variant_less_the_full_method():
             "F": [_cell([18, 18], 100), _cell([20, 20], 100), _cell([19, 19], 100)],
             "X": [_cell([10, 10], 90), _cell([12, 12], 100), _cell([11, 11], 95)],
         },
-        name_of={"M": "M"},
         auc={"F": np.array([10.0, 11.0, 12.0]), "X": np.array([6.0, 6.0, 6.0])},
     )
     md = ablations.worth_table(result, {"full": "F", "no-x": "X"}, "M")

@@ -285,7 +285,6 @@ def config_arm(config: Path, sets: list[str]) -> Arm:
 class StudyResult:
     markdown: str
     cells: dict[str, list[dict]]  # label -> one dict per seed: run, eval, blind (and validation) episodes
-    name_of: dict[str, str]  # map spec -> the map's own name, as episodes carry it
     auc: dict[str, np.ndarray]  # label -> each seed's AUC of training EL
 
 
@@ -430,4 +429,4 @@ def run_study(
         "Area under the learning curve (mean training EL over the budget)",
     )
     (out / "results.md").write_text(md)
-    return StudyResult(md, cells, name_of, aucs)
+    return StudyResult(md, cells, aucs)

@@ -86,14 +86,14 @@ def export_runs(
     progress: Callable[[str], None] | None = None,
 ) -> Moved:
     """Write the FINISHED runs of ``experiments`` (all of each) and ``run_ids`` (with the runs nested under
-        them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so, and so are the runs
-    nested under it; one already in
-        ``out`` is written again (the newest state wins). ``rewrite(artifact path, local file)``, if given, may
-        change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints with it). ``history``, if
-        given, is glob patterns of metric keys whose whole history is written; every other metric keeps its last
-        value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves are half the bytes).
-        ``leave_out``, if given, is glob patterns of artifact paths not written at all (``checkpoints/*``: a cell kept
-        for its curves and results only); the export names them, so the imported run says what it lacks."""
+    them) to ``out/<run id>/``. A run still running, failed or killed is skipped and said so, and so are the runs
+    nested under it; one already in ``out`` is written again (the newest state wins). ``rewrite(artifact path,
+    local file)``, if given, may change each artifact's file in the export (the CLI's ``--slim`` slims checkpoints
+    with it). ``history``, if given, is glob patterns of metric keys whose whole history is written; every other
+    metric keeps its last value only (the run's table in the UI stays whole; the per-update ``learner/*`` curves
+    are half the bytes). ``leave_out``, if given, is glob patterns of artifact paths not written at all
+    (``checkpoints/*``: a cell kept for its curves and results only); the export names them, so the imported run
+    says what it lacks."""
     client = MlflowClient(resolve_uri(uri))
     runs: list[Any] = []
     for name in experiments:
