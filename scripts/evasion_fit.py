@@ -33,6 +33,15 @@ teacher's own evasion there):
 (dense labels: every step with a mover within 12 m) and prints its error on training and held-out maps;
 ``--features first-layer+estimate`` then reads that estimate where ``first-layer+mover`` reads the truth;
 ``--estimator conv`` makes it a circular convolution over the rays, and ``--lidar-rays N`` collects with N rays.
+``--estimator geometric`` fits nothing: ``agents.mover_tracker`` (moving points against the old scans' free space,
+one tracked object, odometry from the car's observed state, the target's centre from its image box) estimates the
+mover along the collected episodes, scored on the steps with a mover within 12 m and on the evasion steps, and
+online in the deploy. A ``--deploy`` run whose scan has a divisor of ``--lidar-rays`` rays sees every k-th ray of the
+env's finer scan (the same angles: a 36-ray student beside a 180-ray tracker):
+
+    python scripts/evasion_fit.py --maps 300 --lidar-rays 180 --estimate-mover --estimator geometric \
+      --features first-layer+estimate --deploy RUN --uri URI --deploy-episodes 20
+
 ``--cache FILE.npz`` keeps the collected steps (and what they were collected with) for the next call.
 """
 
@@ -103,7 +112,7 @@ def step_parts(obs: dict, info: dict, prev: np.ndarray | None, lidar_range: floa
 def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str, Any], seed: int = 0) -> dict:
     """Steps of the teacher (plus noise) on the first ``maps`` of the config's generated training maps
     (``runtime.procedural_train``'s seeds and difficulties), every episode an encounter start: each step's parts
-    (``step_parts``, ``blind``), its map's index and the evasion ``y`` = label - blind."""
+    (``step_parts``, ``blind``), its map's index, whether it starts an episode and the evasion ``y`` = label - blind."""
     from csaot_dist.config import config_from_dict
     from csaot_dist.env.procedural import procedural_pool
     from csaot_dist.evaluate.baseline_runs import baseline_config
@@ -117,7 +126,7 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
     rng = np.random.default_rng(seed)
     pool = cfg.runtime.procedural_train
     refs = procedural_pool(maps, pool.seed, pool.difficulty)
-    rows: dict[str, list] = {k: [] for k in ("map", "priv", "car", "blind", "lidar", "prev", "y")}
+    rows: dict[str, list] = {k: [] for k in ("map", "start", "priv", "car", "blind", "lidar", "prev", "y")}
     for k, spec in enumerate(resolve_maps(refs)):
         env = MethodEnv(env_cfg, spec)
         planner = corner_teacher(spec, cfg, **teacher)
@@ -129,16 +138,17 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
                 while True:
                     label, blind = planner.act_and_blind(obs, info)
                     parts = step_parts(obs, info, prev, env.lidar_range, spec.max_episode_length)
-                    prev = parts["lidar"]
-                    for key, value in {**parts, "map": k, "blind": blind, "y": label - blind}.items():
+                    extra = {"map": k, "start": prev is None, "blind": blind, "y": label - blind}
+                    for key, value in {**parts, **extra}.items():
                         rows[key].append(value)
+                    prev = parts["lidar"]
                     act = np.clip(label + rng.normal(0.0, noise, 2), -0.5, 0.5).astype(np.float32)
                     obs, _, term, trunc, info = env.step({"navigation": act})
                     if term or trunc:
                         break
         finally:
             env.close()
-    return {k: np.array(v) if k == "map" else np.stack(v).astype(np.float32) for k, v in rows.items()}
+    return {k: np.array(v) if k in ("map", "start") else np.stack(v).astype(np.float32) for k, v in rows.items()}
 
 
 def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0, hidden: int = 256) -> dict | None:
@@ -190,7 +200,8 @@ def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0
     return out
 
 
-ESTIMATORS = ("mlp", "conv")  # --estimator: a dense MLP over the scans, or a circular convolution over the rays
+# --estimator: a dense MLP over the scans, a circular convolution over the rays, or agents.mover_tracker (nothing fitted)
+ESTIMATORS = ("mlp", "conv", "geometric")
 
 
 def _estimator_net(kind: str, rays: int, hidden: int) -> Any:
@@ -276,6 +287,84 @@ def fit_mover_estimator(
     return estimate, errors, estimated
 
 
+class GeometricEstimate:
+    """``agents.mover_tracker``'s tracker as the mover estimate a ``first-layer+estimate`` fit reads (nothing fitted):
+    the pose change by odometry from the car's observed speed, acceleration and steering, the target's centre from
+    its image box (the first layer's targets, read from the truth here as by every fit of this script) and the scan.
+    ``over(d)`` runs it along collected steps; called on one step's rows (``FitDriven``) it keeps its state until
+    ``reset``. Its estimate: MOVER_STATE's scaled x, y, vx, vy and 1 where a mover is reported, zeros elsewhere."""
+
+    def __init__(self, env_cfg: Any) -> None:
+        from csaot_dist.agents.mover_tracker import MoverTracker
+        from csaot_dist.env.vehicles import LENGTH, WHEELBASE
+
+        e = env_cfg
+        self.tracker = MoverTracker(e.lidar_rays, e.lidar_range, e.control_period)
+        self.kinematics = {
+            "control_period": e.control_period, "physics_hz": e.physics_hz, "max_speed": e.max_speed,
+            "wheelbase": WHEELBASE,
+        }  # fmt: skip
+        h, w = e.frame_size
+        self.view = {"fov_deg": e.camera_fov, "aspect": w / h, "eye_ahead": LENGTH / 2 + 0.1}  # world._sense's camera
+        self.lidar_range = e.lidar_range
+        self._speed: float | None = None
+
+    def reset(self) -> None:
+        self._speed = None
+
+    def step(self, lidar: np.ndarray, car: np.ndarray, truth: np.ndarray) -> np.ndarray:
+        from csaot_dist.agents.mover_tracker import odometry, target_from_view
+        from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
+
+        delta = None if self._speed is None else odometry(self._speed, car[1], car[2], **self.kinematics)
+        self._speed = float(car[0])
+        visible, box = truth[0] > 0.5, truth[1:5]  # FIRST_LAYER_STATE: visible, box, obstacle distance
+        target = target_from_view(box, lidar, self.lidar_range, **self.view) if visible else None
+        e = self.tracker.step(lidar, delta, target)
+        return e / np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE, 1.0], np.float32)
+
+    def __call__(self, rows: dict) -> np.ndarray:
+        return self.step(rows["lidar"][0], rows["car"][0], _truth_part(rows)[0])[None]
+
+    def over(self, d: dict) -> np.ndarray:
+        out = np.zeros((len(d["map"]), 5), np.float32)
+        truth = _truth_part(d)
+        for i in range(len(out)):
+            if d["start"][i]:
+                self.reset()
+            out[i] = self.step(d["lidar"][i], d["car"][i], truth[i])
+        return out
+
+
+def geometric_scores(d: dict, estimated: np.ndarray, gap: float) -> dict[str, dict[str, float]]:
+    """How the geometric estimate finds the nearest mover within ``NEAR``: on all such steps and on the evasion steps
+    among them, the share where it reports one, its position error (median, mean, m) and velocity error (mean
+    |vx|, |vy| error, m/s) there; and how often it reports one with no mover within ``NEAR`` + 2 m."""
+    from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
+
+    mover = d["priv"][:, MOVER_STATE]
+    dist = np.hypot(mover[:, 0], mover[:, 1]) * REL_SCALE
+    near = (mover[:, 4] > 0.5) & (dist < NEAR) & ~d["start"]
+    evasion = np.abs(d["y"]).max(1) > gap
+    found = estimated[:, 4] > 0.5
+    scale = np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
+    err = np.abs(estimated[:, :4] - mover[:, :4]) * scale
+    pos = np.hypot(err[:, 0], err[:, 1])
+    out = {}
+    for name, m in (("near", near), ("near evasion", near & evasion)):
+        f = m & found
+        out[name] = {
+            "steps": int(m.sum()), "found": float(f.sum() / max(1, m.sum())),
+            "position median": float(np.median(pos[f])) if f.any() else float("nan"),
+            "position mean": float(pos[f].mean()) if f.any() else float("nan"),
+            "vx": float(err[f, 2].mean()) if f.any() else float("nan"),
+            "vy": float(err[f, 3].mean()) if f.any() else float("nan"),
+        }  # fmt: skip
+    none = ~d["start"] & ~((mover[:, 4] > 0.5) & (dist < NEAR + 2.0))
+    out["false"] = {"steps": int(none.sum()), "reported": float(found[none].mean()) if none.any() else float("nan")}
+    return out
+
+
 class FitDriven:
     """A trained student whose navigation action a fit changes where the fit evades (``deploy``): the executed action
     is ``base`` (the student's own action, or ``planner``'s mover-blind label) plus the fit's evasion wherever that
@@ -283,11 +372,20 @@ class FitDriven:
     privileged vector to a student that reads it)."""
 
     def __init__(
-        self, policy: Any, predict: Any, feature_set: str, gap: float, planner: Any, estimate: Any, env: Any
+        self,
+        policy: Any,
+        predict: Any,
+        feature_set: str,
+        gap: float,
+        planner: Any,
+        estimate: Any,
+        env: Any,
+        stride: int = 1,
     ) -> None:
         self.policy, self.predict, self.feature_set, self.gap = policy, predict, feature_set, gap
         self.planner, self.estimate, self.env = planner, estimate, env
         self.roles = tuple(policy.roles)
+        self.stride = stride  # the student sees every stride-th ray of the env's finer scan (the same angles)
         self._prev: np.ndarray | None = None
 
     def act(
@@ -299,9 +397,12 @@ class FitDriven:
             self._prev = None
             if self.planner is not None:
                 self.planner.reset()
+            if hasattr(self.estimate, "reset"):  # a stateful estimate (GeometricEstimate)
+                self.estimate.reset()
         parts = step_parts(obs, info, self._prev, self.env.lidar_range, self.env.spec.max_episode_length)
         self._prev = parts["lidar"]
-        out = self.policy.act(obs, state, start=start, deterministic=deterministic, **kwargs)
+        seen = obs if self.stride == 1 else {**obs, "lidar": np.asarray(obs["lidar"])[..., :: self.stride]}
+        out = self.policy.act(seen, state, start=start, deterministic=deterministic, **kwargs)
         nav = np.array(out.actions["navigation"], dtype=np.float32, copy=True)
         parts["blind"] = nav[:2] if self.planner is None else self.planner.act_and_blind(obs, info)[1]
         rows = {key: v[None] for key, v in parts.items()}
@@ -329,9 +430,11 @@ def deploy(
     base: str,
     gap: float,
     estimate: Any = None,
+    rays: int | None = None,
 ) -> dict[str, float]:
     """A trained student on ``maps`` (validation episodes, deterministic), the fit driving its evasions (``FitDriven``;
-    ``estimate``: the mover estimator a ``first-layer+estimate`` fit reads). The share of max EL per map."""
+    ``estimate``: the mover estimator a ``first-layer+estimate`` fit reads). ``rays``: the env scans with this many
+    rays (a multiple of the run's), the student seeing every k-th. The share of max EL per map."""
     from csaot_dist.evaluate.episodes import build_eval_policy, run_episode, validation_seed
     from csaot_dist.evaluate.evaluate import eval_randomization, resolve_maps, with_randomization
     from csaot_dist.runtime.method_env import MethodEnv
@@ -339,11 +442,19 @@ def deploy(
 
     cfg = with_randomization(run_cfg, eval_randomization(True))
     policy = build_eval_policy(cfg, weights)
+    stride = 1
+    if rays is not None and rays != cfg.env.lidar_rays:
+        from csaot_dist.config import config_from_dict
+
+        stride = rays // cfg.env.lidar_rays
+        data = cfg.model_dump(mode="json")
+        data["env"]["lidar_rays"] = rays
+        cfg = config_from_dict(data, "deploy --lidar-rays")
     shares = {}
     for spec in resolve_maps(maps):
         env = MethodEnv(cfg, spec)
         planner = corner_teacher(spec, cfg, movers="known") if base == "blind" else None
-        driven = FitDriven(policy, predict, feature_set, gap, planner, estimate, env)
+        driven = FitDriven(policy, predict, feature_set, gap, planner, estimate, env, stride)
         try:
             ends = [run_episode(driven, env, validation_seed(0, i)) for i in range(episodes)]
         finally:
@@ -370,7 +481,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--estimator", choices=ESTIMATORS, default="mlp", help="--estimate-mover's model")
     ap.add_argument(
-        "--lidar-rays", type=int, help="collect with env.lidar_rays set to this (a --deploy run must match)"
+        "--lidar-rays", type=int, help="collect with env.lidar_rays set to this (a --deploy run's rays must divide it)"
     )
     ap.add_argument("--cache", metavar="FILE.npz", help="keep the collected steps here, and reuse them from here")
     ap.add_argument("--deploy", metavar="RUN", help="a trained run whose student the fits' evasions then drive")
@@ -408,8 +519,12 @@ def main(argv: list[str] | None = None) -> None:
         from csaot_dist.tracking import load_run_config
 
         run_cfg = load_run_config(args.uri, args.deploy)
-        if run_cfg.env.lidar_rays != cfg.env.lidar_rays or run_cfg.env.lidar_range != cfg.env.lidar_range:
-            ap.error("--deploy: the run's LIDAR (env.lidar_rays, lidar_range) differs from --config's")
+        if cfg.env.lidar_rays % run_cfg.env.lidar_rays or run_cfg.env.lidar_range != cfg.env.lidar_range:
+            ap.error(
+                f"--deploy: the run's LIDAR ({run_cfg.env.lidar_rays} rays, range {run_cfg.env.lidar_range:g}) does "
+                f"not divide --config's ({cfg.env.lidar_rays} rays, range {cfg.env.lidar_range:g}): the student sees "
+                "every k-th ray of the collection's scan"
+            )
         run = (run_cfg, load_weights(run_cfg, args.deploy, args.uri, None))
     t0 = time.perf_counter()
     # What the collected steps depend on: a --cache file made under other settings is refused, not reused.
@@ -431,13 +546,27 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"{len(d['y'])} steps on {args.maps} maps in {time.perf_counter() - t0:.0f} s; evasion steps {evasion.mean():.1%}"
     )
-    print(
-        "| fit | training steps | evasion steps | evasion |error|, training maps (blind) | nearer the label | "
-        "held-out maps (blind) | nearer the label |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|")
     estimate = None
-    if args.estimate_mover:
+    if args.estimate_mover and args.estimator == "geometric":
+        if "start" not in d:
+            ap.error(f"--cache {args.cache} has no episode starts (an older revision's): remove it or name another")
+        estimate = GeometricEstimate(cfg.env)
+        d["estimate"] = estimate.over(d)
+        scores = geometric_scores(d, d["estimate"], gap)
+        print(
+            f"the nearest mover from the LIDAR scans (agents.mover_tracker, {cfg.env.lidar_rays} rays, odometry, the "
+            f"target from its image box), movers within {NEAR:g} m:"
+        )
+        print("| steps | n | found | position median, m | mean, m | vx error, m/s | vy error, m/s |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for name in ("near", "near evasion"):
+            g = scores[name]
+            print(
+                f"| {name} | {g['steps']} | {g['found']:.2f} | {g['position median']:.2f} | {g['position mean']:.2f} "
+                f"| {g['vx']:.2f} | {g['vy']:.2f} |"
+            )
+        print(f"no mover within {NEAR + 2:g} m: a mover reported on {scores['false']['reported']:.1%} of the steps")
+    elif args.estimate_mover:
         estimate, errors, d["estimate"] = fit_mover_estimator(d, args.estimator)
         print(
             f"the nearest mover's state from the LIDAR scans ({args.estimator}, {cfg.env.lidar_rays} rays), movers "
@@ -447,6 +576,11 @@ def main(argv: list[str] | None = None) -> None:
         for name, e in errors.items():
             cells = " | ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(e["error"], e["mean"], strict=True))
             print(f"| {name.replace('_', '-')} | {e['steps']} | {cells} |")
+    print(
+        "| fit | training steps | evasion steps | evasion |error|, training maps (blind) | nearer the label | "
+        "held-out maps (blind) | nearer the label |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
     fits: list[tuple[str, str, bool, float]] = []  # (row, feature set, without the mover, share of the maps)
     for fs in args.features:
         tag = "" if fs == "state+blind" else f" ({fs})"
@@ -469,8 +603,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         if run is not None and not without_mover:
             shares = deploy(
-                r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap, estimate
-            )
+                r["predict"], fs, *run, args.deploy_maps, args.deploy_episodes, args.deploy_base, gap, estimate,
+                cfg.env.lidar_rays,
+            )  # fmt: skip
             deployed.append((name, shares))
     if deployed:
         names = list(deployed[0][1])

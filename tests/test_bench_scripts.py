@@ -576,6 +576,23 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     )  # fmt: skip
     out = capsys.readouterr().out
     assert "(conv, 72 rays)" in out and "| all (first-layer+estimate) |" in out
+    # the geometric tracker (agents.mover_tracker): nothing fitted, its scores, then the fit on its estimate
+    evasion_fit.main(
+        ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "first-layer+estimate", "--estimate-mover",
+         "--estimator", "geometric", "--cache", str(cache)]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    scores = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in out.splitlines() if r.startswith("| near")}
+    assert set(scores) == {"near", "near evasion"} and 0 <= float(scores["near"][1]) <= 1
+    assert "agents.mover_tracker" in out and "| all (first-layer+estimate) |" in out
+    with np.load(cache) as z:  # a cache of an older revision, without the episode starts: named, not guessed
+        np.savez(cache, **{k: z[k] for k in z.files if k != "start"})
+    with pytest.raises(SystemExit):
+        evasion_fit.main(
+            ["--maps", "6", "--episodes", "1", "--features", "first-layer+estimate", "--estimate-mover",
+             "--estimator", "geometric", "--cache", str(cache)]
+        )  # fmt: skip
+    assert "episode starts" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evasion_fit.main(["--maps", "6", "--lidar-rays", "2"])  # fewer than env.lidar_rays allows
     assert "lidar_rays" in capsys.readouterr().err
@@ -618,3 +635,13 @@ def test_evasion_fit_deploys_a_fit_on_a_student(tmp_path):
     assert never == {"Procedural-8000-0.50": np.mean([k / m for _, k, m, _ in own])}
     always = evasion_fit.deploy(lambda x: np.ones((len(x), 2)), "state+blind", cfg, weights, maps, 2, "student", 0.2)
     assert always != never
+    # the env scanning twice as finely, the student seeing every second ray (the same angles), the geometric tracker
+    # estimating the mover online: a fit that never evades leaves the student's own episodes
+    fine = config_from_dict({**cfg.model_dump(mode="json"), "env": {**cfg.model_dump(mode="json")["env"],
+                             "lidar_rays": 2 * cfg.env.lidar_rays}})  # fmt: skip
+    estimate = evasion_fit.GeometricEstimate(fine.env)
+    twice = evasion_fit.deploy(
+        lambda x: np.zeros((len(x), 2)), "first-layer+estimate", cfg, weights, maps, 2, "student", 0.2, estimate,
+        fine.env.lidar_rays,
+    )  # fmt: skip
+    assert twice == never
