@@ -55,7 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from csaot_dist.env.truth import FIRST_LAYER_STATE, MOVER_STATE
+from csaot_dist.agents.mover_tracker import MoverTracker, odometry, target_from_view
+from csaot_dist.env.truth import FIRST_LAYER_STATE, MOVER_STATE, REL_SCALE, SPEED_SCALE
 
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = 5  # every fifth map
@@ -85,6 +86,7 @@ FEATURES = {
 }
 NEEDS_LIDAR = ("lidar", "lidar+truth", "first-layer+estimate")
 NEAR = 12.0  # m: the movers the estimator is fitted and scored on (an evasion's mover is nearer)
+MOVER_SCALE = np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])  # MOVER_STATE's x, y, vx, vy to m and m/s
 
 
 def features(d: dict, name: str, without_mover: bool = False) -> np.ndarray:
@@ -246,8 +248,6 @@ def fit_mover_estimator(
     the held-out maps, ``estimate(parts) -> [N, 4]``, and its estimate of ``d``'s steps."""
     import torch
 
-    from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
-
     torch.manual_seed(0)
     mover = d["priv"][:, MOVER_STATE][:, :4]
     present = d["priv"][:, MOVER_STATE][:, 4] > 0.5
@@ -278,8 +278,8 @@ def fit_mover_estimator(
             return np.concatenate([net(c).numpy() for c in torch.split((rows - mu) / sd, 8192)])
 
     estimated = estimate(d)
-    err = np.abs(estimated - mover) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
-    scale = np.abs(mover - mover[~held & near].mean(0)) * np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
+    err = np.abs(estimated - mover) * MOVER_SCALE
+    scale = np.abs(mover - mover[~held & near].mean(0)) * MOVER_SCALE
     errors = {
         name: {"error": err[m].mean(0), "mean": scale[m].mean(0), "steps": int(m.sum())}
         for name, m in (("train", ~held & near), ("held_out", held & near))
@@ -295,7 +295,6 @@ class GeometricEstimate:
     ``reset``. Its estimate: MOVER_STATE's scaled x, y, vx, vy and 1 where a mover is reported, zeros elsewhere."""
 
     def __init__(self, env_cfg: Any) -> None:
-        from csaot_dist.agents.mover_tracker import MoverTracker
         from csaot_dist.env.vehicles import LENGTH, WHEELBASE
 
         e = env_cfg
@@ -313,15 +312,12 @@ class GeometricEstimate:
         self._speed = None
 
     def step(self, lidar: np.ndarray, car: np.ndarray, truth: np.ndarray) -> np.ndarray:
-        from csaot_dist.agents.mover_tracker import odometry, target_from_view
-        from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
-
         delta = None if self._speed is None else odometry(self._speed, car[1], car[2], **self.kinematics)
         self._speed = float(car[0])
         visible, box = truth[0] > 0.5, truth[1:5]  # FIRST_LAYER_STATE: visible, box, obstacle distance
         target = target_from_view(box, lidar, self.lidar_range, **self.view) if visible else None
         e = self.tracker.step(lidar, delta, target)
-        return e / np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE, 1.0], np.float32)
+        return (e / np.append(MOVER_SCALE, 1.0)).astype(np.float32)
 
     def __call__(self, rows: dict) -> np.ndarray:
         return self.step(rows["lidar"][0], rows["car"][0], _truth_part(rows)[0])[None]
@@ -340,15 +336,12 @@ def geometric_scores(d: dict, estimated: np.ndarray, gap: float) -> dict[str, di
     """How the geometric estimate finds the nearest mover within ``NEAR``: on all such steps and on the evasion steps
     among them, the share where it reports one, its position error (median, mean, m) and velocity error (mean
     |vx|, |vy| error, m/s) there; and how often it reports one with no mover within ``NEAR`` + 2 m."""
-    from csaot_dist.env.truth import REL_SCALE, SPEED_SCALE
-
     mover = d["priv"][:, MOVER_STATE]
     dist = np.hypot(mover[:, 0], mover[:, 1]) * REL_SCALE
     near = (mover[:, 4] > 0.5) & (dist < NEAR) & ~d["start"]
     evasion = np.abs(d["y"]).max(1) > gap
     found = estimated[:, 4] > 0.5
-    scale = np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])
-    err = np.abs(estimated[:, :4] - mover[:, :4]) * scale
+    err = np.abs(estimated[:, :4] - mover[:, :4]) * MOVER_SCALE
     pos = np.hypot(err[:, 0], err[:, 1])
     out = {}
     for name, m in (("near", near), ("near evasion", near & evasion)):
@@ -446,6 +439,8 @@ def deploy(
     if rays is not None and rays != cfg.env.lidar_rays:
         from csaot_dist.config import config_from_dict
 
+        if rays % cfg.env.lidar_rays:
+            raise ValueError(f"deploy: rays={rays} is not a multiple of the run's {cfg.env.lidar_rays}")
         stride = rays // cfg.env.lidar_rays
         data = cfg.model_dump(mode="json")
         data["env"]["lidar_rays"] = rays

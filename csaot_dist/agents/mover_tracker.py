@@ -105,6 +105,16 @@ def clusters(pts: np.ndarray, link: float) -> list[np.ndarray]:
     return groups
 
 
+NO_HIT = 0.999  # a ray reading at or above this share of the range hit nothing (env.lidar returns 1.0)
+
+
+def scan_points(scan: np.ndarray, lidar_range: float, angles: np.ndarray) -> np.ndarray:
+    """The hits of a scan (ranges / lidar range at ``angles``, the car's frame) as points, in ray order."""
+    hit = scan < NO_HIT
+    r = scan[hit] * lidar_range
+    return np.stack([r * np.cos(angles[hit]), r * np.sin(angles[hit])], 1)
+
+
 def target_from_view(
     box: np.ndarray, scan: np.ndarray, lidar_range: float, *, fov_deg: float, aspect: float, eye_ahead: float
 ) -> np.ndarray | None:
@@ -117,10 +127,8 @@ def target_from_view(
     half = math.tan(math.radians(fov_deg) / 2.0) * aspect
     lo, hi = sorted((math.atan(-(2.0 * box[0] - 1.0) * half), math.atan(-(2.0 * box[2] - 1.0) * half)))
     n = len(scan)
-    ang = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    hit = scan < 0.999
-    r = scan[hit] * lidar_range
-    px, py = r * np.cos(ang[hit]), r * np.sin(ang[hit])
+    pts = scan_points(scan, lidar_range, np.linspace(0.0, 2 * np.pi, n, endpoint=False))
+    px, py = pts[:, 0], pts[:, 1]
     b = np.arctan2(py, px - eye_ahead)
     pad = np.pi / n  # half a ray: a narrow box may fall between two rays
     inside = (px > eye_ahead) & (b >= lo - pad) & (b <= hi + pad)
@@ -148,9 +156,7 @@ class MoverTracker:
         self._track: tuple[np.ndarray, np.ndarray, int] | None = None  # position, velocity, steps coasted
 
     def _hits(self, scan: np.ndarray) -> np.ndarray:
-        hit = scan < 0.999
-        r = scan[hit] * self.range
-        return np.stack([r * np.cos(self._angles[hit]), r * np.sin(self._angles[hit])], 1)
+        return scan_points(scan, self.range, self._angles)
 
     def _in_free(self, pts: np.ndarray, old: np.ndarray, dp: np.ndarray) -> np.ndarray:
         """Which of ``pts`` (this frame) lie in ``old``'s free space; ``dp``: this pose in ``old``'s frame."""
@@ -165,10 +171,11 @@ class MoverTracker:
             return np.ones(len(pts), bool)
         return np.hypot(pts[:, 0] - target[0], pts[:, 1] - target[1]) > self.p.target_radius
 
-    def _detect(self, scan: np.ndarray, target: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The nearest moving cluster's centre and, if any, the centre of the vanished points near it."""
-        if not self._scans:
-            return None, None
+    def _detect(
+        self, scan: np.ndarray, target: np.ndarray | None, back: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The nearest moving cluster's centre and, if any, the centre of the vanished points near it (``back``: the
+        last scan's pose in this frame)."""
         pts = self._hits(scan)
         pts = pts[self._not_target(pts, target)]
         if not len(pts):
@@ -176,11 +183,9 @@ class MoverTracker:
         moving = np.zeros(len(pts), bool)
         for old, pose in self._scans:
             moving |= self._in_free(pts, old, relative(pose, self._pose))
-        last, last_pose = self._scans[-1]
         gone = np.zeros((0, 2))
         if self.p.vanish_link > 0:
-            old_pts = self._hits(last)
-            back = relative(self._pose, last_pose)  # the last pose in this frame
+            old_pts = self._hits(self._scans[-1][0])
             if len(old_pts):
                 vanished = self._in_free(old_pts, scan, back)
                 gone = _transform(back, old_pts[vanished])
@@ -211,16 +216,14 @@ class MoverTracker:
             self.reset()
         else:
             self._pose = compose(self._pose, np.asarray(delta, np.float64))
-        det, previous = self._detect(scan, target)
+        back = relative(self._pose, self._scans[-1][1]) if self._scans else None  # the last pose in this frame
+        det, previous = (None, None) if back is None else self._detect(scan, target, back)
         dt = self.dt
         first_velocity = np.zeros(2) if det is None or previous is None else (det - previous) / dt
         track = self._track
-        if track is not None:
-            dp = relative(self._scans[-1][1], self._pose)  # this pose in the last frame
-            c, s = math.cos(dp[2]), math.sin(dp[2])
-            x, y = track[0][0] - dp[0], track[0][1] - dp[1]
-            pos0 = np.array([c * x + s * y, -s * x + c * y])
-            vel0 = np.array([c * track[1][0] + s * track[1][1], -s * track[1][0] + c * track[1][1]])
+        if track is not None and back is not None:  # a track lives only where a last scan does
+            pos0 = _transform(back, track[0][None])[0]
+            vel0 = _transform(np.array([0.0, 0.0, back[2]]), track[1][None])[0]  # a velocity only turns
             pred = pos0 + vel0 * dt
             if det is not None and np.hypot(*(det - pred)) < self.p.gate:
                 track = (det, (det - pos0) / dt, 0)
