@@ -42,6 +42,12 @@ env's finer scan (the same angles: a 36-ray student beside a 180-ray tracker):
     python scripts/evasion_fit.py --maps 300 --lidar-rays 180 --estimate-mover --estimator geometric \
       --features first-layer+estimate --deploy RUN --uri URI --deploy-episodes 20
 
+``--estimator seen`` is a bound, not an estimator: the exact state of the nearest mover among those the scan hit in
+the last ``--seen-within`` steps (what a perfect tracker of this scan would know); both print the evasion steps by
+what the scans showed of their mover (hit by this scan and the last, a first sight, hidden 1-3 steps, longer, never)
+with the share the estimate reports and places within 1.5 m. ``--fit-seeds N`` fits (and deploys) each feature set
+with N seeds: a deployed fit's closed loop moves with its seed.
+
 ``--cache FILE.npz`` keeps the collected steps (and what they were collected with) for the next call.
 """
 
@@ -55,8 +61,8 @@ from typing import Any
 
 import numpy as np
 
-from csaot_dist.agents.mover_tracker import MoverTracker, odometry, target_from_view
-from csaot_dist.env.truth import FIRST_LAYER_STATE, MOVER_STATE, REL_SCALE, SPEED_SCALE
+from csaot_dist.agents.mover_tracker import MoverTracker, odometry, scan_points, target_from_view, transform
+from csaot_dist.env.truth import FIRST_LAYER_STATE, MOVER_STATE, REL_SCALE, SPEED_SCALE, mover_state
 
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = 5  # every fifth map
@@ -87,6 +93,7 @@ FEATURES = {
 NEEDS_LIDAR = ("lidar", "lidar+truth", "first-layer+estimate")
 NEAR = 12.0  # m: the movers the estimator is fitted and scored on (an evasion's mover is nearer)
 MOVER_SCALE = np.array([REL_SCALE, REL_SCALE, SPEED_SCALE, SPEED_SCALE])  # MOVER_STATE's x, y, vx, vy to m and m/s
+MAX_MOVERS = 8  # movers a step records (the generated maps have up to 3, Complex 4)
 
 
 def features(d: dict, name: str, without_mover: bool = False) -> np.ndarray:
@@ -103,11 +110,18 @@ def step_parts(obs: dict, info: dict, prev: np.ndarray | None, lidar_range: floa
     from csaot_dist.env.truth import privileged_vector
 
     lidar = np.asarray(obs.get("lidar", np.zeros(0)), np.float32).reshape(-1)
+    movers = np.asarray(info.get("dynamic_obstacles_state", ()), np.float32).reshape(-1, 4)
+    if len(movers) > MAX_MOVERS:
+        raise ValueError(f"a map with {len(movers)} movers: a step records at most MAX_MOVERS={MAX_MOVERS}")
+    padded = np.zeros((MAX_MOVERS, 5), np.float32)  # x, y, heading, speed and 1 per mover (world frame)
+    padded[: len(movers), :4], padded[: len(movers), 4] = movers, 1.0
     return {
         "priv": privileged_vector(info, lidar_range, max_el),
         "car": np.concatenate([obs["speed"], obs["acceleration"], obs["steering"]]).astype(np.float32),
         "lidar": lidar,
         "prev": lidar if prev is None else prev,
+        "pose": np.asarray(info["tracker_pose"], np.float32),  # for --estimator seen and the visibility table
+        "movers": padded,
     }
 
 
@@ -128,7 +142,9 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
     rng = np.random.default_rng(seed)
     pool = cfg.runtime.procedural_train
     refs = procedural_pool(maps, pool.seed, pool.difficulty)
-    rows: dict[str, list] = {k: [] for k in ("map", "start", "priv", "car", "blind", "lidar", "prev", "y")}
+    rows: dict[str, list] = {
+        k: [] for k in ("map", "start", "priv", "car", "blind", "lidar", "prev", "pose", "movers", "y")
+    }
     for k, spec in enumerate(resolve_maps(refs)):
         env = MethodEnv(env_cfg, spec)
         planner = corner_teacher(spec, cfg, **teacher)
@@ -153,12 +169,15 @@ def collect(cfg: Any, maps: int, episodes: int, noise: float, teacher: dict[str,
     return {k: np.array(v) if k in ("map", "start") else np.stack(v).astype(np.float32) for k, v in rows.items()}
 
 
-def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0, hidden: int = 256) -> dict | None:
+def fit(
+    d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0, hidden: int = 256, seed: int = 0
+) -> dict | None:
     """Fit label - blind from ``inputs`` on the training maps (the first ``share`` of them); errors on the evasion
-    steps (None where the training or the held-out maps have none), and the fitted ``predict`` (inputs -> evasion)."""
+    steps (None where the training or the held-out maps have none), and the fitted ``predict`` (inputs -> evasion).
+    ``seed``: the net's initial weights and batch order (a deployed fit's closed loop moves with it)."""
     import torch
 
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     test = d["map"] % HELD_OUT == 0
     train = ~test & (d["map"] <= share * d["map"].max())
     evasion = np.abs(d["y"]).max(1) > gap
@@ -203,7 +222,7 @@ def fit(d: dict, inputs: np.ndarray, gap: float, epochs: int, share: float = 1.0
 
 
 # --estimator: a dense MLP over the scans, a circular convolution over the rays, or agents.mover_tracker (nothing fitted)
-ESTIMATORS = ("mlp", "conv", "geometric")
+ESTIMATORS = ("mlp", "conv", "geometric", "seen")
 
 
 def _estimator_net(kind: str, rays: int, hidden: int) -> Any:
@@ -330,6 +349,101 @@ class GeometricEstimate:
                 self.reset()
             out[i] = self.step(d["lidar"][i], d["car"][i], truth[i])
         return out
+
+
+HIT_RADIUS = 0.7  # m: a scan point this near a mover's centre is a hit of that mover
+
+
+def scan_hits_movers(scan: np.ndarray, pose: np.ndarray, movers: np.ndarray, lidar_range: float) -> np.ndarray:
+    """Which of ``movers`` (``step_parts``' rows: world x, y, heading, speed, present) this scan hits: a hit point
+    within ``HIT_RADIUS`` of the mover's centre (the 0.8 m box's faces lie within 0.57 m of it)."""
+    present = movers[:, 4] > 0.5
+    pts = scan_points(scan, lidar_range, np.linspace(0.0, 2 * np.pi, len(scan), endpoint=False))
+    if not len(pts) or not present.any():
+        return np.zeros(len(movers), bool)
+    world = transform(np.asarray(pose, np.float64), pts)
+    d = np.hypot(world[None, :, 0] - movers[:, None, 0], world[None, :, 1] - movers[:, None, 1]).min(1)
+    return present & (d < HIT_RADIUS)
+
+
+class SeenEstimate:
+    """A bound, not an estimator (privileged: it reads every mover's true state): the exact state of the nearest mover
+    among those the scan hit within the last ``within`` steps (0: this scan), zeros where none. What a tracker that
+    found every mover the scan shows, and carried it exactly while hidden, would report; the share of the deployed
+    target that is left to any tracker of this scan."""
+
+    def __init__(self, env_cfg: Any, within: int) -> None:
+        self.range, self.within = env_cfg.lidar_range, within
+        self.reset()
+
+    def reset(self) -> None:
+        self._t = 0
+        self._last: dict[int, int] = {}  # mover index -> the step the scan last hit it
+
+    def step(self, lidar: np.ndarray, pose: np.ndarray, movers: np.ndarray) -> np.ndarray:
+        for j in np.flatnonzero(scan_hits_movers(lidar, pose, movers, self.range)):
+            self._last[int(j)] = self._t
+        known = [j for j, t in self._last.items() if self._t - t <= self.within]
+        self._t += 1
+        if not known:
+            return np.zeros(5, np.float32)
+        j = min(known, key=lambda j: float(np.hypot(movers[j, 0] - pose[0], movers[j, 1] - pose[1])))
+        return np.array(mover_state(pose, movers[j, :4]), np.float32)
+
+    def __call__(self, rows: dict) -> np.ndarray:
+        return self.step(rows["lidar"][0], rows["pose"][0], rows["movers"][0])[None]
+
+    def over(self, d: dict) -> np.ndarray:
+        out = np.zeros((len(d["map"]), 5), np.float32)
+        for i in range(len(out)):
+            if d["start"][i]:
+                self.reset()
+            out[i] = self.step(d["lidar"][i], d["pose"][i], d["movers"][i])
+        return out
+
+
+def visibility_table(
+    d: dict, estimated: np.ndarray, gap: float, lidar_range: float
+) -> list[tuple[str, float, float, float]]:
+    """The evasion steps whose nearest mover is within ``NEAR``, by what the scans showed of it: hit by this scan and
+    the last, hit by this one first (a first sight), hidden for 1-3 steps, hidden longer, never hit this episode.
+    Per class: its share of those steps, and the share where ``estimated`` reports a mover, and one within 1.5 m."""
+    age = np.zeros(len(d["map"]), np.int64)
+    first = np.zeros(len(d["map"]), bool)
+    never = 1 << 30
+    last: dict[int, int] = {}
+    nearest = np.zeros(len(d["map"]), np.int64)
+    for i in range(len(age)):
+        if d["start"][i]:
+            last, t0 = {}, i
+        movers = d["movers"][i]
+        hits = scan_hits_movers(d["lidar"][i], d["pose"][i], movers, lidar_range)
+        dist = np.where(
+            movers[:, 4] > 0.5, np.hypot(movers[:, 0] - d["pose"][i, 0], movers[:, 1] - d["pose"][i, 1]), np.inf
+        )
+        j = nearest[i] = int(np.argmin(dist))
+        first[i] = bool(hits[j]) and last.get(j, -2) != i - 1 and i > t0
+        for k in np.flatnonzero(hits):
+            last[int(k)] = i
+        age[i] = i - last[j] if j in last else never
+    mover = d["priv"][:, MOVER_STATE]
+    near = (mover[:, 4] > 0.5) & (np.hypot(mover[:, 0], mover[:, 1]) * REL_SCALE < NEAR) & ~d["start"]
+    evasion = near & (np.abs(d["y"]).max(1) > gap)
+    found = estimated[:, 4] > 0.5
+    close = found & (np.hypot(*((estimated[:, :2] - mover[:, :2]) * REL_SCALE).T) < 1.5)
+    classes = {
+        "hit by this scan and the last": (age == 0) & ~first,
+        "a first sight (hit now, not by the last scan)": (age == 0) & first,
+        "hidden 1-3 steps": (age >= 1) & (age <= 3),
+        "hidden longer": (age > 3) & (age < never),
+        "never hit this episode": age == never,
+    }
+    n = max(1, int(evasion.sum()))
+    return [
+        (name, float((evasion & c).sum() / n), float(found[evasion & c].mean()) if (evasion & c).any() else float("nan"),
+         float(close[evasion & c].mean()) if (evasion & c).any() else float("nan"))
+        for name, c in classes.items()
+    ]  # fmt: skip
 
 
 def geometric_scores(d: dict, estimated: np.ndarray, gap: float) -> dict[str, dict[str, float]]:
@@ -476,6 +590,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--estimator", choices=ESTIMATORS, default="mlp", help="--estimate-mover's model")
     ap.add_argument(
+        "--seen-within",
+        type=int,
+        default=3,
+        metavar="K",
+        help="--estimator seen: movers the scan hit in the last K steps",
+    )
+    ap.add_argument("--fit-seeds", type=int, default=1, metavar="N", help="fit (and deploy) each feature set N times")
+    ap.add_argument(
         "--lidar-rays", type=int, help="collect with env.lidar_rays set to this (a --deploy run's rays must divide it)"
     )
     ap.add_argument("--cache", metavar="FILE.npz", help="keep the collected steps here, and reuse them from here")
@@ -542,16 +664,21 @@ def main(argv: list[str] | None = None) -> None:
         f"{len(d['y'])} steps on {args.maps} maps in {time.perf_counter() - t0:.0f} s; evasion steps {evasion.mean():.1%}"
     )
     estimate = None
-    if args.estimate_mover and args.estimator == "geometric":
-        if "start" not in d:
-            ap.error(f"--cache {args.cache} has no episode starts (an older revision's): remove it or name another")
-        estimate = GeometricEstimate(cfg.env)
+    if args.estimate_mover and args.estimator in ("geometric", "seen"):
+        for key, what in (("start", "episode starts"), ("movers", "poses and movers")):
+            if key not in d:
+                ap.error(f"--cache {args.cache} has no {what} (an older revision's): remove it or name another")
+        estimate = (
+            GeometricEstimate(cfg.env) if args.estimator == "geometric" else SeenEstimate(cfg.env, args.seen_within)
+        )
         d["estimate"] = estimate.over(d)
         scores = geometric_scores(d, d["estimate"], gap)
-        print(
-            f"the nearest mover from the LIDAR scans (agents.mover_tracker, {cfg.env.lidar_rays} rays, odometry, the "
-            f"target from its image box), movers within {NEAR:g} m:"
+        what = (
+            "agents.mover_tracker, odometry, the target from its image box"
+            if args.estimator == "geometric"
+            else f"the exact state of those the scan hit in the last {args.seen_within} steps: a bound"
         )
+        print(f"the nearest mover from the LIDAR scans ({what}; {cfg.env.lidar_rays} rays), movers within {NEAR:g} m:")
         print("| steps | n | found | position median, m | mean, m | vx error, m/s | vy error, m/s |")
         print("|---|---:|---:|---:|---:|---:|---:|")
         for name in ("near", "near evasion"):
@@ -561,6 +688,10 @@ def main(argv: list[str] | None = None) -> None:
                 f"| {g['vx']:.2f} | {g['vy']:.2f} |"
             )
         print(f"no mover within {NEAR + 2:g} m: a mover reported on {scores['false']['reported']:.1%} of the steps")
+        print("\nthe evasion steps with a mover within 12 m, by what the scans showed of it:")
+        print("| the nearest mover | share | reported | within 1.5 m |\n|---|---:|---:|---:|")
+        for name, share, reported, close in visibility_table(d, d["estimate"], gap, cfg.env.lidar_range):
+            print(f"| {name} | {share:.3f} | {reported:.2f} | {close:.2f} |")
     elif args.estimate_mover:
         estimate, errors, d["estimate"] = fit_mover_estimator(d, args.estimator)
         print(
@@ -576,7 +707,7 @@ def main(argv: list[str] | None = None) -> None:
         "held-out maps (blind) | nearer the label |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    fits: list[tuple[str, str, bool, float]] = []  # (row, feature set, without the mover, share of the maps)
+    fits: list[Any] = []  # (row, feature set, without the mover, share of the maps[, fit seed])
     for fs in args.features:
         tag = "" if fs == "state+blind" else f" ({fs})"
         if args.scaling:
@@ -585,8 +716,14 @@ def main(argv: list[str] | None = None) -> None:
         if args.without_mover and fs in ("state+blind", "state"):
             fits.append((f"all, without the mover{tag}", fs, True, 1.0))
     deployed: list[tuple[str, dict[str, float]]] = []
-    for name, fs, without_mover, share in fits:
-        r = fit(d, features(d, fs, without_mover), gap, max(1, int(args.epochs / share)), share)  # equal steps
+    if args.fit_seeds > 1:
+        fits = [(f"{row}, fit seed {k}", fs, wm, sh, k) for row, fs, wm, sh in fits for k in range(args.fit_seeds)]
+    else:
+        fits = [(*f, 0) for f in fits]
+    for name, fs, without_mover, share, seed in fits:
+        r = fit(
+            d, features(d, fs, without_mover), gap, max(1, int(args.epochs / share)), share, seed=seed
+        )  # equal steps
         if r is None:
             print(f"| {name} | no evasion steps to fit or hold out: more --maps | | | | | |")
             continue

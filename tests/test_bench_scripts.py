@@ -585,6 +585,20 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     scores = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in out.splitlines() if r.startswith("| near")}
     assert set(scores) == {"near", "near evasion"} and 0 <= float(scores["near"][1]) <= 1
     assert "agents.mover_tracker" in out and "| all (first-layer+estimate) |" in out
+    # the bound (the exact state of the movers this scan hits), two fit seeds: the visibility table's classes share
+    # out every evasion step with a mover near
+    evasion_fit.main(
+        ["--maps", "6", "--episodes", "1", "--epochs", "5", "--features", "first-layer+estimate", "--estimate-mover",
+         "--estimator", "seen", "--seen-within", "0", "--fit-seeds", "2", "--cache", str(cache)]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert "scan hit in the last 0 steps: a bound" in out
+    classes = [
+        r.split("|")[1:-1] for r in out.splitlines() if r.startswith(("| hit by", "| a first", "| hidden", "| never"))
+    ]
+    assert len(classes) == 5 and abs(sum(float(c[1]) for c in classes) - 1.0) < 0.01
+    assert float(classes[0][3]) == 1.0  # a mover this scan hits is reported exactly
+    assert all(f"| all (first-layer+estimate), fit seed {k} |" in out for k in (0, 1))
     with np.load(cache) as z:  # a cache of an older revision, without the episode starts: named, not guessed
         np.savez(cache, **{k: z[k] for k in z.files if k != "start"})
     with pytest.raises(SystemExit):
@@ -604,6 +618,32 @@ def test_evasion_fit_fits_the_teachers_evasions_it_is_given(capsys, tmp_path):
     with pytest.raises(SystemExit):  # a cache made with other settings is refused
         evasion_fit.main(["--maps", "6", "--episodes", "2", "--cache", str(cache)])
     assert "other settings" in capsys.readouterr().err
+
+
+def test_seen_bound_reports_the_movers_the_scan_hit_and_carries_them_exactly():
+    """evasion_fit.SeenEstimate: a mover the scan hits is reported in the exact state of env.truth's mover part; hidden,
+    it is carried exactly for ``within`` steps, then dropped; another mover the scan never hit is never reported."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    from types import SimpleNamespace
+
+    import evasion_fit
+
+    from csaot_dist.env.truth import mover_state
+
+    movers = np.zeros((evasion_fit.MAX_MOVERS, 5), np.float32)
+    movers[0] = (5.0, 0.0, 0.0, 1.0, 1.0)  # ahead, driving along x at 1 m/s
+    movers[1] = (0.0, 3.0, 0.0, 1.0, 1.0)  # nearer, to the left, never hit
+    pose = np.zeros(3, np.float32)
+    seen_scan, empty = np.ones(36, np.float32), np.ones(36, np.float32)
+    seen_scan[0] = 4.6 / 20.0  # ray 0 hits the first mover's near face
+    assert evasion_fit.scan_hits_movers(seen_scan, pose, movers, 20.0).tolist()[:2] == [True, False]
+    for within, reported in ((0, [True, False, False]), (1, [True, True, False])):
+        est = evasion_fit.SeenEstimate(SimpleNamespace(lidar_range=20.0), within)
+        for t, (scan, shown) in enumerate(zip((seen_scan, empty, empty), reported, strict=True)):
+            movers[0, 0] = 5.0 + t
+            out = est.step(scan, pose, movers)
+            expected = mover_state(pose, movers[0, :4]) if shown else [0.0] * 5
+            np.testing.assert_allclose(out, expected, atol=1e-6)
 
 
 def test_evasion_fit_deploys_a_fit_on_a_student(tmp_path):

@@ -87,7 +87,7 @@ def relative(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     return np.array([c * dx + s * dy, -s * dx + c * dy, p1[2] - p0[2]])
 
 
-def _transform(dp: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def transform(dp: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Points of a frame whose pose in another frame is ``dp``, in that other frame."""
     c, s = math.cos(dp[2]), math.sin(dp[2])
     return np.stack([dp[0] + c * pts[:, 0] - s * pts[:, 1], dp[1] + s * pts[:, 0] + c * pts[:, 1]], 1)
@@ -160,7 +160,7 @@ class MoverTracker:
 
     def _in_free(self, pts: np.ndarray, old: np.ndarray, dp: np.ndarray) -> np.ndarray:
         """Which of ``pts`` (this frame) lie in ``old``'s free space; ``dp``: this pose in ``old``'s frame."""
-        q = _transform(dp, pts)
+        q = transform(dp, pts)
         k = np.round(np.remainder(np.arctan2(q[:, 1], q[:, 0]), 2 * np.pi) / (2 * np.pi / self.n)).astype(int)
         w = self.p.neighbours
         free = np.min(np.stack([old[(k + o) % self.n] for o in range(-w, w + 1)]), 0) * self.range
@@ -188,7 +188,7 @@ class MoverTracker:
             old_pts = self._hits(self._scans[-1][0])
             if len(old_pts):
                 vanished = self._in_free(old_pts, scan, back)
-                gone = _transform(back, old_pts[vanished])
+                gone = transform(back, old_pts[vanished])
                 gone = gone[self._not_target(gone, target)]
             if len(gone):
                 near_gone = np.hypot(pts[:, None, 0] - gone[None, :, 0], pts[:, None, 1] - gone[None, :, 1]).min(1)
@@ -222,8 +222,8 @@ class MoverTracker:
         first_velocity = np.zeros(2) if det is None or previous is None else (det - previous) / dt
         track = self._track
         if track is not None and back is not None:  # a track lives only where a last scan does
-            pos0 = _transform(back, track[0][None])[0]
-            vel0 = _transform(np.array([0.0, 0.0, back[2]]), track[1][None])[0]  # a velocity only turns
+            pos0 = transform(back, track[0][None])[0]
+            vel0 = transform(np.array([0.0, 0.0, back[2]]), track[1][None])[0]  # a velocity only turns
             pred = pos0 + vel0 * dt
             if det is not None and np.hypot(*(det - pred)) < self.p.gate:
                 track = (det, (det - pos0) / dt, 0)

@@ -44,6 +44,22 @@ def nearest_mover(info: dict[str, Any]) -> tuple[np.ndarray, float] | None:
     return movers[k], float(dist[k])
 
 
+def mover_state(tracker_pose: Any, mover: Any) -> list[float]:
+    """One moving obstacle (its ``dynamic_obstacles_state`` row: x, y, heading, speed) in the tracker's frame, as
+    ``privileged_vector``'s mover part: position / REL_SCALE, velocity / SPEED_SCALE, and 1."""
+    x, y, yaw = (float(v) for v in tracker_pose)
+    mx, my, heading, speed = (float(v) for v in mover)
+    c, s = math.cos(yaw), math.sin(yaw)
+    vx, vy = speed * math.cos(heading), speed * math.sin(heading)
+    return [
+        (c * (mx - x) + s * (my - y)) / REL_SCALE,
+        (-s * (mx - x) + c * (my - y)) / REL_SCALE,
+        (c * vx + s * vy) / SPEED_SCALE,
+        (-s * vx + c * vy) / SPEED_SCALE,
+        1.0,
+    ]
+
+
 def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_length: int) -> np.ndarray:
     """float32 [16]: the target's position in the tracker's frame (x ahead, y left, / 20 m), sin and cos
     of its heading relative to the tracker, visibility, true box, obstacle distance / range, and the
@@ -57,18 +73,8 @@ def privileged_vector(info: dict[str, Any], lidar_range: float, max_episode_leng
     dx, dy = tx - x, ty - y
     rel = math.remainder(tyaw - yaw, math.tau)
     t = truth_vector(info)
-    mover = [0.0] * MOVER_DIM
     near = nearest_mover(info)
-    if near is not None:
-        mx, my, heading, speed = near[0]
-        vx, vy = speed * math.cos(heading), speed * math.sin(heading)
-        mover = [
-            (c * (mx - x) + s * (my - y)) / REL_SCALE,
-            (-s * (mx - x) + c * (my - y)) / REL_SCALE,
-            (c * vx + s * vy) / SPEED_SCALE,
-            (-s * vx + c * vy) / SPEED_SCALE,
-            1.0,
-        ]
+    mover = [0.0] * MOVER_DIM if near is None else mover_state((x, y, yaw), near[0])
     return np.array(
         [
             (c * dx + s * dy) / REL_SCALE,
