@@ -411,8 +411,8 @@ def visibility_table(
     age = np.zeros(len(d["map"]), np.int64)
     first = np.zeros(len(d["map"]), bool)
     never = 1 << 30
-    last: dict[int, int] = {}
-    nearest = np.zeros(len(d["map"]), np.int64)
+    last: dict[int, int] = {}  # mover -> the step this episode's scans last hit it
+    t0 = 0  # the episode's first step
     for i in range(len(age)):
         if d["start"][i]:
             last, t0 = {}, i
@@ -421,7 +421,7 @@ def visibility_table(
         dist = np.where(
             movers[:, 4] > 0.5, np.hypot(movers[:, 0] - d["pose"][i, 0], movers[:, 1] - d["pose"][i, 1]), np.inf
         )
-        j = nearest[i] = int(np.argmin(dist))
+        j = int(np.argmin(dist))  # the nearest mover, as env.truth's
         first[i] = bool(hits[j]) and last.get(j, -2) != i - 1 and i > t0
         for k in np.flatnonzero(hits):
             last[int(k)] = i
