@@ -366,6 +366,12 @@ def scan_hits_movers(scan: np.ndarray, pose: np.ndarray, movers: np.ndarray, lid
     return present & (d < HIT_RADIUS)
 
 
+def mover_distances(pose: np.ndarray, movers: np.ndarray) -> np.ndarray:
+    """Each of ``movers`` (``step_parts``' rows) centre to the car's centre, m; inf for an empty row (as
+    ``env.truth.nearest_mover`` measures the nearest)."""
+    return np.where(movers[:, 4] > 0.5, np.hypot(movers[:, 0] - pose[0], movers[:, 1] - pose[1]), np.inf)
+
+
 class SeenEstimate:
     """A bound, not an estimator (privileged: it reads every mover's true state): the exact state of the nearest mover
     among those the scan hit within the last ``within`` steps (0: this scan), zeros where none. What a tracker that
@@ -387,7 +393,8 @@ class SeenEstimate:
         self._t += 1
         if not known:
             return np.zeros(5, np.float32)
-        j = min(known, key=lambda j: float(np.hypot(movers[j, 0] - pose[0], movers[j, 1] - pose[1])))
+        dist = mover_distances(pose, movers)
+        j = min(known, key=lambda j: float(dist[j]))
         return np.array(mover_state(pose, movers[j, :4]), np.float32)
 
     def __call__(self, rows: dict) -> np.ndarray:
@@ -418,10 +425,7 @@ def visibility_table(
             last, t0 = {}, i
         movers = d["movers"][i]
         hits = scan_hits_movers(d["lidar"][i], d["pose"][i], movers, lidar_range)
-        dist = np.where(
-            movers[:, 4] > 0.5, np.hypot(movers[:, 0] - d["pose"][i, 0], movers[:, 1] - d["pose"][i, 1]), np.inf
-        )
-        j = int(np.argmin(dist))  # the nearest mover, as env.truth's
+        j = int(np.argmin(mover_distances(d["pose"][i], movers)))  # the nearest mover, as env.truth's
         first[i] = bool(hits[j]) and last.get(j, -2) != i - 1 and i > t0
         for k in np.flatnonzero(hits):
             last[int(k)] = i
@@ -707,19 +711,21 @@ def main(argv: list[str] | None = None) -> None:
         "held-out maps (blind) | nearer the label |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    fits: list[Any] = []  # (row, feature set, without the mover, share of the maps[, fit seed])
+    fits: list[tuple[str, str, bool, float, int]] = []  # (row, feature set, without the mover, share, fit seed)
+
+    def add(row: str, fs: str, without_mover: bool, share: float) -> None:
+        for k in range(args.fit_seeds):
+            fits.append((row if args.fit_seeds == 1 else f"{row}, fit seed {k}", fs, without_mover, share, k))
+
     for fs in args.features:
         tag = "" if fs == "state+blind" else f" ({fs})"
         if args.scaling:
-            fits += [(f"{s:g} of the maps{tag}", fs, False, s) for s in (0.125, 0.25, 0.5)]
-        fits.append((f"all{tag}", fs, False, 1.0))
+            for s in (0.125, 0.25, 0.5):
+                add(f"{s:g} of the maps{tag}", fs, False, s)
+        add(f"all{tag}", fs, False, 1.0)
         if args.without_mover and fs in ("state+blind", "state"):
-            fits.append((f"all, without the mover{tag}", fs, True, 1.0))
+            add(f"all, without the mover{tag}", fs, True, 1.0)
     deployed: list[tuple[str, dict[str, float]]] = []
-    if args.fit_seeds > 1:
-        fits = [(f"{row}, fit seed {k}", fs, wm, sh, k) for row, fs, wm, sh in fits for k in range(args.fit_seeds)]
-    else:
-        fits = [(*f, 0) for f in fits]
     for name, fs, without_mover, share, seed in fits:
         r = fit(
             d, features(d, fs, without_mover), gap, max(1, int(args.epochs / share)), share, seed=seed
